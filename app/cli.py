@@ -1,0 +1,15 @@
+"""Command-line entry point: ``lidar-reloc``. Each stage registers its commands here."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,53 @@
+"""Rigid-transform helpers shared by every stage.
+
+Conventions used throughout the project:
+- A pose ``T_a_b`` is a 4x4 float64 matrix mapping points in frame ``b`` to frame ``a``.
+- Camera frames: x right, y down, z forward (OpenCV). LiDAR / panorama local frames: x forward, y left, z up.
+- Quaternions are ordered (x, y, z, w), as in scipy and ROS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """4x4 pose from a 3x3 rotation and a 3-vector translation."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation
+    pose[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return pose
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (R^T, -R^T t), exact for orthonormal R."""
+    rotation = pose[:3, :3]
+    return make_pose(rotation.T, -rotation.T @ pose[:3, 3])
+
+
+def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 pose to (N, 3) points."""
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def pose_from_quaternion(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
+    return make_pose(Rotation.from_quat(quat_xyzw).as_matrix(), translation)
+
+
+def quaternion_xyzw(pose: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(pose[:3, :3]).as_quat()
+
+
+def rotation_angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> float:
+    """Angle of the relative rotation between two 3x3 rotations, in degrees."""
+    cos = (np.trace(rotation_a.T @ rotation_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(translation error in metres, rotation error in degrees) between two poses."""
+    return (
+        float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])),
+        rotation_angle_deg(estimate[:3, :3], truth[:3, :3]),
+    )

@@ -1,0 +1,77 @@
+"""Data that flows out of ``app.io`` into the rest of the pipeline."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PointCloud:
+    """A point cloud with one intensity per point.
+
+    xyz: (N, 3) float64 coordinates (metres). intensity: (N,) float32, in the sensor's own scale until the
+    map build normalizes it. ring: optional (N,) int16 laser index for spinning LiDARs (-1 unknown).
+    scan_id: optional (N,) int32 index of the scan each point came from (used by static filtering).
+    """
+
+    xyz: np.ndarray
+    intensity: np.ndarray
+    ring: np.ndarray | None = None
+    scan_id: np.ndarray | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return int(self.xyz.shape[0])
+
+    def subset(self, mask_or_index: np.ndarray) -> "PointCloud":
+        pick = lambda a: None if a is None else a[mask_or_index]  # noqa: E731
+        return PointCloud(
+            self.xyz[mask_or_index],
+            self.intensity[mask_or_index],
+            pick(self.ring),
+            pick(self.scan_id),
+            self.source,
+        )
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A sequence of sensor poses T_world_sensor, (N, 4, 4) float64, with optional (N,) timestamps (s)."""
+
+    poses: np.ndarray
+    timestamps: np.ndarray | None = None
+    source: str = ""
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+    @property
+    def positions(self) -> np.ndarray:
+        return self.poses[:, :3, 3]
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """Pinhole intrinsics with optional OpenCV distortion coefficients (k1, k2, p1, p2[, k3, ...])."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, ...] = field(default_factory=tuple)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def vertical_fov_rad(self) -> float:
+        return float(np.arctan(self.cy / self.fy) + np.arctan((self.height - self.cy) / self.fy))
+
+    @property
+    def horizontal_fov_rad(self) -> float:
+        return float(np.arctan(self.cx / self.fx) + np.arctan((self.width - self.cx) / self.fx))
