@@ -1,0 +1,61 @@
+"""What the relocalization pipeline returns (the service serializes exactly this)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+
+class Status(str, Enum):
+    localized = "localized"
+    not_localized = "not_localized"
+
+
+class Reason(str, Enum):
+    no_candidate = "no_candidate"
+    too_few_matches = "too_few_matches"
+    pnp_failed = "pnp_failed"
+    too_few_inliers = "too_few_inliers"
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """Restricts retrieval to panoramas within radius_m of position (map frame); optional heading of the
+    camera's optical axis in the map's xy plane (degrees from +x, counter-clockwise) ± tolerance."""
+
+    position: np.ndarray
+    radius_m: float
+    heading_deg: float | None = None
+    heading_tolerance_deg: float = 45.0
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A retrieved panorama: its id, similarity score, projection position, and the best window/face."""
+
+    panorama_id: int
+    score: float
+    position: np.ndarray
+    window: int = 0
+
+
+@dataclass
+class RelocalizationResult:
+    """T_map_camera maps camera coordinates (x right, y down, z forward) into the map frame."""
+
+    status: Status
+    reason: Reason | None = None
+    T_map_camera: np.ndarray | None = None
+    inliers: int = 0
+    n_correspondences: int = 0
+    inlier_ratio: float = 0.0
+    reprojection_error_px: float | None = None  # median over inliers
+    covariance: np.ndarray | None = None  # 6x6, ROS order (x, y, z, rot x, rot y, rot z)
+    candidates: list[Candidate] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def localized(self) -> bool:
+        return self.status is Status.localized
