@@ -44,3 +44,36 @@ class ProjectionConfig:
     depth_band_rel: float = 0.03
     # Hole filling: fill an empty pixel only when at least this many of its 8 neighbours are filled.
     fill_min_neighbours: int = 3
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
+
+    max_keypoints: int = 2048
+    # Which map image the query is matched against: "panorama" (the retrieved HEC window) or "render"
+    # (a perspective render of the map at the current estimate with the query intrinsics).
+    map_view: str = "panorama"
+    render_rounds: int = 1  # "render" only: render, match, PnP, re-render at the new estimate, ...
+    # Two-stage matching: DBSCAN over the stage-1 matches' joint (query x, y, map x, y) positions in
+    # working-resolution pixels; a pair whose largest cluster is smaller than min_cluster_matches is dropped.
+    two_stage: bool = True
+    cluster_eps_px: float = 48.0
+    cluster_min_samples: int = 4
+    min_cluster_matches: int = 8
+    crop_margin_frac: float = 0.15  # of the box size, on each side
+    crop_margin_px: int = 16
+    crop_max_side_px: int = 1024  # both crops are zoomed by one common factor, capped by this
+    dedup_px: float = 2.0  # stage-2 matches this close (query and map side) to a kept match are duplicates
+    lift_radius_px: int = 2  # a keypoint on an empty pixel takes the nearest valid pixel within this radius
+    covisibility_filter: bool = True
+    min_covisibility: int = 3  # capped at the number of panoramas in the map
+    # PnP: "poselib" (LO-RANSAC + LM) or "opencv" (USAC MAGSAC++ + solvePnPRefineLM).
+    solver: str = "poselib"
+    ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
+    ransac_confidence: float = 0.9999
+    ransac_max_iterations: int = 10000
+    refine_iterations: int = 100
+    min_inliers: int = 20
+    min_inlier_ratio: float = 0.1
+    covariance: bool = True
