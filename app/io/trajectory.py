@@ -1,0 +1,163 @@
+"""Trajectory readers/writer: TUM (``t x y z qx qy qz qw``) and KITTI (3×4 row-major ``T_world_sensor``).
+
+Malformed lines raise TrajectoryError naming the file and the 1-based line number. Blank lines and lines
+starting with ``#`` are skipped in both formats.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from app.errors import TrajectoryError
+from app.geometry import pose_from_quaternion, quaternion_xyzw
+from app.io.types import PointCloud, Trajectory
+
+# Quaternions and rotations written with 6 significant digits are unit/orthonormal to ~1e-6; 1e-3 accepts
+# any sane file and still rejects swapped columns or a missing component.
+UNIT_TOLERANCE = 1e-3
+# Default slack around the cloud's bounding box within which trajectory positions are accepted: a
+# projection pose a few metres beyond the last mapped point still sees the map (radius ~50 m), but a
+# trajectory in another frame or unit is off by far more than this.
+DEFAULT_FIT_MARGIN_M = 5.0
+
+
+def _numeric_rows(path: Path, n_columns: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
+    """Parse every data line into floats; return (rows, 1-based line numbers)."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as error:
+        raise TrajectoryError(f"unreadable trajectory file ({error})", source=str(path)) from error
+    rows: list[list[float]] = []
+    line_numbers: list[int] = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        fields = stripped.replace(",", " ").split()
+        if len(fields) not in n_columns:
+            expected = " or ".join(str(n) for n in n_columns)
+            raise TrajectoryError(
+                f"line {number}: expected {expected} columns, got {len(fields)}", source=str(path)
+            )
+        try:
+            values = [float(field) for field in fields]
+        except ValueError:
+            raise TrajectoryError(
+                f"line {number}: not a number in '{stripped[:80]}'", source=str(path)
+            ) from None
+        if not np.all(np.isfinite(values)):
+            raise TrajectoryError(f"line {number}: NaN/Inf value", source=str(path))
+        rows.append(values)
+        line_numbers.append(number)
+    if not rows:
+        raise TrajectoryError("no poses in the file", source=str(path))
+    return np.asarray(rows, dtype=np.float64), line_numbers
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """Read a TUM trajectory: one ``timestamp x y z qx qy qz qw`` line per pose (T_world_sensor)."""
+    path = Path(path)
+    rows, line_numbers = _numeric_rows(path, (8,))
+    quaternions = rows[:, 4:8]
+    norms = np.linalg.norm(quaternions, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > UNIT_TOLERANCE)
+    if bad.size:
+        raise TrajectoryError(
+            f"line {line_numbers[bad[0]]}: quaternion norm {norms[bad[0]]:.6f} is not 1", source=str(path)
+        )
+    quaternions = quaternions / norms[:, None]
+    poses = np.stack([pose_from_quaternion(t, q) for t, q in zip(rows[:, 1:4], quaternions)])
+    return Trajectory(poses, rows[:, 0].copy(), str(path))
+
+
+def _check_rotations(poses: np.ndarray, line_numbers: list[int], source: str) -> None:
+    rotations = poses[:, :3, :3]
+    gram_error = np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    determinants = np.linalg.det(rotations)
+    bad = np.flatnonzero((gram_error > UNIT_TOLERANCE) | (determinants <= 0))
+    if bad.size:
+        i = bad[0]
+        raise TrajectoryError(
+            f"line {line_numbers[i]}: rotation is not orthonormal (|R Rᵀ − I| = {gram_error[i]:.2g}, "
+            f"det = {determinants[i]:.4f})",
+            source=source,
+        )
+
+
+def read_kitti_poses(path: str | Path, timestamps: np.ndarray | None = None) -> Trajectory:
+    """Read KITTI poses: one 3×4 row-major ``T_world_sensor`` (12 numbers) per line.
+
+    KITTI files carry no timestamps; pass them (e.g. from times.txt) to attach them.
+    """
+    path = Path(path)
+    rows, line_numbers = _numeric_rows(path, (12,))
+    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    _check_rotations(poses, line_numbers, str(path))
+    if timestamps is not None and len(timestamps) != len(poses):
+        raise TrajectoryError(f"{len(poses)} poses but {len(timestamps)} timestamps", source=str(path))
+    return Trajectory(poses, None if timestamps is None else np.asarray(timestamps, float), str(path))
+
+
+def read_trajectory(path: str | Path, fmt: str = "auto") -> Trajectory:
+    """Read a trajectory as TUM or KITTI; ``fmt="auto"`` decides by the first data line (8 vs 12 columns)."""
+    path = Path(path)
+    if fmt == "tum":
+        return read_tum(path)
+    if fmt == "kitti":
+        return read_kitti_poses(path)
+    if fmt != "auto":
+        raise TrajectoryError(
+            f"unknown trajectory format '{fmt}' (expected auto, tum or kitti)", source=str(path)
+        )
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as error:
+        raise TrajectoryError(f"unreadable trajectory file ({error})", source=str(path)) from error
+    first = next((line for line in lines if line.strip() and not line.lstrip().startswith("#")), None)
+    if first is None:
+        raise TrajectoryError("no poses in the file", source=str(path))
+    n_columns = len(first.replace(",", " ").split())
+    if n_columns not in (8, 12):
+        raise TrajectoryError(
+            f"first pose line has {n_columns} columns: neither TUM (8) nor KITTI (12)", source=str(path)
+        )
+    return read_tum(path) if n_columns == 8 else read_kitti_poses(path)
+
+
+def write_tum(path: str | Path, trajectory: Trajectory) -> None:
+    """Write ``timestamp x y z qx qy qz qw`` lines; poses without timestamps get their index as time."""
+    times = trajectory.timestamps
+    if times is None:
+        times = np.arange(len(trajectory), dtype=np.float64)
+    rows = [
+        np.concatenate([[t], pose[:3, 3], quaternion_xyzw(pose)]) for t, pose in zip(times, trajectory.poses)
+    ]
+    np.savetxt(path, np.asarray(rows).reshape(-1, 8), fmt="%.9f", header="timestamp x y z qx qy qz qw")
+
+
+def check_trajectory_fits_cloud(
+    trajectory: Trajectory, cloud: PointCloud, margin_m: float = DEFAULT_FIT_MARGIN_M
+) -> None:
+    """Raise TrajectoryError when any trajectory position lies outside the cloud's bounding box + margin.
+
+    The check is on the axis-aligned bounding box grown by ``margin_m`` on every side (default 5 m): it
+    catches a trajectory in another frame, unit or axis order, at the cost of one min/max over the cloud.
+    """
+    if len(trajectory) == 0:
+        raise TrajectoryError("the trajectory is empty", source=trajectory.source or None)
+    low = cloud.xyz.min(axis=0) - margin_m
+    high = cloud.xyz.max(axis=0) + margin_m
+    positions = trajectory.positions
+    outside = np.flatnonzero(((positions < low) | (positions > high)).any(axis=1))
+    if outside.size:
+        i = outside[0]
+        distance = np.linalg.norm(np.maximum(low - positions[i], 0) + np.maximum(positions[i] - high, 0))
+        raise TrajectoryError(
+            f"{outside.size} of {len(trajectory)} poses lie outside the cloud's extent "
+            f"(bounding box {np.round(low + margin_m, 2).tolist()}..{np.round(high - margin_m, 2).tolist()} "
+            f"+ {margin_m} m); pose {i} at {np.round(positions[i], 2).tolist()} is {distance:.1f} m beyond it",
+            source=trajectory.source or cloud.source or None,
+        )
