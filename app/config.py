@@ -68,7 +68,7 @@ class LocalizationConfig:
     lift_radius_px: int = 2  # a keypoint on an empty pixel takes the nearest valid pixel within this radius
     covisibility_filter: bool = True
     min_covisibility: int = 3  # capped at the number of panoramas in the map
-    # PnP: "poselib" (LO-RANSAC + LM) or "opencv" (USAC MAGSAC++ + solvePnPRefineLM).
+    # PnP: "poselib" (LO-RANSAC + LM), "opencv_magsac" or "opencv_accurate" (USAC + solvePnPRefineLM).
     solver: str = "poselib"
     ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
     ransac_confidence: float = 0.9999
@@ -77,3 +77,66 @@ class LocalizationConfig:
     min_inliers: int = 20
     min_inlier_ratio: float = 0.1
     covariance: bool = True
+
+
+@dataclass(frozen=True)
+class SyntheticTownConfig:
+    """The procedural test town of app/synthetic: layout, sensors, query day. Everything follows from `seed`.
+
+    Difficulty knobs (what each does, honestly): `appearance_change` (0..1) widens the gap between the map
+    day (LiDAR) and the query day (camera): longer, harder shadows, stronger colour cast and exposure error,
+    surface weathering that the LiDAR never saw, and parked cars that moved. LiDAR density: `lidar_beams`,
+    `lidar_azimuth_steps` (the sensor pattern) and `lidar_keep_fraction` (random thinning of the returns).
+    `map_length_m`: length of the mapping drive (more places, more look-alike revisits for retrieval).
+    """
+
+    seed: int = 0
+    # Layout: a grid of blocks_x x blocks_y blocks between streets (plus one ring of outer blocks); streets
+    # run at a pitch of block_size_m + street_width_m, so the drive can loop and revisit.
+    blocks_x: int = 3
+    blocks_y: int = 3
+    block_size_m: float = 60.0
+    street_width_m: float = 12.0  # kerb to kerb: 2 driving lanes + 2 parking strips
+    sidewalk_width_m: float = 3.5
+    building_height_m: tuple[float, float] = (6.0, 24.0)
+    parked_car_density: float = 0.5  # probability that a parking slot (6 m) holds a car
+    tree_spacing_m: float = 14.0  # along the streets that have trees (about half of them)
+    # Mapping drive: a random walk on the street grid that prefers unvisited streets, right-hand lane.
+    map_length_m: float = 400.0
+    drive_speed_mps: float = 8.0
+    # LiDAR (spinning, KITTI HDL-64-like geometry); scans at scan_rate_hz along the drive.
+    scan_rate_hz: float = 10.0
+    lidar_height_m: float = 1.73
+    lidar_beams: int = 32
+    lidar_vfov_deg: tuple[float, float] = (2.0, -24.8)  # (top beam, bottom beam) elevation
+    lidar_azimuth_steps: int = 1024  # firings per revolution
+    lidar_range_m: float = 80.0
+    lidar_range_noise_m: float = 0.02  # Gaussian, 1 sigma
+    lidar_angle_noise_deg: float = 0.02  # beam pointing jitter, 1 sigma (the point is reported on the
+    # nominal direction, so it lands off the surface by about range x jitter)
+    lidar_intensity_noise: float = 0.03  # relative (speckle) and absolute 1-sigma noise on intensity
+    lidar_ring_gain_spread: float = 0.08  # per-laser gain, 1 sigma: the banding per-ring normalization fixes
+    lidar_intensity_levels: int = 256  # quantization of intensity in [0, 1]
+    lidar_keep_fraction: float = 1.0  # random thinning of the returns (LiDAR density knob)
+    map_voxel_m: float = 0.05  # the written map is voxel-averaged at this size (0: every return)
+    # Query camera (KITTI cam2-like by default), on a drive along the mapped streets.
+    camera_width: int = 1226
+    camera_height: int = 370
+    camera_fx: float = 707.0912
+    camera_fy: float = 707.0912
+    camera_cx: float = 601.8873
+    camera_cy: float = 183.1104
+    camera_height_m: float = 1.65
+    query_count: int = 10
+    query_lateral_offset_m: float = 1.5  # uniform in +-this from the mapping drive's lane
+    query_heading_change_deg: float = 10.0  # uniform in +-this from the road direction
+    query_tilt_deg: float = 1.0  # pitch and roll jitter, 1 sigma
+    query_reverse_fraction: float = 0.0  # share of queries facing against the mapping drive's direction
+    # Query day's appearance.
+    appearance_change: float = 0.5
+    sun_elevation_deg: float = 40.0  # lowered by up to 25 deg as appearance_change grows
+    sun_azimuth_deg: float | None = None  # None: drawn from the seed
+    exposure: float = 1.0
+    gamma: float = 2.2
+    camera_noise: float = 0.01  # sensor noise, 1 sigma, on [0, 1] pixel values
+    camera_blur_px: float = 0.0  # Gaussian blur sigma in px (0: none)
