@@ -35,9 +35,13 @@ class ProjectionConfig:
     clahe: bool = True
     clahe_clip: float = 2.5
     clahe_tiles: int = 8
-    # Splat footprint radius in px = clip(splat_scale / depth_m, 0, splat_max_px) at 480 px faces.
-    splat_scale: float = 20.0
+    # Splat radius in px = clip(round(splat_radius_m * focal_px / depth_m), 0, splat_max_px): a point's physical
+    # footprint on the surface, so it scales with resolution (at KITTI's fx 707: ~21/depth px; at a 480 px HEC
+    # face, 2*480/pi px per radian: ~9/depth px).
+    splat_radius_m: float = 0.03
     splat_max_px: int = 4
+    near_m: float = 0.1  # points closer than this to the projection centre (range or camera z) are dropped
+    median_ksize: int = 0  # median filter on the 8-bit image after CLAHE (0/1: off; 3: 3x3)
     # Soft z-buffer: pixel value = mean intensity of the points within this depth band of the nearest one.
     soft_zbuffer: bool = True
     depth_band_m: float = 0.2
@@ -140,3 +144,50 @@ class SyntheticTownConfig:
     gamma: float = 2.2
     camera_noise: float = 0.01  # sensor noise, 1 sigma, on [0, 1] pixel values
     camera_blur_px: float = 0.0  # Gaussian blur sigma in px (0: none)
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """Coarse retrieval: global window descriptors, prior filtering, covisibility clustering. See app/retrieval."""
+
+    # Global descriptor of a sliding window: "vlad" (VLAD over the local descriptors with a vocabulary
+    # k-means-trained on the map's own panoramas) or "mean" (L2-normalized sum of the local descriptors).
+    descriptor: str = "vlad"
+    vocabulary_size: int = 32
+    kmeans_iterations: int = 20
+    kmeans_max_training_points: int = 100_000
+    power_norm_alpha: float = 0.5  # signed power normalization after intra-normalization; 1.0 = off
+    pca_dim: int = 0  # 0 = no PCA; otherwise PCA-whitening (faiss.PCAMatrix) to this many dimensions
+    # Re-rank the top-K panoramas by the number of mutual nearest-neighbour local-descriptor matches
+    # (cosine similarity >= rerank_min_similarity) between the query and the best window.
+    rerank: bool = False
+    rerank_min_similarity: float = 0.5
+    # Sliding windows: one starts every window_stride_px panorama columns (at face_px 480; scaled with it)
+    # and is as wide as the query's horizontal field of view; only keypoints within the query's vertical
+    # field of view (camera assumed level) count. The map database stores the index for this nominal camera;
+    # other cameras get theirs computed from the stored features on first use.
+    window_stride_px: int = 40
+    window_hfov_deg: float = 80.0
+    window_elevation_deg: tuple[float, float] = (-15.0, 15.0)
+    # Query keypoints above or below the elevations the map covers (rows whose mean valid-pixel fraction
+    # over the map's panoramas is below this) are left out of the query descriptor; 0 keeps them all.
+    min_row_coverage: float = 0.2
+    top_k: int = 50  # capped by the number of panoramas (after prior filtering)
+    top_k_prime: int = 5
+    # Covisibility clustering: DBSCAN over the top-K projection positions, sample_weight = similarity / max.
+    clustering: bool = True
+    cluster_eps_m: float = 3.0
+    cluster_min_weight: float = 1.0  # DBSCAN min_samples, in units of the normalized similarity
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class MapDatabaseConfig:
+    """Everything that decides the content of a map database (stored in its manifest). See app/storage."""
+
+    projection: ProjectionConfig = ProjectionConfig()
+    retrieval: RetrievalConfig = RetrievalConfig()
+    backend: str = "xfeat"
+    max_keypoints_per_face: int = 1024
+    # A keypoint on an empty pixel takes the nearest valid pixel within this radius, else it is dropped.
+    lift_radius_px: float = 3.0
