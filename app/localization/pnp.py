@@ -1,0 +1,226 @@
+"""Absolute camera pose from 2D-3D correspondences: RANSAC, then non-linear refinement on the inliers.
+
+Two interchangeable solvers behind ``LocalizationConfig.solver``:
+- ``"poselib"``: PoseLib's ``estimate_absolute_pose`` (P3P LO-RANSAC, then Levenberg-Marquardt with a
+  Cauchy loss on the inliers);
+- ``"opencv_magsac"`` / ``"opencv_accurate"``: OpenCV's ``solvePnPRansac`` with the USAC MAGSAC++ or
+  GC-RANSAC (USAC_ACCURATE) framework, then ``solvePnPRefineLM`` on the inliers.
+
+Distortion is removed from the 2D points first (``cv2.undistortPoints`` back into pixels of the same K),
+so both solvers and every error below work on an ideal pinhole camera. The inlier threshold is an angle
+(``ransac_threshold_deg``) turned into pixels with the focal length, so it means the same for any camera.
+After refinement the inliers and reprojection errors are recomputed at the final pose, the same way for
+both solvers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import poselib
+
+from app.config import LocalizationConfig
+from app.errors import CameraError, LidarRelocError
+from app.geometry import invert_pose, make_pose
+from app.io.types import PinholeCamera
+
+SOLVERS = ("poselib", "opencv_magsac", "opencv_accurate")
+_OPENCV_FLAGS = {"opencv_magsac": cv2.USAC_MAGSAC, "opencv_accurate": cv2.USAC_ACCURATE}
+MIN_CORRESPONDENCES = 4  # P3P needs 3, plus one to disambiguate
+
+
+@dataclass(frozen=True)
+class PnPResult:
+    """T_map_camera maps camera coordinates into the map; None when the solver found no pose.
+
+    inlier_mask (N,) bool and reprojection_errors (N,) px (inf behind the camera) are evaluated at the
+    final pose in undistorted pixels; covariance is 6x6 in ROS order (x, y, z, rot x, rot y, rot z)."""
+
+    success: bool
+    T_map_camera: np.ndarray | None
+    inlier_mask: np.ndarray
+    reprojection_errors: np.ndarray
+    covariance: np.ndarray | None = None
+    solver: str = ""
+
+    @property
+    def n_inliers(self) -> int:
+        return int(self.inlier_mask.sum())
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.n_inliers / max(len(self.inlier_mask), 1)
+
+    @property
+    def median_inlier_error_px(self) -> float | None:
+        if self.n_inliers == 0:
+            return None
+        return float(np.median(self.reprojection_errors[self.inlier_mask]))
+
+
+def validate_camera(camera: PinholeCamera) -> None:
+    """CameraError unless the intrinsics are finite, positive and the image size is positive."""
+    values = np.array([camera.fx, camera.fy, camera.cx, camera.cy], np.float64)
+    if not np.all(np.isfinite(values)) or camera.fx <= 0 or camera.fy <= 0:
+        raise CameraError(f"focal lengths must be finite and positive, got fx={camera.fx}, fy={camera.fy}",
+                          source="camera")
+    if camera.width <= 0 or camera.height <= 0:
+        raise CameraError(f"image size must be positive, got {camera.width}x{camera.height}", source="camera")
+    if camera.distortion and not np.all(np.isfinite(np.asarray(camera.distortion, np.float64))):
+        raise CameraError(f"distortion coefficients must be finite, got {camera.distortion}", source="camera")
+    if len(camera.distortion) not in (0, 4, 5, 8, 12, 14):
+        raise CameraError(f"OpenCV takes 4, 5, 8, 12 or 14 distortion coefficients, got "
+                          f"{len(camera.distortion)}", source="camera")
+
+
+def undistort_points(points_2d: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """Pixel coordinates of an ideal pinhole camera with the same K (identity when there is no distortion)."""
+    points = np.asarray(points_2d, np.float64).reshape(-1, 2)
+    if not camera.distortion or not np.any(camera.distortion) or len(points) == 0:
+        return points.copy()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
+    ideal = cv2.undistortPoints(points.reshape(-1, 1, 2), camera.K, np.asarray(camera.distortion, np.float64),
+                                R=None, P=camera.K, criteria=criteria)
+    return ideal.reshape(-1, 2)
+
+
+def project_points(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of map points: (pixels (N, 2), depth along the optical axis (N,))."""
+    T_camera_map = invert_pose(T_map_camera)
+    in_camera = points_3d @ T_camera_map[:3, :3].T + T_camera_map[:3, 3]
+    depth = in_camera[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        normalized = in_camera[:, :2] / depth[:, None]
+    return normalized @ K[:2, :2].T + K[:2, 2], depth
+
+
+def reprojection_errors(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
+                        K: np.ndarray) -> np.ndarray:
+    """Euclidean reprojection error per correspondence in pixels; inf for points at or behind the camera."""
+    pixels, depth = project_points(T_map_camera, points_3d, K)
+    errors = np.linalg.norm(pixels - points_2d, axis=1)
+    errors[~(depth > 1e-6)] = np.inf
+    return errors
+
+
+def reprojection_jacobian(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """d(pixel)/d(pose) (N, 2, 6) for the perturbation R' = exp([dθ]x) R, t' = t + dt of T_map_camera,
+    parameters ordered (dt_x, dt_y, dt_z, dθ_x, dθ_y, dθ_z) in the map frame (ROS covariance order)."""
+    rotation, position = T_map_camera[:3, :3], T_map_camera[:3, 3]
+    offset = points_3d - position  # v = X - t in the map frame
+    in_camera = offset @ rotation  # R^T v
+    x, y, z = in_camera.T
+    fx, fy = K[0, 0], K[1, 1]
+    d_pixel_d_camera = np.zeros((len(points_3d), 2, 3))
+    d_pixel_d_camera[:, 0, 0] = fx / z
+    d_pixel_d_camera[:, 0, 2] = -fx * x / z**2
+    d_pixel_d_camera[:, 1, 1] = fy / z
+    d_pixel_d_camera[:, 1, 2] = -fy * y / z**2
+    # p_c = R^T exp(-[dθ]x)(v - dt): d p_c/d dt = -R^T, d p_c/d dθ = R^T [v]x
+    skew = np.zeros((len(points_3d), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2] = -offset[:, 2], offset[:, 1]
+    skew[:, 1, 0], skew[:, 1, 2] = offset[:, 2], -offset[:, 0]
+    skew[:, 2, 0], skew[:, 2, 1] = -offset[:, 1], offset[:, 0]
+    d_camera_d_pose = np.concatenate(
+        [np.broadcast_to(-rotation.T, (len(points_3d), 3, 3)), rotation.T @ skew], axis=2
+    )
+    return d_pixel_d_camera @ d_camera_d_pose
+
+
+def pose_covariance(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
+                    K: np.ndarray) -> np.ndarray | None:
+    """First-order 6x6 covariance sigma^2 (J^T J)^-1 of T_map_camera (ROS order x, y, z, rot x, rot y,
+    rot z; rotations about the map axes) from the given (inlier, undistorted) correspondences, with
+    sigma^2 the residuals' variance per coordinate. None when the problem is degenerate."""
+    n = len(points_3d)
+    if n < MIN_CORRESPONDENCES:
+        return None
+    pixels, depth = project_points(T_map_camera, points_3d, K)
+    if not np.all(depth > 1e-6):
+        return None
+    residuals = (pixels - points_2d).ravel()
+    sigma2 = max(float(residuals @ residuals) / (2 * n - 6), 1e-12)
+    jacobian = reprojection_jacobian(T_map_camera, points_3d, K).reshape(-1, 6)
+    information = jacobian.T @ jacobian
+    if not np.all(np.isfinite(information)) or np.linalg.cond(information) > 1e14:
+        return None
+    covariance = sigma2 * np.linalg.inv(information)
+    return 0.5 * (covariance + covariance.T)
+
+
+def threshold_px(camera: PinholeCamera, config: LocalizationConfig) -> float:
+    """The angular inlier threshold in pixels of this camera."""
+    return float(np.sqrt(camera.fx * camera.fy) * np.tan(np.radians(config.ransac_threshold_deg)))
+
+
+def _solve_poselib(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
+                   config: LocalizationConfig, threshold: float) -> np.ndarray | None:
+    camera_dict = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
+                   "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
+    ransac = {"max_reproj_error": threshold, "max_iterations": config.ransac_max_iterations,
+              "min_iterations": min(100, config.ransac_max_iterations), "success_prob": config.ransac_confidence,
+              "seed": 0}
+    # PoseLib's own default: Cauchy loss at half the threshold for the final LM on the inliers.
+    bundle = {"max_iterations": config.refine_iterations, "loss_type": "CAUCHY", "loss_scale": 0.5 * threshold}
+    pose, info = poselib.estimate_absolute_pose(points_2d, points_3d, camera_dict, ransac, bundle)
+    if info["num_inliers"] < MIN_CORRESPONDENCES:
+        return None
+    return invert_pose(make_pose(pose.R, pose.t))
+
+
+def _solve_opencv(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
+                  config: LocalizationConfig, threshold: float) -> np.ndarray | None:
+    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+        points_3d, points_2d, camera.K, None, iterationsCount=config.ransac_max_iterations,
+        reprojectionError=threshold, confidence=config.ransac_confidence, flags=_OPENCV_FLAGS[config.solver],
+    )
+    if not ok or inliers is None or len(inliers) < MIN_CORRESPONDENCES:
+        return None
+    inliers = inliers.ravel()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.refine_iterations, 1e-10)
+    rvec, tvec = cv2.solvePnPRefineLM(points_3d[inliers], points_2d[inliers], camera.K, None, rvec, tvec,
+                                      criteria)
+    return invert_pose(make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+
+
+def _failed(n: int, solver: str) -> PnPResult:
+    return PnPResult(False, None, np.zeros(n, bool), np.full(n, np.inf), None, solver)
+
+
+def estimate_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
+                  config: LocalizationConfig | None = None) -> PnPResult:
+    """RANSAC PnP + refinement of T_map_camera from (N, 2) pixels of `camera` and their (N, 3) map points.
+
+    Returns success=False (never raises) when there are fewer than 4 correspondences or RANSAC finds no
+    pose; raises CameraError for unusable intrinsics and LidarRelocError for mismatched arrays."""
+    config = config or LocalizationConfig()
+    if config.solver not in SOLVERS:
+        raise LidarRelocError(f"unknown PnP solver {config.solver!r}, expected one of {SOLVERS}",
+                              source="LocalizationConfig.solver")
+    validate_camera(camera)
+    points_2d = np.asarray(points_2d, np.float64)
+    points_3d = np.asarray(points_3d, np.float64)
+    if points_2d.ndim != 2 or points_2d.shape[1] != 2 or points_3d.ndim != 2 or points_3d.shape[1] != 3 \
+            or len(points_2d) != len(points_3d):
+        raise LidarRelocError(f"expected (N, 2) pixels and (N, 3) points, got {points_2d.shape} and "
+                              f"{points_3d.shape}", source="estimate_pose")
+    if not (np.all(np.isfinite(points_2d)) and np.all(np.isfinite(points_3d))):
+        raise LidarRelocError("correspondences contain NaN or inf", source="estimate_pose")
+    n = len(points_2d)
+    if n < MIN_CORRESPONDENCES:
+        return _failed(n, config.solver)
+    ideal = undistort_points(points_2d, camera)
+    threshold = threshold_px(camera, config)
+    solve = _solve_poselib if config.solver == "poselib" else _solve_opencv
+    T_map_camera = solve(ideal, points_3d, camera, config, threshold)
+    if T_map_camera is None or not np.all(np.isfinite(T_map_camera)):
+        return _failed(n, config.solver)
+    errors = reprojection_errors(T_map_camera, ideal, points_3d, camera.K)
+    inliers = errors < threshold
+    covariance = None
+    if config.covariance:
+        covariance = pose_covariance(T_map_camera, ideal[inliers], points_3d[inliers], camera.K)
+    return PnPResult(bool(inliers.sum() >= MIN_CORRESPONDENCES), T_map_camera, inliers, errors, covariance,
+                     config.solver)
