@@ -1,0 +1,61 @@
+"""lift_to_3d on an index image with holes; the covisibility filter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.errors import LidarRelocError
+from app.localization.lifting import covisibility_mask, lift_to_3d
+
+
+@pytest.fixture
+def index_with_holes() -> np.ndarray:
+    """10 x 12 image where pixel (x, y) holds id 100 * y + x, with a 5 x 5 hole centred on (6, 5)."""
+    ys, xs = np.mgrid[0:10, 0:12]
+    index = (100 * ys + xs).astype(np.int32)
+    index[3:8, 4:9] = -1
+    return index
+
+
+def test_keypoints_on_drawn_pixels_take_their_own_point(index_with_holes):
+    ids = lift_to_3d(np.array([[0.0, 0.0], [11.2, 9.4], [2.6, 1.4]]), index_with_holes, radius_px=2)
+    assert ids.tolist() == [0, 911, 103]  # rounded to the nearest pixel centre
+
+
+def test_keypoints_in_holes_take_the_nearest_drawn_pixel_or_are_dropped(index_with_holes):
+    keypoints = np.array([[4.0, 5.0], [5.0, 5.0], [6.0, 5.0], [7.9, 3.1]])
+    ids = lift_to_3d(keypoints, index_with_holes, radius_px=2)
+    # (4, 5) -> (3, 5); (5, 5) -> (3, 5) two px left; (6, 5) is 3 px from any drawn pixel; (8, 3) -> (8, 2)
+    assert ids.tolist() == [503, 503, -1, 208]
+    # Radius 3 reaches four pixels at the same distance; ties go to the upper one (then the left one).
+    assert lift_to_3d(keypoints[2:3], index_with_holes, radius_px=3).tolist() == [206]
+    assert lift_to_3d(keypoints[:1], index_with_holes, radius_px=0).tolist() == [-1]
+
+
+def test_keypoints_outside_the_image(index_with_holes):
+    ids = lift_to_3d(np.array([[-1.0, 0.0], [-5.0, 0.0], [12.4, 3.0]]), index_with_holes, radius_px=2)
+    assert ids.tolist() == [0, -1, 311]
+
+
+def test_wrap_around_columns():
+    index = np.full((4, 8), -1, np.int32)
+    index[2, 0] = 7
+    assert lift_to_3d(np.array([[7.0, 2.0]]), index, radius_px=1.5, wrap_x=True).tolist() == [7]
+    assert lift_to_3d(np.array([[7.0, 2.0]]), index, radius_px=1.5, wrap_x=False).tolist() == [-1]
+
+
+def test_empty_and_bad_inputs(index_with_holes):
+    assert lift_to_3d(np.zeros((0, 2)), index_with_holes).shape == (0,)
+    with pytest.raises(LidarRelocError, match="NaN"):
+        lift_to_3d(np.array([[np.nan, 1.0]]), index_with_holes)
+    with pytest.raises(LidarRelocError, match="point index"):
+        lift_to_3d(np.zeros((1, 2)), np.zeros(5, np.int32))
+
+
+def test_covisibility_mask():
+    covisibility = np.array([0, 1, 2, 3, 4, 10], np.int32)
+    keep = covisibility_mask(np.array([5, 0, 3, 2, 3]), covisibility, min_covisibility=3)
+    assert keep.tolist() == [True, False, True, False, True]
+    with pytest.raises(LidarRelocError, match="outside"):
+        covisibility_mask(np.array([6]), covisibility, 3)
