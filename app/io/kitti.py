@@ -153,9 +153,8 @@ class KittiSequence:
         """Pinhole intrinsics of rectified camera k from P_k (no distortion: the images are rectified)."""
         projection = self.calib[f"P{_camera_index(camera)}"]
         width, height = self.image_size
-        return PinholeCamera(
-            width, height, projection[0, 0], projection[1, 1], projection[0, 2], projection[1, 2]
-        )
+        fx, fy, cx, cy = (float(v) for v in projection[[0, 1, 0, 1], [0, 1, 2, 2]])
+        return PinholeCamera(width, height, fx, fy, cx, cy)
 
     def T_camera_cam0(self, camera: int | str) -> np.ndarray:
         """Rectified camera k relative to cam0: a pure translation K⁻¹·P_k[:, 3]."""

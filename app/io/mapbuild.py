@@ -19,6 +19,8 @@ from app.io.types import PointCloud
 
 # A ring needs this many points before its own distribution is trusted for quantile mapping.
 MIN_POINTS_PER_RING = 50
+# Sweeps shorter than this are seam jitter, not a laser (an HDL-64E ring has ~1000-2200 points).
+MIN_POINTS_PER_SWEEP = 32
 
 
 def _cell_index(xyz: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray, int]:
@@ -62,17 +64,42 @@ def _rings_from_elevation(scan_xyz: np.ndarray, n_rings: int) -> np.ndarray:
     return np.clip(ring, 0, n_rings - 1).astype(np.int16)
 
 
+def _refine_ring_starts(elevation: np.ndarray, starts: np.ndarray, half_window: int = 100) -> np.ndarray:
+    """Move each ring start to the sharpest elevation drop within ``half_window`` points of it.
+
+    The HDL-64E lasers fire at azimuth offsets of a few degrees from one another, so a ring's sweep may end
+    past the seam or the next one start before it; the seam only places a boundary to within ~0.1 rad.
+    The true start is where the mean elevation of the next ``h`` points falls below that of the previous
+    ``h`` (ring 0 is the highest laser).
+    """
+    if starts.size == 0:
+        return starts
+    ring_lengths = np.diff(np.concatenate([[0], starts, [elevation.size]]))
+    h = 8
+    window = int(min(half_window, ring_lengths.min() // 3))
+    if window < 1 or ring_lengths.min() < 2 * h + 2:
+        return starts
+    cumulative = np.concatenate([[0.0], np.cumsum(elevation)])
+    candidates = np.clip(starts[:, None] + np.arange(-window, window + 1), h, elevation.size - h)
+    before = cumulative[candidates] - cumulative[candidates - h]
+    after = cumulative[candidates + h] - cumulative[candidates]
+    return candidates[np.arange(starts.size), np.argmax(before - after, axis=1)]
+
+
 def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: float = 0.1) -> np.ndarray:
     """Laser (ring) index of every point of one scan in its native point order, (N,) int16.
 
     A spinning LiDAR's scan (KITTI's HDL-64E .bin files) lists the points ring by ring, each ring one sweep
-    in azimuth starting at the same seam; so the ring changes wherever the azimuth, measured from the seam
+    in azimuth starting near the same seam; so a ring starts wherever the azimuth, measured from the seam
     (the first point's azimuth minus ``seam_margin_rad`` for jitter), jumps back by more than half a turn.
-    Measured on kitti-odom04 (all 51 scans): exactly 64 rings in every scan, and beyond 20 m the p5-p95
-    elevation spread within a ring is 0.31° (below the 0.33-0.5° laser spacing), whereas 64 uniform
-    elevation bins are only 52 % pure with respect to these rings (near points of neighbouring lasers overlap
-    in elevation because the lasers sit off the spin axis). When the point order shows no such pattern
-    (fewer than 2 or more than 1.25·n_rings sweeps, e.g. a shuffled or voxelized cloud), the rings fall back
+    Each start is then moved to the sharpest elevation drop nearby (see _refine_ring_starts).
+    Measured on kitti-odom04: exactly 64 rings in every one of the 51 scans; beyond 20 m the p5-p95
+    elevation spread within a ring is 0.27-0.36° (below the 0.33-0.5° laser spacing); within 0.4 rad of the
+    seam it is 0.23-0.32° with the refinement and 0.43-0.49° without (every 10th scan). 64 uniform elevation
+    bins instead are
+    only 52 % pure with respect to these rings (near points of neighbouring lasers overlap in elevation
+    because the lasers sit off the spin axis), so binning would mix lasers. When the point order shows no
+    sweeps (fewer than 2 or more than 1.25·n_rings, e.g. a shuffled or voxelized cloud), the rings fall back
     to ``n_rings`` uniform elevation bins.
     """
     xyz = np.asarray(scan_xyz, dtype=np.float64)
@@ -83,10 +110,15 @@ def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: flo
     azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
     from_seam = np.mod(azimuth - (azimuth[0] - seam_margin_rad), 2 * np.pi)
     starts = np.flatnonzero(np.diff(from_seam) < -np.pi) + 1
-    if not 1 <= starts.size < 1.25 * n_rings:
+    if not 1 <= starts.size < 1.25 * n_rings:  # not in sweep order (kitti-odom04: 63 in every scan)
         return _rings_from_elevation(xyz, n_rings)
+    # Jitter across the seam fakes a start a few points after a real one, or just before the scan's end.
+    starts = starts[np.diff(np.concatenate([[0], starts])) >= MIN_POINTS_PER_SWEEP]
+    if starts.size and len(xyz) - starts[-1] < MIN_POINTS_PER_SWEEP:
+        starts = starts[:-1]
+    elevation = np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1]))
     ring = np.zeros(len(xyz), dtype=np.int64)
-    ring[starts] = 1
+    np.add.at(ring, _refine_ring_starts(elevation, starts), 1)
     return np.minimum(np.cumsum(ring), n_rings - 1).astype(np.int16)
 
 
