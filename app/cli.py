@@ -6,6 +6,10 @@ import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
 
+from app.api.commands import register as _register_service
+
+_register_service(app)
+
 
 def main() -> None:
     app()

@@ -1,0 +1,64 @@
+"""FastAPI application factory: ``create_app(settings)``; ``uvicorn --factory app.api.app:create_app`` works too.
+
+Middleware order (outermost first): metrics -> auth (401/403 before the body is read) -> body size cap
+(413 before the multipart parser spools the upload) -> FastAPI (routes, error handlers).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+
+from app.api.auth import AuthMiddleware
+from app.api.errors import install_error_handlers
+from app.api.limits import BodySizeLimit, route_body_limits
+from app.api.metrics import MetricsMiddleware
+from app.api.routes import probes, router
+from app.api.service import Service
+from app.settings import Settings, load_settings
+
+log = logging.getLogger(__name__)
+
+API_VERSION = "1.0.0"
+DESCRIPTION = (
+    "Camera relocalization in prior LiDAR maps. Operators upload maps (cloud + trajectory) which are built "
+    "into map databases by background jobs; robots POST a query image with its intrinsics and get the camera "
+    "pose in the map frame. Errors are JSON {code, message}. Auth: Authorization: Bearer <key> (roles operator, "
+    "robot); /healthz, /readyz and /metrics are open."
+)
+
+
+def create_app(settings: Settings | None = None, preload_maps: bool = False) -> FastAPI:
+    """The service app. Nothing touches the disk until the lifespan starts (so building it is cheap)."""
+    settings = settings or load_settings()
+    service = Service(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        await run_in_threadpool(service.start)
+        if preload_maps:
+            await run_in_threadpool(service.preload)
+        try:
+            yield
+        finally:
+            await run_in_threadpool(service.stop)
+
+    app = FastAPI(title="lidar-reloc", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan)
+    app.state.service = service
+    install_error_handlers(app)
+    app.include_router(router)
+    app.include_router(probes)
+    # add_middleware wraps: the last added is the outermost.
+    app.add_middleware(
+        BodySizeLimit,
+        limit_for=route_body_limits(
+            settings.max_image_bytes, settings.max_cloud_bytes, settings.max_trajectory_bytes
+        ),
+    )
+    app.add_middleware(AuthMiddleware, keys=service.keys)
+    app.add_middleware(MetricsMiddleware, metrics=service.metrics)
+    return app

@@ -1,0 +1,171 @@
+"""Service commands of the ``lidar-reloc`` CLI: serve, db upgrade, ingest-kitti, openapi."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+DEFAULT_OPENAPI_PATH = Path(__file__).resolve().parents[2] / "openapi" / "openapi.json"
+
+DataDirOption = Annotated[
+    Path | None, typer.Option(help="Data directory (default LIDAR_RELOC_DATA_DIR or ./data).")
+]
+
+db_app = typer.Typer(no_args_is_help=True, help="Service database (Alembic migrations).")
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def serve(
+    host: Annotated[
+        str, typer.Option(help="Address to bind; anything but loopback needs API keys.")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
+    data_dir: DataDirOption = None,
+    preload: Annotated[bool, typer.Option(help="Load the ready maps into memory at start-up.")] = False,
+    log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+) -> None:
+    """Run the REST service (one process; N relocalizations in threads, ingest jobs in the background)."""
+    import uvicorn
+
+    from app.api.app import create_app
+    from app.api.auth import KeyConfigError, KeyStore
+    from app.settings import load_settings
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = load_settings(data_dir=data_dir)
+    try:
+        keys = KeyStore.from_config(settings.api_keys, settings.api_keys_file)
+    except KeyConfigError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if not keys.enabled:
+        if not is_loopback(host):
+            typer.echo(
+                f"error: refusing to listen on {host} without API keys; set LIDAR_RELOC_API_KEYS "
+                '("operator:<key>,robot:<key>") or LIDAR_RELOC_API_KEYS_FILE, or bind to 127.0.0.1',
+                err=True,
+            )
+            raise typer.Exit(2)
+        logging.getLogger("lidar_reloc").warning(
+            "no API keys configured: authentication is off; listening on %s only", host
+        )
+    uvicorn.run(
+        create_app(settings, preload_maps=preload), host=host, port=port, log_level=log_level, workers=1
+    )
+
+
+@db_app.command("upgrade")
+def db_upgrade(
+    data_dir: DataDirOption = None,
+    revision: Annotated[str, typer.Option(help="Alembic revision to upgrade to.")] = "head",
+) -> None:
+    """Create or upgrade the service database schema (also done at every start-up)."""
+    from app.settings import load_settings
+    from app.storage.db import make_engine, upgrade_database
+
+    settings = load_settings(data_dir=data_dir)
+    url = settings.resolved_database_url
+    if url.startswith("sqlite"):
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(url)
+    upgrade_database(engine, revision)
+    engine.dispose()
+    typer.echo(f"database at {engine.url.render_as_string(hide_password=True)}: upgraded to {revision}")
+
+
+def ingest_kitti(
+    directory: Annotated[
+        Path, typer.Argument(help="KITTI odometry sequence directory (velodyne/, poses.txt, calib.txt).")
+    ],
+    out: Annotated[Path, typer.Option(help="Output directory for cloud.pcd, trajectory.tum, camera.json.")],
+    frames: Annotated[
+        str, typer.Option(help="Scans to build the map from: start:stop[:step] or a,b,c.")
+    ] = "0:51:2",
+    camera: Annotated[int, typer.Option(help="Camera whose intrinsics go to camera.json.")] = 2,
+) -> None:
+    """Build a map cloud + LiDAR trajectory from a KITTI sequence, as files POST /v1/maps accepts."""
+    from app.config import MapBuildConfig
+    from app.errors import LidarRelocError
+    from app.io.kitti import KittiSequence, parse_frames
+    from app.io.pointcloud import write_pcd
+    from app.io.trajectory import write_tum
+
+    try:
+        sequence = KittiSequence(directory)
+        cloud, trajectory = sequence.build_map(parse_frames(frames), MapBuildConfig())
+        intrinsics = sequence.camera_intrinsics(camera)
+    except LidarRelocError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    out.mkdir(parents=True, exist_ok=True)
+    write_pcd(out / "cloud.pcd", cloud)
+    write_tum(out / "trajectory.tum", trajectory)
+    camera_json = {
+        "width": intrinsics.width,
+        "height": intrinsics.height,
+        "fx": intrinsics.fx,
+        "fy": intrinsics.fy,
+        "cx": intrinsics.cx,
+        "cy": intrinsics.cy,
+        "distortion": list(intrinsics.distortion),
+    }
+    (out / "camera.json").write_text(json.dumps(camera_json) + "\n")
+    typer.echo(
+        f"{out / 'cloud.pcd'}: {len(cloud)} points; {out / 'trajectory.tum'}: {len(trajectory)} poses; "
+        f"{out / 'camera.json'}: image_{camera} intrinsics"
+    )
+
+
+def openapi_document() -> dict:
+    """The service's OpenAPI document (what openapi/openapi.json must hold)."""
+    from app.api.app import create_app
+    from app.settings import Settings
+
+    return create_app(
+        Settings(data_dir=Path("unused"), backend="sift", api_keys="", api_keys_file=None)
+    ).openapi()
+
+
+def render_openapi() -> str:
+    return json.dumps(openapi_document(), indent=2, sort_keys=True) + "\n"
+
+
+def openapi(
+    out: Annotated[Path, typer.Option(help="Where to write the document.")] = DEFAULT_OPENAPI_PATH,
+    check: Annotated[
+        bool, typer.Option(help="Only check that the file is up to date (exit 1 if stale).")
+    ] = False,
+) -> None:
+    """Write (or --check) openapi/openapi.json from the app."""
+    text = render_openapi()
+    if check:
+        current = out.read_text() if out.is_file() else ""
+        if current != text:
+            typer.echo(f"{out} is stale: run `lidar-reloc openapi`", err=True)
+            raise typer.Exit(1)
+        typer.echo(f"{out} is up to date")
+        return
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text)
+    typer.echo(f"wrote {out}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the service commands to the project CLI."""
+    app.command("serve")(serve)
+    app.command("ingest-kitti")(ingest_kitti)
+    app.command("openapi")(openapi)
+    app.add_typer(db_app, name="db")

@@ -1,0 +1,131 @@
+"""Prometheus metrics of one service instance (its own registry, so several apps can live in one process).
+
+Routes are labelled by their template (``/v1/maps/{map_id}/relocalize``), never by the raw path, so that
+map ids do not blow up the label space. Job and map counts are read from the database at scrape time.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    disable_created_metrics,
+    generate_latest,
+)
+from prometheus_client.core import GaugeMetricFamily
+
+log = logging.getLogger(__name__)
+
+LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 1.5, 2.5, 5.0, 10.0, 30.0, 60.0)
+
+
+class _DatabaseCollector:
+    """Ingest jobs by state and maps by status, counted in the database when Prometheus scrapes."""
+
+    def __init__(
+        self, job_counts: Callable[[], dict[str, int]], map_counts: Callable[[], dict[str, int]]
+    ) -> None:
+        self._job_counts, self._map_counts = job_counts, map_counts
+
+    def collect(self):
+        jobs = GaugeMetricFamily("lidar_reloc_ingest_jobs", "Ingest jobs by state.", labels=["state"])
+        maps = GaugeMetricFamily("lidar_reloc_maps", "Maps by status.", labels=["status"])
+        try:
+            for state, n in self._job_counts().items():
+                jobs.add_metric([state], n)
+            for status, n in self._map_counts().items():
+                maps.add_metric([status], n)
+        except Exception as exc:  # noqa: BLE001 - a scrape must not fail because the database is busy
+            log.warning("metrics: database counts unavailable (%s)", exc)
+        yield jobs
+        yield maps
+
+
+class ServiceMetrics:
+    def __init__(self) -> None:
+        disable_created_metrics()  # *_created series only add noise to every scrape
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "lidar_reloc_http_requests",
+            "HTTP requests by route and status.",
+            ["method", "route", "status"],
+            registry=r,
+        )
+        self.request_latency = Histogram(
+            "lidar_reloc_http_request_duration_seconds",
+            "HTTP request latency by route.",
+            ["method", "route"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
+        self.relocalizations = Counter(
+            "lidar_reloc_relocalizations", "Relocalization outcomes.", ["status", "reason"], registry=r
+        )
+        self.stage_latency = Histogram(
+            "lidar_reloc_relocalization_stage_seconds",
+            "Per-stage relocalization latency.",
+            ["stage"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
+        )
+        self.rejected = Counter(
+            "lidar_reloc_relocalizations_rejected", "Relocalizations refused with 503 (overload).", registry=r
+        )
+        self.running = Gauge(
+            "lidar_reloc_relocalizations_running", "Relocalizations running now.", registry=r
+        )
+        self.queued = Gauge(
+            "lidar_reloc_relocalizations_queued", "Relocalizations waiting for a slot.", registry=r
+        )
+        self.maps_loaded = Gauge("lidar_reloc_maps_loaded", "Maps held in memory.", registry=r)
+
+    def watch(self, gate, loaded_count: Callable[[], int], job_counts, map_counts) -> None:
+        self.running.set_function(lambda: gate.running)
+        self.queued.set_function(lambda: gate.waiting)
+        self.maps_loaded.set_function(loaded_count)
+        self.registry.register(_DatabaseCollector(job_counts, map_counts))
+
+    def observe_relocalization(self, status: str, reason: str | None, timings_ms: dict[str, float]) -> None:
+        self.relocalizations.labels(status=status, reason=reason or "").inc()
+        for stage, ms in timings_ms.items():
+            self.stage_latency.labels(stage=stage).observe(ms / 1000.0)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+class MetricsMiddleware:
+    """ASGI middleware counting every HTTP request by method, route template and status."""
+
+    def __init__(self, app, metrics: ServiceMetrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = {"code": 500}
+
+        async def recording_send(message):
+            if message["type"] == "http.response.start":
+                status["code"] = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recording_send)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            method = scope.get("method", "")
+            self.metrics.requests.labels(method=method, route=template, status=str(status["code"])).inc()
+            self.metrics.request_latency.labels(method=method, route=template).observe(
+                time.perf_counter() - started
+            )

@@ -1,0 +1,251 @@
+"""Pydantic models of every request part and response body (shared by the service and app.client)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator
+
+from app.io.types import PinholeCamera
+from app.localization.types import PosePrior, RelocalizationResult
+
+JobStateName = Literal["queued", "running", "succeeded", "failed"]
+MapStatusName = Literal["ingesting", "ready", "failed"]
+
+# OpenCV distortion vectors come in these lengths (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]).
+DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ErrorBody(BaseModel):
+    code: str = Field(description="Machine-readable error code, e.g. invalid_camera, map_not_ready.")
+    message: str = Field(description="What is wrong, naming the field or file.")
+
+
+# --- requests (JSON parts of multipart forms) --------------------------------------------------------------
+class CameraIn(_Strict):
+    """Pinhole intrinsics of the query image; width and height must equal the image's."""
+
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: FiniteFloat = Field(gt=0)
+    fy: FiniteFloat = Field(gt=0)
+    cx: FiniteFloat
+    cy: FiniteFloat
+    distortion: list[FiniteFloat] = Field(default_factory=list)
+
+    @field_validator("distortion")
+    @classmethod
+    def _distortion_length(cls, value: list[float]) -> list[float]:
+        if len(value) not in DISTORTION_LENGTHS:
+            raise ValueError(f"must have one of {list(DISTORTION_LENGTHS)} coefficients, got {len(value)}")
+        return value
+
+    def to_camera(self) -> PinholeCamera:
+        return PinholeCamera(
+            self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.distortion)
+        )
+
+    @classmethod
+    def from_camera(cls, camera: PinholeCamera) -> CameraIn:
+        return cls(
+            width=camera.width,
+            height=camera.height,
+            fx=camera.fx,
+            fy=camera.fy,
+            cx=camera.cx,
+            cy=camera.cy,
+            distortion=list(camera.distortion),
+        )
+
+
+class PriorIn(_Strict):
+    """Restrict retrieval to panoramas within radius_m of position (map frame); optional camera heading."""
+
+    position: list[FiniteFloat] = Field(min_length=3, max_length=3)
+    radius_m: FiniteFloat = Field(gt=0)
+    heading_deg: FiniteFloat | None = None
+    heading_tolerance_deg: FiniteFloat = Field(45.0, gt=0, le=180)
+
+    def to_prior(self) -> PosePrior:
+        return PosePrior(
+            np.asarray(self.position, dtype=np.float64),
+            self.radius_m,
+            self.heading_deg,
+            self.heading_tolerance_deg,
+        )
+
+
+class RelocalizeOptions(_Strict):
+    top_k: int | None = Field(None, ge=1, le=1000, description="Panoramas kept by retrieval (default 50).")
+    top_k_prime: int | None = Field(None, ge=1, le=100, description="Candidates matched finely (default 5).")
+
+
+# --- responses ---------------------------------------------------------------------------------------------
+def _utc(value: datetime | None) -> datetime | None:
+    """SQLite returns naive datetimes: they were stored as UTC."""
+    if value is not None and value.tzinfo is None:
+        return value.replace(tzinfo=UTC)
+    return value
+
+
+class MapCreated(BaseModel):
+    map_id: str
+    job_id: str
+    status: MapStatusName = "ingesting"
+
+
+class JobInfo(BaseModel):
+    id: str
+    map_id: str
+    kind: str
+    state: JobStateName
+    stage: str | None
+    progress: float = Field(ge=0, le=1)
+    message: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+    @classmethod
+    def from_row(cls, row) -> JobInfo:
+        return cls(
+            id=row.id,
+            map_id=row.map_id,
+            kind=row.kind,
+            state=row.state,
+            stage=row.stage,
+            progress=row.progress,
+            message=row.message,
+            created_at=_utc(row.created_at),
+            started_at=_utc(row.started_at),
+            finished_at=_utc(row.finished_at),
+        )
+
+
+class Extent(BaseModel):
+    min: list[float]
+    max: list[float]
+
+
+class MapInfo(BaseModel):
+    id: str
+    name: str
+    status: MapStatusName
+    backend: str
+    n_points: int | None
+    n_panoramas: int | None
+    extent: Extent | None
+    params: dict
+    message: str | None
+    created_at: datetime
+    ready_at: datetime | None
+    job_id: str | None = Field(None, description="The map's ingest job.")
+
+    @classmethod
+    def from_row(cls, row, job_id: str | None) -> MapInfo:
+        return cls(
+            id=row.id,
+            name=row.name,
+            status=row.status,
+            backend=row.backend,
+            n_points=row.n_points,
+            n_panoramas=row.n_panoramas,
+            extent=row.extent,
+            params=row.params,
+            message=row.message,
+            created_at=_utc(row.created_at),
+            ready_at=_utc(row.ready_at),
+            job_id=job_id,
+        )
+
+
+class MapList(BaseModel):
+    maps: list[MapInfo]
+
+
+class Pose(BaseModel):
+    frame_id: str = Field(description="The map id: the pose is in that map's frame.")
+    position: list[float] = Field(description="Camera centre in the map frame (m).")
+    orientation_xyzw: list[float] = Field(description="Rotation camera -> map as a quaternion (x, y, z, w).")
+    T_map_camera: list[list[float]] = Field(description="4x4 camera-to-map transform, row-major.")
+
+
+class CandidateOut(BaseModel):
+    panorama_id: int
+    score: float
+    position: list[float]
+    window: int
+
+
+class RelocalizeResponse(BaseModel):
+    map_id: str
+    status: Literal["localized", "not_localized"]
+    reason: str | None = Field(None, description="Why not localized: no_candidate, too_few_matches, ...")
+    pose: Pose | None
+    covariance: list[list[float]] | None = Field(
+        None, description="6x6 pose covariance, ROS order (x, y, z, rot x, rot y, rot z), or null."
+    )
+    inliers: int
+    n_correspondences: int
+    inlier_ratio: float
+    reprojection_error_px: float | None
+    candidates: list[CandidateOut]
+    timings_ms: dict[str, float]
+
+    @classmethod
+    def from_result(
+        cls, map_id: str, result: RelocalizationResult, extra_timings: dict[str, float]
+    ) -> RelocalizeResponse:
+        pose = None
+        if result.T_map_camera is not None:
+            from app.geometry import quaternion_xyzw
+
+            T = np.asarray(result.T_map_camera, dtype=np.float64)
+            pose = Pose(
+                frame_id=map_id,
+                position=T[:3, 3].tolist(),
+                orientation_xyzw=quaternion_xyzw(T).tolist(),
+                T_map_camera=T.tolist(),
+            )
+        covariance = None if result.covariance is None else np.asarray(result.covariance, float).tolist()
+        return cls(
+            map_id=map_id,
+            status=result.status.value,
+            reason=None if result.reason is None else result.reason.value,
+            pose=pose,
+            covariance=covariance,
+            inliers=int(result.inliers),
+            n_correspondences=int(result.n_correspondences),
+            inlier_ratio=float(result.inlier_ratio),
+            reprojection_error_px=None
+            if result.reprojection_error_px is None
+            else float(result.reprojection_error_px),
+            candidates=[
+                CandidateOut(
+                    panorama_id=int(c.panorama_id),
+                    score=float(c.score),
+                    position=np.asarray(c.position, float).tolist(),
+                    window=int(c.window),
+                )
+                for c in result.candidates
+            ],
+            timings_ms={**{k: float(v) for k, v in result.timings_ms.items()}, **extra_timings},
+        )
+
+    def T_map_camera(self) -> np.ndarray | None:
+        return None if self.pose is None else np.asarray(self.pose.T_map_camera, dtype=np.float64)
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Readiness(BaseModel):
+    ready: bool
+    checks: dict[str, str] = Field(description="Each check: 'ok' or what is wrong.")

@@ -1,0 +1,122 @@
+"""Maps held in memory between requests: an LRU of (MapDatabase, Relocalizer) per map id.
+
+A map is loaded on its first relocalization (or at start-up when preloading) and stays until it is deleted
+or pushed out by more recently used maps (``max_loaded_maps``). Loading one map happens once even when many
+requests for it arrive together (a lock per map id). Feature backends are shared between maps of the same
+backend (one ONNX session per backend name, not per map). Before loading, the files on disk are checked
+against the sizes recorded at ingest, so a damaged map is refused instead of half-served.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from app.errors import MapDatabaseError
+from app.storage.jobs import DATABASE_DIR
+from app.storage.repository import Repository
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LoadedMap:
+    map_id: str
+    database: Any  # app.storage.mapdb.MapDatabase
+    relocalizer: Any  # app.localization.Relocalizer
+    load_seconds: float
+    disk_bytes: int
+
+
+class BackendCache:
+    """One feature backend instance per name, created on first use."""
+
+    def __init__(self) -> None:
+        self._backends: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def get(self, name: str) -> Any:
+        with self._lock:
+            if name not in self._backends:
+                from app.features import get_backend
+
+                self._backends[name] = get_backend(name)
+            return self._backends[name]
+
+
+class MapRegistry:
+    def __init__(self, repository: Repository, data_dir: Path, capacity: int, backends: BackendCache) -> None:
+        self._repository, self._data_dir, self._capacity = repository, Path(data_dir), capacity
+        self._backends = backends
+        self._entries: OrderedDict[str, LoadedMap] = OrderedDict()
+        self._lock = threading.Lock()
+        self._load_locks: dict[str, threading.Lock] = {}
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def loaded_ids(self) -> list[str]:
+        with self._lock:
+            return list(self._entries)
+
+    def get(self, map_id: str) -> LoadedMap:
+        """The loaded map (loading it now if needed). Call from a worker thread, never the event loop."""
+        with self._lock:
+            entry = self._entries.get(map_id)
+            if entry is not None:
+                self._entries.move_to_end(map_id)
+                return entry
+            load_lock = self._load_locks.setdefault(map_id, threading.Lock())
+        with load_lock:
+            with self._lock:
+                entry = self._entries.get(map_id)
+            if entry is None:
+                entry = self._load(map_id)
+                with self._lock:
+                    self._entries[map_id] = entry
+                    while len(self._entries) > self._capacity:
+                        evicted, _ = self._entries.popitem(last=False)
+                        log.info("map %s evicted from memory (capacity %d)", evicted, self._capacity)
+            return entry
+
+    def evict(self, map_id: str) -> None:
+        with self._lock:
+            self._entries.pop(map_id, None)
+            self._load_locks.pop(map_id, None)
+
+    def _load(self, map_id: str) -> LoadedMap:
+        from app.localization import Relocalizer
+        from app.storage.mapdb import MapDatabase
+
+        started = time.perf_counter()
+        map_dir = self._data_dir / "maps" / map_id
+        disk_bytes = self.verify_files(map_id, map_dir)
+        database = MapDatabase.load(map_dir / DATABASE_DIR)
+        backend = self._backends.get(str(database.manifest.get("backend", "xfeat")))
+        relocalizer = Relocalizer(database, backend=backend)
+        seconds = time.perf_counter() - started
+        log.info("map %s loaded in %.2f s (%d bytes on disk)", map_id, seconds, disk_bytes)
+        return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes)
+
+    def verify_files(self, map_id: str, map_dir: Path) -> int:
+        """Every file recorded at ingest is present with its recorded size; returns the total bytes."""
+        total = 0
+        for row in self._repository.map_files(map_id):
+            path = map_dir / row.path
+            try:
+                size = path.stat().st_size
+            except OSError:
+                raise MapDatabaseError(f"file missing: {row.path}", source=f"map {map_id}") from None
+            if size != row.size_bytes:
+                raise MapDatabaseError(
+                    f"file {row.path} is {size} bytes, {row.size_bytes} were written at ingest",
+                    source=f"map {map_id}",
+                )
+            total += size
+        return total

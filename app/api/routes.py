@@ -1,0 +1,316 @@
+"""HTTP routes: maps and ingest jobs (operator writes), relocalization (robot), health, readiness, metrics."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
+from fastapi.responses import FileResponse
+from fastapi.security import HTTPBearer
+from prometheus_client import CONTENT_TYPE_LATEST
+from starlette.concurrency import run_in_threadpool
+
+from app.api.errors import ApiError
+from app.api.models import (
+    CameraIn,
+    ErrorBody,
+    Health,
+    JobInfo,
+    MapCreated,
+    MapInfo,
+    MapList,
+    PriorIn,
+    Readiness,
+    RelocalizeOptions,
+    RelocalizeResponse,
+)
+from app.api.service import Service
+from app.api.uploads import (
+    CLOUD_SUFFIXES,
+    TRAJECTORY_SUFFIXES,
+    check_camera_fits_image,
+    check_image_header,
+    copy_limited,
+    decode_image,
+    parse_json_part,
+    parse_params,
+    remove_tree,
+    upload_suffix,
+)
+from app.errors import MapDatabaseError, TrajectoryError
+from app.storage.db import MapStatus
+from app.storage.jobs import IngestRequest, MapParamsError, map_config_from_params
+from app.storage.repository import NotFound, new_id
+
+# Declares the bearer scheme in the OpenAPI document; the AuthMiddleware does the checking (before the body).
+bearer = HTTPBearer(auto_error=False, description="API key: Authorization: Bearer <key>")
+
+_ERRORS = {status: {"model": ErrorBody} for status in (401, 403, 404, 409, 413, 422, 503)}
+
+router = APIRouter(
+    prefix="/v1", dependencies=[Depends(bearer)], responses={401: _ERRORS[401], 403: _ERRORS[403]}
+)
+probes = APIRouter()
+
+
+def service_of(request: Request) -> Service:
+    return request.app.state.service
+
+
+def _map_or_404(service: Service, map_id: str):
+    row = service.repository.get_map(map_id)
+    if row is None:
+        raise ApiError(404, "map_not_found", f"map {map_id}: no such map")
+    return row
+
+
+def _ready_map(service: Service, map_id: str):
+    row = _map_or_404(service, map_id)
+    if row.status != MapStatus.ready.value:
+        detail = f" ({row.message})" if row.message else ""
+        raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}{detail}")
+    return row
+
+
+def _map_info(service: Service, row) -> MapInfo:
+    job = service.repository.latest_job_for_map(row.id)
+    return MapInfo.from_row(row, None if job is None else job.id)
+
+
+# --- maps ------------------------------------------------------------------------------------------------
+@router.post(
+    "/maps",
+    status_code=202,
+    response_model=MapCreated,
+    responses={413: _ERRORS[413], 422: _ERRORS[422]},
+    summary="Upload a cloud + trajectory; the map database is built by a background job (operator).",
+)
+async def create_map(
+    request: Request,
+    cloud: Annotated[
+        UploadFile, File(description="Point cloud with intensity: PCD, PLY, LAS, LAZ, KITTI .bin, NPY, NPZ.")
+    ],
+    trajectory: Annotated[
+        UploadFile, File(description="Trajectory of the map sensor: TUM (8 columns) or KITTI (12).")
+    ],
+    name: Annotated[str, Form(min_length=1, max_length=200)],
+    params: Annotated[
+        str | None,
+        Form(
+            description='JSON: {"interval_m", "radius_m", "face_px", "backend", "max_keypoints_per_face", '
+            '"projection": {...}, "retrieval": {...}}'
+        ),
+    ] = None,
+) -> MapCreated:
+    service = service_of(request)
+    settings = service.settings
+    params_dict = parse_params(params)
+    try:
+        config = map_config_from_params(params_dict, settings.backend)
+    except MapParamsError as exc:
+        raise ApiError(422, "invalid_params", str(exc)) from None
+    cloud_suffix = upload_suffix(cloud.filename, CLOUD_SUFFIXES, "cloud", "invalid_point_cloud")
+    upload_suffix(trajectory.filename, TRAJECTORY_SUFFIXES, "trajectory", "invalid_trajectory")
+    map_id = new_id()
+    upload_dir = service.worker.upload_dir(map_id)
+    cloud_path, trajectory_path = upload_dir / f"cloud{cloud_suffix}", upload_dir / "trajectory.txt"
+    try:
+        upload_dir.mkdir(parents=True)
+        await run_in_threadpool(copy_limited, cloud.file, cloud_path, settings.max_cloud_bytes, "cloud")
+        await run_in_threadpool(
+            copy_limited, trajectory.file, trajectory_path, settings.max_trajectory_bytes, "trajectory"
+        )
+        await run_in_threadpool(_check_trajectory, trajectory_path)
+        _, job = service.repository.create_map_with_job(name, config.backend, params_dict, map_id)
+    except BaseException:
+        remove_tree(upload_dir.parent)
+        raise
+    service.worker.submit(
+        IngestRequest(job.id, map_id, cloud_path, trajectory_path, params_dict, settings.backend)
+    )
+    return MapCreated(map_id=map_id, job_id=job.id)
+
+
+def _check_trajectory(path: Path) -> None:
+    """The trajectory is small: read it now so that a bad one is a 422 instead of a failed job."""
+    from app.io.trajectory import read_trajectory
+
+    try:
+        read_trajectory(path)
+    except TrajectoryError as exc:
+        raise TrajectoryError(str(exc).replace(str(path), "trajectory")) from None
+
+
+@router.get("/maps", response_model=MapList, summary="All maps with their status.")
+async def list_maps(request: Request) -> MapList:
+    service = service_of(request)
+    rows = await run_in_threadpool(service.repository.list_maps)
+    return MapList(maps=[_map_info(service, row) for row in rows])
+
+
+@router.get("/maps/{map_id}", response_model=MapInfo, responses={404: _ERRORS[404]})
+async def get_map(request: Request, map_id: str) -> MapInfo:
+    service = service_of(request)
+    return _map_info(service, _map_or_404(service, map_id))
+
+
+@router.delete(
+    "/maps/{map_id}",
+    status_code=204,
+    responses={404: _ERRORS[404], 409: _ERRORS[409]},
+    summary="Delete a map (operator); refused while its ingest runs.",
+)
+async def delete_map(request: Request, map_id: str) -> Response:
+    service = service_of(request)
+    row = _map_or_404(service, map_id)
+    if row.status == MapStatus.ingesting.value:
+        raise ApiError(
+            409, "map_busy", f"map {map_id}: its ingest job is still running; delete it afterwards"
+        )
+    service.registry.evict(map_id)
+    try:
+        service.repository.delete_map(map_id)
+    except NotFound:
+        raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
+    # Rows first, files second: a crash in between leaves an unclaimed directory, removed at start-up.
+    await run_in_threadpool(remove_tree, service.worker.map_dir(map_id))
+    return Response(status_code=204)
+
+
+@router.get(
+    "/maps/{map_id}/panoramas/{index}.png",
+    response_class=FileResponse,
+    responses={200: {"content": {"image/png": {}}}, 404: _ERRORS[404], 409: _ERRORS[409]},
+    summary="One panorama of the map as a PNG (HEC faces front, right, back, left).",
+)
+async def panorama_png(request: Request, map_id: str, index: int) -> FileResponse:
+    service = service_of(request)
+    _ready_map(service, map_id)
+    row = service.repository.panorama(map_id, index)
+    if row is None:
+        raise ApiError(404, "panorama_not_found", f"map {map_id}: no panorama {index}")
+    return FileResponse(service.worker.map_dir(map_id) / row.image_path, media_type="image/png")
+
+
+@router.get("/jobs/{job_id}", response_model=JobInfo, responses={404: _ERRORS[404]})
+async def get_job(request: Request, job_id: str) -> JobInfo:
+    row = service_of(request).repository.get_job(job_id)
+    if row is None:
+        raise ApiError(404, "job_not_found", f"job {job_id}: no such job")
+    return JobInfo.from_row(row)
+
+
+# --- relocalization --------------------------------------------------------------------------------------
+@router.post(
+    "/maps/{map_id}/relocalize",
+    response_model=RelocalizeResponse,
+    responses={s: _ERRORS[s] for s in (404, 409, 413, 422, 503)},
+    summary="Camera pose of one query image in the map (robot).",
+)
+async def relocalize(
+    request: Request,
+    map_id: str,
+    image: Annotated[UploadFile, File(description="Query image, PNG or JPEG (gray or colour).")],
+    camera: Annotated[
+        str, Form(description='JSON: {"width", "height", "fx", "fy", "cx", "cy", "distortion": []}')
+    ],
+    prior: Annotated[
+        str | None,
+        Form(description='JSON: {"position": [x, y, z], "radius_m", "heading_deg", "heading_tolerance_deg"}'),
+    ] = None,
+    options: Annotated[str | None, Form(description='JSON: {"top_k", "top_k_prime"}')] = None,
+) -> RelocalizeResponse:
+    received = time.perf_counter()
+    service = service_of(request)
+    settings = service.settings
+    _ready_map(service, map_id)
+    camera_in = parse_json_part("camera", camera, CameraIn)
+    if camera_in is None:
+        raise ApiError(422, "invalid_camera", "camera: required")
+    prior_in = parse_json_part("prior", prior, PriorIn)
+    options_in = parse_json_part("options", options, RelocalizeOptions) or RelocalizeOptions()
+    data = await image.read(settings.max_image_bytes + 1)
+    width, height = check_image_header(data, settings.max_image_bytes, settings.max_image_pixels)
+    check_camera_fits_image(camera_in, width, height)
+    validated = time.perf_counter()
+    try:
+        async with service.gate.slot():
+            started = time.perf_counter()
+            result, timings = await asyncio.get_running_loop().run_in_executor(
+                service.executor, _relocalize_blocking, service, map_id, data, camera_in, prior_in, options_in
+            )
+    except ApiError as exc:
+        if exc.code == "overloaded":
+            service.metrics.rejected.inc()
+        raise
+    timings["validation"] = (validated - received) * 1000.0
+    timings["queue"] = (started - validated) * 1000.0
+    timings["total"] = (time.perf_counter() - received) * 1000.0
+    response = RelocalizeResponse.from_result(map_id, result, timings)
+    service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms)
+    return response
+
+
+def _relocalize_blocking(
+    service: Service,
+    map_id: str,
+    data: bytes,
+    camera: CameraIn,
+    prior: PriorIn | None,
+    options: RelocalizeOptions,
+):
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    image = decode_image(data)
+    timings["decode"] = (time.perf_counter() - started) * 1000.0
+    started = time.perf_counter()
+    try:
+        loaded = service.registry.get(map_id)
+    except MapDatabaseError as exc:
+        if service.repository.get_map(map_id) is None:
+            raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
+        raise ApiError(503, "map_unavailable", str(exc)) from None
+    load_ms = (time.perf_counter() - started) * 1000.0
+    if load_ms > 1.0:
+        timings["map_load"] = load_ms
+    result = loaded.relocalizer.relocalize(
+        image,
+        camera.to_camera(),
+        None if prior is None else prior.to_prior(),
+        top_k=options.top_k,
+        top_k_prime=options.top_k_prime,
+    )
+    return result, timings
+
+
+# --- probes ----------------------------------------------------------------------------------------------
+@probes.get("/healthz", response_model=Health, summary="The process answers.")
+async def healthz() -> Health:
+    return Health()
+
+
+@probes.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": Readiness}},
+    summary="Database reachable and at the newest schema, feature backend loaded.",
+)
+async def readyz(request: Request, response: Response) -> Readiness:
+    checks = await run_in_threadpool(service_of(request).readiness)
+    ready = all(value == "ok" for value in checks.values())
+    response.status_code = 200 if ready else 503
+    return Readiness(ready=ready, checks=checks)
+
+
+@probes.get(
+    "/metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}},
+    summary="Prometheus text format.",
+)
+async def metrics(request: Request) -> Response:
+    body = await run_in_threadpool(service_of(request).metrics.render)
+    return Response(body, media_type=CONTENT_TYPE_LATEST)

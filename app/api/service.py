@@ -1,0 +1,139 @@
+"""The running service's parts and their start/stop order (used by the FastAPI lifespan).
+
+Start: data dir lock (one service per data dir) -> Alembic upgrade -> crash recovery of ingest jobs ->
+ingest worker -> default feature backend (for /readyz) -> optional preload of ready maps.
+Stop: ingest worker (the running job fails and cleans up) -> relocalization threads -> database.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from app.api.auth import KeyStore
+from app.api.limits import RelocalizationGate
+from app.api.metrics import ServiceMetrics
+from app.api.registry import BackendCache, MapRegistry
+from app.settings import Settings
+from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database
+from app.storage.jobs import IngestWorker
+from app.storage.repository import Repository
+
+log = logging.getLogger(__name__)
+
+
+class DataDirLocked(RuntimeError):
+    """Another service process already uses this data directory."""
+
+
+class Service:
+    """Everything a request handler needs; built by create_app, started and stopped by the lifespan."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.keys = KeyStore.from_config(settings.api_keys, settings.api_keys_file)
+        self.metrics = ServiceMetrics()
+        self.backend_error: str | None = "not started"
+        self.started = False
+        self._lock_file = None
+
+    def start(self) -> None:
+        settings = self.settings
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        settings.maps_dir.mkdir(parents=True, exist_ok=True)
+        self._lock_data_dir(settings.data_dir)
+        _set_threads(settings.threads)
+        self.engine = make_engine(settings.resolved_database_url)
+        upgrade_database(self.engine)
+        self.repository = Repository(self.engine)
+        self.backends = BackendCache()
+        self.registry = MapRegistry(
+            self.repository, settings.data_dir, settings.max_loaded_maps, self.backends
+        )
+        self.worker = IngestWorker(self.repository, settings.data_dir, settings.ingest_workers)
+        failed = self.worker.recover()
+        if failed:
+            log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))
+        self.gate = RelocalizationGate(
+            settings.max_concurrent_relocalizations,
+            settings.max_queued_relocalizations,
+            settings.queue_timeout_s,
+            settings.retry_after_s,
+        )
+        self.executor = ThreadPoolExecutor(
+            settings.max_concurrent_relocalizations, thread_name_prefix="reloc"
+        )
+        self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts)
+        self._load_default_backend()
+        self.started = True
+        if not self.keys.enabled:
+            log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
+
+    def _load_default_backend(self) -> None:
+        try:
+            self.backends.get(self.settings.backend)
+            self.backend_error = None
+        except Exception as exc:  # noqa: BLE001 - reported by /readyz, the service still answers
+            self.backend_error = f"{type(exc).__name__}: {exc}"
+            log.error("feature backend %s unavailable: %s", self.settings.backend, self.backend_error)
+
+    def preload(self) -> None:
+        for row in self.repository.list_maps(MapStatus.ready)[-self.settings.max_loaded_maps :]:
+            try:
+                self.registry.get(row.id)
+            except Exception as exc:  # noqa: BLE001 - a broken map must not stop the others
+                log.error("map %s could not be loaded: %s", row.id, exc)
+
+    def map_counts(self) -> dict[str, int]:
+        counts = {status.value: 0 for status in MapStatus}
+        for row in self.repository.list_maps():
+            counts[row.status] = counts.get(row.status, 0) + 1
+        return counts
+
+    def readiness(self) -> dict[str, str]:
+        checks: dict[str, str] = {}
+        try:
+            self.repository.ping()
+            checks["database"] = (
+                "ok" if schema_is_current(self.engine) else "schema is not at the newest revision"
+            )
+        except Exception as exc:  # noqa: BLE001
+            checks["database"] = f"unreachable: {type(exc).__name__}: {exc}"
+        checks["feature_backend"] = "ok" if self.backend_error is None else self.backend_error
+        return checks
+
+    def stop(self) -> None:
+        if not self.started:
+            return
+        self.worker.shutdown()
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        self.engine.dispose()
+        self.started = False
+        if self._lock_file is not None:
+            self._lock_file.close()
+            self._lock_file = None
+
+    def _lock_data_dir(self, data_dir: Path) -> None:
+        """An exclusive flock held for the process's life (released by the kernel even on SIGKILL)."""
+        handle = open(data_dir / ".lock", "a+")  # noqa: SIM115 - held open until stop()
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise DataDirLocked(
+                f"{data_dir}: another lidar-reloc service is using this data directory"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(str(os.getpid()))
+        handle.flush()
+        self._lock_file = handle
+
+
+def _set_threads(threads: int) -> None:
+    import cv2
+
+    cv2.setNumThreads(threads)

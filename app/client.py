@@ -1,0 +1,205 @@
+"""A small typed synchronous client of the lidar-reloc REST service (httpx).
+
+    with LidarRelocClient("http://127.0.0.1:8000", api_key="...") as client:
+        created = client.create_map("cloud.pcd", "trajectory.tum", name="odom04")
+        client.wait_for_job(created.job_id)
+        result = client.relocalize(created.map_id, "query.png", camera)
+        print(result.status, result.pose.position if result.pose else result.reason)
+
+Every non-2xx answer raises ServiceError with the status, the service's ``code`` and ``message`` and, for
+503, the Retry-After seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Self
+
+import httpx
+import numpy as np
+
+from app.api.models import (
+    CameraIn,
+    JobInfo,
+    MapCreated,
+    MapInfo,
+    MapList,
+    PriorIn,
+    Readiness,
+    RelocalizeOptions,
+    RelocalizeResponse,
+)
+from app.io.types import PinholeCamera
+from app.localization.types import PosePrior
+
+
+class ServiceError(Exception):
+    """A non-2xx answer: HTTP status, machine-readable code, message, Retry-After (s) when given."""
+
+    def __init__(self, status: int, code: str, message: str, retry_after_s: float | None = None) -> None:
+        super().__init__(f"{status} {code}: {message}")
+        self.status, self.code, self.message, self.retry_after_s = status, code, message, retry_after_s
+
+
+class JobFailed(ServiceError):
+    """wait_for_job: the job ended in state failed."""
+
+
+def _raise_for(response: httpx.Response) -> None:
+    if response.is_success:
+        return
+    try:
+        body = response.json()
+        code, message = str(body.get("code", "error")), str(body.get("message", response.text))
+    except (ValueError, AttributeError):
+        code, message = "error", response.text[:500]
+    retry = response.headers.get("retry-after")
+    raise ServiceError(
+        response.status_code, code, message, float(retry) if retry and retry.isdigit() else None
+    )
+
+
+def _file_part(source: str | Path | bytes, default_name: str) -> tuple[str, bytes]:
+    if isinstance(source, bytes):
+        return default_name, source
+    path = Path(source)
+    return path.name, path.read_bytes()
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return encoded.tobytes()
+
+
+class LidarRelocClient:
+    """Sync client; use as a context manager or call close()."""
+
+    def __init__(
+        self,
+        base_url: str,
+        api_key: str | None = None,
+        timeout_s: float = 60.0,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
+        self._http = httpx.Client(base_url=base_url, headers=headers, timeout=timeout_s, transport=transport)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, method: str, url: str, **kwargs: Any) -> httpx.Response:
+        response = self._http.request(method, url, **kwargs)
+        _raise_for(response)
+        return response
+
+    # --- probes ---------------------------------------------------------------------------------------------
+    def healthy(self) -> bool:
+        return self._http.get("/healthz").status_code == 200
+
+    def readiness(self) -> Readiness:
+        response = self._http.get("/readyz")
+        if response.status_code not in (200, 503):
+            _raise_for(response)
+        return Readiness.model_validate(response.json())
+
+    def metrics(self) -> str:
+        return self._request("GET", "/metrics").text
+
+    # --- maps -----------------------------------------------------------------------------------------------
+    def create_map(
+        self, cloud: str | Path | bytes, trajectory: str | Path | bytes, name: str, params: dict | None = None
+    ) -> MapCreated:
+        """Upload a map (operator key). bytes sources are sent as cloud.pcd / trajectory.tum."""
+        files = {
+            "cloud": _file_part(cloud, "cloud.pcd"),
+            "trajectory": _file_part(trajectory, "trajectory.tum"),
+        }
+        data = {"name": name, **({"params": json.dumps(params)} if params else {})}
+        return MapCreated.model_validate(self._request("POST", "/v1/maps", files=files, data=data).json())
+
+    def get_job(self, job_id: str) -> JobInfo:
+        return JobInfo.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())
+
+    def wait_for_job(self, job_id: str, timeout_s: float = 600.0, poll_s: float = 0.2) -> JobInfo:
+        """Poll until the job succeeded (returned) or failed (JobFailed); TimeoutError after timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            job = self.get_job(job_id)
+            if job.state == "succeeded":
+                return job
+            if job.state == "failed":
+                raise JobFailed(200, "job_failed", job.message or "the job failed")
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"job {job_id} still {job.state} ({job.stage}, {job.progress:.0%}) after {timeout_s} s"
+                )
+            time.sleep(poll_s)
+
+    def list_maps(self) -> list[MapInfo]:
+        return MapList.model_validate(self._request("GET", "/v1/maps").json()).maps
+
+    def get_map(self, map_id: str) -> MapInfo:
+        return MapInfo.model_validate(self._request("GET", f"/v1/maps/{map_id}").json())
+
+    def delete_map(self, map_id: str) -> None:
+        self._request("DELETE", f"/v1/maps/{map_id}")
+
+    def panorama_png(self, map_id: str, index: int) -> bytes:
+        return self._request("GET", f"/v1/maps/{map_id}/panoramas/{index}.png").content
+
+    # --- relocalization -------------------------------------------------------------------------------------
+    def relocalize(
+        self,
+        map_id: str,
+        image: str | Path | bytes | np.ndarray,
+        camera: PinholeCamera | CameraIn | dict,
+        prior: PosePrior | PriorIn | dict | None = None,
+        top_k: int | None = None,
+        top_k_prime: int | None = None,
+    ) -> RelocalizeResponse:
+        """Pose of one query image (robot key). image: a file path, encoded PNG/JPEG bytes or an 8-bit array
+        (gray or BGR, sent as PNG)."""
+        if isinstance(image, np.ndarray):
+            part = ("query.png", encode_png(image))
+        else:
+            part = _file_part(image, "query.png")
+        data = {"camera": _camera_json(camera)}
+        if prior is not None:
+            data["prior"] = _prior_json(prior)
+        if top_k is not None or top_k_prime is not None:
+            data["options"] = RelocalizeOptions(top_k=top_k, top_k_prime=top_k_prime).model_dump_json(
+                exclude_none=True
+            )
+        response = self._request("POST", f"/v1/maps/{map_id}/relocalize", files={"image": part}, data=data)
+        return RelocalizeResponse.model_validate(response.json())
+
+
+def _camera_json(camera: PinholeCamera | CameraIn | dict) -> str:
+    if isinstance(camera, PinholeCamera):
+        camera = CameraIn.from_camera(camera)
+    return camera.model_dump_json() if isinstance(camera, CameraIn) else json.dumps(camera)
+
+
+def _prior_json(prior: PosePrior | PriorIn | dict) -> str:
+    if isinstance(prior, PosePrior):
+        return json.dumps(
+            {
+                "position": np.asarray(prior.position, float).tolist(),
+                "radius_m": prior.radius_m,
+                "heading_deg": prior.heading_deg,
+                "heading_tolerance_deg": prior.heading_tolerance_deg,
+            }
+        )
+    return prior.model_dump_json() if isinstance(prior, PriorIn) else json.dumps(prior)

@@ -1,0 +1,75 @@
+"""Runtime settings of the service, in one place (pydantic-settings).
+
+Every field can be set from the environment with the prefix ``LIDAR_RELOC_`` (``LIDAR_RELOC_DATA_DIR``,
+``LIDAR_RELOC_API_KEYS="operator:k1,robot:k2"``, ...). The method's own tunables live in ``app.config``;
+this module holds only what the service needs to run (paths, keys, limits, threads, default backend).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DATABASE_FILE = "lidar_reloc.sqlite3"
+
+
+class Settings(BaseSettings):
+    """Service configuration. ``LIDAR_RELOC_<FIELD>`` in the environment overrides each default."""
+
+    model_config = SettingsConfigDict(env_prefix="LIDAR_RELOC_", extra="ignore", frozen=True)
+
+    data_dir: Path = Field(Path("data"), description="Maps, uploads and the default SQLite database.")
+    database_url: str | None = Field(
+        None, description="Any SQLAlchemy URL; default sqlite:///<data_dir>/lidar_reloc.sqlite3."
+    )
+    api_keys: str = Field(
+        "",
+        description='Comma-separated role:key pairs, e.g. "operator:k1,robot:k2" (roles: operator, robot).',
+    )
+    api_keys_file: Path | None = Field(
+        None, description="File with one role:key (or role:sha256:<hex>) per line; # starts a comment."
+    )
+    backend: str = Field("xfeat", description="Feature backend for new maps: xfeat, aliked, sift or orb.")
+    threads: int = Field(
+        default_factory=lambda: os.cpu_count() or 1, ge=1, description="OpenCV / onnxruntime threads."
+    )
+    max_concurrent_relocalizations: int = Field(
+        default_factory=lambda: os.cpu_count() or 1, ge=1, description="Relocalizations running at once."
+    )
+    max_queued_relocalizations: int = Field(
+        8, ge=0, description="Requests allowed to wait for a free slot; beyond that: 503 + Retry-After."
+    )
+    queue_timeout_s: float = Field(30.0, gt=0, description="Longest wait for a slot before answering 503.")
+    retry_after_s: int = Field(2, ge=1, description="Retry-After header value of 503 answers (seconds).")
+    ingest_workers: int = Field(1, ge=1, description="Map ingest jobs running at once (background threads).")
+    max_loaded_maps: int = Field(4, ge=1, description="Maps kept in memory (least recently used evicted).")
+    max_image_bytes: int = Field(20_000_000, gt=0, description="Largest query image upload (bytes).")
+    max_image_pixels: int = Field(40_000_000, gt=0, description="Largest query image (pixels, from header).")
+    max_cloud_bytes: int = Field(2_000_000_000, gt=0, description="Largest point cloud upload (bytes).")
+    max_trajectory_bytes: int = Field(50_000_000, gt=0, description="Largest trajectory upload (bytes).")
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, value: str) -> str:
+        if value not in ("xfeat", "aliked", "sift", "orb"):
+            raise ValueError(f"unknown feature backend {value!r} (xfeat, aliked, sift, orb)")
+        return value
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The database URL, defaulting to an SQLite file inside the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / DATABASE_FILE).resolve()}"
+
+    @property
+    def maps_dir(self) -> Path:
+        return self.data_dir / "maps"
+
+
+def load_settings(**overrides: object) -> Settings:
+    """Settings from the environment, with explicit overrides (CLI flags, tests) taking precedence."""
+    return Settings(**{k: v for k, v in overrides.items() if v is not None})

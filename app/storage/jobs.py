@@ -1,0 +1,343 @@
+"""Background map ingest: a small thread pool that turns an uploaded cloud + trajectory into a map database.
+
+Layout of one map under the data directory (``maps/<map_id>/``):
+  upload/     the uploaded cloud and trajectory (removed once the ingest has succeeded)
+  db/         the map database written by ``build_map_database`` (it renames a finished temporary sibling
+              into place, so ``db/`` is either absent or complete)
+  panoramas/  one preview PNG per panorama (what GET /v1/maps/{id}/panoramas/{k}.png serves)
+
+Threads, not processes: the heavy parts (numpy, OpenCV, onnxruntime, FAISS) release the GIL, and a killed
+service takes its ingest threads with it, so a job can never finish behind the back of the crash recovery.
+
+Crash recovery (``recover``, run at start-up before the worker accepts jobs): every job still queued or
+running belongs to a process that is gone; it is marked failed, its map failed, and the map's directory is
+removed. Directories under ``maps/`` that no map row claims (a crash between upload and row insert) are
+removed too. A graceful stop fails the running job at its next progress call (``IngestStopped``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import logging
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
+from concurrent.futures import TimeoutError as FutureTimeout
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.config import MapDatabaseConfig
+from app.errors import LidarRelocError
+from app.geometry import quaternion_xyzw
+from app.storage.db import MapStatus
+from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
+
+log = logging.getLogger(__name__)
+
+UPLOAD_DIR, DATABASE_DIR, PREVIEW_DIR = "upload", "db", "panoramas"
+PROGRESS_WRITE_INTERVAL_S = 0.25
+# Share of the job's progress bar given to build_map_database; the rest is previews + file hashing.
+BUILD_SHARE = 0.9
+
+# Shortcut keys of the `params` JSON and where they go in MapDatabaseConfig.
+_SHORTCUTS = {
+    "interval_m": ("projection", "interval_m"),
+    "radius_m": ("projection", "radius_m"),
+    "face_px": ("projection", "face_px"),
+    "backend": (None, "backend"),
+    "max_keypoints_per_face": (None, "max_keypoints_per_face"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class IngestRequest:
+    """One queued ingest: the job and map rows it belongs to, the uploaded files, the upload's params."""
+
+    job_id: str
+    map_id: str
+    cloud_path: Path
+    trajectory_path: Path
+    params: dict
+    default_backend: str
+
+
+class IngestStopped(RuntimeError):
+    """The service is stopping: the running ingest gives up at its next progress report."""
+
+
+class MapParamsError(ValueError):
+    """The `params` JSON of a map upload names an unknown setting or gives it a value of the wrong type."""
+
+
+def _override(section: Any, overrides: dict, where: str) -> Any:
+    from pydantic import TypeAdapter, ValidationError
+
+    prefix = f"params.{where}" if where else "params"
+    known = {f.name for f in dataclasses.fields(section)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise MapParamsError(f"{prefix}: unknown setting(s) {unknown} (known: {sorted(known)})")
+    merged = {**dataclasses.asdict(section), **overrides}
+    try:
+        return TypeAdapter(type(section)).validate_python(merged)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"])
+        raise MapParamsError(f"{prefix}.{field}: {first['msg']}") from None
+
+
+def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseConfig:
+    """MapDatabaseConfig from the upload's ``params``: shortcut keys (interval_m, radius_m, face_px, backend,
+    max_keypoints_per_face) and/or nested ``projection`` / ``retrieval`` objects with any field of
+    ProjectionConfig / RetrievalConfig. Raises MapParamsError naming the offending key."""
+    params = dict(params)
+    sections: dict[str | None, dict] = {None: {"backend": default_backend}}
+    for name in ("projection", "retrieval"):
+        nested = params.pop(name, None) or {}
+        if not isinstance(nested, dict):
+            raise MapParamsError(f"params.{name}: expected a JSON object, got {type(nested).__name__}")
+        sections[name] = dict(nested)
+    for key, value in params.items():
+        if key not in _SHORTCUTS:
+            raise MapParamsError(
+                f"params: unknown key {key!r} (known: {sorted([*_SHORTCUTS, 'projection', 'retrieval'])})"
+            )
+        section, field = _SHORTCUTS[key]
+        sections[section][field] = value
+    base = MapDatabaseConfig()
+    config = dataclasses.replace(
+        _override(base, sections[None], ""),
+        projection=_override(base.projection, sections["projection"], "projection"),
+        retrieval=_override(base.retrieval, sections["retrieval"], "retrieval"),
+    )
+    _check_ranges(config)
+    return config
+
+
+_BACKENDS = ("xfeat", "aliked", "sift", "orb")
+
+
+def _check_ranges(config: MapDatabaseConfig) -> None:
+    checks = [
+        ("backend", config.backend in _BACKENDS, f"must be one of {list(_BACKENDS)}"),
+        ("interval_m", config.projection.interval_m > 0, "must be > 0"),
+        ("radius_m", config.projection.radius_m > 0, "must be > 0"),
+        ("face_px", 32 <= config.projection.face_px <= 4096, "must be in 32..4096"),
+        ("max_keypoints_per_face", config.max_keypoints_per_face >= 1, "must be >= 1"),
+    ]
+    for name, ok, problem in checks:
+        if not ok:
+            raise MapParamsError(f"params.{name}: {problem}")
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def list_map_files(map_dir: Path) -> list[FileRecord]:
+    """Every file of the map database under ``map_dir/db`` with size and SHA-256 (paths relative to map_dir)."""
+    root = map_dir / DATABASE_DIR
+    return [
+        FileRecord(str(path.relative_to(map_dir)), path.stat().st_size, sha256_of(path))
+        for path in sorted(root.rglob("*"))
+        if path.is_file()
+    ]
+
+
+def write_png_atomic(path: Path, image: np.ndarray) -> None:
+    """PNG written to a temporary name, fsynced, then renamed into place."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", image)
+    if not ok:
+        raise RuntimeError(f"{path}: PNG encoding failed")
+    temporary = path.with_name(path.name + ".tmp")
+    with temporary.open("wb") as handle:
+        handle.write(encoded.tobytes())
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(temporary, path)
+
+
+def _extent(points_xyz: np.ndarray) -> dict:
+    return {"min": points_xyz.min(axis=0).round(3).tolist(), "max": points_xyz.max(axis=0).round(3).tolist()}
+
+
+class _Progress:
+    """build_map_database's progress callback: throttled writes to the job row, stop check."""
+
+    def __init__(self, repository: Repository, job_id: str, stop: threading.Event) -> None:
+        self._repository, self._job_id, self._stop = repository, job_id, stop
+        self._last_stage: str | None = None
+        self._last_write = 0.0
+
+    def __call__(self, stage: str, fraction: float, share: tuple[float, float] = (0.0, BUILD_SHARE)) -> None:
+        if self._stop.is_set():
+            raise IngestStopped("the service stopped during the ingest")
+        now = time.monotonic()
+        if stage != self._last_stage or now - self._last_write >= PROGRESS_WRITE_INTERVAL_S:
+            low, high = share
+            self._repository.update_progress(self._job_id, stage, low + (high - low) * float(fraction))
+            self._last_stage, self._last_write = stage, now
+
+
+class IngestWorker:
+    """Runs ingest jobs in background threads; the API submits, the database holds the state."""
+
+    def __init__(
+        self,
+        repository: Repository,
+        data_dir: Path,
+        workers: int = 1,
+        on_ready: Callable[[str], None] | None = None,
+    ) -> None:
+        self.repository = repository
+        self.data_dir = Path(data_dir)
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ingest")
+        self._stop = threading.Event()
+        self._pending: dict[str, Future] = {}
+        self._lock = threading.Lock()
+        self._on_ready = on_ready
+
+    def map_dir(self, map_id: str) -> Path:
+        return self.data_dir / "maps" / map_id
+
+    def upload_dir(self, map_id: str) -> Path:
+        return self.map_dir(map_id) / UPLOAD_DIR
+
+    # --- start-up ---------------------------------------------------------------------------------------
+    def recover(self) -> list[str]:
+        """Fail the jobs of a process that died, remove their partial files and unclaimed map directories.
+        Returns the ids of the jobs marked failed."""
+        failed = []
+        for job in self.repository.unfinished_jobs():
+            was = job.state
+            self.repository.fail_job(job.id, f"interrupted: the service stopped while the job was {was}")
+            self._remove_map_dir(job.map_id)
+            failed.append(job.id)
+            log.warning(
+                "ingest job %s (map %s) was %s when the service stopped: marked failed",
+                job.id,
+                job.map_id,
+                was,
+            )
+        claimed = {row.id for row in self.repository.list_maps() if row.status == MapStatus.ready.value}
+        maps_root = self.data_dir / "maps"
+        if maps_root.is_dir():
+            for entry in maps_root.iterdir():
+                if entry.name not in claimed:
+                    log.warning("removing %s: no ready map owns it", entry)
+                    shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
+        return failed
+
+    # --- jobs -------------------------------------------------------------------------------------------
+    def submit(self, request: IngestRequest) -> None:
+        """Queue an ingest; the job row must already exist in state queued."""
+        with self._lock:
+            future = self._pool.submit(self._run, request)
+            self._pending[request.job_id] = future
+        future.add_done_callback(lambda _f, j=request.job_id: self._forget(j))
+
+    def active_jobs(self) -> int:
+        with self._lock:
+            return len(self._pending)
+
+    def _forget(self, job_id: str) -> None:
+        with self._lock:
+            self._pending.pop(job_id, None)
+
+    def _run(self, request: IngestRequest) -> None:
+        job_id, map_id = request.job_id, request.map_id
+        try:
+            if self._stop.is_set():
+                raise IngestStopped("the service stopped before the job started")
+            self.repository.start_job(job_id)
+            self._ingest(request)
+        except LidarRelocError as exc:
+            self._fail(job_id, map_id, self._without_paths(f"{exc.code}: {exc}", map_id))
+        except (IngestStopped, MapParamsError) as exc:
+            self._fail(job_id, map_id, str(exc))
+        except Exception as exc:  # a bug, not the user's input: keep the trace in the log
+            log.exception("ingest job %s failed", job_id)
+            self._fail(job_id, map_id, f"internal error: {type(exc).__name__}: {exc}")
+
+    def _without_paths(self, message: str, map_id: str) -> str:
+        """Job messages are shown to clients: name the uploaded part, not the server's directories."""
+        return message.replace(f"{self.upload_dir(map_id)}{os.sep}", "").replace(
+            str(self.map_dir(map_id)), "map"
+        )
+
+    def _ingest(self, request: IngestRequest) -> None:
+        from app.io.pointcloud import read_point_cloud
+        from app.io.trajectory import read_trajectory
+        from app.storage.mapdb import build_map_database
+
+        job_id, map_id = request.job_id, request.map_id
+        progress = _Progress(self.repository, job_id, self._stop)
+        config = map_config_from_params(request.params, request.default_backend)
+        progress("reading upload", 0.0, (0.0, 0.0))
+        cloud = read_point_cloud(request.cloud_path)
+        trajectory = read_trajectory(request.trajectory_path)
+        map_dir = self.map_dir(map_id)
+        database = build_map_database(cloud, trajectory, map_dir / DATABASE_DIR, config, progress=progress)
+        del cloud
+        preview_dir = map_dir / PREVIEW_DIR
+        preview_dir.mkdir(parents=True, exist_ok=True)
+        panoramas = []
+        for k in range(database.n_panoramas):
+            progress("previews", k / max(database.n_panoramas, 1), (BUILD_SHARE, 0.97))
+            relative = f"{PREVIEW_DIR}/{k:05d}.png"
+            write_png_atomic(map_dir / relative, database.panorama_image(k))
+            pose = database.panorama_poses[k]
+            panoramas.append(
+                PanoramaRecord(
+                    k, tuple(pose[:3, 3].tolist()), tuple(quaternion_xyzw(pose).tolist()), relative
+                )
+            )
+        progress("checksums", 0.0, (0.97, 1.0))
+        files = list_map_files(map_dir)
+        summary = IngestSummary(
+            n_points=int(database.points_xyz.shape[0]),
+            n_panoramas=int(database.n_panoramas),
+            extent=_extent(database.points_xyz),
+        )
+        if self._stop.is_set():
+            raise IngestStopped("the service stopped during the ingest")
+        self.repository.complete_ingest(job_id, summary, panoramas, files)
+        shutil.rmtree(self.upload_dir(map_id), ignore_errors=True)
+        log.info("map %s ready: %d points, %d panoramas", map_id, summary.n_points, summary.n_panoramas)
+        if self._on_ready is not None:
+            self._on_ready(map_id)
+
+    def _fail(self, job_id: str, map_id: str, message: str) -> None:
+        log.warning("ingest job %s (map %s) failed: %s", job_id, map_id, message)
+        try:
+            self.repository.fail_job(job_id, message)
+        finally:
+            self._remove_map_dir(map_id)
+
+    def _remove_map_dir(self, map_id: str) -> None:
+        shutil.rmtree(self.map_dir(map_id), ignore_errors=True)
+
+    def shutdown(self, timeout_s: float = 30.0) -> None:
+        """Stop: the running job fails at its next progress call; queued ones fail without starting."""
+        self._stop.set()
+        with self._lock:
+            futures = list(self._pending.values())
+        deadline = time.monotonic() + timeout_s
+        for future in futures:
+            try:
+                future.result(timeout=max(deadline - time.monotonic(), 0.0))
+            except (FutureTimeout, CancelledError):
+                log.warning("an ingest job was still running at shutdown; it is failed at the next start")
+        self._pool.shutdown(wait=False, cancel_futures=True)

@@ -1,0 +1,245 @@
+"""Queries and state changes of the service database (maps, ingest jobs, panoramas, map files).
+
+Every public method runs in its own short transaction and returns detached rows (``expire_on_commit`` is
+off), so callers in any thread can read their columns freely. Relationships are not loaded on returned
+rows: ask for panoramas and files with their own methods.
+
+Job state machine: queued -> running -> succeeded | failed, and queued -> failed (interrupted before it
+started). Map status follows its ingest job: ingesting -> ready (job succeeded) | failed (job failed).
+A map turns ready in the same transaction that stores its panoramas and files, so /relocalize never sees a
+ready map whose rows are incomplete.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from sqlalchemy import delete, func, select
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.storage.db import JobRow, JobState, MapFileRow, MapRow, MapStatus, PanoramaRow, utcnow
+
+JOB_TRANSITIONS: dict[JobState, frozenset[JobState]] = {
+    JobState.queued: frozenset({JobState.running, JobState.failed}),
+    JobState.running: frozenset({JobState.succeeded, JobState.failed}),
+    JobState.succeeded: frozenset(),
+    JobState.failed: frozenset(),
+}
+
+
+class InvalidTransition(RuntimeError):
+    """A job was asked to move to a state its current state does not lead to."""
+
+
+class NotFound(LookupError):
+    """No row with that id."""
+
+
+@dataclass(frozen=True)
+class PanoramaRecord:
+    """Pose of one panorama (position + quaternion x, y, z, w) and its preview image path."""
+
+    index: int
+    position: tuple[float, float, float]
+    quaternion_xyzw: tuple[float, float, float, float]
+    image_path: str
+
+
+@dataclass(frozen=True)
+class FileRecord:
+    path: str
+    size_bytes: int
+    sha256: str
+
+
+@dataclass(frozen=True)
+class IngestSummary:
+    n_points: int
+    n_panoramas: int
+    extent: dict
+
+
+def new_id() -> str:
+    return uuid.uuid4().hex
+
+
+def _transition(job: JobRow, new_state: JobState) -> None:
+    current = JobState(job.state)
+    if new_state not in JOB_TRANSITIONS[current]:
+        raise InvalidTransition(f"job {job.id}: cannot go from {current.value} to {new_state.value}")
+    job.state = new_state.value
+
+
+class Repository:
+    """All database access of the service."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self._sessions = sessionmaker(engine, expire_on_commit=False)
+
+    # --- maps -------------------------------------------------------------------------------------------
+    def create_map_with_job(
+        self, name: str, backend: str, params: dict, map_id: str | None = None
+    ) -> tuple[MapRow, JobRow]:
+        """A new map in status ingesting and its queued ingest job, in one transaction."""
+        map_id = map_id or new_id()
+        with self._sessions.begin() as session:
+            map_row = MapRow(
+                id=map_id,
+                name=name,
+                status=MapStatus.ingesting.value,
+                backend=backend,
+                params=params,
+                directory=f"maps/{map_id}",
+                created_at=utcnow(),
+            )
+            job = JobRow(
+                id=new_id(),
+                map_id=map_id,
+                kind="ingest",
+                state=JobState.queued.value,
+                progress=0.0,
+                created_at=utcnow(),
+            )
+            session.add_all([map_row, job])
+        return map_row, job
+
+    def get_map(self, map_id: str) -> MapRow | None:
+        with self._sessions() as session:
+            return session.get(MapRow, map_id)
+
+    def list_maps(self, status: MapStatus | None = None) -> list[MapRow]:
+        query = select(MapRow).order_by(MapRow.created_at, MapRow.id)
+        if status is not None:
+            query = query.where(MapRow.status == status.value)
+        with self._sessions() as session:
+            return list(session.scalars(query))
+
+    def panoramas(self, map_id: str) -> list[PanoramaRow]:
+        query = select(PanoramaRow).where(PanoramaRow.map_id == map_id).order_by(PanoramaRow.index)
+        with self._sessions() as session:
+            return list(session.scalars(query))
+
+    def panorama(self, map_id: str, index: int) -> PanoramaRow | None:
+        with self._sessions() as session:
+            return session.get(PanoramaRow, (map_id, index))
+
+    def map_files(self, map_id: str) -> list[MapFileRow]:
+        query = select(MapFileRow).where(MapFileRow.map_id == map_id).order_by(MapFileRow.path)
+        with self._sessions() as session:
+            return list(session.scalars(query))
+
+    def delete_map(self, map_id: str) -> None:
+        """Remove a map and (by cascade) its jobs, panoramas and file rows."""
+        with self._sessions.begin() as session:
+            row = session.get(MapRow, map_id)
+            if row is None:
+                raise NotFound(f"map {map_id}")
+            for table in (PanoramaRow, MapFileRow, JobRow):
+                session.execute(delete(table).where(table.map_id == map_id))
+            session.delete(row)
+
+    # --- jobs -------------------------------------------------------------------------------------------
+    def get_job(self, job_id: str) -> JobRow | None:
+        with self._sessions() as session:
+            return session.get(JobRow, job_id)
+
+    def latest_job_for_map(self, map_id: str) -> JobRow | None:
+        query = select(JobRow).where(JobRow.map_id == map_id).order_by(JobRow.created_at.desc()).limit(1)
+        with self._sessions() as session:
+            return session.scalars(query).first()
+
+    def start_job(self, job_id: str) -> JobRow:
+        """queued -> running."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            _transition(job, JobState.running)
+            job.started_at = utcnow()
+            job.stage = "starting"
+        return job
+
+    def update_progress(self, job_id: str, stage: str, progress: float) -> None:
+        """Stage name and fraction 0..1 of a running job (ignored once the job has finished)."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            if job.state == JobState.running.value:
+                job.stage = stage
+                job.progress = float(min(max(progress, 0.0), 1.0))
+
+    def complete_ingest(
+        self,
+        job_id: str,
+        summary: IngestSummary,
+        panoramas: Iterable[PanoramaRecord],
+        files: Iterable[FileRecord],
+    ) -> None:
+        """running -> succeeded, map ingesting -> ready, panorama and file rows stored: one transaction."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            map_row = session.get(MapRow, job.map_id)
+            _transition(job, JobState.succeeded)
+            job.progress, job.stage, job.finished_at, job.message = 1.0, "done", utcnow(), None
+            session.add_all(
+                PanoramaRow(
+                    map_id=map_row.id,
+                    index=p.index,
+                    x=p.position[0],
+                    y=p.position[1],
+                    z=p.position[2],
+                    qx=p.quaternion_xyzw[0],
+                    qy=p.quaternion_xyzw[1],
+                    qz=p.quaternion_xyzw[2],
+                    qw=p.quaternion_xyzw[3],
+                    image_path=p.image_path,
+                )
+                for p in panoramas
+            )
+            session.add_all(
+                MapFileRow(map_id=map_row.id, path=f.path, size_bytes=f.size_bytes, sha256=f.sha256)
+                for f in files
+            )
+            map_row.status = MapStatus.ready.value
+            map_row.n_points, map_row.n_panoramas = summary.n_points, summary.n_panoramas
+            map_row.extent, map_row.ready_at, map_row.message = summary.extent, utcnow(), None
+
+    def fail_job(self, job_id: str, message: str) -> None:
+        """queued|running -> failed; its map becomes failed with the same message."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            _transition(job, JobState.failed)
+            job.message, job.finished_at = message, utcnow()
+            map_row = session.get(MapRow, job.map_id)
+            if map_row is not None and map_row.status == MapStatus.ingesting.value:
+                map_row.status, map_row.message = MapStatus.failed.value, message
+
+    def unfinished_jobs(self) -> list[JobRow]:
+        """Jobs queued or running (at start-up: those of a process that died)."""
+        query = (
+            select(JobRow)
+            .where(JobRow.state.in_([JobState.queued.value, JobState.running.value]))
+            .order_by(JobRow.created_at)
+        )
+        with self._sessions() as session:
+            return list(session.scalars(query))
+
+    def job_counts(self) -> dict[str, int]:
+        query = select(JobRow.state, func.count()).group_by(JobRow.state)
+        with self._sessions() as session:
+            counts = {state.value: 0 for state in JobState}
+            counts.update({state: int(n) for state, n in session.execute(query)})
+            return counts
+
+    def ping(self) -> None:
+        """Raises when the database cannot be reached."""
+        with self._sessions() as session:
+            session.execute(select(1))
+
+    @staticmethod
+    def _job(session: Session, job_id: str) -> JobRow:
+        job = session.get(JobRow, job_id)
+        if job is None:
+            raise NotFound(f"job {job_id}")
+        return job
