@@ -1,1 +1,16 @@
-"""retrieval stage."""
+"""Coarse retrieval: query preprocessing, sliding-window global descriptors, prior filtering, covisibility
+clustering (see retriever.Retriever)."""
+
+from app.retrieval.query import QueryImage, preprocess_query
+from app.retrieval.retriever import RetrievalResult, Retriever
+from app.retrieval.windows import WindowGeometry, crop_window, window_columns
+
+__all__ = [
+    "QueryImage",
+    "RetrievalResult",
+    "Retriever",
+    "WindowGeometry",
+    "crop_window",
+    "preprocess_query",
+    "window_columns",
+]

@@ -1,0 +1,157 @@
+"""Window descriptors of every panorama in a FAISS inner-product index, and their storage on disk.
+
+Entry ``i`` of a :class:`WindowIndex` is window ``i % n_windows`` of panorama ``i // n_windows``; an empty
+window (no keypoint in it) is the zero vector, so it scores 0 against any query.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import faiss
+import numpy as np
+from scipy import sparse
+
+from app.errors import MapDatabaseError
+from app.retrieval.descriptors import GlobalEncoder, l2_normalize_rows, train_pca
+from app.retrieval.windows import WindowGeometry, window_membership
+
+
+@dataclass(frozen=True)
+class MapKeypoints:
+    """Every panorama's keypoints in panorama coordinates, concatenated (panorama k owns offsets[k]:offsets[k+1]).
+
+    columns: (N,) float panorama x; elevations_deg: (N,) viewing elevation; descriptors: (N, D) float32 unit
+    vectors (see normalize_local_descriptors).
+    """
+
+    columns: np.ndarray
+    elevations_deg: np.ndarray
+    descriptors: np.ndarray
+    offsets: np.ndarray
+
+    @property
+    def n_panoramas(self) -> int:
+        return len(self.offsets) - 1
+
+    def of_panorama(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        span = slice(int(self.offsets[k]), int(self.offsets[k + 1]))
+        return self.columns[span], self.elevations_deg[span], self.descriptors[span]
+
+
+@dataclass
+class WindowIndex:
+    """Global descriptors of all sliding windows of all panoramas, searchable by inner product."""
+
+    geometry: WindowGeometry
+    encoder: GlobalEncoder
+    descriptors: np.ndarray  # (M * n_windows, dim) float32
+    n_panoramas: int
+
+    def __post_init__(self) -> None:
+        self.faiss_index = faiss.IndexFlatIP(self.descriptors.shape[1])
+        self.faiss_index.add(np.ascontiguousarray(self.descriptors, np.float32))
+
+    @property
+    def n_windows(self) -> int:
+        return self.geometry.n_windows
+
+    def search(
+        self, query_descriptor: np.ndarray, allowed: np.ndarray, n_panoramas: int
+    ) -> list[tuple[int, int, float]]:
+        """The best ``n_panoramas`` panoramas as (panorama_id, best window, similarity), best first.
+
+        allowed: (M, n_windows) bool mask of windows that may be returned (prior filtering).
+        """
+        allowed_ids = np.flatnonzero(allowed.ravel()).astype(np.int64)
+        if len(allowed_ids) == 0 or n_panoramas <= 0:
+            return []
+        # Each panorama has at most n_windows entries, so this many hits hold >= n_panoramas panoramas.
+        k = int(min(len(allowed_ids), n_panoramas * self.n_windows))
+        query = np.ascontiguousarray(query_descriptor.reshape(1, -1), np.float32)
+        params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))
+        scores, ids = self.faiss_index.search(query, k, params=params)
+        scores, ids = scores[0], ids[0]
+        keep = ids >= 0
+        scores, ids = scores[keep], ids[keep]
+        panoramas = ids // self.n_windows
+        # Hits are sorted by score, so the first hit of each panorama is its best window.
+        _, first = np.unique(panoramas, return_index=True)
+        first = np.sort(first)[:n_panoramas]
+        return [(int(panoramas[i]), int(ids[i] % self.n_windows), float(scores[i])) for i in first]
+
+
+def panorama_memberships(keypoints: MapKeypoints, geometry: WindowGeometry, k: int) -> sparse.csr_matrix:
+    """(n_windows, n_k) membership of panorama k's keypoints in its windows."""
+    columns, elevations, _ = keypoints.of_panorama(k)
+    return window_membership(columns, elevations, geometry)
+
+
+def build_window_index(
+    keypoints: MapKeypoints, geometry: WindowGeometry, encoder: GlobalEncoder, pca_dim: int = 0
+) -> WindowIndex:
+    """Encode every window of every panorama; with pca_dim > 0, train PCA-whitening on them first."""
+    blocks = []
+    for k in range(keypoints.n_panoramas):  # one sparse product per panorama, not per keypoint
+        _, _, descriptors = keypoints.of_panorama(k)
+        blocks.append(encoder.encode(descriptors, panorama_memberships(keypoints, geometry, k)))
+    encoded = np.concatenate(blocks) if blocks else np.zeros((0, encoder.raw_dim), np.float32)
+    if pca_dim > 0 and encoder.pca is None:
+        non_empty = np.linalg.norm(encoded, axis=1) > 0
+        if non_empty.sum() < 2:
+            raise MapDatabaseError("too few non-empty windows to train PCA on")
+        encoder.pca = train_pca(encoded[non_empty], pca_dim)
+        projected = l2_normalize_rows(encoder.pca.apply(np.ascontiguousarray(encoded)))
+        projected[~non_empty] = 0.0
+        encoded = projected
+    return WindowIndex(geometry, encoder, encoded, keypoints.n_panoramas)
+
+
+def save_window_index(index: WindowIndex, directory: Path) -> list[Path]:
+    """Write the index (FAISS file, vocabulary, optional PCA, geometry) into directory; returns the files."""
+    directory.mkdir(parents=True, exist_ok=True)
+    files = [directory / "windows.faiss", directory / "index.json"]
+    faiss.write_index(index.faiss_index, str(files[0]))
+    meta = {
+        "geometry": asdict(index.geometry),
+        "descriptor": index.encoder.kind,
+        "local_dim": index.encoder.local_dim,
+        "power_norm_alpha": index.encoder.power_norm_alpha,
+        "n_panoramas": index.n_panoramas,
+        "pca": index.encoder.pca is not None,
+    }
+    files[1].write_text(json.dumps(meta, indent=2))
+    if index.encoder.vocabulary is not None:
+        files.append(directory / "vocabulary.npy")
+        np.save(files[-1], index.encoder.vocabulary)
+    if index.encoder.pca is not None:
+        files.append(directory / "pca.faiss")
+        faiss.write_VectorTransform(index.encoder.pca, str(files[-1]))
+    return files
+
+
+def load_window_index(directory: Path) -> WindowIndex:
+    """Read an index written by :func:`save_window_index`; MapDatabaseError when files are missing or bad."""
+    try:
+        meta = json.loads((directory / "index.json").read_text())
+        geometry = WindowGeometry(
+            **{**meta["geometry"], "elevation_deg": tuple(meta["geometry"]["elevation_deg"])}
+        )
+        vocabulary = np.load(directory / "vocabulary.npy") if meta["descriptor"] == "vlad" else None
+        pca = faiss.read_VectorTransform(str(directory / "pca.faiss")) if meta["pca"] else None
+        faiss_index = faiss.read_index(str(directory / "windows.faiss"))
+        descriptors = faiss_index.reconstruct_n(0, faiss_index.ntotal)
+        encoder = GlobalEncoder(
+            meta["descriptor"], int(meta["local_dim"]), vocabulary, meta["power_norm_alpha"], pca
+        )
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError, json.JSONDecodeError) as error:
+        raise MapDatabaseError(f"retrieval index is unreadable: {error}", source=str(directory)) from error
+    expected = int(meta["n_panoramas"]) * geometry.n_windows
+    if descriptors.shape[0] != expected:
+        raise MapDatabaseError(
+            f"retrieval index holds {descriptors.shape[0]} windows, expected {expected}",
+            source=str(directory),
+        )
+    return WindowIndex(geometry, encoder, descriptors, int(meta["n_panoramas"]))

@@ -1,0 +1,234 @@
+"""Coarse retrieval: query -> top-K panoramas by their best sliding window -> top-K' by covisibility.
+
+The retriever reads from a map database (duck-typed, see :class:`RetrievalSource`): the map's keypoints in
+panorama coordinates, the stored window index and the panorama poses. Window indices for other cameras
+(fields of view) or other descriptor settings are computed from the stored keypoints on first use and
+cached, so ablations and heterogeneous cameras need no rebuild of the map database.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from app.config import RetrievalConfig
+from app.errors import MapDatabaseError
+from app.features.base import FeatureBackend, Features
+from app.io.types import PinholeCamera
+from app.localization.types import Candidate, PosePrior
+from app.projection.hec import panorama_pixels_to_directions
+from app.retrieval.descriptors import GlobalEncoder, build_encoder, normalize_local_descriptors
+from app.retrieval.index import MapKeypoints, WindowIndex, build_window_index, panorama_memberships
+from app.retrieval.query import QueryImage
+from app.retrieval.selection import (
+    panoramas_in_prior,
+    select_by_covisibility,
+    window_headings_deg,
+    windows_in_prior,
+)
+from app.retrieval.windows import WindowGeometry, geometry_for_camera
+
+# Settings that decide the content of a window index (the others only change how it is searched).
+_INDEX_FIELDS = ("descriptor", "power_norm_alpha", "pca_dim", "window_stride_px")
+_VOCABULARY_FIELDS = ("vocabulary_size", "kmeans_iterations", "kmeans_max_training_points", "seed")
+
+
+class RetrievalSource(Protocol):
+    """What the retriever needs from a map database (app.storage.mapdb.MapDatabase provides it)."""
+
+    panorama_poses: np.ndarray
+    face_px: int
+    hec: bool
+    retrieval_config: RetrievalConfig
+    elevation_coverage: tuple[np.ndarray, np.ndarray]  # (bin edges deg (B+1,), valid fraction (B,))
+
+    def map_keypoints(self) -> MapKeypoints: ...
+
+    def stored_window_index(self) -> WindowIndex | None: ...
+
+
+@dataclass
+class RetrievalResult:
+    """ranked: top-K by similarity (for Recall@K); selected: top-K' of the largest covisibility cluster."""
+
+    ranked: list[Candidate]
+    selected: list[Candidate]
+    geometry: WindowGeometry
+    query_features: Features
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def window_columns(self, window: int) -> tuple[int, int]:
+        """(x0, width) in panorama pixels of a candidate's window; [x0, x0 + width) wraps around."""
+        return self.geometry.columns(window)
+
+
+def query_elevations_deg(keypoints: np.ndarray, camera: PinholeCamera) -> np.ndarray:
+    """Viewing elevation (deg above the horizon) of query keypoints, for a level camera (y down)."""
+    right = (keypoints[:, 0] - camera.cx) / camera.fx
+    down = (keypoints[:, 1] - camera.cy) / camera.fy
+    return np.degrees(np.arctan2(-down, np.hypot(right, 1.0)))
+
+
+def covered_elevation_band(
+    edges: np.ndarray, coverage: np.ndarray, min_coverage: float
+) -> tuple[float, float]:
+    """(low, high) elevations of the bins where the map's panoramas have at least min_coverage valid pixels."""
+    covered = np.flatnonzero(coverage >= min_coverage)
+    if min_coverage <= 0 or len(covered) == 0:
+        return -90.0, 90.0
+    return float(edges[covered[0]]), float(edges[covered[-1] + 1])
+
+
+def mutual_nn_count(query: np.ndarray, reference: np.ndarray, min_similarity: float) -> int:
+    """Mutual nearest neighbours (cosine, unit vectors) with similarity >= min_similarity."""
+    if len(query) == 0 or len(reference) == 0:
+        return 0
+    similarity = query @ reference.T
+    forward = np.argmax(similarity, axis=1)
+    backward = np.argmax(similarity, axis=0)
+    mutual = backward[forward] == np.arange(len(query))
+    good = similarity[np.arange(len(query)), forward] >= min_similarity
+    return int(np.count_nonzero(mutual & good))
+
+
+class Retriever:
+    """Retrieves candidate panoramas for a query image (thread-safe: the caches are guarded by a lock)."""
+
+    def __init__(
+        self, db: RetrievalSource, backend: FeatureBackend, config: RetrievalConfig | None = None
+    ) -> None:
+        self.db = db
+        self.backend = backend
+        self.config = config or db.retrieval_config
+        self._lock = threading.Lock()
+        self._indices: dict[tuple, WindowIndex] = {}
+        self._encoders: dict[tuple, GlobalEncoder] = {}
+        self._headings: dict[tuple, np.ndarray] = {}
+        self.positions = np.asarray(db.panorama_poses[:, :3, 3], np.float64)
+
+    # ---- indices -------------------------------------------------------------------------------------
+    def window_index(self, geometry: WindowGeometry) -> WindowIndex:
+        """The window index for this geometry and the retriever's descriptor settings (cached)."""
+        key = (geometry.key, *(getattr(self.config, f) for f in _INDEX_FIELDS + _VOCABULARY_FIELDS))
+        with self._lock:
+            if key in self._indices:
+                return self._indices[key]
+            stored = self.db.stored_window_index()
+            if stored is not None and stored.geometry == geometry and self._same_settings(_INDEX_FIELDS):
+                index = stored
+            else:
+                index = build_window_index(
+                    self.db.map_keypoints(), geometry, self._encoder(stored), self.config.pca_dim
+                )
+            self._indices[key] = index
+            return index
+
+    def _same_settings(self, names: tuple[str, ...]) -> bool:
+        stored = self.db.retrieval_config
+        return all(getattr(stored, n) == getattr(self.config, n) for n in names + _VOCABULARY_FIELDS)
+
+    def _encoder(self, stored: WindowIndex | None) -> GlobalEncoder:
+        """A fresh encoder (PCA untrained) reusing the stored vocabulary when its settings match."""
+        keypoints = self.db.map_keypoints()
+        reuse = self.config.descriptor == "vlad" and stored is not None and stored.encoder.kind == "vlad"
+        if reuse and self._same_settings(()):
+            return GlobalEncoder(
+                "vlad", stored.encoder.local_dim, stored.encoder.vocabulary, self.config.power_norm_alpha
+            )
+        key = (self.config.descriptor, *(getattr(self.config, f) for f in _VOCABULARY_FIELDS))
+        if key not in self._encoders:
+            if len(keypoints.descriptors) == 0:
+                raise MapDatabaseError("the map database holds no local features to retrieve with")
+            self._encoders[key] = build_encoder(self.config.descriptor, self.config, keypoints.descriptors)
+        base = self._encoders[key]
+        return GlobalEncoder(base.kind, base.local_dim, base.vocabulary, base.power_norm_alpha)
+
+    def _window_headings(self, geometry: WindowGeometry) -> np.ndarray:
+        with self._lock:
+            if geometry.key not in self._headings:
+                centres = geometry.centre_columns()
+                rows = np.full(len(centres), 0.5 * geometry.face_px - 0.5)  # horizon row
+                directions = panorama_pixels_to_directions(centres, rows, geometry.face_px, self.db.hec)
+                self._headings[geometry.key] = window_headings_deg(self.db.panorama_poses, directions)
+            return self._headings[geometry.key]
+
+    # ---- query ---------------------------------------------------------------------------------------
+    def extract(self, query: QueryImage) -> Features:
+        """Local features of the preprocessed query image (what retrieval aggregates)."""
+        return self.backend.extract(query.gray, self.config.query_max_keypoints)
+
+    def query_descriptors(self, query: QueryImage, features: Features) -> np.ndarray:
+        """Normalized query descriptors of the keypoints within the elevations the map covers."""
+        edges, coverage = self.db.elevation_coverage
+        low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
+        elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
+        keep = (elevations >= low) & (elevations <= high)
+        return normalize_local_descriptors(features.descriptors[keep])
+
+    def retrieve(
+        self,
+        query: QueryImage,
+        prior: PosePrior | None = None,
+        top_k: int | None = None,
+        top_k_prime: int | None = None,
+        features: Features | None = None,
+    ) -> RetrievalResult:
+        """Top-K panoramas by best-window similarity, then top-K' of the largest covisibility cluster.
+
+        features: the query's features on ``query.gray`` when the caller has them already.
+        """
+        timings: dict[str, float] = {}
+        start = time.perf_counter()
+        top_k = self.config.top_k if top_k is None else int(top_k)
+        top_k_prime = self.config.top_k_prime if top_k_prime is None else int(top_k_prime)
+        geometry = geometry_for_camera(query.camera_scaled, self.db.face_px, self.db.hec, self.config)
+        index = self.window_index(geometry)
+        timings["retrieval_index"] = (time.perf_counter() - start) * 1e3
+
+        tic = time.perf_counter()
+        if features is None:
+            features = self.extract(query)
+        timings["retrieval_features"] = (time.perf_counter() - tic) * 1e3
+
+        tic = time.perf_counter()
+        descriptors = self.query_descriptors(query, features)
+        allowed_panoramas = panoramas_in_prior(self.positions, prior)
+        allowed = windows_in_prior(self._window_headings(geometry), prior) & allowed_panoramas[:, None]
+        n_candidates = int(min(top_k, np.count_nonzero(allowed.any(axis=1))))
+        hits = []
+        if len(descriptors) > 0 and n_candidates > 0:
+            hits = index.search(index.encoder.encode_one(descriptors), allowed, n_candidates)
+        if self.config.rerank and hits:
+            hits = self._rerank(hits, descriptors, geometry)
+        ranked = [
+            Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w) for p, w, s in hits
+        ]
+        if self.config.clustering:
+            selected = select_by_covisibility(
+                ranked, top_k_prime, self.config.cluster_eps_m, self.config.cluster_min_weight
+            )
+        else:
+            selected = ranked[:top_k_prime]
+        timings["retrieval_search"] = (time.perf_counter() - tic) * 1e3
+        return RetrievalResult(ranked, selected, geometry, features, timings)
+
+    def _rerank(
+        self, hits: list[tuple[int, int, float]], descriptors: np.ndarray, geometry: WindowGeometry
+    ) -> list[tuple[int, int, float]]:
+        """Re-score hits by mutual-NN matches with their best window / query keypoints (ties: old order)."""
+        keypoints = self.db.map_keypoints()
+        rescored = []
+        for rank, (panorama, window, _) in enumerate(hits):  # loop over <= K candidates
+            membership = panorama_memberships(keypoints, geometry, panorama)
+            _, _, map_descriptors = keypoints.of_panorama(panorama)
+            in_window = membership[window].indices
+            count = mutual_nn_count(
+                descriptors, map_descriptors[in_window], self.config.rerank_min_similarity
+            )
+            rescored.append((count / len(descriptors), -rank, panorama, window))
+        rescored.sort(reverse=True)
+        return [(p, w, float(s)) for s, _, p, w in rescored]

@@ -1,0 +1,74 @@
+"""Prior filtering and covisibility clustering (DBSCAN) of retrieval candidates."""
+
+import numpy as np
+
+from app.localization.types import Candidate, PosePrior
+from app.retrieval.selection import (
+    covisibility_clusters,
+    panoramas_in_prior,
+    select_by_covisibility,
+    window_headings_deg,
+    windows_in_prior,
+)
+
+
+def candidate(pid, score, x, y=0.0):
+    return Candidate(panorama_id=pid, score=score, position=np.array([x, y, 0.0]), window=0)
+
+
+def test_largest_cluster_wins_over_a_better_scoring_outlier():
+    ranked = sorted(
+        [
+            candidate(0, 0.90, 100.0),  # best score, alone
+            candidate(1, 0.60, 0.0),
+            candidate(2, 0.70, 1.0),
+            candidate(3, 0.50, 2.0),
+            candidate(4, 0.55, 3.0),
+            candidate(5, 0.80, 50.0),
+            candidate(6, 0.75, 51.0),
+        ],
+        key=lambda c: -c.score,
+    )
+    selected = select_by_covisibility(ranked, top_k_prime=3, eps_m=1.5, min_weight=1.0)
+    assert [c.panorama_id for c in selected] == [2, 1, 4]  # cluster {1,2,3,4}, by similarity
+    all_members = select_by_covisibility(ranked, top_k_prime=10, eps_m=1.5, min_weight=1.0)
+    assert [c.panorama_id for c in all_members] == [2, 1, 4, 3]
+
+
+def test_equal_sized_clusters_break_ties_by_total_similarity():
+    ranked = [candidate(0, 0.9, 0.0), candidate(1, 0.8, 1.0), candidate(2, 0.7, 20.0), candidate(3, 0.6, 21.0)]
+    selected = select_by_covisibility(ranked, 5, eps_m=1.5, min_weight=1.0)
+    assert [c.panorama_id for c in selected] == [0, 1]
+
+
+def test_all_isolated_candidates_select_the_best_one():
+    ranked = [candidate(i, 1.0 - 0.1 * i, 10.0 * i) for i in range(4)]
+    assert [c.panorama_id for c in select_by_covisibility(ranked, 5, 1.0, 1.0)] == [0]
+    assert select_by_covisibility([], 5, 1.0, 1.0) == []
+
+
+def test_similarity_weights_decide_core_points():
+    positions = np.array([[0.0, 0, 0], [1.0, 0, 0], [30.0, 0, 0], [31.0, 0, 0]])
+    # Pair at 0-1 m has low similarity; with min_weight 1.0 only the best point can make a core alone.
+    labels = covisibility_clusters(positions, np.array([0.2, 0.2, 1.0, 0.1]), eps_m=1.5, min_weight=1.0)
+    assert labels[0] == labels[1] == -1
+    assert labels[2] == labels[3] >= 0
+
+
+def test_prior_keeps_panoramas_within_radius():
+    positions = np.array([[0.0, 0, 0], [5.0, 0, 0], [9.9, 0, 0], [10.1, 0, 0], [0, 0, 20.0]])
+    keep = panoramas_in_prior(positions, PosePrior(position=np.zeros(3), radius_m=10.0))
+    np.testing.assert_array_equal(keep, [True, True, True, False, False])
+    assert panoramas_in_prior(positions, None).all()
+
+
+def test_heading_prior_selects_windows_around_the_seam_of_the_angle():
+    # Panorama rotated by 90 deg about z: its local +x looks along map +y (heading 90).
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    local = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]])
+    headings = window_headings_deg(pose[None], local)
+    np.testing.assert_allclose(headings[0], [90.0, 180.0, -90.0, 0.0], atol=1e-9)
+    keep = windows_in_prior(headings, PosePrior(np.zeros(3), 100.0, heading_deg=-170.0, heading_tolerance_deg=20.0))
+    np.testing.assert_array_equal(keep[0], [False, True, False, False])  # 180 is 10 deg from -170
+    assert windows_in_prior(headings, PosePrior(np.zeros(3), 100.0)).all()
