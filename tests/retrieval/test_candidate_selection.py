@@ -36,7 +36,12 @@ def test_largest_cluster_wins_over_a_better_scoring_outlier():
 
 
 def test_equal_sized_clusters_break_ties_by_total_similarity():
-    ranked = [candidate(0, 0.9, 0.0), candidate(1, 0.8, 1.0), candidate(2, 0.7, 20.0), candidate(3, 0.6, 21.0)]
+    ranked = [
+        candidate(0, 0.9, 0.0),
+        candidate(1, 0.8, 1.0),
+        candidate(2, 0.7, 20.0),
+        candidate(3, 0.6, 21.0),
+    ]
     selected = select_by_covisibility(ranked, 5, eps_m=1.5, min_weight=1.0)
     assert [c.panorama_id for c in selected] == [0, 1]
 
@@ -69,6 +74,8 @@ def test_heading_prior_selects_windows_around_the_seam_of_the_angle():
     local = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]])
     headings = window_headings_deg(pose[None], local)
     np.testing.assert_allclose(headings[0], [90.0, 180.0, -90.0, 0.0], atol=1e-9)
-    keep = windows_in_prior(headings, PosePrior(np.zeros(3), 100.0, heading_deg=-170.0, heading_tolerance_deg=20.0))
+    keep = windows_in_prior(
+        headings, PosePrior(np.zeros(3), 100.0, heading_deg=-170.0, heading_tolerance_deg=20.0)
+    )
     np.testing.assert_array_equal(keep[0], [False, True, False, False])  # 180 is 10 deg from -170
     assert windows_in_prior(headings, PosePrior(np.zeros(3), 100.0)).all()

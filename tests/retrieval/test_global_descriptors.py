@@ -46,7 +46,9 @@ def test_vocabulary_beats_random_words_and_has_the_configured_size(clustered_des
     words = train_vocabulary(descriptors, CONFIG)
     assert words.shape == (8, 16) and words.dtype == np.float32
     rng = np.random.default_rng(5)
-    random_errors = [quantization_error(descriptors, descriptors[rng.choice(400, 8, replace=False)]) for _ in range(5)]
+    random_errors = [
+        quantization_error(descriptors, descriptors[rng.choice(400, 8, replace=False)]) for _ in range(5)
+    ]
     assert quantization_error(descriptors, words) < min(random_errors)
     assert train_vocabulary(descriptors[:5], CONFIG).shape == (5, 16)  # capped by the data
 
@@ -99,7 +101,9 @@ def test_mean_pooling_and_pca(clustered_descriptors):
     mean = build_encoder("mean", CONFIG, descriptors)
     assert mean.dim == 16
     a = mean.encode_one(descriptors[labels == 0])
-    assert a @ normalize_local_descriptors(descriptors[labels == 0].mean(axis=0, keepdims=True))[0] == pytest.approx(1.0)
+    assert a @ normalize_local_descriptors(descriptors[labels == 0].mean(axis=0, keepdims=True))[
+        0
+    ] == pytest.approx(1.0)
     membership = sparse.csr_matrix(np.eye(400, dtype=np.float32)[:64])
     pca = train_pca(mean.encode(descriptors, membership), 4)
     mean.pca = pca

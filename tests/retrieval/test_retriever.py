@@ -109,7 +109,9 @@ def test_selection_keeps_top_k_prime_of_the_largest_cluster(scene):
     # the others are noise whatever their similarity rank.
     cluster = [c.panorama_id for c in result.ranked if c.panorama_id in {3, 4, 5, 6, 7}]
     assert [c.panorama_id for c in result.selected] == cluster[:3]
-    no_clustering = retrieve(scene, RetrievalConfig(**{**CONFIG.__dict__, "clustering": False}), top_k_prime=2)
+    no_clustering = retrieve(
+        scene, RetrievalConfig(**{**CONFIG.__dict__, "clustering": False}), top_k_prime=2
+    )
     assert len(no_clustering.selected) == 2
 
 
@@ -127,8 +129,12 @@ def test_heading_prior_away_from_the_seen_direction_loses_the_true_window(scene)
     true_heading = retrieve(scene).geometry.centre_columns()[result.ranked[0].window]
     # Window centre column -> azimuth: HEC columns are equi-angular, column 31.5 is straight ahead (+x).
     heading = -(true_heading - 31.5) * 360.0 / (4 * FACE)
-    towards = retrieve(scene, prior=PosePrior(np.zeros(3), 100.0, heading_deg=heading, heading_tolerance_deg=20))
-    away = retrieve(scene, prior=PosePrior(np.zeros(3), 100.0, heading_deg=heading + 180, heading_tolerance_deg=20))
+    towards = retrieve(
+        scene, prior=PosePrior(np.zeros(3), 100.0, heading_deg=heading, heading_tolerance_deg=20)
+    )
+    away = retrieve(
+        scene, prior=PosePrior(np.zeros(3), 100.0, heading_deg=heading + 180, heading_tolerance_deg=20)
+    )
     assert towards.ranked[0].panorama_id == TRUE_PANORAMA
     assert towards.ranked[0].score == pytest.approx(result.ranked[0].score, abs=1e-6)
     assert away.ranked[0].score < 0.5 * result.ranked[0].score
@@ -152,7 +158,9 @@ def test_stored_index_is_used_when_the_geometry_matches(scene):
     retriever = Retriever(with_stored, FixedFeatures(features), CONFIG)
     assert retriever.window_index(geometry) is stored
     assert retriever.retrieve(query).ranked[0].panorama_id == TRUE_PANORAMA
-    other = Retriever(with_stored, FixedFeatures(features), RetrievalConfig(**{**CONFIG.__dict__, "descriptor": "mean"}))
+    other = Retriever(
+        with_stored, FixedFeatures(features), RetrievalConfig(**{**CONFIG.__dict__, "descriptor": "mean"})
+    )
     assert other.window_index(geometry) is not stored
 
 

@@ -1,0 +1,524 @@
+"""The map database on disk: one directory per map, versioned, written atomically.
+
+Layout (format_version 1)::
+
+    manifest.json                 format_version, configs, backend, counts, extent, created, files (bytes, sha256)
+    points/xyz.npy                (N, 3) float64 map points
+    points/intensity.npy          (N,) float32 raw map intensity (the projector equalizes it again)
+    points/covisibility.npy       (N,) int32 number of panoramas each point is visible in
+    panoramas/poses.npy           (M, 4, 4) T_map_pano
+    panoramas/NNNNNN.npz          image u8 (H, 4H), point_index int32 (H, 4H) (compressed)
+    panoramas/coverage.npz        valid-pixel fraction per 1-degree elevation bin over all panoramas
+    features/*.npy                per (panorama, face): keypoints (face px), scores, descriptors, point_ids;
+                                  offsets (M * 4 + 1,) into them
+    retrieval/                    window index of the nominal camera (FAISS), vocabulary, optional PCA
+
+A build writes everything into a hidden temporary sibling directory, fsyncs every file and directory, and
+only then renames it into place, so a reader never sees half a map and a failed build leaves nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
+from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
+from app.features.base import FeatureBackend, Features
+from app.io.types import PointCloud, Trajectory
+from app.localization.lifting import lift_to_3d
+from app.projection.hec import N_FACES
+from app.retrieval.descriptors import build_encoder, normalize_local_descriptors
+from app.retrieval.index import (
+    MapKeypoints,
+    WindowIndex,
+    build_window_index,
+    load_window_index,
+    save_window_index,
+)
+from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
+
+FORMAT_VERSION = 1
+Progress = Callable[[str, float], None]
+ELEVATION_BIN_DEG = 1.0
+
+_FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")
+
+
+# ---- configs in the manifest --------------------------------------------------------------------------
+def config_to_dict(config: Any) -> dict:
+    return dataclasses.asdict(config)
+
+
+def config_from_dict(cls: type, values: dict) -> Any:
+    """Rebuild a (nested) frozen config dataclass; unknown keys are ignored, missing ones take defaults."""
+    kwargs = {}
+    for field in dataclasses.fields(cls):
+        if field.name not in values:
+            continue
+        value = values[field.name]
+        default = getattr(cls(), field.name)
+        if dataclasses.is_dataclass(default):
+            value = config_from_dict(type(default), value)
+        elif isinstance(default, tuple):
+            value = tuple(value)
+        kwargs[field.name] = value
+    return cls(**kwargs)
+
+
+# ---- atomic directory writing ---------------------------------------------------------------------------
+def _fsync_path(path: Path) -> None:
+    flags = os.O_RDONLY | (os.O_DIRECTORY if path.is_dir() else 0)
+    descriptor = os.open(path, flags)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _publish(staging: Path, out_dir: Path, overwrite: bool) -> None:
+    """fsync the staged tree and rename it to out_dir (replacing an old map only when overwrite)."""
+    for path in sorted(staging.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+        _fsync_path(path)
+    _fsync_path(staging)
+    old = None
+    if out_dir.exists():
+        if not overwrite:
+            raise MapDatabaseError("already exists (pass overwrite=True to replace it)", source=str(out_dir))
+        old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(out_dir, old)
+    os.rename(staging, out_dir)
+    _fsync_path(out_dir.parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ---- build ------------------------------------------------------------------------------------------------
+def _check_inputs(cloud: PointCloud, trajectory: Trajectory) -> None:
+    xyz = np.asarray(cloud.xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
+        raise PointCloudError(
+            f"map cloud must be a non-empty (N, 3) array, got shape {xyz.shape}", source=cloud.source
+        )
+    if not np.all(np.isfinite(xyz)):
+        raise PointCloudError("map cloud has NaN or infinite coordinates", source=cloud.source)
+    if np.asarray(cloud.intensity).shape != (len(xyz),):
+        raise PointCloudError(
+            f"intensity must be ({len(xyz)},), got {np.asarray(cloud.intensity).shape}", source=cloud.source
+        )
+    poses = np.asarray(trajectory.poses)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) == 0:
+        raise TrajectoryError(
+            f"trajectory must be non-empty (N, 4, 4), got {poses.shape}", source=trajectory.source
+        )
+    if not np.all(np.isfinite(poses)):
+        raise TrajectoryError("trajectory has NaN or infinite poses", source=trajectory.source)
+
+
+def resolve_backend(name: str) -> FeatureBackend:
+    """A feature backend by name: app.features.get_backend when it knows it, else OpenCV SIFT/ORB."""
+    try:
+        from app.features import get_backend  # the learned backends' registry (may be absent)
+    except ImportError:
+        get_backend = None
+    if get_backend is not None:
+        return get_backend(name)
+    if name in ("sift", "orb"):
+        from app.features.classical import OpenCVBackend
+
+        return OpenCVBackend(name)
+    raise MapDatabaseError(f"feature backend {name!r} is not available")
+
+
+def projection_poses(trajectory: Trajectory, interval_m: float) -> np.ndarray:
+    """(M, 4, 4) panorama poses: trajectory poses sampled every interval_m of travelled distance."""
+    from app.projection import sample_poses_by_distance
+
+    sampled = sample_poses_by_distance(trajectory, interval_m)
+    return np.asarray(getattr(sampled, "poses", sampled), np.float64).reshape(-1, 4, 4)
+
+
+def _elevation_grid(face_px: int, hec: bool) -> np.ndarray:
+    """(H, 4H) viewing elevation of every panorama pixel centre."""
+    rows, columns = np.mgrid[0:face_px, 0 : N_FACES * face_px]
+    return pixel_elevations_deg(columns.ravel(), rows.ravel(), face_px, hec).reshape(rows.shape)
+
+
+def _face_features(
+    backend: FeatureBackend, image: np.ndarray, point_index: np.ndarray, config: MapDatabaseConfig
+) -> list[tuple[Features, np.ndarray]]:
+    """Features of each face with their map-point ids; keypoints that do not lift to 3D are dropped."""
+    face_px = image.shape[0]
+    out = []
+    for face in range(N_FACES):  # four extractions per panorama
+        crop = np.ascontiguousarray(image[:, face * face_px : (face + 1) * face_px])
+        features = backend.extract(crop, config.max_keypoints_per_face)
+        panorama_xy = features.keypoints.astype(np.float64) + np.array([face * face_px, 0.0])
+        # Lift in panorama coordinates with wrap-around: the nearest valid pixel may be on the next face.
+        ids = lift_to_3d(panorama_xy, point_index, config.lift_radius_px, wrap_x=True)
+        keep = ids >= 0
+        out.append((features.subset(keep), ids[keep]))
+    return out
+
+
+class _Staging:
+    """Accumulates the per-panorama results while the panoramas are written one by one."""
+
+    def __init__(self, root: Path, n_points: int, face_px: int, hec: bool) -> None:
+        self.root = root
+        self.covisibility = np.zeros(n_points, np.int64)
+        self.elevation = _elevation_grid(face_px, hec)
+        self.bins = np.arange(-90.0, 90.0 + ELEVATION_BIN_DEG, ELEVATION_BIN_DEG)
+        self.pixels_per_bin = np.histogram(self.elevation, self.bins)[0].astype(np.float64)
+        self.valid_per_bin = np.zeros(len(self.bins) - 1, np.float64)
+        self.features: dict[str, list[np.ndarray]] = {name: [] for name in _FEATURE_ARRAYS}
+        self.counts: list[int] = []
+        (root / "panoramas").mkdir(parents=True)
+
+    def add(
+        self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
+    ):
+        np.savez_compressed(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
+        visible = np.unique(point_index[point_index >= 0])
+        self.covisibility[visible] += 1
+        self.valid_per_bin += np.histogram(self.elevation[point_index >= 0], self.bins)[0]
+        for features, ids in faces:
+            self.features["keypoints"].append(features.keypoints.astype(np.float32))
+            self.features["scores"].append(features.scores.astype(np.float32))
+            self.features["descriptors"].append(features.descriptors)
+            self.features["point_ids"].append(ids.astype(np.int64))
+            self.counts.append(len(features))
+
+    def feature_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {name: np.concatenate(parts) for name, parts in self.features.items()}
+        arrays["offsets"] = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+        return arrays
+
+    def coverage(self) -> tuple[np.ndarray, np.ndarray]:
+        n_panoramas = max(1, len(self.counts) // N_FACES)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fraction = np.where(
+                self.pixels_per_bin > 0, self.valid_per_bin / (self.pixels_per_bin * n_panoramas), 0.0
+            )
+        return self.bins, fraction
+
+
+def map_keypoints_from_arrays(
+    keypoints: np.ndarray, descriptors: np.ndarray, offsets: np.ndarray, face_px: int, hec: bool
+) -> MapKeypoints:
+    """Panorama-coordinate keypoints (column = face * face_px + x) of stored per-face features."""
+    n_slices = len(offsets) - 1
+    face = np.repeat(np.arange(n_slices) % N_FACES, np.diff(offsets))
+    columns = keypoints[:, 0].astype(np.float64) + face * face_px
+    rows = keypoints[:, 1].astype(np.float64)
+    elevations = pixel_elevations_deg(columns, rows, face_px, hec)
+    return MapKeypoints(
+        columns, elevations, normalize_local_descriptors(descriptors), offsets[::N_FACES].copy()
+    )
+
+
+def build_map_database(
+    cloud: PointCloud,
+    trajectory: Trajectory,
+    out_dir: Path,
+    config: MapDatabaseConfig | None = None,
+    progress: Progress | None = None,
+    *,
+    backend: FeatureBackend | None = None,
+    overwrite: bool = False,
+) -> MapDatabase:
+    """Project the map into panoramas along the trajectory, extract and lift features, build the retrieval
+    index, and write it all atomically to out_dir. progress(stage, fraction) is called as it goes."""
+    config = config or MapDatabaseConfig()
+    out_dir = Path(out_dir)
+    report = progress or (lambda stage, fraction: None)
+    _check_inputs(cloud, trajectory)
+    if out_dir.exists() and not overwrite:
+        raise MapDatabaseError("already exists (pass overwrite=True to replace it)", source=str(out_dir))
+    backend = backend or resolve_backend(config.backend)
+    from app.projection import MapProjector
+
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging_dir = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
+    staging_dir.mkdir()
+    try:
+        report("sampling", 0.0)
+        poses = projection_poses(trajectory, config.projection.interval_m)
+        projector = MapProjector(cloud, config.projection)
+        staging = _Staging(staging_dir, len(cloud), config.projection.face_px, config.projection.hec)
+        for k, pose in enumerate(poses):  # one panorama at a time: memory stays at one panorama
+            panorama = projector.project_panorama(pose)
+            faces = _face_features(backend, panorama.image, panorama.point_index, config)
+            staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
+            report("panoramas", (k + 1) / len(poses))
+        arrays = staging.feature_arrays()
+        if len(arrays["keypoints"]) == 0:
+            raise MapDatabaseError("no feature of any panorama lifts to a map point", source=cloud.source)
+        report("retrieval_index", 0.0)
+        keypoints = map_keypoints_from_arrays(
+            arrays["keypoints"],
+            arrays["descriptors"],
+            arrays["offsets"],
+            config.projection.face_px,
+            config.projection.hec,
+        )
+        encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
+        geometry = nominal_geometry(config.projection.face_px, config.projection.hec, config.retrieval)
+        index = build_window_index(keypoints, geometry, encoder, config.retrieval.pca_dim)
+        report("retrieval_index", 1.0)
+        report("writing", 0.0)
+        _write_arrays(staging_dir, cloud, staging, arrays, poses, index)
+        manifest = _manifest(staging_dir, config, backend, cloud, poses, arrays)
+        (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        _publish(staging_dir, out_dir, overwrite)
+    except BaseException:
+        shutil.rmtree(staging_dir, ignore_errors=True)
+        raise
+    report("done", 1.0)
+    return MapDatabase.load(out_dir, verify=False)
+
+
+def _write_arrays(
+    root: Path, cloud: PointCloud, staging: _Staging, arrays: dict, poses: np.ndarray, index
+) -> None:
+    (root / "points").mkdir()
+    np.save(root / "points" / "xyz.npy", np.asarray(cloud.xyz, np.float64))
+    np.save(root / "points" / "intensity.npy", np.asarray(cloud.intensity, np.float32))
+    np.save(root / "points" / "covisibility.npy", staging.covisibility.astype(np.int32))
+    np.save(root / "panoramas" / "poses.npy", poses)
+    edges, coverage = staging.coverage()
+    np.savez(root / "panoramas" / "coverage.npz", edges=edges, coverage=coverage)
+    (root / "features").mkdir()
+    for name, array in arrays.items():
+        np.save(root / "features" / f"{name}.npy", array)
+    save_window_index(index, root / "retrieval")
+
+
+def _manifest(
+    root: Path, config: MapDatabaseConfig, backend: FeatureBackend, cloud: PointCloud, poses, arrays
+) -> dict:
+    files = {}
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        files[path.relative_to(root).as_posix()] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+    xyz = np.asarray(cloud.xyz)
+    return {
+        "format_version": FORMAT_VERSION,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "configs": {"map_database": config_to_dict(config)},
+        "backend": backend.name,
+        "descriptor_dim": int(arrays["descriptors"].shape[1]),
+        "descriptor_dtype": str(arrays["descriptors"].dtype),
+        "n_points": len(xyz),
+        "n_panoramas": len(poses),
+        "n_keypoints": len(arrays["keypoints"]),
+        "extent": {"min": xyz.min(axis=0).tolist(), "max": xyz.max(axis=0).tolist()},
+        "source": cloud.source,
+        "files": files,
+    }
+
+
+# ---- load -------------------------------------------------------------------------------------------------
+class MapDatabase:
+    """A map database opened from disk (arrays memory-mapped; panoramas read on demand)."""
+
+    def __init__(self, root: Path, manifest: dict) -> None:
+        self.root = Path(root)
+        self.manifest = manifest
+        self.config: MapDatabaseConfig = config_from_dict(
+            MapDatabaseConfig, manifest["configs"]["map_database"]
+        )
+        self._lock = threading.Lock()
+        self._map_keypoints: MapKeypoints | None = None
+        self._stored_index: WindowIndex | None = None
+        self._projector = None
+        try:
+            self.points_xyz = np.load(self.root / "points" / "xyz.npy", mmap_mode="r")
+            self.points_intensity = np.load(self.root / "points" / "intensity.npy", mmap_mode="r")
+            self.covisibility = np.load(self.root / "points" / "covisibility.npy", mmap_mode="r")
+            self.panorama_poses = np.load(self.root / "panoramas" / "poses.npy")
+            with np.load(self.root / "panoramas" / "coverage.npz") as coverage:
+                self.elevation_coverage = (coverage["edges"], coverage["coverage"])
+            self._features = {
+                name: np.load(self.root / "features" / f"{name}.npy", mmap_mode="r")
+                for name in (*_FEATURE_ARRAYS, "offsets")
+            }
+        except (OSError, ValueError, KeyError) as error:
+            raise MapDatabaseError(f"corrupt map database: {error}", source=str(root)) from error
+        self._check_consistency()
+
+    @classmethod
+    def load(cls, root: Path, verify: bool = True) -> MapDatabase:
+        """Open a map database; MapDatabaseError when it is missing, of an unknown version or corrupt.
+
+        verify: also compare every file's SHA-256 with the manifest (sizes are always checked).
+        """
+        root = Path(root)
+        manifest_path = root / "manifest.json"
+        if not manifest_path.is_file():
+            raise MapDatabaseError("no manifest.json: not a map database", source=str(root))
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise MapDatabaseError(f"manifest.json is unreadable: {error}", source=str(root)) from error
+        version = manifest.get("format_version") if isinstance(manifest, dict) else None
+        if version != FORMAT_VERSION:
+            raise MapDatabaseError(
+                f"unsupported format_version {version!r} (this build reads {FORMAT_VERSION})",
+                source=str(root),
+            )
+        for name, entry in manifest.get("files", {}).items():
+            path = root / name
+            if not path.is_file():
+                raise MapDatabaseError(f"missing file {name}", source=str(root))
+            if path.stat().st_size != entry["bytes"]:
+                raise MapDatabaseError(
+                    f"{name} has {path.stat().st_size} bytes, expected {entry['bytes']}", source=str(root)
+                )
+            if verify and _sha256(path) != entry["sha256"]:
+                raise MapDatabaseError(f"{name} does not match its checksum", source=str(root))
+        return cls(root, manifest)
+
+    def _check_consistency(self) -> None:
+        n_points, n_panoramas = self.manifest["n_points"], self.manifest["n_panoramas"]
+        problems = []
+        if self.points_xyz.shape != (n_points, 3) or self.covisibility.shape != (n_points,):
+            problems.append(f"points arrays do not hold {n_points} points")
+        if self.panorama_poses.shape != (n_panoramas, 4, 4):
+            problems.append(f"poses are {self.panorama_poses.shape}, expected ({n_panoramas}, 4, 4)")
+        offsets = self._features["offsets"]
+        if len(offsets) != n_panoramas * N_FACES + 1 or offsets[-1] != len(self._features["keypoints"]):
+            problems.append("feature offsets do not match the feature arrays")
+        if problems:
+            raise MapDatabaseError("corrupt map database: " + "; ".join(problems), source=str(self.root))
+
+    # ---- contract accessors ------------------------------------------------------------------------------
+    @property
+    def n_panoramas(self) -> int:
+        return int(self.manifest["n_panoramas"])
+
+    @property
+    def face_px(self) -> int:
+        return int(self.config.projection.face_px)
+
+    @property
+    def hec(self) -> bool:
+        return bool(self.config.projection.hec)
+
+    @property
+    def projection_config(self) -> ProjectionConfig:
+        return self.config.projection
+
+    @property
+    def retrieval_config(self) -> RetrievalConfig:
+        return self.config.retrieval
+
+    @property
+    def backend_name(self) -> str:
+        return str(self.manifest["backend"])
+
+    def _check_panorama(self, k: int) -> int:
+        if not 0 <= int(k) < self.n_panoramas:
+            raise MapDatabaseError(f"panorama {k} outside 0..{self.n_panoramas - 1}", source=str(self.root))
+        return int(k)
+
+    def _panorama_file(self, k: int, name: str) -> np.ndarray:
+        path = self.root / "panoramas" / f"{self._check_panorama(k):06d}.npz"
+        try:
+            with np.load(path) as data:
+                return data[name]
+        except (OSError, ValueError, KeyError) as error:
+            raise MapDatabaseError(f"panorama {k} is unreadable: {error}", source=str(path)) from error
+
+    def panorama_image(self, k: int) -> np.ndarray:
+        """uint8 (H, 4H) panorama k."""
+        return self._panorama_file(k, "image")
+
+    def panorama_point_index(self, k: int) -> np.ndarray:
+        """int32 (H, 4H) map-point index of every pixel of panorama k (-1 empty)."""
+        return self._panorama_file(k, "point_index")
+
+    def face_features(self, k: int, face: int) -> tuple[Features, np.ndarray]:
+        """(Features in face pixel coordinates, point_ids int64) of face 0..3 of panorama k."""
+        if not 0 <= int(face) < N_FACES:
+            raise MapDatabaseError(f"face {face} outside 0..{N_FACES - 1}", source=str(self.root))
+        slot = self._check_panorama(k) * N_FACES + int(face)
+        offsets = self._features["offsets"]
+        span = slice(int(offsets[slot]), int(offsets[slot + 1]))
+        f = self._features
+        features = Features(
+            np.asarray(f["keypoints"][span]),
+            np.asarray(f["scores"][span]),
+            np.asarray(f["descriptors"][span]),
+        )
+        return features, np.asarray(f["point_ids"][span])
+
+    def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:
+        """All four faces' features of panorama k in panorama pixel coordinates, with point ids."""
+        offsets = self._features["offsets"]
+        k = self._check_panorama(k)
+        span = slice(int(offsets[k * N_FACES]), int(offsets[(k + 1) * N_FACES]))
+        counts = np.diff(offsets[k * N_FACES : (k + 1) * N_FACES + 1])
+        keypoints = np.array(self._features["keypoints"][span], np.float32)
+        keypoints[:, 0] += np.repeat(np.arange(N_FACES), counts) * self.face_px
+        features = Features(
+            keypoints,
+            np.asarray(self._features["scores"][span]),
+            np.asarray(self._features["descriptors"][span]),
+        )
+        return features, np.asarray(self._features["point_ids"][span])
+
+    def projector(self):
+        """MapProjector over the stored cloud (built once, for render-to-query)."""
+        with self._lock:
+            if self._projector is None:
+                from app.projection import MapProjector
+
+                cloud = PointCloud(
+                    np.asarray(self.points_xyz), np.asarray(self.points_intensity), source=str(self.root)
+                )
+                self._projector = MapProjector(cloud, self.config.projection)
+            return self._projector
+
+    # ---- what app.retrieval reads --------------------------------------------------------------------------
+    def map_keypoints(self) -> MapKeypoints:
+        with self._lock:
+            if self._map_keypoints is None:
+                f = self._features
+                self._map_keypoints = map_keypoints_from_arrays(
+                    np.asarray(f["keypoints"]),
+                    np.asarray(f["descriptors"]),
+                    np.asarray(f["offsets"]),
+                    self.face_px,
+                    self.hec,
+                )
+            return self._map_keypoints
+
+    def stored_window_index(self) -> WindowIndex:
+        with self._lock:
+            if self._stored_index is None:
+                self._stored_index = load_window_index(self.root / "retrieval")
+            return self._stored_index
+
+    @property
+    def retrieval_index(self) -> WindowIndex:
+        """The stored window index (nominal camera); app.retrieval.Retriever derives others from the features."""
+        return self.stored_window_index()
