@@ -191,3 +191,47 @@ class MapDatabaseConfig:
     max_keypoints_per_face: int = 1024
     # A keypoint on an empty pixel takes the nearest valid pixel within this radius, else it is dropped.
     lift_radius_px: float = 3.0
+
+
+@dataclass(frozen=True)
+class CameraInputConfig:
+    """The camera image as the cross-modal matcher and the dense refiner see it. See app/features/invariant.py."""
+
+    # "gray", "gray_clahe" (the pipeline's default), "invariant", "invariant_clahe" or "blend".
+    mode: str = "gray_clahe"
+    # Illumination-invariant transform 0.5 + log G - alpha log B - (1 - alpha) log R; alpha from the sensor's
+    # spectral peaks (alpha_from_peaks), ~0.48 for the Point Grey sensors of KITTI.
+    alpha: float = 0.48
+    stretch_percentiles: tuple[float, float] = (1.0, 99.0)
+    blend_weight: float = 0.5  # "blend": share of the invariant, the rest is luminance
+    clahe_clip: float = 2.5
+    clahe_tiles: int = 8
+
+
+@dataclass(frozen=True)
+class DenseRefineConfig:
+    """Dense NMI refinement of a PnP pose against map renders. See app/localization/dense.py."""
+
+    # Coarse-to-fine pyramid: render/query scales (of the query's full resolution), coarse first.
+    scales: tuple[float, ...] = (0.125, 0.25)
+    bins: int = 24  # joint-histogram bins per image for the mutual information
+    min_valid_pixels: int = 500  # fewer valid render pixels than this at a level: that level is skipped
+    # Hypotheses: the PnP pose plus shifts along the camera's forward direction on the ground plane (m),
+    # the axis PnP (and NMI) constrain worst on a straight road.
+    along_track_hypotheses_m: tuple[float, ...] = (0.0, -1.0, 1.0)
+    # Pattern search steps per level (first level; each later level halves them) and how far they shrink.
+    step_m: float = 0.4
+    step_deg: float = 1.0
+    min_step_m: float = 0.02
+    min_step_deg: float = 0.05
+    # Height above the local ground plane, roll and pitch relative to it are held at the PnP pose's (the
+    # camera rides on the vehicle); False: all six degrees of freedom are searched.
+    ground_constrained: bool = True
+    ground_radius_m: float = 8.0  # map points within this horizontal distance of the camera fit the plane
+    # Accept the refined pose only when the image-to-image NMI over a fresh render improves by this much
+    # (relative to the PnP pose's NMI - 1), and the pose moved less than max_shift_m / max_rotation_deg.
+    min_relative_gain: float = 0.02
+    max_shift_m: float = 3.0
+    max_rotation_deg: float = 10.0
+    time_budget_s: float = 1.0
+    camera_input: CameraInputConfig = CameraInputConfig()
