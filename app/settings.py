@@ -46,6 +46,9 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(2, ge=1, description="Retry-After header value of 503 answers (seconds).")
     ingest_workers: int = Field(1, ge=1, description="Map ingest jobs running at once (background threads).")
     max_loaded_maps: int = Field(4, ge=1, description="Maps kept in memory (least recently used evicted).")
+    verify_map_checksums: bool = Field(
+        True, description="Check every map file's SHA-256 when a map is loaded into memory."
+    )
     max_image_bytes: int = Field(20_000_000, gt=0, description="Largest query image upload (bytes).")
     max_image_pixels: int = Field(40_000_000, gt=0, description="Largest query image (pixels, from header).")
     max_cloud_bytes: int = Field(2_000_000_000, gt=0, description="Largest point cloud upload (bytes).")

@@ -43,15 +43,23 @@ class BackendCache:
     def get(self, name: str) -> Any:
         with self._lock:
             if name not in self._backends:
-                from app.features import get_backend
+                from app.storage.mapdb import resolve_backend  # app.features registry, or OpenCV fallback
 
-                self._backends[name] = get_backend(name)
+                self._backends[name] = resolve_backend(name)
             return self._backends[name]
 
 
 class MapRegistry:
-    def __init__(self, repository: Repository, data_dir: Path, capacity: int, backends: BackendCache) -> None:
+    def __init__(
+        self,
+        repository: Repository,
+        data_dir: Path,
+        capacity: int,
+        backends: BackendCache,
+        verify: bool = True,
+    ) -> None:
         self._repository, self._data_dir, self._capacity = repository, Path(data_dir), capacity
+        self._verify = verify
         self._backends = backends
         self._entries: OrderedDict[str, LoadedMap] = OrderedDict()
         self._lock = threading.Lock()
@@ -91,13 +99,13 @@ class MapRegistry:
             self._load_locks.pop(map_id, None)
 
     def _load(self, map_id: str) -> LoadedMap:
-        from app.localization import Relocalizer
+        from app.localization.pipeline import Relocalizer
         from app.storage.mapdb import MapDatabase
 
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
         disk_bytes = self.verify_files(map_id, map_dir)
-        database = MapDatabase.load(map_dir / DATABASE_DIR)
+        database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
         backend = self._backends.get(str(database.manifest.get("backend", "xfeat")))
         relocalizer = Relocalizer(database, backend=backend)
         seconds = time.perf_counter() - started

@@ -248,7 +248,7 @@ async def relocalize(
         raise
     timings["validation"] = (validated - received) * 1000.0
     timings["queue"] = (started - validated) * 1000.0
-    timings["total"] = (time.perf_counter() - received) * 1000.0
+    timings["request_total"] = (time.perf_counter() - received) * 1000.0
     response = RelocalizeResponse.from_result(map_id, result, timings)
     service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms)
     return response

@@ -51,7 +51,11 @@ class Service:
         self.repository = Repository(self.engine)
         self.backends = BackendCache()
         self.registry = MapRegistry(
-            self.repository, settings.data_dir, settings.max_loaded_maps, self.backends
+            self.repository,
+            settings.data_dir,
+            settings.max_loaded_maps,
+            self.backends,
+            verify=settings.verify_map_checksums,
         )
         self.worker = IngestWorker(self.repository, settings.data_dir, settings.ingest_workers)
         failed = self.worker.recover()

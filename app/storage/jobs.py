@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import logging
 import os
 import shutil
@@ -145,13 +146,26 @@ def sha256_of(path: Path) -> str:
 
 
 def list_map_files(map_dir: Path) -> list[FileRecord]:
-    """Every file of the map database under ``map_dir/db`` with size and SHA-256 (paths relative to map_dir)."""
+    """Every file of the map database under ``map_dir/db`` with size and SHA-256 (paths relative to map_dir).
+
+    The map database's manifest already lists its files with size and SHA-256; only the manifest itself and
+    files it does not list are hashed here."""
     root = map_dir / DATABASE_DIR
-    return [
-        FileRecord(str(path.relative_to(map_dir)), path.stat().st_size, sha256_of(path))
-        for path in sorted(root.rglob("*"))
-        if path.is_file()
-    ]
+    listed: dict = {}
+    try:
+        listed = json.loads((root / "manifest.json").read_text()).get("files", {})
+    except (OSError, ValueError, AttributeError):
+        listed = {}
+    records = []
+    for path in sorted(p for p in root.rglob("*") if p.is_file()):
+        name = path.relative_to(root).as_posix()
+        entry = listed.get(name)
+        size = path.stat().st_size
+        if isinstance(entry, dict) and entry.get("bytes") == size and entry.get("sha256"):
+            records.append(FileRecord(f"{DATABASE_DIR}/{name}", size, str(entry["sha256"])))
+        else:
+            records.append(FileRecord(f"{DATABASE_DIR}/{name}", size, sha256_of(path)))
+    return records
 
 
 def write_png_atomic(path: Path, image: np.ndarray) -> None:
@@ -279,8 +293,7 @@ class IngestWorker:
 
     def _ingest(self, request: IngestRequest) -> None:
         from app.io.pointcloud import read_point_cloud
-        from app.io.trajectory import read_trajectory
-        from app.storage.mapdb import build_map_database
+        from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
 
         job_id, map_id = request.job_id, request.map_id
         progress = _Progress(self.repository, job_id, self._stop)
@@ -288,6 +301,9 @@ class IngestWorker:
         progress("reading upload", 0.0, (0.0, 0.0))
         cloud = read_point_cloud(request.cloud_path)
         trajectory = read_trajectory(request.trajectory_path)
+        check_trajectory_fits_cloud(trajectory, cloud)  # another frame or unit: fail now, not with empty panoramas
+        from app.storage.mapdb import build_map_database
+
         map_dir = self.map_dir(map_id)
         database = build_map_database(cloud, trajectory, map_dir / DATABASE_DIR, config, progress=progress)
         del cloud
