@@ -70,6 +70,14 @@ class LocalizationConfig:
     crop_max_side_px: int = 1024  # both crops are zoomed by one common factor, capped by this
     dedup_px: float = 2.0  # stage-2 matches this close (query and map side) to a kept match are duplicates
     lift_radius_px: int = 2  # a keypoint on an empty pixel takes the nearest valid pixel within this radius
+    # Sub-pixel lifting: average the map points that project nearest to the keypoint (within this radius,
+    # >= the largest splat, on the same surface: range within max(band_m, band_rel * range)) instead of the
+    # splat that won the pixel's z-buffer (see app/localization/lifting.py).
+    subpixel_lift: bool = True
+    subpixel_radius_px: int = 4
+    subpixel_neighbours: int = 3
+    subpixel_band_m: float = 0.25
+    subpixel_band_rel: float = 0.05
     covisibility_filter: bool = True
     min_covisibility: int = 3  # capped at the number of panoramas in the map
     # PnP: "poselib" (LO-RANSAC + LM), "opencv_magsac" or "opencv_accurate" (USAC + solvePnPRefineLM).

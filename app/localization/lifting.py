@@ -7,6 +7,8 @@ is empty (detectors like corners on the edge of a hole), to the nearest drawn pi
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from app.errors import LidarRelocError
@@ -62,3 +64,64 @@ def covisibility_mask(point_ids: np.ndarray, covisibility: np.ndarray, min_covis
     if np.any(ids < 0) or np.any(ids >= len(covisibility)):
         raise LidarRelocError(f"point ids outside 0..{len(covisibility) - 1}", source="covisibility_mask")
     return np.asarray(covisibility)[ids] >= min_covisibility
+
+
+Projection = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index: np.ndarray,
+                    project: Projection, points_xyz: np.ndarray, radius_px: float = 4.0, neighbours: int = 3,
+                    band_m: float = 0.25, band_rel: float = 0.05) -> np.ndarray:
+    """3D positions (N, 3) under each keypoint, interpolated from the map points that *project* nearest
+    to it (NaN where ``point_ids`` is -1).
+
+    Why: a rendered pixel holds the nearest-depth splat disc covering it, and near surfaces are drawn as
+    discs several pixels wide, so the pixel's point can lie several pixels from the keypoint's ray (and
+    systematically nearer the camera on oblique surfaces such as the road). Here the candidates are the
+    points drawn within ``radius_px`` of the keypoint (>= the largest splat radius) on the same surface as
+    the lifted point (range within max(band_m, band_rel * range) of it); each is projected exactly with
+    ``project`` (map points -> (view pixels (M, 2), range or depth (M,))), and the ``neighbours`` nearest
+    projections are averaged with inverse-distance weights."""
+    keypoints = np.asarray(keypoints_xy, np.float64).reshape(-1, 2)
+    anchors = np.asarray(point_ids, np.int64)
+    out = np.full((len(keypoints), 3), np.nan)
+    lifted = anchors >= 0
+    if not lifted.any():
+        return out
+    keypoints, anchors = keypoints[lifted], anchors[lifted]
+    height, width = point_index.shape
+    offsets = _disc_offsets(radius_px)
+    x = np.rint(keypoints[:, 0]).astype(np.int64)[:, None] + offsets[None, :, 0]
+    y = np.rint(keypoints[:, 1]).astype(np.int64)[:, None] + offsets[None, :, 1]
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    ids = np.full(x.shape, -1, np.int64)
+    ids[inside] = point_index[y[inside], x[inside]]
+    # Project every distinct candidate (and every anchor) once.
+    unique, inverse = np.unique(np.concatenate([ids[ids >= 0], anchors]), return_inverse=True)
+    xy, depth = project(points_xyz[unique])
+    slot = np.full(ids.shape, -1, np.int64)
+    slot[ids >= 0] = inverse[: np.count_nonzero(ids >= 0)]
+    anchor_depth = depth[inverse[np.count_nonzero(ids >= 0) :]]
+    valid = slot >= 0
+    safe = np.maximum(slot, 0)
+    distance = np.linalg.norm(xy[safe] - keypoints[:, None, :], axis=2)
+    same_surface = np.abs(depth[safe] - anchor_depth[:, None]) <= np.maximum(band_m, band_rel * anchor_depth)[:, None]
+    distance = np.where(valid & same_surface & np.isfinite(distance), distance, np.inf)
+    # A point drawn as a splat fills several pixels of the neighbourhood: count each point once.
+    order = np.argsort(distance, axis=1, kind="stable")
+    distance = np.take_along_axis(distance, order, axis=1)
+    sorted_ids = np.take_along_axis(ids, order, axis=1)
+    repeated = np.zeros_like(valid)
+    repeated[:, 1:] = sorted_ids[:, 1:] == sorted_ids[:, :-1]
+    distance[repeated] = np.inf
+    order2 = np.argsort(distance, axis=1, kind="stable")[:, :neighbours]
+    nearest_distance = np.take_along_axis(distance, order2, axis=1)
+    nearest_ids = np.take_along_axis(sorted_ids, order2, axis=1)
+    weights = np.where(np.isfinite(nearest_distance), 1.0 / np.maximum(nearest_distance, 0.05), 0.0)
+    total = weights.sum(axis=1)
+    positions = (points_xyz[np.maximum(nearest_ids, 0)] * weights[:, :, None]).sum(axis=1) / np.maximum(
+        total, 1e-12)[:, None]
+    # No usable neighbour (e.g. the anchor does not project): keep the lifted point itself.
+    positions[total == 0] = points_xyz[anchors[total == 0]]
+    out[lifted] = positions
+    return out

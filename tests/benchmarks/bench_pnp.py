@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "localization"))
-from pose_scenes import make_scene  # noqa: E402
+from pose_scenes import make_scene
 
-from app.config import LocalizationConfig  # noqa: E402
-from app.geometry import pose_error  # noqa: E402
-from app.localization.pnp import SOLVERS, estimate_pose  # noqa: E402
+from app.config import LocalizationConfig
+from app.geometry import pose_error
+from app.localization.pnp import SOLVERS, estimate_pose
 
 
 def run(trials: int) -> dict:

@@ -9,7 +9,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from app.geometry import invert_pose, make_pose
-from app.io.types import PinholeCamera
+from app.io.types import PinholeCamera, PointCloud
 
 KITTI_LIKE = PinholeCamera(width=1241, height=376, fx=718.856, fy=718.856, cx=607.19, cy=185.22)
 
@@ -44,3 +44,30 @@ def make_scene(n: int = 300, noise_px: float = 0.0, outlier_frac: float = 0.0, s
     observed[is_outlier] = np.column_stack([rng.uniform(0, camera.width, is_outlier.sum()),
                                             rng.uniform(0, camera.height, is_outlier.sum())])
     return Scene(camera, T_map_camera, observed, points_3d, is_outlier)
+
+
+def blob_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarray:
+    """float32 (height, width) in [0, 1]: smooth blobs at three scales (features at any zoom)."""
+    image = np.zeros((height, width), np.float32)
+    for sigma in (1.5, 4.0, 10.0):
+        image += cv2.GaussianBlur(rng.normal(0, 1, (height, width)).astype(np.float32), (0, 0), sigma) * sigma
+    return (image - image.min()) / (image.max() - image.min())
+
+
+def street_cloud(spacing_m: float = 0.05, length_m: float = 40.0, half_width_m: float = 6.0,
+                 wall_height_m: float = 5.0, seed: int = 0) -> PointCloud:
+    """A straight street along x: textured ground (z = 0) between two textured walls (y = +-half_width),
+    points on a grid of ``spacing_m`` (like a voxelized map), intensity = the texture."""
+    rng = np.random.default_rng(seed)
+    xs = np.arange(-length_m / 2, length_m / 2, spacing_m)
+    ys = np.arange(-half_width_m, half_width_m, spacing_m)
+    zs = np.arange(0.0, wall_height_m, spacing_m)
+    gx, gy = np.meshgrid(xs, ys)
+    parts = [np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])]
+    intensities = [blob_texture(len(xs), len(ys), rng).ravel()]
+    for side in (-1.0, 1.0):
+        wx, wz = np.meshgrid(xs, zs)
+        parts.append(np.column_stack([wx.ravel(), np.full(wx.size, side * half_width_m), wz.ravel()]))
+        intensities.append(blob_texture(len(xs), len(zs), rng).ravel())
+    xyz = np.vstack(parts)
+    return PointCloud(xyz, np.concatenate(intensities).astype(np.float32), source="street")

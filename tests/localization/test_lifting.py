@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 import pytest
 
 from app.errors import LidarRelocError
-from app.localization.lifting import covisibility_mask, lift_to_3d
+from app.io.types import PinholeCamera, PointCloud
+from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
+from app.localization.views import project_to_camera
+from app.projection.panorama import MapProjector
 
 
 @pytest.fixture
@@ -59,3 +64,30 @@ def test_covisibility_mask():
     assert keep.tolist() == [True, False, True, False, True]
     with pytest.raises(LidarRelocError, match="outside"):
         covisibility_mask(np.array([6]), covisibility, 3)
+
+
+def test_subpixel_points_lie_on_the_keypoint_rays():
+    """A tilted textured plane rendered with splats: the index's point can sit several pixels from a
+    keypoint (its disc won the z-buffer); the interpolated position must lie close to where the keypoint's
+    ray meets the plane, and much closer than the index's point."""
+    camera = PinholeCamera(320, 240, 300.0, 300.0, 159.5, 119.5)
+    spacing = 0.05
+    u, v = np.meshgrid(np.arange(-4, 4, spacing), np.arange(0, 12, spacing))
+    xyz = np.column_stack([u.ravel(), np.full(u.size, 1.5), 1.0 + v.ravel()])  # a road 1.5 m below the camera
+    cloud = PointCloud(xyz, np.random.default_rng(0).random(len(xyz)).astype(np.float32))
+    projector = MapProjector(cloud)
+    render = projector.render_perspective(np.eye(4), camera)
+    rng = np.random.default_rng(1)
+    keypoints = np.column_stack([rng.uniform(20, 300, 400), rng.uniform(150, 235, 400)])
+    ids = lift_to_3d(keypoints, render.point_index, radius_px=2)
+    lifted = ids >= 0
+    rays = np.column_stack([(keypoints[:, 0] - camera.cx) / camera.fx, (keypoints[:, 1] - camera.cy) / camera.fy,
+                            np.ones(len(keypoints))])
+    truth = rays * (1.5 / rays[:, 1])[:, None]  # ray meets y = 1.5
+    positions = subpixel_points(keypoints, ids, render.point_index, partial(project_to_camera, np.eye(4), camera),
+                                xyz, radius_px=4)
+    index_error = np.linalg.norm(xyz[ids[lifted]] - truth[lifted], axis=1)
+    subpixel_error = np.linalg.norm(positions[lifted] - truth[lifted], axis=1)
+    assert lifted.mean() > 0.9 and np.isnan(positions[~lifted]).all()
+    assert np.median(subpixel_error) < 0.5 * np.median(index_error)
+    assert np.median(subpixel_error) < spacing

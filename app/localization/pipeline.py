@@ -1,0 +1,263 @@
+"""The relocalization pipeline: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> refiner).
+
+:func:`fine_localize` is the fine stage on its own (candidates in, result out) so that it can be run and
+tested without retrieval; :class:`Relocalizer` ties it to query preprocessing and retrieval over one map
+database. Nothing per query is stored on the Relocalizer: concurrent calls on one instance are safe as long
+as the feature backend and the map database are (onnxruntime sessions and read-only arrays are; the
+retriever guards its caches with a lock).
+
+A result is "localized" only when PnP over all candidates' correspondences together passes the inlier-count
+and inlier-ratio thresholds; it never falls back to a candidate's pose. Not localized results carry no pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from app.config import LocalizationConfig, RetrievalConfig
+from app.features.base import FeatureBackend
+from app.geometry import pose_error
+from app.io.types import PinholeCamera
+from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
+from app.localization.matching import Matches, MatchImage, two_stage_match
+from app.localization.pnp import MIN_CORRESPONDENCES, PnPResult, estimate_pose, validate_camera
+from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
+from app.localization.views import MapView, PanoramaWindowView, PerspectiveRenderView, Refiner, ViewImage
+
+MAP_VIEWS = ("panorama", "render")
+CONVERGED_M, CONVERGED_DEG = 0.01, 0.05  # render rounds stop when the pose moves less than this
+
+
+class MapPoints(Protocol):
+    """The map's points as the fine stage needs them (MapDatabase provides these)."""
+
+    points_xyz: np.ndarray
+    covisibility: np.ndarray
+    n_panoramas: int
+
+
+@dataclass
+class ViewTrace:
+    """What one map view contributed: its image, the 2D-2D matches, each match's map point (-1 unlifted),
+    whether it survived lifting and the covisibility filter, and the 3D position used for it."""
+
+    view: ViewImage
+    candidate: Candidate | None
+    matches: Matches
+    point_ids: np.ndarray
+    kept: np.ndarray
+    positions: np.ndarray  # (M, 3) map coordinates used for PnP (NaN where not kept)
+
+
+@dataclass
+class FineTrace:
+    """Per-round view traces and PnP results, for drawings, diagnostics and the evaluation records."""
+
+    rounds: list[list[ViewTrace]] = field(default_factory=list)
+    pnp: list[PnPResult] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Correspondences:
+    """2D query pixels (full resolution, distorted as observed), their map point ids and 3D positions."""
+
+    query_xy: np.ndarray
+    point_ids: np.ndarray
+    positions: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.point_ids)
+
+
+def _elapsed_ms(start: float) -> float:
+    return (time.perf_counter() - start) * 1e3
+
+
+def correspondences_from_view(matcher: FeatureBackend, query: MatchImage, view: ViewImage, points: MapPoints,
+                              config: LocalizationConfig, timings: dict[str, float]) -> ViewTrace:
+    """Two-stage match one map view, lift its side to map points, apply the covisibility filter."""
+    tic = time.perf_counter()
+    matches = two_stage_match(matcher, query, MatchImage.at_scale(view.image, view.working_scale, view.features),
+                              config)
+    timings["matching"] = timings.get("matching", 0.0) + _elapsed_ms(tic)
+    tic = time.perf_counter()
+    point_ids = lift_to_3d(matches.map_xy, view.point_index, config.lift_radius_px)
+    kept = point_ids >= 0
+    if config.covisibility_filter and kept.any():
+        threshold = min(config.min_covisibility, int(points.n_panoramas))
+        kept[kept] = covisibility_mask(point_ids[kept], points.covisibility, threshold)
+    if config.subpixel_lift and view.project is not None:
+        positions = subpixel_points(matches.map_xy, np.where(kept, point_ids, -1), view.point_index, view.project,
+                                    points.points_xyz, config.subpixel_radius_px, config.subpixel_neighbours,
+                                    config.subpixel_band_m, config.subpixel_band_rel)
+    else:
+        positions = np.full((len(point_ids), 3), np.nan)
+        positions[kept] = points.points_xyz[point_ids[kept]]
+    timings["lifting"] = timings.get("lifting", 0.0) + _elapsed_ms(tic)
+    return ViewTrace(view, None, matches, point_ids, kept, positions)
+
+
+def gather(traces: list[ViewTrace]) -> Correspondences:
+    """All views' kept correspondences, one per (query pixel, map point) pair."""
+    if not traces or not any(t.kept.any() for t in traces):
+        return Correspondences(np.zeros((0, 2)), np.zeros((0,), np.int64), np.zeros((0, 3)))
+    query_xy = np.concatenate([t.matches.query_xy[t.kept] for t in traces])
+    point_ids = np.concatenate([t.point_ids[t.kept] for t in traces])
+    positions = np.concatenate([t.positions[t.kept] for t in traces])
+    # The same query keypoint matched to the same map point through two candidates counts once.
+    keys = np.column_stack([np.rint(query_xy).astype(np.int64), point_ids])
+    _, first = np.unique(keys, axis=0, return_index=True)
+    first = np.sort(first)
+    return Correspondences(query_xy[first], point_ids[first], positions[first])
+
+
+def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondences: int = 0,
+                   pnp: PnPResult | None = None) -> RelocalizationResult:
+    return RelocalizationResult(
+        status=Status.not_localized, reason=reason, n_correspondences=n_correspondences,
+        inliers=pnp.n_inliers if pnp else 0, inlier_ratio=pnp.inlier_ratio if pnp else 0.0,
+        reprojection_error_px=pnp.median_inlier_error_px if pnp else None, candidates=list(candidates),
+    )
+
+
+def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
+           config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
+           trace: FineTrace) -> RelocalizationResult:
+    """PnP over the gathered correspondences and the localized / not-localized decision."""
+    n = len(correspondences)
+    if n < max(MIN_CORRESPONDENCES, config.min_inliers):
+        return _not_localized(Reason.too_few_matches, candidates, n)
+    tic = time.perf_counter()
+    pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+    timings["pnp"] = timings.get("pnp", 0.0) + _elapsed_ms(tic)
+    trace.pnp.append(pnp)
+    if not pnp.success:
+        return _not_localized(Reason.pnp_failed, candidates, n, pnp)
+    if pnp.n_inliers < config.min_inliers or pnp.inlier_ratio < config.min_inlier_ratio:
+        return _not_localized(Reason.too_few_inliers, candidates, n, pnp)
+    result = RelocalizationResult(
+        status=Status.localized, T_map_camera=pnp.T_map_camera, inliers=pnp.n_inliers, n_correspondences=n,
+        inlier_ratio=pnp.inlier_ratio, reprojection_error_px=pnp.median_inlier_error_px,
+        covariance=pnp.covariance, candidates=list(candidates),
+    )
+    return result
+
+
+def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view: MapView,
+                  points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
+                  refiner: Refiner | None = None, timings: dict[str, float] | None = None,
+                  trace: FineTrace | None = None) -> RelocalizationResult:
+    """Fine relocalization of a preprocessed query against its retrieved candidates.
+
+    query: full-resolution and working gray images of the query (coordinates of ``camera``, the input
+    camera with its distortion); view: what each candidate is matched against; points: map points and
+    covisibility. Aggregates every candidate's correspondences into one PnP, then, when the view can
+    render at a pose, repeats at the estimate for ``config.render_rounds`` rounds in total (stopping once
+    the pose moves < 1 cm / 0.05 deg); then the optional refiner. ``timings`` (ms) and ``trace`` are
+    filled in when given."""
+    config = config or LocalizationConfig()
+    timings = {} if timings is None else timings
+    trace = FineTrace() if trace is None else trace
+    validate_camera(camera)
+    if not candidates:
+        return _not_localized(Reason.no_candidate, [])
+    traces: list[ViewTrace] = []
+    for candidate in candidates:
+        tic = time.perf_counter()
+        image = view.for_candidate(candidate)
+        timings["views"] = timings.get("views", 0.0) + _elapsed_ms(tic)
+        if image is None:
+            continue
+        traces.append(correspondences_from_view(matcher, query, image, points, config, timings))
+        traces[-1].candidate = candidate
+    trace.rounds.append(traces)
+    result = _solve(gather(traces), points, camera, config, candidates, timings, trace)
+    for _ in range(1, config.render_rounds if result.localized else 1):
+        tic = time.perf_counter()
+        image = view.at_pose(result.T_map_camera)
+        timings["views"] = timings.get("views", 0.0) + _elapsed_ms(tic)
+        if image is None:
+            break
+        traces = [correspondences_from_view(matcher, query, image, points, config, timings)]
+        trace.rounds.append(traces)
+        refined = _solve(gather(traces), points, camera, config, candidates, timings, trace)
+        if not refined.localized:
+            break  # keep the last pose that passed the thresholds
+        moved_m, moved_deg = pose_error(refined.T_map_camera, result.T_map_camera)
+        result = refined
+        if moved_m < CONVERGED_M and moved_deg < CONVERGED_DEG:
+            break
+    if refiner is not None and result.localized:
+        tic = time.perf_counter()
+        refined_pose = refiner.refine(result.T_map_camera, query.full, camera, view)
+        timings["refine"] = _elapsed_ms(tic)
+        if refined_pose is not None:
+            result.T_map_camera = refined_pose
+    return result
+
+
+class Relocalizer:
+    """Relocalizes camera images in one map database.
+
+    backend: the feature backend the map database was built with (retrieval compares its descriptors), by
+    name or instance; matcher: the backend of the fine stage (default: the same); refiner: an optional final
+    step. relocalize() is safe to call from several threads at once."""
+
+    def __init__(self, db, backend: FeatureBackend | str = "xfeat", config: LocalizationConfig | None = None,
+                 retrieval_config: RetrievalConfig | None = None, matcher: FeatureBackend | None = None,
+                 refiner: Refiner | None = None) -> None:
+        from app.retrieval.retriever import Retriever
+
+        if isinstance(backend, str):
+            from app.features import get_backend
+
+            backend = get_backend(backend)
+        self.db = db
+        self.backend = backend
+        self.matcher = matcher or backend
+        self.config = config or LocalizationConfig()
+        if self.config.map_view not in MAP_VIEWS:
+            from app.errors import LidarRelocError
+
+            raise LidarRelocError(f"unknown map view {self.config.map_view!r}, expected one of {MAP_VIEWS}",
+                                  source="LocalizationConfig.map_view")
+        self.retriever = Retriever(db, backend, retrieval_config)
+        self.refiner = refiner
+
+    def _view(self, query, window_columns) -> MapView:
+        if self.config.map_view == "render":
+            return PerspectiveRenderView(self.db.projector(), query.camera, query.scale, self.db.panorama_poses,
+                                         window_columns, self.db.face_px, self.db.hec)
+        return PanoramaWindowView(self.db, window_columns)
+
+    def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
+                   top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
+        """T_map_camera of the camera that took ``image`` (H, W, 3 BGR or H, W gray, uint8), or a
+        not_localized result with its reason. ImageError / CameraError for unusable input."""
+        return self.relocalize_detailed(image, camera, prior, top_k, top_k_prime)[0]
+
+    def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
+                            top_k: int | None = None, top_k_prime: int | None = None):
+        """relocalize(), plus the retrieval result and the fine stage's trace (for evaluation/drawing)."""
+        from app.retrieval.query import preprocess_query
+
+        start = time.perf_counter()
+        timings: dict[str, float] = {}
+        query = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec)
+        timings["preprocess"] = _elapsed_ms(start)
+        tic = time.perf_counter()
+        retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime)
+        timings["retrieval"] = _elapsed_ms(tic)
+        timings.update(retrieval.timings_ms)
+        features = retrieval.query_features if self.matcher is self.backend else None
+        match_image = MatchImage(query.original_gray, query.gray, features)
+        trace = FineTrace()
+        result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
+                               self.db, self.matcher, self.config, self.refiner, timings, trace)
+        timings["total"] = _elapsed_ms(start)
+        result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
+        return result, retrieval, trace

@@ -1,0 +1,181 @@
+"""What a query is matched against: pluggable map views.
+
+A map view turns a retrieved candidate (or, for views that can render, a pose estimate) into a gray image
+of the map plus its per-pixel map-point index. Two views exist:
+
+- :class:`PanoramaWindowView` (the method's default): the columns of the candidate's HEC panorama that the
+  retriever's best sliding window covers, wrapping around the panorama's right edge.
+- :class:`PerspectiveRenderView` (render-to-query): a pinhole render of the map with the query's
+  intrinsics, at the candidate's pose looking along its window's centre (camera level), then at each new
+  PnP estimate. The render has the query's geometry, so no panorama warp separates the two images.
+
+A refiner (:class:`Refiner`) is an optional last step after PnP (e.g. dense NMI alignment); none by default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from typing import Protocol
+
+import cv2
+import numpy as np
+
+from app.features.base import Features
+from app.geometry import invert_pose, make_pose, transform_points
+from app.io.types import PinholeCamera
+from app.localization.lifting import Projection
+from app.localization.types import Candidate
+from app.projection.hec import N_FACES, directions_to_panorama_pixels, panorama_pixels_to_directions
+from app.retrieval.windows import crop_window
+
+
+@dataclass(frozen=True)
+class ViewImage:
+    """A map image: gray u8 (H, W); point_index (H, W) map-point ids aligned with it (-1 empty);
+    working_scale: the factor that brings it to the working resolution of stage-1 matching (where one
+    pixel subtends the same angle as one query working pixel); features: already extracted at that
+    working resolution, if any; project: map points (M, 3) -> (pixels of this image (M, 2), range or depth
+    (M,)), for sub-pixel lifting (None: lift through the index only); label: what it shows."""
+
+    image: np.ndarray
+    point_index: np.ndarray
+    working_scale: float = 1.0
+    features: Features | None = None
+    project: Projection | None = None
+    label: str = ""
+
+
+class MapView(Protocol):
+    """for_candidate: the map image for a retrieved candidate (None: nothing to match against).
+    at_pose: the map image seen from a pose estimate, or None when the view cannot render (then the
+    pipeline stops after one PnP)."""
+
+    name: str
+
+    def for_candidate(self, candidate: Candidate) -> ViewImage | None: ...
+
+    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None: ...
+
+
+class Refiner(Protocol):
+    """Final pose refinement after PnP. Returns the refined T_map_camera, or None to keep the PnP pose
+    (a refiner must only return a pose it judges clearly better)."""
+
+    name: str
+
+    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
+               view: MapView) -> np.ndarray | None: ...
+
+
+class PanoramaSource(Protocol):
+    """What the panorama view reads from a map database."""
+
+    panorama_poses: np.ndarray
+    face_px: int
+    hec: bool
+
+    def panorama_image(self, k: int) -> np.ndarray: ...
+
+    def panorama_point_index(self, k: int) -> np.ndarray: ...
+
+
+class PanoramaWindowView:
+    """The retrieved window of a candidate's panorama (columns [x0, x0 + width) modulo the width)."""
+
+    name = "panorama"
+
+    def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]]) -> None:
+        self.db = db
+        self.window_columns = window_columns
+
+    def for_candidate(self, candidate: Candidate) -> ViewImage:
+        x0, width = self.window_columns(candidate.window)
+        k = candidate.panorama_id
+        return ViewImage(
+            image=crop_window(self.db.panorama_image(k), x0, width),
+            point_index=crop_window(self.db.panorama_point_index(k), x0, width),
+            project=partial(project_to_window, self.db.panorama_poses[k], x0, self.db.face_px, self.db.hec),
+            label=f"panorama {k} window {candidate.window} (columns {x0}+{width})",
+        )
+
+    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:
+        return None
+
+
+def project_to_window(T_map_pano: np.ndarray, x0: int, face_px: int, hec: bool,
+                      points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (M, 2) of map points in the window crop starting at panorama column x0, and their range."""
+    local = transform_points(invert_pose(T_map_pano), points_xyz)
+    x, y, valid = directions_to_panorama_pixels(local, face_px, hec)
+    xy = np.column_stack([np.mod(x - x0 + 0.5, N_FACES * face_px) - 0.5, y])
+    xy[~valid] = np.nan
+    return xy, np.linalg.norm(local, axis=1)
+
+
+def project_to_camera(T_map_camera: np.ndarray, camera: PinholeCamera,
+                      points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (M, 2) of map points in a (possibly distorted) camera image, and their depth (NaN behind)."""
+    in_camera = transform_points(invert_pose(T_map_camera), points_xyz)
+    depth = in_camera[:, 2]
+    if camera.distortion and any(camera.distortion):
+        xy = cv2.projectPoints(in_camera, np.zeros(3), np.zeros(3), camera.K,
+                               np.asarray(camera.distortion, np.float64))[0].reshape(-1, 2)
+    else:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xy = in_camera[:, :2] / depth[:, None] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
+    xy[~(depth > 0)] = np.nan
+    return xy, np.where(depth > 0, depth, np.nan)
+
+
+class Renderer(Protocol):
+    """MapProjector.render_perspective's shape: a Render with image_u8/image, point_index."""
+
+    def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera): ...
+
+
+def level_camera_pose(T_map_pano: np.ndarray, direction_local: np.ndarray) -> np.ndarray:
+    """T_map_camera of a level camera at the panorama's origin whose optical axis points along the
+    horizontal part of ``direction_local`` (panorama frame: x forward, y left, z up)."""
+    forward = np.array([direction_local[0], direction_local[1], 0.0])
+    forward /= max(np.linalg.norm(forward), 1e-12)
+    up = np.array([0.0, 0.0, 1.0])
+    right = np.cross(forward, up)
+    R_pano_camera = np.column_stack([right, -up, forward])  # camera x right, y down, z forward
+    return T_map_pano @ make_pose(R_pano_camera, np.zeros(3))
+
+
+class PerspectiveRenderView:
+    """Renders the map with the query camera (full resolution; working_scale brings it to the query's
+    working resolution). A candidate is rendered from its panorama's origin looking along its window."""
+
+    name = "render"
+
+    def __init__(self, renderer: Renderer, camera: PinholeCamera, working_scale: float,
+                 panorama_poses: np.ndarray, window_columns: Callable[[int], tuple[int, int]],
+                 face_px: int, hec: bool = True) -> None:
+        self.renderer = renderer
+        self.camera = camera
+        self.working_scale = working_scale
+        self.panorama_poses = panorama_poses
+        self.window_columns = window_columns
+        self.face_px = face_px
+        self.hec = hec
+
+    def candidate_pose(self, candidate: Candidate) -> np.ndarray:
+        x0, width = self.window_columns(candidate.window)
+        centre = np.array([x0 + 0.5 * width - 0.5])
+        direction = panorama_pixels_to_directions(centre, np.array([0.5 * self.face_px - 0.5]), self.face_px,
+                                                  self.hec)[0]
+        return level_camera_pose(self.panorama_poses[candidate.panorama_id], direction)
+
+    def for_candidate(self, candidate: Candidate) -> ViewImage:
+        view = self.at_pose(self.candidate_pose(candidate))
+        return ViewImage(view.image, view.point_index, view.working_scale, project=view.project,
+                         label=f"render at panorama {candidate.panorama_id} window {candidate.window}")
+
+    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage:
+        render = self.renderer.render_perspective(T_map_camera, self.camera)
+        return ViewImage(render.image, render.point_index, self.working_scale,
+                         project=partial(project_to_camera, T_map_camera, self.camera), label="render at estimate")
