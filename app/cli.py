@@ -10,6 +10,10 @@ from app.api.commands import register as _register_service
 
 _register_service(app)
 
+from app.evaluation import register as _register_evaluation
+
+_register_evaluation(app)
+
 
 def main() -> None:
     app()

@@ -180,6 +180,7 @@ class RetrievalConfig:
     # Query keypoints above or below the elevations the map covers (rows whose mean valid-pixel fraction
     # over the map's panoramas is below this) are left out of the query descriptor; 0 keeps them all.
     min_row_coverage: float = 0.2
+    query_max_keypoints: int = 1024
     top_k: int = 50  # capped by the number of panoramas (after prior filtering)
     top_k_prime: int = 5
     # Covisibility clustering: DBSCAN over the top-K projection positions, sample_weight = similarity / max.

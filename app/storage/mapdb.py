@@ -141,7 +141,10 @@ def resolve_backend(name: str) -> FeatureBackend:
     except ImportError:
         get_backend = None
     if get_backend is not None:
-        return get_backend(name)
+        try:
+            return get_backend(name)
+        except ValueError as error:  # unknown name
+            raise MapDatabaseError(str(error), source="backend") from error
     if name in ("sift", "orb"):
         from app.features.classical import OpenCVBackend
 

@@ -1,0 +1,556 @@
+"""``lidar-reloc evaluate``: relocalize a KITTI-odometry sequence's camera images in a map of its scans.
+
+Builds (or reuses from the cache) the map database of the map frames, relocalizes every query frame's image
+with the Relocalizer, and reports the method paper's metrics: Recall@K of the retrieval (a candidate is
+correct when its projection position is < 5 m from the ground-truth camera position), the relocalization
+recall RR at (0.5 m, 1 deg), (1 m, 3 deg), (3 m, 5 deg), position errors over the queries inside 3 m / 5 deg,
+and the latency per query. ``--retrieval-only`` skips the fine stage (Recall@K only, cheap ablations).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from app.config import (
+    LocalizationConfig,
+    MapBuildConfig,
+    MapDatabaseConfig,
+    ProjectionConfig,
+    RetrievalConfig,
+)
+from app.errors import ImageError
+from app.geometry import pose_error
+from app.io.types import PinholeCamera, PointCloud
+from app.localization.types import PosePrior
+from app.projection.hec import face_focal_px
+from app.retrieval.query import preprocess_query, scale_camera
+from app.retrieval.retriever import Retriever
+from app.retrieval.windows import camera_elevation_band_deg
+from app.storage.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
+
+RECALL_KS = (1, 5, 10, 30, 50)
+RECALL_RADIUS_M = 5.0
+RR_THRESHOLDS = {"0.5m_1deg": (0.5, 1.0), "1m_3deg": (1.0, 3.0), "3m_5deg": (3.0, 5.0)}
+ERROR_GATE = (3.0, 5.0)  # position-error statistics over the queries inside 3 m / 5 deg
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """What to evaluate; the switches turn single components off for ablations."""
+
+    map_frames: str = "0:51:2"
+    query_frames: str = "1:51:2"
+    camera: int = 2
+    backend: str = "xfeat"
+    hec: bool = True
+    equalization: bool = True
+    clustering: bool = True
+    two_stage: bool = True
+    covisibility_filter: bool = True
+    descriptor: str = "vlad"
+    rerank: bool = False
+    prior_radius_m: float | None = None
+    seed: int = 0
+    top_k: int = 50
+    top_k_prime: int = 5
+    retrieval_only: bool = False
+    cache_dir: Path | None = None
+
+
+def default_cache_dir() -> Path:
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lidar-reloc" / "evaluate"
+
+
+def _key(payload: dict) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def query_camera_for_retrieval(camera: PinholeCamera, face_px: int, hec: bool) -> PinholeCamera:
+    """The query camera after preprocess_query's resize (what the retrieval windows are sized for)."""
+    scale = face_focal_px(face_px, hec) / camera.fy
+    width, height = max(8, round(camera.width * scale)), max(8, round(camera.height * scale))
+    return scale_camera(camera, width / camera.width, width, height)
+
+
+def map_database_config(options: EvaluationOptions, camera: PinholeCamera) -> MapDatabaseConfig:
+    """Map database settings: the projection ablations, the backend, and windows sized for this camera."""
+    projection = ProjectionConfig(hec=options.hec, equalization=options.equalization)
+    scaled = query_camera_for_retrieval(camera, projection.face_px, projection.hec)
+    retrieval = RetrievalConfig(
+        window_hfov_deg=float(np.degrees(scaled.horizontal_fov_rad)),
+        window_elevation_deg=camera_elevation_band_deg(scaled),
+    )
+    return MapDatabaseConfig(projection=projection, retrieval=retrieval, backend=options.backend)
+
+
+def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -> RetrievalConfig:
+    return replace(
+        db_config.retrieval,
+        descriptor=options.descriptor,
+        rerank=options.rerank,
+        clustering=options.clustering,
+        top_k=options.top_k,
+        top_k_prime=options.top_k_prime,
+    )
+
+
+# ---- map (cached) ------------------------------------------------------------------------------------------
+def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Path, log: Log) -> tuple:
+    key = _key({"root": str(sequence.root.resolve()), "frames": frames, "build": dataclasses.asdict(build)})
+    path = cache / f"cloud-{key}.npz"
+    trajectory = sequence.lidar_trajectory(frames)
+    if path.is_file():
+        with np.load(path) as data:
+            return PointCloud(data["xyz"], data["intensity"], source=str(data["source"])), trajectory, True
+    tic = time.perf_counter()
+    cloud, trajectory = sequence.build_map(frames, build)
+    log(f"map cloud: {len(cloud)} points from {len(frames)} scans in {time.perf_counter() - tic:.1f} s")
+    cache.mkdir(parents=True, exist_ok=True)
+    staging = cache / f".cloud-{key}.{os.getpid()}.npz"
+    np.savez(staging, xyz=cloud.xyz, intensity=cloud.intensity, source=np.array(cloud.source))
+    os.replace(staging, path)
+    return cloud, trajectory, False
+
+
+def open_map_database(
+    sequence, frames: list[int], config: MapDatabaseConfig, backend, cache: Path, log: Log
+) -> tuple[MapDatabase, dict]:
+    """The map database of these frames and settings, from the cache or built into it."""
+    build = MapBuildConfig()
+    key = _key(
+        {
+            "root": str(sequence.root.resolve()),
+            "frames": frames,
+            "build": dataclasses.asdict(build),
+            "db": config_to_dict(config),
+            "format_version": FORMAT_VERSION,
+        }
+    )
+    root = cache / f"mapdb-{key}"
+    info = {"path": str(root), "cached": root.is_dir()}
+    if root.is_dir():
+        return MapDatabase.load(root, verify=False), info
+    cloud, trajectory, cloud_cached = _cached_cloud(sequence, frames, build, cache, log)
+    tic = time.perf_counter()
+    last = [-1.0]
+
+    def progress(stage: str, fraction: float) -> None:
+        if stage != "panoramas" or fraction - last[0] >= 0.25 or fraction == 1.0:
+            last[0] = fraction if stage == "panoramas" else last[0]
+            log(f"  map database: {stage} {100 * fraction:.0f} %")
+
+    db = build_map_database(cloud, trajectory, root, config, progress, backend=backend, overwrite=True)
+    info.update(build_s=round(time.perf_counter() - tic, 1), cloud_cached=cloud_cached)
+    log(f"map database: {db.n_panoramas} panoramas in {info['build_s']} s -> {root}")
+    return db, info
+
+
+# ---- per query -----------------------------------------------------------------------------------------------
+def up_direction(panorama_poses: np.ndarray) -> np.ndarray:
+    """The map's up direction: the mean z axis of the (LiDAR, z-up) projection poses."""
+    up = panorama_poses[:, :3, 2].mean(axis=0)
+    return up / np.linalg.norm(up)
+
+
+def perturbed_prior(
+    position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator
+) -> PosePrior:
+    """A prior around the truth: offset uniformly within a horizontal disc of radius_m (radius = radius_m)."""
+    helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(up, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    r = radius_m * np.sqrt(rng.uniform())
+    angle = rng.uniform(0, 2 * np.pi)
+    return PosePrior(position=position + r * (np.cos(angle) * e1 + np.sin(angle) * e2), radius_m=radius_m)
+
+
+def first_correct_rank(ranked, truth: np.ndarray) -> int | None:
+    """1-based rank of the first candidate within RECALL_RADIUS_M of the true position, None if none."""
+    for rank, candidate in enumerate(ranked, start=1):
+        if np.linalg.norm(np.asarray(candidate.position) - truth) < RECALL_RADIUS_M:
+            return rank
+    return None
+
+
+def read_query_image(path: Path) -> np.ndarray:
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ImageError("cannot read the query image", source=str(path))
+    return image
+
+
+def _rounded(value, digits: int = 4):
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [round(float(v), digits) for v in value]
+    return round(float(value), digits)
+
+
+# ---- metrics -------------------------------------------------------------------------------------------------
+def summarize(records: list[dict], retrieval_only: bool) -> dict:
+    """The issue's metrics over per-query records (see evaluate_kitti for the record fields)."""
+    n = len(records)
+    ranks = [r["first_correct_rank"] for r in records]
+    metrics: dict = {
+        "n_queries": n,
+        "recall_at_k": {
+            str(k): (sum(1 for x in ranks if x is not None and x <= k) / n if n else 0.0) for k in RECALL_KS
+        },
+    }
+    if retrieval_only:
+        return metrics
+    t = np.array([r["t_err_m"] if r["t_err_m"] is not None else np.inf for r in records])
+    rot = np.array([r["r_err_deg"] if r["r_err_deg"] is not None else np.inf for r in records])
+    metrics["n_localized"] = sum(1 for r in records if r["status"] == "localized")
+    metrics["rr"] = {
+        name: float(np.mean((t < tt) & (rot < rt))) if n else 0.0 for name, (tt, rt) in RR_THRESHOLDS.items()
+    }
+    inside = t[(t < ERROR_GATE[0]) & (rot < ERROR_GATE[1])]
+    metrics["n_inside_3m_5deg"] = len(inside)
+    has = len(inside) > 0
+    metrics["rmse_m"] = float(np.sqrt(np.mean(inside**2))) if has else None
+    metrics["mse_m2"] = float(np.mean(inside**2)) if has else None
+    metrics["mae_m"] = float(np.mean(inside)) if has else None
+    metrics["max_m"] = float(np.max(inside)) if has else None
+    latencies = np.array([r["latency_ms"] for r in records])
+    metrics["latency_ms"] = {
+        "p50": float(np.percentile(latencies, 50)) if n else None,
+        "p95": float(np.percentile(latencies, 95)) if n else None,
+    }
+    return metrics
+
+
+def evaluate_kitti(
+    root: str | Path, options: EvaluationOptions | None = None, log: Log | None = None
+) -> dict:
+    """Run the evaluation; returns the report (metrics, settings, per-query records)."""
+    from app.io.kitti import KittiSequence, parse_frames
+
+    options = options or EvaluationOptions()
+    log = log or (lambda line: print(line, file=sys.stderr))
+    sequence = KittiSequence(root)
+    map_frames, query_frames = (
+        list(parse_frames(options.map_frames)),
+        list(parse_frames(options.query_frames)),
+    )
+    camera = sequence.camera_intrinsics(options.camera)
+    backend = resolve_backend(options.backend)
+    db_config = map_database_config(options, camera)
+    scratch = None
+    if options.cache_dir is None:
+        scratch = tempfile.TemporaryDirectory(prefix="lidar-reloc-eval-")
+        cache = Path(scratch.name)
+    else:
+        cache = Path(options.cache_dir)
+    try:
+        db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log)
+        records = _run_queries(sequence, db, backend, camera, query_frames, options, db_config, log)
+    finally:
+        if scratch is not None:
+            scratch.cleanup()
+    report = summarize(records, options.retrieval_only)
+    report["settings"] = {
+        "sequence": str(Path(root)),
+        "options": {
+            k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(options).items()
+        },
+        "backend": backend.name,
+        "map_database": {**db_info, "n_panoramas": db.n_panoramas, "n_points": int(db.manifest["n_points"])},
+        "retrieval": dataclasses.asdict(retrieval_config(db_config, options)),
+        "localization": None if options.retrieval_only else dataclasses.asdict(_localization_config(options)),
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+    }
+    report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
+    report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
+    report["queries"] = records
+    return report
+
+
+def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
+    return replace(
+        LocalizationConfig(), two_stage=options.two_stage, covisibility_filter=options.covisibility_filter
+    )
+
+
+def _run_queries(sequence, db, backend, camera, frames, options, db_config, log) -> list[dict]:
+    config = retrieval_config(db_config, options)
+    retriever = Retriever(db, backend, config)
+    relocalizer = None
+    if not options.retrieval_only:
+        from app.localization.pipeline import Relocalizer
+
+        relocalizer = Relocalizer(db, backend, _localization_config(options), config)
+        retriever = relocalizer.retriever
+    rng = np.random.default_rng(options.seed)
+    up = up_direction(np.asarray(db.panorama_poses))
+    records = []
+    for number, frame in enumerate(frames, start=1):
+        truth = sequence.T_world_camera(frame, options.camera)
+        image = read_query_image(sequence.image_path(frame, options.camera))
+        prior = None
+        if options.prior_radius_m:
+            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng)
+        record = {"frame": frame, "gt_position": _rounded(truth[:3, 3]), "prior_position": None}
+        if prior is not None:
+            record["prior_position"] = _rounded(prior.position)
+        ranked = None
+        if relocalizer is not None:
+            tic = time.perf_counter()
+            if hasattr(relocalizer, "relocalize_detailed"):
+                result, retrieval, _ = relocalizer.relocalize_detailed(image, camera, prior)
+                ranked = retrieval.ranked if options.top_k >= max(RECALL_KS) else None
+            else:
+                result = relocalizer.relocalize(image, camera, prior)
+            record["latency_ms"] = round((time.perf_counter() - tic) * 1e3, 1)
+            record.update(_result_fields(result, truth))
+        if ranked is None:  # Recall@K needs the top-50 whatever K the pipeline uses
+            query = preprocess_query(image, camera, face_px=db.face_px, hec=db.hec)
+            ranked = retriever.retrieve(query, prior, top_k=max(RECALL_KS)).ranked
+        record["first_correct_rank"] = first_correct_rank(ranked, truth[:3, 3])
+        record["top1_panorama"] = ranked[0].panorama_id if ranked else None
+        record["top1_distance_m"] = (
+            _rounded(np.linalg.norm(np.asarray(ranked[0].position) - truth[:3, 3])) if ranked else None
+        )
+        records.append(record)
+        log(_progress_line(number, len(frames), record))
+    return records
+
+
+def _result_fields(result, truth: np.ndarray) -> dict:
+    fields = {
+        "status": result.status.value,
+        "reason": result.reason.value if result.reason is not None else None,
+        "inliers": int(result.inliers),
+        "n_correspondences": int(result.n_correspondences),
+        "inlier_ratio": _rounded(result.inlier_ratio),
+        "reprojection_error_px": _rounded(result.reprojection_error_px),
+        "candidates": [int(c.panorama_id) for c in result.candidates],
+        "timings_ms": {k: round(float(v), 1) for k, v in result.timings_ms.items()},
+        "t_err_m": None,
+        "r_err_deg": None,
+        "est_position": None,
+    }
+    if result.localized and result.T_map_camera is not None:
+        t_err, r_err = pose_error(result.T_map_camera, truth)
+        fields.update(
+            t_err_m=_rounded(t_err),
+            r_err_deg=_rounded(r_err),
+            est_position=_rounded(result.T_map_camera[:3, 3]),
+        )
+    return fields
+
+
+def _progress_line(number: int, total: int, record: dict) -> str:
+    line = f"[{number}/{total}] frame {record['frame']}: first correct rank {record['first_correct_rank']}"
+    if "status" in record:
+        line += f", {record['status']}"
+        if record["t_err_m"] is not None:
+            line += f" {record['t_err_m']:.2f} m {record['r_err_deg']:.2f} deg"
+        elif record["reason"]:
+            line += f" ({record['reason']})"
+        line += f", {record['inliers']} inliers, {record['latency_ms']:.0f} ms"
+    return line
+
+
+# ---- output ----------------------------------------------------------------------------------------------
+def _fmt(value, spec: str = ".3f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def format_table(report: dict) -> str:
+    """The report as a readable text table (summary first, then one row per query)."""
+    s = report["settings"]
+    o = s["options"]
+    prior = f"{o['prior_radius_m']:g} m" if o["prior_radius_m"] else "none"
+    lines = [
+        (
+            f"sequence {s['sequence']}: map frames {o['map_frames']} ({s['map_database']['n_panoramas']} "
+            f"panoramas), queries {o['query_frames']} camera {o['camera']}, backend {s['backend']}, prior {prior}"
+        ),
+        (
+            f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}, hec {o['hec']}, equalization "
+            f"{o['equalization']}, clustering {o['clustering']}, two-stage {o['two_stage']}, covisibility "
+            f"filter {o['covisibility_filter']}"
+        ),
+        "",
+        "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
+        "                   " + "  ".join(f"{report['recall_at_k'][str(k)]:<6.3f}" for k in RECALL_KS),
+    ]
+    if "rr" in report:
+        rr = report["rr"]
+        lines += [
+            "",
+            f"queries {report['n_queries']}, localized {report['n_localized']}, inside 3 m/5 deg {report['n_inside_3m_5deg']}",
+            "RR  " + "  ".join(f"{name}: {value:.3f}" for name, value in rr.items()),
+            (
+                f"errors inside 3 m/5 deg: rmse {_fmt(report['rmse_m'])} m, mse {_fmt(report['mse_m2'])} m^2, "
+                f"mae {_fmt(report['mae_m'])} m, max {_fmt(report['max_m'])} m"
+            ),
+            (
+                f"latency per query: p50 {_fmt(report['latency_ms']['p50'], '.0f')} ms, "
+                f"p95 {_fmt(report['latency_ms']['p95'], '.0f')} ms"
+            ),
+            "",
+            (
+                f"{'frame':>5} {'rank':>4} {'status':<14} {'reason':<16} {'t_err m':>8} {'r_err deg':>9} "
+                f"{'inliers':>7} {'corr':>5} {'ms':>6}"
+            ),
+        ]
+        for r in report["queries"]:
+            lines.append(
+                f"{r['frame']:>5} {_fmt(r['first_correct_rank'], 'd'):>4} {r['status']:<14} {r['reason'] or '':<16} "
+                f"{_fmt(r['t_err_m'], '.2f'):>8} {_fmt(r['r_err_deg'], '.2f'):>9} {r['inliers']:>7} "
+                f"{r['n_correspondences']:>5} {r['latency_ms']:>6.0f}"
+            )
+    return "\n".join(lines)
+
+
+def plot_positions(report: dict, path: Path) -> Path:
+    """Top view of ground-truth vs estimated camera positions (and the panoramas) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    up = np.asarray(report["up"])
+    panoramas = np.asarray(report["map_positions"])
+    forward = panoramas[-1] - panoramas[0] if len(panoramas) > 1 else np.array([1.0, 0, 0])
+    forward = forward - up * (forward @ up)
+    forward = (
+        forward / max(np.linalg.norm(forward), 1e-9)
+        if np.linalg.norm(forward) > 1e-9
+        else np.cross(up, [0, 0, 1.0])
+    )
+    left = np.cross(up, forward)
+    basis = np.stack([forward, left])
+
+    def top(points) -> np.ndarray:
+        return np.asarray(points, np.float64).reshape(-1, 3) @ basis.T
+
+    figure, axes = plt.subplots(figsize=(10, 4.5))
+    axes.scatter(*top(panoramas).T, s=8, c="0.7", label="map panoramas")
+    truth = top([q["gt_position"] for q in report["queries"]])
+    axes.scatter(*truth.T, s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
+    estimated = [q for q in report["queries"] if q.get("est_position") is not None]
+    for q in estimated:
+        gt, est = top(q["gt_position"])[0], top(q["est_position"])[0]
+        good = q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]
+        axes.plot([gt[0], est[0]], [gt[1], est[1]], color="tab:green" if good else "tab:red", lw=0.8)
+        axes.scatter(*est, marker="x", s=24, color="tab:green" if good else "tab:red")
+    axes.scatter([], [], marker="x", color="tab:green", label="estimate inside 3 m / 5 deg")
+    axes.scatter([], [], marker="x", color="tab:red", label="estimate outside")
+    axes.set_xlabel("along the map's first-to-last panorama direction (m)")
+    axes.set_ylabel("left (m)")
+    axes.set_aspect("equal", adjustable="datalim")
+    rr = report.get("rr", {})
+    axes.set_title(
+        f"{Path(report['settings']['sequence']).name}: {len(estimated)}/{report['n_queries']} localized"
+        + (f", RR 1m/3deg {rr['1m_3deg']:.2f}" if rr else "")
+    )
+    axes.legend(loc="best", fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def _to_json(value):
+    if isinstance(value, dict):
+        return {k: _to_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_json(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def write_report(report: dict, json_path: Path) -> tuple[Path, Path]:
+    """Write the JSON report and the position plot next to it (same name, .png)."""
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(_to_json(report), indent=2))
+    return json_path, plot_positions(report, json_path.with_suffix(".png"))
+
+
+# ---- CLI ----------------------------------------------------------------------------------------------------
+def _opt(kind, *names: str, help_text: str):
+    return Annotated[kind, typer.Option(*names, help=help_text)]
+
+
+def evaluate_command(
+    directory: Annotated[Path, typer.Argument(help="KITTI-odometry-layout sequence directory.")],
+    map_frames: _opt(str, help_text="Frames whose scans build the map (start:stop:step).") = "0:51:2",
+    query_frames: _opt(str, help_text="Frames whose images are the queries.") = "1:51:2",
+    camera: _opt(int, help_text="Camera index k of image_k/ and P_k.") = 2,
+    json_out: _opt(Path | None, "--json", help_text="Write the report here (and the plot as .png).") = None,
+    backend: _opt(str, help_text="Feature backend: xfeat (default), aliked, sift, orb.") = "xfeat",
+    no_hec: _opt(bool, "--no-hec", help_text="Plain perspective cube faces instead of HEC.") = False,
+    no_equalization: _opt(bool, "--no-equalization", help_text="No map intensity equalization.") = False,
+    no_clustering: _opt(bool, "--no-clustering", help_text="Top-K' by similarity, no DBSCAN.") = False,
+    single_stage: _opt(bool, "--single-stage", help_text="One matching stage, no crops.") = False,
+    no_covisibility_filter: _opt(
+        bool, "--no-covisibility-filter", help_text="Keep all lifted matches."
+    ) = False,
+    descriptor: _opt(str, help_text="Global descriptor: vlad or mean.") = "vlad",
+    rerank: _opt(bool, "--rerank", help_text="Re-rank the top-K by mutual-NN matches.") = False,
+    prior_radius: _opt(float | None, "--prior-radius", help_text="Prior: truth + offset within R m.") = None,
+    seed: _opt(int, help_text="Seed of the prior offsets.") = 0,
+    top_k: _opt(int, help_text="K retrieved candidates.") = 50,
+    top_k_prime: _opt(int, help_text="K' candidates kept for the fine stage.") = 5,
+    retrieval_only: _opt(bool, "--retrieval-only", help_text="Recall@K only, no fine stage.") = False,
+    cache_dir: _opt(
+        Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
+    ) = None,
+    no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
+) -> None:
+    """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
+    options = EvaluationOptions(
+        map_frames=map_frames,
+        query_frames=query_frames,
+        camera=camera,
+        backend=backend,
+        hec=not no_hec,
+        equalization=not no_equalization,
+        clustering=not no_clustering,
+        two_stage=not single_stage,
+        covisibility_filter=not no_covisibility_filter,
+        descriptor=descriptor,
+        rerank=rerank,
+        prior_radius_m=prior_radius,
+        seed=seed,
+        top_k=top_k,
+        top_k_prime=top_k_prime,
+        retrieval_only=retrieval_only,
+        cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
+    )
+    report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))
+    typer.echo(format_table(report))
+    if json_out is not None:
+        json_path, png_path = write_report(report, json_out)
+        typer.echo(f"wrote {json_path} and {png_path}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``evaluate`` to the typer app."""
+    app.command("evaluate")(evaluate_command)

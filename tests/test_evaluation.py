@@ -1,0 +1,117 @@
+"""Evaluation metrics on constructed records, the prior perturbation, the report files, a KITTI smoke run."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.evaluation import (
+    EvaluationOptions,
+    evaluate_kitti,
+    first_correct_rank,
+    format_table,
+    perturbed_prior,
+    summarize,
+    up_direction,
+    write_report,
+)
+from app.localization.types import Candidate
+
+KITTI = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti-odom04"
+
+
+def record(frame, rank, t, r, status="localized", latency=100.0):
+    return {
+        "frame": frame,
+        "first_correct_rank": rank,
+        "t_err_m": t,
+        "r_err_deg": r,
+        "status": status,
+        "reason": None if status == "localized" else "too_few_inliers",
+        "latency_ms": latency,
+        "inliers": 30,
+        "n_correspondences": 60,
+        "gt_position": [float(frame), 0.0, 0.0],
+        "est_position": None if t is None else [float(frame) + t, 0.0, 0.0],
+    }
+
+
+RECORDS = [
+    record(0, 1, 0.2, 0.5, latency=100),  # inside every threshold
+    record(1, 3, 0.8, 2.0, latency=200),  # 1 m / 3 deg and 3 m / 5 deg
+    record(2, 12, 2.5, 4.0, latency=300),  # 3 m / 5 deg only
+    record(3, None, 10.0, 1.0, latency=400),  # localized far away
+    record(4, 40, None, None, status="not_localized", latency=500),
+]
+
+
+def test_metrics_follow_their_definitions():
+    m = summarize(RECORDS, retrieval_only=False)
+    assert m["n_queries"] == 5 and m["n_localized"] == 4
+    assert m["recall_at_k"] == {"1": 0.2, "5": 0.4, "10": 0.4, "30": 0.6, "50": 0.8}
+    assert m["rr"] == {"0.5m_1deg": 0.2, "1m_3deg": 0.4, "3m_5deg": 0.6}
+    inside = np.array([0.2, 0.8, 2.5])
+    assert m["n_inside_3m_5deg"] == 3
+    assert m["rmse_m"] == pytest.approx(np.sqrt(np.mean(inside**2)))
+    assert m["mse_m2"] == pytest.approx(np.mean(inside**2))
+    assert m["mae_m"] == pytest.approx(inside.mean())
+    assert m["max_m"] == pytest.approx(2.5)
+    assert m["latency_ms"] == {"p50": 300.0, "p95": pytest.approx(480.0)}
+    assert "rr" not in summarize(RECORDS, retrieval_only=True)
+
+
+def test_no_query_inside_the_gate_gives_no_error_statistics():
+    m = summarize([record(0, None, 9.0, 1.0)], retrieval_only=False)
+    assert m["rmse_m"] is None and m["max_m"] is None and m["rr"]["3m_5deg"] == 0.0
+
+
+def test_prior_offsets_stay_in_the_horizontal_disc():
+    up = up_direction(np.stack([np.eye(4)] * 3) @ np.diag([1.0, -1.0, -1.0, 1.0]))  # z axis flipped
+    np.testing.assert_allclose(up, [0, 0, -1.0])
+    rng = np.random.default_rng(0)
+    truth = np.array([5.0, 2.0, 1.0])
+    offsets = np.stack([perturbed_prior(truth, 10.0, up, rng).position - truth for _ in range(500)])
+    distance = np.linalg.norm(offsets, axis=1)
+    assert distance.max() <= 10.0 and distance.mean() > 5.0  # uniform in area: mean 2/3 R
+    np.testing.assert_allclose(offsets @ up, 0.0, atol=1e-9)
+    assert perturbed_prior(truth, 10.0, up, rng).radius_m == 10.0
+
+
+def test_first_correct_rank_uses_five_metres():
+    ranked = [Candidate(i, 1.0, np.array([x, 0.0, 0.0])) for i, x in enumerate([20.0, 5.5, 4.9, 0.0])]
+    assert first_correct_rank(ranked, np.zeros(3)) == 3
+    assert first_correct_rank(ranked[:2], np.zeros(3)) is None
+
+
+def test_report_files_and_table(tmp_path):
+    report = summarize(RECORDS, retrieval_only=False)
+    report["settings"] = {
+        "sequence": "constructed",
+        "options": {**EvaluationOptions().__dict__, "cache_dir": None},
+        "backend": "sift",
+        "map_database": {"n_panoramas": 5},
+    }
+    report["map_positions"] = [[float(i), 0.0, 0.0] for i in range(5)]
+    report["up"] = [0.0, 0.0, 1.0]
+    report["queries"] = RECORDS
+    table = format_table(report)
+    assert "0.200" in table and "1m_3deg: 0.400" in table and "too_few_inliers" in table
+    json_path, png_path = write_report(report, tmp_path / "out" / "eval.json")
+    assert json.loads(json_path.read_text())["rr"]["3m_5deg"] == 0.6
+    assert png_path == tmp_path / "out" / "eval.png" and png_path.read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")
+def test_kitti_retrieval_only_smoke(tmp_path):
+    options = EvaluationOptions(
+        map_frames="0:5:2", query_frames="1:4:2", backend="sift", retrieval_only=True, cache_dir=tmp_path
+    )
+    report = evaluate_kitti(KITTI, options, log=lambda line: None)
+    assert report["n_queries"] == 2 and len(report["queries"]) == 2
+    assert all(0.0 <= v <= 1.0 for v in report["recall_at_k"].values())
+    assert report["settings"]["map_database"]["n_panoramas"] >= 2
+    # A second run reuses the cached map database.
+    again = evaluate_kitti(KITTI, options, log=lambda line: None)
+    assert again["settings"]["map_database"]["cached"] is True
+    assert again["recall_at_k"] == report["recall_at_k"]
