@@ -1,0 +1,181 @@
+"""Hybrid Equi-angular Cubemap (HEC) geometry for the four side faces of a panorama.
+
+The panorama is the four side faces of a cube around the projection pose, laid out left to right as
+``[front(+x), right(-y), back(-x), left(+y)]`` in the pose's local frame (x forward, y left, z up). Each face
+is a 90-degree camera with axes right ``r``, down ``d`` and forward ``f``:
+
+=======  ======  ======  ======
+face     r       d       f
+=======  ======  ======  ======
+front    -y      -z      +x
+right    -x      -z      -y
+back     +y      -z      -x
+left     +x      -z      +y
+=======  ======  ======  ======
+
+With this order the right edge of each face is the left edge of the next (and the left face's right edge
+is the front face's left edge), so panorama columns are continuous and wrap around. Top and bottom faces
+are dropped: a direction more than 45 degrees (at a face's centre column) above or below the horizon is
+invalid.
+
+Cube-face coordinates: ``u = p.r / p.f`` (horizontal), ``v = p.d / p.f`` (vertical), both in [-1, 1].
+HEC (360Lib ``THybridEquiAngularCubeMap``) warps them to ``(u', v')`` so that columns are equi-angular and
+rows nearly so::
+
+    u' = (4/pi) atan(u)
+    t  = 0.4 v (u'^2 - 1)
+    v' = v                                      if |t| < eps
+         (1 - sqrt(1 - 4 t (v - t))) / (2 t)    otherwise
+
+    inverse: u = tan(pi u' / 4),  v = v' / (1 + 0.4 (1 - u'^2)(1 - v'^2))
+
+The plain perspective cube (``hec=False``, the ablation) uses ``u' = u``, ``v' = v``. Pixel centres sit at
+``x = (u' + 1) W/2 - 0.5``, ``y = (v' + 1) H/2 - 0.5`` within a face (W = H = ``face_px``); panorama column
+``= face * face_px + x``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FACE_NAMES: tuple[str, ...] = ("front", "right", "back", "left")
+N_FACES = len(FACE_NAMES)
+
+# Rows: r, d, f of each face in the local frame (x forward, y left, z up); order as FACE_NAMES.
+_FACE_AXES = np.array(
+    [
+        [[0, -1, 0], [0, 0, -1], [1, 0, 0]],  # front
+        [[-1, 0, 0], [0, 0, -1], [0, -1, 0]],  # right
+        [[0, 1, 0], [0, 0, -1], [-1, 0, 0]],  # back
+        [[1, 0, 0], [0, 0, -1], [0, 1, 0]],  # left
+    ],
+    dtype=np.float64,
+)
+
+
+def face_rotation(face: int | str) -> np.ndarray:
+    """R_local_face (3x3): maps a face-camera vector (x right, y down, z forward) to the local frame.
+
+    Its columns are the face's r, d and f axes expressed in the local frame.
+    """
+    index = FACE_NAMES.index(face) if isinstance(face, str) else int(face)
+    if not 0 <= index < N_FACES:
+        raise ValueError(f"face must be one of {FACE_NAMES} or 0..{N_FACES - 1}, got {face!r}")
+    return _FACE_AXES[index].T.copy()
+
+
+def hec_forward(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cube-face (u, v) in [-1, 1] -> HEC (u', v') in [-1, 1] (360Lib THybridEquiAngularCubeMap)."""
+    u_ = (4.0 / np.pi) * np.arctan(np.asarray(u))
+    return u_, hec_vertical(u_, np.asarray(v))
+
+
+def hec_vertical(u_: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """HEC v' from the already-warped u' and the cube v.
+
+    360Lib: t = 0.4 v (u'^2 - 1), v' = (1 - sqrt(1 - 4t(v - t))) / (2t), and v' = v where |t| < eps. We
+    evaluate the same root in its rationalized form v' = 2 (v - t) / (1 + sqrt(1 - 4t(v - t))) (multiply
+    numerator and denominator by 1 + sqrt(...)): identical values, no division by t, so no eps branch is
+    needed (it tends to v as t -> 0).
+    """
+    t = 0.4 * v * (u_ * u_ - 1.0)
+    return 2.0 * (v - t) / (1.0 + np.sqrt(np.maximum(1.0 - 4.0 * t * (v - t), 0.0)))
+
+
+def hec_inverse(u_: np.ndarray, v_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """HEC (u', v') -> cube-face (u, v); the exact inverse of :func:`hec_forward`."""
+    u_ = np.asarray(u_)
+    v_ = np.asarray(v_)
+    u = np.tan(0.25 * np.pi * u_)
+    v = v_ / (1.0 + 0.4 * (1.0 - u_ * u_) * (1.0 - v_ * v_))
+    return u, v
+
+
+def face_focal_px(face_px: int, hec: bool = True) -> float:
+    """Pixels per radian at a face's centre column: 2W/pi for HEC (equi-angular), W/2 for the cube."""
+    return 2.0 * face_px / np.pi if hec else face_px / 2.0
+
+
+def directions_to_face_uv(dirs_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Side-face index and cube coordinates of (N, 3) local directions: the face-by-face definition.
+
+    (The reference that :func:`components_to_panorama_pixels` is tested against.) Returns ``(face, u, v, forward)`` where ``forward = p.f`` is the depth along the face's axis and
+    ``valid`` directions are those with ``forward > 0`` and ``|v| <= 1`` (checked by the callers).
+    Only the components are used (no 3x3 products), since every face axis is a signed unit axis.
+    """
+    x = dirs_local[:, 0]
+    y = dirs_local[:, 1]
+    z = dirs_local[:, 2]
+    x_major = np.abs(x) >= np.abs(y)
+    # front: x>0, back: x<0 (x-major); right: y<0, left: y>0 (y-major).
+    face = np.where(x_major, np.where(x >= 0, 0, 2), np.where(y < 0, 1, 3))
+    forward = np.where(x_major, np.abs(x), np.abs(y))
+    right = np.where(x_major, -y * np.sign(x), x * np.sign(y))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_forward = 1.0 / forward
+    return face, right * inv_forward, -z * inv_forward, forward
+
+
+def directions_to_panorama_pixels(
+    dirs_local: np.ndarray, face_px: int, hec: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous panorama pixel coordinates of (N, 3) local directions (any length, not normalized).
+
+    Returns ``(x, y, valid)``: x in [-0.5, 4*face_px - 0.5) (pixel centres at integers, so the integer
+    pixel is ``round(x)`` modulo the width: x wraps around), y in [-0.5, face_px - 0.5]; ``valid`` is False for
+    directions on the dropped top/bottom faces and for the zero vector.
+    """
+    dirs_local = np.asarray(dirs_local)
+    if dirs_local.ndim != 2 or dirs_local.shape[1] != 3:
+        raise ValueError(f"dirs_local must be (N, 3), got {dirs_local.shape}")
+    return components_to_panorama_pixels(dirs_local[:, 0], dirs_local[:, 1], dirs_local[:, 2], face_px, hec)
+
+
+def components_to_panorama_pixels(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, face_px: int, hec: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`directions_to_panorama_pixels` on separate x, y, z arrays (the fast path used per panorama).
+
+    HEC's horizontal warp u' = (4/pi) atan(p.r / p.f) is the azimuth within the face, so the panorama column
+    is linear in the clockwise azimuth ``atan2(-y, x)`` (one arctan2 instead of a face switch per point);
+    the face axis component ``p.f`` is ``max(|x|, |y|)``. Equal to the face-by-face definition (tested).
+    """
+    half_pi = 0.5 * np.pi
+    # Panorama position in face units: 0 at the front face's left edge (azimuth -45 deg), 4 after a full turn.
+    s = np.arctan2(-y, x) * (1.0 / half_pi) + 0.5
+    s += np.asarray(N_FACES, dtype=s.dtype) * (s < 0)  # arithmetic, not np.where: this runs on every point
+    face = np.minimum(np.floor(s), N_FACES - 1)
+    u_ = 2.0 * (s - face) - 1.0
+    forward = np.maximum(np.abs(x), np.abs(y))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = -z / forward  # inf / nan where forward == 0: invalid, and the NaNs below stay in invalid entries
+        valid = (forward > 0) & (np.abs(v) <= 1.0)
+    half = 0.5 * face_px
+    if hec:
+        col = s * face_px - 0.5
+        with np.errstate(invalid="ignore"):
+            v_ = hec_vertical(u_, v)
+    else:
+        u = np.tan((0.25 * np.pi) * u_)
+        col = (face + 0.5 * (u + 1.0)) * face_px - 0.5
+        v_ = v
+    row = (v_ + 1.0) * half - 0.5
+    return col, row, valid
+
+
+def panorama_pixels_to_directions(
+    x: np.ndarray, y: np.ndarray, face_px: int, hec: bool = True
+) -> np.ndarray:
+    """Unit local directions (N, 3) of continuous panorama pixel coordinates (inverse of the above).
+
+    x is taken modulo the panorama width; a pixel belongs to face ``floor((x + 0.5) / face_px)``.
+    """
+    x = np.mod(np.asarray(x, dtype=np.float64) + 0.5, N_FACES * face_px)  # now in [0, 4W)
+    y = np.asarray(y, dtype=np.float64)
+    face = np.minimum(np.floor(x / face_px).astype(np.int64), N_FACES - 1)
+    u_ = (x - face * face_px) * (2.0 / face_px) - 1.0
+    v_ = (y + 0.5) * (2.0 / face_px) - 1.0
+    u, v = hec_inverse(u_, v_) if hec else (u_, v_)
+    axes = _FACE_AXES[face]  # (N, 3 rows r/d/f, 3)
+    dirs = u[:, None] * axes[:, 0] + v[:, None] * axes[:, 1] + axes[:, 2]
+    return dirs / np.linalg.norm(dirs, axis=1, keepdims=True)

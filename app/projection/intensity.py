@@ -1,0 +1,56 @@
+"""Intensity normalization: rank equalization over the whole map, and CLAHE per rendered image."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.stats import rankdata
+
+from app.errors import PointCloudError
+
+
+def equalize_map_intensity(intensity: np.ndarray, *, source: str = "") -> np.ndarray:
+    """Histogram (rank) equalization of a whole map's intensities -> float32 in [0, 1].
+
+    Each point gets its rank among all points, ties averaged, scaled to [0, 1], so the map's intensity
+    histogram becomes uniform whatever the sensor's scale (KITTI reflectance in [0, 1), LAS 16-bit, ...).
+    Done once per map, before any projection, so every panorama and render shares the same mapping.
+    """
+    values = _checked_intensity(intensity, source)
+    if values.size == 1:
+        return np.zeros(1, dtype=np.float32)
+    ranks = rankdata(values, method="average")  # 1..N, ties share their mean rank
+    return ((ranks - 1.0) / (values.size - 1)).astype(np.float32)
+
+
+def rescale_map_intensity(intensity: np.ndarray, *, source: str = "") -> np.ndarray:
+    """Linear min-max rescale to [0, 1] (the ablation without equalization)."""
+    values = _checked_intensity(intensity, source).astype(np.float64)
+    low, high = float(values.min()), float(values.max())
+    if high <= low:
+        return np.zeros(values.shape, dtype=np.float32)
+    return ((values - low) / (high - low)).astype(np.float32)
+
+
+def apply_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
+    """OpenCV CLAHE on an 8-bit single-channel image.
+
+    ``tiles`` is the number of tile rows; columns follow the aspect ratio so tiles stay about square
+    (a 1920x480 panorama with tiles=8 gets 32x8 tiles).
+    """
+    if image_u8.dtype != np.uint8 or image_u8.ndim != 2:
+        raise ValueError(f"apply_clahe expects a 2-D uint8 image, got {image_u8.dtype} {image_u8.shape}")
+    height, width = image_u8.shape
+    rows = max(1, int(tiles))
+    cols = max(1, round(rows * width / max(height, 1)))
+    clahe = cv2.createCLAHE(clipLimit=float(clip), tileGridSize=(cols, rows))
+    return clahe.apply(image_u8)
+
+
+def _checked_intensity(intensity: np.ndarray, source: str) -> np.ndarray:
+    values = np.asarray(intensity)
+    if values.ndim != 1 or values.size == 0:
+        raise PointCloudError(f"intensity must be a non-empty 1-D array, got shape {values.shape}", source=source)
+    if not np.all(np.isfinite(values)):
+        raise PointCloudError(f"{int(np.sum(~np.isfinite(values)))} intensities are NaN or Inf", source=source)
+    return values

@@ -1,0 +1,221 @@
+"""HEC panoramas of a map and the per-query perspective renderer, over one prepared map (MapProjector)."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from app.config import ProjectionConfig
+from app.errors import PointCloudError, TrajectoryError
+from app.io.types import PinholeCamera, PointCloud
+from app.projection.hec import N_FACES, components_to_panorama_pixels, face_focal_px
+from app.projection.intensity import equalize_map_intensity, rescale_map_intensity
+from app.projection.render import (
+    Raster,
+    Render,
+    check_camera,
+    rasterize,
+    render_points_perspective,
+    splat_radius_px,
+    to_uint8,
+)
+from app.projection.spatial import CellIndex
+
+CELL_M = 4.0  # crop cells: small against the 50 m radius, large enough that there are few of them
+
+
+@dataclass(frozen=True)
+class Panorama:
+    """One HEC (or cube) panorama: the four side faces [front, right, back, left], left to right.
+
+    image: uint8 (H, 4H); point_index: int32 (H, 4H) index into the map cloud of the nearest point seen at
+    each pixel (-1 empty); depth: float32 (H, 4H) range in metres of that point (0 empty); pose: T_map_pano.
+    """
+
+    image: np.ndarray
+    point_index: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+
+    @property
+    def face_px(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.point_index >= 0
+
+
+def project_hec(
+    points_local: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
+) -> tuple[Raster, np.ndarray]:
+    """The core panorama projection of (N, 3) points given in the pano's local frame (x forward, y left, z up).
+
+    Keeps the points with ``near_m < range <= radius_m`` on the four side faces, projects them with HEC
+    (``config.hec``) or the plain cube, and rasterizes them with depth = range (see app.projection.render).
+    Returns the raster (H, 4H) and the indices into the input of the points that were rasterized, so that
+    ``used[raster.index]`` maps pixels to input points.
+    """
+    points_local = np.asarray(points_local, dtype=np.float32)
+    return project_hec_components(points_local[:, 0], points_local[:, 1], points_local[:, 2], intensity, config)
+
+
+def project_hec_components(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
+) -> tuple[Raster, np.ndarray]:
+    """:func:`project_hec` on separate float32 x, y, z arrays (what MapProjector uses)."""
+    face_px = config.face_px
+    rng = np.sqrt(x * x + y * y + z * z)
+    # On a side face <=> |v| = |z| / max(|x|, |y|) <= 1; tested here without a division, before any trigonometry.
+    on_side = np.abs(z) <= np.maximum(np.abs(x), np.abs(y))
+    used = np.flatnonzero(on_side & (rng > config.near_m) & (rng <= config.radius_m))
+    col, row, _ = components_to_panorama_pixels(x[used], y[used], z[used], face_px, hec=config.hec)
+    depth = rng[used]
+    radius = splat_radius_px(depth, face_focal_px(face_px, config.hec), config)
+    raster = rasterize(col, row, depth, intensity[used], radius, N_FACES * face_px, face_px, config, wrap_x=True)
+    return raster, used
+
+
+class MapProjector:
+    """One map prepared for projection: intensities equalized once, points bucketed once for local crops.
+
+    ``project_panorama(T_map_pano)`` renders the HEC panorama at a pose (the LiDAR trajectory pose: x forward,
+    y left, z up; a tilted pose is kept as it is). ``render_perspective(T_map_camera, camera)`` renders a pinhole
+    view (camera x right, y down, z forward). Both return map-cloud indices per pixel; ``points_xyz`` looks
+    them up. Points are kept in float32 relative to the map's centroid (precise to < 1 mm within km).
+    """
+
+    def __init__(self, cloud: PointCloud, config: ProjectionConfig | None = None) -> None:
+        self.config = config or ProjectionConfig()
+        _check_cloud(cloud)
+        self.cloud = cloud
+        if self.config.equalization:
+            self.intensity = equalize_map_intensity(cloud.intensity, source=cloud.source)
+        else:
+            self.intensity = rescale_map_intensity(cloud.intensity, source=cloud.source)
+        self.origin = cloud.xyz.mean(axis=0)
+        self._cells = CellIndex(cloud.xyz, CELL_M)
+        order = self._cells.order
+        # Stored in cell order so that a crop gathers a few contiguous runs.
+        local = cloud.xyz[order] - self.origin
+        self._x, self._y, self._z = (np.ascontiguousarray(local[:, k], dtype=np.float32) for k in range(3))
+        self._intensity = self.intensity[order]
+
+    def __len__(self) -> int:
+        return len(self.cloud)
+
+    def with_config(self, config: ProjectionConfig) -> MapProjector:
+        """The same map under another config; reuses the prepared arrays unless the equalization changes."""
+        if config.equalization != self.config.equalization:
+            return MapProjector(self.cloud, config)
+        other = copy.copy(self)
+        other.config = config
+        return other
+
+    @cached_property
+    def point_tree(self) -> cKDTree:
+        """cKDTree over all map points (map frame), built on first use, for nearest-point look-ups."""
+        return cKDTree(self.cloud.xyz)
+
+    def points_xyz(self, index: np.ndarray) -> np.ndarray:
+        """(N, 3) map coordinates of map-point indices; NaN rows where the index is -1."""
+        index = np.asarray(index)
+        out = self.cloud.xyz[np.maximum(index, 0)].copy()
+        out[index < 0] = np.nan
+        return out
+
+    def crop_slots(self, centre_map: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None):
+        """Slots (cell order) of the points in the cells near ``centre_map``; map id = ``_cells.order[slot]``."""
+        return self._cells.query(np.asarray(centre_map, np.float64), radius_m, frustum_planes)
+
+    def project_panorama(self, T_map_pano: np.ndarray) -> Panorama:
+        """The HEC panorama of the map points within ``radius_m`` of the pose, in the pose's local frame."""
+        pose = _checked_pose(T_map_pano)
+        slots = self.crop_slots(pose[:3, 3], self.config.radius_m)
+        x, y, z = self._to_local(slots, pose)
+        raster, used = project_hec_components(x, y, z, self._intensity[slots], self.config)
+        return Panorama(
+            image=to_uint8(raster.intensity, self.config),
+            point_index=self._map_index(raster.index, slots[used]),
+            depth=raster.depth,
+            pose=pose,
+        )
+
+    def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera) -> Render:
+        """Intensity, depth (camera z) and map-point index of the map seen by a pinhole camera at a pose.
+
+        The crop keeps the cells within ``radius_m`` of the camera that intersect its view frustum, so a
+        1226x370 KITTI view touches about a quarter of the local map.
+        """
+        pose = _checked_pose(T_map_camera)
+        check_camera(camera)
+        planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m, self.origin)
+        slots = self.crop_slots(pose[:3, 3], self.config.radius_m, planes)
+        x, y, z = self._to_local(slots, pose)
+        raster, used = render_points_perspective(x, y, z, self._intensity[slots], camera, self.config)
+        return Render(
+            image=to_uint8(raster.intensity, self.config),
+            depth=raster.depth,
+            point_index=self._map_index(raster.index, slots[used]),
+            intensity=raster.intensity,
+        )
+
+    def _to_local(self, slots: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, z (float32) of the points in ``slots`` in the frame of ``pose`` (T_map_frame): R^T (p - t)."""
+        rotation = pose[:3, :3].astype(np.float32)
+        shift = (pose[:3, 3] - self.origin).astype(np.float32)
+        px = np.take(self._x, slots) - shift[0]
+        py = np.take(self._y, slots) - shift[1]
+        pz = np.take(self._z, slots) - shift[2]
+        return tuple(px * rotation[0, k] + py * rotation[1, k] + pz * rotation[2, k] for k in range(3))
+
+    def _map_index(self, raster_index: np.ndarray, slots_used: np.ndarray) -> np.ndarray:
+        """Raster indices (into the used points) -> map-cloud indices, -1 kept."""
+        out = np.full(raster_index.shape, -1, dtype=np.int32)
+        hit = raster_index >= 0
+        out[hit] = self._cells.order[slots_used[raster_index[hit]]]
+        return out
+
+
+def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float, origin: np.ndarray) -> np.ndarray:
+    """(5, 4) inside-half-space planes n.p + d >= 0 (unit n, p relative to ``origin``) of a pinhole frustum."""
+    left = (camera.cx + 0.5) / camera.fx
+    right = (camera.width - 0.5 - camera.cx) / camera.fx
+    top = (camera.cy + 0.5) / camera.fy
+    bottom = (camera.height - 0.5 - camera.cy) / camera.fy
+    normals_cam = np.array(
+        [[1, 0, left], [-1, 0, right], [0, 1, top], [0, -1, bottom], [0, 0, 1]], dtype=np.float64
+    )
+    normals_cam /= np.linalg.norm(normals_cam, axis=1, keepdims=True)
+    normals = normals_cam @ pose[:3, :3].T
+    centre = pose[:3, 3] - origin
+    offsets = -normals @ centre
+    offsets[4] -= near_m
+    return np.concatenate([normals, offsets[:, None]], axis=1)
+
+
+def _checked_pose(pose: np.ndarray) -> np.ndarray:
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise TrajectoryError(f"a projection pose must be a finite 4x4 matrix, got shape {pose.shape}")
+    rotation = pose[:3, :3]
+    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-4) or np.linalg.det(rotation) <= 0:
+        raise TrajectoryError("a projection pose's rotation is not orthonormal with determinant +1")
+    return pose
+
+
+def _check_cloud(cloud: PointCloud) -> None:
+    if len(cloud) == 0:
+        raise PointCloudError("the map cloud is empty", source=cloud.source)
+    if cloud.xyz.ndim != 2 or cloud.xyz.shape[1] != 3:
+        raise PointCloudError(f"xyz must be (N, 3), got {cloud.xyz.shape}", source=cloud.source)
+    if cloud.intensity.shape != (len(cloud),):
+        raise PointCloudError(
+            f"intensity has shape {cloud.intensity.shape}, expected ({len(cloud)},)", source=cloud.source
+        )
+    if not np.all(np.isfinite(cloud.xyz)):
+        raise PointCloudError("the map cloud has NaN or Inf coordinates", source=cloud.source)

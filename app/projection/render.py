@@ -1,0 +1,347 @@
+"""The z-buffer rasterizer shared by the HEC panoramas and the perspective renderer.
+
+Choices (and why):
+
+- **Splats that grow as depth shrinks.** Map points are ~5 cm voxels; near the sensor their projections are
+  several pixels apart, so a one-pixel z-buffer leaves near surfaces (the road under the car) full of
+  holes through which farther points show. Each point therefore covers a disc of radius
+  ``r = clip(round(splat_radius_m * focal_px / depth), 0, splat_max_px)`` pixels: ``splat_radius_m`` is the
+  physical footprint of a point on the surface (0.03 m, a bit more than half the voxel size, so
+  neighbouring footprints overlap), so the disc scales with both depth and resolution, and a pixel's point is
+  never more than ``splat_radius_m`` (laterally) from the surface point the pixel sees. Splats are still
+  depth-tested: a near point covers far ones, never the reverse.
+- **Soft z-buffer** (``soft_zbuffer``): a pixel takes the mean intensity of every splat entry within
+  ``max(depth_band_m, depth_band_rel * depth)`` of the nearest depth at that pixel instead of the single
+  nearest point. This averages the speckle of single returns over the front surface (a camera pixel also
+  integrates a patch) without mixing in what lies behind it. Measured on kitti-odom04 (with static filtering
+  and ring normalization in the map build) this is part of what took cross-modal precision from ~3 % to
+  17-24 % (/work/shared/notes/crossmodal-evidence.md).
+- **Hole filling that invents no texture**: an empty pixel is filled with the mean of its filled 8-neighbours
+  only when at least ``fill_min_neighbours`` of them are filled (one pass), so single-pixel gaps inside a
+  surface close while edges and the empty sky stay empty. Filled pixels carry intensity only: their
+  ``point_index`` stays -1 and their depth 0, as no map point was seen there.
+- **Vectorized z-buffer**: ``np.minimum.at`` of entry depths into a float32 depth image (no sort), then a
+  second pass picks, per entry, whether it is the nearest (its index is stored) and whether it lies within the
+  band (its intensity is summed with ``np.add.at``). Ties at exactly equal depth keep any one of the points.
+  Entries are processed one splat ring at a time, so the entry arrays are never concatenated.
+
+Outputs: intensity (float32 in [0, 1], NaN where empty), depth (float32, 0 where empty; range for
+panoramas, camera z for perspective views) and the index of the nearest point (int32, -1 where empty).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from app.config import ProjectionConfig
+from app.errors import CameraError
+from app.io.types import PinholeCamera, PointCloud
+from app.projection.intensity import apply_clahe
+
+if TYPE_CHECKING:
+    from app.projection.panorama import MapProjector
+
+
+@dataclass(frozen=True)
+class Raster:
+    """Result of :func:`rasterize`: per-pixel float intensity, depth and the nearest point's input index."""
+
+    intensity: np.ndarray  # float32 (H, W) in [0, 1], NaN where empty
+    depth: np.ndarray  # float32 (H, W), 0 where empty (hole-filled pixels included)
+    index: np.ndarray  # int32 (H, W) index into the rasterized points, -1 where empty or hole-filled
+
+
+@dataclass(frozen=True)
+class Render:
+    """A perspective render of the map: 8-bit image, depth (camera z, 0 empty), map-point index (-1 empty).
+
+    ``intensity`` is the float render before CLAHE (NaN where empty), for dense scores such as NMI.
+    """
+
+    image: np.ndarray  # uint8 (H, W)
+    depth: np.ndarray  # float32 (H, W)
+    point_index: np.ndarray  # int32 (H, W) index into the map cloud
+    intensity: np.ndarray  # float32 (H, W)
+
+    @property
+    def image_u8(self) -> np.ndarray:
+        return self.image
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.point_index >= 0
+
+
+def splat_radius_px(depth: np.ndarray, focal_px: float, config: ProjectionConfig) -> np.ndarray:
+    """Integer splat radius per point: clip(round(splat_radius_m * focal_px / depth), 0, splat_max_px)."""
+    with np.errstate(divide="ignore"):
+        radius = np.rint(np.float32(config.splat_radius_m * focal_px) / depth)
+    return np.clip(radius, 0, config.splat_max_px).astype(np.int8)
+
+
+@lru_cache(maxsize=16)
+def _disc_ring(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel offsets (dx, dy) that belong to the digital disc of ``radius`` but not to that of ``radius - 1``.
+
+    Disc membership is ``dx^2 + dy^2 <= r^2``: radius 1 is the 4-neighbour cross, 2 the 13-pixel disc.
+    """
+
+    def disc(r: int) -> set[tuple[int, int]]:
+        dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
+        inside = dx * dx + dy * dy <= r * r
+        return set(zip(dx[inside].tolist(), dy[inside].tolist()))
+
+    ring = sorted(disc(radius) - (disc(radius - 1) if radius > 0 else set()))
+    offsets = np.array(ring, dtype=np.int32).reshape(-1, 2)
+    return offsets[:, 0].copy(), offsets[:, 1].copy()
+
+
+_ID_BITS = np.uint64(32)
+_ID_MASK = np.uint64(0xFFFFFFFF)
+
+
+class _Canvas:
+    """A z-buffer canvas padded by twice the largest splat radius, so splat entries need no bounds checks
+    (wrap-around copies of panorama points sit up to one radius outside the image and splat one more)."""
+
+    def __init__(self, width: int, height: int, max_radius: int) -> None:
+        self.width, self.height, self.pad = width, height, 2 * max_radius
+        self.stride = width + 2 * self.pad
+        self.size = self.stride * (height + 2 * self.pad)
+
+    def flat(self, xi: np.ndarray, yi: np.ndarray) -> np.ndarray:
+        return (yi + self.pad) * self.stride + (xi + self.pad)
+
+    def offsets(self, ring: int) -> np.ndarray:
+        dx, dy = _disc_ring(ring)
+        return dy * self.stride + dx
+
+    def crop(self, canvas: np.ndarray) -> np.ndarray:
+        grid = canvas.reshape(self.height + 2 * self.pad, self.stride)
+        return grid[self.pad : self.pad + self.height, self.pad : self.pad + self.width]
+
+
+@dataclass(frozen=True)
+class _Group:
+    """Splat entries of one ring for n points: canvas pixels (n, K) and the points' key, depth and weight."""
+
+    pix: np.ndarray
+    keys: np.ndarray
+    depth: np.ndarray
+    weighted: np.ndarray
+
+    def repeated(self, values: np.ndarray) -> np.ndarray:
+        k = self.pix.shape[1]
+        return values if k == 1 else np.repeat(values, k)
+
+
+def _groups(
+    base: np.ndarray,
+    radius: np.ndarray,
+    keys: np.ndarray,
+    depth: np.ndarray,
+    weighted: np.ndarray,
+    canvas: _Canvas,
+    with_centre: bool = True,
+) -> list[_Group]:
+    """One group per splat ring: ring 0 (the points' own pixels), then ring r for the points of radius >= r.
+
+    Each ring's points are selected among the previous ring's (nested subsets), so the full arrays are scanned
+    once.
+    """
+    groups = [_Group(base[:, None], keys, depth, weighted)] if with_centre else []
+    ring = 1
+    while base.size:
+        sel = np.flatnonzero(radius >= ring)
+        base, radius, keys, depth, weighted = base[sel], radius[sel], keys[sel], depth[sel], weighted[sel]
+        if base.size:
+            groups.append(_Group(base[:, None] + canvas.offsets(ring), keys, depth, weighted))
+        ring += 1
+    return groups
+
+
+def depth_keys(depth: np.ndarray) -> np.ndarray:
+    """uint64 z-buffer keys ``bits(depth) << 32 | point id``: the IEEE bit pattern of a positive float32 orders
+    like its value, so the smallest key of a pixel is its nearest point (depth exact, ties by lower id)."""
+    bits = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    return (bits << _ID_BITS) | np.arange(depth.size, dtype=np.uint64)
+
+
+def rasterize(
+    x: np.ndarray,
+    y: np.ndarray,
+    depth: np.ndarray,
+    intensity: np.ndarray,
+    radius_px: np.ndarray,
+    width: int,
+    height: int,
+    config: ProjectionConfig,
+    *,
+    wrap_x: bool = False,
+) -> Raster:
+    """Depth-tested splat rasterization of points already projected to pixel coordinates.
+
+    x, y: continuous pixel coordinates (pixel centres at integers) whose rounded values lie inside the image
+    (x may also be -0.5 .. width - 0.5 with ``wrap_x``); depth: float32 > 0; intensity: float32 in [0, 1];
+    radius_px: integer splat radius per point (see :func:`splat_radius_px`). ``wrap_x`` makes splats wrap
+    around the left/right edges (panoramas). See the module docstring for the z-buffer, soft z-buffer and
+    hole-filling rules.
+
+    Implementation: ``np.minimum.at`` of the :func:`depth_keys` of all splat entries gives, per pixel, the
+    nearest depth and its point in one pass (no sort). The soft z-buffer's second pass sums
+    ``in_band * (intensity + 1j)`` (complex64: intensity sum and count in one ``np.add.at``). Hot paths use
+    arithmetic with boolean masks rather than ``np.where``/boolean compression, which cost 5-10x more here.
+    """
+    # Coordinates within half a pixel of the border may round outside it (rint(479.5) = 480): clamp/wrap.
+    xi = np.rint(x).astype(np.int32)
+    if wrap_x:
+        xi -= np.int32(width) * (xi >= width)
+        xi += np.int32(width) * (xi < 0)
+    else:
+        np.clip(xi, 0, width - 1, out=xi)
+    yi = np.clip(np.rint(y).astype(np.int32), 0, height - 1)
+    depth = np.asarray(depth, dtype=np.float32)
+    radius_px = np.asarray(radius_px, dtype=np.int32)
+    canvas = _Canvas(width, height, int(radius_px.max(initial=0)))
+    keys = depth_keys(depth)
+    weighted = np.asarray(intensity, dtype=np.float32) + np.complex64(1j)
+    groups = _groups(canvas.flat(xi, yi), radius_px, keys, depth, weighted, canvas)
+    if wrap_x:
+        # Splats that cross the left/right edge are drawn again one panorama width away (their centres fall
+        # in the padding, so only the splat rings of the copies are needed).
+        for sel, shift in ((np.flatnonzero(xi < radius_px), width), (np.flatnonzero(xi >= width - radius_px), -width)):
+            if sel.size:
+                base = canvas.flat(xi[sel] + shift, yi[sel])
+                groups += _groups(base, radius_px[sel], keys[sel], depth[sel], weighted[sel], canvas, False)
+
+    empty = np.iinfo(np.uint64).max
+    nearest_canvas = np.full(canvas.size, empty, dtype=np.uint64)
+    for group in groups:
+        np.minimum.at(nearest_canvas, group.pix.ravel(), group.repeated(group.keys))
+    nearest = canvas.crop(nearest_canvas)
+    covered = nearest != empty
+    index = (nearest & _ID_MASK).astype(np.uint32).view(np.int32)  # empty: 0xFFFFFFFF, i.e. -1
+    nearest_depth = (nearest >> _ID_BITS).astype(np.uint32).view(np.float32)  # NaN where empty
+
+    if config.soft_zbuffer:
+        zmin = (nearest_canvas >> _ID_BITS).astype(np.uint32).view(np.float32)  # NaN where empty
+        limit = zmin + np.maximum(np.float32(config.depth_band_m), np.float32(config.depth_band_rel) * zmin)
+        accumulated = np.zeros(canvas.size, dtype=np.complex64)  # real: intensity sum, imaginary: count
+        for group in groups:
+            in_band = (group.depth[:, None] <= limit[group.pix]).ravel()
+            np.add.at(accumulated, group.pix.ravel(), group.repeated(group.weighted) * in_band)
+        accumulated = canvas.crop(accumulated)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            value = accumulated.real / accumulated.imag  # 0/0 = NaN where empty
+    else:
+        value = np.asarray(intensity, dtype=np.float32)[index]  # index -1 where empty: reset just below
+        value[~covered] = np.nan
+    if config.fill_min_neighbours > 0:
+        value = fill_holes(value, config.fill_min_neighbours, wrap_x=wrap_x)
+    out_depth = np.nan_to_num(nearest_depth, nan=0.0)
+    return Raster(value.astype(np.float32, copy=False), out_depth, index)
+
+
+def fill_holes(value: np.ndarray, min_neighbours: int, *, wrap_x: bool = False) -> np.ndarray:
+    """Fill NaN pixels having >= ``min_neighbours`` finite 8-neighbours with their mean (one pass)."""
+    filled = np.isfinite(value)
+    known = np.where(filled, value, 0.0).astype(np.float32)
+    mask = filled.astype(np.float32)
+    if wrap_x:  # the panorama's left and right edges are neighbours
+        known = np.concatenate([known[:, -1:], known, known[:, :1]], axis=1)
+        mask = np.concatenate([mask[:, -1:], mask, mask[:, :1]], axis=1)
+    kernel = (3, 3)
+    border = cv2.BORDER_CONSTANT
+    n_known = cv2.boxFilter(mask, -1, kernel, normalize=False, borderType=border)
+    sum_known = cv2.boxFilter(known, -1, kernel, normalize=False, borderType=border)
+    if wrap_x:
+        n_known, sum_known = n_known[:, 1:-1], sum_known[:, 1:-1]
+    # The centre is empty where we fill, so the 3x3 sums are the neighbours' sums.
+    fill = ~filled & (n_known >= min_neighbours - 0.5)
+    out = value.copy()
+    out[fill] = sum_known[fill] / n_known[fill]
+    return out
+
+
+def to_uint8(intensity: np.ndarray, config: ProjectionConfig) -> np.ndarray:
+    """Float intensity in [0, 1] (NaN empty) -> uint8 (0 empty), with CLAHE when enabled.
+
+    CLAHE sees empty pixels as 0 and they are reset to 0 afterwards, so empty areas stay black.
+    """
+    empty = ~np.isfinite(intensity)
+    image = np.clip(np.nan_to_num(intensity, nan=0.0) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if config.clahe:
+        image = apply_clahe(image, config.clahe_clip, config.clahe_tiles)
+        image[empty] = 0
+    if config.median_ksize > 1:
+        image = cv2.medianBlur(image, int(config.median_ksize))
+    return image
+
+
+def render_points_perspective(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    intensity: np.ndarray,
+    camera: PinholeCamera,
+    config: ProjectionConfig,
+) -> tuple[Raster, np.ndarray]:
+    """Rasterize points given in the camera frame (x right, y down, z forward; float32 arrays) with a pinhole.
+
+    Returns the raster and the indices (into the input points) of the points it used, so that
+    ``used[raster.index]`` maps pixels back to the input. Distortion, when given, is applied with OpenCV's
+    model (cv2.projectPoints). Points beyond ``radius_m`` (Euclidean) or nearer than ``near_m`` (camera z) are
+    dropped.
+    """
+    check_camera(camera)
+    used = np.flatnonzero((z > config.near_m) & (x * x + y * y + z * z <= np.float32(config.radius_m**2)))
+    px, py, depth = x[used], y[used], z[used]
+    if camera.distortion and any(camera.distortion):
+        points = np.stack([px, py, depth], axis=1).astype(np.float64)
+        dist = np.asarray(camera.distortion, np.float64)
+        projected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, dist)
+        col, row = projected[:, 0, 0].astype(np.float32), projected[:, 0, 1].astype(np.float32)
+    else:
+        inv_z = np.float32(1.0) / depth
+        col = px * inv_z * np.float32(camera.fx) + np.float32(camera.cx)
+        row = py * inv_z * np.float32(camera.fy) + np.float32(camera.cy)
+    inside = np.flatnonzero((col > -0.5) & (col < camera.width - 0.5) & (row > -0.5) & (row < camera.height - 0.5))
+    used, col, row, depth = used[inside], col[inside], row[inside], depth[inside]
+    radius = splat_radius_px(depth, 0.5 * (camera.fx + camera.fy), config)
+    raster = rasterize(col, row, depth, intensity[used], radius, camera.width, camera.height, config)
+    return raster, used
+
+
+def check_camera(camera: PinholeCamera) -> None:
+    """Raise CameraError for non-finite or non-positive intrinsics."""
+    values = (camera.fx, camera.fy, camera.cx, camera.cy)
+    if camera.width <= 0 or camera.height <= 0:
+        raise CameraError(f"image size must be positive, got {camera.width}x{camera.height}")
+    if not all(np.isfinite(v) for v in values) or camera.fx <= 0 or camera.fy <= 0:
+        raise CameraError(f"intrinsics must be finite with positive focal lengths, got {values}")
+
+
+def render_perspective(
+    projector_or_cloud: MapProjector | PointCloud,
+    T_map_camera: np.ndarray,
+    camera: PinholeCamera,
+    config: ProjectionConfig | None = None,
+) -> Render:
+    """Render the map as a pinhole camera at ``T_map_camera`` would see it (see MapProjector.render_perspective).
+
+    Pass a MapProjector when rendering more than once: a PointCloud builds one (equalization + index) per call.
+    """
+    from app.projection.panorama import MapProjector
+
+    if isinstance(projector_or_cloud, MapProjector):
+        projector = projector_or_cloud
+        if config is not None and config != projector.config:
+            projector = projector.with_config(config)
+    else:
+        projector = MapProjector(projector_or_cloud, config or ProjectionConfig())
+    return projector.render_perspective(T_map_camera, camera)
