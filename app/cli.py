@@ -6,6 +6,10 @@ import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
 
+from app.features.export.cli import models_app  # noqa: E402  (torch is imported only when the command runs)
+
+app.add_typer(models_app, name="models")
+
 from app.api.commands import register as _register_service
 
 _register_service(app)

@@ -244,3 +244,14 @@ class DenseRefineConfig:
     max_rotation_deg: float = 10.0
     time_budget_s: float = 1.0
     camera_input: CameraInputConfig = CameraInputConfig()
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """Local features and matching. See app/features (get_backend) and app/features/export."""
+
+    # "xfeat" (XFeat + LighterGlue, default), "aliked" (ALIKED-n16 + LightGlue, built on demand with
+    # `lidar-reloc models export aliked`), "sift" or "orb" (OpenCV, no model file).
+    backend: str = "xfeat"
+    max_keypoints: int = 2048
+    threads: int | None = None  # onnxruntime intra-op threads; None: all cores of the process

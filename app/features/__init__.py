@@ -1,5 +1,59 @@
-"""Local features and matchers behind one interface (see base.FeatureBackend)."""
+"""Local features and matchers behind one interface (see base.FeatureBackend).
+
+``get_backend("xfeat")`` (default: XFeat + LighterGlue), ``"aliked"`` (ALIKED-n16 + LightGlue), ``"sift"`` and
+``"orb"`` (OpenCV, no model file). Backends are cached per process: their onnxruntime sessions are created once.
+"""
+
+from __future__ import annotations
+
+import threading
 
 from app.features.base import FeatureBackend, Features, ImageSize
 
-__all__ = ["FeatureBackend", "Features", "ImageSize"]
+BACKEND_NAMES = ("xfeat", "aliked", "sift", "orb")
+
+_cache: dict[tuple[str, int], FeatureBackend] = {}
+_lock = threading.Lock()
+
+
+def get_backend(name: str = "xfeat", threads: int | None = None) -> FeatureBackend:
+    """The process-wide backend ``name`` running on ``threads`` intra-op threads (default: all cores).
+
+    Raises ModelError (with the export command to run) when a learned backend's model file is missing, and
+    ValueError for an unknown name.
+    """
+    from app.features.runtime import default_threads
+
+    if name not in BACKEND_NAMES:
+        raise ValueError(f"unknown feature backend {name!r}; expected one of {', '.join(BACKEND_NAMES)}")
+    if threads is not None and (not isinstance(threads, int) or threads < 1):
+        raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
+    key = (name, threads or default_threads())
+    with _lock:
+        backend = _cache.get(key)
+        if backend is None:
+            backend = _build(name, key[1])
+            _cache[key] = backend
+        return backend
+
+
+def _build(name: str, threads: int) -> FeatureBackend:
+    if name == "xfeat":
+        from app.features.learned import XFeatBackend
+
+        return XFeatBackend(threads=threads)
+    if name == "aliked":
+        from app.features.learned import AlikedBackend
+
+        return AlikedBackend(threads=threads)
+    from app.features.classical import OpenCVBackend
+
+    return OpenCVBackend(name)
+
+
+def backend_from_config(config) -> FeatureBackend:
+    """get_backend for an app.config.FeatureConfig."""
+    return get_backend(config.backend, config.threads)
+
+
+__all__ = ["BACKEND_NAMES", "FeatureBackend", "Features", "ImageSize", "backend_from_config", "get_backend"]

@@ -9,12 +9,7 @@ import cv2
 import numpy as np
 
 from app.features.base import Features, ImageSize
-
-
-def _as_gray_u8(image: np.ndarray) -> np.ndarray:
-    if image.ndim != 2 or image.dtype != np.uint8:
-        raise ValueError(f"expected an 8-bit grayscale image, got shape {image.shape} dtype {image.dtype}")
-    return image
+from app.features.runtime import check_gray_u8, check_max_keypoints, check_size
 
 
 class OpenCVBackend:
@@ -34,34 +29,39 @@ class OpenCVBackend:
         return cv2.ORB_create(nfeatures=max_keypoints)
 
     def extract(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features:
-        image = _as_gray_u8(image_gray_u8)
+        image = check_gray_u8(image_gray_u8, f"{self.name}.extract")
+        max_keypoints = check_max_keypoints(max_keypoints)
         dtype = np.float32 if self.name == "sift" else np.uint8
         keypoints, descriptors = self._detector(max_keypoints).detectAndCompute(image, None)
         if descriptors is None or len(keypoints) == 0:
             return Features.empty(self.descriptor_dim, dtype)
-        order = np.argsort([-k.response for k in keypoints])[:max_keypoints]
-        xy = np.array([keypoints[i].pt for i in order], np.float32).reshape(-1, 2)
-        scores = np.array([keypoints[i].response for i in order], np.float32)
-        return Features(xy, scores, descriptors[order].astype(dtype))
+        xy = np.array([k.pt for k in keypoints], np.float32).reshape(-1, 2)
+        response = np.array([k.response for k in keypoints], np.float32)
+        order = np.argsort(-response, kind="stable")[:max_keypoints]
+        return Features(xy[order], response[order], descriptors[order].astype(dtype))
 
     def match(
         self, features_a: Features, size_a: ImageSize, features_b: Features, size_b: ImageSize
     ) -> tuple[np.ndarray, np.ndarray]:
+        check_size(size_a, f"{self.name}.match size_a")
+        check_size(size_b, f"{self.name}.match size_b")
         empty = (np.zeros((0, 2), np.int64), np.zeros((0,), np.float32))
         if len(features_a) < 2 or len(features_b) < 2:
             return empty
         matcher = cv2.BFMatcher(self._norm)
         knn = matcher.knnMatch(features_a.descriptors, features_b.descriptors, k=2)
-        backward = matcher.match(features_b.descriptors, features_a.descriptors)
-        best_a_for_b = {m.queryIdx: m.trainIdx for m in backward}
-        pairs, scores = [], []
-        for candidates in knn:
-            if len(candidates) < 2:
-                continue
-            first, second = candidates
-            if first.distance < self.ratio * second.distance and best_a_for_b.get(first.trainIdx) == first.queryIdx:
-                pairs.append((first.queryIdx, first.trainIdx))
-                scores.append(1.0 - first.distance / max(second.distance, 1e-9))
-        if not pairs:
+        knn = [pair for pair in knn if len(pair) == 2]
+        if not knn:
             return empty
-        return np.array(pairs, np.int64), np.array(scores, np.float32)
+        query = np.array([p[0].queryIdx for p in knn], np.int64)
+        train = np.array([p[0].trainIdx for p in knn], np.int64)
+        first = np.array([p[0].distance for p in knn], np.float32)
+        second = np.array([p[1].distance for p in knn], np.float32)
+        backward = matcher.match(features_b.descriptors, features_a.descriptors)
+        best_a_for_b = np.full(len(features_b), -1, np.int64)
+        best_a_for_b[[m.queryIdx for m in backward]] = [m.trainIdx for m in backward]
+        keep = (first < self.ratio * second) & (best_a_for_b[train] == query)
+        if not np.any(keep):
+            return empty
+        scores = 1.0 - first[keep] / np.maximum(second[keep], 1e-9)
+        return np.stack([query[keep], train[keep]], axis=1), scores.astype(np.float32)

@@ -1,0 +1,132 @@
+"""onnxruntime plumbing shared by the learned backends: model files, manifest checks, sessions, input checks.
+
+Every session is created here, so every session gets the same options: ``session.set_denormal_as_zero``
+(onnxruntime applies it process-wide from the first session created, and it makes the matchers 1.5-2.7x
+faster on real features), a fixed intra-op thread count, and one inter-op thread.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from app.errors import ImageError, ModelError
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+MANIFEST_NAME = "manifest.json"
+# The smallest side a learned backend accepts (XFeat and ALIKED work on 32-pixel blocks).
+MIN_IMAGE_SIDE = 32
+
+
+def default_threads() -> int:
+    """All cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def export_command(backend: str) -> str:
+    return f"lidar-reloc models export {backend}"
+
+
+def read_manifest(model_dir: Path) -> dict:
+    """The manifest of a model folder ({} when there is none)."""
+    path = model_dir / MANIFEST_NAME
+    if not path.is_file():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ModelError(f"manifest is not valid JSON ({exc})", source=str(path)) from exc
+
+
+def sha256_of(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def model_file(model_dir: Path, filename: str, backend: str) -> Path:
+    """Path of one model file, checked against the manifest's sha256 when the manifest lists it.
+
+    Raises ModelError naming the file and the export command to run when it is missing or altered.
+    """
+    path = model_dir / filename
+    if not path.is_file():
+        raise ModelError(
+            f"model file is missing; build it with `{export_command(backend)}` "
+            f"(needs the export extra: see app/features/export/__init__.py)",
+            source=str(path),
+        )
+    entry = read_manifest(model_dir).get("files", {}).get(filename)
+    if entry is not None and entry.get("sha256") != sha256_of(path):
+        raise ModelError(
+            f"model file does not match the sha256 in {MANIFEST_NAME}; re-run `{export_command(backend)}`",
+            source=str(path),
+        )
+    return path
+
+
+@cache
+def create_session(path: str, threads: int):
+    """One onnxruntime CPU session per (file, thread count) per process."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.add_session_config_entry("session.set_denormal_as_zero", "1")
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own untyped errors for corrupt files
+        raise ModelError(f"onnxruntime cannot load the model ({exc})", source=path) from exc
+
+
+def check_gray_u8(image: np.ndarray, source: str, min_side: int = 1) -> np.ndarray:
+    """The one input check of every backend: a 2-D uint8 array of at least ``min_side`` pixels a side."""
+    if not isinstance(image, np.ndarray):
+        raise ImageError(f"expected a numpy array, got {type(image).__name__}", source=source)
+    if image.ndim == 3 and image.shape[2] in (3, 4):
+        raise ImageError(
+            f"expected a grayscale image (H, W), got a colour image of shape {image.shape}; "
+            "convert it first (cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))",
+            source=source,
+        )
+    if image.ndim != 2:
+        raise ImageError(f"expected a grayscale image of shape (H, W), got shape {image.shape}", source=source)
+    if image.dtype != np.uint8:
+        raise ImageError(f"expected dtype uint8 (8-bit grayscale), got {image.dtype}", source=source)
+    if min(image.shape) < min_side:
+        raise ImageError(
+            f"image of {image.shape[1]}x{image.shape[0]} px is too small (needs at least {min_side} px a side)",
+            source=source,
+        )
+    return np.ascontiguousarray(image)
+
+
+def check_max_keypoints(max_keypoints: int) -> int:
+    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or max_keypoints < 1:
+        raise ValueError(f"max_keypoints must be a positive integer, got {max_keypoints!r}")
+    return int(max_keypoints)
+
+
+def check_size(size: tuple[int, int], source: str) -> tuple[float, float]:
+    """(width, height) of the image a feature set came from, as positive numbers."""
+    try:
+        width, height = float(size[0]), float(size[1])
+    except (TypeError, ValueError, IndexError) as exc:
+        raise ImageError(f"image size must be (width, height), got {size!r}", source=source) from exc
+    if not (width > 0 and height > 0 and np.isfinite(width) and np.isfinite(height)):
+        raise ImageError(f"image size must be positive (width, height), got {size!r}", source=source)
+    return width, height

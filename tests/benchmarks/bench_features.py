@@ -1,0 +1,101 @@
+"""Speed of the feature backends: extraction and matching, medians after warm-up, peak RSS.
+
+    python3 tests/benchmarks/bench_features.py [--threads N] [--backends xfeat,aliked,sift,orb] [--runs R]
+
+Extraction is timed at 480x480, 640x480 and 1920x480 with 1024 and 2048 keypoints asked for; matching at
+1024 x 1024 and 2048 x 2048 keypoints (real features of two images of the same scene). Images: KITTI
+odometry 04 camera 2 frames (../shared/data/kitti-odom04) resized to each size, or the synthetic test image
+when the data is absent. ALIKED runs only when its ONNX files were built (`lidar-reloc models export aliked`).
+Prints one JSON object on its last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from app.errors import ModelError  # noqa: E402
+from app.features import get_backend  # noqa: E402
+from app.features.base import Features  # noqa: E402
+from app.features.runtime import default_threads  # noqa: E402
+from app.features.testimage import known_homography, textured_image, warp  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
+SIZES = ((480, 480), (640, 480), (1920, 480))
+KEYPOINTS = (1024, 2048)
+
+
+def source_images() -> tuple[list[np.ndarray], str]:
+    paths = [DATA / "image_2" / f"{i:06d}.png" for i in (0, 2)]
+    if all(p.is_file() for p in paths):
+        return [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2GRAY) for p in paths], "kitti-odom04 image_2 0,2"
+    image = textured_image(1920, 480)
+    return [image, warp(image, known_homography(1920, 480))], "synthetic"
+
+
+def median_ms(fn, runs: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return round(statistics.median(times), 1)
+
+
+def top(features: Features, n: int) -> Features:
+    return features.subset(np.arange(min(n, len(features))))
+
+
+def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) -> dict:
+    backend = get_backend(name, threads=threads)
+    result: dict = {"extract_ms": {}, "match_ms": {}, "match_keypoints": {}}
+    for width, height in SIZES:
+        image = cv2.resize(images[0], (width, height), interpolation=cv2.INTER_AREA)
+        for k in KEYPOINTS:
+            slow = name == "aliked" and width > 1000
+            ms = median_ms(lambda: backend.extract(image, k), max(3, runs // 2) if slow else runs)
+            result["extract_ms"][f"{width}x{height}@{k}"] = ms
+    wide = [cv2.resize(im, (1920, 480), interpolation=cv2.INTER_AREA) for im in images]
+    feats = [backend.extract(im, max(KEYPOINTS)) for im in wide]
+    for k in KEYPOINTS:
+        fa, fb = top(feats[0], k), top(feats[1], k)
+        ms = median_ms(lambda: backend.match(fa, (1920, 480), fb, (1920, 480)), runs)
+        result["match_ms"][f"{k}x{k}"] = ms
+        result["match_keypoints"][f"{k}x{k}"] = [len(fa), len(fb)]
+        result.setdefault("matches", {})[f"{k}x{k}"] = int(len(backend.match(fa, (1920, 480), fb, (1920, 480))[0]))
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=default_threads())
+    parser.add_argument("--backends", default="xfeat,aliked,sift,orb")
+    parser.add_argument("--runs", type=int, default=7)
+    args = parser.parse_args()
+    images, source = source_images()
+    out: dict = {"benchmark": "features", "threads": args.threads, "images": source, "runs": args.runs}
+    for name in args.backends.split(","):
+        try:
+            out[name] = bench_backend(name, images, args.threads, args.runs)
+        except ModelError as exc:
+            out[name] = {"skipped": str(exc)}
+        print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)
+    out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
