@@ -1,0 +1,214 @@
+"""The on-disk map database: round trip, lifting, covisibility, atomic writes, version and corruption checks.
+
+The map is a constructed street (two textured walls and a textured ground) projected at three poses with
+small faces, so a build takes a few seconds with OpenCV SIFT.
+"""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
+from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
+from app.features.classical import OpenCVBackend
+from app.io.types import PinholeCamera, PointCloud, Trajectory
+from app.projection import MapProjector
+from app.retrieval.query import preprocess_query
+from app.retrieval.retriever import Retriever
+from app.retrieval.windows import crop_window
+from app.storage.mapdb import FORMAT_VERSION, MapDatabase, build_map_database
+
+FACE = 96
+CONFIG = MapDatabaseConfig(
+    projection=ProjectionConfig(interval_m=1.0, radius_m=15.0, face_px=FACE),
+    retrieval=RetrievalConfig(vocabulary_size=8, kmeans_iterations=5, window_hfov_deg=76.0),
+    backend="sift",
+    max_keypoints_per_face=200,
+)
+
+
+def textured_street(seed: int = 0) -> PointCloud:
+    """Walls at y = +-4 m and ground at z = -1.7 m over x in [-8, 12] m, with blob textures."""
+    rng = np.random.default_rng(seed)
+    step = 0.06
+    s, h = np.meshgrid(np.arange(-8, 12, step), np.arange(-1.7, 2.0, step), indexing="ij")
+    gx, gy = np.meshgrid(np.arange(-8, 12, step), np.arange(-4, 4, step), indexing="ij")
+    walls = [np.column_stack([s.ravel(), np.full(s.size, y), h.ravel()]) for y in (-4.0, 4.0)]
+    ground = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.7)])
+    xyz = np.concatenate([*walls, ground])
+    centres = rng.uniform([-8, -4, -1.7], [12, 4, 2.0], size=(200, 3))
+    nearest, _ = cKDTree(centres).query(xyz)
+    texture = np.sin(1.7 * xyz[:, 0]) * np.cos(2.3 * xyz[:, 1] + 1.1 * xyz[:, 2]) + (nearest < 0.5)
+    return PointCloud(xyz, (texture - texture.min()).astype(np.float32), source="constructed street")
+
+
+def straight_trajectory(n: int = 3) -> Trajectory:
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = np.arange(n, dtype=np.float64)
+    return Trajectory(poses, source="constructed trajectory")
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return textured_street()
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory, cloud):
+    root = tmp_path_factory.mktemp("maps") / "street"
+    stages = []
+    db = build_map_database(
+        cloud,
+        straight_trajectory(),
+        root,
+        CONFIG,
+        progress=lambda s, f: stages.append((s, f)),
+        backend=OpenCVBackend("sift"),
+    )
+    return db, root, stages
+
+
+def test_round_trip_keeps_points_poses_panoramas_and_config(built, cloud):
+    _, root, _ = built
+    loaded = MapDatabase.load(root)
+    assert loaded.manifest["format_version"] == FORMAT_VERSION
+    assert loaded.n_panoramas == 3 and loaded.manifest["n_points"] == len(cloud)
+    assert loaded.config == CONFIG
+    assert loaded.manifest["backend"] == "sift"
+    np.testing.assert_array_equal(loaded.points_xyz, cloud.xyz)
+    np.testing.assert_allclose(loaded.panorama_poses[:, 0, 3], [0.0, 1.0, 2.0])
+    # The stored panorama is what the projector renders at that pose.
+    panorama = MapProjector(cloud, CONFIG.projection).project_panorama(loaded.panorama_poses[1])
+    np.testing.assert_array_equal(loaded.panorama_image(1), panorama.image)
+    np.testing.assert_array_equal(loaded.panorama_point_index(1), panorama.point_index)
+    assert loaded.panorama_image(0).shape == (FACE, 4 * FACE)
+    with pytest.raises(MapDatabaseError):
+        loaded.panorama_image(3)
+
+
+def test_face_features_lift_to_points_drawn_near_their_keypoints(built):
+    db, _, _ = built
+    radius = int(np.ceil(CONFIG.lift_radius_px))
+    n_features = 0
+    for k in range(db.n_panoramas):
+        index = db.panorama_point_index(k)
+        for face in range(4):
+            features, point_ids = db.face_features(k, face)
+            n_features += len(features)
+            assert len(point_ids) == len(features) and np.all(point_ids >= 0)
+            for (x, y), pid in zip(features.keypoints[:20], point_ids[:20], strict=True):
+                col, row = round(float(x)) + face * FACE, round(float(y))
+                patch = crop_window(
+                    index[max(row - radius, 0) : row + radius + 1], col - radius, 2 * radius + 1
+                )
+                assert pid in patch
+    assert n_features > 100
+
+
+def test_covisibility_counts_the_panoramas_that_see_each_point(built):
+    db, _, _ = built
+    expected = np.zeros(len(db.covisibility), np.int64)
+    for k in range(db.n_panoramas):
+        seen = np.zeros(len(expected), bool)
+        index = db.panorama_point_index(k)
+        seen[index[index >= 0]] = True
+        expected += seen
+    np.testing.assert_array_equal(db.covisibility, expected)
+    assert db.covisibility.max() == 3
+
+
+def test_progress_reports_every_stage_and_ends_done(built):
+    _, _, stages = built
+    names = [s for s, _ in stages]
+    assert names[-1] == "done" and stages[-1][1] == 1.0
+    assert [f for s, f in stages if s == "panoramas"] == pytest.approx([1 / 3, 2 / 3, 1.0])
+    assert {"retrieval_index", "writing"} <= set(names)
+
+
+def test_a_loaded_database_serves_retrieval(built):
+    db, _, _ = built
+    loaded = MapDatabase.load(db.root)
+    # A query that is panorama 2's front window, seen by a camera with the faces' angular resolution.
+    focal = 2 * FACE / np.pi
+    camera = PinholeCamera(FACE, FACE, focal, focal, FACE / 2 - 0.5, FACE / 2 - 0.5)
+    image = crop_window(loaded.panorama_image(2), -FACE // 2, FACE)
+    query = preprocess_query(image, camera, face_px=FACE, clahe=False)
+    result = Retriever(loaded, OpenCVBackend("sift")).retrieve(query)
+    assert result.ranked[0].panorama_id == 2
+    assert loaded.stored_window_index().geometry.width_px == result.geometry.width_px
+
+
+def test_failure_mid_build_leaves_no_directory(tmp_path, cloud):
+    def fail_on_second_panorama(stage, fraction):
+        if stage == "panoramas" and fraction > 0.5:
+            raise RuntimeError("simulated crash")
+
+    root = tmp_path / "broken"
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        build_map_database(
+            cloud, straight_trajectory(), root, CONFIG, fail_on_second_panorama, backend=OpenCVBackend("sift")
+        )
+    assert list(tmp_path.iterdir()) == []  # neither the map nor its temporary directory
+
+
+def test_existing_directory_needs_overwrite(tmp_path, cloud):
+    root = tmp_path / "map"
+    root.mkdir()
+    (root / "keep.txt").write_text("x")
+    with pytest.raises(MapDatabaseError, match="already exists"):
+        build_map_database(cloud, straight_trajectory(2), root, CONFIG, backend=OpenCVBackend("sift"))
+    db = build_map_database(
+        cloud, straight_trajectory(2), root, CONFIG, backend=OpenCVBackend("sift"), overwrite=True
+    )
+    assert db.n_panoramas == 2 and not (root / "keep.txt").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["map"]
+
+
+def _copy(root: Path, tmp_path: Path) -> Path:
+    import shutil
+
+    target = tmp_path / "copy"
+    shutil.copytree(root, target)
+    return target
+
+
+def test_unknown_version_missing_manifest_and_corrupt_files_are_rejected(built, tmp_path):
+    _, root, _ = built
+    copy = _copy(root, tmp_path)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps({**manifest, "format_version": FORMAT_VERSION + 1}))
+    with pytest.raises(MapDatabaseError, match="format_version"):
+        MapDatabase.load(copy)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    assert MapDatabase.load(copy).n_panoramas == 3
+    # Same size, one byte changed: only the checksum can tell.
+    path = copy / "points" / "covisibility.npy"
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(MapDatabaseError, match="checksum"):
+        MapDatabase.load(copy)
+    path.write_bytes(bytes(data[:-8]))
+    with pytest.raises(MapDatabaseError, match="bytes"):
+        MapDatabase.load(copy)
+    (copy / "manifest.json").unlink()
+    with pytest.raises(MapDatabaseError, match="manifest"):
+        MapDatabase.load(copy)
+    with pytest.raises(MapDatabaseError):
+        MapDatabase.load(tmp_path / "nowhere")
+
+
+def test_bad_inputs_are_typed_errors(tmp_path, cloud):
+    empty = PointCloud(np.zeros((0, 3)), np.zeros((0,), np.float32))
+    with pytest.raises(PointCloudError):
+        build_map_database(
+            empty, straight_trajectory(), tmp_path / "a", CONFIG, backend=OpenCVBackend("sift")
+        )
+    bad = straight_trajectory()
+    bad.poses[1, 0, 3] = np.nan
+    with pytest.raises(TrajectoryError):
+        build_map_database(cloud, bad, tmp_path / "b", CONFIG, backend=OpenCVBackend("sift"))
+    assert list(tmp_path.iterdir()) == []
