@@ -1,0 +1,89 @@
+"""Render-to-query from a perturbed start on a render-vs-render pair (the method's assumption holds exactly):
+the iteration must converge to the true pose and stop once the pose no longer moves."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from pose_scenes import street_cloud
+from scipy.spatial.transform import Rotation
+
+from app.config import LocalizationConfig
+from app.features.classical import OpenCVBackend
+from app.geometry import make_pose, pose_error
+from app.io.types import PinholeCamera
+from app.localization.matching import MatchImage
+from app.localization.pipeline import FineTrace
+from app.localization.render_to_query import QueryRenderView, render_to_query
+from app.projection.panorama import MapProjector
+
+CAMERA = PinholeCamera(width=640, height=240, fx=320.0, fy=320.0, cx=319.5, cy=119.5)
+R_MAP_CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # level, looking along +x
+
+
+@dataclass
+class _Points:
+    """Every map point visible everywhere: the covisibility filter keeps all of them."""
+
+    points_xyz: np.ndarray
+    covisibility: np.ndarray
+    n_panoramas: int = 1
+
+
+@pytest.fixture(scope="module")
+def street():
+    cloud = street_cloud(length_m=40.0, half_width_m=6.0)
+    projector = MapProjector(cloud)
+    truth = make_pose(R_MAP_CAMERA, np.array([-10.0, 0.5, 1.65]))
+    query = projector.render_perspective(truth, CAMERA).image
+    points = _Points(cloud.xyz, np.ones(len(cloud), np.int32))
+    return projector, points, truth, query
+
+
+def _start(truth: np.ndarray, shift_m: tuple[float, float, float], yaw_deg: float) -> np.ndarray:
+    start = truth.copy()
+    start[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix() @ truth[:3, :3]
+    start[:3, 3] += shift_m
+    return start
+
+
+def test_render_to_query_converges_from_a_perturbed_start(street):
+    projector, points, truth, query = street
+    start = _start(truth, (1.0, -0.4, 0.1), 5.0)
+    trace = FineTrace()
+    result = render_to_query(MatchImage.at_scale(query, 1.0), CAMERA, start, projector, points,
+                             OpenCVBackend("sift"), LocalizationConfig(), rounds=4, trace=trace)
+    assert result.localized, result.reason
+    error_m, error_deg = pose_error(result.T_map_camera, truth)
+    assert error_m < 0.05 and error_deg < 0.2, (error_m, error_deg)
+    # It iterated (more than one render), and stopped either at the round limit or because it converged.
+    assert 2 <= len(trace.rounds) <= 4
+    poses = [p.T_map_camera for p in trace.pnp if p.success]
+    if len(trace.rounds) < 4:
+        moved_m, moved_deg = pose_error(poses[-1], poses[-2])
+        assert moved_m < 0.01 and moved_deg < 0.05
+
+
+def test_a_render_at_half_resolution_keeps_pixels_and_points_consistent(street):
+    projector, points, truth, _ = street
+    view = QueryRenderView(projector, CAMERA, working_scale=0.5, start_pose=truth, render_scale=0.5)
+    image = view.for_candidate(None)
+    assert image.image.shape == (120, 320) and image.point_index.shape == (120, 320)
+    assert image.working_scale == pytest.approx(1.0)
+    # A valid pixel's map point projects (with the half-resolution intrinsics) onto that pixel.
+    ys, xs = np.nonzero(image.point_index >= 0)
+    pick = np.linspace(0, len(xs) - 1, 200).astype(int)
+    xyz = points.points_xyz[image.point_index[ys[pick], xs[pick]]]
+    cam = view.render_camera
+    in_camera = (xyz - truth[:3, 3]) @ truth[:3, :3]
+    u = in_camera[:, 0] / in_camera[:, 2] * cam.fx + cam.cx
+    v = in_camera[:, 1] / in_camera[:, 2] * cam.fy + cam.cy
+    # Within the largest splat radius (ProjectionConfig.splat_max_px = 4) of the pixel.
+    assert np.all(np.hypot(u - xs[pick], v - ys[pick]) <= 4.5)
+
+
+def test_without_a_start_pose_there_is_nothing_to_match(street):
+    projector = street[0]
+    assert QueryRenderView(projector, CAMERA, working_scale=1.0).for_candidate(None) is None
