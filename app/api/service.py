@@ -138,6 +138,11 @@ class Service:
 
 
 def _set_threads(threads: int) -> None:
+    """OpenCV and FAISS (OpenMP) thread pools. FAISS left at its default spins one OpenMP thread per core in
+    every call; with several requests and the ingest running at once that oversubscribes the cores badly
+    (k-means of a small map's vocabulary: 12 s instead of under 1 s on 2 busy cores)."""
     import cv2
+    import faiss
 
     cv2.setNumThreads(threads)
+    faiss.omp_set_num_threads(threads)

@@ -43,8 +43,6 @@ log = logging.getLogger(__name__)
 
 UPLOAD_DIR, DATABASE_DIR, PREVIEW_DIR = "upload", "db", "panoramas"
 PROGRESS_WRITE_INTERVAL_S = 0.25
-# Share of the job's progress bar given to build_map_database; the rest is previews + file hashing.
-BUILD_SHARE = 0.9
 
 # Shortcut keys of the `params` JSON and where they go in MapDatabaseConfig.
 _SHORTCUTS = {
@@ -187,21 +185,39 @@ def _extent(points_xyz: np.ndarray) -> dict:
     return {"min": points_xyz.min(axis=0).round(3).tolist(), "max": points_xyz.max(axis=0).round(3).tolist()}
 
 
+# Where each stage's own 0..1 fraction lands on the job's progress bar. The first group are the stages that
+# build_map_database reports (its fraction is per stage); the rest are the worker's own. A stage not listed
+# keeps the bar where it is (shown by name only), so the bar never goes backwards.
+STAGE_SPANS: dict[str, tuple[float, float]] = {
+    "reading upload": (0.0, 0.02),
+    "sampling": (0.02, 0.03),
+    "panoramas": (0.03, 0.75),
+    "retrieval_index": (0.75, 0.85),
+    "writing": (0.85, 0.9),
+    "done": (0.9, 0.9),
+    "previews": (0.9, 0.97),
+    "checksums": (0.97, 1.0),
+}
+
+
 class _Progress:
-    """build_map_database's progress callback: throttled writes to the job row, stop check."""
+    """build_map_database's progress callback: stage fraction -> monotonic job progress, throttled writes
+    to the job row, and the stop check (raising IngestStopped aborts the build, which cleans its staging)."""
 
     def __init__(self, repository: Repository, job_id: str, stop: threading.Event) -> None:
         self._repository, self._job_id, self._stop = repository, job_id, stop
         self._last_stage: str | None = None
         self._last_write = 0.0
+        self.value = 0.0
 
-    def __call__(self, stage: str, fraction: float, share: tuple[float, float] = (0.0, BUILD_SHARE)) -> None:
+    def __call__(self, stage: str, fraction: float) -> None:
         if self._stop.is_set():
             raise IngestStopped("the service stopped during the ingest")
+        low, high = STAGE_SPANS.get(stage, (self.value, self.value))
+        self.value = max(self.value, low + (high - low) * min(max(float(fraction), 0.0), 1.0))
         now = time.monotonic()
         if stage != self._last_stage or now - self._last_write >= PROGRESS_WRITE_INTERVAL_S:
-            low, high = share
-            self._repository.update_progress(self._job_id, stage, low + (high - low) * float(fraction))
+            self._repository.update_progress(self._job_id, stage, self.value)
             self._last_stage, self._last_write = stage, now
 
 
@@ -298,10 +314,12 @@ class IngestWorker:
         job_id, map_id = request.job_id, request.map_id
         progress = _Progress(self.repository, job_id, self._stop)
         config = map_config_from_params(request.params, request.default_backend)
-        progress("reading upload", 0.0, (0.0, 0.0))
+        progress("reading upload", 0.0)
         cloud = read_point_cloud(request.cloud_path)
         trajectory = read_trajectory(request.trajectory_path)
-        check_trajectory_fits_cloud(trajectory, cloud)  # another frame or unit: fail now, not with empty panoramas
+        check_trajectory_fits_cloud(
+            trajectory, cloud
+        )  # another frame or unit: fail now, not with empty panoramas
         from app.storage.mapdb import build_map_database
 
         map_dir = self.map_dir(map_id)
@@ -311,7 +329,7 @@ class IngestWorker:
         preview_dir.mkdir(parents=True, exist_ok=True)
         panoramas = []
         for k in range(database.n_panoramas):
-            progress("previews", k / max(database.n_panoramas, 1), (BUILD_SHARE, 0.97))
+            progress("previews", k / max(database.n_panoramas, 1))
             relative = f"{PREVIEW_DIR}/{k:05d}.png"
             write_png_atomic(map_dir / relative, database.panorama_image(k))
             pose = database.panorama_poses[k]
@@ -320,7 +338,7 @@ class IngestWorker:
                     k, tuple(pose[:3, 3].tolist()), tuple(quaternion_xyzw(pose).tolist()), relative
                 )
             )
-        progress("checksums", 0.0, (0.97, 1.0))
+        progress("checksums", 0.0)
         files = list_map_files(map_dir)
         summary = IngestSummary(
             n_points=int(database.points_xyz.shape[0]),
@@ -337,10 +355,10 @@ class IngestWorker:
 
     def _fail(self, job_id: str, map_id: str, message: str) -> None:
         log.warning("ingest job %s (map %s) failed: %s", job_id, map_id, message)
-        try:
-            self.repository.fail_job(job_id, message)
-        finally:
-            self._remove_map_dir(map_id)
+        # Files first: once a client sees "failed" nothing of the map is left on disk. A crash in between
+        # leaves the job running in the database, which the next start-up recovers.
+        self._remove_map_dir(map_id)
+        self.repository.fail_job(job_id, message)
 
     def _remove_map_dir(self, map_id: str) -> None:
         shutil.rmtree(self.map_dir(map_id), ignore_errors=True)

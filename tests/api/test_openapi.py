@@ -1,0 +1,35 @@
+"""openapi/openapi.json is what the app generates (regenerate with `lidar-reloc openapi`)."""
+
+from __future__ import annotations
+
+import json
+
+from app.api.commands import DEFAULT_OPENAPI_PATH, render_openapi
+
+
+def test_openapi_file_is_up_to_date():
+    assert DEFAULT_OPENAPI_PATH.is_file(), "openapi/openapi.json missing: run `lidar-reloc openapi`"
+    assert DEFAULT_OPENAPI_PATH.read_text() == render_openapi(), (
+        "openapi/openapi.json is stale: run `lidar-reloc openapi`"
+    )
+
+
+def test_openapi_documents_every_route_with_its_errors():
+    document = json.loads(DEFAULT_OPENAPI_PATH.read_text())
+    paths = document["paths"]
+    assert set(paths) == {
+        "/v1/maps",
+        "/v1/maps/{map_id}",
+        "/v1/maps/{map_id}/panoramas/{index}.png",
+        "/v1/jobs/{job_id}",
+        "/v1/maps/{map_id}/relocalize",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+    }
+    relocalize = paths["/v1/maps/{map_id}/relocalize"]["post"]
+    assert {"200", "401", "403", "404", "409", "413", "422", "503"} <= set(relocalize["responses"])
+    assert "multipart/form-data" in relocalize["requestBody"]["content"]
+    assert paths["/v1/maps"]["post"]["responses"].keys() >= {"202", "413", "422"}
+    assert "HTTPBearer" in document["components"]["securitySchemes"]
+    assert document["components"]["schemas"]["ErrorBody"]["required"] == ["code", "message"]

@@ -1,0 +1,146 @@
+"""End to end through HTTP against a real server: the ingested map, relocalization against ground truth,
+priors and options, 16 concurrent requests under back-pressure, metrics."""
+
+from __future__ import annotations
+
+import threading
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from conftest import MAX_ROTATION_ERROR_DEG, MAX_TRANSLATION_ERROR_M
+from service_server import ROBOT_KEY
+from service_street import QUERY_CAMERA
+
+from app.client import LidarRelocClient, ServiceError
+from app.geometry import pose_error, pose_from_quaternion
+
+
+def test_ingest_job_reported_progress_and_the_map_holds_what_was_built(seed_map, operator):
+    job, info = seed_map.job, seed_map.info
+    assert (job.state, job.progress, job.message) == ("succeeded", 1.0, None)
+    assert job.started_at is not None and job.finished_at >= job.started_at
+    progress = [p for state, _stage, p in seed_map.progress_seen if state == "running"]
+    assert progress == sorted(progress)  # never goes backwards
+    assert info.status == "ready" and info.backend == "sift" and info.params["interval_m"] == 2.0
+    assert info.n_panoramas == 15  # 28 m every 2 m
+    assert info.n_points > 100_000
+    assert info.extent.min[2] == pytest.approx(0.0, abs=0.05) and info.extent.max[2] > 4.5
+    assert info.job_id == job.id
+    png = operator.panorama_png(seed_map.map_id, 3)
+    panorama = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert panorama.shape == (320, 4 * 320) and panorama.std() > 10
+    assert [m.id for m in operator.list_maps()] == [seed_map.map_id]
+
+
+def test_relocalize_matches_ground_truth(served, robot, queries):
+    _server, seed = served
+    for png, truth in queries:
+        result = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+        assert result.status == "localized", result
+        assert result.reason is None and result.pose.frame_id == seed.map_id
+        estimate = result.T_map_camera()
+        t_err, r_err = pose_error(estimate, truth)
+        assert t_err < MAX_TRANSLATION_ERROR_M and r_err < MAX_ROTATION_ERROR_DEG, (t_err, r_err)
+        # position + quaternion say the same as the matrix
+        np.testing.assert_allclose(
+            pose_from_quaternion(result.pose.position, result.pose.orientation_xyzw), estimate, atol=1e-9
+        )
+        assert (
+            result.inliers >= 20
+            and 0 < result.inlier_ratio <= 1
+            and result.n_correspondences >= result.inliers
+        )
+        assert result.reprojection_error_px is not None and result.reprojection_error_px < 3.0
+        assert result.candidates and all(
+            0 <= c.panorama_id < seed.info.n_panoramas for c in result.candidates
+        )
+        if result.covariance is not None:
+            covariance = np.asarray(result.covariance)
+            assert covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(covariance) > -1e-12)
+        for stage in ("decode", "queue", "request_total"):
+            assert result.timings_ms[stage] >= 0
+
+
+def test_prior_restricts_retrieval(served, robot, queries):
+    _server, seed = served
+    png, truth = queries[1]
+    near = robot.relocalize(
+        seed.map_id, png, QUERY_CAMERA, prior={"position": truth[:3, 3].tolist(), "radius_m": 6.0}
+    )
+    assert near.status == "localized"
+    assert all(np.linalg.norm(np.asarray(c.position) - truth[:3, 3]) <= 6.0 + 1e-6 for c in near.candidates)
+    far = robot.relocalize(
+        seed.map_id, png, QUERY_CAMERA, prior={"position": [500.0, 500.0, 0.0], "radius_m": 5.0}
+    )
+    assert (far.status, far.reason, far.pose) == ("not_localized", "no_candidate", None)
+    few = robot.relocalize(seed.map_id, png, QUERY_CAMERA, top_k=3, top_k_prime=1)
+    assert len(few.candidates) <= 3
+
+
+def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
+    server, seed = served
+    answers: list[tuple[int, dict, dict]] = []
+    lock = threading.Lock()
+    start = threading.Barrier(16)
+
+    def one(i: int) -> None:
+        png, truth = queries[i % len(queries)]
+        start.wait()
+        response = httpx.post(
+            f"{server.url}/v1/maps/{seed.map_id}/relocalize",
+            headers={"Authorization": f"Bearer {ROBOT_KEY}"},
+            files={"image": ("q.png", png)},
+            data={"camera": '{"width": 640, "height": 360, "fx": 420, "fy": 420, "cx": 320, "cy": 180}'},
+            timeout=120,
+        )
+        with lock:
+            answers.append(
+                (response.status_code, dict(response.headers), {"body": response.json(), "truth": truth})
+            )
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(16)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(180)
+    assert len(answers) == 16
+    statuses = sorted(status for status, _h, _b in answers)
+    assert set(statuses) <= {200, 503}, statuses
+    assert statuses.count(200) >= 2  # at least the slots that were free got served
+    for status, headers, payload in answers:
+        if status == 503:
+            assert payload["body"]["code"] == "overloaded" and int(headers["retry-after"]) >= 1
+            continue
+        body = payload["body"]
+        assert body["status"] == "localized"
+        t_err, r_err = pose_error(np.asarray(body["pose"]["T_map_camera"]), payload["truth"])
+        assert t_err < MAX_TRANSLATION_ERROR_M and r_err < MAX_ROTATION_ERROR_DEG
+
+
+def test_metrics_count_requests_outcomes_and_maps(served, robot):
+    text = robot.metrics()
+    assert (
+        'lidar_reloc_http_requests_total{method="POST",route="/v1/maps/{map_id}/relocalize",status="200"}'
+        in text
+    )
+    assert 'lidar_reloc_relocalizations_total{reason="",status="localized"}' in text
+    assert 'lidar_reloc_relocalizations_total{reason="no_candidate",status="not_localized"}' in text
+    assert 'lidar_reloc_relocalization_stage_seconds_bucket{le="+Inf",stage="decode"}' in text
+    assert 'lidar_reloc_ingest_jobs{state="succeeded"} 1.0' in text
+    assert 'lidar_reloc_maps{status="ready"} 1.0' in text
+    assert "lidar_reloc_maps_loaded 1.0" in text
+    assert "lidar_reloc_relocalizations_rejected_total" in text
+
+
+def test_readiness_reports_database_and_backend(robot):
+    readiness = robot.readiness()
+    assert readiness.ready and readiness.checks == {"database": "ok", "feature_backend": "ok"}
+
+
+def test_client_raises_service_error_with_code(served):
+    server, _seed = served
+    with LidarRelocClient(server.url, "wrong-key-wrong-key") as client, pytest.raises(ServiceError) as error:
+        client.list_maps()
+    assert (error.value.status, error.value.code) == (401, "unauthorized")

@@ -1,0 +1,291 @@
+"""Every bad request gets its 4xx with a JSON {code, message}, and leaves the database, the files and the
+other maps exactly as they were. Runs against a real server (uvicorn subprocess) with small limits."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zlib
+
+import httpx
+import numpy as np
+import pytest
+from conftest import copy_data_dir
+from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
+
+from app.client import LidarRelocClient, ServiceError, encode_png
+
+MAX_IMAGE_BYTES = 1_000_000
+MAX_IMAGE_PIXELS = 2_000_000
+MAX_CLOUD_BYTES = 1_000_000
+CAMERA = {"width": 640, "height": 360, "fx": 420.0, "fy": 420.0, "cx": 320.0, "cy": 180.0}
+
+
+@pytest.fixture(scope="module")
+def served(seed_map, tmp_path_factory):
+    data_dir = copy_data_dir(seed_map, tmp_path_factory.mktemp("validation"))
+    env = service_env(
+        max_image_bytes=MAX_IMAGE_BYTES, max_image_pixels=MAX_IMAGE_PIXELS, max_cloud_bytes=MAX_CLOUD_BYTES
+    )
+    server = ServerProcess(data_dir, env).start()
+    yield server, seed_map
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def query_png(queries) -> bytes:
+    return queries[1][0]
+
+
+@pytest.fixture(scope="module")
+def before(served, query_png):
+    """What the service holds and answers before any bad request (compared at the end)."""
+    server, seed = served
+    with LidarRelocClient(server.url, ROBOT_KEY) as client:
+        maps = [(m.id, m.status, m.n_points, m.n_panoramas) for m in client.list_maps()]
+        result = client.relocalize(seed.map_id, query_png, CAMERA)
+    assert result.status == "localized"
+    return maps, result
+
+
+def _post(server, path: str, key: str | None = ROBOT_KEY, **kwargs) -> httpx.Response:
+    headers = {"Authorization": f"Bearer {key}"} if key else {}
+    return httpx.post(f"{server.url}{path}", headers=headers, timeout=60, **kwargs)
+
+
+def _assert_error(response: httpx.Response, status: int, code: str, *words: str) -> None:
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert set(body) == {"code", "message"}
+    assert body["code"] == code, body
+    for word in words:
+        assert word in body["message"], body
+
+
+def _png_header_only(width: int, height: int) -> bytes:
+    """A PNG whose header claims width x height but that holds almost no data (a decompression bomb's shape)."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + chunk(b"IEND", b"")
+    )
+
+
+# --- auth --------------------------------------------------------------------------------------------------
+def test_auth_missing_wrong_and_insufficient_keys(served, before, street_files):
+    server, seed = served
+    no_key = httpx.get(f"{server.url}/v1/maps")
+    _assert_error(no_key, 401, "unauthorized", "Bearer")
+    assert no_key.headers["www-authenticate"] == "Bearer"
+    _assert_error(
+        httpx.get(f"{server.url}/v1/maps", headers={"Authorization": "Bearer not-a-key"}), 401, "unauthorized"
+    )
+    _assert_error(
+        httpx.get(f"{server.url}/v1/maps", headers={"Authorization": f"Basic {ROBOT_KEY}"}),
+        401,
+        "unauthorized",
+    )
+    files = {
+        "cloud": ("c.pcd", street_files[0].read_bytes()),
+        "trajectory": ("t.tum", street_files[1].read_bytes()),
+    }
+    _assert_error(
+        _post(server, "/v1/maps", ROBOT_KEY, files=files, data={"name": "x"}), 403, "forbidden", "operator"
+    )
+    robot_delete = httpx.delete(
+        f"{server.url}/v1/maps/{seed.map_id}", headers={"Authorization": f"Bearer {ROBOT_KEY}"}
+    )
+    _assert_error(robot_delete, 403, "forbidden")
+    _assert_error(_post(server, f"/v1/maps/{seed.map_id}/relocalize", None), 401, "unauthorized")
+    # Read routes take either role; the probes take none.
+    for key in (ROBOT_KEY, OPERATOR_KEY):
+        assert (
+            httpx.get(
+                f"{server.url}/v1/maps/{seed.map_id}", headers={"Authorization": f"Bearer {key}"}
+            ).status_code
+            == 200
+        )
+    for path in ("/healthz", "/readyz", "/metrics"):
+        assert httpx.get(f"{server.url}{path}").status_code == 200
+
+
+def test_operator_key_may_relocalize(served, before, query_png):
+    server, seed = served
+    with LidarRelocClient(server.url, OPERATOR_KEY) as client:
+        assert client.relocalize(seed.map_id, query_png, CAMERA).status == "localized"
+
+
+# --- relocalize inputs -------------------------------------------------------------------------------------
+def test_image_limits_answer_413(served, before):
+    server, seed = served
+    path = f"/v1/maps/{seed.map_id}/relocalize"
+    big = np.random.default_rng(0).integers(0, 256, size=(900, 900), dtype=np.uint8)  # noise: PNG ~ 0.8 MB+
+    big_png = encode_png(np.tile(big, (1, 2)))
+    assert len(big_png) > MAX_IMAGE_BYTES
+    over = _post(server, path, files={"image": ("q.png", big_png)}, data={"camera": json.dumps(CAMERA)})
+    _assert_error(over, 413, "payload_too_large", "bytes")
+    bomb = _png_header_only(3000, 3000)  # 9 MP claimed, ~100 bytes sent
+    camera = {**CAMERA, "width": 3000, "height": 3000, "cx": 1500.0, "cy": 1500.0}
+    _assert_error(
+        _post(server, path, files={"image": ("q.png", bomb)}, data={"camera": json.dumps(camera)}),
+        413,
+        "payload_too_large",
+        "pixels",
+    )
+    way_over = b"\0" * (MAX_IMAGE_BYTES + (2 << 20))  # beyond the whole-body cap: refused before parsing
+    _assert_error(
+        _post(server, path, files={"image": ("q.png", way_over)}, data={"camera": json.dumps(CAMERA)}),
+        413,
+        "payload_too_large",
+    )
+
+
+@pytest.mark.parametrize(
+    ("image", "camera", "code", "words"),
+    [
+        (b"definitely not an image", CAMERA, "invalid_image", ["PNG or JPEG"]),
+        (b"GIF89a" + b"\0" * 64, CAMERA, "invalid_image", []),
+        ("truncated", CAMERA, "invalid_image", ["corrupt"]),
+        ("query", None, "invalid_request", ["camera"]),
+        ("query", "{not json", "invalid_request", ["camera", "JSON"]),
+        ("query", {**CAMERA, "fx": float("nan")}, "invalid_camera", ["camera.fx"]),
+        ("query", {**CAMERA, "fy": float("inf")}, "invalid_camera", ["camera.fy"]),
+        ("query", {**CAMERA, "fx": -420.0}, "invalid_camera", ["camera.fx"]),
+        ("query", {**CAMERA, "width": 0}, "invalid_camera", ["camera.width"]),
+        ("query", {**CAMERA, "width": 641}, "invalid_camera", ["641x360", "640x360"]),
+        ("query", {**CAMERA, "cx": 900.0}, "invalid_camera", ["principal point"]),
+        ("query", {**CAMERA, "distortion": [0.1, 0.0, 0.0]}, "invalid_camera", ["distortion"]),
+        ("query", {**CAMERA, "focal": 1.0}, "invalid_camera", ["focal"]),
+    ],
+)
+def test_bad_image_or_camera_answers_422(served, before, query_png, image, camera, code, words):
+    server, seed = served
+    payload = {"query": query_png, "truncated": query_png[: len(query_png) // 3]}.get(image, image)
+    data = {} if camera is None else {"camera": camera if isinstance(camera, str) else json.dumps(camera)}
+    response = _post(
+        server, f"/v1/maps/{seed.map_id}/relocalize", files={"image": ("q.png", payload)}, data=data
+    )
+    _assert_error(response, 422, code, *words)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("prior", {"position": [1.0, 2.0], "radius_m": 5.0}, ["prior.position"]),
+        ("prior", {"position": [1.0, 2.0, 0.0], "radius_m": -5.0}, ["prior.radius_m"]),
+        ("prior", {"position": [1.0, 2.0, 0.0], "radius_m": 5.0, "heading_tolerance_deg": 500}, ["heading"]),
+        ("options", {"top_k": 0}, ["options.top_k"]),
+        ("options", {"top_k_prime": "many"}, ["options.top_k_prime"]),
+        ("options", {"speed": "fast"}, ["speed"]),
+    ],
+)
+def test_bad_prior_or_options_answer_422(served, before, query_png, field, value, words):
+    server, seed = served
+    data = {"camera": json.dumps(CAMERA), field: json.dumps(value)}
+    response = _post(
+        server, f"/v1/maps/{seed.map_id}/relocalize", files={"image": ("q.png", query_png)}, data=data
+    )
+    _assert_error(response, 422, "invalid_request", *words)
+
+
+def test_unknown_ids_answer_404(served, before, query_png):
+    server, seed = served
+    headers = {"Authorization": f"Bearer {OPERATOR_KEY}"}
+    files, data = {"image": ("q.png", query_png)}, {"camera": json.dumps(CAMERA)}
+    _assert_error(
+        _post(server, "/v1/maps/nope/relocalize", files=files, data=data), 404, "map_not_found", "nope"
+    )
+    _assert_error(httpx.get(f"{server.url}/v1/maps/nope", headers=headers), 404, "map_not_found")
+    _assert_error(httpx.delete(f"{server.url}/v1/maps/nope", headers=headers), 404, "map_not_found")
+    _assert_error(
+        httpx.get(f"{server.url}/v1/maps/nope/panoramas/0.png", headers=headers), 404, "map_not_found"
+    )
+    _assert_error(httpx.get(f"{server.url}/v1/jobs/nope", headers=headers), 404, "job_not_found")
+    n = seed.info.n_panoramas
+    _assert_error(
+        httpx.get(f"{server.url}/v1/maps/{seed.map_id}/panoramas/{n}.png", headers=headers),
+        404,
+        "panorama_not_found",
+    )
+    _assert_error(httpx.get(f"{server.url}/v1/nothing-here", headers=headers), 404, "not_found")
+
+
+# --- map uploads -------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("parts", "status", "code", "words"),
+    [
+        ({"params": "{oops"}, 422, "invalid_request", ["params", "JSON"]),
+        ({"params": "[1, 2]"}, 422, "invalid_request", ["params", "object"]),
+        ({"params": json.dumps({"interval": 1.0})}, 422, "invalid_params", ["interval"]),
+        ({"params": json.dumps({"face_px": 8})}, 422, "invalid_params", ["face_px"]),
+        (
+            {"params": json.dumps({"projection": {"splat_max_px": "big"}})},
+            422,
+            "invalid_params",
+            ["splat_max_px"],
+        ),
+        ({"params": json.dumps({"backend": "magic"})}, 422, "invalid_params", ["backend"]),
+        ({"cloud_name": "cloud.xyz"}, 422, "invalid_point_cloud", [".xyz"]),
+        ({"trajectory": b"1 2 3\n4 5 6\n"}, 422, "invalid_trajectory", ["trajectory", "columns"]),
+        ({"trajectory": b"0 0 0 0 0 0 0 5\n"}, 422, "invalid_trajectory", ["trajectory"]),
+        ({"name": ""}, 422, "invalid_request", ["name"]),
+        ({"cloud": b""}, 422, "invalid_request", ["cloud", "empty"]),
+        ({"cloud": b"\0" * (MAX_CLOUD_BYTES + 1000)}, 413, "payload_too_large", ["cloud"]),
+        ({"cloud": b"\0" * (MAX_CLOUD_BYTES + (60 << 20))}, 413, "payload_too_large", []),
+    ],
+)
+def test_bad_map_uploads_answer_4xx_and_leave_nothing(
+    served, before, street_files, parts, status, code, words
+):
+    server, _seed = served
+    cloud = parts.get("cloud", b"\0" * 1000)
+    trajectory = parts.get("trajectory", street_files[1].read_bytes())
+    files = {"cloud": (parts.get("cloud_name", "cloud.npy"), cloud), "trajectory": ("t.tum", trajectory)}
+    data = {"name": parts.get("name", "bad"), **({"params": parts["params"]} if "params" in parts else {})}
+    response = _post(server, "/v1/maps", OPERATOR_KEY, files=files, data=data)
+    _assert_error(response, status, code, *words)
+    assert sorted(p.name for p in (server.data_dir / "maps").iterdir()) == [_seed.map_id]
+
+
+def test_map_whose_ingest_fails_is_never_served(served, before, street_files, query_png, tmp_path):
+    server, _seed = served
+    bad_cloud = tmp_path / "broken.npy"
+    np.save(bad_cloud, np.full((500, 4), np.nan, dtype=np.float32))  # a readable file of unusable points
+    with LidarRelocClient(server.url, OPERATOR_KEY) as client:
+        created = client.create_map(bad_cloud, street_files[1], name="broken")
+        with pytest.raises(ServiceError) as failure:
+            client.wait_for_job(created.job_id, timeout_s=60)
+        assert "invalid_point_cloud" in failure.value.message and "NaN" in failure.value.message
+        assert "/" not in failure.value.message.split(":")[1]  # no server paths in what clients see
+        info = client.get_map(created.map_id)
+        assert info.status == "failed" and info.n_panoramas is None
+        with pytest.raises(ServiceError) as refused:
+            client.relocalize(created.map_id, query_png, CAMERA)
+        assert (refused.value.status, refused.value.code) == (409, "map_not_ready")
+        with pytest.raises(ServiceError) as no_png:
+            client.panorama_png(created.map_id, 0)
+        assert no_png.value.status == 409
+        assert not (server.data_dir / "maps" / created.map_id).exists()
+        client.delete_map(created.map_id)
+        with pytest.raises(ServiceError) as gone:
+            client.get_map(created.map_id)
+        assert gone.value.status == 404
+
+
+def test_bad_requests_left_everything_as_it_was(served, before, query_png):
+    """Runs last in this module: the same maps, no stray files, the same answer as before."""
+    server, seed = served
+    maps_before, result_before = before
+    with LidarRelocClient(server.url, ROBOT_KEY) as client:
+        maps_after = [(m.id, m.status, m.n_points, m.n_panoramas) for m in client.list_maps()]
+        result_after = client.relocalize(seed.map_id, query_png, CAMERA)
+    assert maps_after == maps_before
+    assert sorted(p.name for p in (server.data_dir / "maps").iterdir()) == [seed.map_id]
+    assert result_after.status == "localized"
+    np.testing.assert_allclose(result_after.T_map_camera(), result_before.T_map_camera(), atol=1e-9)
