@@ -84,9 +84,15 @@ def scene():
     return ConstructedMap(keypoints, poses, CONFIG), query, features, int(inside.sum())
 
 
+_RETRIEVERS: dict = {}
+
+
 def retrieve(scene, config=CONFIG, **kwargs):
+    """One Retriever per config for the module (its vocabulary and window index are built once)."""
     source, query, features, _ = scene
-    return Retriever(source, FixedFeatures(features), config).retrieve(query, **kwargs)
+    if config not in _RETRIEVERS:
+        _RETRIEVERS[config] = Retriever(source, FixedFeatures(features), config)
+    return _RETRIEVERS[config].retrieve(query, **kwargs)
 
 
 def test_best_panorama_and_window_are_the_ones_the_query_saw(scene):
