@@ -54,10 +54,14 @@ class ProjectionConfig:
 class LocalizationConfig:
     """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
 
-    max_keypoints: int = 2048
+    max_keypoints: int = 1024  # stage 1, per image (the query reuses retrieval's features when it can)
+    crop_max_keypoints: int = 1024  # stage 2, per crop
     # Which map image the query is matched against: "panorama" (the retrieved HEC window) or "render"
     # (a perspective render of the map at the current estimate with the query intrinsics).
     map_view: str = "panorama"
+    # Panorama windows keep the rows within the query's vertical field of view plus this margin (the camera
+    # is assumed roughly level, as retrieval does); None keeps the whole face height.
+    window_elevation_margin_deg: float | None = 10.0
     render_rounds: int = 1  # "render" only: render, match, PnP, re-render at the new estimate, ...
     # Two-stage matching: DBSCAN over the stage-1 matches' joint (query x, y, map x, y) positions in
     # working-resolution pixels; a pair whose largest cluster is smaller than min_cluster_matches is dropped.

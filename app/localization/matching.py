@@ -208,8 +208,8 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     query_crop = make_crop(query.full, query_box, zoom * q_scale.mean())
     view_crop = make_crop(view.full, view_box, zoom * m_scale.mean())
     q_crop, m_crop, crop_scores = match_features(
-        backend, backend.extract(query_crop.image, config.max_keypoints), query_crop.image,
-        backend.extract(view_crop.image, config.max_keypoints), view_crop.image,
+        backend, backend.extract(query_crop.image, config.crop_max_keypoints), query_crop.image,
+        backend.extract(view_crop.image, config.crop_max_keypoints), view_crop.image,
     )
     stage2 = Matches(query_crop.to_full(q_crop), view_crop.to_full(m_crop), crop_scores,
                      np.full(len(crop_scores), 2, np.int8))

@@ -19,6 +19,7 @@ from typing import Protocol
 import numpy as np
 
 from app.config import LocalizationConfig, RetrievalConfig
+from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend
 from app.geometry import pose_error
 from app.io.types import PinholeCamera
@@ -27,6 +28,7 @@ from app.localization.matching import Matches, MatchImage, two_stage_match
 from app.localization.pnp import MIN_CORRESPONDENCES, PnPResult, estimate_pose, validate_camera
 from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 from app.localization.views import MapView, PanoramaWindowView, PerspectiveRenderView, Refiner, ViewImage
+from app.retrieval.windows import camera_elevation_band_deg
 
 MAP_VIEWS = ("panorama", "render")
 CONVERGED_M, CONVERGED_DEG = 0.01, 0.05  # render rounds stop when the pose moves less than this
@@ -204,25 +206,28 @@ class Relocalizer:
     """Relocalizes camera images in one map database.
 
     backend: the feature backend the map database was built with (retrieval compares its descriptors), by
-    name or instance; matcher: the backend of the fine stage (default: the same); refiner: an optional final
-    step. relocalize() is safe to call from several threads at once."""
+    name or instance; None (default) takes the database's own (``manifest["backend"]``, "xfeat" unless the
+    map was built otherwise); another name raises MapDatabaseError. matcher: the backend of the fine stage
+    (default: the same); refiner: an optional final step (views.Refiner). relocalize() is safe to call from
+    several threads at once."""
 
-    def __init__(self, db, backend: FeatureBackend | str = "xfeat", config: LocalizationConfig | None = None,
+    def __init__(self, db, backend: FeatureBackend | str | None = None, config: LocalizationConfig | None = None,
                  retrieval_config: RetrievalConfig | None = None, matcher: FeatureBackend | None = None,
                  refiner: Refiner | None = None) -> None:
+        from app.features import get_backend
         from app.retrieval.retriever import Retriever
 
-        if isinstance(backend, str):
-            from app.features import get_backend
-
-            backend = get_backend(backend)
+        built_with = str(db.manifest["backend"])
+        if backend is None or isinstance(backend, str):
+            backend = get_backend(backend or built_with)
+        if backend.name != built_with:
+            raise MapDatabaseError(f"the map was built with the {built_with!r} backend; retrieval with "
+                                   f"{backend.name!r} would compare unrelated descriptors", source=str(db.root))
         self.db = db
         self.backend = backend
         self.matcher = matcher or backend
         self.config = config or LocalizationConfig()
         if self.config.map_view not in MAP_VIEWS:
-            from app.errors import LidarRelocError
-
             raise LidarRelocError(f"unknown map view {self.config.map_view!r}, expected one of {MAP_VIEWS}",
                                   source="LocalizationConfig.map_view")
         self.retriever = Retriever(db, backend, retrieval_config)
@@ -232,7 +237,12 @@ class Relocalizer:
         if self.config.map_view == "render":
             return PerspectiveRenderView(self.db.projector(), query.camera, query.scale, self.db.panorama_poses,
                                          window_columns, self.db.face_px, self.db.hec)
-        return PanoramaWindowView(self.db, window_columns)
+        band = None
+        if self.config.window_elevation_margin_deg is not None:
+            low, high = camera_elevation_band_deg(query.camera_scaled)
+            margin = self.config.window_elevation_margin_deg
+            band = (low - margin, high + margin)
+        return PanoramaWindowView(self.db, window_columns, band)
 
     def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                    top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:

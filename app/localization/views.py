@@ -28,7 +28,7 @@ from app.io.types import PinholeCamera
 from app.localization.lifting import Projection
 from app.localization.types import Candidate
 from app.projection.hec import N_FACES, directions_to_panorama_pixels, panorama_pixels_to_directions
-from app.retrieval.windows import crop_window
+from app.retrieval.windows import crop_window, pixel_elevations_deg
 
 
 @dataclass(frozen=True)
@@ -81,35 +81,55 @@ class PanoramaSource(Protocol):
     def panorama_point_index(self, k: int) -> np.ndarray: ...
 
 
+def window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
+    """(y0, height) of the rows of window [x0, x0 + width) that contain any viewing elevation inside the band
+    (HEC rows are not at one elevation across a face, so every column of the window is checked)."""
+    rows, columns = np.mgrid[0:face_px, x0 : x0 + width]
+    elevation = pixel_elevations_deg(np.mod(columns, N_FACES * face_px).ravel(), rows.ravel(), face_px, hec)
+    inside = ((elevation >= elevation_deg[0]) & (elevation <= elevation_deg[1])).reshape(rows.shape).any(axis=1)
+    if not inside.any():
+        return 0, face_px
+    first, last = np.flatnonzero(inside)[[0, -1]]
+    return int(first), int(last - first + 1)
+
+
 class PanoramaWindowView:
-    """The retrieved window of a candidate's panorama (columns [x0, x0 + width) modulo the width)."""
+    """The retrieved window of a candidate's panorama (columns [x0, x0 + width) modulo the width), cut to
+    the rows inside ``elevation_deg`` (the query's vertical field of view plus a margin; None: all rows)."""
 
     name = "panorama"
 
-    def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]]) -> None:
+    def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]],
+                 elevation_deg: tuple[float, float] | None = None) -> None:
         self.db = db
         self.window_columns = window_columns
+        self.elevation_deg = elevation_deg
 
     def for_candidate(self, candidate: Candidate) -> ViewImage:
         x0, width = self.window_columns(candidate.window)
+        y0, height = 0, self.db.face_px
+        if self.elevation_deg is not None:
+            y0, height = window_rows(x0, width, self.db.face_px, self.db.hec, self.elevation_deg)
         k = candidate.panorama_id
+        rows = slice(y0, y0 + height)
         return ViewImage(
-            image=crop_window(self.db.panorama_image(k), x0, width),
-            point_index=crop_window(self.db.panorama_point_index(k), x0, width),
-            project=partial(project_to_window, self.db.panorama_poses[k], x0, self.db.face_px, self.db.hec),
-            label=f"panorama {k} window {candidate.window} (columns {x0}+{width})",
+            image=np.ascontiguousarray(crop_window(self.db.panorama_image(k), x0, width)[rows]),
+            point_index=np.ascontiguousarray(crop_window(self.db.panorama_point_index(k), x0, width)[rows]),
+            project=partial(project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec),
+            label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",
         )
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:
         return None
 
 
-def project_to_window(T_map_pano: np.ndarray, x0: int, face_px: int, hec: bool,
+def project_to_window(T_map_pano: np.ndarray, x0: int, y0: int, face_px: int, hec: bool,
                       points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (M, 2) of map points in the window crop starting at panorama column x0, and their range."""
+    """Pixels (M, 2) of map points in the window crop whose top-left is panorama pixel (x0, y0), and their
+    range."""
     local = transform_points(invert_pose(T_map_pano), points_xyz)
     x, y, valid = directions_to_panorama_pixels(local, face_px, hec)
-    xy = np.column_stack([np.mod(x - x0 + 0.5, N_FACES * face_px) - 0.5, y])
+    xy = np.column_stack([np.mod(x - x0 + 0.5, N_FACES * face_px) - 0.5, y - y0])
     xy[~valid] = np.nan
     return xy, np.linalg.norm(local, axis=1)
 

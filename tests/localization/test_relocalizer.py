@@ -1,0 +1,138 @@
+"""Relocalizer end to end: map database -> preprocessing -> retrieval -> fine stage -> PnP.
+
+(1) Where the method's assumptions hold exactly: a map database built from a textured street, queried with
+a perspective render of that same map at a known pose (the camera sees the map's intensity image).
+(2) A smoke test on two kitti-odom04 frames (skipped without ../shared/data): the result is well-formed.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pose_scenes import street_cloud
+
+from app.config import LocalizationConfig, MapBuildConfig, MapDatabaseConfig, ProjectionConfig
+from app.errors import CameraError, ImageError, MapDatabaseError
+from app.features.classical import OpenCVBackend
+from app.geometry import make_pose, pose_error
+from app.io.types import PinholeCamera, Trajectory
+from app.localization.pipeline import Relocalizer
+from app.localization.types import PosePrior, Reason, Status
+from app.localization.views import level_camera_pose
+from app.storage.mapdb import build_map_database
+
+CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
+KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-odom04"
+
+
+@pytest.fixture(scope="module")
+def street_db(tmp_path_factory):
+    """Three panoramas 3 m apart along a 40 m textured street, SIFT features (no model file needed)."""
+    cloud = street_cloud()
+    poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
+    config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
+    return build_map_database(cloud, Trajectory(poses, source="street"), tmp_path_factory.mktemp("db") / "street",
+                              config, backend=OpenCVBackend("sift"))
+
+
+@pytest.fixture(scope="module")
+def relocalizer(street_db):
+    return Relocalizer(street_db, OpenCVBackend("sift"))
+
+
+def render_query(db, position, heading) -> tuple[np.ndarray, np.ndarray]:
+    T_true = level_camera_pose(make_pose(np.eye(3), position), np.asarray(heading, np.float64))
+    return db.projector().render_perspective(T_true, CAMERA).image, T_true
+
+
+QUERIES = [([1.0, 0.5, 1.6], (1.0, 0.1, 0.0)), ([-2.7, -1.0, 1.5], (-1.0, 0.3, 0.0)),
+           ([3.2, 1.2, 1.7], (1.0, -0.6, 0.0))]
+
+
+@pytest.mark.parametrize("position, heading", QUERIES, ids=["forward", "backward", "oblique"])
+def test_render_of_the_map_is_relocalized_within_10cm_half_degree(street_db, relocalizer, position, heading):
+    image, T_true = render_query(street_db, position, heading)
+    result = relocalizer.relocalize(image, CAMERA)
+    assert result.status is Status.localized, result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    assert result.inliers >= LocalizationConfig().min_inliers and 0 < result.inlier_ratio <= 1
+    assert 1 <= len(result.candidates) <= 3
+    assert {"preprocess", "retrieval", "matching", "lifting", "pnp", "total"} <= set(result.timings_ms)
+    assert result.timings_ms["total"] >= result.timings_ms["matching"]
+
+
+def test_render_to_query_view_through_the_database(street_db):
+    image, T_true = render_query(street_db, *QUERIES[0])
+    config = LocalizationConfig(map_view="render", render_rounds=2)
+    result = Relocalizer(street_db, OpenCVBackend("sift"), config).relocalize(image, CAMERA)
+    assert result.localized, result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+
+
+def test_a_prior_that_excludes_the_map_gives_no_candidate(street_db, relocalizer):
+    image, _ = render_query(street_db, *QUERIES[0])
+    prior = PosePrior(position=np.array([500.0, 0.0, 0.0]), radius_m=10.0)
+    result = relocalizer.relocalize(image, CAMERA, prior=prior)
+    assert result.status is Status.not_localized and result.reason is Reason.no_candidate
+    assert result.T_map_camera is None and result.candidates == []
+
+
+def test_pure_noise_is_not_localized(relocalizer):
+    noise = np.random.default_rng(0).integers(0, 256, (CAMERA.height, CAMERA.width, 3), dtype=np.uint8)
+    result = relocalizer.relocalize(noise, CAMERA)
+    assert result.status is Status.not_localized and result.T_map_camera is None
+    assert result.reason in (Reason.too_few_matches, Reason.too_few_inliers)
+    assert len(result.candidates) > 0  # retrieval always ranks something; the fine stage refused it
+
+
+def test_concurrent_calls_give_the_sequential_results(street_db, relocalizer):
+    images = [render_query(street_db, p, h)[0] for p, h in QUERIES[:2]]
+    sequential = [relocalizer.relocalize(image, CAMERA) for image in images]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        concurrent = list(pool.map(lambda image: relocalizer.relocalize(image, CAMERA), images * 2))
+    for k, result in enumerate(concurrent):
+        expected = sequential[k % len(images)]
+        assert result.status is expected.status and result.inliers == expected.inliers
+        assert np.allclose(result.T_map_camera, expected.T_map_camera)
+
+
+def test_bad_input_raises_typed_errors(street_db, relocalizer):
+    image, _ = render_query(street_db, *QUERIES[0])
+    with pytest.raises(CameraError):
+        relocalizer.relocalize(image, replace(CAMERA, width=640))
+    with pytest.raises(ImageError):
+        relocalizer.relocalize(image.astype(np.float32), CAMERA)
+    with pytest.raises(MapDatabaseError, match="sift"):
+        Relocalizer(street_db, OpenCVBackend("orb"))
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason=f"{KITTI} is absent (KITTI data is not in the repo)")
+def test_kitti_two_frames_smoke(tmp_path):
+    """Map from frames 0 and 2, query camera 2 of frame 1: any status, but a well-formed result."""
+    import cv2
+
+    from app.io.kitti import KittiSequence
+
+    sequence = KittiSequence(KITTI)
+    # Static filtering needs >= 3 scans per cell; with two scans it would remove everything.
+    cloud, trajectory = sequence.build_map([0, 2], MapBuildConfig(static_min_scans=0))
+    db = build_map_database(cloud, trajectory, tmp_path / "kitti", MapDatabaseConfig(backend="sift"),
+                            backend=OpenCVBackend("sift"))
+    camera = sequence.camera_intrinsics(2)
+    image = cv2.imread(str(sequence.image_path(1, 2)), cv2.IMREAD_COLOR)
+    result = Relocalizer(db, OpenCVBackend("sift")).relocalize(image, camera)
+    assert result.status in (Status.localized, Status.not_localized)
+    if result.localized:
+        assert result.reason is None and result.T_map_camera.shape == (4, 4)
+        assert np.allclose(result.T_map_camera[:3, :3] @ result.T_map_camera[:3, :3].T, np.eye(3), atol=1e-6)
+        assert result.inliers >= LocalizationConfig().min_inliers
+    else:
+        assert isinstance(result.reason, Reason) and result.T_map_camera is None
+    assert result.timings_ms["total"] > 0 and all(v >= 0 for v in result.timings_ms.values())
+    assert all(0 <= c.panorama_id < db.n_panoramas for c in result.candidates)
