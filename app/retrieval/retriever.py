@@ -167,7 +167,14 @@ class Retriever:
         low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
         elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
         keep = (elevations >= low) & (elevations <= high)
-        return normalize_local_descriptors(features.descriptors[keep])
+        descriptors = normalize_local_descriptors(features.descriptors[keep])
+        map_dim = self.db.map_keypoints().descriptors.shape[1]
+        if descriptors.shape[1] != map_dim:
+            raise MapDatabaseError(
+                f"query descriptors have {descriptors.shape[1]} dimensions, the map's {map_dim}: "
+                f"backend {getattr(self.backend, 'name', '?')!r} is not the one the map was built with"
+            )
+        return descriptors
 
     def retrieve(
         self,

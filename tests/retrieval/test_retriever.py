@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from app.config import RetrievalConfig
+from app.errors import MapDatabaseError
 from app.features.base import Features
 from app.io.types import PinholeCamera
 from app.localization.types import PosePrior
@@ -177,6 +178,13 @@ def test_query_keypoints_outside_the_map_coverage_are_ignored(scene):
     edges, coverage = source.elevation_coverage
     assert covered_elevation_band(edges, coverage, 0.2) == (-90.0, 10.0)
     assert covered_elevation_band(edges, coverage, 0.0) == (-90.0, 90.0)
+
+
+def test_query_descriptors_of_another_backend_are_a_typed_error(scene):
+    source, query, features, _ = scene
+    other = Features(features.keypoints, features.scores, features.descriptors[:, :16])
+    with pytest.raises(MapDatabaseError, match="16 dimensions"):
+        Retriever(source, FixedFeatures(other), CONFIG).retrieve(query)
 
 
 def test_mutual_nearest_neighbours_count():
