@@ -23,9 +23,9 @@ from app.projection.render import (
     splat_radius_px,
     to_uint8,
 )
-from app.projection.spatial import CellIndex
+from app.projection.spatial import CellIndex, Crop
 
-CELL_M = 4.0  # crop cells: small against the 50 m radius, large enough that there are few of them
+CELL_M = 2.0  # crop cells: small against the 50 m radius and a frustum, few enough for a fast tree query
 
 
 @dataclass(frozen=True)
@@ -128,19 +128,19 @@ class MapProjector:
         out[index < 0] = np.nan
         return out
 
-    def crop_slots(self, centre_map: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None):
-        """Slots (cell order) of the points in the cells near ``centre_map``; map id = ``_cells.order[slot]``."""
+    def crop(self, centre_map: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None) -> Crop:
+        """The points of the cells near ``centre_map`` (map frame), optionally only those in a frustum."""
         return self._cells.query(np.asarray(centre_map, np.float64), radius_m, frustum_planes)
 
     def project_panorama(self, T_map_pano: np.ndarray) -> Panorama:
         """The HEC panorama of the map points within ``radius_m`` of the pose, in the pose's local frame."""
         pose = _checked_pose(T_map_pano)
-        slots = self.crop_slots(pose[:3, 3], self.config.radius_m)
-        x, y, z = self._to_local(slots, pose)
-        raster, used = project_hec_components(x, y, z, self._intensity[slots], self.config)
+        crop = self.crop(pose[:3, 3], self.config.radius_m)
+        x, y, z = self._to_local(crop, pose)
+        raster, used = project_hec_components(x, y, z, crop.gather(self._intensity), self.config)
         return Panorama(
             image=to_uint8(raster.intensity, self.config),
-            point_index=self._map_index(raster.index, slots[used]),
+            point_index=self._map_index(raster.index, crop, used),
             depth=raster.depth,
             pose=pose,
         )
@@ -148,41 +148,45 @@ class MapProjector:
     def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera) -> Render:
         """Intensity, depth (camera z) and map-point index of the map seen by a pinhole camera at a pose.
 
-        The crop keeps the cells within ``radius_m`` of the camera that intersect its view frustum, so a
-        1226x370 KITTI view touches about a quarter of the local map.
+        The crop keeps the cells within ``radius_m`` of the camera that intersect its view frustum.
         """
         pose = _checked_pose(T_map_camera)
         check_camera(camera)
-        planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m, self.origin)
-        slots = self.crop_slots(pose[:3, 3], self.config.radius_m, planes)
-        x, y, z = self._to_local(slots, pose)
-        raster, used = render_points_perspective(x, y, z, self._intensity[slots], camera, self.config)
+        planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m)
+        crop = self.crop(pose[:3, 3], self.config.radius_m, planes)
+        x, y, z = self._to_local(crop, pose)
+        raster, used = render_points_perspective(x, y, z, crop.gather(self._intensity), camera, self.config)
         return Render(
             image=to_uint8(raster.intensity, self.config),
             depth=raster.depth,
-            point_index=self._map_index(raster.index, slots[used]),
+            point_index=self._map_index(raster.index, crop, used),
             intensity=raster.intensity,
         )
 
-    def _to_local(self, slots: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, y, z (float32) of the points in ``slots`` in the frame of ``pose`` (T_map_frame): R^T (p - t)."""
-        rotation = pose[:3, :3].astype(np.float32)
-        shift = (pose[:3, 3] - self.origin).astype(np.float32)
-        px = np.take(self._x, slots) - shift[0]
-        py = np.take(self._y, slots) - shift[1]
-        pz = np.take(self._z, slots) - shift[2]
-        return tuple(px * rotation[0, k] + py * rotation[1, k] + pz * rotation[2, k] for k in range(3))
+    def _to_local(self, crop: Crop, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y, z (float32) of the crop's points in the frame of ``pose`` (T_map_frame): R^T p - R^T t."""
+        rotation = pose[:3, :3]
+        shift = rotation.T @ (pose[:3, 3] - self.origin)
+        xs, ys, zs = crop.gather(self._x), crop.gather(self._y), crop.gather(self._z)
+        out = []
+        for k in range(3):
+            axis = xs * np.float32(rotation[0, k])
+            axis += ys * np.float32(rotation[1, k])
+            axis += zs * np.float32(rotation[2, k])
+            axis -= np.float32(shift[k])
+            out.append(axis)
+        return out[0], out[1], out[2]
 
-    def _map_index(self, raster_index: np.ndarray, slots_used: np.ndarray) -> np.ndarray:
-        """Raster indices (into the used points) -> map-cloud indices, -1 kept."""
+    def _map_index(self, raster_index: np.ndarray, crop: Crop, used: np.ndarray) -> np.ndarray:
+        """Raster indices (into the crop's used points) -> map-cloud indices, -1 kept."""
         out = np.full(raster_index.shape, -1, dtype=np.int32)
         hit = raster_index >= 0
-        out[hit] = self._cells.order[slots_used[raster_index[hit]]]
+        out[hit] = self._cells.order[crop.slots(used[raster_index[hit]])]
         return out
 
 
-def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float, origin: np.ndarray) -> np.ndarray:
-    """(5, 4) inside-half-space planes n.p + d >= 0 (unit n, p relative to ``origin``) of a pinhole frustum."""
+def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float) -> np.ndarray:
+    """(5, 4) inside-half-space planes n.p + d >= 0 (unit n, p in the map frame) of a pinhole frustum."""
     left = (camera.cx + 0.5) / camera.fx
     right = (camera.width - 0.5 - camera.cx) / camera.fx
     top = (camera.cy + 0.5) / camera.fy
@@ -192,8 +196,7 @@ def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float, orig
     )
     normals_cam /= np.linalg.norm(normals_cam, axis=1, keepdims=True)
     normals = normals_cam @ pose[:3, :3].T
-    centre = pose[:3, 3] - origin
-    offsets = -normals @ centre
+    offsets = -normals @ pose[:3, 3]
     offsets[4] -= near_m
     return np.concatenate([normals, offsets[:, None]], axis=1)
 

@@ -78,9 +78,12 @@ class Render:
 
 
 def splat_radius_px(depth: np.ndarray, focal_px: float, config: ProjectionConfig) -> np.ndarray:
-    """Integer splat radius per point: clip(round(splat_radius_m * focal_px / depth), 0, splat_max_px)."""
+    """Integer splat radius per point: clip(floor(splat_radius_m * focal_px / depth), 0, splat_max_px).
+
+    floor: the disc covers the pixels whose centres lie within the footprint's radius of the point's pixel.
+    """
     with np.errstate(divide="ignore"):
-        radius = np.rint(np.float32(config.splat_radius_m * focal_px) / depth)
+        radius = np.floor(np.float32(config.splat_radius_m * focal_px) / depth)
     return np.clip(radius, 0, config.splat_max_px).astype(np.int8)
 
 

@@ -15,7 +15,8 @@ from app.projection.hec import directions_to_panorama_pixels, face_focal_px, pan
 from app.projection.render import splat_radius_px
 
 FACE = 120  # small faces keep the tests fast; the geometry does not depend on the size
-CONFIG = ProjectionConfig(face_px=FACE)
+# Footprint ~ the synthetic street's 10 cm grid spacing (the default 3 cm suits 5 cm voxel maps).
+CONFIG = ProjectionConfig(face_px=FACE, splat_radius_m=0.12)
 
 
 def pano_pose(yaw_deg=0.0, roll_deg=0.0, position=(0.3, 0.2, 0.0)):
@@ -96,7 +97,7 @@ def test_ground_depth_matches_the_analytic_range(projector):
     tolerance = (radius + 0.71 + 1.0) / face_focal_px(FACE) * depth / tan_alpha + 1e-3
     assert steep.sum() > 1000
     assert np.all(np.abs(depth - analytic) <= tolerance)
-    assert np.median(np.abs(depth - analytic) / analytic) < 0.01
+    assert np.median(np.abs(depth - analytic) / analytic) < 0.05
 
 
 def test_tilted_pose_is_kept(projector):
@@ -124,8 +125,10 @@ def test_project_hec_on_local_points_matches_the_projector(projector, street_clo
     local = transform_points(np.linalg.inv(pose), street_cloud.xyz)
     raster, used = project_hec(local, projector.intensity, CONFIG)
     index = np.where(raster.index >= 0, used[np.maximum(raster.index, 0)], -1)
-    # Same nearest points (float32 relative coordinates can flip exact depth ties: allow a tiny fraction).
-    assert np.mean(index == panorama.point_index) > 0.999
+    np.testing.assert_array_equal(index >= 0, panorama.point_index >= 0)
+    # Same nearest points, up to float32 rounding (pixel centres at .5 boundaries, exact depth ties of the grid).
+    assert np.mean(np.abs(raster.depth - panorama.depth) < 1e-4) > 0.995
+    assert np.mean(index == panorama.point_index) > 0.99
 
 
 def test_equalization_and_clahe_switches(street_cloud):

@@ -47,8 +47,9 @@ def test_splat_is_a_depth_tested_disc():
 
 def test_splat_radius_grows_as_depth_shrinks_and_is_capped():
     config = ProjectionConfig(splat_radius_m=0.03, splat_max_px=4)
-    radius = splat_radius_px(np.array([100.0, 21.2, 7.07, 3.0, 0.5], np.float32), 707.0, config)
-    np.testing.assert_array_equal(radius, [0, 1, 3, 4, 4])
+    # floor(0.03 * 707 / depth): 0.21, 1.0, 1.99, 3.03, 7.07, 42.4 -> capped at 4
+    radius = splat_radius_px(np.array([100.0, 21.2, 10.66, 7.0, 3.0, 0.5], np.float32), 707.0, config)
+    np.testing.assert_array_equal(radius, [0, 1, 1, 3, 4, 4])
 
 
 def test_soft_zbuffer_averages_the_front_surface_only():
