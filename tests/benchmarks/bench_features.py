@@ -25,11 +25,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.errors import ModelError  # noqa: E402
-from app.features import get_backend  # noqa: E402
-from app.features.base import Features  # noqa: E402
-from app.features.runtime import default_threads  # noqa: E402
-from app.features.testimage import known_homography, textured_image, warp  # noqa: E402
+from app.errors import ModelError
+from app.features import get_backend
+from app.features.base import Features
+from app.features.runtime import default_threads
+from app.features.testimage import known_homography, textured_image, warp
 
 DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
 SIZES = ((480, 480), (640, 480), (1920, 480))
@@ -66,16 +66,16 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
         image = cv2.resize(images[0], (width, height), interpolation=cv2.INTER_AREA)
         for k in KEYPOINTS:
             slow = name == "aliked" and width > 1000
-            ms = median_ms(lambda: backend.extract(image, k), max(3, runs // 2) if slow else runs)
+            ms = median_ms(lambda image=image, k=k: backend.extract(image, k), max(3, runs // 2) if slow else runs)
             result["extract_ms"][f"{width}x{height}@{k}"] = ms
     wide = [cv2.resize(im, (1920, 480), interpolation=cv2.INTER_AREA) for im in images]
     feats = [backend.extract(im, max(KEYPOINTS)) for im in wide]
     for k in KEYPOINTS:
         fa, fb = top(feats[0], k), top(feats[1], k)
-        ms = median_ms(lambda: backend.match(fa, (1920, 480), fb, (1920, 480)), runs)
+        ms = median_ms(lambda fa=fa, fb=fb: backend.match(fa, (1920, 480), fb, (1920, 480)), runs)
         result["match_ms"][f"{k}x{k}"] = ms
         result["match_keypoints"][f"{k}x{k}"] = [len(fa), len(fb)]
-        result.setdefault("matches", {})[f"{k}x{k}"] = int(len(backend.match(fa, (1920, 480), fb, (1920, 480))[0]))
+        result.setdefault("matches", {})[f"{k}x{k}"] = len(backend.match(fa, (1920, 480), fb, (1920, 480))[0])
     return result
 
 

@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from app.features.export.standin import deform_conv2d  # noqa: E402
+from app.features.export.standin import deform_conv2d
 
 
 def _bilinear_zero(image: np.ndarray, y: float, x: float) -> np.ndarray:
@@ -26,7 +26,7 @@ def _bilinear_zero(image: np.ndarray, y: float, x: float) -> np.ndarray:
 
 def _naive_deform_conv(x, offset, weight, bias, padding):
     """Direct evaluation of the torchvision definition (stride 1, dilation 1, one offset group)."""
-    _, channels, height, width = x.shape
+    channels = x.shape[1]
     out_c, _, kh, kw = weight.shape
     out_h, out_w = offset.shape[-2:]
     out = np.zeros((out_c, out_h, out_w))

@@ -40,6 +40,24 @@ def _top_k(masked: torch.Tensor, top_k: torch.Tensor) -> tuple[torch.Tensor, tor
     return torch.topk(masked, k)
 
 
+def _bilinear_rows(values: torch.Tensor, size: int, size_t: torch.Tensor) -> torch.Tensor:
+    """Interpolate the columns of ``values`` (R, n) at the n-pixel positions grid_sample(align_corners=False)
+    reads for integer pixels 0..size-1 normalised by (size - 1): returns (R, size), zeros outside like grid_sample.
+    """
+    n = values.shape[1]
+    grid = 2.0 * (torch.arange(size, dtype=torch.float32) / (size_t - 1.0)) - 1.0
+    position = ((grid + 1.0) * n - 1.0) / 2.0
+    left = torch.floor(position)
+    weight_right = position - left
+    left_i = left.to(torch.int64)
+    right_i = left_i + 1
+    valid_left = ((left_i >= 0) & (left_i < n)).to(values.dtype)
+    valid_right = ((right_i >= 0) & (right_i < n)).to(values.dtype)
+    gathered_left = values[:, torch.clamp(left_i, 0, n - 1)]
+    gathered_right = values[:, torch.clamp(right_i, 0, n - 1)]
+    return gathered_left * ((1.0 - weight_right) * valid_left) + gathered_right * (weight_right * valid_right)
+
+
 class XFeatGraph(nn.Module):
     """XFeat sparse detection: image (1, 1, H, W) float in [0, 1], H and W multiples of 32; top_k () int64.
 
@@ -65,17 +83,19 @@ class XFeatGraph(nn.Module):
         local_max = F.max_pool2d(heat, kernel_size=XFEAT_NMS_KERNEL, stride=1, padding=pad)
         candidate = (heat == local_max) & (heat > XFEAT_DETECTION_THRESHOLD)
 
-        # The reference samples both maps at integer keypoints normalised by (W-1, H-1) with
-        # align_corners=False; doing the same on a dense grid gives every candidate its exact score.
+        # The reference scores a keypoint by sampling the heatmap (nearest) and the 1/8-resolution reliability
+        # map (bilinear) at its integer position normalised by (W-1, H-1) with align_corners=False. Dense and
+        # exact: the nearest sample is the pixel itself except on the last row/column, where it rounds
+        # (half to even) onto W or H, outside the map, and reads 0; the bilinear sample is separable, so it
+        # is done as two 1-D interpolations (GridSample over every pixel was a fifth of the run time).
         w_t = torch.tensor(width, dtype=torch.float32)
         h_t = torch.tensor(height, dtype=torch.float32)
-        gx = 2.0 * (torch.arange(width, dtype=torch.float32) / (w_t - 1.0)) - 1.0
-        gy = 2.0 * (torch.arange(height, dtype=torch.float32) / (h_t - 1.0)) - 1.0
-        grid = torch.stack((gx[None, :].expand(height, width), gy[:, None].expand(height, width)), -1)[None]
-        nearest = F.grid_sample(heat, grid, mode="nearest", align_corners=False)
-        bilinear = F.grid_sample(reliability, grid, mode="bilinear", align_corners=False)
-        dense = (nearest * bilinear).reshape(-1)
-        flat_candidate = candidate.reshape(-1)
+        reliability_up = _bilinear_rows(_bilinear_rows(reliability[0, 0], width, w_t).t(), height, h_t).t()
+        rows = torch.arange(height)[:, None] < height - 1
+        cols = torch.arange(width)[None, :] < width - 1
+        inside = (rows & cols)[None, None]
+        dense = (heat * reliability_up[None, None]).reshape(-1)
+        flat_candidate = (candidate & inside).reshape(-1)
         # The reference marks a keypoint at (0, 0) as padding; keep that quirk for exact parity.
         not_origin = torch.arange(dense.shape[0]) > 0
         masked = torch.where(flat_candidate & not_origin, dense, torch.full_like(dense, -1.0))

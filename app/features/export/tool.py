@@ -240,9 +240,7 @@ def check_parity(reference: Reference, out_dir: Path, log: Log, write_fixture: b
     )
     report["passed"] = bool(ok)
     log("  parity " + json.dumps(report))
-    if not ok:
-        raise ModelError("ONNX output differs from PyTorch (see the parity line above)", source=str(out_dir))
-    if write_fixture:
+    if write_fixture and ok:
         arrays = {"image0": image0, "image1": image1, "homography": homography,
                   "max_keypoints": np.array(CHECK_MAX_KEYPOINTS), "pairs": ref_pairs, "match_scores": ref_scores}
         for i, feats in enumerate(ref_feats):
@@ -259,7 +257,8 @@ def _package_file_sha(relative: str) -> str:
     return sha256_of(Path(str(importlib.resources.files(package).joinpath(rest))))
 
 
-def update_manifest(reference: Reference, out_dir: Path, report: dict) -> dict:
+def update_manifest(reference: Reference, out_dir: Path, report: dict | None) -> dict:
+    """Record the backend's files (sha256, sources, licences) and, once checked, its parity report."""
     manifest = read_manifest(out_dir) or {"format": 1}
     manifest["exporter"] = {
         "torch": torch.__version__, "onnx": importlib.metadata.version("onnx"),
@@ -299,8 +298,11 @@ def run(name: str, out_dir: Path, check_only: bool, log: Log = print) -> dict:
     reference = load_reference(name)
     if not check_only:
         export_files(reference, out_dir, log)
+        update_manifest(reference, out_dir, None)  # the runtime checks files against these sha256
     report = check_parity(reference, out_dir, log, write_fixture=not check_only)
     if not check_only:
         update_manifest(reference, out_dir, report)
         log(f"  updated {MANIFEST_NAME}")
+    if not report["passed"]:
+        raise ModelError("ONNX output differs from PyTorch (see the parity line above)", source=str(out_dir))
     return report

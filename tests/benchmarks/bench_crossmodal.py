@@ -1,0 +1,119 @@
+"""Cross-modal matching quality: KITTI camera images against LiDAR intensity renders at the true pose.
+
+    python3 tests/benchmarks/bench_crossmodal.py [--backends xfeat,aliked,sift,orb] [--max-keypoints 2048]
+
+Map: the even scans 0..50 of ../shared/data/kitti-odom04 (MapBuildConfig defaults). Queries: camera 2 of odd
+frames 1, 11, 21, 31, 41 (camera_to_gray: grayscale + CLAHE). Each query is matched against the perspective
+intensity render of the map (MapProjector, ProjectionConfig defaults) made at its ground-truth pose with the
+true intrinsics. A match is correct when the render keypoint's 3D map point, projected with the true pose,
+lands within 4 px of the camera keypoint; render keypoints on empty pixels count as wrong. ``chance`` is the
+same test with the camera keypoints shifted by 20-60 px (what random matches score). This is the yardstick of
+the cross-modal pipeline (see shared/notes/crossmodal-evidence.md). Prints one JSON object on its last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from app.config import MapBuildConfig, ProjectionConfig
+from app.errors import ModelError
+from app.features import get_backend
+from app.features.invariant import camera_to_gray
+from app.geometry import invert_pose, transform_points
+from app.io.kitti import KittiSequence
+from app.projection.panorama import MapProjector
+
+DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
+QUERIES = (1, 11, 21, 31, 41)
+CORRECT_PX = 4.0
+
+
+def project(points_map: np.ndarray, T_map_camera: np.ndarray, camera) -> np.ndarray:
+    """Pixel positions of map points seen by the camera (NaN behind it or for NaN points)."""
+    p = transform_points(invert_pose(T_map_camera), points_map)
+    z = np.where(p[:, 2] > 0.1, p[:, 2], np.nan)
+    return np.stack([camera.fx * p[:, 0] / z + camera.cx, camera.fy * p[:, 1] / z + camera.cy], axis=1)
+
+
+def render_points(render, keypoints: np.ndarray) -> np.ndarray:
+    """Map-point index under each render keypoint (nearest pixel), -1 on empty pixels."""
+    height, width = render.point_index.shape
+    col = np.clip(np.rint(keypoints[:, 0]).astype(int), 0, width - 1)
+    row = np.clip(np.rint(keypoints[:, 1]).astype(int), 0, height - 1)
+    return render.point_index[row, col]
+
+
+def score_matches(query_kp, render_kp, pairs, render, projector, pose, camera, rng) -> tuple[int, int, int]:
+    """(matches, correct, correct by chance) for one query."""
+    if len(pairs) == 0:
+        return 0, 0, 0
+    points = projector.points_xyz(render_points(render, render_kp[pairs[:, 1]]))
+    predicted = project(points, pose, camera)
+    camera_kp = query_kp[pairs[:, 0]].astype(np.float64)
+    error = np.linalg.norm(predicted - camera_kp, axis=1)
+    shift = rng.uniform(20, 60, size=(len(pairs), 1)) * rng.choice([-1, 1], size=(len(pairs), 2))
+    chance = np.linalg.norm(predicted - (camera_kp + shift), axis=1)
+    return len(pairs), int(np.sum(error < CORRECT_PX)), int(np.sum(chance < CORRECT_PX))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--backends", default="xfeat,aliked,sift,orb")
+    parser.add_argument("--max-keypoints", type=int, default=2048)
+    args = parser.parse_args()
+    if not DATA.is_dir():
+        print(json.dumps({"benchmark": "crossmodal", "skipped": f"{DATA} not found"}))
+        return
+    t0 = time.perf_counter()
+    sequence = KittiSequence(DATA)
+    cloud, _ = sequence.build_map(range(0, 51, 2), MapBuildConfig())
+    projector = MapProjector(cloud, ProjectionConfig())
+    camera = sequence.camera_intrinsics(2)
+    t_map = time.perf_counter() - t0
+    size = (camera.width, camera.height)
+    views = []
+    for i in QUERIES:
+        pose = sequence.T_world_camera(i, 2)
+        query = camera_to_gray(cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR))
+        views.append((i, pose, query, projector.render_perspective(pose, camera)))
+    out: dict = {"benchmark": "crossmodal", "queries": list(QUERIES), "max_keypoints": args.max_keypoints,
+                 "map_points": len(cloud), "map_and_render_s": round(t_map, 1)}
+    for name in args.backends.split(","):
+        try:
+            backend = get_backend(name)
+        except ModelError as exc:
+            out[name] = {"skipped": str(exc)}
+            continue
+        rng = np.random.default_rng(0)
+        t1 = time.perf_counter()
+        per_query, totals = [], np.zeros(3, int)
+        for i, pose, query, render in views:
+            fq = backend.extract(query, args.max_keypoints)
+            fr = backend.extract(render.image, args.max_keypoints)
+            pairs, _ = backend.match(fq, size, fr, size)
+            counts = score_matches(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera, rng)
+            totals += counts
+            per_query.append({"frame": i, "keypoints": [len(fq), len(fr)], "matches": counts[0],
+                              "correct": counts[1]})
+        matches, correct, chance = (int(v) for v in totals)
+        out[name] = {"matches": matches, "correct": correct,
+                     "precision": round(correct / matches, 4) if matches else 0.0,
+                     "chance_precision": round(chance / matches, 4) if matches else 0.0,
+                     "seconds": round(time.perf_counter() - t1, 1), "per_query": per_query}
+        print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)
+    out["total_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
