@@ -76,6 +76,24 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "lidar-reloc" / "evaluate"
 
 
+def code_fingerprint() -> str:
+    """Hash of the sources and model manifest that decide a map database's content (cache invalidation)."""
+    package = Path(__file__).resolve().parent
+    paths = sorted(
+        [*package.glob("io/*.py"), *package.glob("projection/*.py"), *package.glob("features/*.py")]
+        + [
+            *package.glob("retrieval/*.py"),
+            package / "storage" / "mapdb.py",
+            package / "features/models/manifest.json",
+        ]
+    )
+    digest = hashlib.sha256()
+    for path in paths:
+        if path.is_file():
+            digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def _key(payload: dict) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -111,7 +129,16 @@ def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -
 
 # ---- map (cached) ------------------------------------------------------------------------------------------
 def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Path, log: Log) -> tuple:
-    key = _key({"root": str(sequence.root.resolve()), "frames": frames, "build": dataclasses.asdict(build)})
+    sources = sorted(Path(__file__).resolve().parent.glob("io/*.py"))
+    code = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()[:16]
+    key = _key(
+        {
+            "root": str(sequence.root.resolve()),
+            "frames": frames,
+            "build": dataclasses.asdict(build),
+            "code": code,
+        }
+    )
     path = cache / f"cloud-{key}.npz"
     trajectory = sequence.lidar_trajectory(frames)
     if path.is_file():
@@ -139,6 +166,7 @@ def open_map_database(
             "build": dataclasses.asdict(build),
             "db": config_to_dict(config),
             "format_version": FORMAT_VERSION,
+            "code": code_fingerprint(),
         }
     )
     root = cache / f"mapdb-{key}"
