@@ -34,18 +34,20 @@ class LoadedMap:
 
 
 class BackendCache:
-    """One feature backend instance per name, created on first use."""
+    """One feature backend instance per name (on the configured thread count), created on first use; shared
+    by the ingest worker and every loaded map."""
 
-    def __init__(self) -> None:
+    def __init__(self, threads: int | None = None) -> None:
+        self._threads = threads
         self._backends: dict[str, Any] = {}
         self._lock = threading.Lock()
 
     def get(self, name: str) -> Any:
         with self._lock:
             if name not in self._backends:
-                from app.storage.mapdb import resolve_backend  # app.features registry, or OpenCV fallback
+                from app.features import get_backend
 
-                self._backends[name] = resolve_backend(name)
+                self._backends[name] = get_backend(name, threads=self._threads)
             return self._backends[name]
 
 

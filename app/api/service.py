@@ -49,7 +49,7 @@ class Service:
         self.engine = make_engine(settings.resolved_database_url)
         upgrade_database(self.engine)
         self.repository = Repository(self.engine)
-        self.backends = BackendCache()
+        self.backends = BackendCache(settings.threads)
         self.registry = MapRegistry(
             self.repository,
             settings.data_dir,
@@ -57,7 +57,9 @@ class Service:
             self.backends,
             verify=settings.verify_map_checksums,
         )
-        self.worker = IngestWorker(self.repository, settings.data_dir, settings.ingest_workers)
+        self.worker = IngestWorker(
+            self.repository, settings.data_dir, settings.ingest_workers, backend_for=self.backends.get
+        )
         failed = self.worker.recover()
         if failed:
             log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))

@@ -230,6 +230,7 @@ class IngestWorker:
         data_dir: Path,
         workers: int = 1,
         on_ready: Callable[[str], None] | None = None,
+        backend_for: Callable[[str], Any] | None = None,
     ) -> None:
         self.repository = repository
         self.data_dir = Path(data_dir)
@@ -238,6 +239,7 @@ class IngestWorker:
         self._pending: dict[str, Future] = {}
         self._lock = threading.Lock()
         self._on_ready = on_ready
+        self._backend_for = backend_for  # name -> FeatureBackend (shared with the service); None: mapdb's own
 
     def map_dir(self, map_id: str) -> Path:
         return self.data_dir / "maps" / map_id
@@ -323,7 +325,10 @@ class IngestWorker:
         from app.storage.mapdb import build_map_database
 
         map_dir = self.map_dir(map_id)
-        database = build_map_database(cloud, trajectory, map_dir / DATABASE_DIR, config, progress=progress)
+        backend = None if self._backend_for is None else self._backend_for(config.backend)
+        database = build_map_database(
+            cloud, trajectory, map_dir / DATABASE_DIR, config, progress=progress, backend=backend
+        )
         del cloud
         preview_dir = map_dir / PREVIEW_DIR
         preview_dir.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import MAX_ROTATION_ERROR_DEG, MAX_TRANSLATION_ERROR_M
+from prometheus_client.parser import text_string_to_metric_families
 from service_server import ROBOT_KEY
 from service_street import QUERY_CAMERA
 
@@ -100,6 +101,9 @@ def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
                 (response.status_code, dict(response.headers), {"body": response.json(), "truth": truth})
             )
 
+    rejected_before = _sample(
+        httpx.get(f"{server.url}/metrics").text, "lidar_reloc_relocalizations_rejected_total"
+    )
     threads = [threading.Thread(target=one, args=(i,)) for i in range(16)]
     for thread in threads:
         thread.start()
@@ -109,6 +113,10 @@ def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
     statuses = sorted(status for status, _h, _b in answers)
     assert set(statuses) <= {200, 503}, statuses
     assert statuses.count(200) >= 2  # at least the slots that were free got served
+    rejected_after = _sample(
+        httpx.get(f"{server.url}/metrics").text, "lidar_reloc_relocalizations_rejected_total"
+    )
+    assert rejected_after - rejected_before == statuses.count(503)
     for status, headers, payload in answers:
         if status == 503:
             assert payload["body"]["code"] == "overloaded" and int(headers["retry-after"]) >= 1
@@ -119,7 +127,20 @@ def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
         assert t_err < MAX_TRANSLATION_ERROR_M and r_err < MAX_ROTATION_ERROR_DEG
 
 
-def test_metrics_count_requests_outcomes_and_maps(served, robot):
+def _sample(metrics_text: str, name: str) -> float:
+    for family in text_string_to_metric_families(metrics_text):
+        for sample in family.samples:
+            if sample.name == name:
+                return sample.value
+    raise AssertionError(f"{name} not in /metrics")
+
+
+def test_metrics_count_requests_outcomes_and_maps(served, robot, queries):
+    _server, seed = served
+    png, _truth = queries[0]
+    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).status == "localized"
+    far = {"position": [500.0, 500.0, 0.0], "radius_m": 5.0}
+    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA, prior=far).reason == "no_candidate"
     text = robot.metrics()
     assert (
         'lidar_reloc_http_requests_total{method="POST",route="/v1/maps/{map_id}/relocalize",status="200"}'
