@@ -64,12 +64,14 @@ class EvaluationOptions:
     covisibility_filter: bool = True
     descriptor: str = "vlad"
     rerank: bool = False
+    pca_dim: int = 0
     prior_radius_m: float | None = None
     seed: int = 0
     top_k: int = 50
     top_k_prime: int = 5
     retrieval_only: bool = False
     cache_dir: Path | None = None
+    refine: str = "none"  # final step after PnP: none, render, dense, render+dense (app/localization/render_to_query.py)
 
 
 def default_cache_dir() -> Path:
@@ -121,6 +123,7 @@ def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -
         db_config.retrieval,
         descriptor=options.descriptor,
         rerank=options.rerank,
+        pca_dim=options.pca_dim,
         clustering=options.clustering,
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
@@ -325,8 +328,10 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     relocalizer = None
     if not options.retrieval_only:
         from app.localization.pipeline import Relocalizer
+        from app.localization.render_to_query import make_refiner
 
-        relocalizer = Relocalizer(db, backend, _localization_config(options), config)
+        refiner = make_refiner(options.refine, db, backend, _localization_config(options))
+        relocalizer = Relocalizer(db, backend, _localization_config(options), config, refiner=refiner)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
     up = up_direction(np.asarray(db.panorama_poses))
@@ -415,7 +420,8 @@ def format_table(report: dict) -> str:
             f"panoramas), queries {o['query_frames']} camera {o['camera']}, backend {s['backend']}, prior {prior}"
         ),
         (
-            f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}, hec {o['hec']}, equalization "
+            f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}"
+            f"{' + pca ' + str(o['pca_dim']) if o.get('pca_dim') else ''}, hec {o['hec']}, equalization "
             f"{o['equalization']}, clustering {o['clustering']}, two-stage {o['two_stage']}, covisibility "
             f"filter {o['covisibility_filter']}"
         ),
@@ -542,11 +548,13 @@ def evaluate_command(
     ) = False,
     descriptor: _opt(str, help_text="Global descriptor: vlad or mean.") = "vlad",
     rerank: _opt(bool, "--rerank", help_text="Re-rank the top-K by mutual-NN matches.") = False,
+    pca_dim: _opt(int, help_text="PCA-whiten the global descriptors to this many dimensions (0: off).") = 0,
     prior_radius: _opt(float | None, "--prior-radius", help_text="Prior: truth + offset within R m.") = None,
     seed: _opt(int, help_text="Seed of the prior offsets.") = 0,
     top_k: _opt(int, help_text="K retrieved candidates.") = 50,
     top_k_prime: _opt(int, help_text="K' candidates kept for the fine stage.") = 5,
     retrieval_only: _opt(bool, "--retrieval-only", help_text="Recall@K only, no fine stage.") = False,
+    refine: _opt(str, help_text="Final step after PnP: none, render, dense, render+dense.") = "none",
     cache_dir: _opt(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
@@ -565,11 +573,13 @@ def evaluate_command(
         covisibility_filter=not no_covisibility_filter,
         descriptor=descriptor,
         rerank=rerank,
+        pca_dim=pca_dim,
         prior_radius_m=prior_radius,
         seed=seed,
         top_k=top_k,
         top_k_prime=top_k_prime,
         retrieval_only=retrieval_only,
+        refine=refine,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))
