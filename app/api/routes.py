@@ -90,6 +90,7 @@ def _map_info(service: Service, row) -> MapInfo:
 )
 async def create_map(
     request: Request,
+    response: Response,
     cloud: Annotated[
         UploadFile, File(description="Point cloud with intensity: PCD, PLY, LAS, LAZ, KITTI .bin, NPY, NPZ.")
     ],
@@ -131,6 +132,7 @@ async def create_map(
     service.worker.submit(
         IngestRequest(job.id, map_id, cloud_path, trajectory_path, params_dict, settings.backend)
     )
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
     return MapCreated(map_id=map_id, job_id=job.id)
 
 

@@ -64,6 +64,19 @@ def test_relocalize_matches_ground_truth(served, robot, queries):
             assert result.timings_ms[stage] >= 0
 
 
+def test_jpeg_and_colour_queries_are_accepted(served, robot, queries):
+    _server, seed = served
+    png, truth = queries[1]
+    gray = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)
+    jpeg = cv2.imencode(".jpg", cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])[
+        1
+    ].tobytes()
+    result = robot.relocalize(seed.map_id, jpeg, QUERY_CAMERA)
+    assert result.status == "localized"
+    t_err, r_err = pose_error(result.T_map_camera(), truth)
+    assert t_err < MAX_TRANSLATION_ERROR_M and r_err < MAX_ROTATION_ERROR_DEG
+
+
 def test_prior_restricts_retrieval(served, robot, queries):
     _server, seed = served
     png, truth = queries[1]
