@@ -76,10 +76,22 @@ def hec_vertical(u_: np.ndarray, v: np.ndarray) -> np.ndarray:
     360Lib: t = 0.4 v (u'^2 - 1), v' = (1 - sqrt(1 - 4t(v - t))) / (2t), and v' = v where |t| < eps. We
     evaluate the same root in its rationalized form v' = 2 (v - t) / (1 + sqrt(1 - 4t(v - t))) (multiply
     numerator and denominator by 1 + sqrt(...)): identical values, no division by t, so no eps branch is
-    needed (it tends to v as t -> 0).
+    needed (it tends to v as t -> 0). The map is odd in v. In-place steps: this runs on every map point.
     """
-    t = 0.4 * v * (u_ * u_ - 1.0)
-    return 2.0 * (v - t) / (1.0 + np.sqrt(np.maximum(1.0 - 4.0 * t * (v - t), 0.0)))
+    t = u_ * u_
+    t *= 0.4
+    t -= 0.4
+    t *= v
+    a = v - t
+    q = t * a
+    q *= -4.0
+    q += 1.0
+    np.maximum(q, 0.0, out=q)  # >= 0 on the face (|v| <= 1); clamps rounding at the corners
+    np.sqrt(q, out=q)
+    q += 1.0
+    a *= 2.0
+    a /= q
+    return a
 
 
 def hec_inverse(u_: np.ndarray, v_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -134,33 +146,47 @@ def directions_to_panorama_pixels(
 def components_to_panorama_pixels(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, face_px: int, hec: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`directions_to_panorama_pixels` on separate x, y, z arrays (the fast path used per panorama).
+    """:func:`directions_to_panorama_pixels` on separate x, y, z arrays."""
+    forward = np.maximum(np.abs(x), np.abs(y))
+    valid = (forward > 0) & (np.abs(z) <= forward)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        col, row = side_face_pixels(x, y, z, face_px, hec, forward)
+    return col, row, valid
+
+
+def side_face_pixels(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, face_px: int, hec: bool = True, forward: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Panorama (col, row) of points known to lie on a side face (the fast path run on every map point).
 
     HEC's horizontal warp u' = (4/pi) atan(p.r / p.f) is the azimuth within the face, so the panorama column
     is linear in the clockwise azimuth ``atan2(-y, x)`` (one arctan2 instead of a face switch per point);
-    the face axis component ``p.f`` is ``max(|x|, |y|)``. Equal to the face-by-face definition (tested).
+    the face axis component ``p.f`` is ``max(|x|, |y|)`` (pass it as ``forward`` when already known).
+    Equal to the face-by-face definition (tested). Pure arithmetic, no np.where: 5-10x cheaper here.
     """
-    half_pi = 0.5 * np.pi
-    # Panorama position in face units: 0 at the front face's left edge (azimuth -45 deg), 4 after a full turn.
-    s = np.arctan2(-y, x) * (1.0 / half_pi) + 0.5
-    s += np.asarray(N_FACES, dtype=s.dtype) * (s < 0)  # arithmetic, not np.where: this runs on every point
-    face = np.minimum(np.floor(s), N_FACES - 1)
-    u_ = 2.0 * (s - face) - 1.0
-    forward = np.maximum(np.abs(x), np.abs(y))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = -z / forward  # inf / nan where forward == 0: invalid, and the NaNs below stay in invalid entries
-        valid = (forward > 0) & (np.abs(v) <= 1.0)
-    half = 0.5 * face_px
+    width = N_FACES * face_px
+    if forward is None:
+        forward = np.maximum(np.abs(x), np.abs(y))
+    # Column linear in azimuth: the front face's centre (azimuth 0) at face_px/2 - 0.5, one face per 90 deg.
+    col = np.arctan2(-y, x)
+    col *= 2.0 * face_px / np.pi
+    col += 0.5 * face_px - 0.5
+    col += col.dtype.type(width) * (col < -0.5)  # now in [-0.5, width - 0.5]
+    s = col + 0.5
+    s *= 1.0 / face_px  # position in face units, [0, 4]
+    face = np.floor(s)
+    u_ = s - face
+    u_ *= 2.0
+    u_ -= 1.0
+    w = z / forward  # = -v (the cube's v points down)
     if hec:
-        col = s * face_px - 0.5
-        with np.errstate(invalid="ignore"):
-            v_ = hec_vertical(u_, v)
+        w = hec_vertical(u_, w)  # odd in v, so it maps -v to -v'
     else:
         u = np.tan((0.25 * np.pi) * u_)
-        col = (face + 0.5 * (u + 1.0)) * face_px - 0.5
-        v_ = v
-    row = (v_ + 1.0) * half - 0.5
-    return col, row, valid
+        col = (np.minimum(face, N_FACES - 1) + 0.5 * (u + 1.0)) * face_px - 0.5
+    w *= -0.5 * face_px
+    w += 0.5 * face_px - 0.5
+    return col, w
 
 
 def panorama_pixels_to_directions(

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from app.config import ProjectionConfig
 from app.errors import PointCloudError, TrajectoryError
 from app.io.types import PinholeCamera, PointCloud
-from app.projection.hec import N_FACES, components_to_panorama_pixels, face_focal_px
+from app.projection.hec import N_FACES, face_focal_px, side_face_pixels
 from app.projection.intensity import equalize_map_intensity, rescale_map_intensity
 from app.projection.render import (
     Raster,
@@ -52,13 +52,12 @@ class Panorama:
 
 def project_hec(
     points_local: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
-) -> tuple[Raster, np.ndarray]:
+) -> Raster:
     """The core panorama projection of (N, 3) points given in the pano's local frame (x forward, y left, z up).
 
-    Keeps the points with ``near_m < range <= radius_m`` on the four side faces, projects them with HEC
-    (``config.hec``) or the plain cube, and rasterizes them with depth = range (see app.projection.render).
-    Returns the raster (H, 4H) and the indices into the input of the points that were rasterized, so that
-    ``used[raster.index]`` maps pixels to input points.
+    Draws the points with ``near_m < range <= radius_m`` on the four side faces, projected with HEC
+    (``config.hec``) or the plain cube, rasterized with depth = range (see app.projection.render). The
+    raster's ``index`` indexes the input points.
     """
     points_local = np.asarray(points_local, dtype=np.float32)
     return project_hec_components(points_local[:, 0], points_local[:, 1], points_local[:, 2], intensity, config)
@@ -66,18 +65,28 @@ def project_hec(
 
 def project_hec_components(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
-) -> tuple[Raster, np.ndarray]:
-    """:func:`project_hec` on separate float32 x, y, z arrays (what MapProjector uses)."""
+) -> Raster:
+    """:func:`project_hec` on separate float32 x, y, z arrays (what MapProjector uses).
+
+    Every per-point array is computed for all input points and the rasterizer skips the invalid ones: most
+    points of a crop are drawn, so this is cheaper than compressing half a dozen arrays.
+    """
     face_px = config.face_px
-    rng = np.sqrt(x * x + y * y + z * z)
-    # On a side face <=> |v| = |z| / max(|x|, |y|) <= 1; tested here without a division, before any trigonometry.
-    on_side = np.abs(z) <= np.maximum(np.abs(x), np.abs(y))
-    used = np.flatnonzero(on_side & (rng > config.near_m) & (rng <= config.radius_m))
-    col, row, _ = components_to_panorama_pixels(x[used], y[used], z[used], face_px, hec=config.hec)
-    depth = rng[used]
+    x2, y2, z2 = x * x, y * y, z * z
+    forward2 = np.maximum(x2, y2)
+    range2 = x2 + y2
+    range2 += z2
+    # On a side face <=> |v| = |z| / max(|x|, |y|) <= 1: tested on squares.
+    valid = z2 <= forward2
+    valid &= range2 > np.float32(config.near_m**2)
+    valid &= range2 <= np.float32(config.radius_m**2)
+    with np.errstate(divide="ignore", invalid="ignore"):  # forward == 0 only for invalid points
+        col, row = side_face_pixels(x, y, z, face_px, config.hec, np.sqrt(forward2))
+    depth = np.sqrt(range2)
     radius = splat_radius_px(depth, face_focal_px(face_px, config.hec), config)
-    raster = rasterize(col, row, depth, intensity[used], radius, N_FACES * face_px, face_px, config, wrap_x=True)
-    return raster, used
+    return rasterize(
+        col, row, depth, intensity, radius, N_FACES * face_px, face_px, config, wrap_x=True, valid=valid
+    )
 
 
 class MapProjector:
@@ -101,9 +110,10 @@ class MapProjector:
         self._cells = CellIndex(cloud.xyz, CELL_M)
         order = self._cells.order
         # Stored in cell order so that a crop gathers a few contiguous runs.
-        local = cloud.xyz[order] - self.origin
-        self._x, self._y, self._z = (np.ascontiguousarray(local[:, k], dtype=np.float32) for k in range(3))
+        # (3, N): one matrix product moves a crop into a pose's frame, and each axis is a contiguous row.
+        self._xyz = np.ascontiguousarray((cloud.xyz[order] - self.origin).T, dtype=np.float32)
         self._intensity = self.intensity[order]
+        self._ids = order.astype(np.int32)  # map-cloud index of each stored point
 
     def __len__(self) -> int:
         return len(self.cloud)
@@ -137,10 +147,10 @@ class MapProjector:
         pose = _checked_pose(T_map_pano)
         crop = self.crop(pose[:3, 3], self.config.radius_m)
         x, y, z = self._to_local(crop, pose)
-        raster, used = project_hec_components(x, y, z, crop.gather(self._intensity), self.config)
+        raster = project_hec_components(x, y, z, crop.gather(self._intensity), self.config)
         return Panorama(
             image=to_uint8(raster.intensity, self.config),
-            point_index=self._map_index(raster.index, crop, used),
+            point_index=self._map_index(raster.index, crop),
             depth=raster.depth,
             pose=pose,
         )
@@ -155,11 +165,11 @@ class MapProjector:
         planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m)
         crop = self.crop(pose[:3, 3], self.config.radius_m, planes)
         x, y, z = self._to_local(crop, pose)
-        raster, used = render_points_perspective(x, y, z, crop.gather(self._intensity), camera, self.config)
+        raster = render_points_perspective(x, y, z, crop.gather(self._intensity), camera, self.config)
         return Render(
             image=to_uint8(raster.intensity, self.config),
             depth=raster.depth,
-            point_index=self._map_index(raster.index, crop, used),
+            point_index=self._map_index(raster.index, crop),
             intensity=raster.intensity,
         )
 
@@ -167,21 +177,15 @@ class MapProjector:
         """x, y, z (float32) of the crop's points in the frame of ``pose`` (T_map_frame): R^T p - R^T t."""
         rotation = pose[:3, :3]
         shift = rotation.T @ (pose[:3, 3] - self.origin)
-        xs, ys, zs = crop.gather(self._x), crop.gather(self._y), crop.gather(self._z)
-        out = []
-        for k in range(3):
-            axis = xs * np.float32(rotation[0, k])
-            axis += ys * np.float32(rotation[1, k])
-            axis += zs * np.float32(rotation[2, k])
-            axis -= np.float32(shift[k])
-            out.append(axis)
-        return out[0], out[1], out[2]
+        local = rotation.T.astype(np.float32) @ crop.gather(self._xyz)
+        local -= shift.astype(np.float32)[:, None]
+        return local[0], local[1], local[2]
 
-    def _map_index(self, raster_index: np.ndarray, crop: Crop, used: np.ndarray) -> np.ndarray:
-        """Raster indices (into the crop's used points) -> map-cloud indices, -1 kept."""
+    def _map_index(self, raster_index: np.ndarray, crop: Crop) -> np.ndarray:
+        """Raster indices (into the crop's points) -> map-cloud indices, -1 kept."""
         out = np.full(raster_index.shape, -1, dtype=np.int32)
         hit = raster_index >= 0
-        out[hit] = self._cells.order[crop.slots(used[raster_index[hit]])]
+        out[hit] = crop.gather(self._ids)[raster_index[hit]]
         return out
 
 

@@ -3,13 +3,14 @@
 Choices (and why):
 
 - **Splats that grow as depth shrinks.** Map points are ~5 cm voxels; near the sensor their projections are
-  several pixels apart, so a one-pixel z-buffer leaves near surfaces (the road under the car) full of
-  holes through which farther points show. Each point therefore covers a disc of radius
-  ``r = clip(round(splat_radius_m * focal_px / depth), 0, splat_max_px)`` pixels: ``splat_radius_m`` is the
-  physical footprint of a point on the surface (0.03 m, a bit more than half the voxel size, so
-  neighbouring footprints overlap), so the disc scales with both depth and resolution, and a pixel's point is
-  never more than ``splat_radius_m`` (laterally) from the surface point the pixel sees. Splats are still
-  depth-tested: a near point covers far ones, never the reverse.
+  several pixels apart, so a one-pixel z-buffer leaves near surfaces (the road around the car) full of
+  holes through which farther points show. Each point therefore covers the digital disc (dx^2 + dy^2 <= r^2)
+  of radius ``r = clip(floor(splat_radius_m * focal_px / depth), 0, splat_max_px)`` pixels around its pixel:
+  ``splat_radius_m`` is the physical footprint of a point on the surface (0.03 m, a bit more than half the
+  voxel size, so neighbouring footprints overlap), so the disc scales with depth and with resolution (at
+  KITTI's fx = 707 px it is ~21/depth px, close to the clip(20/z, 0, 4) px of the measured renders), and the
+  point a pixel stores is at most ``r + 0.71`` px from it in the image. Splats are depth-tested: a near point
+  covers far ones, never the reverse.
 - **Soft z-buffer** (``soft_zbuffer``): a pixel takes the mean intensity of every splat entry within
   ``max(depth_band_m, depth_band_rel * depth)`` of the nearest depth at that pixel instead of the single
   nearest point. This averages the speckle of single returns over the front surface (a camera pixel also
@@ -20,13 +21,17 @@ Choices (and why):
   only when at least ``fill_min_neighbours`` of them are filled (one pass), so single-pixel gaps inside a
   surface close while edges and the empty sky stay empty. Filled pixels carry intensity only: their
   ``point_index`` stays -1 and their depth 0, as no map point was seen there.
-- **Vectorized z-buffer**: ``np.minimum.at`` of entry depths into a float32 depth image (no sort), then a
-  second pass picks, per entry, whether it is the nearest (its index is stored) and whether it lies within the
-  band (its intensity is summed with ``np.add.at``). Ties at exactly equal depth keep any one of the points.
-  Entries are processed one splat ring at a time, so the entry arrays are never concatenated.
+- **Vectorized z-buffer, no sort**: every point gets a uint64 key ``float32 bits of depth << 32 | point id``
+  (positive floats order like their bits), and ``np.minimum.at`` of the keys of all splat entries gives each
+  pixel its nearest depth and point in one pass. The soft z-buffer's second pass tests each entry against
+  its pixel's band and sums ``in_band * (intensity + 1j)`` with one ``np.add.at`` (complex64: sum and count
+  together). Entries are built one splat ring at a time by broadcasting pixel offsets on a padded canvas (no
+  bounds checks, never concatenated). Exact depth ties keep the lower point id.
 
 Outputs: intensity (float32 in [0, 1], NaN where empty), depth (float32, 0 where empty; range for
 panoramas, camera z for perspective views) and the index of the nearest point (int32, -1 where empty).
+On kitti-odom04 (3 M map points) a 1920x480 panorama costs ~0.2-0.3 s of CPU, a 1226x370 KITTI view
+~0.06-0.13 s (tests/benchmarks/bench_projection.py; numbers vary with the machine's load).
 """
 
 from __future__ import annotations
@@ -82,9 +87,9 @@ def splat_radius_px(depth: np.ndarray, focal_px: float, config: ProjectionConfig
 
     floor: the disc covers the pixels whose centres lie within the footprint's radius of the point's pixel.
     """
-    with np.errstate(divide="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # NaN depths (invalid points) give garbage radii
         radius = np.floor(np.float32(config.splat_radius_m * focal_px) / depth)
-    return np.clip(radius, 0, config.splat_max_px).astype(np.int8)
+        return np.clip(radius, 0, config.splat_max_px).astype(np.int8)
 
 
 @lru_cache(maxsize=16)
@@ -110,10 +115,11 @@ _ID_MASK = np.uint64(0xFFFFFFFF)
 
 class _Canvas:
     """A z-buffer canvas padded by twice the largest splat radius, so splat entries need no bounds checks
-    (wrap-around copies of panorama points sit up to one radius outside the image and splat one more)."""
+    (wrap-around copies of panorama points sit up to one radius outside the image and splat one more), and by
+    at least one pixel, where invalid points are parked (flat index 0)."""
 
     def __init__(self, width: int, height: int, max_radius: int) -> None:
-        self.width, self.height, self.pad = width, height, 2 * max_radius
+        self.width, self.height, self.pad = width, height, max(2 * max_radius, 1)
         self.stride = width + 2 * self.pad
         self.size = self.stride * (height + 2 * self.pad)
 
@@ -186,34 +192,39 @@ def rasterize(
     config: ProjectionConfig,
     *,
     wrap_x: bool = False,
+    valid: np.ndarray | None = None,
 ) -> Raster:
     """Depth-tested splat rasterization of points already projected to pixel coordinates.
 
-    x, y: continuous pixel coordinates (pixel centres at integers) whose rounded values lie inside the image
-    (x may also be -0.5 .. width - 0.5 with ``wrap_x``); depth: float32 > 0; intensity: float32 in [0, 1];
-    radius_px: integer splat radius per point (see :func:`splat_radius_px`). ``wrap_x`` makes splats wrap
-    around the left/right edges (panoramas). See the module docstring for the z-buffer, soft z-buffer and
-    hole-filling rules.
+    x, y: continuous pixel coordinates (pixel centres at integers) within [-0.5, size - 0.5]; depth: float32
+    > 0; intensity: float32 in [0, 1]; radius_px: integer splat radius per point (see
+    :func:`splat_radius_px`). ``wrap_x`` makes splats wrap around the left/right edges (panoramas).
+    ``valid`` (bool, optional): points to draw; the others may hold any values (NaN too) and are ignored,
+    which saves the caller compressing every per-point array. Raster indices index the input points.
+    See the module docstring for the z-buffer, soft z-buffer and hole-filling rules.
 
     Implementation: ``np.minimum.at`` of the :func:`depth_keys` of all splat entries gives, per pixel, the
     nearest depth and its point in one pass (no sort). The soft z-buffer's second pass sums
     ``in_band * (intensity + 1j)`` (complex64: intensity sum and count in one ``np.add.at``). Hot paths use
     arithmetic with boolean masks rather than ``np.where``/boolean compression, which cost 5-10x more here.
     """
-    # Coordinates within half a pixel of the border may round outside it (rint(479.5) = 480): clamp/wrap.
-    xi = np.rint(x).astype(np.int32)
-    if wrap_x:
-        xi -= np.int32(width) * (xi >= width)
-        xi += np.int32(width) * (xi < 0)
-    else:
-        np.clip(xi, 0, width - 1, out=xi)
-    yi = np.clip(np.rint(y).astype(np.int32), 0, height - 1)
+    with np.errstate(invalid="ignore"):  # NaN coordinates of invalid points: overridden below
+        xi = np.rint(x).astype(np.int32)
+        yi = np.rint(y).astype(np.int32)
+    # Coordinates within half a pixel of the border may round outside it (rint(479.5) = 480): clamp.
+    np.clip(xi, 0, width - 1, out=xi)
+    np.clip(yi, 0, height - 1, out=yi)
     depth = np.asarray(depth, dtype=np.float32)
     radius_px = np.asarray(radius_px, dtype=np.int32)
+    if valid is not None:
+        radius_px = radius_px * valid  # invalid points get no splat ...
     canvas = _Canvas(width, height, int(radius_px.max(initial=0)))
+    base = canvas.flat(xi, yi)
+    if valid is not None:
+        base *= valid  # ... and are parked on canvas pixel 0, in the padding that is cropped away
     keys = depth_keys(depth)
     weighted = np.asarray(intensity, dtype=np.float32) + np.complex64(1j)
-    groups = _groups(canvas.flat(xi, yi), radius_px, keys, depth, weighted, canvas)
+    groups = _groups(base, radius_px, keys, depth, weighted, canvas)
     if wrap_x:
         # Splats that cross the left/right edge are drawn again one panorama width away (their centres fall
         # in the padding, so only the splat rings of the copies are needed).
@@ -293,31 +304,43 @@ def render_points_perspective(
     intensity: np.ndarray,
     camera: PinholeCamera,
     config: ProjectionConfig,
-) -> tuple[Raster, np.ndarray]:
+) -> Raster:
     """Rasterize points given in the camera frame (x right, y down, z forward; float32 arrays) with a pinhole.
 
-    Returns the raster and the indices (into the input points) of the points it used, so that
-    ``used[raster.index]`` maps pixels back to the input. Distortion, when given, is applied with OpenCV's
-    model (cv2.projectPoints). Points beyond ``radius_m`` (Euclidean) or nearer than ``near_m`` (camera z) are
-    dropped.
+    Points nearer than ``near_m`` (camera z), beyond ``radius_m`` (Euclidean) or outside the image are not
+    drawn; the raster's ``index`` indexes the input points. Distortion, when given, is applied with OpenCV's
+    model (cv2.projectPoints) to the points in front of the camera.
     """
     check_camera(camera)
-    used = np.flatnonzero((z > config.near_m) & (x * x + y * y + z * z <= np.float32(config.radius_m**2)))
-    px, py, depth = x[used], y[used], z[used]
+    valid = z > np.float32(config.near_m)
+    range2 = x * x
+    range2 += y * y
+    range2 += z * z
+    valid &= range2 <= np.float32(config.radius_m**2)
     if camera.distortion and any(camera.distortion):
-        points = np.stack([px, py, depth], axis=1).astype(np.float64)
+        col = np.full(z.shape, np.nan, np.float32)
+        row = col.copy()
+        front = np.flatnonzero(valid)
+        points = np.stack([x[front], y[front], z[front]], axis=1).astype(np.float64)
         dist = np.asarray(camera.distortion, np.float64)
         projected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, dist)
-        col, row = projected[:, 0, 0].astype(np.float32), projected[:, 0, 1].astype(np.float32)
+        col[front], row[front] = projected[:, 0, 0], projected[:, 0, 1]
     else:
-        inv_z = np.float32(1.0) / depth
-        col = px * inv_z * np.float32(camera.fx) + np.float32(camera.cx)
-        row = py * inv_z * np.float32(camera.fy) + np.float32(camera.cy)
-    inside = np.flatnonzero((col > -0.5) & (col < camera.width - 0.5) & (row > -0.5) & (row < camera.height - 0.5))
-    used, col, row, depth = used[inside], col[inside], row[inside], depth[inside]
-    radius = splat_radius_px(depth, 0.5 * (camera.fx + camera.fy), config)
-    raster = rasterize(col, row, depth, intensity[used], radius, camera.width, camera.height, config)
-    return raster, used
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv_z = np.float32(1.0) / z
+        col = x * inv_z
+        col *= np.float32(camera.fx)
+        col += np.float32(camera.cx)
+        row = y * inv_z
+        row *= np.float32(camera.fy)
+        row += np.float32(camera.cy)
+    with np.errstate(invalid="ignore"):
+        valid &= col > -0.5
+        valid &= col < camera.width - 0.5
+        valid &= row > -0.5
+        valid &= row < camera.height - 0.5
+    radius = splat_radius_px(z, 0.5 * (camera.fx + camera.fy), config)
+    return rasterize(col, row, z, intensity, radius, camera.width, camera.height, config, valid=valid)
 
 
 def check_camera(camera: PinholeCamera) -> None:

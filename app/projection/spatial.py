@@ -28,10 +28,11 @@ class Crop:
         return int((self.stops - self.starts).sum())
 
     def gather(self, array: np.ndarray) -> np.ndarray:
-        """The crop's entries of an array stored in cell order (concatenated contiguous slices)."""
+        """The crop's entries of an array stored in cell order along its last axis (contiguous slices)."""
         if self.starts.size == 0:
-            return array[:0].copy()
-        return np.concatenate([array[a:b] for a, b in zip(self.starts.tolist(), self.stops.tolist())])
+            return array[..., :0].copy()
+        runs = zip(self.starts.tolist(), self.stops.tolist())
+        return np.concatenate([array[..., a:b] for a, b in runs], axis=-1)
 
     def slots(self, positions: np.ndarray) -> np.ndarray:
         """Slots of the given positions within the crop (positions index the gathered arrays)."""

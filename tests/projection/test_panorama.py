@@ -123,8 +123,8 @@ def test_project_hec_on_local_points_matches_the_projector(projector, street_clo
     pose = pano_pose(yaw_deg=30)
     panorama = projector.project_panorama(pose)
     local = transform_points(np.linalg.inv(pose), street_cloud.xyz)
-    raster, used = project_hec(local, projector.intensity, CONFIG)
-    index = np.where(raster.index >= 0, used[np.maximum(raster.index, 0)], -1)
+    raster = project_hec(local, projector.intensity, CONFIG)
+    index = raster.index  # indexes the input points, here the whole cloud
     np.testing.assert_array_equal(index >= 0, panorama.point_index >= 0)
     # Same nearest points, up to float32 rounding (pixel centres at .5 boundaries, exact depth ties of the grid).
     assert np.mean(np.abs(raster.depth - panorama.depth) < 1e-4) > 0.995
