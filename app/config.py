@@ -259,3 +259,19 @@ class FeatureConfig:
     backend: str = "xfeat"
     max_keypoints: int = 2048
     threads: int | None = None  # onnxruntime intra-op threads; None: all cores of the process
+
+
+@dataclass(frozen=True)
+class RenderToQueryConfig:
+    """Render-to-query after the panorama stage's PnP. See app/localization/render_to_query.py."""
+
+    rounds: int = 3  # render -> match -> PnP rounds (stops earlier once the pose moves < 1 cm / 0.05 deg)
+    # The render has the query's geometry, so both can be matched at a finer scale than the 480 px panorama
+    # faces allow (0.43 of KITTI's full resolution); 0.7 keeps the lane markings' detail.
+    working_scale: float = 0.7
+    render_scale: float = 1.0
+    max_keypoints: int = 2048
+    two_stage: bool = True
+    # Cross-modal keypoints sit ~6 px (median, full resolution) from where their map point projects at the
+    # true pose (bench_levers): an inlier threshold of 0.5 deg (6 px at fx 707) rejects half of the good ones.
+    ransac_threshold_deg: float = 1.0

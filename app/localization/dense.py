@@ -111,6 +111,18 @@ def rank_bins(a: np.ndarray, bins: int) -> np.ndarray:
     return out
 
 
+def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a float32 image at (u, v) pixel positions (cv2.remap, maps folded into rows of
+    at most 4096 because remap's maps must be narrower than 32767 px)."""
+    n = len(u)
+    width = min(4096, max(n, 1))
+    rows = -(-n // width)
+    pad = rows * width - n
+    map_u = np.pad(u.astype(np.float32), (0, pad)).reshape(rows, width)
+    map_v = np.pad(v.astype(np.float32), (0, pad)).reshape(rows, width)
+    return cv2.remap(image, map_u, map_v, interpolation=cv2.INTER_LINEAR).ravel()[:n]
+
+
 # ------------------------------------------------------------------------------------------ ground plane
 def fit_ground_plane(points_xyz: np.ndarray, up_hint: np.ndarray, inlier_m: float = 0.08, trials: int = 200,
                      max_tilt_deg: float = 30.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -338,8 +350,7 @@ class DenseNMIRefiner:
         inside = (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
         if inside.sum() < self.config.min_valid_pixels:
             return 1.0
-        sampled = cv2.remap(level.query, u[inside].reshape(1, -1), v[inside].reshape(1, -1),
-                            interpolation=cv2.INTER_LINEAR).ravel()
+        sampled = sample_bilinear(level.query, u[inside], v[inside])
         return normalized_mutual_information(
             joint_histogram(template.bins[inside], sampled.astype(np.float64), self.config.bins))
 

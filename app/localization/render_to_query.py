@@ -19,7 +19,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.config import LocalizationConfig
+from app.config import DenseRefineConfig, LocalizationConfig, RenderToQueryConfig
+from app.errors import LidarRelocError
 from app.features.base import FeatureBackend
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
@@ -72,7 +73,86 @@ def render_to_query(query: MatchImage, camera: PinholeCamera, T_start: np.ndarra
     matches and PnP results (round 0 is the render at ``T_start``).
     """
     config = replace(config or LocalizationConfig(), render_rounds=max(1, int(rounds)))
+    if query.features is None:  # extracted once, matched against every round's render
+        query = MatchImage(query.full, query.working, matcher.extract(query.working, config.max_keypoints))
     working_scale = float(query.scale_xy.mean())
     view = QueryRenderView(renderer, camera, working_scale, T_start, render_scale)
     start = Candidate(panorama_id=-1, score=1.0, position=np.asarray(T_start, np.float64)[:3, 3].copy())
     return fine_localize(query, camera, [start], view, points, matcher, config, refiner, timings, trace)
+
+
+class RenderToQueryRefiner:
+    """Render-to-query as the pipeline's final step (views.Refiner): from the PnP pose of the panorama stage,
+    render -> match -> PnP for up to ``rounds`` rounds at ``working_scale`` (the render has the query's
+    geometry, so it can be matched at a finer scale than the panorama faces allow). Returns the new pose only
+    when the last round passes the localized thresholds of ``config``; otherwise None (keep the input).
+
+    points: the map's points and covisibility (a MapDatabase); renderer: its projector; localization: the
+    fine stage's settings, of which the keypoint budget, two-stage switch and RANSAC threshold are replaced
+    by ``config``'s.
+    """
+
+    name = "render_to_query"
+
+    def __init__(self, renderer: Renderer, points: MapPoints, matcher: FeatureBackend,
+                 config: RenderToQueryConfig | None = None,
+                 localization: LocalizationConfig | None = None) -> None:
+        self.renderer = renderer
+        self.points = points
+        self.matcher = matcher
+        self.config = config or RenderToQueryConfig()
+        c = self.config
+        self.localization = replace(localization or LocalizationConfig(), max_keypoints=c.max_keypoints,
+                                    crop_max_keypoints=c.max_keypoints, two_stage=c.two_stage,
+                                    ransac_threshold_deg=c.ransac_threshold_deg)
+        self.last_result: RelocalizationResult | None = None  # diagnostics (meaningless under concurrent calls)
+
+    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
+               view: object | None = None) -> np.ndarray | None:
+        query = MatchImage.at_scale(query_gray, self.config.working_scale)
+        result = render_to_query(query, camera, T_map_camera, self.renderer, self.points, self.matcher,
+                                 self.localization, self.config.rounds, self.config.render_scale)
+        self.last_result = result
+        return result.T_map_camera if result.localized else None
+
+
+class ChainedRefiner:
+    """Several refiners in a row (e.g. render-to-query, then dense NMI); each starts from the last accepted
+    pose. Returns None when none of them moved the pose."""
+
+    def __init__(self, refiners: list[Refiner]) -> None:
+        self.refiners = list(refiners)
+        self.name = "+".join(r.name for r in self.refiners)
+
+    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
+               view: object | None = None) -> np.ndarray | None:
+        pose, changed = T_map_camera, False
+        for refiner in self.refiners:
+            refined = refiner.refine(pose, query_gray, camera, view)
+            if refined is not None:
+                pose, changed = refined, True
+        return pose if changed else None
+
+
+REFINERS = ("none", "render", "dense", "render+dense")
+
+
+def make_refiner(name: str, db, matcher: FeatureBackend, localization: LocalizationConfig | None = None,
+                 render_config: RenderToQueryConfig | None = None,
+                 dense_config: DenseRefineConfig | None = None) -> Refiner | None:
+    """The final step by name: "none", "render" (render-to-query), "dense" (NMI) or "render+dense".
+
+    db: a MapDatabase (its projector renders; its points and covisibility feed the fine stage).
+    """
+    if name not in REFINERS:
+        raise LidarRelocError(f"unknown refiner {name!r}, expected one of {', '.join(REFINERS)}", source="refine")
+    steps: list[Refiner] = []
+    if "render" in name:
+        steps.append(RenderToQueryRefiner(db.projector(), db, matcher, render_config, localization))
+    if "dense" in name:
+        from app.localization.dense import DenseNMIRefiner
+
+        steps.append(DenseNMIRefiner(db.projector(), dense_config))
+    if not steps:
+        return None
+    return steps[0] if len(steps) == 1 else ChainedRefiner(steps)

@@ -10,13 +10,20 @@ import pytest
 from pose_scenes import street_cloud
 from scipy.spatial.transform import Rotation
 
-from app.config import LocalizationConfig
+from app.config import LocalizationConfig, RenderToQueryConfig
+from app.errors import LidarRelocError
 from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace
-from app.localization.render_to_query import QueryRenderView, render_to_query
+from app.localization.render_to_query import (
+    ChainedRefiner,
+    QueryRenderView,
+    RenderToQueryRefiner,
+    make_refiner,
+    render_to_query,
+)
 from app.projection.panorama import MapProjector
 
 CAMERA = PinholeCamera(width=640, height=240, fx=320.0, fy=320.0, cx=319.5, cy=119.5)
@@ -87,3 +94,31 @@ def test_a_render_at_half_resolution_keeps_pixels_and_points_consistent(street):
 def test_without_a_start_pose_there_is_nothing_to_match(street):
     projector = street[0]
     assert QueryRenderView(projector, CAMERA, working_scale=1.0).for_candidate(None) is None
+
+
+def test_render_to_query_refiner_improves_a_rough_pose_and_chains_with_others(street):
+    projector, points, truth, query = street
+    rough = _start(truth, (0.6, 0.3, 0.0), -4.0)
+    config = RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024)
+    refiner = RenderToQueryRefiner(projector, points, OpenCVBackend("sift"), config)
+    refined = refiner.refine(rough, query, CAMERA)
+    assert refined is not None and refiner.last_result.localized
+    error_m, error_deg = pose_error(refined, truth)
+    assert error_m < 0.05 and error_deg < 0.2, (error_m, error_deg)
+
+    class Keep:  # a refiner that never finds anything better
+        name = "keep"
+
+        def refine(self, T_map_camera, query_gray, camera, view=None):
+            return None
+
+    assert ChainedRefiner([Keep(), Keep()]).refine(rough, query, CAMERA) is None
+    chained = ChainedRefiner([Keep(), refiner, Keep()])
+    assert chained.name == "keep+render_to_query+keep"
+    np.testing.assert_allclose(chained.refine(rough, query, CAMERA), refined, atol=1e-6)
+
+
+def test_make_refiner_names():
+    with pytest.raises(LidarRelocError, match="unknown refiner"):
+        make_refiner("magic", None, OpenCVBackend("sift"))
+    assert make_refiner("none", None, OpenCVBackend("sift")) is None
