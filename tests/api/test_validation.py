@@ -175,6 +175,31 @@ def test_bad_image_or_camera_answers_422(served, before, query_png, image, camer
 
 
 @pytest.mark.parametrize(
+    ("width", "height", "fill"), [(16, 16, "noise"), (1600, 6, "noise"), (640, 360, "black")]
+)
+def test_degenerate_images_get_an_answer_not_a_500(served, before, width, height, fill):
+    server, seed = served
+    rng = np.random.default_rng(1)
+    pixels = (
+        rng.integers(0, 256, (height, width), dtype=np.uint8)
+        if fill == "noise"
+        else np.zeros((height, width), np.uint8)
+    )
+    camera = {"width": width, "height": height, "fx": 400.0, "fy": 400.0, "cx": width / 2, "cy": height / 2}
+    response = _post(
+        server,
+        f"/v1/maps/{seed.map_id}/relocalize",
+        files={"image": ("q.png", encode_png(pixels))},
+        data={"camera": json.dumps(camera)},
+    )
+    assert response.status_code in (200, 422), response.text
+    if response.status_code == 200:
+        assert response.json()["status"] == "not_localized" and response.json()["reason"]
+    else:
+        assert response.json()["code"] in ("invalid_image", "invalid_camera")
+
+
+@pytest.mark.parametrize(
     ("field", "value", "words"),
     [
         ("prior", {"position": [1.0, 2.0], "radius_m": 5.0}, ["prior.position"]),
