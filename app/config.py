@@ -130,7 +130,7 @@ class SyntheticTownConfig:
     lidar_range_noise_m: float = 0.02  # Gaussian, 1 sigma
     lidar_angle_noise_deg: float = 0.02  # beam pointing jitter, 1 sigma (the point is reported on the
     # nominal direction, so it lands off the surface by about range x jitter)
-    lidar_intensity_noise: float = 0.03  # relative (speckle) and absolute 1-sigma noise on intensity
+    lidar_intensity_noise: float = 0.03  # relative speckle, 1 sigma (a tenth of it is added as absolute noise)
     lidar_ring_gain_spread: float = 0.08  # per-laser gain, 1 sigma: the banding per-ring normalization fixes
     lidar_intensity_levels: int = 256  # quantization of intensity in [0, 1]
     lidar_keep_fraction: float = 1.0  # random thinning of the returns (LiDAR density knob)

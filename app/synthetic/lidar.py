@@ -106,7 +106,7 @@ def scan_lidar(town: Town, T_world_lidar: np.ndarray, config: SyntheticTownConfi
     incidence = INCIDENCE_FLOOR + (1.0 - INCIDENCE_FLOOR) * cos_inc
     intensity = surface.reflectivity * incidence / (1.0 + (r / RANGE_FALLOFF_M) ** 2) * gains[ring[idx]]
     sigma = config.lidar_intensity_noise
-    intensity = intensity * (1 + sigma * rng.standard_normal(idx.size)) + sigma * 0.3 * rng.standard_normal(idx.size)
+    intensity = intensity * (1 + sigma * rng.standard_normal(idx.size)) + sigma * 0.1 * rng.standard_normal(idx.size)
     levels = config.lidar_intensity_levels - 1
     intensity = np.round(np.clip(intensity, 0.0, 1.0) * levels) / levels
     points = origin + unit(el_nom[idx], az_nom[idx]) @ rot.T * r[:, None]

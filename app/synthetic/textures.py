@@ -166,7 +166,7 @@ _TINT = {
 
 # LiDAR response per material: reflectivity = offset + gain * albedo ** power (then retro / glass effects).
 _RESPONSE = {
-    Material.ROAD: (0.04, 0.45, 1.4),
+    Material.ROAD: (0.06, 0.60, 1.0),  # asphalt returns ~0.15-0.25 at 905 nm
     Material.SIDEWALK: (0.05, 0.55, 1.2),
     Material.FACADE: (0.05, 0.70, 0.8),
     Material.CAR: (0.06, 0.35, 1.5),
@@ -492,4 +492,4 @@ def _reflectivity(albedo, material, retro, glass, hits: RayHits, fp) -> np.ndarr
     refl = refl * (1 - glass) + glass * 0.03
     p = hits.point
     nir = fbm(p[:, 0] + p[:, 2], p[:, 1] - p[:, 2], 2.0, 424242, fp, 2)
-    return np.clip(refl * (1 + 0.15 * nir), 0.0, 1.0) * (material >= 0)
+    return np.clip(refl * (1 + 0.08 * nir), 0.0, 1.0) * (material >= 0)
