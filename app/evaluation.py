@@ -327,11 +327,9 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     retriever = Retriever(db, backend, config)
     relocalizer = None
     if not options.retrieval_only:
-        from app.localization.pipeline import Relocalizer
-        from app.localization.render_to_query import make_refiner
+        from app.localization.render_to_query import make_relocalizer
 
-        refiner = make_refiner(options.refine, db, backend, _localization_config(options))
-        relocalizer = Relocalizer(db, backend, _localization_config(options), config, refiner=refiner)
+        relocalizer = make_relocalizer(options.refine, db, backend, _localization_config(options), config)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
     up = up_direction(np.asarray(db.panorama_poses))
@@ -360,6 +358,7 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
             ranked = retriever.retrieve(query, prior, top_k=max(RECALL_KS)).ranked
         record["first_correct_rank"] = first_correct_rank(ranked, truth[:3, 3])
         record["top1_panorama"] = ranked[0].panorama_id if ranked else None
+        record["top1_position"] = _rounded(ranked[0].position) if ranked else None
         record["top1_distance_m"] = (
             _rounded(np.linalg.norm(np.asarray(ranked[0].position) - truth[:3, 3])) if ranked else None
         )
@@ -467,13 +466,12 @@ def plot_positions(report: dict, path: Path) -> Path:
 
     up = np.asarray(report["up"])
     panoramas = np.asarray(report["map_positions"])
-    forward = panoramas[-1] - panoramas[0] if len(panoramas) > 1 else np.array([1.0, 0, 0])
+    # Axes of the top view: the map's first-to-last panorama direction and its left, both horizontal.
+    forward = panoramas[-1] - panoramas[0] if len(panoramas) > 1 else np.zeros(3)
     forward = forward - up * (forward @ up)
-    forward = (
-        forward / max(np.linalg.norm(forward), 1e-9)
-        if np.linalg.norm(forward) > 1e-9
-        else np.cross(up, [0, 0, 1.0])
-    )
+    if np.linalg.norm(forward) < 1e-9:
+        forward = np.cross(up, [0.0, 0.0, 1.0]) if abs(up[2]) < 0.9 else np.cross(up, [1.0, 0.0, 0.0])
+    forward = forward / np.linalg.norm(forward)
     left = np.cross(up, forward)
     basis = np.stack([forward, left])
 
@@ -484,22 +482,30 @@ def plot_positions(report: dict, path: Path) -> Path:
     axes.scatter(*top(panoramas).T, s=8, c="0.7", label="map panoramas")
     truth = top([q["gt_position"] for q in report["queries"]])
     axes.scatter(*truth.T, s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
-    estimated = [q for q in report["queries"] if q.get("est_position") is not None]
+    retrieval_only = "rr" not in report
+    key = "top1_position" if retrieval_only else "est_position"
+    estimated = [q for q in report["queries"] if q.get(key) is not None]
     for q in estimated:
-        gt, est = top(q["gt_position"])[0], top(q["est_position"])[0]
-        good = q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]
+        gt, est = top(q["gt_position"])[0], top(q[key])[0]
+        if retrieval_only:
+            good = np.linalg.norm(np.subtract(q[key], q["gt_position"])) < RECALL_RADIUS_M
+        else:
+            good = q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]
         axes.plot([gt[0], est[0]], [gt[1], est[1]], color="tab:green" if good else "tab:red", lw=0.8)
         axes.scatter(*est, marker="x", s=24, color="tab:green" if good else "tab:red")
-    axes.scatter([], [], marker="x", color="tab:green", label="estimate inside 3 m / 5 deg")
-    axes.scatter([], [], marker="x", color="tab:red", label="estimate outside")
+    what = "top-1 panorama" if retrieval_only else "estimate"
+    limit = "< 5 m" if retrieval_only else "inside 3 m / 5 deg"
+    axes.scatter([], [], marker="x", color="tab:green", label=f"{what} {limit}")
+    axes.scatter([], [], marker="x", color="tab:red", label=f"{what} outside")
     axes.set_xlabel("along the map's first-to-last panorama direction (m)")
     axes.set_ylabel("left (m)")
     axes.set_aspect("equal", adjustable="datalim")
-    rr = report.get("rr", {})
-    axes.set_title(
-        f"{Path(report['settings']['sequence']).name}: {len(estimated)}/{report['n_queries']} localized"
-        + (f", RR 1m/3deg {rr['1m_3deg']:.2f}" if rr else "")
-    )
+    name = Path(report["settings"]["sequence"]).name
+    if retrieval_only:
+        title = f"{name}: retrieval only, Recall@1 {report['recall_at_k']['1']:.2f} (top-1 panorama < 5 m)"
+    else:
+        title = f"{name}: {len(estimated)}/{report['n_queries']} localized, RR 1m/3deg {report['rr']['1m_3deg']:.2f}"
+    axes.set_title(title)
     axes.legend(loc="best", fontsize=8)
     figure.tight_layout()
     figure.savefig(path, dpi=120)

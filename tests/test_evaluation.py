@@ -100,6 +100,15 @@ def test_report_files_and_table(tmp_path):
     json_path, png_path = write_report(report, tmp_path / "out" / "eval.json")
     assert json.loads(json_path.read_text())["rr"]["3m_5deg"] == 0.6
     assert png_path == tmp_path / "out" / "eval.png" and png_path.read_bytes()[:4] == b"\x89PNG"
+    # Retrieval-only reports plot the top-1 panoramas instead of estimates.
+    retrieval = {
+        **summarize(RECORDS, retrieval_only=True),
+        **{k: report[k] for k in ("settings", "map_positions", "up")},
+    }
+    retrieval["queries"] = [{**r, "top1_position": r["gt_position"]} for r in RECORDS]
+    assert "RR" not in format_table(retrieval)
+    _, png = write_report(retrieval, tmp_path / "retrieval.json")
+    assert png.read_bytes()[:4] == b"\x89PNG"
 
 
 @pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")
