@@ -58,15 +58,16 @@ def recall(ranks: list[int | None]) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--data", type=Path, default=DATA)
     parser.add_argument("--backend", default="xfeat")
     parser.add_argument("--cache-dir", type=Path, default=default_cache_dir())
     parser.add_argument("--step", type=int, default=2, help="every step-th odd frame is a query")
     parser.add_argument("--prior-radius", type=float, default=10.0)
     args = parser.parse_args()
-    if not DATA.is_dir():
-        print(json.dumps({"skipped": f"{DATA} is absent"}))
+    if not args.data.is_dir():
+        print(json.dumps({"skipped": f"{args.data} is absent"}))
         return
-    sequence = KittiSequence(DATA)
+    sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(2)
     backend = resolve_backend(args.backend)
     db_config = map_database_config(EvaluationOptions(backend=args.backend), camera)
