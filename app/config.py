@@ -62,6 +62,9 @@ class LocalizationConfig:
     # Panorama windows keep the rows within the query's vertical field of view plus this margin (the camera
     # is assumed roughly level, as retrieval does); None keeps the whole face height.
     window_elevation_margin_deg: float | None = 10.0
+    # Stage 1 matches against the map database's stored per-face features of the window instead of
+    # extracting features on the window for every query (faster; see the latency note in pipeline.py).
+    stored_map_features: bool = False
     render_rounds: int = 1  # "render" only: render, match, PnP, re-render at the new estimate, ...
     # Two-stage matching: DBSCAN over the stage-1 matches' joint (query x, y, map x, y) positions in
     # working-resolution pixels; a pair whose largest cluster is smaller than min_cluster_matches is dropped.
@@ -92,6 +95,11 @@ class LocalizationConfig:
     refine_iterations: int = 100
     min_inliers: int = 20
     min_inlier_ratio: float = 0.1
+    # Pose consistency: the pose must lie near one of the matched views' viewpoints (a window's panorama
+    # origin, a render's pose), looking the same way and as level (None disables a bound).
+    max_view_distance_m: float | None = 20.0
+    max_view_angle_deg: float | None = 60.0
+    max_tilt_deg: float | None = 30.0
     covariance: bool = True
 
 

@@ -27,7 +27,14 @@ from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_poi
 from app.localization.matching import Matches, MatchImage, two_stage_match
 from app.localization.pnp import MIN_CORRESPONDENCES, PnPResult, estimate_pose, validate_camera
 from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
-from app.localization.views import MapView, PanoramaWindowView, PerspectiveRenderView, Refiner, ViewImage
+from app.localization.views import (
+    MapView,
+    PanoramaWindowView,
+    PerspectiveRenderView,
+    Refiner,
+    ViewImage,
+    view_consistency,
+)
 from app.retrieval.windows import camera_elevation_band_deg
 
 MAP_VIEWS = ("panorama", "render")
@@ -117,6 +124,13 @@ def gather(traces: list[ViewTrace]) -> Correspondences:
     return Correspondences(query_xy[first], point_ids[first], positions[first])
 
 
+def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
+    """Viewpoints of the views that contributed correspondences (all views must have one to be checked)."""
+    if any(t.view.viewpoint is None for t in traces):
+        return []
+    return [t.view.viewpoint for t in traces if t.kept.any()]
+
+
 def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondences: int = 0,
                    pnp: PnPResult | None = None) -> RelocalizationResult:
     return RelocalizationResult(
@@ -126,10 +140,28 @@ def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondence
     )
 
 
+def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray],
+                          config: LocalizationConfig) -> bool:
+    """True when the pose could have seen one of the map views its correspondences came from: within
+    max_view_distance_m of its viewpoint, heading within max_view_angle_deg of it, camera up within
+    max_tilt_deg of its up (None disables a bound; no viewpoints: no check). Appearance matching does not
+    survive large viewpoint changes, so a PnP pose far from every matched view is a self-consistent set of
+    wrong matches (repetitive road markings, a road seen the other way), not a localization."""
+    if not viewpoints:
+        return True
+    bounds = (config.max_view_distance_m, config.max_view_angle_deg, config.max_tilt_deg)
+    for viewpoint in viewpoints:
+        measured = view_consistency(T_map_camera, viewpoint)
+        if all(bound is None or value <= bound for value, bound in zip(measured, bounds, strict=True)):
+            return True
+    return False
+
+
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
-           trace: FineTrace) -> RelocalizationResult:
-    """PnP over the gathered correspondences and the localized / not-localized decision."""
+           trace: FineTrace, viewpoints: list[np.ndarray]) -> RelocalizationResult:
+    """PnP over the gathered correspondences and the localized / not-localized decision (pnp_failed also
+    when the pose is inconsistent with every contributing view's viewpoint)."""
     n = len(correspondences)
     if n < max(MIN_CORRESPONDENCES, config.min_inliers):
         return _not_localized(Reason.too_few_matches, candidates, n)
@@ -141,6 +173,8 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
         return _not_localized(Reason.pnp_failed, candidates, n, pnp)
     if pnp.n_inliers < config.min_inliers or pnp.inlier_ratio < config.min_inlier_ratio:
         return _not_localized(Reason.too_few_inliers, candidates, n, pnp)
+    if not consistent_with_views(pnp.T_map_camera, viewpoints, config):
+        return _not_localized(Reason.pnp_failed, candidates, n, pnp)
     result = RelocalizationResult(
         status=Status.localized, T_map_camera=pnp.T_map_camera, inliers=pnp.n_inliers, n_correspondences=n,
         inlier_ratio=pnp.inlier_ratio, reprojection_error_px=pnp.median_inlier_error_px,
@@ -177,7 +211,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         traces.append(correspondences_from_view(matcher, query, image, points, config, timings))
         traces[-1].candidate = candidate
     trace.rounds.append(traces)
-    result = _solve(gather(traces), points, camera, config, candidates, timings, trace)
+    result = _solve(gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces))
     for _ in range(1, config.render_rounds if result.localized else 1):
         tic = time.perf_counter()
         image = view.at_pose(result.T_map_camera)
@@ -186,7 +220,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
             break
         traces = [correspondences_from_view(matcher, query, image, points, config, timings)]
         trace.rounds.append(traces)
-        refined = _solve(gather(traces), points, camera, config, candidates, timings, trace)
+        refined = _solve(gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces))
         if not refined.localized:
             break  # keep the last pose that passed the thresholds
         moved_m, moved_deg = pose_error(refined.T_map_camera, result.T_map_camera)
@@ -242,7 +276,9 @@ class Relocalizer:
             low, high = camera_elevation_band_deg(query.camera_scaled)
             margin = self.config.window_elevation_margin_deg
             band = (low - margin, high + margin)
-        return PanoramaWindowView(self.db, window_columns, band)
+        # Stored features were extracted with the retrieval backend: usable only when it is the matcher.
+        stored = self.config.stored_map_features and self.matcher is self.backend
+        return PanoramaWindowView(self.db, window_columns, band, stored)
 
     def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                    top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:

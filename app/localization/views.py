@@ -15,7 +15,7 @@ A refiner (:class:`Refiner`) is an optional last step after PnP (e.g. dense NMI 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Protocol
 
@@ -37,7 +37,9 @@ class ViewImage:
     working_scale: the factor that brings it to the working resolution of stage-1 matching (where one
     pixel subtends the same angle as one query working pixel); features: already extracted at that
     working resolution, if any; project: map points (M, 3) -> (pixels of this image (M, 2), range or depth
-    (M,)), for sub-pixel lifting (None: lift through the index only); label: what it shows."""
+    (M,)), for sub-pixel lifting (None: lift through the index only); label: what it shows; viewpoint:
+    T_map_view of a camera that sees this image (optical axis along its centre, y down; the panorama's
+    origin for windows), for the pose-consistency check (None: no check)."""
 
     image: np.ndarray
     point_index: np.ndarray
@@ -45,6 +47,7 @@ class ViewImage:
     features: Features | None = None
     project: Projection | None = None
     label: str = ""
+    viewpoint: np.ndarray | None = None
 
 
 class MapView(Protocol):
@@ -70,7 +73,7 @@ class Refiner(Protocol):
 
 
 class PanoramaSource(Protocol):
-    """What the panorama view reads from a map database."""
+    """What the panorama view reads from a map database (panorama_features only with stored_features)."""
 
     panorama_poses: np.ndarray
     face_px: int
@@ -79,6 +82,18 @@ class PanoramaSource(Protocol):
     def panorama_image(self, k: int) -> np.ndarray: ...
 
     def panorama_point_index(self, k: int) -> np.ndarray: ...
+
+    def panorama_features(self, k: int) -> tuple[Features, np.ndarray]: ...
+
+
+def features_in_window(features: Features, x0: int, y0: int, width: int, height: int,
+                       panorama_width: int) -> Features:
+    """The panorama features (panorama pixel coordinates) inside a window crop, in crop coordinates."""
+    x = np.mod(features.keypoints[:, 0].astype(np.float64) - x0 + 0.5, panorama_width) - 0.5
+    y = features.keypoints[:, 1].astype(np.float64) - y0
+    inside = (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
+    keypoints = np.column_stack([x[inside], y[inside]]).astype(np.float32)
+    return Features(keypoints, features.scores[inside], features.descriptors[inside])
 
 
 def window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
@@ -100,10 +115,11 @@ class PanoramaWindowView:
     name = "panorama"
 
     def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]],
-                 elevation_deg: tuple[float, float] | None = None) -> None:
+                 elevation_deg: tuple[float, float] | None = None, stored_features: bool = False) -> None:
         self.db = db
         self.window_columns = window_columns
         self.elevation_deg = elevation_deg
+        self.stored_features = stored_features
 
     def for_candidate(self, candidate: Candidate) -> ViewImage:
         x0, width = self.window_columns(candidate.window)
@@ -112,11 +128,17 @@ class PanoramaWindowView:
             y0, height = window_rows(x0, width, self.db.face_px, self.db.hec, self.elevation_deg)
         k = candidate.panorama_id
         rows = slice(y0, y0 + height)
+        features = None
+        if self.stored_features:  # the map database's per-face features: no extraction per query
+            features = features_in_window(self.db.panorama_features(k)[0], x0, y0, width, height,
+                                          N_FACES * self.db.face_px)
         return ViewImage(
             image=np.ascontiguousarray(crop_window(self.db.panorama_image(k), x0, width)[rows]),
             point_index=np.ascontiguousarray(crop_window(self.db.panorama_point_index(k), x0, width)[rows]),
+            features=features,
             project=partial(project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec),
             label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",
+            viewpoint=window_viewpoint(self.db.panorama_poses[k], x0, width, self.db.face_px, self.db.hec),
         )
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:
@@ -166,6 +188,29 @@ def level_camera_pose(T_map_pano: np.ndarray, direction_local: np.ndarray) -> np
     return T_map_pano @ make_pose(R_pano_camera, np.zeros(3))
 
 
+def window_viewpoint(T_map_pano: np.ndarray, x0: int, width: int, face_px: int, hec: bool) -> np.ndarray:
+    """T_map_camera of a level camera at the panorama's origin looking along the window's centre column."""
+    centre = np.array([x0 + 0.5 * width - 0.5])
+    direction = panorama_pixels_to_directions(centre, np.array([0.5 * face_px - 0.5]), face_px, hec)[0]
+    return level_camera_pose(T_map_pano, direction)
+
+
+def view_consistency(T_map_camera: np.ndarray, viewpoint: np.ndarray) -> tuple[float, float, float]:
+    """(distance m, heading difference deg, tilt difference deg) of a camera pose from a view's viewpoint:
+    heading about the viewpoint's up axis (its -y), tilt = angle between the two cameras' up axes."""
+    up = -viewpoint[:3, 1]
+    distance = float(np.linalg.norm(T_map_camera[:3, 3] - viewpoint[:3, 3]))
+
+    def horizontal(axis: np.ndarray) -> np.ndarray:
+        flat = axis - (axis @ up) * up
+        return flat / max(np.linalg.norm(flat), 1e-12)
+
+    heading = float(np.degrees(np.arccos(np.clip(horizontal(T_map_camera[:3, 2]) @ horizontal(viewpoint[:3, 2]),
+                                                 -1.0, 1.0))))
+    tilt = float(np.degrees(np.arccos(np.clip(-T_map_camera[:3, 1] @ up, -1.0, 1.0))))
+    return distance, heading, tilt
+
+
 class PerspectiveRenderView:
     """Renders the map with the query camera (full resolution; working_scale brings it to the query's
     working resolution). A candidate is rendered from its panorama's origin looking along its window."""
@@ -185,17 +230,14 @@ class PerspectiveRenderView:
 
     def candidate_pose(self, candidate: Candidate) -> np.ndarray:
         x0, width = self.window_columns(candidate.window)
-        centre = np.array([x0 + 0.5 * width - 0.5])
-        direction = panorama_pixels_to_directions(centre, np.array([0.5 * self.face_px - 0.5]), self.face_px,
-                                                  self.hec)[0]
-        return level_camera_pose(self.panorama_poses[candidate.panorama_id], direction)
+        return window_viewpoint(self.panorama_poses[candidate.panorama_id], x0, width, self.face_px, self.hec)
 
     def for_candidate(self, candidate: Candidate) -> ViewImage:
         view = self.at_pose(self.candidate_pose(candidate))
-        return ViewImage(view.image, view.point_index, view.working_scale, project=view.project,
-                         label=f"render at panorama {candidate.panorama_id} window {candidate.window}")
+        return replace(view, label=f"render at panorama {candidate.panorama_id} window {candidate.window}")
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage:
         render = self.renderer.render_perspective(T_map_camera, self.camera)
         return ViewImage(render.image, render.point_index, self.working_scale,
-                         project=partial(project_to_camera, T_map_camera, self.camera), label="render at estimate")
+                         project=partial(project_to_camera, T_map_camera, self.camera), label="render at estimate",
+                         viewpoint=np.asarray(T_map_camera, np.float64))

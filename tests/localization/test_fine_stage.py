@@ -12,15 +12,23 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 from pose_scenes import street_cloud
+from scipy.spatial.transform import Rotation
 
 from app.config import LocalizationConfig, RetrievalConfig
+from app.features.base import Features
 from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
-from app.localization.pipeline import FineTrace, fine_localize
+from app.localization.pipeline import FineTrace, consistent_with_views, fine_localize
 from app.localization.types import Candidate, Reason
-from app.localization.views import PanoramaWindowView, PerspectiveRenderView, level_camera_pose
+from app.localization.views import (
+    PanoramaWindowView,
+    PerspectiveRenderView,
+    features_in_window,
+    level_camera_pose,
+    view_consistency,
+)
 from app.projection.hec import panorama_pixels_to_directions
 from app.projection.panorama import MapProjector
 from app.retrieval.query import preprocess_query
@@ -43,6 +51,7 @@ class StreetMap:
     n_panoramas: int = 4
     face_px: int = FACE_PX
     hec: bool = True
+    stored: Features | None = None  # the four faces' features in panorama pixels, as a database stores them
 
     @property
     def panorama_poses(self) -> np.ndarray:
@@ -53,6 +62,9 @@ class StreetMap:
 
     def panorama_point_index(self, k: int) -> np.ndarray:
         return self.index
+
+    def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:
+        return self.stored, np.zeros(len(self.stored), np.int64)
 
 
 @pytest.fixture(scope="module")
@@ -154,3 +166,50 @@ def test_thresholds_reject_a_weak_solution(street):
     view = PanoramaWindowView(street, geometry.columns)
     result = run(street, query, view, [candidate], LocalizationConfig(min_inlier_ratio=0.999))
     assert result.reason is Reason.too_few_inliers and result.T_map_camera is None and result.inliers > 0
+
+
+def test_stored_features_are_cut_to_the_window_and_its_rows():
+    keypoints = np.array([[5.0, 10.0], [1915.0, 200.0], [100.0, 300.0], [700.0, 200.0], [30.0, 479.0]], np.float32)
+    features = Features(keypoints, np.arange(5, dtype=np.float32), np.eye(5, dtype=np.float32))
+    window = features_in_window(features, x0=1900, y0=150, width=440, height=200, panorama_width=1920)
+    # Window columns 1900..1919 then 0..419 (wraps), rows 150..349.
+    assert window.scores.tolist() == [1.0, 2.0]
+    assert np.allclose(window.keypoints, [[15.0, 50.0], [120.0, 150.0]])
+
+
+def test_window_view_with_stored_features_localizes(street):
+    T_true, query, geometry, candidate = query_at(street, [1.0, 0.5, 1.6], (1.0, 0.2, 0.0))
+    backend = OpenCVBackend("sift")
+    face_features = [backend.extract(np.ascontiguousarray(street.image[:, f * FACE_PX:(f + 1) * FACE_PX]), 1024)
+                     for f in range(4)]
+    stored = Features(np.vstack([f.keypoints + [k * FACE_PX, 0] for k, f in enumerate(face_features)]),
+                      np.concatenate([f.scores for f in face_features]),
+                      np.vstack([f.descriptors for f in face_features]))
+    street_with_features = replace(street, stored=stored)
+    view = PanoramaWindowView(street_with_features, geometry.columns, (-30.0, 30.0), stored_features=True)
+    image = view.for_candidate(candidate)
+    assert image.features is not None and 0 < len(image.features) < len(stored)
+    assert image.image.shape[0] < FACE_PX  # rows cut to the elevation band
+    result = run(street_with_features, query, view, [candidate])
+    assert result.localized, result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+
+
+def test_pose_consistency_with_the_matched_views():
+    viewpoint = level_camera_pose(make_pose(np.eye(3), [0.0, 0.0, 1.7]), np.array([1.0, 0.0, 0.0]))
+    config = LocalizationConfig()
+    near = level_camera_pose(make_pose(np.eye(3), [6.0, 2.0, 1.5]), np.array([1.0, 0.5, 0.0]))
+    assert consistent_with_views(near, [viewpoint], config)
+    distance, heading, tilt = view_consistency(near, viewpoint)
+    assert distance == pytest.approx(np.sqrt(36 + 4 + 0.04)) and heading == pytest.approx(np.degrees(np.arctan(0.5)))
+    assert tilt == pytest.approx(0.0, abs=1e-9)
+    far = level_camera_pose(make_pose(np.eye(3), [30.0, 0.0, 1.7]), np.array([1.0, 0.0, 0.0]))
+    backwards = level_camera_pose(make_pose(np.eye(3), [1.0, 0.0, 1.7]), np.array([-1.0, 0.1, 0.0]))
+    rolled = near @ make_pose(Rotation.from_euler("z", 45, degrees=True).as_matrix(), np.zeros(3))
+    for pose in (far, backwards, rolled):
+        assert not consistent_with_views(pose, [viewpoint], config)
+    # Any one consistent view is enough; a bound of None is no bound; no viewpoints, no check.
+    assert consistent_with_views(far, [viewpoint, far], config)
+    assert consistent_with_views(far, [viewpoint], replace(config, max_view_distance_m=None))
+    assert consistent_with_views(backwards, [], config)
