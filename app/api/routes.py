@@ -125,7 +125,9 @@ async def create_map(
             copy_limited, trajectory.file, trajectory_path, settings.max_trajectory_bytes, "trajectory"
         )
         await run_in_threadpool(_check_trajectory, trajectory_path)
-        _, job = service.repository.create_map_with_job(name, config.backend, params_dict, map_id)
+        _, job = await run_in_threadpool(
+            service.repository.create_map_with_job, name, config.backend, params_dict, map_id
+        )
     except BaseException:
         remove_tree(upload_dir.parent)
         raise
@@ -147,14 +149,14 @@ def _check_trajectory(path: Path) -> None:
 
 
 @router.get("/maps", response_model=MapList, summary="All maps with their status.")
-async def list_maps(request: Request) -> MapList:
+def list_maps(request: Request) -> MapList:
     service = service_of(request)
-    rows = await run_in_threadpool(service.repository.list_maps)
+    rows = service.repository.list_maps()
     return MapList(maps=[_map_info(service, row) for row in rows])
 
 
 @router.get("/maps/{map_id}", response_model=MapInfo, responses={404: _ERRORS[404]})
-async def get_map(request: Request, map_id: str) -> MapInfo:
+def get_map(request: Request, map_id: str) -> MapInfo:
     service = service_of(request)
     return _map_info(service, _map_or_404(service, map_id))
 
@@ -165,7 +167,7 @@ async def get_map(request: Request, map_id: str) -> MapInfo:
     responses={404: _ERRORS[404], 409: _ERRORS[409]},
     summary="Delete a map (operator); refused while its ingest runs.",
 )
-async def delete_map(request: Request, map_id: str) -> Response:
+def delete_map(request: Request, map_id: str) -> Response:
     service = service_of(request)
     row = _map_or_404(service, map_id)
     if row.status == MapStatus.ingesting.value:
@@ -178,7 +180,7 @@ async def delete_map(request: Request, map_id: str) -> Response:
     except NotFound:
         raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
     # Rows first, files second: a crash in between leaves an unclaimed directory, removed at start-up.
-    await run_in_threadpool(remove_tree, service.worker.map_dir(map_id))
+    remove_tree(service.worker.map_dir(map_id))
     return Response(status_code=204)
 
 
@@ -188,7 +190,7 @@ async def delete_map(request: Request, map_id: str) -> Response:
     responses={200: {"content": {"image/png": {}}}, 404: _ERRORS[404], 409: _ERRORS[409]},
     summary="One panorama of the map as a PNG (HEC faces front, right, back, left).",
 )
-async def panorama_png(request: Request, map_id: str, index: int) -> FileResponse:
+def panorama_png(request: Request, map_id: str, index: int) -> FileResponse:
     service = service_of(request)
     _ready_map(service, map_id)
     row = service.repository.panorama(map_id, index)
@@ -198,7 +200,7 @@ async def panorama_png(request: Request, map_id: str, index: int) -> FileRespons
 
 
 @router.get("/jobs/{job_id}", response_model=JobInfo, responses={404: _ERRORS[404]})
-async def get_job(request: Request, job_id: str) -> JobInfo:
+def get_job(request: Request, job_id: str) -> JobInfo:
     row = service_of(request).repository.get_job(job_id)
     if row is None:
         raise ApiError(404, "job_not_found", f"job {job_id}: no such job")
@@ -228,7 +230,7 @@ async def relocalize(
     received = time.perf_counter()
     service = service_of(request)
     settings = service.settings
-    _ready_map(service, map_id)
+    await run_in_threadpool(_ready_map, service, map_id)  # a database query: off the event loop
     camera_in = parse_json_part("camera", camera, CameraIn)
     if camera_in is None:
         raise ApiError(422, "invalid_camera", "camera: required")
