@@ -71,6 +71,9 @@ class EvaluationOptions:
     top_k_prime: int = 5
     retrieval_only: bool = False
     cache_dir: Path | None = None
+    map_view: str = (
+        "panorama"  # LocalizationConfig.map_view: the retrieved window, or a render at the estimate
+    )
     refine: str = "none"  # final step after PnP: none, render, dense, render+dense (app/localization/render_to_query.py)
 
 
@@ -318,7 +321,10 @@ def evaluate_kitti(
 
 def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
     return replace(
-        LocalizationConfig(), two_stage=options.two_stage, covisibility_filter=options.covisibility_filter
+        LocalizationConfig(),
+        two_stage=options.two_stage,
+        covisibility_filter=options.covisibility_filter,
+        map_view=options.map_view,
     )
 
 
@@ -422,7 +428,7 @@ def format_table(report: dict) -> str:
             f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}"
             f"{' + pca ' + str(o['pca_dim']) if o.get('pca_dim') else ''}, hec {o['hec']}, equalization "
             f"{o['equalization']}, clustering {o['clustering']}, two-stage {o['two_stage']}, covisibility "
-            f"filter {o['covisibility_filter']}"
+            f"filter {o['covisibility_filter']}, map view {o.get('map_view')}, refine {o.get('refine')}"
         ),
         "",
         "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
@@ -560,6 +566,9 @@ def evaluate_command(
     top_k: _opt(int, help_text="K retrieved candidates.") = 50,
     top_k_prime: _opt(int, help_text="K' candidates kept for the fine stage.") = 5,
     retrieval_only: _opt(bool, "--retrieval-only", help_text="Recall@K only, no fine stage.") = False,
+    map_view: _opt(
+        str, help_text="Fine-stage map image: panorama (window) or render (at the estimate)."
+    ) = "panorama",
     refine: _opt(str, help_text="Final step after PnP: none, render, dense, render+dense.") = "none",
     cache_dir: _opt(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
@@ -585,6 +594,7 @@ def evaluate_command(
         top_k=top_k,
         top_k_prime=top_k_prime,
         retrieval_only=retrieval_only,
+        map_view=map_view,
         refine=refine,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
