@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -14,12 +15,15 @@ from app.errors import PointCloudError, TrajectoryError
 from app.io.types import PinholeCamera, PointCloud
 from app.projection.hec import N_FACES, face_focal_px, side_face_pixels
 from app.projection.intensity import equalize_map_intensity, rescale_map_intensity
+from app.projection.memory import keep_large_allocations
 from app.projection.render import (
+    Canvas,
     Raster,
     Render,
     check_camera,
-    rasterize,
-    render_points_perspective,
+    prepare_splats,
+    rasterize_splats,
+    render_perspective_blocks,
     splat_radius_px,
     to_uint8,
 )
@@ -66,27 +70,40 @@ def project_hec(
 def project_hec_components(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
 ) -> Raster:
-    """:func:`project_hec` on separate float32 x, y, z arrays (what MapProjector uses).
+    """:func:`project_hec` on separate float32 x, y, z arrays."""
+    points = np.stack([x, y, z])
+    return project_hec_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, config)
 
-    Every per-point array is computed for all input points and the rasterizer skips the invalid ones: most
+
+def project_hec_blocks(
+    n: int, points_block: Callable[[int, int], np.ndarray], intensity: np.ndarray, config: ProjectionConfig
+) -> Raster:
+    """:func:`project_hec` with the local points given block by block as (3, b - a) (see render.BLOCK).
+
+    Every per-point quantity is computed for all points and the rasterizer skips the invalid ones: most
     points of a crop are drawn, so this is cheaper than compressing half a dozen arrays.
     """
     face_px = config.face_px
-    x2, y2, z2 = x * x, y * y, z * z
-    forward2 = np.maximum(x2, y2)
-    range2 = x2 + y2
-    range2 += z2
-    # On a side face <=> |v| = |z| / max(|x|, |y|) <= 1: tested on squares.
-    valid = z2 <= forward2
-    valid &= range2 > np.float32(config.near_m**2)
-    valid &= range2 <= np.float32(config.radius_m**2)
-    with np.errstate(divide="ignore", invalid="ignore"):  # forward == 0 only for invalid points
-        col, row = side_face_pixels(x, y, z, face_px, config.hec, np.sqrt(forward2))
-    depth = np.sqrt(range2)
-    radius = splat_radius_px(depth, face_focal_px(face_px, config.hec), config)
-    return rasterize(
-        col, row, depth, intensity, radius, N_FACES * face_px, face_px, config, wrap_x=True, valid=valid
-    )
+    canvas = Canvas(N_FACES * face_px, face_px, config.splat_max_px)
+    focal = face_focal_px(face_px, config.hec)
+    near2, radius2 = np.float32(config.near_m**2), np.float32(config.radius_m**2)
+
+    def block(a: int, b: int) -> tuple[np.ndarray, ...]:
+        x, y, z = points_block(a, b)
+        x2, y2, z2 = x * x, y * y, z * z
+        forward2 = np.maximum(x2, y2)
+        range2 = x2 + y2
+        range2 += z2
+        # On a side face <=> |v| = |z| / max(|x|, |y|) <= 1: tested on squares.
+        valid = z2 <= forward2
+        valid &= range2 > near2
+        valid &= range2 <= radius2
+        with np.errstate(divide="ignore", invalid="ignore"):  # forward == 0 only for invalid points
+            col, row = side_face_pixels(x, y, z, face_px, config.hec, np.sqrt(forward2))
+        depth = np.sqrt(range2)
+        return col, row, depth, intensity[a:b], splat_radius_px(depth, focal, config), valid
+
+    return rasterize_splats(prepare_splats(n, block, canvas), canvas, config, wrap_x=True)
 
 
 class MapProjector:
@@ -101,6 +118,7 @@ class MapProjector:
     def __init__(self, cloud: PointCloud, config: ProjectionConfig | None = None) -> None:
         self.config = config or ProjectionConfig()
         _check_cloud(cloud)
+        keep_large_allocations()  # see app.projection.memory: saves the page faults of every panorama
         self.cloud = cloud
         if self.config.equalization:
             self.intensity = equalize_map_intensity(cloud.intensity, source=cloud.source)
@@ -146,8 +164,9 @@ class MapProjector:
         """The HEC panorama of the map points within ``radius_m`` of the pose, in the pose's local frame."""
         pose = _checked_pose(T_map_pano)
         crop = self.crop(pose[:3, 3], self.config.radius_m)
-        x, y, z = self._to_local(crop, pose)
-        raster = project_hec_components(x, y, z, crop.gather(self._intensity), self.config)
+        raster = project_hec_blocks(
+            crop.size, self._local_blocks(crop, pose), crop.gather(self._intensity), self.config
+        )
         return Panorama(
             image=to_uint8(raster.intensity, self.config),
             point_index=self._map_index(raster.index, crop),
@@ -164,8 +183,9 @@ class MapProjector:
         check_camera(camera)
         planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m)
         crop = self.crop(pose[:3, 3], self.config.radius_m, planes)
-        x, y, z = self._to_local(crop, pose)
-        raster = render_points_perspective(x, y, z, crop.gather(self._intensity), camera, self.config)
+        raster = render_perspective_blocks(
+            crop.size, self._local_blocks(crop, pose), crop.gather(self._intensity), camera, self.config
+        )
         return Render(
             image=to_uint8(raster.intensity, self.config),
             depth=raster.depth,
@@ -173,13 +193,21 @@ class MapProjector:
             intensity=raster.intensity,
         )
 
-    def _to_local(self, crop: Crop, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """x, y, z (float32) of the crop's points in the frame of ``pose`` (T_map_frame): R^T p - R^T t."""
-        rotation = pose[:3, :3]
-        shift = rotation.T @ (pose[:3, 3] - self.origin)
-        local = rotation.T.astype(np.float32) @ crop.gather(self._xyz)
-        local -= shift.astype(np.float32)[:, None]
-        return local[0], local[1], local[2]
+    def _local_blocks(self, crop: Crop, pose: np.ndarray) -> Callable[[int, int], np.ndarray]:
+        """Block a..b of the crop's points in the frame of ``pose`` (T_map_frame): (3, b - a) float32 R^T p - R^T t.
+
+        Moved block by block, so each block's coordinates are still in the cache when they are projected.
+        """
+        points = crop.gather(self._xyz)
+        rotation_t = pose[:3, :3].T.astype(np.float32)
+        shift = (pose[:3, :3].T @ (pose[:3, 3] - self.origin)).astype(np.float32)[:, None]
+
+        def block(a: int, b: int) -> np.ndarray:
+            local = rotation_t @ points[:, a:b]
+            local -= shift
+            return local
+
+        return block
 
     def _map_index(self, raster_index: np.ndarray, crop: Crop) -> np.ndarray:
         """Raster indices (into the crop's points) -> map-cloud indices, -1 kept."""

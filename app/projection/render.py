@@ -36,6 +36,7 @@ On kitti-odom04 (3 M map points) a 1920x480 panorama costs ~0.2-0.3 s of CPU, a 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING
@@ -113,13 +114,14 @@ _ID_BITS = np.uint64(32)
 _ID_MASK = np.uint64(0xFFFFFFFF)
 
 
-class _Canvas:
+class Canvas:
     """A z-buffer canvas padded by twice the largest splat radius, so splat entries need no bounds checks
     (wrap-around copies of panorama points sit up to one radius outside the image and splat one more), and by
     at least one pixel, where invalid points are parked (flat index 0)."""
 
     def __init__(self, width: int, height: int, max_radius: int) -> None:
-        self.width, self.height, self.pad = width, height, max(2 * max_radius, 1)
+        self.width, self.height, self.max_radius = width, height, max_radius
+        self.pad = max(2 * max_radius, 1)
         self.stride = width + 2 * self.pad
         self.size = self.stride * (height + 2 * self.pad)
 
@@ -133,6 +135,68 @@ class _Canvas:
     def crop(self, canvas: np.ndarray) -> np.ndarray:
         grid = canvas.reshape(self.height + 2 * self.pad, self.stride)
         return grid[self.pad : self.pad + self.height, self.pad : self.pad + self.width]
+
+
+@dataclass(frozen=True)
+class Splats:
+    """Per-point z-buffer inputs (N points): canvas pixel, column, key, depth, weight and splat radius."""
+
+    base: np.ndarray  # int32 flat canvas pixel of the point's own pixel; 0 (padding) for invalid points
+    xi: np.ndarray  # int32 image column (for the wrap-around copies)
+    keys: np.ndarray  # uint64, see depth_keys
+    depth: np.ndarray  # float32
+    weighted: np.ndarray  # complex64 intensity + 1j
+    radius: np.ndarray  # int8 splat radius, 0 for invalid points
+
+    @staticmethod
+    def empty(n: int) -> Splats:
+        return Splats(
+            np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint64), np.empty(n, np.float32),
+            np.empty(n, np.complex64), np.empty(n, np.int8),
+        )
+
+
+# Points are prepared in blocks of this many so that the ~40 elementwise steps per point run in the CPU cache
+# (measured 1.6x faster than whole-array numpy on 3 M points); a loop over blocks, not over points.
+BLOCK = 65536
+
+
+def prepare_splats(
+    n: int,
+    block: Callable[[int, int], tuple[np.ndarray, ...]],
+    canvas: Canvas,
+) -> Splats:
+    """Fill :class:`Splats` for n points, ``BLOCK`` at a time.
+
+    ``block(a, b)`` returns, for points a..b-1: continuous pixel coordinates (col, row) within
+    [-0.5, size - 0.5] where valid, depth (float32 > 0), intensity (float32), integer splat radius and the
+    valid mask (other entries may hold anything, NaN included).
+    """
+    out = Splats.empty(n)
+    for a in range(0, n, BLOCK):
+        b = min(a + BLOCK, n)
+        col, row, depth, intensity, radius, valid = block(a, b)
+        _prepare_block(out, a, b, col, row, depth, intensity, radius, valid, canvas)
+    return out
+
+
+def _prepare_block(out: Splats, a: int, b: int, col, row, depth, intensity, radius, valid, canvas: Canvas) -> None:
+    with np.errstate(invalid="ignore"):  # NaN coordinates of invalid points: overridden below
+        xi = np.rint(col).astype(np.int32)
+        yi = np.rint(row).astype(np.int32)
+    # Coordinates within half a pixel of the border may round outside it (rint(479.5) = 480): clamp.
+    np.clip(xi, 0, canvas.width - 1, out=xi)
+    np.clip(yi, 0, canvas.height - 1, out=yi)
+    base = canvas.flat(xi, yi)
+    base *= valid  # invalid points are parked on canvas pixel 0, in the padding that is cropped away
+    out.base[a:b] = base
+    out.xi[a:b] = xi
+    out.radius[a:b] = np.minimum(radius, canvas.max_radius) * valid
+    depth = np.asarray(depth, dtype=np.float32)
+    out.depth[a:b] = depth
+    out.keys[a:b] = depth_keys(depth, a)
+    out.weighted[a:b] = intensity
+    out.weighted[a:b] += np.complex64(1j)
 
 
 @dataclass(frozen=True)
@@ -155,7 +219,7 @@ def _groups(
     keys: np.ndarray,
     depth: np.ndarray,
     weighted: np.ndarray,
-    canvas: _Canvas,
+    canvas: Canvas,
     with_centre: bool = True,
 ) -> list[_Group]:
     """One group per splat ring: ring 0 (the points' own pixels), then ring r for the points of radius >= r.
@@ -174,11 +238,13 @@ def _groups(
     return groups
 
 
-def depth_keys(depth: np.ndarray) -> np.ndarray:
+def depth_keys(depth: np.ndarray, first_id: int = 0) -> np.ndarray:
     """uint64 z-buffer keys ``bits(depth) << 32 | point id``: the IEEE bit pattern of a positive float32 orders
     like its value, so the smallest key of a pixel is its nearest point (depth exact, ties by lower id)."""
-    bits = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32).astype(np.uint64)
-    return (bits << _ID_BITS) | np.arange(depth.size, dtype=np.uint64)
+    keys = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    keys <<= _ID_BITS
+    keys |= np.arange(first_id, first_id + keys.size, dtype=np.uint64)
+    return keys
 
 
 def rasterize(
@@ -198,40 +264,42 @@ def rasterize(
 
     x, y: continuous pixel coordinates (pixel centres at integers) within [-0.5, size - 0.5]; depth: float32
     > 0; intensity: float32 in [0, 1]; radius_px: integer splat radius per point (see
-    :func:`splat_radius_px`). ``wrap_x`` makes splats wrap around the left/right edges (panoramas).
-    ``valid`` (bool, optional): points to draw; the others may hold any values (NaN too) and are ignored,
-    which saves the caller compressing every per-point array. Raster indices index the input points.
-    See the module docstring for the z-buffer, soft z-buffer and hole-filling rules.
-
-    Implementation: ``np.minimum.at`` of the :func:`depth_keys` of all splat entries gives, per pixel, the
-    nearest depth and its point in one pass (no sort). The soft z-buffer's second pass sums
-    ``in_band * (intensity + 1j)`` (complex64: intensity sum and count in one ``np.add.at``). Hot paths use
-    arithmetic with boolean masks rather than ``np.where``/boolean compression, which cost 5-10x more here.
+    :func:`splat_radius_px`; capped at ``config.splat_max_px``). ``wrap_x`` makes splats wrap around the
+    left/right edges (panoramas). ``valid`` (bool, optional): points to draw; the others may hold any values
+    (NaN too) and are ignored. Raster indices index the input points. See the module docstring.
     """
-    with np.errstate(invalid="ignore"):  # NaN coordinates of invalid points: overridden below
-        xi = np.rint(x).astype(np.int32)
-        yi = np.rint(y).astype(np.int32)
-    # Coordinates within half a pixel of the border may round outside it (rint(479.5) = 480): clamp.
-    np.clip(xi, 0, width - 1, out=xi)
-    np.clip(yi, 0, height - 1, out=yi)
-    depth = np.asarray(depth, dtype=np.float32)
-    radius_px = np.asarray(radius_px, dtype=np.int32)
-    if valid is not None:
-        radius_px = radius_px * valid  # invalid points get no splat ...
-    canvas = _Canvas(width, height, int(radius_px.max(initial=0)))
-    base = canvas.flat(xi, yi)
-    if valid is not None:
-        base *= valid  # ... and are parked on canvas pixel 0, in the padding that is cropped away
-    keys = depth_keys(depth)
-    weighted = np.asarray(intensity, dtype=np.float32) + np.complex64(1j)
-    groups = _groups(base, radius_px, keys, depth, weighted, canvas)
+    valid = np.ones(np.shape(depth), bool) if valid is None else np.asarray(valid, bool)
+    canvas = Canvas(width, height, config.splat_max_px)
+
+    def block(a: int, b: int) -> tuple[np.ndarray, ...]:
+        return x[a:b], y[a:b], depth[a:b], intensity[a:b], np.asarray(radius_px[a:b]), valid[a:b]
+
+    return rasterize_splats(prepare_splats(valid.size, block, canvas), canvas, config, wrap_x=wrap_x)
+
+
+def rasterize_splats(splats: Splats, canvas: Canvas, config: ProjectionConfig, *, wrap_x: bool = False) -> Raster:
+    """The z-buffer over prepared :class:`Splats` (see the module docstring for the rules).
+
+    ``np.minimum.at`` of the keys of all splat entries gives, per pixel, the nearest depth and its point in one
+    pass (no sort). The soft z-buffer's second pass sums ``in_band * (intensity + 1j)`` (complex64: intensity
+    sum and count in one ``np.add.at``). Hot paths use arithmetic with boolean masks rather than
+    ``np.where``/boolean compression, which cost 5-10x more here.
+    """
+    width = canvas.width
+    radius = splats.radius
+    groups = _groups(splats.base, radius, splats.keys, splats.depth, splats.weighted, canvas)
     if wrap_x:
         # Splats that cross the left/right edge are drawn again one panorama width away (their centres fall
         # in the padding, so only the splat rings of the copies are needed).
-        for sel, shift in ((np.flatnonzero(xi < radius_px), width), (np.flatnonzero(xi >= width - radius_px), -width)):
+        xi = splats.xi
+        left = np.flatnonzero(xi < radius)
+        right = np.flatnonzero(xi + radius >= width)  # int32 + int8 -> int32
+        for sel, shift in ((left, width), (right, -width)):
             if sel.size:
-                base = canvas.flat(xi[sel] + shift, yi[sel])
-                groups += _groups(base, radius_px[sel], keys[sel], depth[sel], weighted[sel], canvas, False)
+                base = splats.base[sel] + np.int32(shift)
+                groups += _groups(
+                    base, radius[sel], splats.keys[sel], splats.depth[sel], splats.weighted[sel], canvas, False
+                )
 
     empty = np.iinfo(np.uint64).max
     nearest_canvas = np.full(canvas.size, empty, dtype=np.uint64)
@@ -253,7 +321,7 @@ def rasterize(
         with np.errstate(invalid="ignore", divide="ignore"):
             value = accumulated.real / accumulated.imag  # 0/0 = NaN where empty
     else:
-        value = np.asarray(intensity, dtype=np.float32)[index]  # index -1 where empty: reset just below
+        value = splats.weighted.real[index]  # index -1 where empty: reset just below
         value[~covered] = np.nan
     if config.fill_min_neighbours > 0:
         value = fill_holes(value, config.fill_min_neighbours, wrap_x=wrap_x)
@@ -308,39 +376,60 @@ def render_points_perspective(
     """Rasterize points given in the camera frame (x right, y down, z forward; float32 arrays) with a pinhole.
 
     Points nearer than ``near_m`` (camera z), beyond ``radius_m`` (Euclidean) or outside the image are not
-    drawn; the raster's ``index`` indexes the input points. Distortion, when given, is applied with OpenCV's
-    model (cv2.projectPoints) to the points in front of the camera.
+    drawn; the raster's ``index`` indexes the input points.
+    """
+    points = np.stack([x, y, z])
+    return render_perspective_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, camera, config)
+
+
+def render_perspective_blocks(
+    n: int,
+    points_block: Callable[[int, int], np.ndarray],
+    intensity: np.ndarray,
+    camera: PinholeCamera,
+    config: ProjectionConfig,
+) -> Raster:
+    """:func:`render_points_perspective` with the camera-frame points given block by block as (3, b - a).
+
+    Distortion, when given, is applied with OpenCV's model (cv2.projectPoints) to the points in front.
     """
     check_camera(camera)
-    valid = z > np.float32(config.near_m)
-    range2 = x * x
-    range2 += y * y
-    range2 += z * z
-    valid &= range2 <= np.float32(config.radius_m**2)
-    if camera.distortion and any(camera.distortion):
-        col = np.full(z.shape, np.nan, np.float32)
-        row = col.copy()
-        front = np.flatnonzero(valid)
-        points = np.stack([x[front], y[front], z[front]], axis=1).astype(np.float64)
-        dist = np.asarray(camera.distortion, np.float64)
-        projected, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, dist)
-        col[front], row[front] = projected[:, 0, 0], projected[:, 0, 1]
-    else:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv_z = np.float32(1.0) / z
-        col = x * inv_z
-        col *= np.float32(camera.fx)
-        col += np.float32(camera.cx)
-        row = y * inv_z
-        row *= np.float32(camera.fy)
-        row += np.float32(camera.cy)
-    with np.errstate(invalid="ignore"):
-        valid &= col > -0.5
-        valid &= col < camera.width - 0.5
-        valid &= row > -0.5
-        valid &= row < camera.height - 0.5
-    radius = splat_radius_px(z, 0.5 * (camera.fx + camera.fy), config)
-    return rasterize(col, row, z, intensity, radius, camera.width, camera.height, config, valid=valid)
+    canvas = Canvas(camera.width, camera.height, config.splat_max_px)
+    focal = 0.5 * (camera.fx + camera.fy)
+    near, radius2 = np.float32(config.near_m), np.float32(config.radius_m**2)
+    distortion = np.asarray(camera.distortion, np.float64) if any(camera.distortion) else None
+
+    def block(a: int, b: int) -> tuple[np.ndarray, ...]:
+        x, y, z = points_block(a, b)
+        valid = z > near
+        range2 = x * x
+        range2 += y * y
+        range2 += z * z
+        valid &= range2 <= radius2
+        if distortion is not None:
+            col = np.full(z.shape, np.nan, np.float32)
+            row = col.copy()
+            front = np.flatnonzero(valid)
+            xyz = np.stack([x[front], y[front], z[front]], axis=1).astype(np.float64)
+            projected, _ = cv2.projectPoints(xyz, np.zeros(3), np.zeros(3), camera.K, distortion)
+            col[front], row[front] = projected[:, 0, 0], projected[:, 0, 1]
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                inv_z = np.float32(1.0) / z
+            col = x * inv_z
+            col *= np.float32(camera.fx)
+            col += np.float32(camera.cx)
+            row = y * inv_z
+            row *= np.float32(camera.fy)
+            row += np.float32(camera.cy)
+        with np.errstate(invalid="ignore"):
+            valid &= col > -0.5
+            valid &= col < camera.width - 0.5
+            valid &= row > -0.5
+            valid &= row < camera.height - 0.5
+        return col, row, z, intensity[a:b], splat_radius_px(z, focal, config), valid
+
+    return rasterize_splats(prepare_splats(n, block, canvas), canvas, config)
 
 
 def check_camera(camera: PinholeCamera) -> None:
