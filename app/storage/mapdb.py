@@ -52,6 +52,7 @@ from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
 FORMAT_VERSION = 1
 Progress = Callable[[str, float], None]
 ELEVATION_BIN_DEG = 1.0
+PANORAMA_CACHE_ARRAYS = 32  # images and point indices of the 16 most recent panoramas (~150 MB at 480 px)
 
 _FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")
 
@@ -353,6 +354,7 @@ class MapDatabase:
         self._map_keypoints: MapKeypoints | None = None
         self._stored_index: WindowIndex | None = None
         self._projector = None
+        self._panorama_cache: dict[tuple[int, str], np.ndarray] = {}
         try:
             self.points_xyz = np.load(self.root / "points" / "xyz.npy", mmap_mode="r")
             self.points_intensity = np.load(self.root / "points" / "intensity.npy", mmap_mode="r")
@@ -444,12 +446,24 @@ class MapDatabase:
         return int(k)
 
     def _panorama_file(self, k: int, name: str) -> np.ndarray:
-        path = self.root / "panoramas" / f"{self._check_panorama(k):06d}.npz"
+        """One array of panorama k, from a small LRU cache (queries keep coming back to the same few)."""
+        key = (self._check_panorama(k), name)
+        with self._lock:
+            if key in self._panorama_cache:
+                self._panorama_cache[key] = self._panorama_cache.pop(key)  # most recent last
+                return self._panorama_cache[key]
+        path = self.root / "panoramas" / f"{key[0]:06d}.npz"
         try:
             with np.load(path) as data:
-                return data[name]
-        except (OSError, ValueError, KeyError) as error:
+                array = data[name]
+        except (OSError, ValueError, KeyError, EOFError) as error:
             raise MapDatabaseError(f"panorama {k} is unreadable: {error}", source=str(path)) from error
+        array.setflags(write=False)  # shared between callers
+        with self._lock:
+            self._panorama_cache[key] = array
+            while len(self._panorama_cache) > PANORAMA_CACHE_ARRAYS:
+                self._panorama_cache.pop(next(iter(self._panorama_cache)))
+        return array
 
     def panorama_image(self, k: int) -> np.ndarray:
         """uint8 (H, 4H) panorama k."""

@@ -85,6 +85,8 @@ def test_round_trip_keeps_points_poses_panoramas_and_config(built, cloud):
     np.testing.assert_array_equal(loaded.panorama_image(1), panorama.image)
     np.testing.assert_array_equal(loaded.panorama_point_index(1), panorama.point_index)
     assert loaded.panorama_image(0).shape == (FACE, 4 * FACE)
+    assert loaded.panorama_image(1) is loaded.panorama_image(1)  # served from the cache, read-only
+    assert not loaded.panorama_image(1).flags.writeable
     with pytest.raises(MapDatabaseError):
         loaded.panorama_image(3)
 
