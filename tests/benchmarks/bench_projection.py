@@ -54,11 +54,12 @@ def main() -> None:
     print(f"{len(poses)} panoramas: median {np.median(wall):.3f} s wall, {np.median(cpu):.3f} s CPU", file=sys.stderr)
 
     camera = sequence.camera_intrinsics(2)
-    render_wall = []
+    render_wall, render_cpu = [], []
     for i in range(1, 51, 2):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         projector.render_perspective(sequence.T_world_camera(i, 2), camera)
         render_wall.append(time.perf_counter() - t0)
+        render_cpu.append(time.process_time() - c0)
 
     result = {
         "benchmark": "projection",
@@ -70,6 +71,7 @@ def main() -> None:
         "seconds_per_panorama_median": round(float(np.median(wall)), 4),
         "cpu_seconds_per_panorama": round(float(np.mean(cpu)), 4),
         "perspective_render_ms_median": round(1000 * float(np.median(render_wall)), 1),
+        "perspective_render_cpu_ms_median": round(1000 * float(np.median(render_cpu)), 1),
         "perspective_render_size": [camera.width, camera.height],
         "map_build_s": round(build_s, 2),
         "projector_prepare_s": round(prepare_s, 2),
