@@ -267,6 +267,8 @@ class FeatureConfig:
     backend: str = "xfeat"
     max_keypoints: int = 2048
     threads: int | None = None  # onnxruntime intra-op threads; None: all cores of the process
+    # LightGlue's early stopping / point pruning with each package's settings; False: full depth, every point.
+    adaptive_matching: bool = True
 
 
 @dataclass(frozen=True)

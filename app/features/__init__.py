@@ -12,12 +12,15 @@ from app.features.base import FeatureBackend, Features, ImageSize
 
 BACKEND_NAMES = ("xfeat", "aliked", "sift", "orb")
 
-_cache: dict[tuple[str, int], FeatureBackend] = {}
+_cache: dict[tuple[str, int, bool], FeatureBackend] = {}
 _lock = threading.Lock()
 
 
-def get_backend(name: str = "xfeat", threads: int | None = None) -> FeatureBackend:
+def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_matching: bool = True) -> FeatureBackend:
     """The process-wide backend ``name`` running on ``threads`` intra-op threads (default: all cores).
+
+    ``adaptive_matching`` (learned backends): LightGlue's early stopping / point pruning with the package's
+    settings (False: every layer on every point).
 
     Raises ModelError (with the export command to run) when a learned backend's model file is missing, and
     ValueError for an unknown name.
@@ -28,24 +31,24 @@ def get_backend(name: str = "xfeat", threads: int | None = None) -> FeatureBacke
         raise ValueError(f"unknown feature backend {name!r}; expected one of {', '.join(BACKEND_NAMES)}")
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
-    key = (name, threads or default_threads())
+    key = (name, threads or default_threads(), bool(adaptive_matching))
     with _lock:
         backend = _cache.get(key)
         if backend is None:
-            backend = _build(name, key[1])
+            backend = _build(name, key[1], key[2])
             _cache[key] = backend
         return backend
 
 
-def _build(name: str, threads: int) -> FeatureBackend:
+def _build(name: str, threads: int, adaptive: bool) -> FeatureBackend:
     if name == "xfeat":
         from app.features.learned import XFeatBackend
 
-        return XFeatBackend(threads=threads)
+        return XFeatBackend(threads=threads, adaptive_matching=adaptive)
     if name == "aliked":
         from app.features.learned import AlikedBackend
 
-        return AlikedBackend(threads=threads)
+        return AlikedBackend(threads=threads, adaptive_matching=adaptive)
     from app.features.classical import OpenCVBackend
 
     return OpenCVBackend(name)
@@ -53,7 +56,7 @@ def _build(name: str, threads: int) -> FeatureBackend:
 
 def backend_from_config(config) -> FeatureBackend:
     """get_backend for an app.config.FeatureConfig."""
-    return get_backend(config.backend, config.threads)
+    return get_backend(config.backend, config.threads, adaptive_matching=config.adaptive_matching)
 
 
 __all__ = ["BACKEND_NAMES", "FeatureBackend", "Features", "ImageSize", "backend_from_config", "get_backend"]

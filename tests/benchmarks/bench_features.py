@@ -3,7 +3,8 @@
     python3 tests/benchmarks/bench_features.py [--threads N] [--backends xfeat,aliked,sift,orb] [--runs R]
 
 Extraction is timed at 480x480, 640x480 and 1920x480 with 1024 and 2048 keypoints asked for; matching at
-1024 x 1024 and 2048 x 2048 keypoints (real features of two images of the same scene). Images: KITTI
+1024 x 1024 and 2048 x 2048 keypoints (real features of two images of the same scene), with the adaptive
+matcher (default: LightGlue's early stopping / pruning) and at full depth. Images: KITTI
 odometry 04 camera 2 frames (../shared/data/kitti-odom04) resized to each size, or the synthetic test image
 when the data is absent. ALIKED runs only when its ONNX files were built (`lidar-reloc models export aliked`).
 Prints one JSON object on its last line.
@@ -76,6 +77,10 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
         result["match_ms"][f"{k}x{k}"] = ms
         result["match_keypoints"][f"{k}x{k}"] = [len(fa), len(fb)]
         result.setdefault("matches", {})[f"{k}x{k}"] = len(backend.match(fa, (1920, 480), fb, (1920, 480))[0])
+        if name in ("xfeat", "aliked"):  # the same pairs through every layer, every point (no early exit)
+            full = get_backend(name, threads=threads, adaptive_matching=False)
+            ms = median_ms(lambda fa=fa, fb=fb, full=full: full.match(fa, (1920, 480), fb, (1920, 480)), runs)
+            result.setdefault("match_full_depth_ms", {})[f"{k}x{k}"] = ms
     return result
 
 
@@ -92,6 +97,8 @@ def main() -> None:
             out[name] = bench_backend(name, images, args.threads, args.runs)
         except ModelError as exc:
             out[name] = {"skipped": str(exc)}
+        else:  # the process peak so far: run one backend (--backends NAME) for its own peak
+            out[name]["peak_rss_mb_so_far"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(json.dumps(out))

@@ -15,7 +15,8 @@ def test_shipped_xfeat_files_pass_the_export_check():
     lines: list[str] = []
     report = export_backend("xfeat", check_only=True, log=lines.append)
     assert report["passed"] is True
-    assert report["same_matches"] and report["matches_reference"] > 100
+    for mode in ("full_depth", "adaptive"):
+        assert report[mode]["same_matches"] and report[mode]["matches_reference"] > 100, mode
     for which in ("image0", "image1", "resize_path"):
         assert report[which]["same_keypoints"], which
         assert report[which]["max_descriptor_diff"] <= 1e-4
