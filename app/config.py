@@ -285,3 +285,8 @@ class RenderToQueryConfig:
     # Cross-modal keypoints sit ~6 px (median, full resolution) from where their map point projects at the
     # true pose (bench_levers): an inlier threshold of 0.5 deg (6 px at fx 707) rejects half of the good ones.
     ransac_threshold_deg: float = 1.0
+    # A pose is accepted only when the last two successful rounds agree within this: PnP against a render made
+    # at a wrong pose does not reproduce that pose, while at the right one it does (rounds >= 2).
+    converged_m: float = 0.3
+    converged_deg: float = 1.0
+    max_starts: int = 3  # when the panorama stage fails: its sub-threshold PnP pose, then the candidates' poses

@@ -15,6 +15,7 @@ stay consistent because the render is made with the scaled intrinsics).
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -22,12 +23,13 @@ import numpy as np
 from app.config import DenseRefineConfig, LocalizationConfig, RenderToQueryConfig
 from app.errors import LidarRelocError
 from app.features.base import FeatureBackend
+from app.geometry import pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
-from app.localization.pipeline import FineTrace, MapPoints, fine_localize
-from app.localization.types import Candidate, RelocalizationResult
-from app.localization.views import Refiner, Renderer, ViewImage
-from app.retrieval.query import scale_camera
+from app.localization.pipeline import FineTrace, MapPoints, Relocalizer, fine_localize
+from app.localization.types import Candidate, Reason, RelocalizationResult, Status
+from app.localization.views import PerspectiveRenderView, Refiner, Renderer, ViewImage
+from app.retrieval.query import preprocess_query, scale_camera
 
 
 class QueryRenderView:
@@ -107,13 +109,38 @@ class RenderToQueryRefiner:
                                     ransac_threshold_deg=c.ransac_threshold_deg)
         self.last_result: RelocalizationResult | None = None  # diagnostics (meaningless under concurrent calls)
 
+    def run(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera) -> RelocalizationResult:
+        """render_to_query from ``T_map_camera`` with this refiner's settings (full result; no state kept).
+
+        With two or more rounds, a localized result whose last two successful rounds disagree by more than
+        (converged_m, converged_deg) becomes not_localized (Reason.not_converged)."""
+        query = MatchImage.at_scale(query_gray, self.config.working_scale)
+        trace = FineTrace()
+        result = render_to_query(query, camera, T_map_camera, self.renderer, self.points, self.matcher,
+                                 self.localization, self.config.rounds, self.config.render_scale, trace=trace)
+        if result.localized and self.config.rounds >= 2 and not converged(trace, self.localization, self.config):
+            return RelocalizationResult(status=Status.not_localized, reason=Reason.not_converged,
+                                        inliers=result.inliers, n_correspondences=result.n_correspondences,
+                                        inlier_ratio=result.inlier_ratio,
+                                        reprojection_error_px=result.reprojection_error_px,
+                                        candidates=result.candidates, timings_ms=result.timings_ms)
+        return result
+
     def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
                view: object | None = None) -> np.ndarray | None:
-        query = MatchImage.at_scale(query_gray, self.config.working_scale)
-        result = render_to_query(query, camera, T_map_camera, self.renderer, self.points, self.matcher,
-                                 self.localization, self.config.rounds, self.config.render_scale)
+        result = self.run(T_map_camera, query_gray, camera)
         self.last_result = result
         return result.T_map_camera if result.localized else None
+
+
+def converged(trace: FineTrace, localization: LocalizationConfig, config: RenderToQueryConfig) -> bool:
+    """Whether the last two rounds whose PnP passed the localized thresholds agree within the config's bounds."""
+    passing = [p.T_map_camera for p in trace.pnp if p.success and p.n_inliers >= localization.min_inliers
+               and p.inlier_ratio >= localization.min_inlier_ratio]
+    if len(passing) < 2:
+        return False
+    moved_m, moved_deg = pose_error(passing[-1], passing[-2])
+    return moved_m <= config.converged_m and moved_deg <= config.converged_deg
 
 
 class ChainedRefiner:
@@ -156,3 +183,81 @@ def make_refiner(name: str, db, matcher: FeatureBackend, localization: Localizat
     if not steps:
         return None
     return steps[0] if len(steps) == 1 else ChainedRefiner(steps)
+
+
+class RenderToQueryRelocalizer(Relocalizer):
+    """The Relocalizer with render-to-query as its fine stage's second half.
+
+    1. The method's panorama stage (retrieval, two-stage matching against the retrieved windows, PnP).
+    2. Render-to-query (``render_config``) from the panorama stage's pose when it localized; otherwise from
+       its sub-threshold PnP pose, then from the selected candidates' poses (a level camera at the panorama's
+       origin looking along its best window, as PerspectiveRenderView places it), ``max_starts`` in all;
+       the first start that localizes and converges wins. A result is localized only when render-to-query's
+       own PnP passes the thresholds and its last rounds agree (it never takes a start pose as an answer);
+       when render-to-query from the panorama pose finds too little to match, the panorama stage's result
+       stands; when it does not converge, that result is withdrawn (not_converged).
+    3. The optional refiner (e.g. DenseNMIRefiner) on the final pose.
+    """
+
+    def __init__(self, db, backend=None, config: LocalizationConfig | None = None, retrieval_config=None,
+                 matcher: FeatureBackend | None = None, refiner: Refiner | None = None,
+                 render_config: RenderToQueryConfig | None = None) -> None:
+        super().__init__(db, backend, config, retrieval_config, matcher, refiner=None)
+        self.final_refiner = refiner
+        self.render_refiner = RenderToQueryRefiner(db.projector(), db, self.matcher, render_config, self.config)
+
+    def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior=None, top_k=None,
+                            top_k_prime=None):
+        """Relocalizer.relocalize_detailed with steps 2 and 3 of the class docstring; timings gain
+        ``render_to_query`` (and ``refine``) in ms."""
+        start = time.perf_counter()
+        result, retrieval, trace = super().relocalize_detailed(image, camera, prior, top_k, top_k_prime)
+        timings = dict(result.timings_ms)
+        gray = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec).original_gray
+        tic = time.perf_counter()
+        if result.localized:
+            starts = [result.T_map_camera]
+        else:
+            # A PnP pose that missed the thresholds is still a better start than a panorama's origin.
+            starts = [p.T_map_camera for p in trace.pnp[-1:] if p.success]
+            placer = PerspectiveRenderView(None, camera, 1.0, self.db.panorama_poses, retrieval.window_columns,
+                                           self.db.face_px, self.db.hec)
+            starts += [placer.candidate_pose(c) for c in retrieval.selected]
+            starts = starts[: self.render_refiner.config.max_starts]
+        for pose in starts:
+            refined = self.render_refiner.run(pose, gray, camera)
+            if refined.localized or (result.localized and refined.reason is Reason.not_converged):
+                # A panorama-stage pose that a render made at it does not reproduce is not trusted either.
+                refined.candidates = result.candidates
+                result = refined
+                break
+        timings["render_to_query"] = (time.perf_counter() - tic) * 1e3
+        if self.final_refiner is not None and result.localized:
+            tic = time.perf_counter()
+            pose = self.final_refiner.refine(result.T_map_camera, gray, camera, None)
+            timings["refine"] = (time.perf_counter() - tic) * 1e3
+            if pose is not None:
+                result.T_map_camera = pose
+        timings["total"] = (time.perf_counter() - start) * 1e3
+        result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
+        return result, retrieval, trace
+
+
+def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = None,
+                     config: LocalizationConfig | None = None, retrieval_config=None,
+                     render_config: RenderToQueryConfig | None = None,
+                     dense_config: DenseRefineConfig | None = None) -> Relocalizer:
+    """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
+    query after the panorama stage, and from the candidates when that stage fails), with "dense" the NMI
+    refiner as the last step."""
+    if refine not in REFINERS:
+        raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
+    dense = None
+    if "dense" in refine:
+        from app.localization.dense import DenseNMIRefiner
+
+        dense = DenseNMIRefiner(db.projector(), dense_config)
+    if "render" in refine:
+        return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=dense,
+                                        render_config=render_config)
+    return Relocalizer(db, backend, config, retrieval_config, refiner=dense)

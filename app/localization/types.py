@@ -18,6 +18,7 @@ class Reason(str, Enum):
     too_few_matches = "too_few_matches"
     pnp_failed = "pnp_failed"
     too_few_inliers = "too_few_inliers"
+    not_converged = "not_converged"  # render-to-query: the last rounds' poses disagree (render_to_query.py)
 
 
 @dataclass(frozen=True)

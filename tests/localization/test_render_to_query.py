@@ -21,7 +21,9 @@ from app.localization.render_to_query import (
     ChainedRefiner,
     QueryRenderView,
     RenderToQueryRefiner,
+    converged,
     make_refiner,
+    make_relocalizer,
     render_to_query,
 )
 from app.projection.panorama import MapProjector
@@ -122,3 +124,52 @@ def test_make_refiner_names():
     with pytest.raises(LidarRelocError, match="unknown refiner"):
         make_refiner("magic", None, OpenCVBackend("sift"))
     assert make_refiner("none", None, OpenCVBackend("sift")) is None
+
+
+@pytest.fixture(scope="module")
+def street_db(tmp_path_factory):
+    """Three panoramas 3 m apart along the textured street, SIFT features (no model file needed)."""
+    from app.config import MapDatabaseConfig, ProjectionConfig
+    from app.io.types import Trajectory
+    from app.storage.mapdb import build_map_database
+
+    cloud = street_cloud(length_m=40.0, half_width_m=6.0)
+    poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
+    config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
+    return build_map_database(cloud, Trajectory(poses, source="street"), tmp_path_factory.mktemp("db") / "street",
+                              config, backend=OpenCVBackend("sift"))
+
+
+def test_relocalizer_falls_back_to_render_to_query_from_the_candidates(street_db):
+    truth = make_pose(R_MAP_CAMERA, np.array([1.0, 0.6, 1.6]))
+    truth[:3, :3] = Rotation.from_euler("z", 6.0, degrees=True).as_matrix() @ truth[:3, :3]
+    image = street_db.projector().render_perspective(truth, CAMERA).image
+    # A panorama stage that can never localize (every stage-1 cluster is "too small"); render-to-query
+    # matches single-stage, so it does not cluster, and starts from the retrieved candidates' poses.
+    config = LocalizationConfig(min_cluster_matches=10**6)
+    render = RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024, two_stage=False)
+    plain = make_relocalizer("none", street_db, OpenCVBackend("sift"), config)
+    assert not plain.relocalize(image, CAMERA).localized
+    relocalizer = make_relocalizer("render", street_db, OpenCVBackend("sift"), config, render_config=render)
+    result = relocalizer.relocalize(image, CAMERA)
+    assert result.localized, result.reason
+    error_m, error_deg = pose_error(result.T_map_camera, truth)
+    assert error_m < 0.1 and error_deg < 0.5, (error_m, error_deg)
+    assert result.candidates and "render_to_query" in result.timings_ms
+    assert result.timings_ms["total"] >= result.timings_ms["render_to_query"]
+
+
+def test_convergence_needs_two_passing_rounds_that_agree():
+    from app.localization.pnp import PnPResult
+
+    def round_at(x: float, inliers: int = 50) -> PnPResult:
+        mask = np.arange(100) < inliers
+        return PnPResult(True, make_pose(R_MAP_CAMERA, np.array([x, 0.0, 1.6])), mask, np.zeros(100))
+
+    config, localization = RenderToQueryConfig(converged_m=0.3, converged_deg=1.0), LocalizationConfig()
+    assert converged(FineTrace(pnp=[round_at(0.0), round_at(0.1)]), localization, config)
+    assert not converged(FineTrace(pnp=[round_at(0.0), round_at(0.8)]), localization, config)
+    assert not converged(FineTrace(pnp=[round_at(0.0)]), localization, config)
+    # A round below the inlier threshold does not count: the two passing ones are 0.8 m apart.
+    assert not converged(FineTrace(pnp=[round_at(0.0), round_at(0.8), round_at(0.75, inliers=5)]), localization,
+                         config)
