@@ -414,12 +414,12 @@ def render_perspective_blocks(
             projected, _ = cv2.projectPoints(xyz, np.zeros(3), np.zeros(3), camera.K, distortion)
             col[front], row[front] = projected[:, 0, 0], projected[:, 0, 1]
         else:
-            with np.errstate(divide="ignore", invalid="ignore"):
+            with np.errstate(divide="ignore", invalid="ignore"):  # z == 0 only for invalid points
                 inv_z = np.float32(1.0) / z
-            col = x * inv_z
+                col = x * inv_z
+                row = y * inv_z
             col *= np.float32(camera.fx)
             col += np.float32(camera.cx)
-            row = y * inv_z
             row *= np.float32(camera.fy)
             row += np.float32(camera.cy)
         with np.errstate(invalid="ignore"):
