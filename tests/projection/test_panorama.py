@@ -174,3 +174,15 @@ def test_bad_inputs_are_typed_errors(street_cloud, projector):
         projector.project_panorama(np.eye(3))
     with pytest.raises(TrajectoryError):
         projector.project_panorama(np.diag([1.0, 1.0, -1.0, 1.0]))
+
+
+def test_block_size_does_not_change_the_result(projector, monkeypatch):
+    from app.projection import render
+
+    pose = pano_pose(yaw_deg=50)
+    whole = projector.project_panorama(pose)
+    monkeypatch.setattr(render, "BLOCK", 997)  # many blocks, with a ragged last one
+    blocked = projector.project_panorama(pose)
+    np.testing.assert_array_equal(blocked.point_index, whole.point_index)
+    np.testing.assert_array_equal(blocked.image, whole.image)
+    np.testing.assert_array_equal(blocked.depth, whole.depth)
