@@ -54,24 +54,15 @@ class Panorama:
         return self.point_index >= 0
 
 
-def project_hec(
-    points_local: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
-) -> Raster:
+def project_hec(points_local: np.ndarray, intensity: np.ndarray, config: ProjectionConfig) -> Raster:
     """The core panorama projection of (N, 3) points given in the pano's local frame (x forward, y left, z up).
 
     Draws the points with ``near_m < range <= radius_m`` on the four side faces, projected with HEC
     (``config.hec``) or the plain cube, rasterized with depth = range (see app.projection.render). The
-    raster's ``index`` indexes the input points.
+    raster's ``index`` indexes the input points. MapProjector.project_panorama runs the same projection on
+    its crops (block by block, see :func:`project_hec_blocks`).
     """
-    points_local = np.asarray(points_local, dtype=np.float32)
-    return project_hec_components(points_local[:, 0], points_local[:, 1], points_local[:, 2], intensity, config)
-
-
-def project_hec_components(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, intensity: np.ndarray, config: ProjectionConfig
-) -> Raster:
-    """:func:`project_hec` on separate float32 x, y, z arrays."""
-    points = np.stack([x, y, z])
+    points = np.ascontiguousarray(np.asarray(points_local).T, dtype=np.float32)
     return project_hec_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, config)
 
 

@@ -366,19 +366,14 @@ def to_uint8(intensity: np.ndarray, config: ProjectionConfig) -> np.ndarray:
 
 
 def render_points_perspective(
-    x: np.ndarray,
-    y: np.ndarray,
-    z: np.ndarray,
-    intensity: np.ndarray,
-    camera: PinholeCamera,
-    config: ProjectionConfig,
+    points_camera: np.ndarray, intensity: np.ndarray, camera: PinholeCamera, config: ProjectionConfig
 ) -> Raster:
-    """Rasterize points given in the camera frame (x right, y down, z forward; float32 arrays) with a pinhole.
+    """Rasterize (N, 3) points given in the camera frame (x right, y down, z forward) with a pinhole camera.
 
     Points nearer than ``near_m`` (camera z), beyond ``radius_m`` (Euclidean) or outside the image are not
     drawn; the raster's ``index`` indexes the input points.
     """
-    points = np.stack([x, y, z])
+    points = np.ascontiguousarray(np.asarray(points_camera).T, dtype=np.float32)
     return render_perspective_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, camera, config)
 
 

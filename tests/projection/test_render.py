@@ -8,7 +8,14 @@ import pytest
 from app.config import ProjectionConfig
 from app.errors import CameraError
 from app.io.types import PinholeCamera, PointCloud
-from app.projection.render import fill_holes, rasterize, render_perspective, splat_radius_px, to_uint8
+from app.projection.render import (
+    fill_holes,
+    rasterize,
+    render_perspective,
+    render_points_perspective,
+    splat_radius_px,
+    to_uint8,
+)
 
 PLAIN = ProjectionConfig(soft_zbuffer=False, fill_min_neighbours=0, clahe=False, equalization=False)
 KITTI = PinholeCamera(width=1226, height=370, fx=707.0912, fy=707.0912, cx=601.8873, cy=183.1104)
@@ -169,3 +176,12 @@ def test_bad_camera_is_a_typed_error():
         render_perspective(cloud, np.eye(4), bad)
     with pytest.raises(CameraError):
         render_perspective(cloud, np.eye(4), dataclasses.replace(KITTI, width=0))
+
+
+def test_camera_frame_points_render_like_the_map_projector():
+    cloud = plane_cloud((4.0, 0.2), spacing=0.03)
+    config = ProjectionConfig()
+    raster = render_points_perspective(cloud.xyz, cloud.intensity, KITTI, config)
+    render = render_perspective(cloud, np.eye(4), KITTI, config)
+    np.testing.assert_array_equal(raster.index >= 0, render.point_index >= 0)
+    np.testing.assert_allclose(raster.depth, render.depth, atol=1e-4)
