@@ -92,6 +92,10 @@ def run_clients(
         "p99_ms": pct(99),
         "errors_4xx": sum(400 <= r[1] < 500 for r in records),
         "errors_5xx": sum(r[1] >= 500 for r in records),
+        "error_codes": {
+            code: sum(r[4] == code for r in records)
+            for code in sorted({r[4] for r in records if r[1] != 200})
+        },
         "localized_share": round(sum(r[4] == "localized" for r in records) / max(len(records), 1), 3),
         "median_t_err_m": round(float(np.median(t_errors)), 3) if t_errors else None,
         "median_r_err_deg": round(float(np.median(r_errors)), 3) if r_errors else None,
