@@ -35,9 +35,9 @@ class ProjectionConfig:
     clahe: bool = True
     clahe_clip: float = 2.5
     clahe_tiles: int = 8
-    # Splat radius in px = clip(round(splat_radius_m * focal_px / depth_m), 0, splat_max_px): a point's physical
+    # Splat radius in px = clip(floor(splat_radius_m * focal_px / depth_m), 0, splat_max_px): a point's physical
     # footprint on the surface, so it scales with resolution (at KITTI's fx 707: ~21/depth px; at a 480 px HEC
-    # face, 2*480/pi px per radian: ~9/depth px).
+    # face, 2*480/pi px per radian: ~9/depth px). See app/projection/render.py.
     splat_radius_m: float = 0.03
     splat_max_px: int = 4
     near_m: float = 0.1  # points closer than this to the projection centre (range or camera z) are dropped

@@ -315,8 +315,8 @@ def rasterize_splats(splats: Splats, canvas: Canvas, config: ProjectionConfig, *
         limit = zmin + np.maximum(np.float32(config.depth_band_m), np.float32(config.depth_band_rel) * zmin)
         accumulated = np.zeros(canvas.size, dtype=np.complex64)  # real: intensity sum, imaginary: count
         for group in groups:
-            in_band = (group.depth[:, None] <= limit[group.pix]).ravel()
-            np.add.at(accumulated, group.pix.ravel(), group.repeated(group.weighted) * in_band)
+            in_band = group.depth[:, None] <= limit[group.pix]  # (n, K)
+            np.add.at(accumulated, group.pix.ravel(), (group.weighted[:, None] * in_band).ravel())
         accumulated = canvas.crop(accumulated)
         with np.errstate(invalid="ignore", divide="ignore"):
             value = accumulated.real / accumulated.imag  # 0/0 = NaN where empty
