@@ -72,13 +72,26 @@ class XFeatGraph(nn.Module):
         super().__init__()
         self.net = net
 
+    def _backbone(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """XFeatModel.forward, with its ``_unfold2d(x, 8)`` of the 1-channel image written as the space-to-depth
+        it is (one ONNX op instead of a Transpose chain)."""
+        net = self.net
+        x = net.norm(x.mean(dim=1, keepdim=True))
+        x1 = net.block1(x)
+        x2 = net.block2(x1 + net.skip1(x))
+        x3 = net.block3(x2)
+        x4 = net.block4(x3)
+        x5 = net.block5(x4)
+        x4 = F.interpolate(x4, (x3.shape[-2], x3.shape[-1]), mode="bilinear")
+        x5 = F.interpolate(x5, (x3.shape[-2], x3.shape[-1]), mode="bilinear")
+        feats = net.block_fusion(x3 + x4 + x5)
+        return feats, net.keypoint_head(F.pixel_unshuffle(x, 8)), net.heatmap_head(feats)
+
     def forward(self, image: torch.Tensor, top_k: torch.Tensor):
-        feats, keypoint_logits, reliability = self.net(image)
+        feats, keypoint_logits, reliability = self._backbone(image)
         feats = F.normalize(feats, dim=1)
         scores = F.softmax(keypoint_logits, 1)[:, :64]
-        _, _, hc, wc = scores.shape
-        heat = scores.permute(0, 2, 3, 1).reshape(1, hc, wc, 8, 8).permute(0, 1, 3, 2, 4)
-        heat = heat.reshape(1, 1, hc * 8, wc * 8)
+        heat = F.pixel_shuffle(scores, 8)  # = get_kpts_heatmap's permute/reshape chain
         height, width = heat.shape[-2], heat.shape[-1]
 
         pad = XFEAT_NMS_KERNEL // 2
