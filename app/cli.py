@@ -18,6 +18,10 @@ from app.evaluation import register as _register_evaluation
 
 _register_evaluation(app)
 
+from app.synthetic.demo import register as _register_demo
+
+_register_demo(app)
+
 from app.projection.cli import register as _register_projection
 
 _register_projection(app)

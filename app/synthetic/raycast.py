@@ -5,7 +5,7 @@ the slab test for boxes, a quadratic in xy plus a top cap for vertical cylinders
 coordinates for ellipsoids, and the plane z = 0 for the ground. Culling keeps those batches small:
 - rays from one origin (a LiDAR scan, a camera image) are grouped by azimuth sector and by an upper bound on
   their length (where they meet the ground or leave the height of the tallest primitive); a group is only
-  tested against the primitives whose bounding circle overlaps its sector within that length;
+  tested against the primitives whose footprint's azimuth span overlaps its sector within that length;
 - rays from many origins (shadow rays) are grouped by the ground tile of their origin and tested against the
   primitives whose footprint overlaps the box spanned by the group's segments.
 """
@@ -53,8 +53,6 @@ class Scene:
         self.ell_r = prims.ell_radii.astype(f32)
         lo, hi = prims.xy_bounds()
         self.xy_lo, self.xy_hi = lo, hi
-        self.circle_c = (lo + hi) / 2
-        self.circle_r = np.linalg.norm(hi - lo, axis=1) / 2
         zlo, zhi = prims.z_bounds()
         self.z_lo, self.z_hi = zlo, zhi
         self.z_top = float(zhi.max()) if zhi.size else 0.0

@@ -1,0 +1,229 @@
+"""``lidar-reloc demo``: the whole job on a synthetic town, with no data of your own.
+
+1. generate a small town and write it as a dataset (map.pcd, trajectory.tum, query PNGs + queries.json);
+2. ingest it through the same code path as an uploaded map (app.io readers, the trajectory-fits-cloud
+   check, app.storage.mapdb.build_map_database);
+3. relocalize every query with the Relocalizer and score it against the ground truth with the evaluation's
+   metrics (Recall@K, RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, errors, latency);
+4. print the metrics table, write report.json, a top-view plot of ground truth vs estimates, and match
+   drawings for a few queries (green: the match agrees with the ground-truth pose within 4 px).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+import typer
+
+from app.config import LocalizationConfig, SyntheticTownConfig
+from app.evaluation import (
+    EvaluationOptions,
+    _result_fields,
+    first_correct_rank,
+    format_table,
+    map_database_config,
+    perturbed_prior,
+    plot_positions,
+    retrieval_config,
+    summarize,
+    up_direction,
+)
+from app.geometry import invert_pose, transform_points
+from app.synthetic.camera import SyntheticQuery
+from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
+
+Log = Callable[[str], None]
+CORRECT_MATCH_PX = 4.0
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """What the demo builds: a town of `map_length_m` with `queries` query images, ingested with `backend`."""
+
+    out_dir: Path = Path("lidar-reloc-demo")
+    seed: int = 0
+    map_length_m: float = 120.0
+    queries: int = 8
+    appearance_change: float = 0.3
+    backend: str = "xfeat"
+    interval_m: float = 1.5  # panorama spacing along the trajectory
+    prior_radius_m: float | None = 10.0  # GPS-like prior: the truth offset within this radius (None: no prior)
+    workers: int = 2  # processes for the LiDAR simulation
+    drawings: int = 3  # match visualizations written
+
+
+def demo_town_config(options: DemoOptions) -> SyntheticTownConfig:
+    """The demo's town: 2 x 2 blocks (loops), a KITTI-like camera, a 32-beam LiDAR at 10 m/s."""
+    return SyntheticTownConfig(seed=options.seed, blocks_x=2, blocks_y=2, map_length_m=options.map_length_m,
+                               drive_speed_mps=10.0, query_count=options.queries,
+                               appearance_change=options.appearance_change)
+
+
+def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, options: EvaluationOptions, camera,
+                   interval_m: float, log: Log):
+    """Read a map as the service does and build its map database (windows sized for `camera`)."""
+    from app.io.pointcloud import read_point_cloud
+    from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
+    from app.storage.mapdb import build_map_database
+
+    cloud = read_point_cloud(map_pcd)
+    trajectory = read_trajectory(trajectory_tum)
+    check_trajectory_fits_cloud(trajectory, cloud)
+    config = map_database_config(options, camera)
+    config = replace(config, projection=replace(config.projection, interval_m=interval_m))
+    last = [-1.0]
+
+    def progress(stage: str, fraction: float) -> None:
+        if stage == "panoramas" and fraction - last[0] >= 0.25:
+            last[0] = fraction
+            log(f"  panoramas {fraction:.0%}")
+
+    db = build_map_database(cloud, trajectory, db_dir, config, progress=progress, overwrite=True)
+    return db, config, len(cloud)
+
+
+def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions, log: Log):
+    """Relocalize every query; per-query records in the evaluation's format, and the traces for drawing."""
+    from app.localization.pipeline import Relocalizer
+
+    relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
+    up = up_direction(np.asarray(db.panorama_poses))
+    rng = np.random.default_rng(options.seed)
+    records, traces = [], []
+    for number, query in enumerate(queries):
+        truth = query.T_world_camera
+        prior = None
+        if options.prior_radius_m:
+            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng)
+        tic = time.perf_counter()
+        result, retrieval, trace = relocalizer.relocalize_detailed(query.image_bgr, query.camera, prior)
+        record = {"frame": number, "gt_position": truth[:3, 3].round(4).tolist(),
+                  "prior_position": None if prior is None else prior.position.round(4).tolist(),
+                  "latency_ms": round((time.perf_counter() - tic) * 1e3, 1)}
+        record.update(_result_fields(result, truth))
+        record["first_correct_rank"] = first_correct_rank(retrieval.ranked, truth[:3, 3])
+        records.append(record)
+        traces.append(trace)
+        status = record["status"] + (f" {record['t_err_m']:.2f} m {record['r_err_deg']:.2f} deg"
+                                     if record["t_err_m"] is not None else f" ({record['reason']})")
+        log(f"[{number + 1}/{len(queries)}] rank {record['first_correct_rank']}, {status}, "
+            f"{record['latency_ms']:.0f} ms")
+    return records, traces
+
+
+def draw_matches(query: SyntheticQuery, trace, path: Path) -> Path | None:
+    """Query (top) and the map view with most kept matches (bottom); a line per kept match, green where its
+    3D point projects within CORRECT_MATCH_PX of the query keypoint through the ground-truth pose."""
+    views = [v for rnd in trace.rounds for v in rnd if v.kept.any()]
+    if not views:
+        return None
+    best = max(views, key=lambda v: int(v.kept.sum()))
+    q_xy = best.matches.query_xy[best.kept]
+    m_xy = best.matches.map_xy[best.kept]
+    local = transform_points(invert_pose(query.T_world_camera), best.positions[best.kept])
+    cam = query.camera
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = local[:, :2] / local[:, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
+    correct = (local[:, 2] > 0) & (np.linalg.norm(proj - q_xy, axis=1) < CORRECT_MATCH_PX)
+    top = query.image_bgr
+    map_image = best.view.image
+    scale = top.shape[1] / map_image.shape[1]  # query above, map view below, same width
+    bottom = cv2.cvtColor(cv2.resize(map_image, None, fx=scale, fy=scale), cv2.COLOR_GRAY2BGR)
+    canvas = np.vstack([top, bottom])
+    offset = top.shape[0]
+    for (qx, qy), (mx, my), ok in zip(q_xy, m_xy, correct, strict=True):
+        colour = (60, 200, 60) if ok else (60, 60, 230)
+        cv2.line(canvas, (int(qx), int(qy)), (int(mx * scale), int(offset + my * scale)), colour, 1, cv2.LINE_AA)
+    label = f"{int(correct.sum())}/{len(correct)} matches agree with the ground truth; {best.view.label or 'map'}"
+    cv2.putText(canvas, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+    cv2.imwrite(str(path), canvas)
+    return path
+
+
+def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
+    """Generate, ingest, relocalize, score; returns the report (also written to out_dir/report.json)."""
+    log = log or (lambda line: print(line, file=sys.stderr))
+    out = Path(options.out_dir)
+    town_config = demo_town_config(options)
+    log(f"generating a {options.map_length_m:g} m synthetic town (seed {options.seed}) ...")
+    tic = time.perf_counter()
+    paths = write_synthetic_dataset(out / "dataset", town_config, workers=options.workers)
+    generate_s = time.perf_counter() - tic
+    log(f"  {paths.map_pcd} and {paths.trajectory_tum} in {generate_s:.1f} s")
+    queries = read_synthetic_queries(paths.queries_json)
+    if not queries:
+        raise typer.BadParameter("the demo needs at least one query", param_hint="--queries")
+    eval_options = EvaluationOptions(backend=options.backend, map_frames="synthetic mapping drive",
+                                     query_frames=f"{len(queries)} synthetic queries", camera=0,
+                                     prior_radius_m=options.prior_radius_m, seed=options.seed)
+    log("ingesting the map (panoramas, features, retrieval index) ...")
+    tic = time.perf_counter()
+    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "map_db", eval_options,
+                                             queries[0].camera, options.interval_m, log)
+    ingest_s = time.perf_counter() - tic
+    log(f"  {db.n_panoramas} panoramas from {n_points} points in {ingest_s:.1f} s")
+    log("relocalizing the queries ...")
+    records, traces = relocalize_queries(db, db_config, queries, eval_options, log)
+    report = summarize(records, retrieval_only=False)
+    report["settings"] = {
+        "sequence": str(paths.root),
+        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(eval_options).items()},
+        "backend": options.backend,
+        "map_database": {"n_panoramas": db.n_panoramas, "n_points": n_points},
+        "town": dataclasses.asdict(town_config),
+        "timings_s": {"generate": round(generate_s, 2), "ingest": round(ingest_s, 2)},
+    }
+    report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
+    report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
+    report["queries"] = records
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
+    plot_positions(report, out / "trajectory.png")
+    drawn = [draw_matches(q, t, out / f"matches_{k:02d}.png") for k, (q, t) in enumerate(zip(queries, traces))
+             if k < options.drawings]
+    report["outputs"] = [str(out / "report.json"), str(out / "trajectory.png")] + [str(p) for p in drawn if p]
+    return report
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")
+
+
+def demo_command(
+    out: Annotated[Path, typer.Option("--out", help="output folder")] = DemoOptions.out_dir,
+    seed: Annotated[int, typer.Option(help="town seed")] = DemoOptions.seed,
+    length: Annotated[float, typer.Option("--length", help="mapping drive length (m)")] = DemoOptions.map_length_m,
+    queries: Annotated[int, typer.Option(help="number of query images")] = DemoOptions.queries,
+    appearance: Annotated[float, typer.Option(help="appearance change 0..1 between map and query day")]
+    = DemoOptions.appearance_change,
+    backend: Annotated[str, typer.Option(help="feature backend: xfeat, aliked, sift, orb")] = DemoOptions.backend,
+    interval: Annotated[float, typer.Option(help="panorama spacing (m)")] = DemoOptions.interval_m,
+    prior: Annotated[float, typer.Option("--prior-radius", help="pose prior radius in m (0: search the whole map)")]
+    = 10.0,
+    workers: Annotated[int, typer.Option(help="processes for the LiDAR simulation")] = DemoOptions.workers,
+) -> None:
+    """Generate a synthetic town, ingest it as a real map, relocalize its queries, print the metrics."""
+    options = DemoOptions(out, seed, length, queries, appearance, backend, interval, prior or None, workers)
+    report = run_demo(options)
+    print(format_table(report))
+    timings = report["settings"]["timings_s"]
+    print(f"\ngenerate {timings['generate']:.1f} s, ingest {timings['ingest']:.1f} s")
+    for path in report["outputs"]:
+        print(f"wrote {path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("demo")(demo_command)
+
+
+__all__ = ["DemoOptions", "demo_town_config", "register", "run_demo"]
