@@ -1,6 +1,7 @@
 """onnxruntime plumbing shared by the learned backends: model files, manifest checks, sessions, input checks.
 
-Every session is created here, so every session gets the same options: ``session.set_denormal_as_zero``
+Every session is created here, so every session gets the same options: one shared CPU arena,
+``session.set_denormal_as_zero``
 (onnxruntime applies it process-wide from the first session created, and it makes the matchers 1.5-2.7x
 faster on real features), a fixed intra-op thread count, and one inter-op thread.
 """
@@ -76,11 +77,27 @@ def model_file(model_dir: Path, filename: str, backend: str) -> Path:
 
 
 @cache
+def _shared_cpu_arena() -> None:
+    """Register one process-wide CPU arena that every session allocates from.
+
+    A layered matcher is 13-19 sessions; with an arena each, every one keeps its own peak (the M x N attention
+    buffers) and XFeat's process grew to ~850 MB after one 2048 x 2048 match; one shared arena kept it at ~320 MB
+    at the same speed.
+    """
+    import onnxruntime as ort
+
+    info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+    ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, -1, -1, -1))
+
+
+@cache
 def create_session(path: str, threads: int):
     """One onnxruntime CPU session per (file, thread count) per process."""
     import onnxruntime as ort
 
+    _shared_cpu_arena()
     options = ort.SessionOptions()
+    options.add_session_config_entry("session.use_env_allocators", "1")
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
