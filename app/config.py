@@ -289,4 +289,10 @@ class RenderToQueryConfig:
     # at a wrong pose does not reproduce that pose, while at the right one it does (rounds >= 2).
     converged_m: float = 0.3
     converged_deg: float = 1.0
-    max_starts: int = 3  # when the panorama stage fails: its sub-threshold PnP pose, then the candidates' poses
+    max_starts: int = 3  # when the panorama stage fails: NMI-chosen candidate starts, then its sub-threshold PnP pose
+    # Start poses from candidates: the camera at the panorama, turned to the best of heading_sweep headings
+    # (all around, from the mapping vehicle's heading) by dense NMI against renders, then NMI-aligned for
+    # align_budget_s; for the first sweep_candidates candidates. 0: the retrieved window's heading as it is.
+    heading_sweep: int = 24
+    sweep_candidates: int = 2
+    align_budget_s: float = 0.5

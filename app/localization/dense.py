@@ -59,6 +59,10 @@ class Renderer(Protocol):
     def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera) -> RenderLike: ...
 
 
+def _yaw_params(yaw_deg: float) -> np.ndarray:
+    return np.array([0.0, 0.0, 0.0, 0.0, 0.0, yaw_deg])
+
+
 class _OutOfTime(Exception):
     """Raised inside the optimizer's cost when the time box is spent."""
 
@@ -239,9 +243,57 @@ class DenseNMIRefiner:
         T0 = np.asarray(T_map_camera, np.float64)
         gray = self._camera_gray(image, camera)
         levels = [self._level(gray, camera, s) for s in cfg.scales]
-        T_map_ground, T_ground_camera = self._ground(T0)
         report = DenseRefineReport()
-        deadline = start + cfg.time_budget_s
+        T_best = self._search(T0, levels, start + cfg.time_budget_s, report)
+        final = levels[-1]
+        report.nmi_start = self._render_score(T0, final)
+        report.nmi_refined = self._render_score(T_best, final)
+        report.moved_m, report.moved_deg = pose_error(T_best, T0)
+        gain = (report.nmi_refined - report.nmi_start) / max(report.nmi_start - 1.0, 1e-9)
+        if report.moved_m > cfg.max_shift_m or report.moved_deg > cfg.max_rotation_deg:
+            report.reason = f"moved {report.moved_m:.2f} m / {report.moved_deg:.2f} deg, beyond the bounds"
+        elif gain < cfg.min_relative_gain:
+            report.reason = f"NMI gain {gain:+.3f} below {cfg.min_relative_gain}"
+        else:
+            report.T_map_camera = T_best
+        report.elapsed_s = time.perf_counter() - start
+        return report
+
+    def align(self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera,
+              time_budget_s: float | None = None) -> np.ndarray:
+        """The NMI search alone (no acceptance test): the best-scoring pose near ``T_map_camera``. For start
+        poses of keypoint matching, which validates what it is given."""
+        gray = self._camera_gray(image, camera)
+        levels = [self._level(gray, camera, s) for s in self.config.scales]
+        budget = self.config.time_budget_s if time_budget_s is None else time_budget_s
+        return self._search(np.asarray(T_map_camera, np.float64), levels, time.perf_counter() + budget,
+                            DenseRefineReport())
+
+    def heading_sweep(self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera,
+                      n_headings: int = 24) -> list[tuple[float, np.ndarray]]:
+        """(NMI, pose) of the camera turned about the local ground normal in ``n_headings`` steps all around
+        from ``T_map_camera``'s heading, each scored over a fresh render at the coarsest level; best first.
+
+        Picks the viewing direction where global descriptors cannot: a straight street looks alike forwards
+        and backwards to VLAD over cross-modal features (retrieval's windows on kitti-odom04 point backwards
+        for about half of the queries), not to NMI against a render. The NMI peak is a few degrees wide:
+        start the sweep from the mapping vehicle's heading (a camera on a road vehicle drives along it, either
+        way), or use enough headings. (Scoring several headings from one render's back-projected pixels is
+        cheaper but biased: fewer overlapping pixels inflate the mutual information.)
+        """
+        gray = self._camera_gray(image, camera)
+        level = self._level(gray, camera, self.config.scales[0])
+        T_map_ground, T_ground_camera = self._ground(np.asarray(T_map_camera, np.float64))
+        out = []
+        for yaw in np.arange(n_headings) * (360.0 / n_headings):
+            pose = perturbed_pose(T_map_ground, T_ground_camera, _yaw_params(yaw))
+            out.append((self._render_score(pose, level), pose))
+        return sorted(out, key=lambda item: -item[0])
+
+    def _search(self, T0: np.ndarray, levels: list[_Level], deadline: float, report: DenseRefineReport) -> np.ndarray:
+        """Coarse-to-fine NMI maximization from T0 (hypotheses at the first level); returns the best pose."""
+        cfg = self.config
+        T_map_ground, T_ground_camera = self._ground(T0)
         dofs = _SEARCH_DOFS[cfg.ground_constrained]
         best = np.zeros(6)
         for depth_level, level in enumerate(levels):
@@ -267,20 +319,7 @@ class DenseNMIRefiner:
                 best = max(results, key=lambda r: r[0])[1]
             if time.perf_counter() > deadline:
                 break
-        T_best = perturbed_pose(T_map_ground, T_ground_camera, best)
-        final = levels[-1]
-        report.nmi_start = self._render_score(T0, final)
-        report.nmi_refined = self._render_score(T_best, final)
-        report.moved_m, report.moved_deg = pose_error(T_best, T0)
-        gain = (report.nmi_refined - report.nmi_start) / max(report.nmi_start - 1.0, 1e-9)
-        if report.moved_m > cfg.max_shift_m or report.moved_deg > cfg.max_rotation_deg:
-            report.reason = f"moved {report.moved_m:.2f} m / {report.moved_deg:.2f} deg, beyond the bounds"
-        elif gain < cfg.min_relative_gain:
-            report.reason = f"NMI gain {gain:+.3f} below {cfg.min_relative_gain}"
-        else:
-            report.T_map_camera = T_best
-        report.elapsed_s = time.perf_counter() - start
-        return report
+        return perturbed_pose(T_map_ground, T_ground_camera, best)
 
     # -- pieces
     def _camera_gray(self, image: np.ndarray, camera: PinholeCamera) -> np.ndarray:
@@ -373,6 +412,8 @@ class DenseNMIRefiner:
                 raise _OutOfTime
             trial = base.copy()
             trial[free] = base[free] + x * scale
+            if np.linalg.norm(trial[:3]) > cfg.max_shift_m or np.abs(trial[3:]).max() > cfg.max_rotation_deg:
+                return -1.0  # outside the search bounds: as bad as independent images
             return -self._score(template, perturbed_pose(T_map_ground, T_ground_camera, trial), level)
 
         simplex = np.vstack([np.zeros(len(free)), np.eye(len(free))])

@@ -25,10 +25,11 @@ from app.errors import LidarRelocError
 from app.features.base import FeatureBackend
 from app.geometry import pose_error
 from app.io.types import PinholeCamera
+from app.localization.dense import DenseNMIRefiner
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace, MapPoints, Relocalizer, fine_localize
 from app.localization.types import Candidate, Reason, RelocalizationResult, Status
-from app.localization.views import PerspectiveRenderView, Refiner, Renderer, ViewImage
+from app.localization.views import PerspectiveRenderView, Refiner, Renderer, ViewImage, level_camera_pose
 from app.retrieval.query import preprocess_query, scale_camera
 
 
@@ -177,8 +178,6 @@ def make_refiner(name: str, db, matcher: FeatureBackend, localization: Localizat
     if "render" in name:
         steps.append(RenderToQueryRefiner(db.projector(), db, matcher, render_config, localization))
     if "dense" in name:
-        from app.localization.dense import DenseNMIRefiner
-
         steps.append(DenseNMIRefiner(db.projector(), dense_config))
     if not steps:
         return None
@@ -190,8 +189,8 @@ class RenderToQueryRelocalizer(Relocalizer):
 
     1. The method's panorama stage (retrieval, two-stage matching against the retrieved windows, PnP).
     2. Render-to-query (``render_config``) from the panorama stage's pose when it localized; otherwise from
-       its sub-threshold PnP pose, then from the selected candidates' poses (a level camera at the panorama's
-       origin looking along its best window, as PerspectiveRenderView places it), ``max_starts`` in all;
+       the first candidates' positions turned to the heading that dense NMI prefers and NMI-aligned
+       (``heading_sweep``), then from its sub-threshold PnP pose, ``max_starts`` in all;
        the first start that localizes and converges wins. A result is localized only when render-to-query's
        own PnP passes the thresholds and its last rounds agree (it never takes a start pose as an answer);
        when render-to-query from the panorama pose finds too little to match, the panorama stage's result
@@ -205,6 +204,27 @@ class RenderToQueryRelocalizer(Relocalizer):
         super().__init__(db, backend, config, retrieval_config, matcher, refiner=None)
         self.final_refiner = refiner
         self.render_refiner = RenderToQueryRefiner(db.projector(), db, self.matcher, render_config, self.config)
+        self.dense = DenseNMIRefiner(db.projector())  # heading sweeps and alignment of fallback starts
+
+    def _fallback_starts(self, gray: np.ndarray, camera: PinholeCamera, retrieval, trace: FineTrace) -> list:
+        """Start poses when the panorama stage failed: the first candidates' positions with the heading that
+        dense NMI prefers (a global descriptor confuses a street's two directions), NMI-aligned, best score
+        first; then the panorama stage's sub-threshold PnP pose; at most ``max_starts``."""
+        config = self.render_refiner.config
+        placer = PerspectiveRenderView(None, camera, 1.0, self.db.panorama_poses, retrieval.window_columns,
+                                       self.db.face_px, self.db.hec)
+        scored = []
+        for candidate in retrieval.selected[: config.sweep_candidates if config.heading_sweep else 0]:
+            # Headings counted from the mapping vehicle's (the panorama's x axis), all around.
+            along_track = level_camera_pose(self.db.panorama_poses[candidate.panorama_id], np.array([1.0, 0, 0]))
+            score, pose = self.dense.heading_sweep(along_track, gray, camera, config.heading_sweep)[0]
+            scored.append((score, self.dense.align(pose, gray, camera, config.align_budget_s)))
+        starts = [pose for _, pose in sorted(scored, key=lambda item: -item[0])]
+        if not config.heading_sweep:
+            starts = [placer.candidate_pose(c) for c in retrieval.selected]
+        # A PnP pose that missed the thresholds is still a start (often a poor one: see heading_sweep).
+        starts += [p.T_map_camera for p in trace.pnp[-1:] if p.success]
+        return starts[: config.max_starts]
 
     def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior=None, top_k=None,
                             top_k_prime=None):
@@ -215,15 +235,7 @@ class RenderToQueryRelocalizer(Relocalizer):
         timings = dict(result.timings_ms)
         gray = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec).original_gray
         tic = time.perf_counter()
-        if result.localized:
-            starts = [result.T_map_camera]
-        else:
-            # A PnP pose that missed the thresholds is still a better start than a panorama's origin.
-            starts = [p.T_map_camera for p in trace.pnp[-1:] if p.success]
-            placer = PerspectiveRenderView(None, camera, 1.0, self.db.panorama_poses, retrieval.window_columns,
-                                           self.db.face_px, self.db.hec)
-            starts += [placer.candidate_pose(c) for c in retrieval.selected]
-            starts = starts[: self.render_refiner.config.max_starts]
+        starts = [result.T_map_camera] if result.localized else self._fallback_starts(gray, camera, retrieval, trace)
         for pose in starts:
             refined = self.render_refiner.run(pose, gray, camera)
             if refined.localized or (result.localized and refined.reason is Reason.not_converged):
@@ -254,8 +266,6 @@ def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = Non
         raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
     dense = None
     if "dense" in refine:
-        from app.localization.dense import DenseNMIRefiner
-
         dense = DenseNMIRefiner(db.projector(), dense_config)
     if "render" in refine:
         return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=dense,

@@ -37,7 +37,13 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.config import CameraInputConfig, DenseRefineConfig, LocalizationConfig, MapBuildConfig
+from app.config import (
+    CameraInputConfig,
+    DenseRefineConfig,
+    LocalizationConfig,
+    MapBuildConfig,
+    RenderToQueryConfig,
+)
 from app.features import get_backend
 from app.features.invariant import camera_to_gray
 from app.geometry import make_pose, pose_error
@@ -47,7 +53,8 @@ from app.localization.lifting import lift_to_3d
 from app.localization.matching import MatchImage, two_stage_match
 from app.localization.pipeline import FineTrace
 from app.localization.pnp import project_points
-from app.localization.render_to_query import QueryRenderView, render_to_query
+from app.localization.render_to_query import QueryRenderView, converged, render_to_query
+from app.localization.types import Reason, Status
 from app.projection.hec import face_focal_px
 from app.projection.panorama import MapProjector
 
@@ -87,7 +94,11 @@ LEVERS = {
     "kp2048": Lever(max_keypoints=2048),
     "ws07_kp2048": Lever(working_scale=0.7, max_keypoints=2048),
     "ws07_kp2048_thr1": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0),
-    "ws07_kp2048_thr1_r2q": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=4),
+    "ws07_kp2048_thr1_r2q": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3),
+    "ws07_kp2048_thr1_r2q_dense": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3,
+                                        dense=True),
+    "ws07_kp2048_thr1_r2q_dense6": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3,
+                                         dense=True, dense_config=DenseRefineConfig(ground_constrained=False)),
     "ws07_kp2048_1stage": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False),
     "ws07_kp2048_1stage_thr1": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False, ransac_threshold_deg=1.0),
     "ws07_kp2048_1stage_thr1_r2q": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False,
@@ -173,7 +184,13 @@ def run(frames: list[int], lever_names: list[str], backend_name: str) -> dict:
             t0 = time.perf_counter()
             result = render_to_query(MatchImage.at_scale(gray, lever.working_scale), camera, start, projector, points,
                                      backend, lever_config, rounds=lever.rounds, render_scale=lever.render_scale,
-                                     refiner=refiner, trace=trace)
+                                     trace=trace)
+            if result.localized and lever.rounds >= 2 and not converged(trace, lever_config, RenderToQueryConfig()):
+                result = replace(result, status=Status.not_localized, reason=Reason.not_converged)
+            if refiner is not None and result.localized:
+                refined = refiner.refine(result.T_map_camera, gray, camera)
+                if refined is not None:
+                    result = replace(result, T_map_camera=refined)
             seconds = time.perf_counter() - t0
             record = {"frame": i, "start_error": [round(v, 3) for v in pose_error(start, truth)],
                       "precision_at_truth": precision_cache[key], "localized": result.localized,

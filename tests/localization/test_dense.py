@@ -107,3 +107,12 @@ def test_refiner_rejects_an_image_of_the_wrong_size(street):
     projector, truth, query = street
     with pytest.raises(CameraError, match="320x100"):
         DenseNMIRefiner(projector, CONFIG).refine(truth, query[:, :200], CAMERA)
+
+
+def test_heading_sweep_finds_the_viewing_direction_all_around(street):
+    projector, truth, query = street
+    backwards = _offset(truth, 0.0, 0.0, 180.0)
+    sweep = DenseNMIRefiner(projector, CONFIG).heading_sweep(backwards, query, CAMERA, n_headings=24)
+    assert len(sweep) == 24 and sweep[0][0] >= sweep[-1][0]
+    assert pose_error(sweep[0][1], truth)[1] < 1.0  # the grid contains the true heading (15 deg steps)
+    np.testing.assert_allclose(sweep[0][1][:3, 3], truth[:3, 3], atol=1e-9)  # turned in place
