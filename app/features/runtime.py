@@ -1,7 +1,7 @@
 """onnxruntime plumbing shared by the learned backends: model files, manifest checks, sessions, input checks.
 
-Every session is created here, so every session gets the same options: one shared CPU arena,
-``session.set_denormal_as_zero``
+Every session is created here, so every session gets the same options: one shared CPU arena, no
+spin-waiting, ``session.set_denormal_as_zero``
 (onnxruntime applies it process-wide from the first session created, and it makes the matchers 1.5-2.7x
 faster on real features), a fixed intra-op thread count, and one inter-op thread.
 """
@@ -100,6 +100,10 @@ def create_session(path: str, threads: int):
     options.add_session_config_entry("session.use_env_allocators", "1")
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.intra_op_num_threads = threads
+    # No spin-waiting after a run: a layered matcher hands over from session to session, and the service runs
+    # several requests at once, so spinning pools fight over the cores. Measured on the (loaded) 2-core dev
+    # machine: XFeat extraction 740 -> 411 ms, LighterGlue 2048x2048 adaptive 3254 -> 1371 ms.
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
