@@ -56,6 +56,8 @@ class LocalizationConfig:
 
     max_keypoints: int = 1024  # stage 1, per image (the query reuses retrieval's features when it can)
     crop_max_keypoints: int = 1024  # stage 2, per crop
+    # Stage 1 matches only query keypoints within the elevations the map covers, widened by this margin.
+    query_elevation_margin_deg: float = 3.0
     # Which map image the query is matched against: "panorama" (the retrieved HEC window) or "render"
     # (a perspective render of the map at the current estimate with the query intrinsics).
     map_view: str = "panorama"

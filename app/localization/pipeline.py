@@ -20,7 +20,7 @@ import numpy as np
 
 from app.config import LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
-from app.features.base import FeatureBackend
+from app.features.base import FeatureBackend, Features
 from app.geometry import pose_error
 from app.io.types import PinholeCamera
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
@@ -35,6 +35,7 @@ from app.localization.views import (
     ViewImage,
     view_consistency,
 )
+from app.retrieval.retriever import covered_elevation_band, query_elevations_deg
 from app.retrieval.windows import camera_elevation_band_deg
 
 MAP_VIEWS = ("panorama", "render")
@@ -280,6 +281,18 @@ class Relocalizer:
         stored = self.config.stored_map_features and self.matcher is self.backend
         return PanoramaWindowView(self.db, window_columns, band, stored)
 
+    def _matchable(self, features: Features, camera_scaled: PinholeCamera) -> Features:
+        """The query keypoints worth matching in stage 1: those within the elevations the map covers (a
+        LiDAR map has nothing above the sensor's upper field of view, e.g. the top half of a KITTI image;
+        the same band retrieval uses), at most ``max_keypoints`` of them by score."""
+        edges, coverage = self.db.elevation_coverage
+        low, high = covered_elevation_band(edges, coverage, self.retriever.config.min_row_coverage)
+        elevation = query_elevations_deg(features.keypoints, camera_scaled)
+        keep = np.flatnonzero((elevation >= low - self.config.query_elevation_margin_deg)
+                              & (elevation <= high + self.config.query_elevation_margin_deg))
+        keep = keep[np.argsort(-features.scores[keep], kind="stable")[: self.config.max_keypoints]]
+        return features.subset(np.sort(keep))
+
     def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                    top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
         """T_map_camera of the camera that took ``image`` (H, W, 3 BGR or H, W gray, uint8), or a
@@ -300,7 +313,9 @@ class Relocalizer:
         timings["retrieval"] = _elapsed_ms(tic)
         timings.update(retrieval.timings_ms)
         features = retrieval.query_features if self.matcher is self.backend else None
-        match_image = MatchImage(query.original_gray, query.gray, features)
+        if features is None:
+            features = self.matcher.extract(query.gray, self.config.max_keypoints)
+        match_image = MatchImage(query.original_gray, query.gray, self._matchable(features, query.camera_scaled))
         trace = FineTrace()
         result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
                                self.db, self.matcher, self.config, self.refiner, timings, trace)

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from functools import partial
+from functools import lru_cache, partial
 from typing import Protocol
 
 import cv2
@@ -99,6 +99,13 @@ def features_in_window(features: Features, x0: int, y0: int, width: int, height:
 def window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
     """(y0, height) of the rows of window [x0, x0 + width) that contain any viewing elevation inside the band
     (HEC rows are not at one elevation across a face, so every column of the window is checked)."""
+    # The geometry repeats every face: cache by the window's offset within its face.
+    return _window_rows(int(x0) % face_px, int(width), int(face_px), bool(hec),
+                        (float(elevation_deg[0]), float(elevation_deg[1])))
+
+
+@lru_cache(maxsize=256)
+def _window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
     rows, columns = np.mgrid[0:face_px, x0 : x0 + width]
     elevation = pixel_elevations_deg(np.mod(columns, N_FACES * face_px).ravel(), rows.ravel(), face_px, hec)
     inside = ((elevation >= elevation_deg[0]) & (elevation <= elevation_deg[1])).reshape(rows.shape).any(axis=1)
