@@ -12,9 +12,10 @@ refinement) and query:
   with the true pose, lands within 4 px of the camera keypoint (as in tests/benchmarks/bench_crossmodal.py);
 - **RR after PnP from a perturbed start**: the true pose moved by 0.5-2 m (horizontal, random direction,
   plus 5 cm vertical noise) and turned by 3-10 deg about a random axis (seeded per frame, the same for every
-  lever); then render at the start -> match -> PnP (render_to_query, ``rounds`` rounds), then the dense NMI
-  refiner when the lever has it. RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg over all queries (a query that is
-  not localized counts as a miss).
+  lever); then render at the start -> match -> PnP (render_to_query, ``rounds`` rounds; with 2 or more rounds
+  the result must converge as in RenderToQueryRefiner.run), then the dense NMI refiner (time-boxed, accept
+  only when NMI improves) when the lever has it. RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg over all queries
+  (a query that is not localized counts as a miss).
 
 The covisibility filter is off here (no map database: every map point is a candidate); retrieval is not
 involved (``lidar-reloc evaluate`` measures the whole pipeline). Prints a table and one JSON object on its
