@@ -7,7 +7,9 @@ Extraction is timed at 480x480, 640x480 and 1920x480 with 1024 and 2048 keypoint
 matcher (default: LightGlue's early stopping / pruning) and at full depth. Images: KITTI
 odometry 04 camera 2 frames (../shared/data/kitti-odom04) resized to each size, or the synthetic test image
 when the data is absent. ALIKED runs only when its ONNX files were built (`lidar-reloc models export aliked`).
-Prints one JSON object on its last line.
+Wall-clock medians (``*_ms``) and process-CPU medians (``*_cpu_ms``, all threads: about twice the wall time at
+2 threads on an idle machine, and much steadier than wall time on a shared one). Prints one JSON object on its
+last line.
 """
 
 from __future__ import annotations
@@ -45,15 +47,24 @@ def source_images() -> tuple[list[np.ndarray], str]:
     return [image, warp(image, known_homography(1920, 480))], "synthetic"
 
 
-def median_ms(fn, runs: int, warmup: int = 2) -> float:
+CPU_MS: dict[str, float] = {}  # process CPU time per call (all threads), keyed like the wall-clock entries
+
+
+def median_ms(fn, runs: int, warmup: int = 2, key: str = "") -> float:
+    """Median wall-clock ms over ``runs`` calls after ``warmup``; the median CPU ms goes to CPU_MS[key].
+
+    CPU time barely depends on what else the machine runs, so it is the steadier figure on a shared machine.
+    """
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(runs):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    return round(statistics.median(times), 1)
+        wall.append((time.perf_counter() - t0) * 1000)
+        cpu.append((time.process_time() - c0) * 1000)
+    CPU_MS[key] = round(statistics.median(cpu), 1)
+    return round(statistics.median(wall), 1)
 
 
 def top(features: Features, n: int) -> Features:
@@ -67,20 +78,26 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
         image = cv2.resize(images[0], (width, height), interpolation=cv2.INTER_AREA)
         for k in KEYPOINTS:
             slow = name == "aliked" and width > 1000
-            ms = median_ms(lambda image=image, k=k: backend.extract(image, k), max(3, runs // 2) if slow else runs)
-            result["extract_ms"][f"{width}x{height}@{k}"] = ms
+            key = f"{width}x{height}@{k}"
+            ms = median_ms(lambda image=image, k=k: backend.extract(image, k), max(3, runs // 2) if slow else runs,
+                           key=key)
+            result["extract_ms"][key] = ms
+            result.setdefault("extract_cpu_ms", {})[key] = CPU_MS[key]
     wide = [cv2.resize(im, (1920, 480), interpolation=cv2.INTER_AREA) for im in images]
     feats = [backend.extract(im, max(KEYPOINTS)) for im in wide]
     for k in KEYPOINTS:
         fa, fb = top(feats[0], k), top(feats[1], k)
-        ms = median_ms(lambda fa=fa, fb=fb: backend.match(fa, (1920, 480), fb, (1920, 480)), runs)
+        ms = median_ms(lambda fa=fa, fb=fb: backend.match(fa, (1920, 480), fb, (1920, 480)), runs, key="m")
         result["match_ms"][f"{k}x{k}"] = ms
+        result.setdefault("match_cpu_ms", {})[f"{k}x{k}"] = CPU_MS["m"]
         result["match_keypoints"][f"{k}x{k}"] = [len(fa), len(fb)]
         result.setdefault("matches", {})[f"{k}x{k}"] = len(backend.match(fa, (1920, 480), fb, (1920, 480))[0])
         if name in ("xfeat", "aliked"):  # the same pairs through every layer, every point (no early exit)
             full = get_backend(name, threads=threads, adaptive_matching=False)
-            ms = median_ms(lambda fa=fa, fb=fb, full=full: full.match(fa, (1920, 480), fb, (1920, 480)), runs)
+            ms = median_ms(lambda fa=fa, fb=fb, full=full: full.match(fa, (1920, 480), fb, (1920, 480)), runs,
+                           key="f")
             result.setdefault("match_full_depth_ms", {})[f"{k}x{k}"] = ms
+            result.setdefault("match_full_depth_cpu_ms", {})[f"{k}x{k}"] = CPU_MS["f"]
     return result
 
 
