@@ -88,20 +88,27 @@ class LocalizationConfig:
     subpixel_band_m: float = 0.25
     subpixel_band_rel: float = 0.05
     covisibility_filter: bool = True
-    min_covisibility: int = 3  # capped at the number of panoramas in the map
+    # Capped at the number of panoramas in the map. 3 = the smallest non-vacuous bound (with panoramas every
+    # 1 m, a point seen from fewer is visible over < 2 m of travel: transient, grazing or occluded). On
+    # kitti-odom04 it drops ~1 % of correct and ~1-2 % of wrong correspondences: harmless, no measured gain
+    # (tests/benchmarks/bench_fine_kitti.py, "covisibility_filter").
+    min_covisibility: int = 3
     # PnP: "poselib" (LO-RANSAC + LM), "opencv_magsac" or "opencv_accurate" (USAC + solvePnPRefineLM).
     solver: str = "poselib"
     ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
     refine_iterations: int = 100
-    min_inliers: int = 20
+    # Calibrated on wrong solutions: on kitti-odom04 (camera queries without prior, with a 10 m prior, and
+    # with a prior 30 m off the truth) no PnP pose more than 3 m / 5 deg off had more than 43 inliers;
+    # correct ones had 52-166 (bench_fine_kitti.py). Rendered queries give hundreds.
+    min_inliers: int = 50
     min_inlier_ratio: float = 0.1
     # Pose consistency: the pose must lie near one of the matched views' viewpoints (a window's panorama
     # origin, a render's pose), looking the same way and as level (None disables a bound).
     max_view_distance_m: float | None = 20.0
     max_view_angle_deg: float | None = 60.0
-    max_tilt_deg: float | None = 30.0
+    max_tilt_deg: float | None = 10.0
     covariance: bool = True
 
 

@@ -160,28 +160,32 @@ def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray]
 
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
-           trace: FineTrace, viewpoints: list[np.ndarray]) -> RelocalizationResult:
+           trace: FineTrace, viewpoints: list[np.ndarray]) -> tuple[RelocalizationResult, PnPResult | None]:
     """PnP over the gathered correspondences and the localized / not-localized decision (pnp_failed also
-    when the pose is inconsistent with every contributing view's viewpoint)."""
+    when the pose is inconsistent with every contributing view's viewpoint). PnP runs from 4
+    correspondences on, so that a view that can render gets a start pose for the next round even when
+    there are fewer than min_inliers (the result is then too_few_matches)."""
     n = len(correspondences)
-    if n < max(MIN_CORRESPONDENCES, config.min_inliers):
-        return _not_localized(Reason.too_few_matches, candidates, n)
+    if n < MIN_CORRESPONDENCES:
+        return _not_localized(Reason.too_few_matches, candidates, n), None
     tic = time.perf_counter()
     pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
     timings["pnp"] = timings.get("pnp", 0.0) + _elapsed_ms(tic)
     trace.pnp.append(pnp)
+    if n < config.min_inliers:
+        return _not_localized(Reason.too_few_matches, candidates, n, pnp), pnp
     if not pnp.success:
-        return _not_localized(Reason.pnp_failed, candidates, n, pnp)
+        return _not_localized(Reason.pnp_failed, candidates, n, pnp), pnp
     if pnp.n_inliers < config.min_inliers or pnp.inlier_ratio < config.min_inlier_ratio:
-        return _not_localized(Reason.too_few_inliers, candidates, n, pnp)
+        return _not_localized(Reason.too_few_inliers, candidates, n, pnp), pnp
     if not consistent_with_views(pnp.T_map_camera, viewpoints, config):
-        return _not_localized(Reason.pnp_failed, candidates, n, pnp)
+        return _not_localized(Reason.pnp_failed, candidates, n, pnp), pnp
     result = RelocalizationResult(
         status=Status.localized, T_map_camera=pnp.T_map_camera, inliers=pnp.n_inliers, n_correspondences=n,
         inlier_ratio=pnp.inlier_ratio, reprojection_error_px=pnp.median_inlier_error_px,
         covariance=pnp.covariance, candidates=list(candidates),
     )
-    return result
+    return result, pnp
 
 
 def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view: MapView,
@@ -193,9 +197,10 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
     query: full-resolution and working gray images of the query (coordinates of ``camera``, the input
     camera with its distortion); view: what each candidate is matched against; points: map points and
     covisibility. Aggregates every candidate's correspondences into one PnP, then, when the view can
-    render at a pose, repeats at the estimate for ``config.render_rounds`` rounds in total (stopping once
-    the pose moves < 1 cm / 0.05 deg); then the optional refiner. ``timings`` (ms) and ``trace`` are
-    filled in when given."""
+    render at a pose, repeats at the latest PnP pose for ``config.render_rounds`` rounds in total (also
+    from a pose below the thresholds, as a better place to render from; stopping once a passing pose moves
+    < 1 cm / 0.05 deg, or when a round fails after one passed: the last passing pose stands). Then the
+    optional refiner. ``timings`` (ms) and ``trace`` are filled in when given."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
@@ -212,21 +217,28 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         traces.append(correspondences_from_view(matcher, query, image, points, config, timings))
         traces[-1].candidate = candidate
     trace.rounds.append(traces)
-    result = _solve(gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces))
-    for _ in range(1, config.render_rounds if result.localized else 1):
+    result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
+                         _viewpoints(traces))
+    for _ in range(1, config.render_rounds):
+        if pnp is None or not pnp.success:
+            break
         tic = time.perf_counter()
-        image = view.at_pose(result.T_map_camera)
+        image = view.at_pose(pnp.T_map_camera)
         timings["views"] = timings.get("views", 0.0) + _elapsed_ms(tic)
         if image is None:
             break
         traces = [correspondences_from_view(matcher, query, image, points, config, timings)]
         trace.rounds.append(traces)
-        refined = _solve(gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces))
+        refined, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
+                              _viewpoints(traces))
         if not refined.localized:
-            break  # keep the last pose that passed the thresholds
-        moved_m, moved_deg = pose_error(refined.T_map_camera, result.T_map_camera)
+            if result.localized:
+                break  # keep the last pose that passed the thresholds
+            result = refined
+            continue
+        moved = pose_error(refined.T_map_camera, result.T_map_camera) if result.localized else (np.inf, np.inf)
         result = refined
-        if moved_m < CONVERGED_M and moved_deg < CONVERGED_DEG:
+        if moved[0] < CONVERGED_M and moved[1] < CONVERGED_DEG:
             break
     if refiner is not None and result.localized:
         tic = time.perf_counter()

@@ -1,6 +1,6 @@
 """The fine stage on kitti-odom04, measured against ground truth: where correspondences go wrong.
 
-python3 tests/benchmarks/bench_fine_kitti.py [--backend xfeat] [--prior-radius 10] [--frames 1:51:2]
+python3 tests/benchmarks/bench_fine_kitti.py [--backend xfeat] [--prior-radius 10 [--prior-offset 30]] [--frames 1:51:2]
     [--query-source camera|render] [--set max_keypoints=512 ...] [--draw /tmp/loc] [--cache-dir DIR]
 
 --query-source render replaces each camera image by a render of the map at the true camera pose (the
@@ -81,13 +81,23 @@ def run(args) -> dict:
     rng = np.random.default_rng(0)
     records, draw_dir = [], Path(args.draw) if args.draw else None
     covisibility = np.asarray(db.covisibility)
+    positions = np.asarray(db.panorama_poses[:, :3, 3])
+    road = np.gradient(positions, axis=0)
+    road /= np.linalg.norm(road, axis=1, keepdims=True)
     for frame in parse_frames(args.frames):
         T_true = sequence.T_world_camera(frame, 2)
         image = cv2.imread(str(sequence.image_path(frame, 2)), cv2.IMREAD_COLOR)
         if args.query_source == "render":
             image = db.projector().render_perspective(T_true, camera).image
         prior = None
-        if args.prior_radius:
+        if args.prior_radius and args.prior_offset:
+            # Negatives: a prior centred prior_offset m along the road from the truth (towards the map's
+            # middle), so that every candidate is at least prior_offset - prior_radius m away from it.
+            middle = positions.mean(axis=0)
+            nearest = int(np.argmin(np.linalg.norm(positions - T_true[:3, 3], axis=1)))
+            along = road[nearest] * np.sign(road[nearest] @ (middle - T_true[:3, 3]) + 1e-9)
+            prior = PosePrior(T_true[:3, 3] + args.prior_offset * along, args.prior_radius)
+        elif args.prior_radius:
             offset = rng.normal(size=3) * [1, 0, 1]  # KITTI world: y is down; perturb in the ground plane
             offset *= rng.uniform(0, args.prior_radius) / max(np.linalg.norm(offset), 1e-9)
             prior = PosePrior(T_true[:3, 3] + offset, args.prior_radius)
@@ -153,7 +163,8 @@ def run(args) -> dict:
                       "wrong_kept": float((wrong >= t).mean()) if len(wrong) else None} for t in (1, 2, 3, 5, 8, 12)}
     for r in records:
         del r["covisibility_correct"], r["covisibility_wrong"]
-    return {"backend": args.backend, "prior_radius": args.prior_radius, "map_database": info,
+    return {"backend": args.backend, "prior_radius": args.prior_radius, "prior_offset": args.prior_offset,
+            "map_database": info,
             "n_queries": len(records),
             "precision_4px": sum(r["correct_4px"] for r in records) / max(1, sum(r["correspondences"] for r in records)),
             "precision_8px": sum(r["correct_8px"] for r in records) / max(1, sum(r["correspondences"] for r in records)),
@@ -170,6 +181,8 @@ if __name__ == "__main__":
     parser.add_argument("--backend", default="xfeat")
     parser.add_argument("--frames", default="1:51:2")
     parser.add_argument("--prior-radius", type=float, default=None)
+    parser.add_argument("--prior-offset", type=float, default=None,
+                        help="negatives: centre the prior this far along the road from the truth")
     parser.add_argument("--draw", default=None)
     parser.add_argument("--draw-frames", type=int, nargs="*", default=[1, 21, 41])
     parser.add_argument("--cache-dir", default=None)
