@@ -11,6 +11,13 @@ so both solvers and every error below work on an ideal pinhole camera. The inlie
 (``ransac_threshold_deg``) turned into pixels with the focal length, so it means the same for any camera.
 After refinement the inliers and reprojection errors are recomputed at the final pose, the same way for
 both solvers.
+
+Default "poselib", measured: on constructed scenes (tests/benchmarks/bench_pnp.py, 40 trials per cell) it
+is as accurate as OpenCV's USAC at 40-80 % outliers and better at 3 px noise with 80-90 % outliers
+(e.g. n = 300, 90 %: 3.7 cm vs 6.5 / 5.3 cm median), and 2-10x faster; on kitti-odom04 (same
+correspondences for every solver, tests/benchmarks/bench_fine_kitti.py) renders at the true pose: median
+9 mm vs 11-13 mm, 23/23 vs 22-23/23 within 1 m / 3 deg; camera images with a 10 m prior: median 0.14 m vs
+0.22-0.24 m over the localized queries, the same number within 1 m / 3 deg.
 """
 
 from __future__ import annotations
