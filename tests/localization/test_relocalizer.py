@@ -136,3 +136,18 @@ def test_kitti_two_frames_smoke(tmp_path):
         assert isinstance(result.reason, Reason) and result.T_map_camera is None
     assert result.timings_ms["total"] > 0 and all(v >= 0 for v in result.timings_ms.values())
     assert all(0 <= c.panorama_id < db.n_panoramas for c in result.candidates)
+
+
+def test_distorted_camera_is_relocalized(street_db, relocalizer):
+    """A query rendered through OpenCV distortion (barrel, k1 = -0.25): the pipeline undistorts its
+    keypoints for PnP, so the pose is as accurate as with a pinhole camera."""
+    distorted = replace(CAMERA, distortion=(-0.25, 0.05, 0.0, 0.0, 0.0))
+    T_true = level_camera_pose(make_pose(np.eye(3), QUERIES[0][0]), np.asarray(QUERIES[0][1], np.float64))
+    image = street_db.projector().render_perspective(T_true, distorted).image
+    result = relocalizer.relocalize(image, distorted)
+    assert result.localized, result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    # Read as a pinhole camera, the same image gives a clearly worse pose (measured: ~1 m / 2 deg).
+    ignored = relocalizer.relocalize(image, CAMERA)
+    assert not ignored.localized or pose_error(ignored.T_map_camera, T_true)[0] > max(5 * dt, 0.2)
