@@ -4,6 +4,12 @@ Conventions used throughout the project:
 - A pose ``T_a_b`` is a 4x4 float64 matrix mapping points in frame ``b`` to frame ``a``.
 - Camera frames: x right, y down, z forward (OpenCV). LiDAR / panorama local frames: x forward, y left, z up.
 - Quaternions are ordered (x, y, z, w), as in scipy and ROS.
+
+KD-TREE NOTE: every scipy cKDTree in the package is built with ``balanced_tree=False`` (sliding midpoint).
+onnxruntime sessions are created with ``session.set_denormal_as_zero`` (much faster matchers), which leaves
+flush-to-zero / denormals-are-zero set on the calling thread; afterwards the default median-split build
+recursed until the stack overflowed (SIGSEGV) on a map with duplicate points. The sliding-midpoint build
+does not, builds faster, and queries as fast on point clouds.
 """
 
 from __future__ import annotations

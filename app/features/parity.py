@@ -36,7 +36,7 @@ def pair_keypoints(reference: np.ndarray, candidate: np.ndarray, tol_px: float) 
         return None
     if len(reference) == 0:
         return np.zeros((0,), np.int64)
-    distance, index = cKDTree(reference).query(candidate, k=1)
+    distance, index = cKDTree(reference, balanced_tree=False).query(candidate, k=1)
     if np.max(distance) > tol_px or len(np.unique(index)) != len(index):
         return None
     return index.astype(np.int64)

@@ -171,7 +171,7 @@ def deduplicate(matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.n
     ordered = matches.subset(order)
     joint = np.hstack([full_to_working(ordered.query_xy, query_scale_xy),
                        full_to_working(ordered.map_xy, map_scale_xy)])
-    pairs = cKDTree(joint).query_pairs(radius_px * np.sqrt(2.0), output_type="ndarray")
+    pairs = cKDTree(joint, balanced_tree=False).query_pairs(radius_px * np.sqrt(2.0), output_type="ndarray")
     drop = np.zeros(len(ordered), bool)
     drop[np.maximum(pairs[:, 0], pairs[:, 1])] = True  # the later (worse) of each close pair
     return ordered.subset(~drop)

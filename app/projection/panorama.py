@@ -138,7 +138,7 @@ class MapProjector:
     @cached_property
     def point_tree(self) -> cKDTree:
         """cKDTree over all map points (map frame), built on first use, for nearest-point look-ups."""
-        return cKDTree(self.cloud.xyz)
+        return cKDTree(self.cloud.xyz, balanced_tree=False)  # see app/geometry.py KD-TREE NOTE
 
     def points_xyz(self, index: np.ndarray) -> np.ndarray:
         """(N, 3) map coordinates of map-point indices; NaN rows where the index is -1."""

@@ -60,7 +60,7 @@ class CellIndex:
         origin = np.floor(xyz.min(axis=0) / self.cell_m) * self.cell_m
         self.centres = origin + (first + 0.5) * self.cell_m
         self.half_diagonal = 0.5 * np.sqrt(3.0) * self.cell_m
-        self.tree = cKDTree(self.centres)
+        self.tree = cKDTree(self.centres, balanced_tree=False)  # see app/geometry.py KD-TREE NOTE
 
     def __len__(self) -> int:
         return int(self.starts.size)
