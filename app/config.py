@@ -105,7 +105,8 @@ class LocalizationConfig:
     min_inliers: int = 50
     min_inlier_ratio: float = 0.1
     # Pose consistency: the pose must lie near one of the matched views' viewpoints (a window's panorama
-    # origin, a render's pose), looking the same way and as level (None disables a bound).
+    # origin, a render's pose), looking the same way and as level (None disables a bound). The tilt bound
+    # is the window row margin above: a camera tilted more would have lost the rows it was matched on.
     max_view_distance_m: float | None = 20.0
     max_view_angle_deg: float | None = 60.0
     max_tilt_deg: float | None = 10.0
@@ -298,10 +299,10 @@ class RenderToQueryConfig:
     # at a wrong pose does not reproduce that pose, while at the right one it does (rounds >= 2).
     converged_m: float = 0.3
     converged_deg: float = 1.0
-    max_starts: int = 3  # when the panorama stage fails: NMI-chosen candidate starts, then its sub-threshold PnP pose
     # Withdraw a panorama-stage pose when render-to-query from it does not localize (too little to match at
     # that pose, or no convergence): a right pose's render matches the camera image.
     verify_panorama_pose: bool = True
+    max_starts: int = 3  # when the panorama stage fails: NMI-chosen candidate starts, then its sub-threshold PnP pose
     # Start poses from candidates: the camera at the panorama, turned to the best of heading_sweep headings
     # (all around, from the mapping vehicle's heading) by dense NMI against renders, then NMI-aligned for
     # align_budget_s; for the first sweep_candidates candidates. 0: the retrieved window's heading as it is.
