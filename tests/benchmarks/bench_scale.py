@@ -7,9 +7,10 @@ Per map length (each in a fresh process, so that peak memory is that size's own)
 time (read PCD + TUM as the service does, build_map_database), database size on disk, peak RSS of the
 ingest, RSS of a loaded database + Relocalizer, Recall@1/5/10 of the retrieval (no prior: the whole map is
 searched, which is what grows), and relocalization latency p50/p95 (full pipeline, with a pose prior of
---prior-radius m when given). The town grid grows with the length (about sqrt(length / 200 m) blocks a
-side), so longer drives see new streets as well as revisits. The last line is one JSON object with the
-rows, a power-law fit (exponent of value ~ length^b) per quantity, and its extrapolation to 10 km.
+--prior-radius m when given). The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a
+side: about as much street as the drive is long), so longer drives see new streets as well as revisits.
+The last line is one JSON object with the rows, a power-law fit (exponent of value ~ length^b) per
+quantity, and its extrapolation to 10 km. Times depend on the machine's load: run it on a quiet machine.
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
     from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
     from app.synthetic.demo import ingest_dataset
 
-    blocks = int(np.clip(round(math.sqrt(length_m / 200.0)), 2, 8))
+    # Enough street for the drive: an n x n grid has 2 n (n + 1) segments of ~72 m.
+    blocks = int(np.clip(math.ceil(math.sqrt(length_m / 144.0)), 2, 10))
     config = SyntheticTownConfig(seed=args["seed"], blocks_x=blocks, blocks_y=blocks, map_length_m=length_m,
                                  drive_speed_mps=10.0, query_count=args["queries"], map_voxel_m=args["voxel"],
                                  appearance_change=args["appearance"])
