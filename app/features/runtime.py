@@ -8,7 +8,6 @@ faster on real features), a fixed intra-op thread count, and one inter-op thread
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from functools import cache
@@ -16,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.checksums import file_sha256
 from app.errors import ImageError, ModelError
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -47,14 +47,6 @@ def read_manifest(model_dir: Path) -> dict:
         raise ModelError(f"manifest is not valid JSON ({exc})", source=str(path)) from exc
 
 
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def model_file(model_dir: Path, filename: str, backend: str) -> Path:
     """Path of one model file, checked against the manifest's sha256 when the manifest lists it.
 
@@ -68,7 +60,7 @@ def model_file(model_dir: Path, filename: str, backend: str) -> Path:
             source=str(path),
         )
     entry = read_manifest(model_dir).get("files", {}).get(filename)
-    if entry is not None and entry.get("sha256") != sha256_of(path):
+    if entry is not None and entry.get("sha256") != file_sha256(path):
         raise ModelError(
             f"model file does not match the sha256 in {MANIFEST_NAME}; re-run `{export_command(backend)}`",
             source=str(path),

@@ -18,7 +18,6 @@ removed too. A graceful stop fails the running job at its next progress call (``
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -33,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from app.checksums import file_sha256
 from app.config import MapDatabaseConfig
 from app.errors import LidarRelocError
 from app.geometry import quaternion_xyzw
@@ -135,14 +135,6 @@ def _check_ranges(config: MapDatabaseConfig) -> None:
             raise MapParamsError(f"params.{name}: {problem}")
 
 
-def sha256_of(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def list_map_files(map_dir: Path) -> list[FileRecord]:
     """Every file of the map database under ``map_dir/db`` with size and SHA-256 (paths relative to map_dir).
 
@@ -162,7 +154,7 @@ def list_map_files(map_dir: Path) -> list[FileRecord]:
         if isinstance(entry, dict) and entry.get("bytes") == size and entry.get("sha256"):
             records.append(FileRecord(f"{DATABASE_DIR}/{name}", size, str(entry["sha256"])))
         else:
-            records.append(FileRecord(f"{DATABASE_DIR}/{name}", size, sha256_of(path)))
+            records.append(FileRecord(f"{DATABASE_DIR}/{name}", size, file_sha256(path)))
     return records
 
 

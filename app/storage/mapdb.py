@@ -20,7 +20,6 @@ only then renames it into place, so a reader never sees half a map and a failed 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
@@ -33,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from app.checksums import file_sha256
 from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features.base import FeatureBackend, Features
@@ -86,14 +86,6 @@ def _fsync_path(path: Path) -> None:
         os.fsync(descriptor)
     finally:
         os.close(descriptor)
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def _publish(staging: Path, out_dir: Path, overwrite: bool) -> None:
@@ -322,7 +314,7 @@ def _manifest(
 ) -> dict:
     files = {}
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
-        files[path.relative_to(root).as_posix()] = {"bytes": path.stat().st_size, "sha256": _sha256(path)}
+        files[path.relative_to(root).as_posix()] = {"bytes": path.stat().st_size, "sha256": file_sha256(path)}
     xyz = np.asarray(cloud.xyz)
     return {
         "format_version": FORMAT_VERSION,
@@ -398,7 +390,7 @@ class MapDatabase:
                 raise MapDatabaseError(
                     f"{name} has {path.stat().st_size} bytes, expected {entry['bytes']}", source=str(root)
                 )
-            if verify and _sha256(path) != entry["sha256"]:
+            if verify and file_sha256(path) != entry["sha256"]:
                 raise MapDatabaseError(f"{name} does not match its checksum", source=str(root))
         return cls(root, manifest)
 

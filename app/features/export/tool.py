@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from app.checksums import file_sha256
 from app.errors import ModelError
 from app.features import learned
 from app.features.base import Features
 from app.features.export import graphs
 from app.features.export.standin import torchvision_standin
 from app.features.parity import compare_features, fixture_path, same_matches, save_fixture
-from app.features.runtime import MANIFEST_NAME, create_session, read_manifest, sha256_of
+from app.features.runtime import MANIFEST_NAME, create_session, read_manifest
 from app.features.testimage import known_homography, textured_image, warp
 
 OPSET = 18
@@ -291,7 +292,7 @@ def check_parity(reference: Reference, out_dir: Path, log: Log, write_fixture: b
 # ----------------------------------------------------------------------------------------------- manifest
 def _package_file_sha(relative: str) -> str:
     package, _, rest = relative.partition("/")
-    return sha256_of(Path(str(importlib.resources.files(package).joinpath(rest))))
+    return file_sha256(Path(str(importlib.resources.files(package).joinpath(rest))))
 
 
 def _file_entries(reference: Reference, out_dir: Path) -> dict[str, dict]:
@@ -308,7 +309,7 @@ def _file_entries(reference: Reference, out_dir: Path) -> dict[str, dict]:
     for name, model, weights, licence, (inputs, outputs) in parts:
         path = out_dir / name
         entries[name] = common | {
-            "model": model, "bytes": path.stat().st_size, "sha256": sha256_of(path), "weights": weights,
+            "model": model, "bytes": path.stat().st_size, "sha256": file_sha256(path), "weights": weights,
             "weights_sha256": _package_file_sha(weights), "weights_licence": licence, "inputs": inputs,
             "outputs": outputs,
         }
