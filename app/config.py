@@ -55,6 +55,11 @@ class LocalizationConfig:
     """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
 
     max_keypoints: int = 1024  # stage 1, per image (the query reuses retrieval's features when it can)
+    # Stage 1 runs at the working resolution times this factor, query and map view alike: the working
+    # query is small (shrunk to the face's angular resolution, 0.43 of a KITTI image), and detectors with
+    # a fixed score threshold (ALIKED: 0.2) find few keypoints there. Cluster and duplicate radii scale
+    # with it. 1 = the method's working resolution (and retrieval's query features are reused).
+    stage1_upsample: float = 1.0
     crop_max_keypoints: int = 1024  # stage 2, per crop
     # Stage 1 matches only query keypoints within the elevations the map covers, widened by this margin.
     query_elevation_margin_deg: float = 3.0
@@ -205,6 +210,15 @@ class RetrievalConfig:
     query_max_keypoints: int = 1024
     top_k: int = 50  # capped by the number of panoramas (after prior filtering)
     top_k_prime: int = 5
+    # Heading voting (app/retrieval/heading.py): for the top heading_vote_candidates panoramas by window
+    # descriptor, mutual-NN matches between the query and the panorama's keypoints each imply a camera
+    # heading; the window facing the histogram's peak replaces the best-descriptor window and the peak's
+    # vote count re-ranks these panoramas. On kitti-odom04 with a 10 m prior the best VLAD window faced
+    # the right way (within 30 deg, panorama < 5 m) for 6 of 25 queries, the voted one for 17.
+    heading_vote: bool = True
+    heading_vote_candidates: int = 30
+    heading_vote_bin_deg: float = 4.0
+    heading_vote_elevation_tol_deg: float = 6.0  # camera and LiDAR see a nearby point at similar elevations
     # Covisibility clustering: DBSCAN over the top-K projection positions, sample_weight = similarity / max.
     clustering: bool = True
     cluster_eps_m: float = 3.0

@@ -62,6 +62,7 @@ class EvaluationOptions:
     clustering: bool = True
     two_stage: bool = True
     covisibility_filter: bool = True
+    heading_vote: bool = True  # RetrievalConfig.heading_vote: the window a candidate faces, by match votes
     descriptor: str = "vlad"
     rerank: bool = False
     pca_dim: int = 0
@@ -75,6 +76,10 @@ class EvaluationOptions:
         "panorama"  # LocalizationConfig.map_view: the retrieved window, or a render at the estimate
     )
     refine: str = "none"  # final step after PnP: none, render, dense, render+dense (app/localization/render_to_query.py)
+    # Fine-stage knobs of LocalizationConfig (None: its default).
+    stage1_upsample: float | None = None
+    max_keypoints: int | None = None
+    ransac_threshold_deg: float | None = None
 
 
 def default_cache_dir() -> Path:
@@ -128,6 +133,7 @@ def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -
         rerank=options.rerank,
         pca_dim=options.pca_dim,
         clustering=options.clustering,
+        heading_vote=options.heading_vote,
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
     )
@@ -320,11 +326,14 @@ def evaluate_kitti(
 
 
 def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
+    knobs = {name: getattr(options, name) for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg")
+             if getattr(options, name) is not None}
     return replace(
         LocalizationConfig(),
         two_stage=options.two_stage,
         covisibility_filter=options.covisibility_filter,
         map_view=options.map_view,
+        **knobs,
     )
 
 
@@ -427,8 +436,11 @@ def format_table(report: dict) -> str:
         (
             f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}"
             f"{' + pca ' + str(o['pca_dim']) if o.get('pca_dim') else ''}, hec {o['hec']}, equalization "
-            f"{o['equalization']}, clustering {o['clustering']}, two-stage {o['two_stage']}, covisibility "
-            f"filter {o['covisibility_filter']}, map view {o.get('map_view')}, refine {o.get('refine')}"
+            f"{o['equalization']}, heading vote {o.get('heading_vote')}, clustering {o['clustering']}, two-stage "
+            f"{o['two_stage']}, covisibility filter {o['covisibility_filter']}, map view {o.get('map_view')}, "
+            f"refine {o.get('refine')}"
+            + "".join(f", {name} {o[name]}" for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg")
+                      if o.get(name) is not None)
         ),
         "",
         "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
@@ -558,6 +570,9 @@ def evaluate_command(
     no_covisibility_filter: _opt(
         bool, "--no-covisibility-filter", help_text="Keep all lifted matches."
     ) = False,
+    no_heading_vote: _opt(
+        bool, "--no-heading-vote", help_text="Each candidate's best-descriptor window, no heading voting."
+    ) = False,
     descriptor: _opt(str, help_text="Global descriptor: vlad or mean.") = "vlad",
     rerank: _opt(bool, "--rerank", help_text="Re-rank the top-K by mutual-NN matches.") = False,
     pca_dim: _opt(int, help_text="PCA-whiten the global descriptors to this many dimensions (0: off).") = 0,
@@ -570,6 +585,13 @@ def evaluate_command(
         str, help_text="Fine-stage map image: panorama (window) or render (at the estimate)."
     ) = "panorama",
     refine: _opt(str, help_text="Final step after PnP: none, render, dense, render+dense.") = "none",
+    stage1_upsample: _opt(
+        float | None, help_text="Stage-1 matching at the working resolution times this (default 1)."
+    ) = None,
+    max_keypoints: _opt(int | None, help_text="Stage-1 keypoints per image (default 1024).") = None,
+    ransac_threshold_deg: _opt(
+        float | None, help_text="PnP RANSAC inlier threshold as an angle (default 0.5)."
+    ) = None,
     cache_dir: _opt(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
@@ -586,6 +608,7 @@ def evaluate_command(
         clustering=not no_clustering,
         two_stage=not single_stage,
         covisibility_filter=not no_covisibility_filter,
+        heading_vote=not no_heading_vote,
         descriptor=descriptor,
         rerank=rerank,
         pca_dim=pca_dim,
@@ -596,6 +619,9 @@ def evaluate_command(
         retrieval_only=retrieval_only,
         map_view=map_view,
         refine=refine,
+        stage1_upsample=stage1_upsample,
+        max_keypoints=max_keypoints,
+        ransac_threshold_deg=ransac_threshold_deg,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

@@ -192,8 +192,10 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     stage1 = Matches(working_to_full(q_work, q_scale), working_to_full(m_work, m_scale), scores,
                      np.ones(len(scores), np.int8))
     if not config.two_stage:
-        return deduplicate(stage1, q_scale, m_scale, config.dedup_px)
-    cluster = largest_cluster(np.hstack([q_work, m_work]), config.cluster_eps_px, config.cluster_min_samples)
+        return deduplicate(stage1, q_scale, m_scale, config.dedup_px * config.stage1_upsample)
+    upsample = config.stage1_upsample
+    cluster = largest_cluster(np.hstack([q_work, m_work]), config.cluster_eps_px * upsample,
+                              config.cluster_min_samples)
     if cluster.sum() < config.min_cluster_matches:
         return Matches.empty()
     query_box = bounding_box(stage1.query_xy[cluster], query.full.shape[1], query.full.shape[0],
@@ -213,4 +215,4 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     )
     stage2 = Matches(query_crop.to_full(q_crop), view_crop.to_full(m_crop), crop_scores,
                      np.full(len(crop_scores), 2, np.int8))
-    return deduplicate(Matches.concatenate([stage1, stage2]), q_scale, m_scale, config.dedup_px)
+    return deduplicate(Matches.concatenate([stage1, stage2]), q_scale, m_scale, config.dedup_px * upsample)

@@ -290,9 +290,10 @@ class Relocalizer:
         self.refiner = refiner
 
     def _view(self, query, window_columns) -> MapView:
+        upsample = self.config.stage1_upsample
         if self.config.map_view == "render":
-            return PerspectiveRenderView(self.db.projector(), query.camera, query.scale, self.db.panorama_poses,
-                                         window_columns, self.db.face_px, self.db.hec)
+            return PerspectiveRenderView(self.db.projector(), query.camera, query.scale * upsample,
+                                         self.db.panorama_poses, window_columns, self.db.face_px, self.db.hec)
         band = None
         if self.config.window_elevation_margin_deg is not None:
             low, high = camera_elevation_band_deg(query.camera_scaled)
@@ -300,15 +301,16 @@ class Relocalizer:
             band = (low - margin, high + margin)
         # Stored features were extracted with the retrieval backend: usable only when it is the matcher.
         stored = self.config.stored_map_features and self.matcher is self.backend
-        return PanoramaWindowView(self.db, window_columns, band, stored)
+        return PanoramaWindowView(self.db, window_columns, band, stored, working_scale=upsample)
 
-    def _matchable(self, features: Features, camera_scaled: PinholeCamera) -> Features:
+    def _matchable(self, features: Features, camera_scaled: PinholeCamera, upsample: float = 1.0) -> Features:
         """The query keypoints worth matching in stage 1: those within the elevations the map covers (a
         LiDAR map has nothing above the sensor's upper field of view, e.g. the top half of a KITTI image;
-        the same band retrieval uses), at most ``max_keypoints`` of them by score."""
+        the same band retrieval uses), at most ``max_keypoints`` of them by score. ``features`` lie on the
+        working image ``upsample`` times the size of ``camera_scaled``'s."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.retriever.config.min_row_coverage)
-        elevation = query_elevations_deg(features.keypoints, camera_scaled)
+        elevation = query_elevations_deg((features.keypoints + 0.5) / upsample - 0.5, camera_scaled)
         keep = np.flatnonzero((elevation >= low - self.config.query_elevation_margin_deg)
                               & (elevation <= high + self.config.query_elevation_margin_deg))
         keep = keep[np.argsort(-features.scores[keep], kind="stable")[: self.config.max_keypoints]]
@@ -333,10 +335,16 @@ class Relocalizer:
         retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime)
         timings["retrieval"] = _elapsed_ms(tic)
         timings.update(retrieval.timings_ms)
-        features = retrieval.query_features if self.matcher is self.backend else None
+        upsample = self.config.stage1_upsample
+        working = query.gray
+        if upsample != 1.0:
+            working = MatchImage.at_scale(query.original_gray, query.gray.shape[1] * upsample
+                                          / query.original_gray.shape[1]).working
+        features = retrieval.query_features if self.matcher is self.backend and upsample == 1.0 else None
         if features is None:
-            features = self.matcher.extract(query.gray, self.config.max_keypoints)
-        match_image = MatchImage(query.original_gray, query.gray, self._matchable(features, query.camera_scaled))
+            features = self.matcher.extract(working, self.config.max_keypoints)
+        match_image = MatchImage(query.original_gray, working,
+                                 self._matchable(features, query.camera_scaled, upsample))
         trace = FineTrace()
         result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
                                self.db, self.matcher, self.config, self.refiner, timings, trace)

@@ -122,11 +122,13 @@ class PanoramaWindowView:
     name = "panorama"
 
     def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]],
-                 elevation_deg: tuple[float, float] | None = None, stored_features: bool = False) -> None:
+                 elevation_deg: tuple[float, float] | None = None, stored_features: bool = False,
+                 working_scale: float = 1.0) -> None:
         self.db = db
         self.window_columns = window_columns
         self.elevation_deg = elevation_deg
-        self.stored_features = stored_features
+        self.stored_features = stored_features and working_scale == 1.0  # stored at face resolution
+        self.working_scale = float(working_scale)  # the panorama's face resolution is the working one times
 
     def for_candidate(self, candidate: Candidate) -> ViewImage:
         x0, width = self.window_columns(candidate.window)
@@ -142,6 +144,7 @@ class PanoramaWindowView:
         return ViewImage(
             image=np.ascontiguousarray(crop_window(self.db.panorama_image(k), x0, width)[rows]),
             point_index=np.ascontiguousarray(crop_window(self.db.panorama_point_index(k), x0, width)[rows]),
+            working_scale=self.working_scale,
             features=features,
             project=partial(project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec),
             label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",

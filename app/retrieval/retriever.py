@@ -22,6 +22,7 @@ from app.io.types import PinholeCamera
 from app.localization.types import Candidate, PosePrior
 from app.projection.hec import panorama_pixels_to_directions
 from app.retrieval.descriptors import GlobalEncoder, build_encoder, normalize_local_descriptors
+from app.retrieval.heading import column_azimuths_deg, nearest_window, query_azimuth_offsets_deg, vote_heading
 from app.retrieval.index import MapKeypoints, WindowIndex, build_window_index, panorama_memberships
 from app.retrieval.query import QueryImage
 from app.retrieval.selection import (
@@ -211,6 +212,8 @@ class Retriever:
             hits = index.search(index.encoder.encode_one(descriptors), allowed, n_candidates)
         if self.config.rerank and hits:
             hits = self._rerank(hits, descriptors, geometry)
+        if self.config.heading_vote and hits:
+            hits = self._vote_headings(hits, query, features, geometry, allowed)
         ranked = [
             Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w) for p, w, s in hits
         ]
@@ -222,6 +225,43 @@ class Retriever:
             selected = ranked[:top_k_prime]
         timings["retrieval_search"] = (time.perf_counter() - tic) * 1e3
         return RetrievalResult(ranked, selected, geometry, features, timings)
+
+    def _vote_headings(
+        self, hits: list[tuple[int, int, float]], query: QueryImage, features: Features, geometry: WindowGeometry,
+        allowed: np.ndarray,
+    ) -> list[tuple[int, int, float]]:
+        """The top heading_vote_candidates hits with the window their heading vote faces, re-ranked by vote
+        count normalized by the query's voting keypoints (ties: descriptor order); the others follow."""
+        edges, coverage = self.db.elevation_coverage
+        low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
+        elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
+        keep = (elevations >= low) & (elevations <= high)
+        if not keep.any():
+            return hits
+        descriptors = normalize_local_descriptors(features.descriptors[keep])
+        offsets = query_azimuth_offsets_deg(features.keypoints[keep], query.camera_scaled)
+        window_azimuths = column_azimuths_deg(geometry.centre_columns(), geometry.face_px, self.db.hec)
+        elevations = elevations[keep]
+        tolerance = self.config.heading_vote_elevation_tol_deg
+        band = (elevations.min() - tolerance, elevations.max() + tolerance)
+        keypoints = self.db.map_keypoints()
+        voted = []
+        head = hits[: self.config.heading_vote_candidates]
+        for rank, (panorama, _, _) in enumerate(head):  # loop over <= heading_vote_candidates panoramas
+            columns, map_elevations, map_descriptors = keypoints.of_panorama(panorama)
+            inside = (map_elevations >= band[0]) & (map_elevations <= band[1])  # others cannot vote
+            vote = vote_heading(descriptors, offsets, elevations, map_descriptors[inside],
+                                column_azimuths_deg(columns[inside], geometry.face_px, self.db.hec),
+                                map_elevations[inside], self.config.heading_vote_bin_deg, tolerance)
+            window = nearest_window(window_azimuths, vote.heading_deg, allowed[panorama])
+            voted.append((vote.votes / len(descriptors), -rank, panorama, window))
+        voted.sort(reverse=True)
+        tail = hits[len(head):]
+        if tail:  # keep the unvoted tail's order, below every voted hit (scores stay comparable weights)
+            lowest = max(min(v[0] for v in voted), 1e-6)
+            top = max(max(t[2] for t in tail), 1e-9)
+            tail = [(p, w, float(s) * lowest / top * 0.999) for p, w, s in tail]
+        return [(p, w, float(s)) for s, _, p, w in voted] + tail
 
     def _rerank(
         self, hits: list[tuple[int, int, float]], descriptors: np.ndarray, geometry: WindowGeometry

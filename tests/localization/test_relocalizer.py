@@ -75,6 +75,21 @@ def test_render_to_query_view_through_the_database(street_db):
     assert dt < 0.1 and dr < 0.5, (dt, dr)
 
 
+def test_upsampled_stage_one_keeps_the_coordinates_right(street_db):
+    """Stage 1 at twice the working resolution (query and window alike): other keypoints, same frames, so
+    the pose is as good; a wrong coordinate mapping would show up as a failure or a large error."""
+    image, T_true = render_query(street_db, *QUERIES[2])
+    trace_counts = []
+    for upsample in (1.0, 2.0):
+        relocalizer = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(stage1_upsample=upsample))
+        result, _, trace = relocalizer.relocalize_detailed(image, CAMERA)
+        assert result.localized, (upsample, result.reason)
+        dt, dr = pose_error(result.T_map_camera, T_true)
+        assert dt < 0.1 and dr < 0.5, (upsample, dt, dr)
+        trace_counts.append(sum(int((t.matches.stage == 1).sum()) for t in trace.rounds[0]))
+    assert trace_counts[1] != trace_counts[0]  # stage 1 did run on other (larger) images
+
+
 def test_a_prior_that_excludes_the_map_gives_no_candidate(street_db, relocalizer):
     image, _ = render_query(street_db, *QUERIES[0])
     prior = PosePrior(position=np.array([500.0, 0.0, 0.0]), radius_m=10.0)

@@ -20,7 +20,10 @@ FACE = 64  # panorama 64 x 256; window stride 40 * 64 / 480 -> 5 px
 N_PANORAMAS = 8
 TRUE_PANORAMA = 5
 TRUE_COLUMNS = (100.0, 160.0)
-CONFIG = RetrievalConfig(vocabulary_size=16, kmeans_iterations=10, top_k=50, top_k_prime=3, cluster_eps_m=2.5)
+# The constructed query's keypoint positions are random, not a projection of the map: heading voting (tested
+# in test_heading_vote.py) has no geometry to vote on here, so these tests check the descriptor ranking alone.
+CONFIG = RetrievalConfig(vocabulary_size=16, kmeans_iterations=10, top_k=50, top_k_prime=3, cluster_eps_m=2.5,
+                         heading_vote=False)
 CAMERA = PinholeCamera(64, 48, 32.0, 32.0, 31.5, 23.5)  # 90 deg wide -> a 64-column window
 
 

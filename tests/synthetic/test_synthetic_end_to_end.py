@@ -81,9 +81,9 @@ def relocalized(dataset):
     return queries, results
 
 
-@pytest.mark.xfail(strict=False, reason="measured 2/6 within 1 m/3 deg: retrieval picks the wrong window of "
-                   "near panoramas (70 % precision at the true pose, 0 matches on the chosen window)")
 def test_most_queries_are_recovered_within_1m_3deg(relocalized):
+    """Measured 5 of 6 within 0.14 m / 0.94 deg (2 of 6 before heading voting chose the windows: the best
+    window by descriptor alone faced away from the query for most queries)."""
     queries, results = relocalized
     errors = [pose_error(r.T_map_camera, q.T_world_camera) if r.localized else (np.inf, np.inf)
               for q, r in zip(queries, results, strict=True)]
