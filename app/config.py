@@ -50,6 +50,12 @@ class ProjectionConfig:
     fill_min_neighbours: int = 3
 
 
+# kitti-odom04, 10 m prior: ALIKED+LightGlue localized 0 of 25 queries at 1x (~300 keypoints on the working
+# query, 0-16 matches per window), 9 (none wrong) at 2x. XFeat: 9 at 1x, 10 at 1.6x (one wrong each) for
+# twice the matching time, so it stays at 1x.
+STAGE1_UPSAMPLE_BY_BACKEND = {"aliked": 2.0}
+
+
 @dataclass(frozen=True)
 class LocalizationConfig:
     """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
@@ -58,8 +64,9 @@ class LocalizationConfig:
     # Stage 1 runs at the working resolution times this factor, query and map view alike: the working
     # query is small (shrunk to the face's angular resolution, 0.43 of a KITTI image), and detectors with
     # a fixed score threshold (ALIKED: 0.2) find few keypoints there. Cluster and duplicate radii scale
-    # with it. 1 = the method's working resolution (and retrieval's query features are reused).
-    stage1_upsample: float = 1.0
+    # with it. 1 = the method's working resolution (and retrieval's query features are reused); None = the
+    # matcher's entry in STAGE1_UPSAMPLE_BY_BACKEND (1 for the others).
+    stage1_upsample: float | None = None
     crop_max_keypoints: int = 1024  # stage 2, per crop
     # Stage 1 matches only query keypoints within the elevations the map covers, widened by this margin.
     query_elevation_margin_deg: float = 3.0

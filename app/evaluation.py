@@ -586,7 +586,7 @@ def evaluate_command(
     ) = "panorama",
     refine: _opt(str, help_text="Final step after PnP: none, render, dense, render+dense.") = "none",
     stage1_upsample: _opt(
-        float | None, help_text="Stage-1 matching at the working resolution times this (default 1)."
+        float | None, help_text="Stage-1 matching at the working resolution times this (default: aliked 2, others 1)."
     ) = None,
     max_keypoints: _opt(int | None, help_text="Stage-1 keypoints per image (default 1024).") = None,
     ransac_threshold_deg: _opt(

@@ -191,9 +191,9 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     q_scale, m_scale = query.scale_xy, view.scale_xy
     stage1 = Matches(working_to_full(q_work, q_scale), working_to_full(m_work, m_scale), scores,
                      np.ones(len(scores), np.int8))
+    upsample = config.stage1_upsample or 1.0  # None (the backend's default) is resolved by the Relocalizer
     if not config.two_stage:
-        return deduplicate(stage1, q_scale, m_scale, config.dedup_px * config.stage1_upsample)
-    upsample = config.stage1_upsample
+        return deduplicate(stage1, q_scale, m_scale, config.dedup_px * upsample)
     cluster = largest_cluster(np.hstack([q_work, m_work]), config.cluster_eps_px * upsample,
                               config.cluster_min_samples)
     if cluster.sum() < config.min_cluster_matches:

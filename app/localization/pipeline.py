@@ -22,12 +22,12 @@ CPU by a further ~30-45 %, at fewer matches.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Protocol
 
 import numpy as np
 
-from app.config import LocalizationConfig, RetrievalConfig
+from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend, Features
 from app.geometry import pose_error
@@ -283,6 +283,9 @@ class Relocalizer:
         self.backend = backend
         self.matcher = matcher or backend
         self.config = config or LocalizationConfig()
+        if self.config.stage1_upsample is None:
+            upsample = STAGE1_UPSAMPLE_BY_BACKEND.get(getattr(self.matcher, "name", ""), 1.0)
+            self.config = replace(self.config, stage1_upsample=upsample)
         if self.config.map_view not in MAP_VIEWS:
             raise LidarRelocError(f"unknown map view {self.config.map_view!r}, expected one of {MAP_VIEWS}",
                                   source="LocalizationConfig.map_view")

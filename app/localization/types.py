@@ -34,12 +34,15 @@ class PosePrior:
 
 @dataclass(frozen=True)
 class Candidate:
-    """A retrieved panorama: its id, similarity score, projection position, and the best window/face."""
+    """A retrieved panorama: its id, similarity score, projection position, and the best window/face;
+    heading_deg: the camera heading that retrieval's heading vote found, in the panorama frame (deg from its
+    +x towards +y), None when not voted."""
 
     panorama_id: int
     score: float
     position: np.ndarray
     window: int = 0
+    heading_deg: float | None = None
 
 
 @dataclass

@@ -239,6 +239,12 @@ class PerspectiveRenderView:
         self.hec = hec
 
     def candidate_pose(self, candidate: Candidate) -> np.ndarray:
+        """A level camera at the candidate's panorama, facing its voted heading when it has one, else its
+        window's centre."""
+        if candidate.heading_deg is not None:
+            heading = np.radians(candidate.heading_deg)
+            direction = np.array([np.cos(heading), np.sin(heading), 0.0])
+            return level_camera_pose(self.panorama_poses[candidate.panorama_id], direction)
         x0, width = self.window_columns(candidate.window)
         return window_viewpoint(self.panorama_poses[candidate.panorama_id], x0, width, self.face_px, self.hec)
 

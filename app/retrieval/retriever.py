@@ -212,10 +212,13 @@ class Retriever:
             hits = index.search(index.encoder.encode_one(descriptors), allowed, n_candidates)
         if self.config.rerank and hits:
             hits = self._rerank(hits, descriptors, geometry)
+        headings: dict[int, float] = {}
         if self.config.heading_vote and hits:
-            hits = self._vote_headings(hits, query, features, geometry, allowed)
+            hits, headings = self._vote_headings(hits, query, features, geometry, allowed)
         ranked = [
-            Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w) for p, w, s in hits
+            Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w,
+                      heading_deg=headings.get(p))
+            for p, w, s in hits
         ]
         if self.config.clustering:
             selected = select_by_covisibility(
@@ -229,15 +232,16 @@ class Retriever:
     def _vote_headings(
         self, hits: list[tuple[int, int, float]], query: QueryImage, features: Features, geometry: WindowGeometry,
         allowed: np.ndarray,
-    ) -> list[tuple[int, int, float]]:
+    ) -> tuple[list[tuple[int, int, float]], dict[int, float]]:
         """The top heading_vote_candidates hits with the window their heading vote faces, re-ranked by vote
-        count normalized by the query's voting keypoints (ties: descriptor order); the others follow."""
+        count normalized by the query's voting keypoints (ties: descriptor order); the others follow. Also
+        the voted heading (deg, panorama frame) of each voted panorama."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
         elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
         keep = (elevations >= low) & (elevations <= high)
         if not keep.any():
-            return hits
+            return hits, {}
         descriptors = normalize_local_descriptors(features.descriptors[keep])
         offsets = query_azimuth_offsets_deg(features.keypoints[keep], query.camera_scaled)
         window_azimuths = column_azimuths_deg(geometry.centre_columns(), geometry.face_px, self.db.hec)
@@ -245,7 +249,7 @@ class Retriever:
         tolerance = self.config.heading_vote_elevation_tol_deg
         band = (elevations.min() - tolerance, elevations.max() + tolerance)
         keypoints = self.db.map_keypoints()
-        voted = []
+        voted, headings = [], {}
         head = hits[: self.config.heading_vote_candidates]
         for rank, (panorama, _, _) in enumerate(head):  # loop over <= heading_vote_candidates panoramas
             columns, map_elevations, map_descriptors = keypoints.of_panorama(panorama)
@@ -254,6 +258,7 @@ class Retriever:
                                 column_azimuths_deg(columns[inside], geometry.face_px, self.db.hec),
                                 map_elevations[inside], self.config.heading_vote_bin_deg, tolerance)
             window = nearest_window(window_azimuths, vote.heading_deg, allowed[panorama])
+            headings[panorama] = vote.heading_deg
             voted.append((vote.votes / len(descriptors), -rank, panorama, window))
         voted.sort(reverse=True)
         tail = hits[len(head):]
@@ -261,7 +266,7 @@ class Retriever:
             lowest = max(min(v[0] for v in voted), 1e-6)
             top = max(max(t[2] for t in tail), 1e-9)
             tail = [(p, w, float(s) * lowest / top * 0.999) for p, w, s in tail]
-        return [(p, w, float(s)) for s, _, p, w in voted] + tail
+        return [(p, w, float(s)) for s, _, p, w in voted] + tail, headings
 
     def _rerank(
         self, hits: list[tuple[int, int, float]], descriptors: np.ndarray, geometry: WindowGeometry
