@@ -367,7 +367,7 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
             else:
                 result = relocalizer.relocalize(image, camera, prior)
             record["latency_ms"] = round((time.perf_counter() - tic) * 1e3, 1)
-            record.update(_result_fields(result, truth))
+            record.update(result_record_fields(result, truth))
         if ranked is None:  # Recall@K needs the top-50 whatever K the pipeline uses
             query = preprocess_query(image, camera, face_px=db.face_px, hec=db.hec)
             ranked = retriever.retrieve(query, prior, top_k=max(RECALL_KS)).ranked
@@ -382,7 +382,9 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     return records
 
 
-def _result_fields(result, truth: np.ndarray) -> dict:
+def result_record_fields(result, truth: np.ndarray) -> dict:
+    """The per-query record fields of a RelocalizationResult scored against the true T_map_camera (evaluate
+    and the synthetic demo write the same records)."""
     fields = {
         "status": result.status.value,
         "reason": result.reason.value if result.reason is not None else None,

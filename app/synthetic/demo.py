@@ -27,12 +27,12 @@ import typer
 from app.config import LocalizationConfig, SyntheticTownConfig
 from app.evaluation import (
     EvaluationOptions,
-    _result_fields,
     first_correct_rank,
     format_table,
     map_database_config,
     perturbed_prior,
     plot_positions,
+    result_record_fields,
     retrieval_config,
     summarize,
     up_direction,
@@ -109,7 +109,7 @@ def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: Ev
         record = {"frame": number, "gt_position": truth[:3, 3].round(4).tolist(),
                   "prior_position": None if prior is None else prior.position.round(4).tolist(),
                   "latency_ms": round((time.perf_counter() - tic) * 1e3, 1)}
-        record.update(_result_fields(result, truth))
+        record.update(result_record_fields(result, truth))
         record["first_correct_rank"] = first_correct_rank(retrieval.ranked, truth[:3, 3])
         records.append(record)
         traces.append(trace)
