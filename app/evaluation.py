@@ -33,6 +33,7 @@ from app.config import (
     RetrievalConfig,
 )
 from app.errors import ImageError
+from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
 from app.geometry import pose_error
 from app.io.types import PinholeCamera, PointCloud
 from app.localization.types import PosePrior
@@ -201,12 +202,6 @@ def open_map_database(
 
 
 # ---- per query -----------------------------------------------------------------------------------------------
-def up_direction(panorama_poses: np.ndarray) -> np.ndarray:
-    """The map's up direction: the mean z axis of the (LiDAR, z-up) projection poses."""
-    up = panorama_poses[:, :3, 2].mean(axis=0)
-    return up / np.linalg.norm(up)
-
-
 def perturbed_prior(
     position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator
 ) -> PosePrior:

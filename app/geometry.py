@@ -57,3 +57,28 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
         float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])),
         rotation_angle_deg(estimate[:3, :3], truth[:3, :3]),
     )
+
+
+def map_up_direction(lidar_poses: np.ndarray) -> np.ndarray:
+    """A map's up direction: the mean z axis of its (z-up) LiDAR or panorama poses (N, 4, 4). A KITTI map
+    keeps the first camera's frame (y down), so the map's own z is not up in general."""
+    up = np.asarray(lidar_poses, np.float64)[:, :3, 2].mean(axis=0)
+    return up / np.linalg.norm(up)
+
+
+def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(east, north)-like unit axes of the plane perpendicular to ``up``: the first is the map's +x projected
+    onto that plane (+y when x is nearly vertical), the second up x first, so that headings about ``up``
+    count counter-clockwise seen from above, from +x (exactly the xy-plane heading when up is +z)."""
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    reference = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    first = reference - (reference @ up) * up
+    first /= np.linalg.norm(first)
+    return first, np.cross(up, first)
+
+
+def headings_about_up_deg(directions: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Heading (deg, counter-clockwise about ``up`` from horizontal_basis's first axis) of directions (..., 3)."""
+    first, second = horizontal_basis(up)
+    directions = np.asarray(directions, np.float64)
+    return np.degrees(np.arctan2(directions @ second, directions @ first))

@@ -65,7 +65,9 @@ class CameraIn(_Strict):
 
 
 class PriorIn(_Strict):
-    """Restrict retrieval to panoramas within radius_m of position (map frame); optional camera heading."""
+    """Restrict retrieval to panoramas within radius_m of position (map frame); optional camera heading:
+    degrees counter-clockwise about the map's up axis from its +x axis (for a z-up map, the xy-plane heading
+    from +x)."""
 
     position: list[FiniteFloat] = Field(min_length=3, max_length=3)
     radius_m: FiniteFloat = Field(gt=0)

@@ -24,7 +24,9 @@ class Reason(str, Enum):
 @dataclass(frozen=True)
 class PosePrior:
     """Restricts retrieval to panoramas within radius_m of position (map frame); optional heading of the
-    camera's optical axis in the map's xy plane (degrees from +x, counter-clockwise) ± tolerance."""
+    camera's optical axis ± tolerance, in degrees counter-clockwise about the map's up axis (the mean z
+    axis of the mapping trajectory's LiDAR poses) from the map's +x axis projected onto the horizontal
+    plane: for a z-up map, the xy-plane heading from +x (app.geometry.headings_about_up_deg)."""
 
     position: np.ndarray
     radius_m: float

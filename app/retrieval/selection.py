@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.cluster import DBSCAN
 
+from app.geometry import headings_about_up_deg, map_up_direction
 from app.localization.types import Candidate, PosePrior
 
 
@@ -17,12 +18,14 @@ def panoramas_in_prior(positions: np.ndarray, prior: PosePrior | None) -> np.nda
 
 
 def window_headings_deg(panorama_poses: np.ndarray, window_directions_local: np.ndarray) -> np.ndarray:
-    """(M, n_windows) heading of every window's centre direction in the map's xy plane (deg from +x, CCW).
+    """(M, n_windows) heading of every window's centre direction about the map's up axis (deg, counter-
+    clockwise seen from above, from the map's +x: app.geometry.headings_about_up_deg; for a z-up map the
+    xy-plane heading from +x).
 
     window_directions_local: (n_windows, 3) unit directions of the window centres in the panorama frame.
     """
     directions_map = np.einsum("mij,wj->mwi", panorama_poses[:, :3, :3], window_directions_local)
-    return np.degrees(np.arctan2(directions_map[..., 1], directions_map[..., 0]))
+    return headings_about_up_deg(directions_map, map_up_direction(panorama_poses))
 
 
 def windows_in_prior(headings_deg: np.ndarray, prior: PosePrior | None) -> np.ndarray:

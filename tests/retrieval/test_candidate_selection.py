@@ -79,3 +79,21 @@ def test_heading_prior_selects_windows_around_the_seam_of_the_angle():
     )
     np.testing.assert_array_equal(keep[0], [False, True, False, False])  # 180 is 10 deg from -170
     assert windows_in_prior(headings, PosePrior(np.zeros(3), 100.0)).all()
+
+
+def test_headings_are_measured_about_the_maps_up_axis_on_a_y_down_map():
+    """A KITTI-style map keeps the first camera's frame (x right, y down, z forward): the LiDAR's up is the
+    map's -y. A heading prior must turn about that axis; in the xy plane these directions are degenerate."""
+    # LiDAR pose in a y-down map: LiDAR x (forward) = map +z, LiDAR y (left) = map -x, LiDAR z (up) = map -y.
+    T_map_lidar = np.eye(4)
+    T_map_lidar[:3, :3] = np.column_stack([[0, 0, 1.0], [-1.0, 0, 0], [0, -1.0, 0]])
+    poses = np.stack([T_map_lidar, T_map_lidar])
+    local = np.array([[1.0, 0, 0], [0, 1.0, 0], [-1.0, 0, 0], [0, -1.0, 0]])  # forward, left, back, right
+    headings = window_headings_deg(poses, local)
+    np.testing.assert_allclose(headings[0], headings[1])
+    steps = np.mod(np.diff(np.r_[headings[0], headings[0][0]]), 360.0)
+    np.testing.assert_allclose(steps, 90.0, atol=1e-9)  # left is +90 from forward: counter-clockwise from above
+    forward = headings[0][0]
+    keep = windows_in_prior(headings, PosePrior(np.zeros(3), 100.0, heading_deg=forward + 10.0,
+                                                heading_tolerance_deg=30.0))
+    np.testing.assert_array_equal(keep[0], [True, False, False, False])
