@@ -180,9 +180,12 @@ class Pose(BaseModel):
 
 class CandidateOut(BaseModel):
     panorama_id: int
-    score: float
+    score: float = Field(description="Retrieval score: the share of query keypoints whose matches voted for "
+                                     "the candidate's heading (heading voting), else the window similarity")
     position: list[float]
     window: int
+    heading_deg: float | None = Field(None, description="Camera heading retrieval voted for, in the "
+                                                        "panorama's frame (deg from its +x towards +y)")
 
 
 class RelocalizeResponse(BaseModel):
@@ -234,6 +237,7 @@ class RelocalizeResponse(BaseModel):
                     score=float(c.score),
                     position=np.asarray(c.position, float).tolist(),
                     window=int(c.window),
+                    heading_deg=None if c.heading_deg is None else float(c.heading_deg),
                 )
                 for c in result.candidates
             ],

@@ -57,6 +57,8 @@ def test_relocalize_matches_ground_truth(served, robot, queries):
         assert result.candidates and all(
             0 <= c.panorama_id < seed.info.n_panoramas for c in result.candidates
         )
+        # Retrieval's heading vote is part of the evidence: every candidate carries the heading it faces.
+        assert all(c.heading_deg is not None and -180.0 <= c.heading_deg <= 180.0 for c in result.candidates)
         if result.covariance is not None:
             covariance = np.asarray(result.covariance)
             assert covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(covariance) > -1e-12)
