@@ -26,6 +26,10 @@ from app.projection.cli import register as _register_projection
 
 _register_projection(app)
 
+from app.features.adapt.cli import register as _register_train_features
+
+_register_train_features(app)
+
 
 def main() -> None:
     app()

@@ -330,3 +330,32 @@ class RenderToQueryConfig:
     heading_sweep: int = 24
     sweep_candidates: int = 2
     align_budget_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class AdaptationConfig:
+    """Per-map fine-tuning of XFeat's descriptors on camera/render pairs (``lidar-reloc train-features``).
+
+    See app/features/adapt. Detection (keypoint logits and reliability map) stays the bundled network's;
+    only a trainable copy of the descriptor part is tuned, so the keypoints do not move.
+    """
+
+    # Trainable copy of the descriptor path: "block3" (block3, block4, block5 and the fusion block: the
+    # 1/8-resolution part of the backbone) or "fusion" (the fusion block only: cheaper, less capacity).
+    branch: str = "block3"
+    iterations: int = 300
+    learning_rate: float = 1e-4
+    # Pairs are made at these fractions of the camera's resolution (the matcher meets both: the cross-modal
+    # benchmark matches at 1.0, render-to-query at 0.7); each iteration draws one pair and one crop.
+    scales: tuple[float, ...] = (0.5, 0.7, 1.0)
+    crop_px: tuple[int, int] = (160, 512)  # (height, width), multiples of 32
+    min_valid_fraction: float = 0.15  # a crop must have at least this share of render pixels on the map
+    points_per_crop: int = 768  # correspondences sampled per crop (detected keypoints first, then uniform)
+    temperature: float = 0.05  # InfoNCE temperature on cosine similarities
+    negative_radius_px: float = 8.0  # sampled points closer than this are not used as each other's negatives
+    keep_weight: float = 0.5  # weight of mean(1 - cos(adapted, original)): stay where LighterGlue was trained
+    # torch intra-op threads. 1: on the shared 2-core dev machine 2 threads made a training step ~30x slower
+    # (0.1 s -> 3 s for a 160x512 crop pair) while other processes ran.
+    threads: int = 1
+    seed: int = 0
+    camera_input: CameraInputConfig = CameraInputConfig()

@@ -81,6 +81,9 @@ class EvaluationOptions:
     stage1_upsample: float | None = None
     max_keypoints: int | None = None
     ransac_threshold_deg: float | None = None
+    # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
+    # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
+    model_dir: Path | None = None
 
 
 def default_cache_dir() -> Path:
@@ -168,20 +171,23 @@ def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Pat
 
 
 def open_map_database(
-    sequence, frames: list[int], config: MapDatabaseConfig, backend, cache: Path, log: Log
+    sequence, frames: list[int], config: MapDatabaseConfig, backend, cache: Path, log: Log,
+    model_key: str | None = None,
 ) -> tuple[MapDatabase, dict]:
-    """The map database of these frames and settings, from the cache or built into it."""
+    """The map database of these frames and settings, from the cache or built into it (``model_key``: the
+    sha256 of a non-bundled model folder's manifest, part of the cache key)."""
     build = MapBuildConfig()
-    key = _key(
-        {
-            "root": str(sequence.root.resolve()),
-            "frames": frames,
-            "build": dataclasses.asdict(build),
-            "db": config_to_dict(config),
-            "format_version": FORMAT_VERSION,
-            "code": code_fingerprint(),
-        }
-    )
+    payload = {
+        "root": str(sequence.root.resolve()),
+        "frames": frames,
+        "build": dataclasses.asdict(build),
+        "db": config_to_dict(config),
+        "format_version": FORMAT_VERSION,
+        "code": code_fingerprint(),
+    }
+    if model_key is not None:  # only then: the bundled model's cache keys stay as they were
+        payload["model"] = model_key
+    key = _key(payload)
     root = cache / f"mapdb-{key}"
     info = {"path": str(root), "cached": root.is_dir()}
     if root.is_dir():
@@ -288,7 +294,14 @@ def evaluate_kitti(
         list(parse_frames(options.query_frames)),
     )
     camera = sequence.camera_intrinsics(options.camera)
-    backend = resolve_backend(options.backend)
+    backend, model_key = resolve_backend(options.backend), None
+    if options.model_dir is not None:
+        from app.checksums import file_sha256
+        from app.features import get_backend
+        from app.features.runtime import MANIFEST_NAME
+
+        backend = get_backend(options.backend, model_dir=options.model_dir)
+        model_key = file_sha256(Path(options.model_dir) / MANIFEST_NAME)
     db_config = map_database_config(options, camera)
     scratch = None
     if options.cache_dir is None:
@@ -297,7 +310,7 @@ def evaluate_kitti(
     else:
         cache = Path(options.cache_dir)
     try:
-        db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log)
+        db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log, model_key)
         records = _run_queries(sequence, db, backend, camera, query_frames, options, db_config, log)
     finally:
         if scratch is not None:
@@ -592,6 +605,9 @@ def evaluate_command(
     cache_dir: _opt(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
+    model_dir: _opt(
+        Path | None, help_text="Learned backend's model folder (e.g. from train-features); default: bundled."
+    ) = None,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -619,6 +635,7 @@ def evaluate_command(
         stage1_upsample=stage1_upsample,
         max_keypoints=max_keypoints,
         ransac_threshold_deg=ransac_threshold_deg,
+        model_dir=model_dir,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

@@ -7,20 +7,23 @@
 from __future__ import annotations
 
 import threading
+from pathlib import Path
 
 from app.features.base import FeatureBackend, Features, ImageSize
 
 BACKEND_NAMES = ("xfeat", "aliked", "sift", "orb")
 
-_cache: dict[tuple[str, int, bool], FeatureBackend] = {}
+_cache: dict[tuple[str, int, bool, str | None], FeatureBackend] = {}
 _lock = threading.Lock()
 
 
-def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_matching: bool = True) -> FeatureBackend:
+def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_matching: bool = True,
+                model_dir: str | Path | None = None) -> FeatureBackend:
     """The process-wide backend ``name`` running on ``threads`` intra-op threads (default: all cores).
 
     ``adaptive_matching`` (learned backends): LightGlue's early stopping / point pruning with the package's
-    settings (False: every layer on every point).
+    settings (False: every layer on every point). ``model_dir`` (learned backends): a model folder other
+    than the bundled app/features/models, e.g. one written by ``lidar-reloc train-features``.
 
     Raises ModelError (with the export command to run) when a learned backend's model file is missing, and
     ValueError for an unknown name.
@@ -31,24 +34,27 @@ def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_mat
         raise ValueError(f"unknown feature backend {name!r}; expected one of {', '.join(BACKEND_NAMES)}")
     if threads is not None and (not isinstance(threads, int) or threads < 1):
         raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
-    key = (name, threads or default_threads(), bool(adaptive_matching))
+    if model_dir is not None and name not in ("xfeat", "aliked"):
+        raise ValueError(f"model_dir applies to the learned backends only, not {name!r}")
+    folder = str(Path(model_dir).resolve()) if model_dir is not None else None
+    key = (name, threads or default_threads(), bool(adaptive_matching), folder)
     with _lock:
         backend = _cache.get(key)
         if backend is None:
-            backend = _build(name, key[1], key[2])
+            backend = _build(name, key[1], key[2], folder)
             _cache[key] = backend
         return backend
 
 
-def _build(name: str, threads: int, adaptive: bool) -> FeatureBackend:
+def _build(name: str, threads: int, adaptive: bool, model_dir: str | None = None) -> FeatureBackend:
     if name == "xfeat":
         from app.features.learned import XFeatBackend
 
-        return XFeatBackend(threads=threads, adaptive_matching=adaptive)
+        return XFeatBackend(model_dir=model_dir, threads=threads, adaptive_matching=adaptive)
     if name == "aliked":
         from app.features.learned import AlikedBackend
 
-        return AlikedBackend(threads=threads, adaptive_matching=adaptive)
+        return AlikedBackend(model_dir=model_dir, threads=threads, adaptive_matching=adaptive)
     from app.features.classical import OpenCVBackend
 
     return OpenCVBackend(name)

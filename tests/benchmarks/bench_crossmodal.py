@@ -1,6 +1,7 @@
 """Cross-modal matching quality: KITTI camera images against LiDAR intensity renders at the true pose.
 
     python3 tests/benchmarks/bench_crossmodal.py [--backends xfeat,aliked,sift,orb] [--max-keypoints 2048]
+        [--model-dir DIR] [--queries 1,11,21,31,41]
 
 Map: the even scans 0..50 of ../shared/data/kitti-odom04 (MapBuildConfig defaults). Queries: camera 2 of odd
 frames 1, 11, 21, 31, 41 (camera_to_gray: grayscale + CLAHE). Each query is matched against the perspective
@@ -8,7 +9,9 @@ intensity render of the map (MapProjector, ProjectionConfig defaults) made at it
 true intrinsics. A match is correct when the render keypoint's 3D map point, projected with the true pose,
 lands within 4 px of the camera keypoint; render keypoints on empty pixels count as wrong. ``chance`` is the
 same test with the camera keypoints shifted by 20-60 px (what random matches score). This is the yardstick of
-the cross-modal pipeline (see shared/notes/crossmodal-evidence.md). Prints one JSON object on its last line.
+the cross-modal pipeline (see shared/notes/crossmodal-evidence.md). ``--model-dir DIR`` adds XFeat loaded from
+that model folder (e.g. written by ``lidar-reloc train-features``), reported as ``xfeat_adapted``, on the same
+renders. Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
@@ -70,7 +73,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backends", default="xfeat,aliked,sift,orb")
     parser.add_argument("--max-keypoints", type=int, default=2048)
+    parser.add_argument("--model-dir", type=Path, default=None, help="also run XFeat from this model folder")
+    parser.add_argument("--queries", default=",".join(map(str, QUERIES)), help="comma-separated query frames")
     args = parser.parse_args()
+    queries = [int(q) for q in args.queries.split(",")]
     if not DATA.is_dir():
         print(json.dumps({"benchmark": "crossmodal", "skipped": f"{DATA} not found"}))
         return
@@ -82,15 +88,20 @@ def main() -> None:
     t_map = time.perf_counter() - t0
     size = (camera.width, camera.height)
     views = []
-    for i in QUERIES:
+    for i in queries:
         pose = sequence.T_world_camera(i, 2)
         query = camera_to_gray(cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR))
         views.append((i, pose, query, projector.render_perspective(pose, camera)))
-    out: dict = {"benchmark": "crossmodal", "queries": list(QUERIES), "max_keypoints": args.max_keypoints,
+    out: dict = {"benchmark": "crossmodal", "queries": queries, "max_keypoints": args.max_keypoints,
                  "map_points": len(cloud), "map_and_render_s": round(t_map, 1)}
-    for name in args.backends.split(","):
+    names = args.backends.split(",")
+    if args.model_dir is not None:
+        names.append("xfeat_adapted")
+        out["model_dir"] = str(args.model_dir)
+    for name in names:
         try:
-            backend = get_backend(name)
+            backend = (get_backend("xfeat", model_dir=args.model_dir) if name == "xfeat_adapted"
+                       else get_backend(name))
         except ModelError as exc:
             out[name] = {"skipped": str(exc)}
             continue

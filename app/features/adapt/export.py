@@ -1,0 +1,116 @@
+"""Export of an adapted XFeat: extractor ONNX + the bundled LighterGlue graphs + manifest, then a check.
+
+The folder has the bundled model folder's layout, so ``XFeatBackend(model_dir=...)`` loads it, checked against
+its manifest's sha256 like the bundled one. The check runs the exported extractor through the runtime on the
+export tool's synthetic image: keypoints identical to the bundled model's (detection kept), descriptors within
+1e-4 of the PyTorch adapted model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from app.checksums import file_sha256
+from app.config import AdaptationConfig
+from app.errors import ModelError
+from app.features import learned
+from app.features.adapt.model import AdaptedXFeat, AdaptedXFeatGraph
+from app.features.base import Features
+from app.features.export import tool
+from app.features.parity import compare_features, pair_keypoints
+from app.features.runtime import MANIFEST_NAME, MODELS_DIR, create_session, read_manifest
+from app.features.testimage import textured_image
+
+Log = Callable[[str], None]
+BRANCH_WEIGHTS = "adapted_branch.pt"
+
+
+def _export_extractor(model: AdaptedXFeat, path: Path) -> None:
+    image = torch.from_numpy(textured_image(*tool.CHECK_SIZE).astype(np.float32) / np.float32(255.0))[None, None]
+    height, width = 32 * torch.export.Dim("h32", min=1), 32 * torch.export.Dim("w32", min=1)
+    with torch.no_grad():
+        tool._export_one(AdaptedXFeatGraph(model).eval(), (image, torch.tensor(tool.CHECK_MAX_KEYPOINTS)),
+                         ({2: height, 3: width}, None), tool.EXTRACTOR_IO, path)
+
+
+def _torch_features(model: AdaptedXFeat, image: np.ndarray, max_keypoints: int) -> Features:
+    x = torch.from_numpy(image.astype(np.float32) / np.float32(255.0))[None, None]
+    with torch.no_grad():
+        keypoints, scores, descriptors = AdaptedXFeatGraph(model).eval()(x, torch.tensor(max_keypoints))
+    keep = scores.numpy() > 0
+    return Features(keypoints.numpy()[keep], scores.numpy()[keep], descriptors.numpy()[keep])
+
+
+def check_adapted(model: AdaptedXFeat, out_dir: Path) -> dict:
+    """Runtime (ONNX) features of the exported folder vs the bundled model and vs PyTorch."""
+    create_session.cache_clear()  # a re-export in this process must not reuse old sessions
+    image = textured_image(*tool.CHECK_SIZE)
+    adapted = learned.XFeatBackend(model_dir=out_dir).extract(image, tool.CHECK_MAX_KEYPOINTS)
+    bundled = learned.XFeatBackend().extract(image, tool.CHECK_MAX_KEYPOINTS)
+    same = compare_features(bundled, adapted, 0.0)
+    vs_torch = compare_features(_torch_features(model, image, tool.CHECK_MAX_KEYPOINTS), adapted, 1e-3)
+    index = pair_keypoints(bundled.keypoints, adapted.keypoints, 0.0)
+    changed = (1.0 - np.sum(bundled.descriptors[index] * adapted.descriptors, axis=1) if index is not None
+               else np.array([np.nan]))
+    report = {
+        "image_size": list(tool.CHECK_SIZE), "keypoints": len(adapted),
+        "same_keypoints_as_bundled": same.same_keypoints, "max_score_diff_vs_bundled": same.max_score_diff,
+        "mean_cosine_distance_to_bundled": round(float(np.mean(changed)), 5),
+        "same_keypoints_as_torch": vs_torch.same_keypoints,
+        "max_descriptor_diff_vs_torch": vs_torch.max_descriptor_diff,
+    }
+    report["passed"] = bool(same.same_keypoints and vs_torch.same_keypoints
+                            and vs_torch.max_descriptor_diff <= tool.DESCRIPTOR_TOL)
+    return report
+
+
+def _manifest(out_dir: Path, config: AdaptationConfig, training: dict, check: dict | None) -> dict:
+    bundled = read_manifest(MODELS_DIR)
+    files = {}
+    for name in learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers):
+        entry = dict(bundled.get("files", {}).get(name, {"backend": "xfeat"}))
+        path = out_dir / name
+        entry.update(bytes=path.stat().st_size, sha256=file_sha256(path))
+        files[name] = entry
+    path = out_dir / learned.XFEAT_FILE
+    files[learned.XFEAT_FILE] = {
+        "backend": "xfeat", "model": "XFeat, descriptors adapted to one map (lidar-reloc train-features)",
+        "bytes": path.stat().st_size, "sha256": file_sha256(path), "shipped": False,
+        "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE), "inputs": tool.EXTRACTOR_IO[0],
+        "outputs": tool.EXTRACTOR_IO[1], "weights": BRANCH_WEIGHTS, "weights_sha256": file_sha256(out_dir / BRANCH_WEIGHTS),
+    }
+    xfeat = dict(bundled.get("backends", {}).get("xfeat", {}))
+    xfeat.update(files=sorted(files), bytes=sum(e["bytes"] for e in files.values()), parity=check,
+                 adaptation={"config": dataclasses.asdict(config), "training": training})
+    xfeat.pop("fixture", None)
+    return {"format": 1, "exporter": bundled.get("exporter"), "files": files, "backends": {"xfeat": xfeat}}
+
+
+def export_adapted(model: AdaptedXFeat, out_dir: Path, config: AdaptationConfig, training: dict,
+                   log: Log = print) -> dict:
+    """Write the adapted model folder and check it; raises ModelError when the check fails."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.resolve() == MODELS_DIR.resolve():
+        raise ModelError("refusing to overwrite the bundled model folder", source=str(out_dir))
+    torch.save(model.branch.state_dict(), out_dir / BRANCH_WEIGHTS)
+    _export_extractor(model, out_dir / learned.XFEAT_FILE)
+    for name in learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers):
+        (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(MODELS_DIR / name, out_dir / name)
+    (out_dir / MANIFEST_NAME).write_text(json.dumps(_manifest(out_dir, config, training, None), indent=2) + "\n")
+    check = check_adapted(model, out_dir)
+    (out_dir / MANIFEST_NAME).write_text(json.dumps(_manifest(out_dir, config, training, check), indent=2,
+                                                    default=str) + "\n")
+    log("  check " + json.dumps(check))
+    if not check["passed"]:
+        raise ModelError("the exported extractor does not reproduce the bundled keypoints or the PyTorch "
+                         "descriptors (see the check line above)", source=str(out_dir))
+    log(f"  wrote {out_dir}")
+    return check
