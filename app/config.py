@@ -123,6 +123,12 @@ class LocalizationConfig:
     max_view_angle_deg: float | None = 60.0
     max_tilt_deg: float | None = 10.0
     covariance: bool = True
+    # A pose prior bounds the answer, not only retrieval: a pose farther than radius_m + this from the prior's
+    # position (or facing outside its heading tolerance + prior_margin_deg) is not localized (outside_prior).
+    # kitti-odom04, adapted XFeat, 10 m prior: the 3 wrong poses lay 10.1-10.5 m from the prior's centre,
+    # the 12 right ones <= 9.2 m. None disables the check.
+    prior_margin_m: float | None = 0.0
+    prior_margin_deg: float = 0.0
 
 
 @dataclass(frozen=True)

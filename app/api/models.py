@@ -191,7 +191,9 @@ class CandidateOut(BaseModel):
 class RelocalizeResponse(BaseModel):
     map_id: str
     status: Literal["localized", "not_localized"]
-    reason: str | None = Field(None, description="Why not localized: no_candidate, too_few_matches, ...")
+    reason: str | None = Field(None, description="Why not localized: no_candidate, too_few_matches, pnp_failed, "
+                               "too_few_inliers, not_converged, or outside_prior (the pose found lies outside "
+                               "the request's prior region or heading).")
     pose: Pose | None
     covariance: list[list[float]] | None = Field(
         None, description="6x6 pose covariance, ROS order (x, y, z, rot x, rot y, rot z), or null."

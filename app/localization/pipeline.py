@@ -30,7 +30,7 @@ import numpy as np
 from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend, Features
-from app.geometry import pose_error
+from app.geometry import headings_about_up_deg, map_up_direction, pose_error
 from app.io.types import PinholeCamera
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
 from app.localization.matching import Matches, MatchImage, two_stage_match
@@ -165,6 +165,23 @@ def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray]
         if all(bound is None or value <= bound for value, bound in zip(measured, bounds, strict=True)):
             return True
     return False
+
+
+def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray, margin_m: float = 0.0,
+                      margin_deg: float = 0.0) -> bool:
+    """Whether a camera pose agrees with a pose prior: its position within radius_m + margin_m of the prior's
+    position and, when the prior has a heading, its optical axis's heading about ``up`` (the map's up
+    direction) within heading_tolerance_deg + margin_deg of it. Retrieval only searched the prior's region,
+    so a PnP pose outside it was solved from correspondences that put the camera where the caller says it
+    is not: repeated structure, not a localization."""
+    T = np.asarray(T_map_camera, np.float64)
+    if np.linalg.norm(T[:3, 3] - np.asarray(prior.position, np.float64).reshape(3)) > prior.radius_m + margin_m:
+        return False
+    if prior.heading_deg is None:
+        return True
+    heading = float(headings_about_up_deg(T[:3, 2], up))
+    difference = (heading - float(prior.heading_deg) + 180.0) % 360.0 - 180.0
+    return abs(difference) <= prior.heading_tolerance_deg + margin_deg
 
 
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
@@ -319,6 +336,18 @@ class Relocalizer:
         keep = keep[np.argsort(-features.scores[keep], kind="stable")[: self.config.max_keypoints]]
         return features.subset(np.sort(keep))
 
+    def check_prior(self, result: RelocalizationResult, prior: PosePrior | None) -> RelocalizationResult:
+        """``result``, or not_localized (outside_prior, pose dropped) when its pose contradicts ``prior``
+        (pose_within_prior with the config's margins; no prior or prior_margin_m None: unchanged)."""
+        if prior is None or not result.localized or self.config.prior_margin_m is None:
+            return result
+        up = map_up_direction(self.db.panorama_poses)
+        if pose_within_prior(result.T_map_camera, prior, up, self.config.prior_margin_m,
+                             self.config.prior_margin_deg):
+            return result
+        return replace(result, status=Status.not_localized, reason=Reason.outside_prior, T_map_camera=None,
+                       covariance=None)
+
     def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                    top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
         """T_map_camera of the camera that took ``image`` (H, W, 3 BGR or H, W gray, uint8), or a
@@ -351,6 +380,7 @@ class Relocalizer:
         trace = FineTrace()
         result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
                                self.db, self.matcher, self.config, self.refiner, timings, trace)
+        result = self.check_prior(result, prior)
         timings["total"] = _elapsed_ms(start)
         result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
         return result, retrieval, trace

@@ -255,6 +255,7 @@ class RenderToQueryRelocalizer(Relocalizer):
             timings["refine"] = (time.perf_counter() - tic) * 1e3
             if pose is not None:
                 result.T_map_camera = pose
+        result = self.check_prior(result, prior)  # the fallback starts may have solved outside it
         timings["total"] = (time.perf_counter() - start) * 1e3
         result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
         return result, retrieval, trace

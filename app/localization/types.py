@@ -19,6 +19,7 @@ class Reason(str, Enum):
     pnp_failed = "pnp_failed"
     too_few_inliers = "too_few_inliers"
     not_converged = "not_converged"  # render-to-query: the last rounds' poses disagree (render_to_query.py)
+    outside_prior = "outside_prior"  # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from app.errors import CameraError, ImageError, MapDatabaseError
 from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera, Trajectory
-from app.localization.pipeline import Relocalizer
+from app.localization.pipeline import Relocalizer, pose_within_prior
 from app.localization.types import PosePrior, Reason, Status
 from app.localization.views import level_camera_pose
 from app.storage.mapdb import build_map_database
@@ -96,6 +96,40 @@ def test_a_prior_that_excludes_the_map_gives_no_candidate(street_db, relocalizer
     result = relocalizer.relocalize(image, CAMERA, prior=prior)
     assert result.status is Status.not_localized and result.reason is Reason.no_candidate
     assert result.T_map_camera is None and result.candidates == []
+
+
+def test_pose_within_prior_bounds_position_and_heading():
+    up = np.array([0.0, 0.0, 1.0])
+    # Optical axis along +y: heading 90 deg counter-clockwise from +x.
+    T = level_camera_pose(make_pose(np.eye(3), [3.0, 4.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    assert pose_within_prior(T, PosePrior(np.zeros(3), radius_m=5.0), up)  # exactly 5 m away
+    assert not pose_within_prior(T, PosePrior(np.zeros(3), radius_m=4.9), up)
+    assert pose_within_prior(T, PosePrior(np.zeros(3), radius_m=4.9), up, margin_m=0.2)
+    facing = PosePrior(np.zeros(3), radius_m=10.0, heading_deg=100.0, heading_tolerance_deg=15.0)
+    assert pose_within_prior(T, facing, up)
+    assert not pose_within_prior(T, replace(facing, heading_deg=-90.0), up)  # the other way down the street
+    assert not pose_within_prior(T, replace(facing, heading_tolerance_deg=5.0), up)
+    assert pose_within_prior(T, replace(facing, heading_tolerance_deg=5.0), up, margin_deg=6.0)
+    # Headings wrap around: 90 deg is 20 deg from -250 deg.
+    assert pose_within_prior(T, replace(facing, heading_deg=-250.0, heading_tolerance_deg=21.0), up)
+
+
+def test_a_pose_outside_the_prior_is_withdrawn(street_db, relocalizer):
+    """The prior's region holds the panoramas at x = -3 and 0 (so retrieval has candidates) but not the
+    camera at x = 1: the fine stage finds the true pose, which contradicts the prior, so it is not returned;
+    a region 1 m wider holds the camera too and the same pose is returned."""
+    image, T_true = render_query(street_db, *QUERIES[0])
+    narrow = PosePrior(position=np.array([-6.0, 0.5, 1.6]), radius_m=6.5)
+    assert np.linalg.norm(T_true[:3, 3] - narrow.position) > narrow.radius_m
+    result = relocalizer.relocalize(image, CAMERA, prior=narrow)
+    assert result.status is Status.not_localized and result.reason is Reason.outside_prior
+    assert result.T_map_camera is None and result.candidates and result.inliers >= 50
+    wide = replace(narrow, radius_m=7.5)
+    result = relocalizer.relocalize(image, CAMERA, prior=wide)
+    assert result.localized, result.reason
+    assert pose_error(result.T_map_camera, T_true)[0] < 0.1
+    unchecked = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(prior_margin_m=None))
+    assert unchecked.relocalize(image, CAMERA, prior=narrow).localized
 
 
 def test_pure_noise_is_not_localized(relocalizer):
