@@ -32,7 +32,7 @@ from app.config import (
     ProjectionConfig,
     RetrievalConfig,
 )
-from app.errors import ImageError
+from app.errors import ImageError, LidarRelocError
 from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
 from app.geometry import pose_error
 from app.io.types import PinholeCamera, PointCloud
@@ -84,6 +84,12 @@ class EvaluationOptions:
     # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
     # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
     model_dir: Path | None = None
+    # With model_dir and refine "render": which model matches the renders, "bundled" (an independent check of
+    # the adapted panorama stage; see RenderToQueryRelocalizer) or "model" (model_dir's).
+    render_model: str = "bundled"
+
+
+RENDER_MODELS = ("bundled", "model")
 
 
 def default_cache_dir() -> Path:
@@ -287,6 +293,9 @@ def evaluate_kitti(
     from app.io.kitti import KittiSequence, parse_frames
 
     options = options or EvaluationOptions()
+    if options.render_model not in RENDER_MODELS:
+        raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
+                              f"{', '.join(RENDER_MODELS)}", source="render_model")
     log = log or (lambda line: print(line, file=sys.stderr))
     sequence = KittiSequence(root)
     map_frames, query_frames = (
@@ -352,7 +361,13 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     if not options.retrieval_only:
         from app.localization.render_to_query import make_relocalizer
 
-        relocalizer = make_relocalizer(options.refine, db, backend, _localization_config(options), config)
+        render_matcher = None
+        if options.model_dir is not None and options.render_model == "bundled":
+            from app.features import get_backend
+
+            render_matcher = get_backend(options.backend)
+        relocalizer = make_relocalizer(options.refine, db, backend, _localization_config(options), config,
+                                       render_matcher=render_matcher)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
     up = up_direction(np.asarray(db.panorama_poses))
@@ -451,6 +466,8 @@ def format_table(report: dict) -> str:
             f"refine {o.get('refine')}"
             + "".join(f", {name} {o[name]}" for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg")
                       if o.get(name) is not None)
+            + (f", model {o['model_dir']} (renders matched with the {o.get('render_model', 'model')} model)"
+               if o.get("model_dir") else "")
         ),
         "",
         "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
@@ -608,6 +625,10 @@ def evaluate_command(
     model_dir: _opt(
         Path | None, help_text="Learned backend's model folder (e.g. from train-features); default: bundled."
     ) = None,
+    render_model: _opt(
+        str, help_text="With --model-dir and --refine render: the model that matches the renders, bundled or "
+                       "model (--model-dir's)."
+    ) = "bundled",
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -636,6 +657,7 @@ def evaluate_command(
         max_keypoints=max_keypoints,
         ransac_threshold_deg=ransac_threshold_deg,
         model_dir=model_dir,
+        render_model=render_model,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

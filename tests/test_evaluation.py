@@ -124,3 +124,12 @@ def test_kitti_retrieval_only_smoke(tmp_path):
     again = evaluate_kitti(KITTI, options, log=lambda line: None)
     assert again["settings"]["map_database"]["cached"] is True
     assert again["recall_at_k"] == report["recall_at_k"]
+
+
+def test_an_unknown_render_model_is_refused_before_any_work(tmp_path):
+    from app.errors import LidarRelocError
+
+    options = EvaluationOptions(render_model="adapted-ish", cache_dir=tmp_path)
+    with pytest.raises(LidarRelocError, match="render model"):
+        evaluate_kitti(tmp_path / "no-such-sequence", options, log=lambda line: None)
+    assert not any(tmp_path.iterdir())

@@ -198,14 +198,21 @@ class RenderToQueryRelocalizer(Relocalizer):
        convergence), that result is withdrawn (``verify_panorama_pose``; on kitti-odom04 this removed the
        panorama stage's four remaining false positives and no correct pose).
     3. The optional refiner (e.g. DenseNMIRefiner) on the final pose.
+
+    ``render_matcher``: the backend of step 2 (default: the panorama stage's matcher). With a per-map adapted
+    model (train-features) for retrieval and the panorama stage, the bundled XFeat here makes step 2 an
+    independent check: on kitti-odom04 (10 m prior) the adapted model in both stages localized 20 queries,
+    6 of them wrong; the bundled model in step 2 localized 14, none wrong.
     """
 
     def __init__(self, db, backend=None, config: LocalizationConfig | None = None, retrieval_config=None,
                  matcher: FeatureBackend | None = None, refiner: Refiner | None = None,
-                 render_config: RenderToQueryConfig | None = None) -> None:
+                 render_config: RenderToQueryConfig | None = None,
+                 render_matcher: FeatureBackend | None = None) -> None:
         super().__init__(db, backend, config, retrieval_config, matcher, refiner=None)
         self.final_refiner = refiner
-        self.render_refiner = RenderToQueryRefiner(db.projector(), db, self.matcher, render_config, self.config)
+        self.render_refiner = RenderToQueryRefiner(db.projector(), db, render_matcher or self.matcher,
+                                                   render_config, self.config)
         self.dense = DenseNMIRefiner(db.projector())  # heading sweeps and alignment of fallback starts
 
     def _fallback_starts(self, gray: np.ndarray, camera: PinholeCamera, retrieval, trace: FineTrace) -> list:
@@ -264,10 +271,11 @@ class RenderToQueryRelocalizer(Relocalizer):
 def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = None,
                      config: LocalizationConfig | None = None, retrieval_config=None,
                      render_config: RenderToQueryConfig | None = None,
-                     dense_config: DenseRefineConfig | None = None) -> Relocalizer:
+                     dense_config: DenseRefineConfig | None = None,
+                     render_matcher: FeatureBackend | None = None) -> Relocalizer:
     """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
-    query after the panorama stage, and from the candidates when that stage fails), with "dense" the NMI
-    refiner as the last step."""
+    query after the panorama stage, and from the candidates when that stage fails; ``render_matcher`` matches
+    its renders, default the backend), with "dense" the NMI refiner as the last step."""
     if refine not in REFINERS:
         raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
     dense = None
@@ -275,5 +283,5 @@ def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = Non
         dense = DenseNMIRefiner(db.projector(), dense_config)
     if "render" in refine:
         return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=dense,
-                                        render_config=render_config)
+                                        render_config=render_config, render_matcher=render_matcher)
     return Relocalizer(db, backend, config, retrieval_config, refiner=dense)

@@ -159,6 +159,37 @@ def test_relocalizer_falls_back_to_render_to_query_from_the_candidates(street_db
     assert result.timings_ms["total"] >= result.timings_ms["render_to_query"]
 
 
+class _CountingBackend:
+    """A real backend that counts the images it extracts features from (which stage used which matcher)."""
+
+    def __init__(self, backend) -> None:
+        self.backend, self.extracted = backend, 0
+
+    def extract(self, *args, **kwargs):
+        self.extracted += 1
+        return self.backend.extract(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self.backend, name)
+
+
+def test_render_to_query_can_match_with_its_own_backend(street_db):
+    """render_matcher: the renders are matched with the given backend, the panorama stage with the other."""
+    truth = make_pose(R_MAP_CAMERA, np.array([1.0, 0.6, 1.6]))
+    image = street_db.projector().render_perspective(truth, CAMERA).image
+    render = RenderToQueryConfig(rounds=2, working_scale=1.0, max_keypoints=1024, two_stage=False)
+    panorama_matcher, render_matcher = _CountingBackend(OpenCVBackend("sift")), _CountingBackend(OpenCVBackend("sift"))
+    relocalizer = make_relocalizer("render", street_db, OpenCVBackend("sift"), render_config=render,
+                                   render_matcher=render_matcher)
+    relocalizer.matcher = panorama_matcher
+    result = relocalizer.relocalize(image, CAMERA)
+    assert result.localized, result.reason
+    assert pose_error(result.T_map_camera, truth)[0] < 0.1
+    # Render-to-query extracts the query once and each round's render: at least 2 images.
+    assert render_matcher.extracted >= 2 and panorama_matcher.extracted >= 2
+    assert relocalizer.render_refiner.matcher is render_matcher
+
+
 def test_convergence_needs_two_passing_rounds_that_agree():
     from app.localization.pnp import PnPResult
 
