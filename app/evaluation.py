@@ -30,6 +30,7 @@ from app.config import (
     MapBuildConfig,
     MapDatabaseConfig,
     ProjectionConfig,
+    RenderToQueryConfig,
     RetrievalConfig,
 )
 from app.errors import ImageError, LidarRelocError
@@ -87,6 +88,12 @@ class EvaluationOptions:
     # With model_dir and refine "render": which model matches the renders, "bundled" (an independent check of
     # the adapted panorama stage; see RenderToQueryRelocalizer) or "model" (model_dir's).
     render_model: str = "bundled"
+    # refine "render": RenderToQueryConfig.heading_sweep (None: its default; 0: start a failed panorama stage's
+    # render-to-query at the candidates' voted window headings instead of an all-around NMI sweep).
+    heading_sweep: int | None = None
+    # refine "render": polish the accepted pose with render-to-query matched by the bundled model
+    # (render_to_query.PolishRefiner); meant for --model-dir with render_model "model".
+    polish: bool = False
 
 
 RENDER_MODELS = ("bundled", "model")
@@ -334,6 +341,7 @@ def evaluate_kitti(
         "map_database": {**db_info, "n_panoramas": db.n_panoramas, "n_points": int(db.manifest["n_points"])},
         "retrieval": dataclasses.asdict(retrieval_config(db_config, options)),
         "localization": None if options.retrieval_only else dataclasses.asdict(_localization_config(options)),
+        "render_to_query": dataclasses.asdict(_render_config(options)) if "render" in options.refine else None,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
     }
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
@@ -354,20 +362,26 @@ def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
     )
 
 
+def _render_config(options: EvaluationOptions) -> RenderToQueryConfig:
+    if options.heading_sweep is None:
+        return RenderToQueryConfig()
+    return replace(RenderToQueryConfig(), heading_sweep=options.heading_sweep)
+
+
 def _run_queries(sequence, db, backend, camera, frames, options, db_config, log) -> list[dict]:
     config = retrieval_config(db_config, options)
     retriever = Retriever(db, backend, config)
     relocalizer = None
     if not options.retrieval_only:
+        from app.features import get_backend
         from app.localization.render_to_query import make_relocalizer
 
         render_matcher = None
         if options.model_dir is not None and options.render_model == "bundled":
-            from app.features import get_backend
-
             render_matcher = get_backend(options.backend)
         relocalizer = make_relocalizer(options.refine, db, backend, _localization_config(options), config,
-                                       render_matcher=render_matcher)
+                                       render_config=_render_config(options), render_matcher=render_matcher,
+                                       polish_matcher=get_backend(options.backend) if options.polish else None)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
     up = up_direction(np.asarray(db.panorama_poses))
@@ -468,6 +482,8 @@ def format_table(report: dict) -> str:
                       if o.get(name) is not None)
             + (f", model {o['model_dir']} (renders matched with the {o.get('render_model', 'model')} model)"
                if o.get("model_dir") else "")
+            + (f", heading sweep {o['heading_sweep']}" if o.get("heading_sweep") is not None else "")
+            + (", polished with the bundled model" if o.get("polish") else "")
         ),
         "",
         "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
@@ -629,6 +645,14 @@ def evaluate_command(
         str, help_text="With --model-dir and --refine render: the model that matches the renders, bundled or "
                        "model (--model-dir's)."
     ) = "bundled",
+    heading_sweep: _opt(
+        int | None, help_text="--refine render: headings of the NMI sweep for starts when the panorama stage fails "
+                              "(default 24; 0: the candidates' voted window headings)."
+    ) = None,
+    polish: _opt(
+        bool, "--polish", help_text="--refine render: polish the pose with render-to-query matched by the bundled "
+                                    "model (kept only when it converges within 2 m / 3 deg of the pose)."
+    ) = False,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -658,6 +682,8 @@ def evaluate_command(
         ransac_threshold_deg=ransac_threshold_deg,
         model_dir=model_dir,
         render_model=render_model,
+        heading_sweep=heading_sweep,
+        polish=polish,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

@@ -135,6 +135,26 @@ class RenderToQueryRefiner:
         return result.T_map_camera if result.localized else None
 
 
+class PolishRefiner(RenderToQueryRefiner):
+    """Render-to-query from an accepted pose with a second backend, as a final step: returns its pose only when
+    it localizes, converges and lies within (polish_max_move_m, polish_max_move_deg) of the input, else None
+    (keep the input). With a per-map adapted XFeat in the pipeline, the bundled XFeat's poses from near the
+    truth are the more precise (kitti-odom04: rotation errors 0.2-0.8 deg against 0.5-1.5 deg), but it finds
+    too few matches to localize vegetation-lined stretches on its own; a polish that fails changes nothing."""
+
+    name = "polish"
+
+    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
+               view: object | None = None) -> np.ndarray | None:
+        polished = super().refine(T_map_camera, query_gray, camera, view)
+        if polished is None:
+            return None
+        moved_m, moved_deg = pose_error(polished, T_map_camera)
+        if moved_m > self.config.polish_max_move_m or moved_deg > self.config.polish_max_move_deg:
+            return None
+        return polished
+
+
 def converged(trace: FineTrace, localization: LocalizationConfig, config: RenderToQueryConfig) -> bool:
     """Whether the last two rounds whose PnP passed the localized thresholds agree within the config's bounds."""
     passing = [p.T_map_camera for p in trace.pnp if p.success and p.n_inliers >= localization.min_inliers
@@ -272,16 +292,25 @@ def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = Non
                      config: LocalizationConfig | None = None, retrieval_config=None,
                      render_config: RenderToQueryConfig | None = None,
                      dense_config: DenseRefineConfig | None = None,
-                     render_matcher: FeatureBackend | None = None) -> Relocalizer:
+                     render_matcher: FeatureBackend | None = None,
+                     polish_matcher: FeatureBackend | None = None) -> Relocalizer:
     """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
     query after the panorama stage, and from the candidates when that stage fails; ``render_matcher`` matches
-    its renders, default the backend), with "dense" the NMI refiner as the last step."""
+    its renders, default the backend; ``polish_matcher``, if given, polishes its pose: PolishRefiner), with
+    "dense" the NMI refiner as the last step."""
     if refine not in REFINERS:
         raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
+    if polish_matcher is not None and "render" not in refine:
+        raise LidarRelocError("a polish step follows render-to-query: use refine 'render' or 'render+dense'",
+                              source="refine")
     dense = None
     if "dense" in refine:
         dense = DenseNMIRefiner(db.projector(), dense_config)
     if "render" in refine:
-        return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=dense,
+        final = dense
+        if polish_matcher is not None:
+            polish = PolishRefiner(db.projector(), db, polish_matcher, render_config, config)
+            final = polish if dense is None else ChainedRefiner([polish, dense])
+        return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=final,
                                         render_config=render_config, render_matcher=render_matcher)
     return Relocalizer(db, backend, config, retrieval_config, refiner=dense)

@@ -19,6 +19,7 @@ from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace
 from app.localization.render_to_query import (
     ChainedRefiner,
+    PolishRefiner,
     QueryRenderView,
     RenderToQueryRefiner,
     converged,
@@ -120,10 +121,32 @@ def test_render_to_query_refiner_improves_a_rough_pose_and_chains_with_others(st
     np.testing.assert_allclose(chained.refine(rough, query, CAMERA), refined, atol=1e-6)
 
 
+def test_polish_keeps_only_a_pose_that_stays_close(street):
+    """A polish that converges within its move bounds replaces the pose; the same polish with bounds it
+    exceeds, or one that cannot localize (a blank query), keeps the input (None)."""
+    projector, points, truth, query = street
+    rough = _start(truth, (0.4, 0.2, 0.0), -2.0)
+    start_m = pose_error(rough, truth)[0]
+    config = RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024)
+    polished = PolishRefiner(projector, points, OpenCVBackend("sift"), config).refine(rough, query, CAMERA)
+    assert polished is not None
+    error_m, error_deg = pose_error(polished, truth)
+    assert error_m < 0.05 and error_deg < 0.2 and error_m < start_m, (error_m, error_deg)
+    tight = PolishRefiner(projector, points, OpenCVBackend("sift"),
+                          RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024,
+                                              polish_max_move_m=0.5 * start_m))
+    assert tight.refine(rough, query, CAMERA) is None
+    assert tight.last_result.localized  # it did localize; the bound refused the move
+    blank = np.full_like(query, 128)
+    assert PolishRefiner(projector, points, OpenCVBackend("sift"), config).refine(rough, blank, CAMERA) is None
+
+
 def test_make_refiner_names():
     with pytest.raises(LidarRelocError, match="unknown refiner"):
         make_refiner("magic", None, OpenCVBackend("sift"))
     assert make_refiner("none", None, OpenCVBackend("sift")) is None
+    with pytest.raises(LidarRelocError, match="polish"):
+        make_relocalizer("dense", None, OpenCVBackend("sift"), polish_matcher=OpenCVBackend("sift"))
 
 
 @pytest.fixture(scope="module")
