@@ -364,6 +364,9 @@ class AdaptationConfig:
     crop_px: tuple[int, int] = (160, 512)  # (height, width), multiples of 32
     min_valid_fraction: float = 0.15  # a crop must have at least this share of render pixels on the map
     points_per_crop: int = 768  # correspondences sampled per crop (detected keypoints first, then uniform)
+    # The camera crop is cut up to this fraction of the crop size away from the render crop, so that matching
+    # the same image position is no shortcut (app/features/adapt/train.py: random_crop). 0: aligned crops.
+    max_shift_frac: float = 0.25
     temperature: float = 0.05  # InfoNCE temperature on cosine similarities
     negative_radius_px: float = 8.0  # sampled points closer than this are not used as each other's negatives
     keep_weight: float = 0.5  # weight of mean(1 - cos(adapted, original)): stay where LighterGlue was trained

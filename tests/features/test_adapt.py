@@ -16,7 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.features.adapt.pairs import render_pair, reprojection_error_px
+from app.features.adapt.pairs import (
+    TrainingPair,
+    random_crop,
+    render_pair,
+    reprojection_error_px,
+    shifted_into,
+)
 from app.features.testimage import textured_image
 from app.geometry import make_pose
 from app.io.types import PinholeCamera, PointCloud
@@ -63,12 +69,41 @@ def test_render_pair_rejects_an_image_of_the_wrong_size():
         render_pair(np.zeros((10, 10), np.uint8), projector, np.eye(4), CAMERA)
 
 
+def test_shifted_into_moves_pixels_by_the_offset():
+    image = np.arange(20, dtype=np.float32).reshape(4, 5)
+    out = shifted_into(image, np.array([2, 1]), fill=-1.0)  # out[y, x] = image[y + 1, x + 2]
+    assert out[0, 0] == image[1, 2] and out[2, 2] == image[3, 4]
+    assert np.all(out[3, :] == -1) and np.all(out[:, 3:] == -1)
+    np.testing.assert_array_equal(shifted_into(image, np.array([0, 0])), image)
+    back = shifted_into(image, np.array([-2, -1]), fill=-1.0)
+    assert back[1, 2] == image[0, 0] and back[0, 0] == -1
+
+
+def test_shifted_crops_keep_their_correspondence():
+    """With the camera crop cut away from the render crop, render-crop pixel p and camera-crop pixel
+    p + offset still show the same scene point (here: the same image, so the same value)."""
+    scene = textured_image(400, 200, seed=5)
+    pair = TrainingPair(scene.copy(), scene.copy(), np.ones(scene.shape, bool), 0, 1.0)
+    rng = np.random.default_rng(0)
+    offsets = []
+    for _ in range(20):
+        camera, render, valid, offset = random_crop(pair, (128, 256), 0.3, rng, max_shift_frac=0.25)
+        assert camera.shape == render.shape == valid.shape == (128, 256)
+        assert abs(offset[0]) <= 0.25 * 256 and abs(offset[1]) <= 0.25 * 128
+        inside = shifted_into(np.ones(render.shape, bool), offset, fill=False)
+        np.testing.assert_array_equal(shifted_into(camera, offset)[inside], render[inside])
+        offsets.append(tuple(offset))
+    assert len(set(offsets)) > 5 and any(o != (0, 0) for o in offsets)  # the shift does vary
+    for _ in range(3):
+        camera, render, _, offset = random_crop(pair, (128, 256), 0.3, rng, max_shift_frac=0.0)
+        assert tuple(offset) == (0, 0)
+        np.testing.assert_array_equal(camera, render)
+
+
 # ------------------------------------------------------------------------------------------------ torch
 def _synthetic_pair():
     """A render-like image and a 'camera' image of the same scene with another appearance (inverted,
     gamma-bent contrast): every pixel corresponds, as in a render at the camera's pose."""
-    from app.features.adapt.pairs import TrainingPair
-
     render = textured_image(256, 160, seed=3)
     camera = (255 * (1.0 - render / 255.0) ** 1.6).astype(np.uint8)
     return TrainingPair(camera, render, np.ones(render.shape, bool), 0, 1.0)

@@ -25,6 +25,8 @@ def train_features_command(
     keep_weight: Annotated[float | None, typer.Option(help="Weight of the stay-near-the-bundled-descriptors "
                                                            "term.")] = None,
     scales: Annotated[str | None, typer.Option(help="Comma-separated pair scales, e.g. 0.5,0.7,1.0.")] = None,
+    max_shift: Annotated[float | None, typer.Option(help="Largest camera-crop shift from the render crop, as a "
+                                                         "fraction of the crop size (0: aligned crops).")] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads (default 1).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of crops and samples.")] = None,
 ) -> None:
@@ -33,7 +35,7 @@ def train_features_command(
     from app.io.kitti import parse_frames
 
     overrides = {"iterations": iterations, "branch": branch, "learning_rate": learning_rate,
-                 "keep_weight": keep_weight, "threads": threads, "seed": seed}
+                 "keep_weight": keep_weight, "threads": threads, "seed": seed, "max_shift_frac": max_shift}
     config = replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
     try:
         if scales is not None:

@@ -152,13 +152,17 @@ def info_nce(desc_a: torch.Tensor, desc_b: torch.Tensor, xy: torch.Tensor, tempe
 
 
 def losses_from_maps(adapted: torch.Tensor, original: torch.Tensor, xy: torch.Tensor, size: tuple[int, int],
-                     temperature: float, negative_radius_px: float, keep_weight: float) -> dict[str, torch.Tensor]:
-    """Loss of one crop pair from its descriptor maps (batch of 2: camera, render) at the correspondences xy
-    (N, 2) px: InfoNCE(camera, render) + keep_weight * mean(1 - cos(adapted, bundled)) over both images."""
-    da_cam, da_ren = (sample_descriptors(adapted[i : i + 1], xy, size) for i in (0, 1))
+                     temperature: float, negative_radius_px: float, keep_weight: float,
+                     xy_render: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Loss of one crop pair from its descriptor maps (batch of 2: camera, render) at the correspondences: xy
+    (N, 2) px in the camera crop and xy_render in the render crop (default: the same pixels):
+    InfoNCE(camera, render) + keep_weight * mean(1 - cos(adapted, bundled)) over both images."""
+    xy_render = xy if xy_render is None else xy_render
+    points = (xy, xy_render)
+    da_cam, da_ren = (sample_descriptors(adapted[i : i + 1], points[i], size) for i in (0, 1))
     with torch.no_grad():
-        do_cam, do_ren = (sample_descriptors(original[i : i + 1], xy, size) for i in (0, 1))
-    contrastive = info_nce(da_cam, da_ren, xy, temperature, negative_radius_px)
+        do_cam, do_ren = (sample_descriptors(original[i : i + 1], points[i], size) for i in (0, 1))
+    contrastive = info_nce(da_cam, da_ren, xy_render, temperature, negative_radius_px)
     keep = 0.5 * ((1 - (da_cam * do_cam).sum(-1)).mean() + (1 - (da_ren * do_ren).sum(-1)).mean())
     return {"loss": contrastive + keep_weight * keep, "contrastive": contrastive, "keep": keep}
 

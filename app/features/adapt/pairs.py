@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from app.config import CameraInputConfig
-from app.errors import ImageError
+from app.errors import ImageError, ModelError
 from app.features.invariant import camera_to_gray
 from app.io.types import PinholeCamera
 from app.retrieval.query import scale_camera
@@ -90,3 +90,49 @@ def reprojection_error_px(render, projector, T_map_camera: np.ndarray, camera: P
     u = camera.fx * local[:, 0] / local[:, 2] + camera.cx
     v = camera.fy * local[:, 1] / local[:, 2] + camera.cy
     return np.hypot(u - cols, v - rows)
+
+
+def random_crop(pair: TrainingPair, crop_px: tuple[int, int], min_valid: float, rng: np.random.Generator,
+                tries: int = 8, max_shift_frac: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(camera, render, valid, offset) crops of one pair, as large as crop_px allows (multiples of 32): the
+    render crop with the most map coverage of up to ``tries`` random ones (the first reaching ``min_valid``),
+    and the camera crop shifted from it by up to max_shift_frac of the crop size (clipped to the image).
+    offset (2,) int: camera-crop pixel = render-crop pixel + offset (x, y); valid is on the render crop.
+
+    Why the shift: with both crops cut at the same place, a descriptor can match by *where* a pixel is (CNNs
+    encode position through padding) instead of what it shows. Trained that way on kitti-odom04, render-to-query
+    "converged" from starts 3-12 m off to poses next to each start, with 240-410 inliers."""
+    height, width = pair.valid.shape
+    ch = min(crop_px[0], (height // 32) * 32)
+    cw = min(crop_px[1], (width // 32) * 32)
+    if ch < 32 or cw < 32:
+        raise ModelError(f"pair of frame {pair.frame} is {width}x{height} px, too small to crop",
+                         source="train-features")
+    best, best_fraction = (0, 0), -1.0
+    for _ in range(tries):
+        top, left = int(rng.integers(0, height - ch + 1)), int(rng.integers(0, width - cw + 1))
+        fraction = float(pair.valid[top : top + ch, left : left + cw].mean())
+        if fraction > best_fraction:
+            best, best_fraction = (top, left), fraction
+        if fraction >= min_valid:
+            break
+    top, left = best
+    dy = int(rng.integers(-int(max_shift_frac * ch), int(max_shift_frac * ch) + 1))
+    dx = int(rng.integers(-int(max_shift_frac * cw), int(max_shift_frac * cw) + 1))
+    camera_top, camera_left = int(np.clip(top + dy, 0, height - ch)), int(np.clip(left + dx, 0, width - cw))
+    window = (slice(top, top + ch), slice(left, left + cw))
+    camera_window = (slice(camera_top, camera_top + ch), slice(camera_left, camera_left + cw))
+    offset = np.array([left - camera_left, top - camera_top])
+    return pair.camera_gray[camera_window], pair.render_gray[window], pair.valid[window], offset
+
+
+def shifted_into(image: np.ndarray, offset: np.ndarray, fill: float = 0.0) -> np.ndarray:
+    """``image`` (of the camera crop) resampled onto the render crop's pixels: out[y, x] = image[y + oy,
+    x + ox] where that lies inside, else ``fill``."""
+    out = np.full_like(image, fill)
+    height, width = image.shape[-2:]
+    ox, oy = int(offset[0]), int(offset[1])
+    ys, xs = slice(max(0, -oy), min(height, height - oy)), slice(max(0, -ox), min(width, width - ox))
+    ys_in, xs_in = slice(ys.start + oy, ys.stop + oy), slice(xs.start + ox, xs.stop + ox)
+    out[..., ys, xs] = image[..., ys_in, xs_in]
+    return out

@@ -12,7 +12,7 @@ import torch
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.errors import ModelError
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net, detection_map, losses_from_maps
-from app.features.adapt.pairs import TrainingPair, kitti_pairs
+from app.features.adapt.pairs import TrainingPair, kitti_pairs, random_crop, shifted_into
 
 Log = Callable[[str], None]
 
@@ -26,29 +26,6 @@ def _check_config(config: AdaptationConfig) -> None:
         raise ModelError("iterations must be >= 0 and points_per_crop >= 8", source="AdaptationConfig")
     if not config.scales or any(not 0.1 <= s <= 2.0 for s in config.scales):
         raise ModelError(f"scales must lie in [0.1, 2], got {config.scales}", source="AdaptationConfig.scales")
-
-
-def random_crop(pair: TrainingPair, crop_px: tuple[int, int], min_valid: float, rng: np.random.Generator,
-                tries: int = 8) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(camera, render, valid) crops of one pair, as large as crop_px allows (multiples of 32); the crop with
-    the most map coverage of up to ``tries`` random ones (the first reaching ``min_valid``)."""
-    height, width = pair.valid.shape
-    ch = min(crop_px[0], (height // 32) * 32)
-    cw = min(crop_px[1], (width // 32) * 32)
-    if ch < 32 or cw < 32:
-        raise ModelError(f"pair of frame {pair.frame} is {width}x{height} px, too small to crop",
-                         source="train-features")
-    best, best_fraction = (0, 0), -1.0
-    for _ in range(tries):
-        top, left = int(rng.integers(0, height - ch + 1)), int(rng.integers(0, width - cw + 1))
-        fraction = float(pair.valid[top : top + ch, left : left + cw].mean())
-        if fraction > best_fraction:
-            best, best_fraction = (top, left), fraction
-        if fraction >= min_valid:
-            break
-    top, left = best
-    window = (slice(top, top + ch), slice(left, left + cw))
-    return pair.camera_gray[window], pair.render_gray[window], pair.valid[window]
 
 
 def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -70,17 +47,24 @@ def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: n
 
 
 def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, valid: np.ndarray,
-               config: AdaptationConfig, rng: np.random.Generator) -> dict[str, torch.Tensor] | None:
-    """Forward one crop pair and its loss (None when the crop has too few map pixels to sample)."""
-    if int(valid.sum()) < 16:
+               offset: np.ndarray | None, config: AdaptationConfig,
+               rng: np.random.Generator) -> dict[str, torch.Tensor] | None:
+    """Forward one crop pair and its loss (None when the crops share too few map pixels to sample).
+    offset: camera-crop pixel = render-crop pixel + offset (random_crop); None: the same pixels."""
+    offset = np.zeros(2, int) if offset is None else np.asarray(offset, int)
+    # Render pixels on the map whose camera counterpart lies inside the camera crop.
+    shared = valid & shifted_into(np.ones(valid.shape, bool), offset, fill=False)
+    if int(shared.sum()) < 16:
         return None
     batch = torch.from_numpy(np.stack([camera, render])[:, None].astype(np.float32) / np.float32(255.0))
     adapted, original, logits, reliability = model.maps(batch)
     with torch.no_grad():
         scores = detection_map(logits, reliability)[:, 0].numpy()
-    xy = torch.from_numpy(sample_correspondences(scores, valid, config.points_per_crop, rng))
-    return losses_from_maps(adapted, original, xy, camera.shape, config.temperature, config.negative_radius_px,
-                            config.keep_weight)
+    scores = np.stack([shifted_into(scores[0], offset), scores[1]])  # both on the render crop's pixels
+    xy_render = sample_correspondences(scores, shared, config.points_per_crop, rng)
+    xy_camera = xy_render + offset.astype(np.float32)
+    return losses_from_maps(adapted, original, torch.from_numpy(xy_camera), camera.shape, config.temperature,
+                            config.negative_radius_px, config.keep_weight, torch.from_numpy(xy_render))
 
 
 def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: AdaptationConfig,
@@ -98,7 +82,8 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
     t0 = time.perf_counter()
     for iteration in range(1, config.iterations + 1):
         pair = pairs[int(rng.integers(len(pairs)))]
-        losses = train_step(model, *random_crop(pair, config.crop_px, config.min_valid_fraction, rng), config, rng)
+        crops = random_crop(pair, config.crop_px, config.min_valid_fraction, rng, max_shift_frac=config.max_shift_frac)
+        losses = train_step(model, *crops, config, rng)
         if losses is None:
             continue
         optimizer.zero_grad()
