@@ -82,6 +82,7 @@ class EvaluationOptions:
     stage1_upsample: float | None = None
     max_keypoints: int | None = None
     ransac_threshold_deg: float | None = None
+    stored_map_features: bool = False  # LocalizationConfig.stored_map_features
     # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
     # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
     model_dir: Path | None = None
@@ -91,8 +92,8 @@ class EvaluationOptions:
     # refine "render": RenderToQueryConfig.heading_sweep (None: its default; 0: start a failed panorama stage's
     # render-to-query at the candidates' voted window headings instead of an all-around NMI sweep).
     heading_sweep: int | None = None
-    # refine "render": polish the accepted pose with render-to-query matched by the bundled model
-    # (render_to_query.PolishRefiner); meant for --model-dir with render_model "model".
+    # Polish the accepted pose with render-to-query matched by the bundled model (render_to_query.PolishRefiner;
+    # meant for --model-dir).
     polish: bool = False
 
 
@@ -355,6 +356,7 @@ def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
              if getattr(options, name) is not None}
     return replace(
         LocalizationConfig(),
+        stored_map_features=options.stored_map_features,
         two_stage=options.two_stage,
         covisibility_filter=options.covisibility_filter,
         map_view=options.map_view,
@@ -484,6 +486,7 @@ def format_table(report: dict) -> str:
                if o.get("model_dir") else "")
             + (f", heading sweep {o['heading_sweep']}" if o.get("heading_sweep") is not None else "")
             + (", polished with the bundled model" if o.get("polish") else "")
+            + (", stored map features" if o.get("stored_map_features") else "")
         ),
         "",
         "Recall@K (< 5 m)   " + "  ".join(f"K={k:<4}" for k in RECALL_KS),
@@ -649,9 +652,13 @@ def evaluate_command(
         int | None, help_text="--refine render: headings of the NMI sweep for starts when the panorama stage fails "
                               "(default 24; 0: the candidates' voted window headings)."
     ) = None,
+    stored_map_features: _opt(
+        bool, "--stored-map-features", help_text="Stage 1 against the map database's stored per-face features "
+                                                 "(no feature extraction on the windows per query)."
+    ) = False,
     polish: _opt(
-        bool, "--polish", help_text="--refine render: polish the pose with render-to-query matched by the bundled "
-                                    "model (kept only when it converges within 2 m / 3 deg of the pose)."
+        bool, "--polish", help_text="Polish the pose with render-to-query matched by the bundled model (kept only "
+                                    "when it converges within 2 m / 3 deg of the pose)."
     ) = False,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
@@ -684,6 +691,7 @@ def evaluate_command(
         render_model=render_model,
         heading_sweep=heading_sweep,
         polish=polish,
+        stored_map_features=stored_map_features,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

@@ -296,21 +296,17 @@ def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = Non
                      polish_matcher: FeatureBackend | None = None) -> Relocalizer:
     """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
     query after the panorama stage, and from the candidates when that stage fails; ``render_matcher`` matches
-    its renders, default the backend; ``polish_matcher``, if given, polishes its pose: PolishRefiner), with
-    "dense" the NMI refiner as the last step."""
+    its renders, default the backend), with "dense" the NMI refiner as the last step; ``polish_matcher``, if
+    given, polishes the pose first (PolishRefiner; with any choice)."""
     if refine not in REFINERS:
         raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
-    if polish_matcher is not None and "render" not in refine:
-        raise LidarRelocError("a polish step follows render-to-query: use refine 'render' or 'render+dense'",
-                              source="refine")
-    dense = None
-    if "dense" in refine:
-        dense = DenseNMIRefiner(db.projector(), dense_config)
+    dense = DenseNMIRefiner(db.projector(), dense_config) if "dense" in refine else None
+    polish = None
+    if polish_matcher is not None:
+        polish = PolishRefiner(db.projector(), db, polish_matcher, render_config, config)
+    steps = [step for step in (polish, dense) if step is not None]
+    final = None if not steps else steps[0] if len(steps) == 1 else ChainedRefiner(steps)
     if "render" in refine:
-        final = dense
-        if polish_matcher is not None:
-            polish = PolishRefiner(db.projector(), db, polish_matcher, render_config, config)
-            final = polish if dense is None else ChainedRefiner([polish, dense])
         return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=final,
                                         render_config=render_config, render_matcher=render_matcher)
-    return Relocalizer(db, backend, config, retrieval_config, refiner=dense)
+    return Relocalizer(db, backend, config, retrieval_config, refiner=final)

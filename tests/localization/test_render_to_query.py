@@ -145,8 +145,6 @@ def test_make_refiner_names():
     with pytest.raises(LidarRelocError, match="unknown refiner"):
         make_refiner("magic", None, OpenCVBackend("sift"))
     assert make_refiner("none", None, OpenCVBackend("sift")) is None
-    with pytest.raises(LidarRelocError, match="polish"):
-        make_relocalizer("dense", None, OpenCVBackend("sift"), polish_matcher=OpenCVBackend("sift"))
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +209,20 @@ def test_render_to_query_can_match_with_its_own_backend(street_db):
     # Render-to-query extracts the query once and each round's render: at least 2 images.
     assert render_matcher.extracted >= 2 and panorama_matcher.extracted >= 2
     assert relocalizer.render_refiner.matcher is render_matcher
+
+
+def test_polish_follows_the_panorama_stage_too(street_db):
+    """make_relocalizer("none", polish_matcher=...): the plain Relocalizer with the polish as its refiner; on
+    a render of the map the polished pose is as good as the panorama stage's."""
+    truth = make_pose(R_MAP_CAMERA, np.array([1.0, 0.6, 1.6]))
+    image = street_db.projector().render_perspective(truth, CAMERA).image
+    render = RenderToQueryConfig(rounds=2, working_scale=1.0, max_keypoints=1024, two_stage=False)
+    relocalizer = make_relocalizer("none", street_db, OpenCVBackend("sift"), render_config=render,
+                                   polish_matcher=OpenCVBackend("sift"))
+    assert isinstance(relocalizer.refiner, PolishRefiner)
+    result = relocalizer.relocalize(image, CAMERA)
+    assert result.localized and "refine" in result.timings_ms
+    assert pose_error(result.T_map_camera, truth)[0] < 0.1
 
 
 def test_convergence_needs_two_passing_rounds_that_agree():
