@@ -1,6 +1,7 @@
 """The cross-modal levers, one at a time, on kitti-odom04: precision at the true pose and RR after PnP.
 
     python3 tests/benchmarks/bench_levers.py [--frames 1:51:2] [--levers baseline,ws07,...] [--backend xfeat]
+        [--model-dir DIR]
 
 Map: the even scans 0..50 (MapBuildConfig defaults: per-ring normalization, static filter, 5 cm voxels),
 rendered by MapProjector (ProjectionConfig defaults: soft z-buffer, CLAHE). Queries: camera 2 of the given
@@ -149,7 +150,7 @@ def precision_at_truth(backend, projector, camera, truth, gray, lever: Lever, co
     return len(matches), int(ok.sum()), correct
 
 
-def run(frames: list[int], lever_names: list[str], backend_name: str) -> dict:
+def run(frames: list[int], lever_names: list[str], backend_name: str, model_dir: Path | None = None) -> dict:
     sequence = KittiSequence(DATA)
     tic = time.perf_counter()
     cloud, _ = sequence.build_map(range(0, 51, 2), MapBuildConfig())
@@ -157,7 +158,7 @@ def run(frames: list[int], lever_names: list[str], backend_name: str) -> dict:
     _ = projector.point_tree  # built once, outside the timed refinements
     camera = sequence.camera_intrinsics(2)
     points = _Points(cloud.xyz, np.ones(len(cloud), np.int32))
-    backend = get_backend(backend_name)
+    backend = get_backend(backend_name, model_dir=model_dir)
     config = replace(LocalizationConfig(), covisibility_filter=False)
     print(f"map: {len(cloud)} points in {time.perf_counter() - tic:.1f} s", file=sys.stderr)
     images = {i: cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR) for i in frames}
@@ -222,7 +223,8 @@ def run(frames: list[int], lever_names: list[str], backend_name: str) -> dict:
         print(f"== {name:22s} precision {row['precision']:.3f} ({row['correct']}/{row['lifted']})  "
               f"RR {row['rr']}  median err {row['median_error_m']} m  {row['median_seconds']} s", file=sys.stderr,
               flush=True)
-    return {"benchmark": "levers", "frames": frames, "backend": backend_name, "rows": rows}
+    return {"benchmark": "levers", "frames": frames, "backend": backend_name,
+            "model_dir": None if model_dir is None else str(model_dir), "rows": rows}
 
 
 def format_table(report: dict) -> str:
@@ -240,6 +242,8 @@ def main() -> None:
     parser.add_argument("--frames", default="1:51:10")
     parser.add_argument("--levers", default="baseline,ws07,blend,ws07_blend,r2q,ws07_blend_r2q,ws07_blend_r2q_dense")
     parser.add_argument("--backend", default="xfeat")
+    parser.add_argument("--model-dir", type=Path, default=None,
+                        help="the backend's model folder (e.g. from train-features); default: bundled")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if not DATA.is_dir():
@@ -248,7 +252,7 @@ def main() -> None:
     unknown = [n for n in args.levers.split(",") if n not in LEVERS]
     if unknown:
         parser.error(f"unknown levers {unknown}; known: {', '.join(LEVERS)}")
-    report = run(list(parse_frames(args.frames)), args.levers.split(","), args.backend)
+    report = run(list(parse_frames(args.frames)), args.levers.split(","), args.backend, args.model_dir)
     print(format_table(report), file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
