@@ -356,7 +356,9 @@ class AdaptationConfig:
     # Trainable copy of the descriptor path: "block3" (block3, block4, block5 and the fusion block: the
     # 1/8-resolution part of the backbone) or "fusion" (the fusion block only: cheaper, less capacity).
     branch: str = "block3"
-    iterations: int = 300
+    # kitti-odom04 (shifted crops, 10 m prior, panorama stage): 300 -> RR(0.5m/1deg) 0.60, 1000 -> 0.64,
+    # 2500 -> 0.88; ~0.13 s per iteration on one core (2500: ~5 min).
+    iterations: int = 2500
     learning_rate: float = 1e-4
     # Pairs are made at these fractions of the camera's resolution (the matcher meets both: the cross-modal
     # benchmark matches at 1.0, render-to-query at 0.7); each iteration draws one pair and one crop.
