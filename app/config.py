@@ -126,7 +126,7 @@ class LocalizationConfig:
     # A pose prior bounds the answer, not only retrieval: a pose farther than radius_m + this from the prior's
     # position (or facing outside its heading tolerance + prior_margin_deg) is not localized (outside_prior).
     # kitti-odom04, adapted XFeat, 10 m prior: the 3 wrong poses lay 10.1-10.5 m from the prior's centre,
-    # the 12 right ones <= 9.2 m. None disables the check.
+    # the 12 right ones <= 8.6 m. None disables the check.
     prior_margin_m: float | None = 0.0
     prior_margin_deg: float = 0.0
 
@@ -339,7 +339,7 @@ class RenderToQueryConfig:
     # Polish (make_relocalizer's polish_matcher): render-to-query once more from the accepted pose with another
     # backend; its pose replaces the accepted one only when it localizes, converges and moves it less than this
     # (a refinement, not a relocalization). kitti-odom04, adapted XFeat: its right poses were within 1.8 m /
-    # 1.8 deg of the truth; the bundled polish moved one by 1.2 m onto the truth and turned another by 4.5 deg
+    # 3.2 deg of the truth; the bundled polish moved one by 1.2 m onto the truth and turned another by 4.5 deg
     # away from it.
     polish_max_move_m: float = 2.0
     polish_max_move_deg: float = 3.0

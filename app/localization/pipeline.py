@@ -45,6 +45,7 @@ from app.localization.views import (
     view_consistency,
 )
 from app.retrieval.retriever import covered_elevation_band, query_elevations_deg
+from app.retrieval.selection import windows_in_prior
 from app.retrieval.windows import camera_elevation_band_deg
 
 MAP_VIEWS = ("panorama", "render")
@@ -179,9 +180,9 @@ def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray
         return False
     if prior.heading_deg is None:
         return True
-    heading = float(headings_about_up_deg(T[:3, 2], up))
-    difference = (heading - float(prior.heading_deg) + 180.0) % 360.0 - 180.0
-    return abs(difference) <= prior.heading_tolerance_deg + margin_deg
+    heading = headings_about_up_deg(T[:3, 2], up).reshape(1)
+    widened = replace(prior, heading_tolerance_deg=prior.heading_tolerance_deg + margin_deg)
+    return bool(windows_in_prior(heading, widened)[0])  # the test retrieval applies to its windows
 
 
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
@@ -308,6 +309,7 @@ class Relocalizer:
                                   source="LocalizationConfig.map_view")
         self.retriever = Retriever(db, backend, retrieval_config)
         self.refiner = refiner
+        self.up = map_up_direction(db.panorama_poses)  # headings of poses against a prior's heading
 
     def _view(self, query, window_columns) -> MapView:
         upsample = self.config.stage1_upsample
@@ -341,8 +343,7 @@ class Relocalizer:
         (pose_within_prior with the config's margins; no prior or prior_margin_m None: unchanged)."""
         if prior is None or not result.localized or self.config.prior_margin_m is None:
             return result
-        up = map_up_direction(self.db.panorama_poses)
-        if pose_within_prior(result.T_map_camera, prior, up, self.config.prior_margin_m,
+        if pose_within_prior(result.T_map_camera, prior, self.up, self.config.prior_margin_m,
                              self.config.prior_margin_deg):
             return result
         return replace(result, status=Status.not_localized, reason=Reason.outside_prior, T_map_camera=None,

@@ -221,8 +221,8 @@ class RenderToQueryRelocalizer(Relocalizer):
 
     ``render_matcher``: the backend of step 2 (default: the panorama stage's matcher). With a per-map adapted
     model (train-features) for retrieval and the panorama stage, the bundled XFeat here makes step 2 an
-    independent check: on kitti-odom04 (10 m prior) the adapted model in both stages localized 20 queries,
-    6 of them wrong; the bundled model in step 2 localized 14, none wrong.
+    independent check: on kitti-odom04 (10 m prior) the first adapted model (aligned training crops) in both
+    stages localized 20 queries, 6 of them wrong; the bundled model in step 2 localized 14, none wrong.
     """
 
     def __init__(self, db, backend=None, config: LocalizationConfig | None = None, retrieval_config=None,
