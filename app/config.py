@@ -68,6 +68,9 @@ class LocalizationConfig:
     # matcher's entry in STAGE1_UPSAMPLE_BY_BACKEND (1 for the others).
     stage1_upsample: float | None = None
     crop_max_keypoints: int = 1024  # stage 2, per crop
+    # Matches scored below this are dropped in both stages (None: all the matcher returns; LighterGlue's own
+    # threshold is 0.1). See tests/benchmarks/bench_crossmodal.py's precision-by-score table.
+    min_match_score: float | None = None
     # Stage 1 matches only query keypoints within the elevations the map covers, widened by this margin.
     query_elevation_margin_deg: float = 3.0
     # Which map image the query is matched against: "panorama" (the retrieved HEC window) or "render"

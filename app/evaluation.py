@@ -82,6 +82,7 @@ class EvaluationOptions:
     stage1_upsample: float | None = None
     max_keypoints: int | None = None
     ransac_threshold_deg: float | None = None
+    min_match_score: float | None = None  # LocalizationConfig.min_match_score
     stored_map_features: bool = False  # LocalizationConfig.stored_map_features
     # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
     # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
@@ -352,7 +353,8 @@ def evaluate_kitti(
 
 
 def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
-    knobs = {name: getattr(options, name) for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg")
+    knobs = {name: getattr(options, name) for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg",
+                                                       "min_match_score")
              if getattr(options, name) is not None}
     return replace(
         LocalizationConfig(),
@@ -480,7 +482,8 @@ def format_table(report: dict) -> str:
             f"{o['equalization']}, heading vote {o.get('heading_vote')}, clustering {o['clustering']}, two-stage "
             f"{o['two_stage']}, covisibility filter {o['covisibility_filter']}, map view {o.get('map_view')}, "
             f"refine {o.get('refine')}"
-            + "".join(f", {name} {o[name]}" for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg")
+            + "".join(f", {name} {o[name]}" for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg",
+                                                           "min_match_score")
                       if o.get(name) is not None)
             + (f", model {o['model_dir']} (renders matched with the {o.get('render_model', 'model')} model)"
                if o.get("model_dir") else "")
@@ -638,6 +641,9 @@ def evaluate_command(
     ransac_threshold_deg: _opt(
         float | None, help_text="PnP RANSAC inlier threshold as an angle (default 0.5)."
     ) = None,
+    min_match_score: _opt(
+        float | None, help_text="Drop fine-stage matches scored below this (default: keep all the matcher returns)."
+    ) = None,
     cache_dir: _opt(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
@@ -687,6 +693,7 @@ def evaluate_command(
         stage1_upsample=stage1_upsample,
         max_keypoints=max_keypoints,
         ransac_threshold_deg=ransac_threshold_deg,
+        min_match_score=min_match_score,
         model_dir=model_dir,
         render_model=render_model,
         heading_sweep=heading_sweep,

@@ -152,10 +152,14 @@ def largest_cluster(positions: np.ndarray, eps: float, min_samples: int) -> np.n
 
 
 def match_features(backend: FeatureBackend, features_a: Features, image_a: np.ndarray, features_b: Features,
-                   image_b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xy_a (M, 2), xy_b (M, 2), scores (M,)) of the backend's matches between two images' features."""
+                   image_b: np.ndarray, min_score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xy_a (M, 2), xy_b (M, 2), scores (M,)) of the backend's matches between two images' features, those
+    scored below ``min_score`` dropped (None: all the backend returns)."""
     pairs, scores = backend.match(features_a, (image_a.shape[1], image_a.shape[0]), features_b,
                                   (image_b.shape[1], image_b.shape[0]))
+    if min_score is not None and len(pairs):
+        keep = np.asarray(scores) >= min_score
+        pairs, scores = pairs[keep], np.asarray(scores)[keep]
     if len(pairs) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,), np.float32)
     return (features_a.keypoints[pairs[:, 0]].astype(np.float64), features_b.keypoints[pairs[:, 1]].astype(np.float64),
@@ -187,7 +191,8 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     view_features = view.features
     if view_features is None:
         view_features = backend.extract(view.working, config.max_keypoints)
-    q_work, m_work, scores = match_features(backend, query_features, query.working, view_features, view.working)
+    q_work, m_work, scores = match_features(backend, query_features, query.working, view_features, view.working,
+                                        config.min_match_score)
     q_scale, m_scale = query.scale_xy, view.scale_xy
     stage1 = Matches(working_to_full(q_work, q_scale), working_to_full(m_work, m_scale), scores,
                      np.ones(len(scores), np.int8))
@@ -211,7 +216,7 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     view_crop = make_crop(view.full, view_box, zoom * m_scale.mean())
     q_crop, m_crop, crop_scores = match_features(
         backend, backend.extract(query_crop.image, config.crop_max_keypoints), query_crop.image,
-        backend.extract(view_crop.image, config.crop_max_keypoints), view_crop.image,
+        backend.extract(view_crop.image, config.crop_max_keypoints), view_crop.image, config.min_match_score,
     )
     stage2 = Matches(query_crop.to_full(q_crop), view_crop.to_full(m_crop), crop_scores,
                      np.full(len(crop_scores), 2, np.int8))

@@ -1,7 +1,7 @@
 """Cross-modal matching quality: KITTI camera images against LiDAR intensity renders at the true pose.
 
     python3 tests/benchmarks/bench_crossmodal.py [--backends xfeat,aliked,sift,orb] [--max-keypoints 2048]
-        [--model-dir DIR] [--queries 1,11,21,31,41]
+        [--model-dir DIR] [--queries 1,11,21,31,41] [--min-match-score S]
 
 Map: the even scans 0..50 of ../shared/data/kitti-odom04 (MapBuildConfig defaults). Queries: camera 2 of odd
 frames 1, 11, 21, 31, 41 (camera_to_gray: grayscale + CLAHE). Each query is matched against the perspective
@@ -11,7 +11,9 @@ lands within 4 px of the camera keypoint; render keypoints on empty pixels count
 same test with the camera keypoints shifted by 20-60 px (what random matches score). This is the yardstick of
 the cross-modal pipeline (see shared/notes/crossmodal-evidence.md). ``--model-dir DIR`` adds XFeat loaded from
 that model folder (e.g. written by ``lidar-reloc train-features``), reported as ``xfeat_adapted``, on the same
-renders. Prints one JSON object on its last line.
+renders. ``--min-match-score S`` keeps only matches the matcher scores at least S (the pipeline's
+LocalizationConfig.min_match_score); every backend's entry also has ``by_score``: matches, correct and
+precision among the matches scored at least 0.1, 0.2, 0.3 and 0.5. Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from app.projection.panorama import MapProjector
 DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
 QUERIES = (1, 11, 21, 31, 41)
 CORRECT_PX = 4.0
+SCORE_LEVELS = (0.1, 0.2, 0.3, 0.5)
 
 
 def project(points_map: np.ndarray, T_map_camera: np.ndarray, camera) -> np.ndarray:
@@ -54,6 +57,15 @@ def render_points(render, keypoints: np.ndarray) -> np.ndarray:
     col = np.clip(np.rint(keypoints[:, 0]).astype(int), 0, width - 1)
     row = np.clip(np.rint(keypoints[:, 1]).astype(int), 0, height - 1)
     return render.point_index[row, col]
+
+
+def correct_mask(query_kp, render_kp, pairs, render, projector, pose, camera) -> np.ndarray:
+    """Per match: does the render keypoint's map point project within CORRECT_PX of the camera keypoint."""
+    if len(pairs) == 0:
+        return np.zeros(0, bool)
+    points = projector.points_xyz(render_points(render, render_kp[pairs[:, 1]]))
+    predicted = project(points, pose, camera)
+    return np.linalg.norm(predicted - query_kp[pairs[:, 0]].astype(np.float64), axis=1) < CORRECT_PX
 
 
 def score_matches(query_kp, render_kp, pairs, render, projector, pose, camera, rng) -> tuple[int, int, int]:
@@ -75,6 +87,8 @@ def main() -> None:
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--model-dir", type=Path, default=None, help="also run XFeat from this model folder")
     parser.add_argument("--queries", default=",".join(map(str, QUERIES)), help="comma-separated query frames")
+    parser.add_argument("--min-match-score", type=float, default=None,
+                        help="drop matches scored below this (default: all the matcher returns)")
     args = parser.parse_args()
     queries = [int(q) for q in args.queries.split(",")]
     if not DATA.is_dir():
@@ -93,6 +107,7 @@ def main() -> None:
         query = camera_to_gray(cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR))
         views.append((i, pose, query, projector.render_perspective(pose, camera)))
     out: dict = {"benchmark": "crossmodal", "queries": queries, "max_keypoints": args.max_keypoints,
+                 "min_match_score": args.min_match_score,
                  "map_points": len(cloud), "map_and_render_s": round(t_map, 1)}
     names = args.backends.split(",")
     if args.model_dir is not None:
@@ -107,11 +122,16 @@ def main() -> None:
             continue
         rng = np.random.default_rng(0)
         t1 = time.perf_counter()
-        per_query, totals = [], np.zeros(3, int)
+        per_query, totals, all_scores, all_correct = [], np.zeros(3, int), [], []
         for i, pose, query, render in views:
             fq = backend.extract(query, args.max_keypoints)
             fr = backend.extract(render.image, args.max_keypoints)
-            pairs, _ = backend.match(fq, size, fr, size)
+            pairs, scores = backend.match(fq, size, fr, size)
+            scores = np.asarray(scores, np.float64)
+            if args.min_match_score is not None:
+                pairs, scores = pairs[scores >= args.min_match_score], scores[scores >= args.min_match_score]
+            all_scores.append(scores)
+            all_correct.append(correct_mask(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera))
             counts = score_matches(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera, rng)
             totals += counts
             per_query.append({"frame": i, "keypoints": [len(fq), len(fr)], "matches": counts[0],
@@ -121,6 +141,13 @@ def main() -> None:
                      "precision": round(correct / matches, 4) if matches else 0.0,
                      "chance_precision": round(chance / matches, 4) if matches else 0.0,
                      "seconds": round(time.perf_counter() - t1, 1), "per_query": per_query}
+        scores, correct_all = np.concatenate(all_scores), np.concatenate(all_correct)
+        out[name]["by_score"] = {
+            str(level): {"matches": int((scores >= level).sum()), "correct": int(correct_all[scores >= level].sum()),
+                         "precision": round(float(correct_all[scores >= level].mean()), 4)
+                         if (scores >= level).any() else 0.0}
+            for level in SCORE_LEVELS
+        }
         print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)
     out["total_s"] = round(time.perf_counter() - t0, 1)
     print(json.dumps(out))

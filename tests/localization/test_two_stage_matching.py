@@ -124,3 +124,17 @@ def test_deduplicate_keeps_the_better_of_close_matches():
     kept = deduplicate(matches, np.ones(2), np.ones(2), radius_px=2.0)
     # 0 and 1 agree on both sides (1 scores higher); 3 shares the query pixel but not the map pixel.
     assert sorted(kept.scores.tolist()) == pytest.approx([0.7, 0.8, 0.9])
+
+
+def test_min_match_score_drops_the_low_scored_matches_of_both_stages(pair):
+    query, view = pair
+    config = LocalizationConfig(max_keypoints=300)
+    every = two_stage_match(OpenCVBackend("sift"), query, view, config)
+    cut = float(np.median(every.scores))
+    kept = two_stage_match(OpenCVBackend("sift"), query, view, replace(config, min_match_score=cut))
+    assert len(kept) > 0 and kept.scores.min() >= cut
+    assert len(kept) < len(every)
+    for stage in (1, 2):  # the filter applies to both stages, and what it keeps is still right
+        assert (kept.stage == stage).any()
+        errors = np.linalg.norm(query_to_map(kept.query_xy[kept.stage == stage]) - kept.map_xy[kept.stage == stage], axis=1)
+        assert np.median(errors) < 0.5
