@@ -147,6 +147,7 @@ class _LearnedBackend:
         self, model_dir: Path | None = None, threads: int | None = None, adaptive_matching: bool = True
     ) -> None:
         model_dir = Path(model_dir) if model_dir is not None else MODELS_DIR
+        self.model_dir = model_dir  # which model folder this backend runs (the bundled one or an adapted one)
         threads = threads or default_threads()
         extractor, folder = self.files
         self._extractor = create_session(str(model_file(model_dir, extractor, self.name)), threads)

@@ -176,6 +176,38 @@ def _face_features(
     return out
 
 
+class _FeatureArrays:
+    """Per-face features appended panorama by panorama, then concatenated with their offsets."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, list[np.ndarray]] = {name: [] for name in _FEATURE_ARRAYS}
+        self.counts: list[int] = []
+
+    def add(self, faces: list[tuple[Features, np.ndarray]]) -> None:
+        for features, ids in faces:
+            self.parts["keypoints"].append(features.keypoints.astype(np.float32))
+            self.parts["scores"].append(features.scores.astype(np.float32))
+            self.parts["descriptors"].append(features.descriptors)
+            self.parts["point_ids"].append(ids.astype(np.int64))
+            self.counts.append(len(features))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        arrays = {name: np.concatenate(parts) for name, parts in self.parts.items()}
+        arrays["offsets"] = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+        return arrays
+
+
+def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseConfig) -> WindowIndex:
+    """The window index of the nominal camera over the map's stored features."""
+    keypoints = map_keypoints_from_arrays(
+        arrays["keypoints"], arrays["descriptors"], arrays["offsets"], config.projection.face_px,
+        config.projection.hec,
+    )
+    encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
+    geometry = nominal_geometry(config.projection.face_px, config.projection.hec, config.retrieval)
+    return build_window_index(keypoints, geometry, encoder, config.retrieval.pca_dim)
+
+
 class _Staging:
     """Accumulates the per-panorama results while the panoramas are written one by one."""
 
@@ -186,8 +218,7 @@ class _Staging:
         self.bins = np.arange(-90.0, 90.0 + ELEVATION_BIN_DEG, ELEVATION_BIN_DEG)
         self.pixels_per_bin = np.histogram(self.elevation, self.bins)[0].astype(np.float64)
         self.valid_per_bin = np.zeros(len(self.bins) - 1, np.float64)
-        self.features: dict[str, list[np.ndarray]] = {name: [] for name in _FEATURE_ARRAYS}
-        self.counts: list[int] = []
+        self.features = _FeatureArrays()
         (root / "panoramas").mkdir(parents=True)
 
     def add(
@@ -197,20 +228,13 @@ class _Staging:
         visible = np.unique(point_index[point_index >= 0])
         self.covisibility[visible] += 1
         self.valid_per_bin += np.histogram(self.elevation[point_index >= 0], self.bins)[0]
-        for features, ids in faces:
-            self.features["keypoints"].append(features.keypoints.astype(np.float32))
-            self.features["scores"].append(features.scores.astype(np.float32))
-            self.features["descriptors"].append(features.descriptors)
-            self.features["point_ids"].append(ids.astype(np.int64))
-            self.counts.append(len(features))
+        self.features.add(faces)
 
     def feature_arrays(self) -> dict[str, np.ndarray]:
-        arrays = {name: np.concatenate(parts) for name, parts in self.features.items()}
-        arrays["offsets"] = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
-        return arrays
+        return self.features.arrays()
 
     def coverage(self) -> tuple[np.ndarray, np.ndarray]:
-        n_panoramas = max(1, len(self.counts) // N_FACES)
+        n_panoramas = max(1, len(self.features.counts) // N_FACES)
         with np.errstate(invalid="ignore", divide="ignore"):
             fraction = np.where(
                 self.pixels_per_bin > 0, self.valid_per_bin / (self.pixels_per_bin * n_panoramas), 0.0
@@ -270,16 +294,7 @@ def build_map_database(
         if len(arrays["keypoints"]) == 0:
             raise MapDatabaseError("no feature of any panorama lifts to a map point", source=cloud.source)
         report("retrieval_index", 0.0)
-        keypoints = map_keypoints_from_arrays(
-            arrays["keypoints"],
-            arrays["descriptors"],
-            arrays["offsets"],
-            config.projection.face_px,
-            config.projection.hec,
-        )
-        encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
-        geometry = nominal_geometry(config.projection.face_px, config.projection.hec, config.retrieval)
-        index = build_window_index(keypoints, geometry, encoder, config.retrieval.pca_dim)
+        index = _build_retrieval_index(arrays, config)
         report("retrieval_index", 1.0)
         report("writing", 0.0)
         _write_arrays(staging_dir, cloud, staging, arrays, poses, index)
@@ -310,7 +325,13 @@ def _write_arrays(
 
 
 def _manifest(
-    root: Path, config: MapDatabaseConfig, backend: FeatureBackend, cloud: PointCloud, poses, arrays
+    root: Path,
+    config: MapDatabaseConfig,
+    backend: FeatureBackend,
+    cloud: PointCloud,
+    poses,
+    arrays,
+    feature_model: dict | None = None,
 ) -> dict:
     files = {}
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
@@ -329,7 +350,88 @@ def _manifest(
         "extent": {"min": xyz.min(axis=0).tolist(), "max": xyz.max(axis=0).tolist()},
         "source": cloud.source,
         "files": files,
+        **({"feature_model": feature_model} if feature_model else {}),
     }
+
+
+# ---- re-extraction with another model ---------------------------------------------------------------------
+MODELS_DIR = "models"
+
+
+def _link_or_copy(source: Path, target: Path) -> None:
+    """Hard link (map files are written once and never changed in place, so sharing the inode is safe)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copy2(source, target)
+
+
+def refeature_map_database(
+    database: MapDatabase,
+    out_dir: Path,
+    backend: FeatureBackend,
+    model_dir: Path | None = None,
+    progress: Progress | None = None,
+) -> MapDatabase:
+    """A new map database at ``out_dir`` (must not exist) with the same points and panoramas as ``database``
+    and every feature and the retrieval index recomputed with ``backend``.
+
+    ``model_dir``: the backend's model folder (e.g. from train-features), copied into the new database under
+    ``models/<first 12 hex of its manifest's SHA-256>/`` and named by the manifest's ``feature_model``, so the
+    database carries the model it was built with (a content-named folder: a later model never reuses the
+    path of an earlier one, whose sessions a process may still cache). Written atomically like
+    build_map_database."""
+    from app.features.runtime import MANIFEST_NAME
+
+    out_dir = Path(out_dir)
+    report = progress or (lambda stage, fraction: None)
+    if out_dir.exists():
+        raise MapDatabaseError("already exists", source=str(out_dir))
+    config = database.config
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging_dir = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
+    staging_dir.mkdir()
+    try:
+        for name in ("points/xyz.npy", "points/intensity.npy", "points/covisibility.npy", "panoramas/poses.npy",
+                     "panoramas/coverage.npz"):
+            _link_or_copy(database.root / name, staging_dir / name)
+        features = _FeatureArrays()
+        for k in range(database.n_panoramas):
+            name = f"panoramas/{k:06d}.npz"
+            _link_or_copy(database.root / name, staging_dir / name)
+            features.add(
+                _face_features(backend, database.panorama_image(k), database.panorama_point_index(k), config)
+            )
+            report("panoramas", (k + 1) / database.n_panoramas)
+        arrays = features.arrays()
+        if len(arrays["keypoints"]) == 0:
+            raise MapDatabaseError("no feature of any panorama lifts to a map point", source=str(database.root))
+        report("retrieval_index", 0.0)
+        index = _build_retrieval_index(arrays, config)
+        report("retrieval_index", 1.0)
+        report("writing", 0.0)
+        (staging_dir / "features").mkdir()
+        for name, array in arrays.items():
+            np.save(staging_dir / "features" / f"{name}.npy", array)
+        save_window_index(index, staging_dir / "retrieval")
+        feature_model = None
+        if model_dir is not None:
+            model_dir = Path(model_dir)
+            model_sha = file_sha256(model_dir / MANIFEST_NAME)
+            relative = f"{MODELS_DIR}/{model_sha[:12]}"
+            shutil.copytree(model_dir, staging_dir / relative)
+            feature_model = {"path": relative, "manifest_sha256": model_sha}
+        cloud = PointCloud(np.asarray(database.points_xyz), np.asarray(database.points_intensity),
+                           source=str(database.manifest.get("source", database.root)))
+        manifest = _manifest(staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model)
+        (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        _publish(staging_dir, out_dir, overwrite=False)
+    except BaseException:
+        shutil.rmtree(staging_dir, ignore_errors=True)
+        raise
+    report("done", 1.0)
+    return MapDatabase.load(out_dir, verify=False)
 
 
 # ---- load -------------------------------------------------------------------------------------------------
@@ -431,6 +533,12 @@ class MapDatabase:
     @property
     def backend_name(self) -> str:
         return str(self.manifest["backend"])
+
+    @property
+    def feature_model_dir(self) -> Path | None:
+        """The model folder the features were extracted with, when it is not the bundled one."""
+        entry = self.manifest.get("feature_model")
+        return None if not entry else self.root / str(entry["path"])
 
     def _check_panorama(self, k: int) -> int:
         if not 0 <= int(k) < self.n_panoramas:

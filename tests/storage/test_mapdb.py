@@ -214,3 +214,49 @@ def test_bad_inputs_are_typed_errors(tmp_path, cloud):
     with pytest.raises(TrajectoryError):
         build_map_database(cloud, bad, tmp_path / "b", CONFIG, backend=OpenCVBackend("sift"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_new_model(built, tmp_path):
+    from app.features.runtime import MANIFEST_NAME
+    from app.storage.mapdb import refeature_map_database
+
+    db, root, _ = built
+    model_dir = tmp_path / "model"  # any folder with a manifest stands for the backend's model here
+    model_dir.mkdir()
+    (model_dir / MANIFEST_NAME).write_text('{"format": 1, "note": "stand-in model folder"}')
+    (model_dir / "weights.bin").write_bytes(b"\x01" * 100)
+    stages = []
+    new = refeature_map_database(db, tmp_path / "db", OpenCVBackend("orb"), model_dir,
+                                 progress=lambda s, f: stages.append(s))
+    assert new.backend_name == "orb" and db.backend_name == "sift"
+    assert new.n_panoramas == db.n_panoramas
+    np.testing.assert_array_equal(new.points_xyz, db.points_xyz)
+    np.testing.assert_array_equal(new.covisibility, db.covisibility)
+    np.testing.assert_array_equal(new.panorama_poses, db.panorama_poses)
+    for k in range(db.n_panoramas):
+        np.testing.assert_array_equal(new.panorama_image(k), db.panorama_image(k))
+    # ORB descriptors (32 bytes) replace SIFT's (128 floats), and they still lift to the points under them.
+    features, ids = new.face_features(0, 0)
+    assert features.descriptors.shape[1] == 32 and len(features) > 20
+    assert new.retrieval_index is not None and {"panoramas", "retrieval_index", "done"} <= set(stages)
+    assert new.feature_model_dir.name == new.manifest["feature_model"]["manifest_sha256"][:12]
+    assert (new.feature_model_dir / "weights.bin").read_bytes() == b"\x01" * 100
+    assert "models/" + new.feature_model_dir.name + "/weights.bin" in new.manifest["files"]
+    MapDatabase.load(tmp_path / "db", verify=True)  # every file, the model's included, matches the manifest
+    assert db.feature_model_dir is None
+    with pytest.raises(MapDatabaseError, match="already exists"):
+        refeature_map_database(db, tmp_path / "db", OpenCVBackend("orb"))
+
+
+def test_a_failed_refeature_leaves_nothing(built, tmp_path):
+    from app.storage.mapdb import refeature_map_database
+
+    db, _, _ = built
+
+    def fail(stage, fraction):
+        if stage == "panoramas" and fraction > 0.5:
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        refeature_map_database(db, tmp_path / "db", OpenCVBackend("orb"), progress=fail)
+    assert list(tmp_path.iterdir()) == []

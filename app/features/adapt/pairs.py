@@ -59,25 +59,49 @@ def render_pair(camera_gray: np.ndarray, projector, T_map_camera: np.ndarray, ca
     return pair, render
 
 
+@dataclass(frozen=True)
+class CameraView:
+    """One training view: a camera image already preprocessed like the query path's camera_to_gray (H, W)
+    uint8 at the camera's full resolution, its pose in the map (T_map_camera) and its intrinsics."""
+
+    gray: np.ndarray
+    T_map_camera: np.ndarray
+    camera: PinholeCamera
+    frame: int = -1
+
+
+def view_pairs(views: Sequence[CameraView], projector, scales: Sequence[float],
+               log: Log | None = None) -> list[TrainingPair]:
+    """One pair per (view, scale): the view's image and the map rendered at the view's pose."""
+    pairs = [render_pair(view.gray, projector, view.T_map_camera, view.camera, view.frame, scale)[0]
+             for view in views for scale in scales]
+    if log is not None and pairs:
+        fractions = [p.valid_fraction for p in pairs]
+        log(f"pairs: {len(pairs)} ({len(views)} views x {len(scales)} scales), render coverage "
+            f"{np.median(fractions):.2f} (median)")
+    return pairs
+
+
+def kitti_views(sequence, frames: Sequence[int], camera_index: int,
+                camera_input: CameraInputConfig | None = None) -> list[CameraView]:
+    """The mapping frames' camera images (preprocessed) at their ground-truth camera poses."""
+    camera = sequence.camera_intrinsics(camera_index)
+    views = []
+    for frame in frames:
+        path = sequence.image_path(frame, camera_index)
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ImageError("cannot read the camera image", source=str(path))
+        gray = camera_to_gray(image, camera_input, source=str(path))
+        views.append(CameraView(gray, sequence.T_world_camera(frame, camera_index), camera, frame))
+    return views
+
+
 def kitti_pairs(sequence, frames: Sequence[int], camera_index: int, projector, scales: Sequence[float],
                 camera_input: CameraInputConfig | None = None, log: Log | None = None) -> list[TrainingPair]:
     """One pair per (mapping frame, scale): the frame's camera image (preprocessed like the query path's
     camera_to_gray) and the map rendered at the frame's ground-truth camera pose."""
-    camera = sequence.camera_intrinsics(camera_index)
-    pairs = []
-    for frame in frames:
-        image = cv2.imread(str(sequence.image_path(frame, camera_index)), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ImageError("cannot read the camera image", source=str(sequence.image_path(frame, camera_index)))
-        gray = camera_to_gray(image, camera_input, source=str(sequence.image_path(frame, camera_index)))
-        pose = sequence.T_world_camera(frame, camera_index)
-        for scale in scales:
-            pairs.append(render_pair(gray, projector, pose, camera, frame, scale)[0])
-    if log is not None:
-        fractions = [p.valid_fraction for p in pairs]
-        log(f"pairs: {len(pairs)} ({len(frames)} frames x {len(scales)} scales), render coverage "
-            f"{np.median(fractions):.2f} (median)")
-    return pairs
+    return view_pairs(kitti_views(sequence, frames, camera_index, camera_input), projector, scales, log)
 
 
 def reprojection_error_px(render, projector, T_map_camera: np.ndarray, camera: PinholeCamera) -> np.ndarray:

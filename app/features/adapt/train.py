@@ -12,9 +12,17 @@ import torch
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.errors import ModelError
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net, detection_map, losses_from_maps
-from app.features.adapt.pairs import TrainingPair, kitti_pairs, random_crop, shifted_into
+from app.features.adapt.pairs import (
+    CameraView,
+    TrainingPair,
+    kitti_views,
+    random_crop,
+    shifted_into,
+    view_pairs,
+)
 
 Log = Callable[[str], None]
+Progress = Callable[[float], None]  # fraction 0..1 of the training done; may raise to stop it
 
 
 def _check_config(config: AdaptationConfig) -> None:
@@ -68,9 +76,9 @@ def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, vali
 
 
 def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: AdaptationConfig,
-          log: Log = print) -> dict:
+          log: Log = print, progress: Progress | None = None) -> dict:
     """Fine-tune the model's branch on random crops of the pairs; returns the loss history (means per
-    ``log_every`` iterations) and the time taken."""
+    ``log_every`` iterations) and the time taken. ``progress`` is called after every iteration."""
     if not pairs:
         raise ModelError("no training pairs", source="train-features")
     _check_config(config)
@@ -81,6 +89,8 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
     history, window = [], []
     t0 = time.perf_counter()
     for iteration in range(1, config.iterations + 1):
+        if progress is not None:
+            progress((iteration - 1) / max(config.iterations, 1))
         pair = pairs[int(rng.integers(len(pairs)))]
         crops = random_crop(pair, config.crop_px, config.min_valid_fraction, rng, max_shift_frac=config.max_shift_frac)
         losses = train_step(model, *crops, config, rng)
@@ -100,32 +110,45 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
     return {"history": history, "train_s": round(time.perf_counter() - t0, 1)}
 
 
+def adapt_to_map(projector, views: Sequence[CameraView], out_dir: str | Path,
+                 config: AdaptationConfig | None = None, log: Log = print,
+                 progress: Progress | None = None) -> dict:
+    """Pairs of the views with the map's renders at their poses, fine-tuning, export to ``out_dir``; returns
+    the training report (also written into the folder's manifest). What the service's adaptation job runs."""
+    from app.features.adapt.export import export_adapted
+
+    config = config or AdaptationConfig()
+    _check_config(config)
+    torch.set_num_threads(config.threads)
+    t0 = time.perf_counter()
+    pairs = view_pairs(views, projector, config.scales, log)
+    pairs_s = time.perf_counter() - t0
+    model = AdaptedXFeat(bundled_xfeat_net(), config.branch)
+    log(f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
+        f"parameters) for {config.iterations} iterations")
+    result = train(model, pairs, config, log, progress)
+    report = {"views": len(views), "pairs": len(pairs), "pairs_s": round(pairs_s, 1), **result}
+    export_adapted(model, Path(out_dir), config, report, log)
+    return report
+
+
 def train_features(kitti_dir: str | Path, frames: Sequence[int], camera_index: int, out_dir: str | Path,
                    config: AdaptationConfig | None = None, log: Log = print) -> dict:
-    """``lidar-reloc train-features``: map of ``frames``' scans, pairs from their camera images, fine-tuning,
-    export to ``out_dir``; returns the report written into the folder's manifest."""
-    from app.features.adapt.export import export_adapted
+    """``lidar-reloc train-features``: map of ``frames``' scans, views from their camera images, then
+    adapt_to_map; returns the report written into the folder's manifest."""
     from app.io.kitti import KittiSequence
     from app.projection.panorama import MapProjector
 
     config = config or AdaptationConfig()
     _check_config(config)
-    torch.set_num_threads(config.threads)
     frames = list(frames)
     t0 = time.perf_counter()
     sequence = KittiSequence(kitti_dir)
     cloud, _ = sequence.build_map(frames, MapBuildConfig())
     projector = MapProjector(cloud, ProjectionConfig())
     log(f"map: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)")
-    t1 = time.perf_counter()
-    pairs = kitti_pairs(sequence, frames, camera_index, projector, config.scales, config.camera_input, log)
-    pairs_s = time.perf_counter() - t1
-    model = AdaptedXFeat(bundled_xfeat_net(), config.branch)
-    log(f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
-        f"parameters) for {config.iterations} iterations")
-    result = train(model, pairs, config, log)
-    report = {"sequence": str(kitti_dir), "frames": frames, "camera": camera_index, "pairs": len(pairs),
-              "pairs_s": round(pairs_s, 1), **result}
-    export_adapted(model, Path(out_dir), config, report, log)
+    views = kitti_views(sequence, frames, camera_index, config.camera_input)
+    report = {"sequence": str(kitti_dir), "frames": frames, "camera": camera_index,
+              **adapt_to_map(projector, views, out_dir, config, log)}
     log(f"done in {time.perf_counter() - t0:.0f} s")
     return report
