@@ -21,6 +21,8 @@ import httpx
 import numpy as np
 
 from app.api.models import (
+    AdaptationCreated,
+    AdaptationParamsIn,
     CameraIn,
     JobInfo,
     MapCreated,
@@ -128,6 +130,35 @@ class LidarRelocClient:
         }
         data = {"name": name, **({"params": json.dumps(params)} if params else {})}
         return MapCreated.model_validate(self._request("POST", "/v1/maps", files=files, data=data).json())
+
+    def adapt_map(
+        self,
+        map_id: str,
+        images: list[str | Path | bytes | np.ndarray],
+        poses: str | Path | bytes | np.ndarray,
+        camera: PinholeCamera | CameraIn | dict,
+        params: AdaptationParamsIn | dict | None = None,
+    ) -> AdaptationCreated:
+        """Start adapting a ready map's features to the mapping run's camera images (operator key).
+        images: paths, encoded PNG/JPEG bytes or 8-bit arrays (sent as PNG); poses: a TUM/KITTI file (path or
+        bytes) or an (N, 4, 4) array of T_map_camera, one per image in order."""
+        parts = []
+        for k, image in enumerate(images):
+            if isinstance(image, np.ndarray):
+                parts.append(("images", (f"{k:05d}.png", encode_png(image))))
+            else:
+                parts.append(("images", _file_part(image, f"{k:05d}.png")))
+        if isinstance(poses, np.ndarray):
+            rows = np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12)
+            poses = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
+        parts.append(("poses", _file_part(poses, "poses.txt")))
+        data = {"camera": _camera_json(camera)}
+        if isinstance(params, AdaptationParamsIn):
+            data["params"] = params.model_dump_json(exclude_none=True)
+        elif params:
+            data["params"] = json.dumps(params)  # checked by the service (422 naming the field)
+        response = self._request("POST", f"/v1/maps/{map_id}/adaptation", files=parts, data=data)
+        return AdaptationCreated.model_validate(response.json())
 
     def get_job(self, job_id: str) -> JobInfo:
         return JobInfo.model_validate(self._request("GET", f"/v1/jobs/{job_id}").json())

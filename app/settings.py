@@ -53,6 +53,15 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(40_000_000, gt=0, description="Largest query image (pixels, from header).")
     max_cloud_bytes: int = Field(2_000_000_000, gt=0, description="Largest point cloud upload (bytes).")
     max_trajectory_bytes: int = Field(50_000_000, gt=0, description="Largest trajectory upload (bytes).")
+    max_adaptation_images: int = Field(
+        1000,
+        ge=1,
+        le=1000,
+        description="Most camera images one adaptation upload may hold (the multipart parser takes 1000 files).",
+    )
+    max_adaptation_bytes: int = Field(
+        4_000_000_000, gt=0, description="Largest adaptation upload, all images and poses together (bytes)."
+    )
 
     @field_validator("backend")
     @classmethod

@@ -56,7 +56,10 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
     app.add_middleware(
         BodySizeLimit,
         limit_for=route_body_limits(
-            settings.max_image_bytes, settings.max_cloud_bytes, settings.max_trajectory_bytes
+            settings.max_image_bytes,
+            settings.max_cloud_bytes,
+            settings.max_trajectory_bytes,
+            settings.max_adaptation_bytes,
         ),
     )
     app.add_middleware(AuthMiddleware, keys=service.keys)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
 
+from app.api.limits import ADAPTATION_PATH
+
 
 class Role(str, Enum):
     robot = "robot"
@@ -104,11 +106,13 @@ OPEN_PATHS = frozenset(
 
 
 def required_role(method: str, path: str) -> Role | None:
-    """The one access policy: writes to maps need operator, everything else under /v1 needs robot;
-    health, readiness, metrics and the API docs are open."""
+    """The one access policy: writes to maps (upload, adaptation, delete) need operator, everything else
+    under /v1 needs robot; health, readiness, metrics and the API docs are open."""
     if path in OPEN_PATHS or not path.startswith("/v1/"):
         return None
-    if method == "DELETE" or (method == "POST" and path.rstrip("/") == "/v1/maps"):
+    if method == "DELETE" or (
+        method == "POST" and (path.rstrip("/") == "/v1/maps" or ADAPTATION_PATH.match(path))
+    ):
         return Role.operator
     return Role.robot
 

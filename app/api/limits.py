@@ -15,6 +15,7 @@ DEFAULT_BODY_LIMIT = 1 << 20
 
 _RELOCALIZE = re.compile(r"^/v1/maps/[^/]+/relocalize/?$")
 _MAPS = re.compile(r"^/v1/maps/?$")
+ADAPTATION_PATH = re.compile(r"^/v1/maps/[^/]+/adaptation/?$")
 
 
 class BodySizeLimit:
@@ -84,11 +85,16 @@ async def _send_413(send, size: int, limit: int) -> None:
 
 
 def route_body_limits(
-    max_image_bytes: int, max_cloud_bytes: int, max_trajectory_bytes: int
+    max_image_bytes: int,
+    max_cloud_bytes: int,
+    max_trajectory_bytes: int,
+    max_adaptation_bytes: int = DEFAULT_BODY_LIMIT,
 ) -> Callable[[str], int]:
     def limit_for(path: str) -> int:
         if _RELOCALIZE.match(path):
             return max_image_bytes + MULTIPART_OVERHEAD
+        if ADAPTATION_PATH.match(path):
+            return max_adaptation_bytes + MULTIPART_OVERHEAD
         if _MAPS.match(path):
             return max_cloud_bytes + max_trajectory_bytes + MULTIPART_OVERHEAD
         return DEFAULT_BODY_LIMIT

@@ -88,6 +88,40 @@ class RelocalizeOptions(_Strict):
     top_k_prime: int | None = Field(None, ge=1, le=100, description="Candidates matched finely (default 5).")
 
 
+class AdaptationParamsIn(_Strict):
+    """Training settings of an adaptation (app.config.AdaptationConfig; omitted fields keep its defaults)."""
+
+    iterations: int | None = Field(None, ge=1, le=50_000, description="Training iterations (default 2500).")
+    learning_rate: FiniteFloat | None = Field(None, gt=0, le=0.01)
+    keep_weight: FiniteFloat | None = Field(None, ge=0, le=100)
+    max_shift: FiniteFloat | None = Field(None, ge=0, le=0.5, description="Camera-crop shift, crop fraction.")
+    scales: list[FiniteFloat] | None = Field(None, min_length=1, max_length=6)
+    seed: int | None = Field(None, ge=0)
+
+    @field_validator("scales")
+    @classmethod
+    def _scales_in_range(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and any(not 0.1 <= s <= 2.0 for s in value):
+            raise ValueError("every scale must lie in [0.1, 2]")
+        return value
+
+    def to_config(self):
+        """The AdaptationConfig these settings give."""
+        from dataclasses import replace
+
+        from app.config import AdaptationConfig
+
+        overrides = {
+            "iterations": self.iterations,
+            "learning_rate": self.learning_rate,
+            "keep_weight": self.keep_weight,
+            "max_shift_frac": self.max_shift,
+            "scales": None if self.scales is None else tuple(self.scales),
+            "seed": self.seed,
+        }
+        return replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
+
+
 # --- responses ---------------------------------------------------------------------------------------------
 def _utc(value: datetime | None) -> datetime | None:
     """SQLite returns naive datetimes: they were stored as UTC."""
@@ -100,6 +134,11 @@ class MapCreated(BaseModel):
     map_id: str
     job_id: str
     status: MapStatusName = "ingesting"
+
+
+class AdaptationCreated(BaseModel):
+    map_id: str
+    job_id: str = Field(description="The adaptation job (kind adapt); poll GET /v1/jobs/{job_id}.")
 
 
 class JobInfo(BaseModel):
@@ -147,7 +186,12 @@ class MapInfo(BaseModel):
     message: str | None
     created_at: datetime
     ready_at: datetime | None
-    job_id: str | None = Field(None, description="The map's ingest job.")
+    job_id: str | None = Field(None, description="The map's latest job (ingest or adaptation).")
+    feature_model: dict | None = Field(
+        None,
+        description="The feature model adapted to this map by an adaptation job (path, manifest_sha256, "
+        "iterations, views, adapted_at, ...); null: the bundled model.",
+    )
 
     @classmethod
     def from_row(cls, row, job_id: str | None) -> MapInfo:
@@ -164,6 +208,7 @@ class MapInfo(BaseModel):
             created_at=_utc(row.created_at),
             ready_at=_utc(row.ready_at),
             job_id=job_id,
+            feature_model=row.feature_model,
         )
 
 

@@ -13,6 +13,8 @@ import logging
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,21 +36,24 @@ class LoadedMap:
 
 
 class BackendCache:
-    """One feature backend instance per name (on the configured thread count), created on first use; shared
-    by the ingest worker and every loaded map."""
+    """One feature backend instance per (name, model folder) on the configured thread count, created on first
+    use; shared by the ingest worker and every loaded map. A map adapted to its own model (its database's
+    ``feature_model``) gets a backend of its own."""
 
     def __init__(self, threads: int | None = None) -> None:
         self._threads = threads
-        self._backends: dict[str, Any] = {}
+        self._backends: dict[tuple[str, str | None], Any] = {}
         self._lock = threading.Lock()
 
-    def get(self, name: str) -> Any:
+    def get(self, name: str, model_dir: Path | None = None) -> Any:
+        key = (name, None if model_dir is None else str(Path(model_dir).resolve()))
         with self._lock:
-            if name not in self._backends:
+            if key not in self._backends:
                 from app.features import get_backend
 
-                self._backends[name] = get_backend(name, threads=self._threads)
-            return self._backends[name]
+                self._backends[key] = get_backend(name, threads=self._threads, model_dir=model_dir)
+            return self._backends[key]
+
 
 
 class MapRegistry:
@@ -100,6 +105,17 @@ class MapRegistry:
             self._entries.pop(map_id, None)
             self._load_locks.pop(map_id, None)
 
+    @contextmanager
+    def exclusive(self, map_id: str) -> Iterator[None]:
+        """The map evicted and its load lock held: no request loads it until the block ends (an adaptation
+        swaps its database meanwhile). Requests already holding the loaded map finish on it."""
+        with self._lock:
+            load_lock = self._load_locks.setdefault(map_id, threading.Lock())
+        with load_lock:
+            with self._lock:
+                self._entries.pop(map_id, None)
+            yield
+
     def _load(self, map_id: str) -> LoadedMap:
         from app.localization.pipeline import Relocalizer
         from app.storage.mapdb import MapDatabase
@@ -108,7 +124,7 @@ class MapRegistry:
         map_dir = self._data_dir / "maps" / map_id
         disk_bytes = self.verify_files(map_id, map_dir)
         database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
-        backend = self._backends.get(str(database.manifest.get("backend", "xfeat")))
+        backend = self._backends.get(str(database.manifest.get("backend", "xfeat")), database.feature_model_dir)
         relocalizer = Relocalizer(database, backend=backend)
         seconds = time.perf_counter() - started
         log.info("map %s loaded in %.2f s (%d bytes on disk)", map_id, seconds, disk_bytes)

@@ -15,6 +15,8 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError
 from app.api.models import (
+    AdaptationCreated,
+    AdaptationParamsIn,
     CameraIn,
     ErrorBody,
     Health,
@@ -42,13 +44,19 @@ from app.api.uploads import (
 )
 from app.errors import MapDatabaseError, TrajectoryError
 from app.storage.db import MapStatus
-from app.storage.jobs import IngestRequest, MapParamsError, map_config_from_params
-from app.storage.repository import NotFound, new_id
+from app.storage.jobs import (
+    ADAPTATION_DIR,
+    AdaptationRequest,
+    IngestRequest,
+    MapParamsError,
+    map_config_from_params,
+)
+from app.storage.repository import MapBusy, NotFound, new_id
 
 # Declares the bearer scheme in the OpenAPI document; the AuthMiddleware does the checking (before the body).
 bearer = HTTPBearer(auto_error=False, description="API key: Authorization: Bearer <key>")
 
-_ERRORS = {status: {"model": ErrorBody} for status in (401, 403, 404, 409, 413, 422, 503)}
+_ERRORS = {status: {"model": ErrorBody} for status in (401, 403, 404, 409, 413, 422, 501, 503)}
 
 router = APIRouter(
     prefix="/v1", dependencies=[Depends(bearer)], responses={401: _ERRORS[401], 403: _ERRORS[403]}
@@ -174,6 +182,7 @@ def delete_map(request: Request, map_id: str) -> Response:
         raise ApiError(
             409, "map_busy", f"map {map_id}: its ingest job is still running; delete it afterwards"
         )
+    _refuse_if_busy(service, map_id)
     service.registry.evict(map_id)
     try:
         service.repository.delete_map(map_id)
@@ -182,6 +191,139 @@ def delete_map(request: Request, map_id: str) -> Response:
     # Rows first, files second: a crash in between leaves an unclaimed directory, removed at start-up.
     remove_tree(service.worker.map_dir(map_id))
     return Response(status_code=204)
+
+
+@router.post(
+    "/maps/{map_id}/adaptation",
+    status_code=202,
+    response_model=AdaptationCreated,
+    responses={s: _ERRORS[s] for s in (404, 409, 413, 422, 501)},
+    summary="Adapt a ready map's feature model to the mapping run's camera images (operator).",
+    description="Fine-tunes XFeat's descriptors on the uploaded camera images against the map rendered at "
+    "their poses, then re-extracts the map's features with the new model, in a background job (kind adapt). "
+    "The map keeps answering relocalizations on its current model until the job succeeds. Poses are the "
+    "cameras' T_map_camera (camera x right, y down, z forward) in this map's frame, one per image in upload "
+    "order, as TUM (8 columns) or KITTI (12). Never upload the images you will evaluate on.",
+)
+async def adapt_map(
+    request: Request,
+    response: Response,
+    map_id: str,
+    images: Annotated[list[UploadFile], File(description="The mapping run's camera images, PNG or JPEG.")],
+    poses: Annotated[UploadFile, File(description="One T_map_camera per image, in upload order (TUM or KITTI).")],
+    camera: Annotated[
+        str, Form(description='JSON intrinsics of every image: {"width", "height", "fx", "fy", "cx", "cy"}')
+    ],
+    params: Annotated[
+        str | None,
+        Form(description='JSON: {"iterations", "learning_rate", "keep_weight", "max_shift", "scales", "seed"}'),
+    ] = None,
+) -> AdaptationCreated:
+    service = service_of(request)
+    settings = service.settings
+    row = await run_in_threadpool(_ready_map, service, map_id)
+    unavailable = service.worker.adaptation_unavailable()
+    if unavailable is not None:
+        raise ApiError(501, "adaptation_unavailable", unavailable)
+    if row.backend != "xfeat":
+        raise ApiError(
+            422,
+            "invalid_request",
+            f"map {map_id} uses the {row.backend} backend; adaptation fine-tunes XFeat (maps built with xfeat)",
+        )
+    _refuse_if_busy(service, map_id)
+    camera_in = parse_json_part("camera", camera, CameraIn)
+    if camera_in is None:
+        raise ApiError(422, "invalid_camera", "camera: required")
+    config = (parse_json_part("params", params, AdaptationParamsIn) or AdaptationParamsIn()).to_config()
+    if len(images) > settings.max_adaptation_images:
+        raise ApiError(
+            413, "payload_too_large", f"images: {len(images)} exceeds the limit of {settings.max_adaptation_images}"
+        )
+    staging = service.worker.map_dir(map_id) / ADAPTATION_DIR / f".upload-{new_id()}"
+    try:
+        (staging / "images").mkdir(parents=True)
+        image_paths = [await _save_adaptation_image(settings, camera_in, k, part, staging) for k, part in
+                       enumerate(images)]
+        poses_path = staging / "poses.txt"
+        await run_in_threadpool(copy_limited, poses.file, poses_path, settings.max_trajectory_bytes, "poses")
+        pose_array = await run_in_threadpool(_read_camera_poses, service, row, poses_path, len(image_paths))
+        try:
+            job = await run_in_threadpool(service.repository.create_adaptation_job, map_id)
+        except MapBusy as exc:
+            raise ApiError(409, "map_busy", str(exc)) from None
+        work_dir = service.worker.adaptation_dir(map_id, job.id)
+        staging.rename(work_dir)
+    except BaseException:
+        remove_tree(staging)
+        raise
+    service.worker.submit(
+        AdaptationRequest(
+            job.id,
+            map_id,
+            work_dir,
+            tuple(work_dir / "images" / p.name for p in image_paths),
+            pose_array,
+            camera_in.to_camera(),
+            config,
+        )
+    )
+    response.headers["Location"] = f"/v1/jobs/{job.id}"
+    return AdaptationCreated(map_id=map_id, job_id=job.id)
+
+
+def _refuse_if_busy(service: Service, map_id: str) -> None:
+    running = service.repository.unfinished_job_for_map(map_id)
+    if running is not None:
+        raise ApiError(
+            409, "map_busy", f"map {map_id}: its {running.kind} job {running.id} is still {running.state}"
+        )
+
+
+async def _save_adaptation_image(settings, camera: CameraIn, k: int, part: UploadFile, staging: Path) -> Path:
+    """Header and intrinsics checks of one uploaded image (422/413 naming it), then written to staging."""
+    name = f"images[{k}] ({part.filename or 'unnamed'})"
+    data = await part.read(settings.max_image_bytes + 1)
+    try:
+        width, height = check_image_header(data, settings.max_image_bytes, settings.max_image_pixels)
+        check_camera_fits_image(camera, width, height)
+    except ApiError as exc:
+        message = exc.message.removeprefix("image: ").removeprefix("image ")
+        raise ApiError(exc.status, exc.code, f"{name}: {message}") from None
+    suffix = ".png" if data[:8] == b"\x89PNG\r\n\x1a\n" else ".jpg"
+    path = staging / "images" / f"{k:05d}{suffix}"
+    path.write_bytes(data)
+    return path
+
+
+def _read_camera_poses(service: Service, row, path: Path, n_images: int):
+    """(N, 4, 4) T_map_camera, one per image, each within the map's reach of a panorama (422 otherwise)."""
+    import numpy as np
+
+    from app.io.trajectory import read_trajectory
+
+    try:
+        poses = np.asarray(read_trajectory(path).poses, np.float64)
+    except TrajectoryError as exc:
+        raise TrajectoryError(str(exc).replace(str(path), "poses")) from None
+    if len(poses) != n_images:
+        raise ApiError(
+            422, "invalid_trajectory", f"poses: {len(poses)} poses for {n_images} images (one per image, in order)"
+        )
+    panoramas = service.repository.panoramas(row.id)
+    centres = np.array([[p.x, p.y, p.z] for p in panoramas], np.float64)
+    reach = map_config_from_params(row.params, row.backend).projection.radius_m
+    distance = np.linalg.norm(poses[:, None, :3, 3] - centres[None], axis=2).min(axis=1)
+    far = np.flatnonzero(distance > reach)
+    if len(far):
+        k = int(far[0])
+        raise ApiError(
+            422,
+            "invalid_trajectory",
+            f"poses: pose {k} lies {distance[k]:.1f} m from the nearest panorama, beyond the map's {reach:g} m "
+            f"reach ({len(far)} of {len(poses)} poses are): poses must be T_map_camera in this map's frame",
+        )
+    return poses
 
 
 @router.get(

@@ -37,6 +37,8 @@ class Service:
         self.keys = KeyStore.from_config(settings.api_keys, settings.api_keys_file)
         self.metrics = ServiceMetrics()
         self.backend_error: str | None = "not started"
+        # The adaptation trainer (None: app.features.adapt.train.adapt_to_map); set before start().
+        self.adapt_features = None
         self.started = False
         self._lock_file = None
 
@@ -58,7 +60,12 @@ class Service:
             verify=settings.verify_map_checksums,
         )
         self.worker = IngestWorker(
-            self.repository, settings.data_dir, settings.ingest_workers, backend_for=self.backends.get
+            self.repository,
+            settings.data_dir,
+            settings.ingest_workers,
+            backend_for=self.backends.get,
+            adapt_features=self.adapt_features,
+            exclusive=self.registry.exclusive,
         )
         failed = self.worker.recover()
         if failed:

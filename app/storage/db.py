@@ -1,7 +1,7 @@
 """SQLAlchemy 2.x schema of the service database and the engine factory.
 
-Tables: ``maps`` (one row per uploaded map, with its status), ``jobs`` (background ingest jobs and their
-progress), ``panoramas`` (pose and preview image path of every panorama of a ready map) and ``map_files``
+Tables: ``maps`` (one row per uploaded map, with its status and, once adapted, its feature model), ``jobs``
+(background ingest and adaptation jobs and their progress), ``panoramas`` (pose and preview image path of every panorama of a ready map) and ``map_files``
 (every file of a map's on-disk database: the numpy arrays, feature files and FAISS index the map database
 writes, with size and SHA-256 so a damaged map is detected at load). The schema is created and upgraded
 only by Alembic (``migrations/``); ``Base.metadata`` is what the migrations are checked against.
@@ -65,6 +65,9 @@ class MapRow(Base):
     n_points: Mapped[int | None] = mapped_column(BigInteger)
     n_panoramas: Mapped[int | None] = mapped_column(Integer)
     extent: Mapped[dict | None] = mapped_column(JSON)
+    # Set by an adaptation job: {"path", "manifest_sha256", "trained_at", "views", "pairs", "iterations", ...}
+    # of the model the map's features were re-extracted with (None: the bundled model).
+    feature_model: Mapped[dict | None] = mapped_column(JSON)
     directory: Mapped[str] = mapped_column(String(300), nullable=False)  # relative to the data dir
     message: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), nullable=False, default=utcnow)

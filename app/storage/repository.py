@@ -7,7 +7,9 @@ rows: ask for panoramas and files with their own methods.
 Job state machine: queued -> running -> succeeded | failed, and queued -> failed (interrupted before it
 started). Map status follows its ingest job: ingesting -> ready (job succeeded) | failed (job failed).
 A map turns ready in the same transaction that stores its panoramas and files, so /relocalize never sees a
-ready map whose rows are incomplete.
+ready map whose rows are incomplete. An adaptation job (kind ``adapt``) runs on a ready map, which stays
+ready throughout: its success replaces the map's file rows and sets ``feature_model`` in one transaction,
+its failure leaves the map as it was. At most one unfinished job per map.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ class NotFound(LookupError):
     """No row with that id."""
 
 
+class MapBusy(RuntimeError):
+    """The map is not ready, or another of its jobs is still queued or running."""
+
+
 @dataclass(frozen=True)
 class PanoramaRecord:
     """Pose of one panorama (position + quaternion x, y, z, w) and its preview image path."""
@@ -64,6 +70,12 @@ class IngestSummary:
 
 def new_id() -> str:
     return uuid.uuid4().hex
+
+
+def _queued_job(map_id: str, kind: str) -> JobRow:
+    return JobRow(
+        id=new_id(), map_id=map_id, kind=kind, state=JobState.queued.value, progress=0.0, created_at=utcnow()
+    )
 
 
 def _transition(job: JobRow, new_state: JobState) -> None:
@@ -96,14 +108,7 @@ class Repository:
                 directory=f"maps/{map_id}",
                 created_at=utcnow(),
             )
-            job = JobRow(
-                id=new_id(),
-                map_id=map_id,
-                kind="ingest",
-                state=JobState.queued.value,
-                progress=0.0,
-                created_at=utcnow(),
-            )
+            job = _queued_job(map_id, "ingest")
             session.add_all([map_row, job])
         return map_row, job
 
@@ -204,6 +209,56 @@ class Repository:
             map_row.status = MapStatus.ready.value
             map_row.n_points, map_row.n_panoramas = summary.n_points, summary.n_panoramas
             map_row.extent, map_row.ready_at, map_row.message = summary.extent, utcnow(), None
+
+    def create_adaptation_job(self, map_id: str) -> JobRow:
+        """A queued adaptation job of a ready map with no unfinished job (MapBusy otherwise, NotFound when the
+        map does not exist). The check and the insert share one transaction."""
+        with self._sessions.begin() as session:
+            map_row = session.get(MapRow, map_id)
+            if map_row is None:
+                raise NotFound(f"map {map_id}")
+            if map_row.status != MapStatus.ready.value:
+                raise MapBusy(f"map {map_id}: status is {map_row.status}")
+            running = session.scalars(
+                select(JobRow).where(
+                    JobRow.map_id == map_id,
+                    JobRow.state.in_([JobState.queued.value, JobState.running.value]),
+                )
+            ).first()
+            if running is not None:
+                raise MapBusy(f"map {map_id}: its {running.kind} job {running.id} is still {running.state}")
+            job = _queued_job(map_id, "adapt")
+            session.add(job)
+        return job
+
+    def unfinished_job_for_map(self, map_id: str) -> JobRow | None:
+        query = select(JobRow).where(
+            JobRow.map_id == map_id, JobRow.state.in_([JobState.queued.value, JobState.running.value])
+        )
+        with self._sessions() as session:
+            return session.scalars(query).first()
+
+    def complete_adaptation(self, job_id: str, files: Iterable[FileRecord], feature_model: dict) -> None:
+        """running -> succeeded, the map's file rows replaced and its feature_model set: one transaction."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            _transition(job, JobState.succeeded)
+            job.progress, job.stage, job.finished_at, job.message = 1.0, "done", utcnow(), None
+            self._replace_files(session, job.map_id, files)
+            session.get(MapRow, job.map_id).feature_model = feature_model
+
+    def replace_map_files(self, map_id: str, files: Iterable[FileRecord], feature_model: dict | None) -> None:
+        """Re-record a map's files and feature model from its database on disk (crash recovery)."""
+        with self._sessions.begin() as session:
+            self._replace_files(session, map_id, files)
+            session.get(MapRow, map_id).feature_model = feature_model
+
+    @staticmethod
+    def _replace_files(session: Session, map_id: str, files: Iterable[FileRecord]) -> None:
+        session.execute(delete(MapFileRow).where(MapFileRow.map_id == map_id))
+        session.add_all(
+            MapFileRow(map_id=map_id, path=f.path, size_bytes=f.size_bytes, sha256=f.sha256) for f in files
+        )
 
     def fail_job(self, job_id: str, message: str) -> None:
         """queued|running -> failed; its map becomes failed with the same message."""

@@ -41,8 +41,10 @@ def service_env(**overrides: object) -> dict[str, str]:
 
 
 class ServerProcess:
-    def __init__(self, data_dir: Path, env: dict[str, str] | None = None) -> None:
+    def __init__(self, data_dir: Path, env: dict[str, str] | None = None, script: Path | None = None) -> None:
+        """script: a server script taking --port and --data-dir (default: ``python -m app.cli serve``)."""
         self.data_dir = Path(data_dir)
+        self.script = script
         self.env = env or service_env()
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -53,11 +55,7 @@ class ServerProcess:
         log = self.log_path.open("ab")
         command = [
             sys.executable,
-            "-m",
-            "app.cli",
-            "serve",
-            "--host",
-            "127.0.0.1",
+            *(["-m", "app.cli", "serve", "--host", "127.0.0.1"] if self.script is None else [str(self.script)]),
             "--port",
             str(self.port),
             "--data-dir",

@@ -23,6 +23,7 @@ def test_openapi_documents_every_route_with_its_errors():
         "/v1/maps/{map_id}/panoramas/{index}.png",
         "/v1/jobs/{job_id}",
         "/v1/maps/{map_id}/relocalize",
+        "/v1/maps/{map_id}/adaptation",
         "/healthz",
         "/readyz",
         "/metrics",
@@ -31,5 +32,8 @@ def test_openapi_documents_every_route_with_its_errors():
     assert {"200", "401", "403", "404", "409", "413", "422", "503"} <= set(relocalize["responses"])
     assert "multipart/form-data" in relocalize["requestBody"]["content"]
     assert paths["/v1/maps"]["post"]["responses"].keys() >= {"202", "413", "422"}
+    adaptation = paths["/v1/maps/{map_id}/adaptation"]["post"]
+    assert adaptation["responses"].keys() >= {"202", "404", "409", "413", "422", "501"}
+    assert "multipart/form-data" in adaptation["requestBody"]["content"]
     assert "HTTPBearer" in document["components"]["securitySchemes"]
     assert document["components"]["schemas"]["ErrorBody"]["required"] == ["code", "message"]

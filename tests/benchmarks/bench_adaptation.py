@@ -1,0 +1,144 @@
+"""Per-map adaptation through the service on real data: kitti-odom04 relocalized before and after
+POST /v1/maps/{id}/adaptation with the mapping run's own camera images.
+
+    python3 tests/benchmarks/bench_adaptation.py [--map-frames 0:51:2] [--query-frames 1:51:2]
+        [--prior-radius 10] [--params '{"iterations": 2500}'] [--min-match-score S]
+
+Builds the map files with `lidar-reloc ingest-kitti` (the even frames' scans), uploads them (xfeat), then
+relocalizes camera 2 of the odd frames over HTTP with a pose prior drawn like `evaluate`'s (uniform in a
+disc of --prior-radius around the truth, seeded). Then it uploads camera 2 of the mapping frames with their
+ground-truth poses as the adaptation, waits for the job, and relocalizes the same queries again. The query
+images are never uploaded for adaptation. Prints both runs (RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, wrong
+poses, p50 latency) and the job's timings; one JSON object on the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
+sys.path.insert(0, str(REPO_ROOT))
+
+from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
+
+from app.client import LidarRelocClient
+from app.evaluation import perturbed_prior, up_direction
+from app.geometry import pose_error
+from app.io.kitti import KittiSequence, parse_frames
+from app.io.trajectory import read_trajectory
+
+DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data" / "kitti-odom04"
+THRESHOLDS = ((0.5, 1.0), (1.0, 3.0), (3.0, 5.0))
+
+
+def relocalize_all(url: str, map_id: str, queries: list, camera) -> dict:
+    rows = []
+    with LidarRelocClient(url, ROBOT_KEY, timeout_s=600) as client:
+        for frame, data, truth, prior in queries:
+            started = time.perf_counter()
+            result = client.relocalize(map_id, data, camera, prior=prior)
+            latency = (time.perf_counter() - started) * 1000.0
+            t_err, r_err = pose_error(result.T_map_camera(), truth) if result.pose else (None, None)
+            rows.append({"frame": frame, "status": result.status, "reason": result.reason, "inliers": result.inliers,
+                         "t_err_m": None if t_err is None else round(float(t_err), 3),
+                         "r_err_deg": None if r_err is None else round(float(r_err), 2), "latency_ms": round(latency)})
+    n = len(rows)
+    located = [r for r in rows if r["t_err_m"] is not None]
+    rr = {f"{t}m_{d:g}deg": round(sum(r["t_err_m"] < t and r["r_err_deg"] < d for r in located) / n, 3)
+          for t, d in THRESHOLDS}
+    return {
+        "n_queries": n,
+        "localized": len(located),
+        "wrong": [(r["frame"], r["t_err_m"]) for r in located if not (r["t_err_m"] < 3 and r["r_err_deg"] < 5)],
+        "rr": rr,
+        "p50_ms": float(np.median([r["latency_ms"] for r in rows])),
+        "queries": rows,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--map-frames", default="0:51:2")
+    parser.add_argument("--query-frames", default="1:51:2")
+    parser.add_argument("--camera", type=int, default=2)
+    parser.add_argument("--prior-radius", type=float, default=10.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--params", default="{}", help="adaptation params JSON, e.g. {\"iterations\": 300}")
+    args = parser.parse_args()
+    if not (args.data / "poses.txt").is_file():
+        print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
+        return
+    map_frames, query_frames = list(parse_frames(args.map_frames)), list(parse_frames(args.query_frames))
+    if set(map_frames) & set(query_frames):
+        raise SystemExit("the query frames must not be among the mapping frames (their images are trained on)")
+    cores = os.cpu_count() or 1
+    work = Path(tempfile.mkdtemp(prefix="bench-adaptation-"))
+    subprocess.run([sys.executable, "-m", "app.cli", "ingest-kitti", str(args.data), "--frames", args.map_frames,
+                    "--out", str(work / "map")], cwd=REPO_ROOT, check=True)
+    sequence = KittiSequence(args.data)
+    camera = sequence.camera_intrinsics(args.camera)
+    up = up_direction(np.asarray(read_trajectory(work / "map" / "trajectory.tum").poses))
+    rng = np.random.default_rng(args.seed)
+    queries = []
+    for frame in query_frames:
+        truth = sequence.T_world_camera(frame, args.camera)
+        prior = perturbed_prior(truth[:3, 3], args.prior_radius, up, rng) if args.prior_radius else None
+        queries.append((frame, sequence.image_path(frame, args.camera).read_bytes(), truth, prior))
+    env = service_env(backend="xfeat", threads=cores, max_concurrent_relocalizations=1)
+    server = ServerProcess(work / "data", env).start()
+    try:
+        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
+            started = time.perf_counter()
+            created = client.create_map(work / "map" / "cloud.pcd", work / "map" / "trajectory.tum",
+                                        "kitti-odom04", {"backend": "xfeat"})
+            client.wait_for_job(created.job_id, timeout_s=3600)
+            ingest_s = time.perf_counter() - started
+        before = relocalize_all(server.url, created.map_id, queries, camera)
+        print(f"before: RR {before['rr']}, localized {before['localized']}, wrong {before['wrong']}, "
+              f"p50 {before['p50_ms']:.0f} ms", file=sys.stderr)
+        images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
+        poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
+        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
+            started = time.perf_counter()
+            job = client.adapt_map(created.map_id, images, poses, camera, params=json.loads(args.params))
+            stages: dict[str, float] = {}
+            last, last_t = None, time.perf_counter()
+            while True:
+                info = client.get_job(job.job_id)
+                now = time.perf_counter()
+                if last is not None:
+                    stages[last] = stages.get(last, 0.0) + now - last_t
+                last, last_t = info.stage, now
+                if info.state in ("succeeded", "failed"):
+                    break
+                time.sleep(1.0)
+            adaptation_s = time.perf_counter() - started
+            if info.state == "failed":
+                raise SystemExit(f"adaptation failed: {info.message}\n{server.log()}")
+            model = client.get_map(created.map_id).feature_model
+        after = relocalize_all(server.url, created.map_id, queries, camera)
+        print(f"after: RR {after['rr']}, localized {after['localized']}, wrong {after['wrong']}, "
+              f"p50 {after['p50_ms']:.0f} ms", file=sys.stderr)
+    finally:
+        server.stop()
+    print(json.dumps({
+        "benchmark": "adaptation", "cores": cores, "map_frames": args.map_frames, "query_frames": args.query_frames,
+        "prior_radius_m": args.prior_radius, "ingest_s": round(ingest_s, 1), "adaptation_s": round(adaptation_s, 1),
+        "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()}, "feature_model": model,
+        "before": before, "after": after,
+    }))
+
+
+if __name__ == "__main__":
+    main()
