@@ -6,7 +6,7 @@ import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
 
-from app.features.export.cli import models_app  # noqa: E402  (torch is imported only when the command runs)
+from app.features.export.cli import models_app
 
 app.add_typer(models_app, name="models")
 

@@ -20,11 +20,11 @@ class Features:
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
 
-    def subset(self, index: np.ndarray) -> "Features":
+    def subset(self, index: np.ndarray) -> Features:
         return Features(self.keypoints[index], self.scores[index], self.descriptors[index])
 
     @staticmethod
-    def empty(descriptor_dim: int, dtype: type = np.float32) -> "Features":
+    def empty(descriptor_dim: int, dtype: type = np.float32) -> Features:
         return Features(
             np.zeros((0, 2), np.float32), np.zeros((0,), np.float32), np.zeros((0, descriptor_dim), dtype)
         )

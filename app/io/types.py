@@ -25,8 +25,8 @@ class PointCloud:
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
-    def subset(self, mask_or_index: np.ndarray) -> "PointCloud":
-        pick = lambda a: None if a is None else a[mask_or_index]  # noqa: E731
+    def subset(self, mask_or_index: np.ndarray) -> PointCloud:
+        pick = lambda a: None if a is None else a[mask_or_index]
         return PointCloud(
             self.xyz[mask_or_index],
             self.intensity[mask_or_index],
