@@ -132,6 +132,15 @@ class LocalizationConfig:
     # the 12 right ones <= 8.6 m. None disables the check.
     prior_margin_m: float | None = 0.0
     prior_margin_deg: float = 0.0
+    # Rival views: each matched view's correspondences are also solved on their own; when a view whose pose
+    # lies farther than rival_distance_m from the answer has more inliers than every view agreeing with the
+    # answer, the answer is a place that looks like another (repeated facades along a street) and is not
+    # localized (ambiguous). Rivals need rival_min_inliers. kitti-odom04, adapted XFeat: with a 10 m prior
+    # the one wrong pose (frame 17, 15.6 m off: 4 of 5 candidates at the look-alike place, none with more
+    # than 79 inliers alone; the right one alone 91) is withdrawn and no right one is; see pipeline.py.
+    # None disables the check.
+    rival_distance_m: float | None = 3.0
+    rival_min_inliers: int = 25
 
 
 @dataclass(frozen=True)

@@ -237,7 +237,9 @@ class RelocalizeResponse(BaseModel):
     map_id: str
     status: Literal["localized", "not_localized"]
     reason: str | None = Field(None, description="Why not localized: no_candidate, too_few_matches, pnp_failed, "
-                               "too_few_inliers, not_converged, or outside_prior (the pose found lies outside "
+                               "too_few_inliers, not_converged, ambiguous (a candidate far from the pose found "
+                               "fits the image better on its own: a look-alike place), or outside_prior (the pose "
+                               "found lies outside "
                                "the request's prior region or heading).")
     pose: Pose | None
     covariance: list[list[float]] | None = Field(

@@ -185,6 +185,44 @@ def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray
     return bool(windows_in_prior(heading, widened)[0])  # the test retrieval applies to its windows
 
 
+@dataclass(frozen=True)
+class Rivalry:
+    """The best single-view PnP inlier counts near a pose (supporting) and away from it (rival)."""
+
+    supporting_inliers: int
+    rival_inliers: int
+    rival_distance_m: float | None
+
+    def ambiguous(self, config: LocalizationConfig) -> bool:
+        return self.rival_inliers >= config.rival_min_inliers and self.rival_inliers > self.supporting_inliers
+
+
+def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: PinholeCamera,
+                 config: LocalizationConfig) -> Rivalry:
+    """Solve each view's correspondences on their own and compare the views that agree with the pose (within
+    rival_distance_m) with those that put the camera elsewhere.
+
+    Why: one PnP over every candidate's correspondences lets several views of a look-alike place outvote the
+    one view of the right place. On kitti-odom04 (frame 17, adapted XFeat, 10 m prior) four candidates 14-19 m
+    away gave 51-79 inliers each and a joint pose 15.6 m off with 150; the right candidate alone gave 91 at
+    0.09 m. Right answers have rivals too (repeated structure), but weaker than their best supporter: at most
+    0.77 of it over the 24 right poses of that run."""
+    supporting, rival, rival_at = 0, 0, None
+    for trace in traces:
+        correspondences = gather([trace])
+        if len(correspondences) < max(MIN_CORRESPONDENCES, config.rival_min_inliers):
+            continue
+        pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+        if not pnp.success:
+            continue
+        distance = float(np.linalg.norm(pnp.T_map_camera[:3, 3] - T_map_camera[:3, 3]))
+        if distance <= config.rival_distance_m:
+            supporting = max(supporting, pnp.n_inliers)
+        elif pnp.n_inliers > rival:
+            rival, rival_at = pnp.n_inliers, distance
+    return Rivalry(supporting, rival, rival_at)
+
+
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
            trace: FineTrace, viewpoints: list[np.ndarray]) -> tuple[RelocalizationResult, PnPResult | None]:
@@ -246,6 +284,12 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
     trace.rounds.append(traces)
     result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
                          _viewpoints(traces))
+    if result.localized and config.rival_distance_m is not None and len(traces) > 1:
+        tic = time.perf_counter()
+        rivalry = view_rivalry(traces, result.T_map_camera, camera, config)
+        timings["rivals"] = _elapsed_ms(tic)
+        if rivalry.ambiguous(config):
+            return _not_localized(Reason.ambiguous, candidates, result.n_correspondences, pnp)
     for _ in range(1, config.render_rounds):
         if pnp is None or not pnp.success:
             break

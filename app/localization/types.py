@@ -20,6 +20,7 @@ class Reason(str, Enum):
     too_few_inliers = "too_few_inliers"
     not_converged = "not_converged"  # render-to-query: the last rounds' poses disagree (render_to_query.py)
     outside_prior = "outside_prior"  # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
+    ambiguous = "ambiguous"  # a view far from the pose explains the query better alone (pipeline.view_rivalry)
 
 
 @dataclass(frozen=True)

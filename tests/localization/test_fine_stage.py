@@ -213,3 +213,44 @@ def test_pose_consistency_with_the_matched_views():
     assert consistent_with_views(far, [viewpoint, far], config)
     assert consistent_with_views(far, [viewpoint], replace(config, max_view_distance_m=None))
     assert consistent_with_views(backwards, [], config)
+
+
+def _trace(query_xy: np.ndarray, positions: np.ndarray, first_id: int):
+    from app.localization.matching import Matches
+    from app.localization.pipeline import ViewTrace
+
+    n = len(query_xy)
+    matches = Matches(query_xy, np.zeros((n, 2)), np.ones(n, np.float32), np.ones(n, np.int8))
+    return ViewTrace(None, None, matches, np.arange(first_id, first_id + n), np.ones(n, bool), positions)
+
+
+def test_a_look_alike_place_seen_by_more_views_is_flagged_by_the_one_right_view():
+    """Three views: one of the right place (120 correspondences), two of a copy of it 15 m away (80 each).
+    One PnP over all of them follows the copy; solved view by view, the right view beats each copy view."""
+    from pose_scenes import make_scene
+
+    from app.localization.pipeline import gather, view_rivalry
+    from app.localization.pnp import estimate_pose
+
+    scene = make_scene(n=300, noise_px=0.5, seed=4)
+    config = LocalizationConfig()
+    shift = np.array([15.0, 0.0, 0.0])
+    right = _trace(scene.points_2d[:120], scene.points_3d[:120], 0)
+    copies = [_trace(scene.points_2d[k:k + 80], scene.points_3d[k:k + 80] + shift, 1000 * k) for k in (120, 200)]
+    everything = gather([right, *copies])
+    joint = estimate_pose(everything.query_xy, everything.positions, scene.camera, config)
+    assert joint.success
+    assert np.linalg.norm(joint.T_map_camera[:3, 3] - (scene.T_map_camera[:3, 3] + shift)) < 0.05  # the copy won
+    rivalry = view_rivalry([right, *copies], joint.T_map_camera, scene.camera, config)
+    assert rivalry.supporting_inliers >= 75 and rivalry.rival_inliers >= 115
+    assert abs(rivalry.rival_distance_m - 15.0) < 0.05
+    assert rivalry.ambiguous(config)
+    # The right view seen with fewer correspondences than each copy view: the copy stands (no ambiguity).
+    weak = _trace(scene.points_2d[:60], scene.points_3d[:60], 0)
+    assert not view_rivalry([weak, *copies], joint.T_map_camera, scene.camera, config).ambiguous(config)
+    # All views agreeing: no rival at all.
+    agreeing = [_trace(scene.points_2d[k:k + 80], scene.points_3d[k:k + 80], 1000 * k) for k in (0, 100, 200)]
+    truth = scene.T_map_camera
+    rivalry = view_rivalry(agreeing, truth, scene.camera, config)
+    assert rivalry.rival_inliers == 0 and rivalry.supporting_inliers >= 75
+    assert not rivalry.ambiguous(config)
