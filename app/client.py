@@ -184,6 +184,11 @@ class LidarRelocClient:
     def get_map(self, map_id: str) -> MapInfo:
         return MapInfo.model_validate(self._request("GET", f"/v1/maps/{map_id}").json())
 
+    def update_map(self, map_id: str, localization: dict) -> MapInfo:
+        """Replace a map's fine-stage settings (operator key); {} restores the defaults."""
+        response = self._request("PATCH", f"/v1/maps/{map_id}", json={"localization": localization})
+        return MapInfo.model_validate(response.json())
+
     def delete_map(self, map_id: str) -> None:
         self._request("DELETE", f"/v1/maps/{map_id}")
 

@@ -106,11 +106,11 @@ OPEN_PATHS = frozenset(
 
 
 def required_role(method: str, path: str) -> Role | None:
-    """The one access policy: writes to maps (upload, adaptation, delete) need operator, everything else
-    under /v1 needs robot; health, readiness, metrics and the API docs are open."""
+    """The one access policy: writes to maps (upload, adaptation, settings, delete) need operator, everything
+    else under /v1 needs robot; health, readiness, metrics and the API docs are open."""
     if path in OPEN_PATHS or not path.startswith("/v1/"):
         return None
-    if method == "DELETE" or (
+    if method in ("DELETE", "PATCH") or (
         method == "POST" and (path.rstrip("/") == "/v1/maps" or ADAPTATION_PATH.match(path))
     ):
         return Role.operator

@@ -88,6 +88,15 @@ class RelocalizeOptions(_Strict):
     top_k_prime: int | None = Field(None, ge=1, le=100, description="Candidates matched finely (default 5).")
 
 
+class MapSettingsIn(_Strict):
+    """Settings of a map that can change after its ingest."""
+
+    localization: dict = Field(
+        description="Fine-stage settings (any field of app.config.LocalizationConfig, e.g. min_match_score, "
+        "min_inliers, rival_distance_m); replaces the map's previous ones ({} restores the defaults)."
+    )
+
+
 class AdaptationParamsIn(_Strict):
     """Training settings of an adaptation (app.config.AdaptationConfig; omitted fields keep its defaults)."""
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from app.errors import MapDatabaseError
-from app.storage.jobs import DATABASE_DIR
+from app.storage.jobs import DATABASE_DIR, localization_config_from_params
 from app.storage.repository import Repository
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,9 @@ class MapRegistry:
         disk_bytes = self.verify_files(map_id, map_dir)
         database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
         backend = self._backends.get(str(database.manifest.get("backend", "xfeat")), database.feature_model_dir)
-        relocalizer = Relocalizer(database, backend=backend)
+        row = self._repository.get_map(map_id)
+        config = localization_config_from_params(row.params if row is not None else {})
+        relocalizer = Relocalizer(database, backend=backend, config=config)
         seconds = time.perf_counter() - started
         log.info("map %s loaded in %.2f s (%d bytes on disk)", map_id, seconds, disk_bytes)
         return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes)

@@ -24,6 +24,7 @@ from app.api.models import (
     MapCreated,
     MapInfo,
     MapList,
+    MapSettingsIn,
     PriorIn,
     Readiness,
     RelocalizeOptions,
@@ -49,6 +50,7 @@ from app.storage.jobs import (
     AdaptationRequest,
     IngestRequest,
     MapParamsError,
+    localization_config_from_params,
     map_config_from_params,
 )
 from app.storage.repository import MapBusy, NotFound, new_id
@@ -167,6 +169,27 @@ def list_maps(request: Request) -> MapList:
 def get_map(request: Request, map_id: str) -> MapInfo:
     service = service_of(request)
     return _map_info(service, _map_or_404(service, map_id))
+
+
+@router.patch(
+    "/maps/{map_id}",
+    response_model=MapInfo,
+    responses={404: _ERRORS[404], 409: _ERRORS[409], 422: _ERRORS[422]},
+    summary="Change a map's fine-stage settings (operator); the next relocalization uses them.",
+)
+def update_map(request: Request, map_id: str, settings: MapSettingsIn) -> MapInfo:
+    service = service_of(request)
+    row = _map_or_404(service, map_id)
+    if row.status == MapStatus.ingesting.value:
+        raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}")
+    params = {**row.params, "localization": settings.localization}
+    try:
+        localization_config_from_params(params)
+    except MapParamsError as exc:
+        raise ApiError(422, "invalid_params", str(exc)) from None
+    with service.registry.exclusive(map_id):  # reloaded with the new settings on its next request
+        row = service.repository.set_map_params(map_id, params)
+    return _map_info(service, row)
 
 
 @router.delete(

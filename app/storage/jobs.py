@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from app.checksums import file_sha256
-from app.config import AdaptationConfig, MapDatabaseConfig
+from app.config import AdaptationConfig, LocalizationConfig, MapDatabaseConfig
 from app.errors import ImageError, LidarRelocError
 from app.geometry import quaternion_xyzw
 from app.storage.db import MapStatus
@@ -133,8 +133,10 @@ def _override(section: Any, overrides: dict, where: str) -> Any:
 def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseConfig:
     """MapDatabaseConfig from the upload's ``params``: shortcut keys (interval_m, radius_m, face_px, backend,
     max_keypoints_per_face) and/or nested ``projection`` / ``retrieval`` objects with any field of
-    ProjectionConfig / RetrievalConfig. Raises MapParamsError naming the offending key."""
+    ProjectionConfig / RetrievalConfig. A ``localization`` object (localization_config_from_params) is
+    checked here too. Raises MapParamsError naming the offending key."""
     params = dict(params)
+    localization_config_from_params({"localization": params.pop("localization", None)})
     sections: dict[str | None, dict] = {None: {"backend": default_backend}}
     for name in ("projection", "retrieval"):
         nested = params.pop(name, None) or {}
@@ -144,7 +146,8 @@ def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseCon
     for key, value in params.items():
         if key not in _SHORTCUTS:
             raise MapParamsError(
-                f"params: unknown key {key!r} (known: {sorted([*_SHORTCUTS, 'projection', 'retrieval'])})"
+                f"params: unknown key {key!r} (known: "
+                f"{sorted([*_SHORTCUTS, 'projection', 'retrieval', 'localization'])})"
             )
         section, field = _SHORTCUTS[key]
         sections[section][field] = value
@@ -156,6 +159,15 @@ def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseCon
     )
     _check_ranges(config)
     return config
+
+
+def localization_config_from_params(params: dict) -> LocalizationConfig:
+    """The map's fine-stage settings: LocalizationConfig with the fields of ``params["localization"]`` (a
+    JSON object; absent: the defaults). Raises MapParamsError naming the offending field."""
+    nested = params.get("localization") or {}
+    if not isinstance(nested, dict):
+        raise MapParamsError(f"params.localization: expected a JSON object, got {type(nested).__name__}")
+    return _override(LocalizationConfig(), dict(nested), "localization")
 
 
 _BACKENDS = ("xfeat", "aliked", "sift", "orb")

@@ -112,6 +112,15 @@ class Repository:
             session.add_all([map_row, job])
         return map_row, job
 
+    def set_map_params(self, map_id: str, params: dict) -> MapRow:
+        """Replace a map's params (NotFound when it does not exist)."""
+        with self._sessions.begin() as session:
+            row = session.get(MapRow, map_id)
+            if row is None:
+                raise NotFound(f"map {map_id}")
+            row.params = dict(params)
+        return row
+
     def get_map(self, map_id: str) -> MapRow | None:
         with self._sessions() as session:
             return session.get(MapRow, map_id)

@@ -35,5 +35,6 @@ def test_openapi_documents_every_route_with_its_errors():
     adaptation = paths["/v1/maps/{map_id}/adaptation"]["post"]
     assert adaptation["responses"].keys() >= {"202", "404", "409", "413", "422", "501"}
     assert "multipart/form-data" in adaptation["requestBody"]["content"]
+    assert paths["/v1/maps/{map_id}"]["patch"]["responses"].keys() >= {"200", "404", "409", "422"}
     assert "HTTPBearer" in document["components"]["securitySchemes"]
     assert document["components"]["schemas"]["ErrorBody"]["required"] == ["code", "message"]

@@ -180,3 +180,25 @@ def test_client_raises_service_error_with_code(served):
     with LidarRelocClient(server.url, "wrong-key-wrong-key") as client, pytest.raises(ServiceError) as error:
         client.list_maps()
     assert (error.value.status, error.value.code) == (401, "unauthorized")
+
+
+def test_fine_stage_settings_change_the_next_answers(served, operator, robot, queries):
+    _server, seed = served
+    png, truth = queries[1]
+    try:
+        info = operator.update_map(seed.map_id, {"min_inliers": 100_000})
+        assert info.params["localization"] == {"min_inliers": 100_000}
+        refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+        assert (refused.status, refused.reason) == ("not_localized", "too_few_matches")  # fewer than 100000
+        for bad, word in (({"no_such_setting": 1}, "no_such_setting"), ({"min_inliers": "many"}, "min_inliers")):
+            with pytest.raises(ServiceError) as caught:
+                operator.update_map(seed.map_id, bad)
+            assert (caught.value.status, caught.value.code) == (422, "invalid_params") and word in caught.value.message
+        with pytest.raises(ServiceError) as caught:
+            robot.update_map(seed.map_id, {})
+        assert caught.value.status == 403
+    finally:
+        assert operator.update_map(seed.map_id, {}).params["localization"] == {}
+    result = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+    assert result.status == "localized"
+    assert pose_error(result.T_map_camera(), truth)[0] < MAX_TRANSLATION_ERROR_M

@@ -256,6 +256,12 @@ def test_unknown_ids_answer_404(served, before, query_png):
             ["splat_max_px"],
         ),
         ({"params": json.dumps({"backend": "magic"})}, 422, "invalid_params", ["backend"]),
+        (
+            {"params": json.dumps({"localization": {"min_match_scor": 0.3}})},
+            422,
+            "invalid_params",
+            ["localization", "min_match_scor"],
+        ),
         ({"cloud_name": "cloud.xyz"}, 422, "invalid_point_cloud", [".xyz"]),
         ({"trajectory": b"1 2 3\n4 5 6\n"}, 422, "invalid_trajectory", ["trajectory", "columns"]),
         ({"trajectory": b"0 0 0 0 0 0 0 5\n"}, 422, "invalid_trajectory", ["trajectory"]),
