@@ -369,8 +369,9 @@ class AdaptationConfig:
     # 1/8-resolution part of the backbone) or "fusion" (the fusion block only: cheaper, less capacity).
     branch: str = "block3"
     # kitti-odom04 (shifted crops, 10 m prior, panorama stage): 300 -> RR(0.5m/1deg) 0.60, 1000 -> 0.64,
-    # 2500 -> 0.88; ~0.13 s per iteration on one core (2500: ~5 min).
-    iterations: int = 2500
+    # 2500 -> 0.88, 5000 -> 0.92; correct matches at the true pose 172, 241, 316, 543 (bench_crossmodal).
+    # ~0.11 s per iteration on one core (5000: ~9.5 min).
+    iterations: int = 5000
     learning_rate: float = 1e-4
     # Pairs are made at these fractions of the camera's resolution (the matcher meets both: the cross-modal
     # benchmark matches at 1.0, render-to-query at 0.7); each iteration draws one pair and one crop.

@@ -100,7 +100,7 @@ class MapSettingsIn(_Strict):
 class AdaptationParamsIn(_Strict):
     """Training settings of an adaptation (app.config.AdaptationConfig; omitted fields keep its defaults)."""
 
-    iterations: int | None = Field(None, ge=1, le=50_000, description="Training iterations (default 2500).")
+    iterations: int | None = Field(None, ge=1, le=50_000, description="Training iterations (default 5000).")
     learning_rate: FiniteFloat | None = Field(None, gt=0, le=0.01)
     keep_weight: FiniteFloat | None = Field(None, ge=0, le=100)
     max_shift: FiniteFloat | None = Field(None, ge=0, le=0.5, description="Camera-crop shift, crop fraction.")
