@@ -254,7 +254,7 @@ async def adapt_map(
             "invalid_request",
             f"map {map_id} uses the {row.backend} backend; adaptation fine-tunes XFeat (maps built with xfeat)",
         )
-    _refuse_if_busy(service, map_id)
+    await run_in_threadpool(_refuse_if_busy, service, map_id)
     camera_in = parse_json_part("camera", camera, CameraIn)
     if camera_in is None:
         raise ApiError(422, "invalid_camera", "camera: required")
@@ -275,6 +275,8 @@ async def adapt_map(
             job = await run_in_threadpool(service.repository.create_adaptation_job, map_id)
         except MapBusy as exc:
             raise ApiError(409, "map_busy", str(exc)) from None
+        except NotFound:  # deleted while its images were uploading
+            raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
         work_dir = service.worker.adaptation_dir(map_id, job.id)
         staging.rename(work_dir)
     except BaseException:
@@ -315,7 +317,7 @@ async def _save_adaptation_image(settings, camera: CameraIn, k: int, part: Uploa
         raise ApiError(exc.status, exc.code, f"{name}: {message}") from None
     suffix = ".png" if data[:8] == b"\x89PNG\r\n\x1a\n" else ".jpg"
     path = staging / "images" / f"{k:05d}{suffix}"
-    path.write_bytes(data)
+    await run_in_threadpool(path.write_bytes, data)
     return path
 
 
