@@ -206,7 +206,7 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
     one view of the right place. On kitti-odom04 (frame 17, adapted XFeat, 10 m prior) four candidates 14-19 m
     away gave 51-79 inliers each and a joint pose 15.6 m off with 150; the right candidate alone gave 91 at
     0.09 m. Right answers have rivals too (repeated structure), but weaker than their best supporter: at most
-    0.77 of it over the 24 right poses of that run."""
+    0.77 of it over the 23 right poses of that run."""
     supporting, rival, rival_at = 0, 0, None
     for trace in traces:
         correspondences = gather([trace])

@@ -35,7 +35,6 @@ import os
 import shutil
 import threading
 import time
-import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -212,14 +211,6 @@ def list_map_files(map_dir: Path) -> list[FileRecord]:
 @contextmanager
 def _no_lock(_map_id: str) -> Iterator[None]:
     yield
-
-
-def _fsync_dir(path: Path) -> None:
-    descriptor = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
 
 
 def _model_summary(database: Any) -> dict:
@@ -448,9 +439,6 @@ class IngestWorker:
 
     def _without_paths(self, message: str, map_id: str) -> str:
         """Job messages are shown to clients: name the uploaded part, not the server's directories."""
-        adaptation = self.map_dir(map_id) / ADAPTATION_DIR
-        for job_dir in sorted(adaptation.glob("*")) if adaptation.is_dir() else []:
-            message = message.replace(f"{job_dir / 'images'}{os.sep}", "")
         return message.replace(f"{self.upload_dir(map_id)}{os.sep}", "").replace(
             str(self.map_dir(map_id)), "map"
         )
@@ -510,7 +498,7 @@ class IngestWorker:
         from app.features.adapt.pairs import CameraView
         from app.features.invariant import camera_to_gray
         from app.features.learned import XFeatBackend
-        from app.storage.mapdb import MapDatabase, refeature_map_database
+        from app.storage.mapdb import MapDatabase, publish_directory, refeature_map_database
 
         job_id, map_id = request.job_id, request.map_id
         progress = _Progress(self.repository, job_id, self._stop, ADAPTATION_SPANS)
@@ -540,26 +528,22 @@ class IngestWorker:
         threads = max(1, min(os.cpu_count() or 1, 4))
         backend = XFeatBackend(model_dir=model_dir, threads=threads)  # this job's only: not cached
         new_db = work / DATABASE_DIR
-        refeature_map_database(database, new_db, backend, model_dir=model_dir, progress=progress)
-        del database, backend
+        new = refeature_map_database(database, new_db, backend, model_dir=model_dir, progress=progress)
+        feature_model = {
+            **new.manifest["feature_model"],
+            **_model_summary(new),
+            "views": len(views),
+            "pairs": report.get("pairs"),
+            "train_s": report.get("train_s"),
+        }
+        del database, backend, new
         progress("checksums", 0.0)
         if self._stop.is_set():
             raise IngestStopped("the service stopped during the adaptation")
         with self._exclusive(map_id):
-            old = map_dir / f".db.old-{uuid.uuid4().hex[:8]}"
-            os.rename(map_dir / DATABASE_DIR, old)
-            os.rename(new_db, map_dir / DATABASE_DIR)
-            _fsync_dir(map_dir)
-            swapped = MapDatabase.load(map_dir / DATABASE_DIR, verify=False)
-            feature_model = {
-                **swapped.manifest["feature_model"],
-                **_model_summary(swapped),
-                "views": len(views),
-                "pairs": report.get("pairs"),
-                "train_s": report.get("train_s"),
-            }
+            # refeature_map_database fsynced the new tree when it wrote it
+            publish_directory(new_db, map_dir / DATABASE_DIR, overwrite=True, fsync_staged=False)
             self.repository.complete_adaptation(job_id, list_map_files(map_dir), feature_model)
-        shutil.rmtree(old, ignore_errors=True)
         shutil.rmtree(work, ignore_errors=True)
         log.info("map %s adapted: %d views, model %s", map_id, len(views), feature_model["path"])
 

@@ -88,11 +88,14 @@ def _fsync_path(path: Path) -> None:
         os.close(descriptor)
 
 
-def _publish(staging: Path, out_dir: Path, overwrite: bool) -> None:
-    """fsync the staged tree and rename it to out_dir (replacing an old map only when overwrite)."""
-    for path in sorted(staging.rglob("*"), key=lambda p: len(p.parts), reverse=True):
-        _fsync_path(path)
-    _fsync_path(staging)
+def publish_directory(staging: Path, out_dir: Path, overwrite: bool, fsync_staged: bool = True) -> None:
+    """fsync the staged tree (unless it already was) and rename it to out_dir, replacing an old one only when
+    overwrite: the old one is renamed to ``.<name>.old-<hex>`` first and removed after (a crash in between
+    leaves it there, with out_dir missing or complete)."""
+    if fsync_staged:
+        for path in sorted(staging.rglob("*"), key=lambda p: len(p.parts), reverse=True):
+            _fsync_path(path)
+        _fsync_path(staging)
     old = None
     if out_dir.exists():
         if not overwrite:
@@ -300,7 +303,7 @@ def build_map_database(
         _write_arrays(staging_dir, cloud, staging, arrays, poses, index)
         manifest = _manifest(staging_dir, config, backend, cloud, poses, arrays)
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        _publish(staging_dir, out_dir, overwrite)
+        publish_directory(staging_dir, out_dir, overwrite)
     except BaseException:
         shutil.rmtree(staging_dir, ignore_errors=True)
         raise
@@ -426,7 +429,7 @@ def refeature_map_database(
                            source=str(database.manifest.get("source", database.root)))
         manifest = _manifest(staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model)
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        _publish(staging_dir, out_dir, overwrite=False)
+        publish_directory(staging_dir, out_dir, overwrite=False)
     except BaseException:
         shutil.rmtree(staging_dir, ignore_errors=True)
         raise
