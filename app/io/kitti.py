@@ -16,6 +16,7 @@ import numpy as np
 from app.config import MapBuildConfig
 from app.errors import LidarRelocError, SequenceError
 from app.geometry import invert_pose, make_pose
+from app.io.deskew import deskew_scan, sensor_twist
 from app.io.mapbuild import build_map_from_scans, estimate_rings
 from app.io.pointcloud import read_point_cloud
 from app.io.trajectory import read_kitti_poses
@@ -57,10 +58,14 @@ def _camera_index(camera: int | str) -> int:
 
 
 class KittiSequence:
-    """One KITTI odometry sequence directory. Raises SequenceError when a required file is missing/corrupt."""
+    """One KITTI odometry sequence directory. Raises SequenceError when a required file is missing/corrupt.
 
-    def __init__(self, root: str | Path) -> None:
+    deskew: motion-compensate every scan along the trajectory (app/io/deskew.py); for KITTI *raw* drives,
+    whose sweeps are recorded while moving. Odometry releases are compensated already: leave it off there."""
+
+    def __init__(self, root: str | Path, deskew: bool = False) -> None:
         self.root = Path(root)
+        self.deskew = bool(deskew)
         if not self.root.is_dir():
             raise SequenceError("sequence directory not found", source=str(self.root))
         for required in ("calib.txt", "poses.txt", "velodyne"):
@@ -76,6 +81,8 @@ class KittiSequence:
         self.frames = [i for i in indices if i < len(self.poses_cam0)]
         if not self.frames:
             raise SequenceError("no velodyne/NNNNNN.bin scan with a pose", source=str(self.root))
+        if self.deskew and self.times is None:
+            raise SequenceError("de-skewing needs times.txt (the motion per second)", source=str(self.root))
 
     @staticmethod
     def _read_calib(path: Path) -> dict[str, np.ndarray]:
@@ -129,9 +136,15 @@ class KittiSequence:
         return self.root / f"image_{_camera_index(camera)}" / f"{self._check_frame(i):06d}.png"
 
     def read_scan(self, i: int) -> PointCloud:
-        """Scan i in the LiDAR frame, with ring ids from its point order (see estimate_rings)."""
+        """Scan i in the LiDAR frame, with ring ids from its point order (see estimate_rings), de-skewed
+        when the sequence was opened with ``deskew``."""
         cloud = read_point_cloud(self.scan_path(i))
-        return PointCloud(cloud.xyz, cloud.intensity, estimate_rings(cloud.xyz), None, cloud.source)
+        scan = PointCloud(cloud.xyz, cloud.intensity, estimate_rings(cloud.xyz), None, cloud.source)
+        if not self.deskew:
+            return scan
+        poses = np.stack([self.T_world_lidar(f) for f in self.frames])
+        twist = sensor_twist(poses, self.times[self.frames], self.frames.index(i))
+        return deskew_scan(scan, twist)
 
     @cached_property
     def image_size(self) -> tuple[int, int]:

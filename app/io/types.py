@@ -14,6 +14,7 @@ class PointCloud:
     xyz: (N, 3) float64 coordinates (metres). intensity: (N,) float32, in the sensor's own scale until the
     map build normalizes it. ring: optional (N,) int16 laser index for spinning LiDARs (-1 unknown).
     scan_id: optional (N,) int32 index of the scan each point came from (used by static filtering).
+    motion_compensated: the points were already de-skewed for the sensor's motion (app/io/deskew.py).
     """
 
     xyz: np.ndarray
@@ -21,6 +22,7 @@ class PointCloud:
     ring: np.ndarray | None = None
     scan_id: np.ndarray | None = None
     source: str = ""
+    motion_compensated: bool = False
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
@@ -33,6 +35,7 @@ class PointCloud:
             pick(self.ring),
             pick(self.scan_id),
             self.source,
+            self.motion_compensated,
         )
 
 
