@@ -34,8 +34,8 @@ from app.config import (
     RetrievalConfig,
 )
 from app.errors import ImageError, LidarRelocError
+from app.geometry import invert_pose, pose_error
 from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
-from app.geometry import pose_error
 from app.io.types import PinholeCamera, PointCloud
 from app.localization.types import PosePrior
 from app.projection.hec import face_focal_px
@@ -48,6 +48,7 @@ RECALL_KS = (1, 5, 10, 30, 50)
 RECALL_RADIUS_M = 5.0
 RR_THRESHOLDS = {"0.5m_1deg": (0.5, 1.0), "1m_3deg": (1.0, 3.0), "3m_5deg": (3.0, 5.0)}
 ERROR_GATE = (3.0, 5.0)  # position-error statistics over the queries inside 3 m / 5 deg
+ODOMETRY_NOISE = (0.01, 0.05)  # multi-frame queries: translation error per metre, rotation error (deg) per metre
 Log = Callable[[str], None]
 
 
@@ -58,6 +59,7 @@ class EvaluationOptions:
     map_frames: str = "0:51:2"
     query_frames: str = "1:51:2"
     camera: int = 2
+    deskew: bool = False  # motion-compensate the map's scans (KITTI raw drives; app/io/deskew.py)
     backend: str = "xfeat"
     hec: bool = True
     equalization: bool = True
@@ -96,6 +98,10 @@ class EvaluationOptions:
     # Polish the accepted pose with render-to-query matched by the bundled model (render_to_query.PolishRefiner;
     # meant for --model-dir).
     polish: bool = False
+    # Multi-frame queries (app/localization/multiframe.py): each query also uses the images of up to N-1
+    # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
+    # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
+    frames_per_query: int = 1
 
 
 RENDER_MODELS = ("bundled", "model")
@@ -162,14 +168,11 @@ def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -
 def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Path, log: Log) -> tuple:
     sources = sorted(Path(__file__).resolve().parent.glob("io/*.py"))
     code = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()[:16]
-    key = _key(
-        {
-            "root": str(sequence.root.resolve()),
-            "frames": frames,
-            "build": dataclasses.asdict(build),
-            "code": code,
-        }
-    )
+    payload = {"root": str(sequence.root.resolve()), "frames": frames, "build": dataclasses.asdict(build),
+               "code": code}
+    if sequence.deskew:  # only then: the keys of compensated sequences stay as they were
+        payload["deskew"] = True
+    key = _key(payload)
     path = cache / f"cloud-{key}.npz"
     trajectory = sequence.lidar_trajectory(frames)
     if path.is_file():
@@ -202,6 +205,8 @@ def open_map_database(
     }
     if model_key is not None:  # only then: the bundled model's cache keys stay as they were
         payload["model"] = model_key
+    if sequence.deskew:
+        payload["deskew"] = True
     key = _key(payload)
     root = cache / f"mapdb-{key}"
     info = {"path": str(root), "cached": root.is_dir()}
@@ -305,8 +310,11 @@ def evaluate_kitti(
     if options.render_model not in RENDER_MODELS:
         raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
                               f"{', '.join(RENDER_MODELS)}", source="render_model")
+    if options.frames_per_query < 1:
+        raise LidarRelocError(f"frames per query must be at least 1, got {options.frames_per_query}",
+                              source="frames_per_query")
     log = log or (lambda line: print(line, file=sys.stderr))
-    sequence = KittiSequence(root)
+    sequence = KittiSequence(root, deskew=options.deskew)
     map_frames, query_frames = (
         list(parse_frames(options.map_frames)),
         list(parse_frames(options.query_frames)),
@@ -388,6 +396,7 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
                                        polish_matcher=get_backend(options.backend) if options.polish else None)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
+    odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
     up = up_direction(np.asarray(db.panorama_poses))
     records = []
     for number, frame in enumerate(frames, start=1):
@@ -400,7 +409,20 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
         if prior is not None:
             record["prior_position"] = _rounded(prior.position)
         ranked = None
-        if relocalizer is not None:
+        earlier = frames[max(0, number - options.frames_per_query): number - 1][::-1]
+        if relocalizer is not None and earlier:
+            from app.localization.multiframe import QueryFrame, relocalize_frames
+
+            query_frames = [QueryFrame(image, camera, np.eye(4))] + [
+                QueryFrame(read_query_image(sequence.image_path(f, options.camera)), camera,
+                           odometry_with_noise(truth, sequence.T_world_camera(f, options.camera), odometry_rng))
+                for f in earlier]
+            tic = time.perf_counter()
+            result = relocalize_frames(relocalizer, query_frames, prior)
+            record["latency_ms"] = round((time.perf_counter() - tic) * 1e3, 1)
+            record["frames"] = [frame, *earlier]
+            record.update(result_record_fields(result, truth))
+        elif relocalizer is not None:
             tic = time.perf_counter()
             if hasattr(relocalizer, "relocalize_detailed"):
                 result, retrieval, _ = relocalizer.relocalize_detailed(image, camera, prior)
@@ -421,6 +443,22 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
         records.append(record)
         log(_progress_line(number, len(frames), record))
     return records
+
+
+def odometry_with_noise(T_world_ref: np.ndarray, T_world_camera: np.ndarray,
+                        rng: np.random.Generator) -> np.ndarray:
+    """T_ref_camera as a wheel odometry would report it: the true relative pose with a translation error of
+    ODOMETRY_NOISE[0] x distance and a rotation error of ODOMETRY_NOISE[1] deg x distance, random directions."""
+    from scipy.spatial.transform import Rotation
+
+    relative = invert_pose(T_world_ref) @ T_world_camera
+    distance = float(np.linalg.norm(relative[:3, 3]))
+    direction, axis = rng.normal(size=3), rng.normal(size=3)
+    noisy = relative.copy()
+    noisy[:3, 3] += ODOMETRY_NOISE[0] * distance * direction / np.linalg.norm(direction)
+    turn = Rotation.from_rotvec(np.radians(ODOMETRY_NOISE[1] * distance) * axis / np.linalg.norm(axis))
+    noisy[:3, :3] = turn.as_matrix() @ relative[:3, :3]
+    return noisy
 
 
 def result_record_fields(result, truth: np.ndarray) -> dict:
@@ -610,6 +648,8 @@ def evaluate_command(
     map_frames: _opt(str, help_text="Frames whose scans build the map (start:stop:step).") = "0:51:2",
     query_frames: _opt(str, help_text="Frames whose images are the queries.") = "1:51:2",
     camera: _opt(int, help_text="Camera index k of image_k/ and P_k.") = 2,
+    deskew: _opt(bool, "--deskew", help_text="Motion-compensate the map's scans (KITTI raw drives; never for "
+                                             "odometry releases, which are compensated).") = False,
     json_out: _opt(Path | None, "--json", help_text="Write the report here (and the plot as .png).") = None,
     backend: _opt(str, help_text="Feature backend: xfeat (default), aliked, sift, orb.") = "xfeat",
     no_hec: _opt(bool, "--no-hec", help_text="Plain perspective cube faces instead of HEC.") = False,
@@ -666,6 +706,10 @@ def evaluate_command(
         bool, "--polish", help_text="Polish the pose with render-to-query matched by the bundled model (kept only "
                                     "when it converges within 2 m / 3 deg of the pose)."
     ) = False,
+    frames_per_query: _opt(
+        int, help_text="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses "
+                       "from the ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
+    ) = 1,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -673,6 +717,7 @@ def evaluate_command(
         map_frames=map_frames,
         query_frames=query_frames,
         camera=camera,
+        deskew=deskew,
         backend=backend,
         hec=not no_hec,
         equalization=not no_equalization,
@@ -699,6 +744,7 @@ def evaluate_command(
         heading_sweep=heading_sweep,
         polish=polish,
         stored_map_features=stored_map_features,
+        frames_per_query=frames_per_query,
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))

@@ -133,3 +133,21 @@ def test_an_unknown_render_model_is_refused_before_any_work(tmp_path):
     with pytest.raises(LidarRelocError, match="render model"):
         evaluate_kitti(tmp_path / "no-such-sequence", options, log=lambda line: None)
     assert not any(tmp_path.iterdir())
+
+
+def test_odometry_noise_is_one_percent_and_half_a_degree_per_ten_metres():
+    from scipy.spatial.transform import Rotation
+
+    from app.evaluation import ODOMETRY_NOISE, odometry_with_noise
+    from app.geometry import invert_pose, make_pose, rotation_angle_deg
+
+    rng = np.random.default_rng(0)
+    ref = make_pose(Rotation.from_rotvec([0, 0, 0.3]).as_matrix(), [1.0, 2.0, 0.0])
+    later = make_pose(Rotation.from_rotvec([0, 0, 0.5]).as_matrix(), [9.0, 8.0, 0.2])
+    truth = invert_pose(ref) @ later
+    distance = float(np.linalg.norm(truth[:3, 3]))
+    for _ in range(5):
+        noisy = odometry_with_noise(ref, later, rng)
+        assert np.linalg.norm(noisy[:3, 3] - truth[:3, 3]) == pytest.approx(ODOMETRY_NOISE[0] * distance)
+        assert rotation_angle_deg(noisy[:3, :3], truth[:3, :3]) == pytest.approx(ODOMETRY_NOISE[1] * distance)
+    assert np.allclose(odometry_with_noise(ref, ref, rng), np.eye(4))

@@ -71,3 +71,16 @@ def street_cloud(spacing_m: float = 0.05, length_m: float = 40.0, half_width_m: 
         intensities.append(blob_texture(len(xs), len(zs), rng).ravel())
     xyz = np.vstack(parts)
     return PointCloud(xyz, np.concatenate(intensities).astype(np.float32), source="street")
+
+
+def street_database(out_dir):
+    """Three panoramas 3 m apart along street_cloud(), SIFT features (no model file needed)."""
+    from app.config import MapDatabaseConfig, ProjectionConfig
+    from app.features.classical import OpenCVBackend
+    from app.io.types import Trajectory
+    from app.storage.mapdb import build_map_database
+
+    poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
+    config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
+    return build_map_database(street_cloud(), Trajectory(poses, source="street"), out_dir, config,
+                              backend=OpenCVBackend("sift"))

@@ -13,13 +13,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pose_scenes import street_cloud
+from pose_scenes import street_database
 
-from app.config import LocalizationConfig, MapBuildConfig, MapDatabaseConfig, ProjectionConfig
+from app.config import LocalizationConfig, MapBuildConfig, MapDatabaseConfig
 from app.errors import CameraError, ImageError, MapDatabaseError
 from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
-from app.io.types import PinholeCamera, Trajectory
+from app.io.types import PinholeCamera
 from app.localization.pipeline import Relocalizer, pose_within_prior
 from app.localization.types import PosePrior, Reason, Status
 from app.localization.views import level_camera_pose
@@ -31,12 +31,7 @@ KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-odom04"
 
 @pytest.fixture(scope="module")
 def street_db(tmp_path_factory):
-    """Three panoramas 3 m apart along a 40 m textured street, SIFT features (no model file needed)."""
-    cloud = street_cloud()
-    poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
-    config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
-    return build_map_database(cloud, Trajectory(poses, source="street"), tmp_path_factory.mktemp("db") / "street",
-                              config, backend=OpenCVBackend("sift"))
+    return street_database(tmp_path_factory.mktemp("db") / "street")
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,209 @@
+"""Multi-frame queries: a few consecutive images with their relative poses solve one generalized-camera pose.
+
+A robot that streams knows how its camera moved between frames (wheel or visual odometry). Each frame is
+retrieved and matched on its own; their 2D-3D correspondences are then solved together as one rig
+(PoseLib's generalized absolute pose), so that frames too weak to pass the gate alone can pass together.
+The answer is the pose of the first (newest) frame.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import poselib
+
+from app.config import LocalizationConfig
+from app.errors import LidarRelocError
+from app.geometry import invert_pose, make_pose, rotation_angle_deg
+from app.io.types import PinholeCamera
+from app.localization.pipeline import Correspondences, consistent_with_views, gather
+from app.localization.pnp import (
+    MIN_CORRESPONDENCES,
+    project_points,
+    reprojection_errors,
+    reprojection_jacobian,
+    threshold_px,
+    undistort_points,
+    validate_camera,
+)
+from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
+
+
+@dataclass(frozen=True)
+class QueryFrame:
+    """One image of a multi-frame query: T_ref_camera is this frame's camera pose in the first frame's
+    camera frame (odometry; identity for the first frame)."""
+
+    image: np.ndarray
+    camera: PinholeCamera
+    T_ref_camera: np.ndarray
+
+
+@dataclass(frozen=True)
+class RigPnPResult:
+    """T_map_ref: the first frame's camera in the map; per-frame inlier masks at that pose."""
+
+    success: bool
+    T_map_ref: np.ndarray | None
+    inlier_masks: list[np.ndarray]
+    errors_px: list[np.ndarray]
+
+    @property
+    def n_inliers(self) -> int:
+        return int(sum(int(mask.sum()) for mask in self.inlier_masks))
+
+    @property
+    def n_correspondences(self) -> int:
+        return int(sum(len(mask) for mask in self.inlier_masks))
+
+    @property
+    def median_inlier_error_px(self) -> float | None:
+        errors = np.concatenate([e[m] for e, m in zip(self.errors_px, self.inlier_masks, strict=True)]) \
+            if self.inlier_masks else np.zeros(0)
+        return float(np.median(errors)) if errors.size else None
+
+
+def frame_prior(prior: PosePrior | None, T_ref_camera: np.ndarray) -> PosePrior | None:
+    """The prior of a frame that lies T_ref_camera from the first one: the region grows by the distance
+    travelled and the heading tolerance by the rotation (the map-frame direction of the offset is unknown)."""
+    if prior is None:
+        return None
+    distance = float(np.linalg.norm(T_ref_camera[:3, 3]))
+    turned = rotation_angle_deg(np.eye(3), T_ref_camera[:3, :3])
+    return replace(prior, radius_m=prior.radius_m + distance,
+                   heading_tolerance_deg=min(180.0, prior.heading_tolerance_deg + turned))
+
+
+def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[PinholeCamera],
+                      T_ref_cameras: list[np.ndarray], config: LocalizationConfig) -> RigPnPResult:
+    """Generalized absolute pose of the rig (the first frame's camera) from every frame's correspondences:
+    PoseLib LO-RANSAC over all of them, then LM with a Cauchy loss; inliers re-evaluated at the final pose."""
+    ideal = [undistort_points(c.query_xy, cam) for c, cam in zip(correspondences, cameras, strict=True)]
+    points = [np.asarray(c.positions, np.float64) for c in correspondences]
+    # One angular threshold for the rig, in the pixels of the first camera (all frames share the threshold).
+    threshold = threshold_px(cameras[0], config)
+    extrinsics = []
+    for T_ref_camera in T_ref_cameras:
+        T_camera_ref = invert_pose(T_ref_camera)
+        pose = poselib.CameraPose()
+        pose.R, pose.t = T_camera_ref[:3, :3], T_camera_ref[:3, 3]
+        extrinsics.append(pose)
+    camera_dicts = [{"model": "PINHOLE", "width": int(c.width), "height": int(c.height),
+                     "params": [c.fx, c.fy, c.cx, c.cy]} for c in cameras]
+    ransac = {"max_reproj_error": threshold, "max_iterations": config.ransac_max_iterations,
+              "min_iterations": min(100, config.ransac_max_iterations), "success_prob": config.ransac_confidence,
+              "seed": 0}
+    bundle = {"max_iterations": config.refine_iterations, "loss_type": "CAUCHY", "loss_scale": 0.5 * threshold}
+    failed = RigPnPResult(False, None, [np.zeros(len(p), bool) for p in points],
+                          [np.full(len(p), np.inf) for p in points])
+    if sum(len(p) for p in points) < MIN_CORRESPONDENCES:
+        return failed
+    pose, info = poselib.estimate_generalized_absolute_pose(ideal, points, extrinsics, camera_dicts, ransac, bundle)
+    T_map_ref = invert_pose(make_pose(pose.R, pose.t))
+    if info["num_inliers"] < MIN_CORRESPONDENCES or not np.all(np.isfinite(T_map_ref)):
+        return failed
+    errors = [reprojection_errors(T_map_ref @ T, x, X, cam.K)
+              for T, x, X, cam in zip(T_ref_cameras, ideal, points, cameras, strict=True)]
+    masks = [e < threshold for e in errors]
+    return RigPnPResult(sum(int(m.sum()) for m in masks) >= MIN_CORRESPONDENCES, T_map_ref, masks, errors)
+
+
+def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | None = None,
+                      top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
+    """The first frame's pose from every frame's correspondences (relocalizer: a pipeline.Relocalizer).
+
+    Each frame runs retrieval and the fine stage with its own (widened) prior; the joint pose must pass the
+    same gate as a single image (min_inliers, min_inlier_ratio over all frames), each contributing frame's
+    pose must be consistent with one of its matched views, and the first frame's pose must agree with the
+    prior. A single frame gives relocalize()'s answer."""
+    if not frames:
+        raise LidarRelocError("a multi-frame query needs at least one frame", source="frames")
+    if not np.allclose(frames[0].T_ref_camera, np.eye(4), atol=1e-9):
+        raise LidarRelocError("the first frame is the reference: its T_ref_camera must be the identity",
+                              source="frames")
+    for frame in frames:
+        validate_camera(frame.camera)
+        if not (frame.T_ref_camera.shape == (4, 4) and np.all(np.isfinite(frame.T_ref_camera))):
+            raise LidarRelocError("every frame's relative pose must be a finite 4x4 matrix", source="frames")
+    start = time.perf_counter()
+    config: LocalizationConfig = relocalizer.config
+    singles, traces, candidates = [], [], []
+    for frame in frames:
+        result, _, trace = relocalizer.relocalize_detailed(frame.image, frame.camera,
+                                                           frame_prior(prior, frame.T_ref_camera), top_k, top_k_prime)
+        singles.append(result)
+        traces.append(trace.rounds[0] if trace.rounds else [])
+        candidates.extend(result.candidates)
+    candidates = unique_candidates(candidates)
+    if len(frames) == 1:
+        return singles[0]
+    timings = {"frames": round((time.perf_counter() - start) * 1e3, 2)}
+    correspondences = [gather(t) for t in traces]
+    n = sum(len(c) for c in correspondences)
+    base = RelocalizationResult(status=Status.not_localized, n_correspondences=n, candidates=candidates)
+    if n < max(MIN_CORRESPONDENCES, config.min_inliers):
+        return _finish(replace(base, reason=Reason.too_few_matches), timings, start)
+    tic = time.perf_counter()
+    rig = estimate_rig_pose(correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config)
+    timings["pnp"] = round((time.perf_counter() - tic) * 1e3, 2)
+    if not rig.success:
+        return _finish(replace(base, reason=Reason.pnp_failed), timings, start)
+    scored = replace(base, inliers=rig.n_inliers, inlier_ratio=rig.n_inliers / max(n, 1),
+                     reprojection_error_px=rig.median_inlier_error_px)
+    if rig.n_inliers < config.min_inliers or scored.inlier_ratio < config.min_inlier_ratio:
+        return _finish(replace(scored, reason=Reason.too_few_inliers), timings, start)
+    for frame, frame_traces, mask in zip(frames, traces, rig.inlier_masks, strict=True):
+        viewpoints = [t.view.viewpoint for t in frame_traces if t.kept.any() and t.view.viewpoint is not None]
+        if mask.any() and not consistent_with_views(rig.T_map_ref @ frame.T_ref_camera, viewpoints, config):
+            return _finish(replace(scored, reason=Reason.pnp_failed), timings, start)
+    covariance = None
+    if config.covariance:
+        covariance = pose_covariance_rig(rig.T_map_ref, correspondences, rig.inlier_masks,
+                                         [f.camera for f in frames], [f.T_ref_camera for f in frames])
+    result = replace(scored, status=Status.localized, T_map_camera=rig.T_map_ref, covariance=covariance)
+    return _finish(relocalizer.check_prior(result, prior), timings, start)
+
+
+def pose_covariance_rig(T_map_ref: np.ndarray, correspondences: list[Correspondences], masks: list[np.ndarray],
+                        cameras: list[PinholeCamera], T_ref_cameras: list[np.ndarray]) -> np.ndarray | None:
+    """First-order 6x6 covariance of T_map_ref (ROS order, as pnp.pose_covariance) from every frame's inliers:
+    a perturbation (dt, dθ) of the reference moves frame k's camera by dt + dθ x (R t_ref_k) and turns it by dθ."""
+    blocks, residuals = [], []
+    for c, mask, camera, T_ref_camera in zip(correspondences, masks, cameras, T_ref_cameras, strict=True):
+        if not mask.any():
+            continue
+        T_map_camera = T_map_ref @ T_ref_camera
+        ideal, points = undistort_points(c.query_xy[mask], camera), np.asarray(c.positions[mask], np.float64)
+        pixels, depth = project_points(T_map_camera, points, camera.K)
+        if not np.all(depth > 1e-6):
+            return None
+        lever = T_map_ref[:3, :3] @ T_ref_camera[:3, 3]
+        skew = np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
+        chain = np.eye(6)
+        chain[:3, 3:] = -skew
+        blocks.append((reprojection_jacobian(T_map_camera, points, camera.K) @ chain).reshape(-1, 6))
+        residuals.append((pixels - ideal).ravel())
+    if not blocks:
+        return None
+    jacobian, residual = np.concatenate(blocks), np.concatenate(residuals)
+    if len(residual) <= 6:
+        return None
+    sigma2 = max(float(residual @ residual) / (len(residual) - 6), 1e-12)
+    information = jacobian.T @ jacobian
+    if not np.all(np.isfinite(information)) or np.linalg.cond(information) > 1e14:
+        return None
+    covariance = sigma2 * np.linalg.inv(information)
+    return 0.5 * (covariance + covariance.T)
+
+
+def _finish(result: RelocalizationResult, timings: dict[str, float], start: float) -> RelocalizationResult:
+    timings["total"] = round((time.perf_counter() - start) * 1e3, 2)
+    return replace(result, timings_ms=timings)
+
+
+def unique_candidates(candidates: list[Candidate]) -> list[Candidate]:
+    """Candidates once each by panorama id, in first-seen order."""
+    seen: set[int] = set()
+    return [c for c in candidates if not (c.panorama_id in seen or seen.add(c.panorama_id))]

@@ -1,0 +1,107 @@
+"""Multi-frame queries: generalized-camera PnP on constructed rigs, and the Relocalizer over a street map."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from pose_scenes import KITTI_LIKE, street_database
+from scipy.spatial.transform import Rotation
+
+from app.config import LocalizationConfig
+from app.errors import LidarRelocError
+from app.features.classical import OpenCVBackend
+from app.geometry import invert_pose, make_pose, pose_error, transform_points
+from app.io.types import PinholeCamera
+from app.localization.multiframe import QueryFrame, estimate_rig_pose, frame_prior, relocalize_frames
+from app.localization.pipeline import Correspondences, Relocalizer
+from app.localization.types import PosePrior, Reason
+from app.localization.views import level_camera_pose
+
+CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
+
+
+def _frame_correspondences(T_map_camera: np.ndarray, n: int, outliers: float, rng) -> Correspondences:
+    camera = KITTI_LIKE
+    pixels = np.column_stack([rng.uniform(0, camera.width, n), rng.uniform(0, camera.height, n)])
+    rays = np.column_stack([(pixels - [camera.cx, camera.cy]) / [camera.fx, camera.fy], np.ones(n)])
+    points = transform_points(T_map_camera, rays * rng.uniform(4, 40, n)[:, None])
+    observed = pixels + rng.normal(0, 0.5, pixels.shape)
+    bad = rng.uniform(size=n) < outliers
+    observed[bad] = np.column_stack([rng.uniform(0, camera.width, bad.sum()), rng.uniform(0, camera.height, bad.sum())])
+    return Correspondences(observed, np.arange(n), points)
+
+
+def test_rig_pose_from_three_frames_with_outliers():
+    rng = np.random.default_rng(4)
+    T_map_ref = make_pose(Rotation.from_rotvec([0.1, -0.4, 0.05]).as_matrix(), [12.0, -3.0, 1.5])
+    # The later frames 2 and 4 m behind along the optical axis, turned by a few degrees.
+    T_ref = [np.eye(4)] + [make_pose(Rotation.from_rotvec([0, 0.05 * k, 0]).as_matrix(), [0.1 * k, 0, -2.0 * k])
+                           for k in (1, 2)]
+    frames = [_frame_correspondences(T_map_ref @ T, 60, 0.6, rng) for T in T_ref]
+    rig = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, LocalizationConfig())
+    assert rig.success
+    dt, dr = pose_error(rig.T_map_ref, T_map_ref)
+    assert dt < 0.05 and dr < 0.1, (dt, dr)
+    assert all(mask.sum() >= 15 for mask in rig.inlier_masks)  # every frame contributes (~24 true each)
+    # Wrong relative poses (the later frames claimed 5 m to either side): no pose explains them all.
+    wrong = [T_ref[0], T_ref[1] @ make_pose(np.eye(3), [5.0, 0, 0]), T_ref[2] @ make_pose(np.eye(3), [-5.0, 0, 0])]
+    misled = estimate_rig_pose(frames, [KITTI_LIKE] * 3, wrong, LocalizationConfig())
+    assert misled.n_inliers < 0.5 * rig.n_inliers
+
+
+def test_frame_prior_grows_with_the_motion():
+    prior = PosePrior(np.zeros(3), radius_m=10.0, heading_deg=30.0, heading_tolerance_deg=20.0)
+    T = make_pose(Rotation.from_rotvec([0, np.radians(12), 0]).as_matrix(), [0.0, 0.0, -3.0])
+    widened = frame_prior(prior, T)
+    assert widened.radius_m == pytest.approx(13.0) and widened.heading_tolerance_deg == pytest.approx(32.0)
+    assert widened.heading_deg == 30.0 and frame_prior(None, T) is None
+
+
+@pytest.fixture(scope="module")
+def street_db(tmp_path_factory):
+    return street_database(tmp_path_factory.mktemp("db") / "street")
+
+
+def _drive(db, positions) -> tuple[list[QueryFrame], list[np.ndarray]]:
+    truths = [level_camera_pose(make_pose(np.eye(3), p), np.array([1.0, 0.05, 0.0])) for p in positions]
+    images = [db.projector().render_perspective(T, CAMERA).image for T in truths]
+    return [QueryFrame(image, CAMERA, invert_pose(truths[0]) @ T) for image, T in zip(images, truths, strict=True)], \
+        truths
+
+
+def test_frames_too_weak_alone_pass_the_gate_together(street_db):
+    """Renders of the map from three poses 1 m apart. With the inlier gate set above what any single frame
+    reaches, each frame alone is too_few_inliers and the three together are localized at the true pose."""
+    frames, truths = _drive(street_db, [[1.5, 0.3, 1.6], [0.5, 0.3, 1.6], [-0.5, 0.3, 1.6]])
+    plain = Relocalizer(street_db, OpenCVBackend("sift"))
+    singles = [plain.relocalize(f.image, CAMERA) for f in frames]
+    assert all(s.localized for s in singles)
+    gate = int(1.3 * max(s.inliers for s in singles))
+    strict = Relocalizer(street_db, OpenCVBackend("sift"), replace(plain.config, min_inliers=gate,
+                                                                     min_inlier_ratio=0.05))
+    for frame in frames:
+        alone = strict.relocalize(frame.image, CAMERA)
+        assert alone.reason in (Reason.too_few_matches, Reason.too_few_inliers), alone.reason
+    joint = relocalize_frames(strict, frames)
+    assert joint.localized, joint.reason
+    assert joint.inliers >= gate
+    dt, dr = pose_error(joint.T_map_camera, truths[0])
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    assert joint.covariance is not None and np.all(np.linalg.eigvalsh(joint.covariance) > 0)
+    assert "total" in joint.timings_ms and len({c.panorama_id for c in joint.candidates}) == len(joint.candidates)
+    # One frame is the single-image answer.
+    assert relocalize_frames(plain, frames[:1]).inliers == singles[0].inliers
+
+
+def test_multiframe_query_input_is_checked(street_db):
+    frames, _ = _drive(street_db, [[1.5, 0.3, 1.6], [0.5, 0.3, 1.6]])
+    relocalizer = Relocalizer(street_db, OpenCVBackend("sift"))
+    with pytest.raises(LidarRelocError, match="at least one frame"):
+        relocalize_frames(relocalizer, [])
+    with pytest.raises(LidarRelocError, match="identity"):
+        relocalize_frames(relocalizer, frames[1:])
+    bad = replace(frames[1], T_ref_camera=np.full((4, 4), np.nan))
+    with pytest.raises(LidarRelocError, match="finite 4x4"):
+        relocalize_frames(relocalizer, [frames[0], bad])
