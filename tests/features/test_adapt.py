@@ -210,3 +210,61 @@ def test_altered_adapted_extractor_is_refused(adapted_dir, tmp_path):
         handle.write(b"\0")
     with pytest.raises(ModelError, match="sha256"):
         XFeatBackend(model_dir=copy)
+
+
+# ------------------------------------------------------------------------------- training data and sources
+def test_synthetic_town_views_are_pixel_aligned_with_their_map_renders():
+    """A generated town (the shipped model's only training data): every view's render at its pose shows the
+    map points that project there, so the pairs carry true correspondences; towns differ by seed."""
+    from dataclasses import replace
+
+    from app.features.adapt.pairs import view_pairs
+    from app.features.adapt.synthetic import synthetic_views, town_config
+
+    config = replace(town_config(7, 2), map_length_m=40.0, lidar_azimuth_steps=512)
+    assert config.lidar_beams == 64 and town_config(8, 2).appearance_change != config.appearance_change
+    projector, views = synthetic_views(config)
+    assert len(views) == 2 and all(v.gray.dtype == np.uint8 and v.gray.ndim == 2 for v in views)
+    pairs = view_pairs(views, projector, [0.5])
+    assert all(p.valid_fraction > 0.2 for p in pairs)
+    view = views[0]
+    _, render = render_pair(view.gray, projector, view.T_map_camera, view.camera, scale=1.0)
+    error = reprojection_error_px(render, projector, view.T_map_camera, view.camera)
+    # Within a splat (the sparse 512-firing test LiDAR splats up to splat_max_px); 0.5 m off is far worse.
+    assert np.median(error) < 2.0
+    moved = view.T_map_camera.copy()
+    moved[:3, 3] += moved[:3, 0] * 0.5
+    assert np.median(reprojection_error_px(render, projector, moved, view.camera)) > 4 * np.median(error)
+
+
+def test_train_features_refuses_inconsistent_sources(tmp_path):
+    from typer.testing import CliRunner
+
+    from app.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["train-features", str(tmp_path / "a"), str(tmp_path / "b"), "--frames", "0:4:2",
+                                 "--frames", "0:6:2", "--frames", "1:3", "--out", str(tmp_path / "m")])
+    assert result.exit_code == 1 and "3 --frames for 2 sequences" in result.output
+    result = runner.invoke(app, ["train-features", str(tmp_path / "a"), "--deskew", "b", "--out", str(tmp_path / "m")])
+    assert result.exit_code == 1 and "--deskew names no given sequence: b" in result.output
+    assert not (tmp_path / "m").exists()
+
+
+def test_training_starts_from_an_earlier_model_folder(adapted_dir, tmp_path):
+    torch = pytest.importorskip("torch")
+    from app.errors import ModelError
+    from app.features.adapt.export import BRANCH_WEIGHTS
+    from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net
+    from app.features.adapt.train import load_start_model
+
+    model = AdaptedXFeat(bundled_xfeat_net(), "block3")
+    saved = torch.load(adapted_dir / BRANCH_WEIGHTS, weights_only=True)
+    name = next(iter(saved))
+    assert not torch.equal(model.branch.state_dict()[name], saved[name])  # bundled start differs
+    load_start_model(model, adapted_dir)
+    assert all(torch.equal(model.branch.state_dict()[k], v) for k, v in saved.items())
+    with pytest.raises(ModelError, match=BRANCH_WEIGHTS):
+        load_start_model(model, tmp_path)
+    with pytest.raises(ModelError, match="does not fit"):
+        load_start_model(AdaptedXFeat(bundled_xfeat_net(), "fusion"), adapted_dir)

@@ -1,4 +1,4 @@
-"""``lidar-reloc train-features``: per-map adaptation of XFeat's descriptors (registered on app.cli.app)."""
+"""``lidar-reloc train-features``: XFeat's descriptors trained on camera/render pairs (registered on app.cli.app)."""
 
 from __future__ import annotations
 
@@ -13,12 +13,23 @@ from app.errors import LidarRelocError
 
 
 def train_features_command(
-    directory: Annotated[Path, typer.Argument(help="KITTI-odometry-layout sequence directory (the mapping run).")],
     out: Annotated[Path, typer.Option("--out", help="Output model folder (xfeat.onnx + LighterGlue + manifest).")],
-    frames: Annotated[str, typer.Option(help="Mapping frames (start:stop:step): their scans build the map, their "
-                                             "camera images are the training images. Never the query images.")
-                      ] = "0:51:2",
+    directories: Annotated[list[Path] | None, typer.Argument(
+        help="KITTI-layout sequence directories (mapping runs); none with --synthetic-towns only.")] = None,
+    frames: Annotated[list[str] | None, typer.Option(
+        help="Mapping frames (start:stop:step), once for all sequences or once per sequence (default: the even "
+             "frames): their scans build the map, their camera images are the training images. Never the "
+             "query images.")] = None,
     camera: Annotated[int, typer.Option(help="Camera index k of image_k/ and P_k.")] = 2,
+    deskew: Annotated[list[str] | None, typer.Option(
+        help="Motion-compensate the scans of this sequence (its directory name; KITTI raw drives), repeatable.")
+                      ] = None,
+    synthetic_towns: Annotated[int, typer.Option(help="Also train on this many generated towns (seeds "
+                                                      "--synthetic-seed, +1, ...).")] = 0,
+    synthetic_seed: Annotated[int, typer.Option(help="First synthetic town seed.")] = 1000,
+    views_per_town: Annotated[int, typer.Option(help="Camera views per synthetic town.")] = 24,
+    start_model: Annotated[Path | None, typer.Option(help="Start from this model folder's descriptors (e.g. the "
+                                                          "general model) instead of the bundled ones.")] = None,
     iterations: Annotated[int | None, typer.Option(help="Training iterations (one crop pair each).")] = None,
     branch: Annotated[str | None, typer.Option(help="Trainable descriptor path: block3 or fusion.")] = None,
     learning_rate: Annotated[float | None, typer.Option(help="Adam learning rate.")] = None,
@@ -30,19 +41,32 @@ def train_features_command(
     threads: Annotated[int | None, typer.Option(help="torch threads (default 1).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of crops and samples.")] = None,
 ) -> None:
-    """Fine-tune XFeat's descriptors on the mapping run's camera images against map renders at their poses
-    and export the result as a model folder (use it with --model-dir)."""
+    """Fine-tune XFeat's descriptors on camera images against map renders at their poses (KITTI mapping runs
+    and/or synthetic towns) and export the result as a model folder (use it with --model-dir)."""
     from app.io.kitti import parse_frames
 
     overrides = {"iterations": iterations, "branch": branch, "learning_rate": learning_rate,
                  "keep_weight": keep_weight, "threads": threads, "seed": seed, "max_shift_frac": max_shift}
     config = replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
+    directories, frames, deskew = directories or [], frames or [], set(deskew or [])
     try:
         if scales is not None:
             config = replace(config, scales=tuple(float(s) for s in scales.split(",")))
-        from app.features.adapt.train import train_features
+        if len(frames) not in (0, 1, len(directories)):
+            raise LidarRelocError(f"{len(frames)} --frames for {len(directories)} sequences: give one for all "
+                                  "or one per sequence", source="--frames")
+        unknown = deskew - {d.name for d in directories}
+        if unknown:
+            raise LidarRelocError(f"--deskew names no given sequence: {', '.join(sorted(unknown))}",
+                                  source="--deskew")
+        from app.features.adapt.train import KittiSource, train_features
 
-        report = train_features(directory, list(parse_frames(frames)), camera, out, config, log=typer.echo)
+        specs = frames * len(directories) if len(frames) == 1 else frames or [None] * len(directories)
+        sources = [KittiSource(d, None if f is None else tuple(parse_frames(f)), d.name in deskew)
+                   for d, f in zip(directories, specs, strict=True)]
+        seeds = list(range(synthetic_seed, synthetic_seed + synthetic_towns))
+        report = train_features(sources, camera, out, config, log=typer.echo, synthetic_seeds=seeds,
+                                views_per_town=views_per_town, start_model=start_model)
     except (LidarRelocError, ValueError, ImportError) as exc:  # ImportError: torch / the export extra missing
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

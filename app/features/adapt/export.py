@@ -80,8 +80,10 @@ def _manifest(out_dir: Path, config: AdaptationConfig, training: dict, check: di
         entry.update(bytes=path.stat().st_size, sha256=file_sha256(path))
         files[name] = entry
     path = out_dir / learned.XFEAT_FILE
+    data = training.get("training_data") or {}
     files[learned.XFEAT_FILE] = {
-        "backend": "xfeat", "model": "XFeat, descriptors adapted to one map (lidar-reloc train-features)",
+        "backend": "xfeat", "model": "XFeat, descriptors adapted by lidar-reloc train-features",
+        "training_data": data, "licence": data.get("licence", "trained on the operator's map"),
         "bytes": path.stat().st_size, "sha256": file_sha256(path), "shipped": False,
         "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE), "inputs": tool.EXTRACTOR_IO[0],
         "outputs": tool.EXTRACTOR_IO[1], "weights": BRANCH_WEIGHTS, "weights_sha256": file_sha256(out_dir / BRANCH_WEIGHTS),

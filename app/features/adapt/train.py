@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,45 +112,121 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
     return {"history": history, "train_s": round(time.perf_counter() - t0, 1)}
 
 
-def adapt_to_map(projector, views: Sequence[CameraView], out_dir: str | Path,
-                 config: AdaptationConfig | None = None, log: Log = print,
-                 progress: Progress | None = None) -> dict:
-    """Pairs of the views with the map's renders at their poses, fine-tuning, export to ``out_dir``; returns
-    the training report (also written into the folder's manifest). What the service's adaptation job runs."""
+def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: Sequence[float],
+                   log: Log = print) -> tuple[list[TrainingPair], int]:
+    """Pairs of every (projector, views) set, rendered one set at a time (a generator of sets keeps one
+    map in memory at once); returns the pairs and the number of views."""
+    pairs: list[TrainingPair] = []
+    n_views = 0
+    for projector, views in sets:
+        pairs.extend(view_pairs(views, projector, scales, log))
+        n_views += len(views)
+    return pairs, n_views
+
+
+def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
+    """Start the trainable branch from an earlier adapted model folder (its adapted_branch.pt)."""
+    from app.features.adapt.export import BRANCH_WEIGHTS
+
+    path = Path(model_dir) / BRANCH_WEIGHTS
+    if not path.is_file():
+        raise ModelError(f"no {BRANCH_WEIGHTS} in the start model folder", source=str(model_dir))
+    try:
+        model.branch.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    except (RuntimeError, KeyError) as exc:
+        raise ModelError(f"the start model's branch does not fit the {model.branch_name!r} branch: {exc}",
+                         source=str(path)) from exc
+
+
+def adapt_to_maps(sets: Iterable[tuple[object, Sequence[CameraView]]], out_dir: str | Path,
+                  config: AdaptationConfig | None = None, log: Log = print, progress: Progress | None = None,
+                  start_model: str | Path | None = None, training_data: dict | None = None) -> dict:
+    """Pairs of every set's views with its map's renders, fine-tuning (from the bundled descriptors, or from
+    ``start_model``'s), export to ``out_dir``; returns the training report (also in the folder's manifest).
+    training_data: what the pairs came from, recorded in the manifest (it decides whether it may ship)."""
     from app.features.adapt.export import export_adapted
 
     config = config or AdaptationConfig()
     _check_config(config)
     torch.set_num_threads(config.threads)
     t0 = time.perf_counter()
-    pairs = view_pairs(views, projector, config.scales, log)
+    pairs, n_views = training_pairs(sets, config.scales, log)
     pairs_s = time.perf_counter() - t0
     model = AdaptedXFeat(bundled_xfeat_net(), config.branch)
+    if start_model is not None:
+        load_start_model(model, start_model)
     log(f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
-        f"parameters) for {config.iterations} iterations")
+        f"parameters) for {config.iterations} iterations on {len(pairs)} pairs"
+        + (f", starting from {start_model}" if start_model is not None else ""))
     result = train(model, pairs, config, log, progress)
-    report = {"views": len(views), "pairs": len(pairs), "pairs_s": round(pairs_s, 1), **result}
+    report = {"views": n_views, "pairs": len(pairs), "pairs_s": round(pairs_s, 1), **result,
+              "start_model": None if start_model is None else str(start_model),
+              "training_data": training_data or {"kind": "map", "shippable": False}}
     export_adapted(model, Path(out_dir), config, report, log)
     return report
 
 
-def train_features(kitti_dir: str | Path, frames: Sequence[int], camera_index: int, out_dir: str | Path,
-                   config: AdaptationConfig | None = None, log: Log = print) -> dict:
-    """``lidar-reloc train-features``: map of ``frames``' scans, views from their camera images, then
-    adapt_to_map; returns the report written into the folder's manifest."""
+def adapt_to_map(projector, views: Sequence[CameraView], out_dir: str | Path,
+                 config: AdaptationConfig | None = None, log: Log = print,
+                 progress: Progress | None = None, start_model: str | Path | None = None) -> dict:
+    """adapt_to_maps on one map's views: what the service's adaptation job runs."""
+    return adapt_to_maps([(projector, views)], out_dir, config, log, progress, start_model)
+
+
+@dataclass(frozen=True)
+class KittiSource:
+    """One KITTI sequence to train on: its mapping frames (None: the even ones), de-skewed or not."""
+
+    root: Path
+    frames: tuple[int, ...] | None = None
+    deskew: bool = False
+
+
+def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: AdaptationConfig, log: Log):
     from app.io.kitti import KittiSequence
     from app.projection.panorama import MapProjector
 
+    for source in sources:
+        t0 = time.perf_counter()
+        sequence = KittiSequence(source.root, deskew=source.deskew)
+        frames = list(source.frames) if source.frames is not None else sequence.frames[::2]
+        cloud, _ = sequence.build_map(frames, MapBuildConfig())
+        projector = MapProjector(cloud, ProjectionConfig())
+        log(f"map {source.root}: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)")
+        yield projector, kitti_views(sequence, frames, camera_index, config.camera_input)
+
+
+def _synthetic_sets(seeds: Sequence[int], views_per_town: int, log: Log):
+    from app.features.adapt.synthetic import synthetic_views, town_config
+
+    for seed in seeds:
+        t0 = time.perf_counter()
+        projector, views = synthetic_views(town_config(seed, views_per_town))
+        log(f"synthetic town {seed}: {len(views)} views ({time.perf_counter() - t0:.0f} s)")
+        yield projector, views
+
+
+def train_features(sources: Sequence[KittiSource], camera_index: int, out_dir: str | Path,
+                   config: AdaptationConfig | None = None, log: Log = print, synthetic_seeds: Sequence[int] = (),
+                   views_per_town: int = 24, start_model: str | Path | None = None) -> dict:
+    """``lidar-reloc train-features``: for every KITTI source the map of its frames' scans and views from
+    their camera images, plus ``synthetic_seeds`` towns, then adapt_to_maps; returns the manifest's report."""
     config = config or AdaptationConfig()
     _check_config(config)
-    frames = list(frames)
+    if not sources and not synthetic_seeds:
+        raise ModelError("nothing to train on: give KITTI sequences or synthetic towns", source="train-features")
     t0 = time.perf_counter()
-    sequence = KittiSequence(kitti_dir)
-    cloud, _ = sequence.build_map(frames, MapBuildConfig())
-    projector = MapProjector(cloud, ProjectionConfig())
-    log(f"map: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)")
-    views = kitti_views(sequence, frames, camera_index, config.camera_input)
-    report = {"sequence": str(kitti_dir), "frames": frames, "camera": camera_index,
-              **adapt_to_map(projector, views, out_dir, config, log)}
+    sets = itertools.chain(_kitti_sets(sources, camera_index, config, log),
+                           _synthetic_sets(synthetic_seeds, views_per_town, log))
+    training_data = {
+        "kitti": [{"sequence": str(s.root), "frames": None if s.frames is None else list(s.frames),
+                   "deskew": s.deskew, "camera": camera_index} for s in sources],
+        "synthetic_towns": {"seeds": list(synthetic_seeds), "views_per_town": views_per_town}
+        if synthetic_seeds else None,
+        # KITTI is CC BY-NC-SA 3.0: a model trained on any of it must never be committed or shipped.
+        "licence": "CC BY-NC-SA 3.0 (KITTI)" if sources else "Apache-2.0 (generated by lidar-reloc)",
+        "shippable": not sources,
+    }
+    report = adapt_to_maps(sets, out_dir, config, log, start_model=start_model, training_data=training_data)
     log(f"done in {time.perf_counter() - t0:.0f} s")
     return report

@@ -1,0 +1,56 @@
+"""Training views from synthetic towns: the data a shipped cross-modal model may be trained on.
+
+KITTI is CC BY-NC-SA, so a model the package ships is trained only on data the project generates: towns of
+app/synthetic with an HDL-64E-like LiDAR (64 rings, per-ring gains, NIR reflectance per material) and a
+KITTI-like camera on another day (sun, shadows, exposure, blur, noise), one layout and appearance per seed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
+
+from app.config import ProjectionConfig, SyntheticTownConfig
+from app.features.adapt.pairs import CameraView
+from app.features.invariant import camera_to_gray
+from app.io.mapbuild import normalize_ring_intensity
+from app.io.types import PointCloud
+
+Log = Callable[[str], None]
+
+
+def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None) -> SyntheticTownConfig:
+    """A town per seed, with its appearance drawn from the seed: KITTI HDL-64E geometry (64 rings,
+    ~2000 firings per turn), mapping scans ~2.7 m apart like KITTI's map frames, and a query day whose
+    light, exposure, blur and noise vary from town to town."""
+    rng = np.random.default_rng([seed, 2026])
+    base = base or SyntheticTownConfig()
+    return replace(
+        base, seed=seed, map_length_m=float(rng.uniform(120, 180)), scan_rate_hz=3.0, lidar_beams=64,
+        lidar_azimuth_steps=2048, lidar_ring_gain_spread=float(rng.uniform(0.04, 0.15)),
+        lidar_keep_fraction=float(rng.uniform(0.6, 1.0)), parked_car_density=float(rng.uniform(0.2, 0.8)),
+        query_count=views, query_lateral_offset_m=2.0, query_heading_change_deg=15.0,
+        query_reverse_fraction=0.3, appearance_change=float(rng.uniform(0.2, 0.9)),
+        exposure=float(rng.uniform(0.7, 1.4)), camera_noise=float(rng.uniform(0.005, 0.03)),
+        camera_blur_px=float(rng.uniform(0.0, 1.2)), sun_elevation_deg=float(rng.uniform(20, 65)),
+    )
+
+
+def synthetic_views(config: SyntheticTownConfig, projection: ProjectionConfig | None = None,
+                    workers: int = 1) -> tuple[object, list[CameraView]]:
+    """(MapProjector of the town's mapping drive, its camera views at their true poses): the same
+    (projector, views) a real map gives app.features.adapt.train.adapt_to_map."""
+    from app.projection.panorama import MapProjector
+    from app.synthetic import generate_town, simulate_mapping_drive, simulate_queries
+
+    town = generate_town(config)
+    cloud, _ = simulate_mapping_drive(town, config, workers=workers)
+    if cloud.ring is not None:  # the per-ring normalization a KITTI map build applies
+        cloud = PointCloud(cloud.xyz, normalize_ring_intensity(cloud.intensity, cloud.ring), cloud.ring,
+                           cloud.scan_id, cloud.source)
+    projector = MapProjector(cloud, projection or ProjectionConfig())
+    views = [CameraView(camera_to_gray(q.image_bgr), q.T_world_camera, q.camera, k)
+             for k, q in enumerate(simulate_queries(town, config))]
+    return projector, views
