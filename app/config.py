@@ -6,7 +6,52 @@ Stages read only their own section. The CLI and the service build these from def
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
+from typing import Any, TypeVar
+
+Section = TypeVar("Section")
+
+
+class ConfigOverrideError(ValueError):
+    """An override names an unknown setting or gives it a value of the wrong type."""
+
+
+def override_config(section: Section, overrides: dict[str, Any], where: str = "") -> Section:
+    """``section`` (a config dataclass) with ``overrides`` applied, each value validated against the field's
+    type (pydantic); the one way the CLI and the service change the method's settings."""
+    from pydantic import TypeAdapter, ValidationError
+
+    prefix = where or type(section).__name__
+    known = {f.name for f in dataclasses.fields(section)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ConfigOverrideError(f"{prefix}: unknown setting(s) {unknown} (known: {sorted(known)})")
+    merged = {**dataclasses.asdict(section), **overrides}
+    try:
+        return TypeAdapter(type(section)).validate_python(merged)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"])
+        raise ConfigOverrideError(f"{prefix}.{field}: {first['msg']}") from None
+
+
+def parse_assignments(assignments: list[str]) -> dict[str, dict[str, Any]]:
+    """``["localization.min_inliers=30", ...]`` -> {"localization": {"min_inliers": 30}}; values are JSON
+    (numbers, true/false/null, lists), anything else a string."""
+    sections: dict[str, dict[str, Any]] = {}
+    for text in assignments:
+        key, sep, raw = text.partition("=")
+        section, dot, field = key.strip().partition(".")
+        if not sep or not dot or not section or not field:
+            raise ConfigOverrideError(f"--set {text!r}: expected section.field=value")
+        try:
+            value = json.loads(raw)
+        except ValueError:
+            value = raw
+        sections.setdefault(section, {})[field] = value
+    return sections
 
 
 @dataclass(frozen=True)

@@ -26,12 +26,15 @@ import numpy as np
 import typer
 
 from app.config import (
+    ConfigOverrideError,
     LocalizationConfig,
     MapBuildConfig,
     MapDatabaseConfig,
     ProjectionConfig,
     RenderToQueryConfig,
     RetrievalConfig,
+    override_config,
+    parse_assignments,
 )
 from app.errors import ImageError, LidarRelocError
 from app.geometry import invert_pose, pose_error
@@ -102,6 +105,9 @@ class EvaluationOptions:
     # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
     # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
     frames_per_query: int = 1
+    # "section.field=value" overrides of the fine stage ("localization.") and retrieval ("retrieval."),
+    # applied after the switches above (app.config.override_config).
+    overrides: tuple[str, ...] = ()
 
 
 RENDER_MODELS = ("bundled", "model")
@@ -151,7 +157,22 @@ def map_database_config(options: EvaluationOptions, camera: PinholeCamera) -> Ma
     return MapDatabaseConfig(projection=projection, retrieval=retrieval, backend=options.backend)
 
 
+OVERRIDABLE_SECTIONS = ("localization", "retrieval")
+
+
+def _overrides(options: EvaluationOptions, section: str) -> dict:
+    sections = parse_assignments(list(options.overrides))
+    unknown = sorted(set(sections) - set(OVERRIDABLE_SECTIONS))
+    if unknown:
+        raise ConfigOverrideError(f"--set: unknown section(s) {unknown} (known: {list(OVERRIDABLE_SECTIONS)})")
+    return sections.get(section, {})
+
+
 def retrieval_config(db_config: MapDatabaseConfig, options: EvaluationOptions) -> RetrievalConfig:
+    return override_config(_retrieval_switches(db_config, options), _overrides(options, "retrieval"), "retrieval")
+
+
+def _retrieval_switches(db_config: MapDatabaseConfig, options: EvaluationOptions) -> RetrievalConfig:
     return replace(
         db_config.retrieval,
         descriptor=options.descriptor,
@@ -310,6 +331,7 @@ def evaluate_kitti(
     if options.render_model not in RENDER_MODELS:
         raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
                               f"{', '.join(RENDER_MODELS)}", source="render_model")
+    retrieval_config(MapDatabaseConfig(), options), _localization_config(options)  # bad --set: fail first
     if options.frames_per_query < 1:
         raise LidarRelocError(f"frames per query must be at least 1, got {options.frames_per_query}",
                               source="frames_per_query")
@@ -364,7 +386,7 @@ def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
     knobs = {name: getattr(options, name) for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg",
                                                        "min_match_score")
              if getattr(options, name) is not None}
-    return replace(
+    switched = replace(
         LocalizationConfig(),
         stored_map_features=options.stored_map_features,
         two_stage=options.two_stage,
@@ -372,6 +394,7 @@ def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
         map_view=options.map_view,
         **knobs,
     )
+    return override_config(switched, _overrides(options, "localization"), "localization")
 
 
 def _render_config(options: EvaluationOptions) -> RenderToQueryConfig:
@@ -710,6 +733,10 @@ def evaluate_command(
         int, help_text="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses "
                        "from the ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
     ) = 1,
+    set_: _opt(
+        list[str] | None, "--set", help_text="Override a setting: localization.FIELD=VALUE or retrieval.FIELD=VALUE "
+                                             "(repeatable; any field of LocalizationConfig / RetrievalConfig)."
+    ) = None,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -745,9 +772,14 @@ def evaluate_command(
         polish=polish,
         stored_map_features=stored_map_features,
         frames_per_query=frames_per_query,
+        overrides=tuple(set_ or ()),
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )
-    report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))
+    try:
+        report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True))
+    except (ConfigOverrideError, LidarRelocError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from exc
     typer.echo(format_table(report))
     if json_out is not None:
         json_path, png_path = write_report(report, json_out)

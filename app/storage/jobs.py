@@ -45,7 +45,13 @@ from typing import Any
 import numpy as np
 
 from app.checksums import file_sha256
-from app.config import AdaptationConfig, LocalizationConfig, MapDatabaseConfig
+from app.config import (
+    AdaptationConfig,
+    ConfigOverrideError,
+    LocalizationConfig,
+    MapDatabaseConfig,
+    override_config,
+)
 from app.errors import ImageError, LidarRelocError
 from app.geometry import quaternion_xyzw
 from app.storage.db import MapStatus
@@ -113,20 +119,10 @@ class MapParamsError(ValueError):
 
 
 def _override(section: Any, overrides: dict, where: str) -> Any:
-    from pydantic import TypeAdapter, ValidationError
-
-    prefix = f"params.{where}" if where else "params"
-    known = {f.name for f in dataclasses.fields(section)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise MapParamsError(f"{prefix}: unknown setting(s) {unknown} (known: {sorted(known)})")
-    merged = {**dataclasses.asdict(section), **overrides}
     try:
-        return TypeAdapter(type(section)).validate_python(merged)
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        field = ".".join(str(p) for p in first["loc"])
-        raise MapParamsError(f"{prefix}.{field}: {first['msg']}") from None
+        return override_config(section, overrides, f"params.{where}" if where else "params")
+    except ConfigOverrideError as exc:
+        raise MapParamsError(str(exc)) from None
 
 
 def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseConfig:
