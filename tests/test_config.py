@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from app.config import ConfigOverrideError, LocalizationConfig, RetrievalConfig, override_config, parse_assignments
+from app.config import (
+    ConfigOverrideError,
+    LocalizationConfig,
+    RetrievalConfig,
+    override_config,
+    parse_assignments,
+)
 from app.evaluation import EvaluationOptions, evaluate_kitti
 
 
