@@ -30,6 +30,10 @@ from app.features.adapt.cli import register as _register_train_features
 
 _register_train_features(app)
 
+from app.calibration import register as _register_calibration
+
+_register_calibration(app)
+
 
 def main() -> None:
     app()

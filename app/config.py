@@ -164,6 +164,11 @@ class LocalizationConfig:
     # correct ones had 52-166 (bench_fine_kitti.py). Rendered queries give hundreds.
     min_inliers: int = 50
     min_inlier_ratio: float = 0.1
+    # "auto": where the model folder has a calibrated gate (gate.json, `lidar-reloc calibrate-gate`), a pose
+    # is accepted when its confidence reaches the gate's threshold (or min_confidence) instead of the two
+    # thresholds above; "thresholds": always the thresholds.
+    gate: str = "auto"
+    min_confidence: float | None = None
     # Pose consistency: the pose must lie near one of the matched views' viewpoints (a window's panorama
     # origin, a render's pose), looking the same way and as level (None disables a bound). The tilt bound
     # is the window row margin above: a camera tilted more would have lost the rows it was matched on.

@@ -108,6 +108,10 @@ class EvaluationOptions:
     # "section.field=value" overrides of the fine stage ("localization.") and retrieval ("retrieval."),
     # applied after the switches above (app.config.override_config).
     overrides: tuple[str, ...] = ()
+    # Gate calibration (app/calibration.py): the prior's centre exactly this far from the truth (a prior at
+    # the wrong place), and query images from another sequence (another street: every answer is wrong).
+    prior_offset_m: float | None = None
+    query_sequence: Path | None = None
 
 
 RENDER_MODELS = ("bundled", "model")
@@ -250,14 +254,17 @@ def open_map_database(
 
 # ---- per query -----------------------------------------------------------------------------------------------
 def perturbed_prior(
-    position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator
+    position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
+    offset_m: float | None = None,
 ) -> PosePrior:
-    """A prior around the truth: offset uniformly within a horizontal disc of radius_m (radius = radius_m)."""
+    """A prior around the truth: offset uniformly within a horizontal disc of radius_m (radius = radius_m),
+    or by exactly offset_m in a random horizontal direction."""
     helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
     e1 = np.cross(up, helper)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     r = radius_m * np.sqrt(rng.uniform())
+    r = r if offset_m is None else offset_m
     angle = rng.uniform(0, 2 * np.pi)
     return PosePrior(position=position + r * (np.cos(angle) * e1 + np.sin(angle) * e2), radius_m=radius_m)
 
@@ -342,6 +349,7 @@ def evaluate_kitti(
         list(parse_frames(options.query_frames)),
     )
     camera = sequence.camera_intrinsics(options.camera)
+    queries = sequence if options.query_sequence is None else KittiSequence(options.query_sequence)
     backend, model_key = resolve_backend(options.backend), None
     if options.model_dir is not None:
         from app.checksums import file_sha256
@@ -359,7 +367,8 @@ def evaluate_kitti(
         cache = Path(options.cache_dir)
     try:
         db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log, model_key)
-        records = _run_queries(sequence, db, backend, camera, query_frames, options, db_config, log)
+        records = _run_queries(queries, db, backend, queries.camera_intrinsics(options.camera), query_frames,
+                               options, db_config, log)
     finally:
         if scratch is not None:
             scratch.cleanup()
@@ -427,7 +436,7 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
         image = read_query_image(sequence.image_path(frame, options.camera))
         prior = None
         if options.prior_radius_m:
-            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng)
+            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m)
         record = {"frame": frame, "gt_position": _rounded(truth[:3, 3]), "prior_position": None}
         if prior is not None:
             record["prior_position"] = _rounded(prior.position)
@@ -493,6 +502,7 @@ def result_record_fields(result, truth: np.ndarray) -> dict:
         "inliers": int(result.inliers),
         "n_correspondences": int(result.n_correspondences),
         "inlier_ratio": _rounded(result.inlier_ratio),
+        "confidence": _rounded(result.confidence),
         "reprojection_error_px": _rounded(result.reprojection_error_px),
         "candidates": [int(c.panorama_id) for c in result.candidates],
         "timings_ms": {k: round(float(v), 1) for k, v in result.timings_ms.items()},

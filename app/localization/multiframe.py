@@ -18,7 +18,7 @@ from app.config import LocalizationConfig
 from app.errors import LidarRelocError
 from app.geometry import invert_pose, make_pose, rotation_angle_deg
 from app.io.types import PinholeCamera
-from app.localization.pipeline import Correspondences, consistent_with_views, gather
+from app.localization.pipeline import Correspondences, consistent_with_views, gate_decision, gather
 from app.localization.pnp import (
     MIN_CORRESPONDENCES,
     project_points,
@@ -143,7 +143,9 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
     correspondences = [gather(t) for t in traces]
     n = sum(len(c) for c in correspondences)
     base = RelocalizationResult(status=Status.not_localized, n_correspondences=n, candidates=candidates)
-    if n < max(MIN_CORRESPONDENCES, config.min_inliers):
+    gate = getattr(relocalizer, "gate", None)
+    floor = MIN_CORRESPONDENCES if gate is not None and config.gate == "auto" else config.min_inliers
+    if n < max(MIN_CORRESPONDENCES, floor):
         return _finish(replace(base, reason=Reason.too_few_matches), timings, start)
     tic = time.perf_counter()
     rig = estimate_rig_pose(correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config)
@@ -152,8 +154,10 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
         return _finish(replace(base, reason=Reason.pnp_failed), timings, start)
     scored = replace(base, inliers=rig.n_inliers, inlier_ratio=rig.n_inliers / max(n, 1),
                      reprojection_error_px=rig.median_inlier_error_px)
-    if rig.n_inliers < config.min_inliers or scored.inlier_ratio < config.min_inlier_ratio:
-        return _finish(replace(scored, reason=Reason.too_few_inliers), timings, start)
+    refused, confidence = gate_decision(rig.n_inliers, scored.inlier_ratio, n, config, gate)
+    scored = replace(scored, confidence=confidence)
+    if refused is not None:
+        return _finish(replace(scored, reason=refused), timings, start)
     for frame, frame_traces, mask in zip(frames, traces, rig.inlier_masks, strict=True):
         viewpoints = [t.view.viewpoint for t in frame_traces if t.kept.any() and t.view.viewpoint is not None]
         if mask.any() and not consistent_with_views(rig.T_map_ref @ frame.T_ref_camera, viewpoints, config):

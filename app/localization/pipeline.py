@@ -32,6 +32,7 @@ from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend, Features
 from app.geometry import headings_about_up_deg, map_up_direction, pose_error
 from app.io.types import PinholeCamera
+from app.localization.gate import GateModel, load_gate
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
 from app.localization.matching import Matches, MatchImage, two_stage_match
 from app.localization.pnp import MIN_CORRESPONDENCES, PnPResult, estimate_pose, validate_camera
@@ -223,9 +224,24 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
     return Rivalry(supporting, rival, rival_at)
 
 
+def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, config: LocalizationConfig,
+                  gate: GateModel | None) -> tuple[Reason | None, float | None]:
+    """(the reason to refuse, or None to accept; the confidence, None without a gate) for PnP evidence that
+    passed every other check: the calibrated gate where the model has one (config.gate "auto"), else the
+    inlier-count and inlier-ratio thresholds."""
+    confidence = None if gate is None else gate.confidence(inliers, inlier_ratio, n_correspondences)
+    if gate is not None and config.gate == "auto":
+        threshold = gate.threshold if config.min_confidence is None else config.min_confidence
+        return (None if confidence >= threshold else Reason.low_confidence), confidence
+    if inliers < config.min_inliers or inlier_ratio < config.min_inlier_ratio:
+        return Reason.too_few_inliers, confidence
+    return None, confidence
+
+
 def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
-           trace: FineTrace, viewpoints: list[np.ndarray]) -> tuple[RelocalizationResult, PnPResult | None]:
+           trace: FineTrace, viewpoints: list[np.ndarray],
+           gate: GateModel | None = None) -> tuple[RelocalizationResult, PnPResult | None]:
     """PnP over the gathered correspondences and the localized / not-localized decision (pnp_failed also
     when the pose is inconsistent with every contributing view's viewpoint). PnP runs from 4
     correspondences on, so that a view that can render gets a start pose for the next round even when
@@ -237,18 +253,19 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
     pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
     timings["pnp"] = timings.get("pnp", 0.0) + _elapsed_ms(tic)
     trace.pnp.append(pnp)
-    if n < config.min_inliers:
+    if n < config.min_inliers and (gate is None or config.gate != "auto"):
         return _not_localized(Reason.too_few_matches, candidates, n, pnp), pnp
     if not pnp.success:
         return _not_localized(Reason.pnp_failed, candidates, n, pnp), pnp
-    if pnp.n_inliers < config.min_inliers or pnp.inlier_ratio < config.min_inlier_ratio:
-        return _not_localized(Reason.too_few_inliers, candidates, n, pnp), pnp
+    refused, confidence = gate_decision(pnp.n_inliers, pnp.inlier_ratio, n, config, gate)
+    if refused is not None:
+        return replace(_not_localized(refused, candidates, n, pnp), confidence=confidence), pnp
     if not consistent_with_views(pnp.T_map_camera, viewpoints, config):
-        return _not_localized(Reason.pnp_failed, candidates, n, pnp), pnp
+        return replace(_not_localized(Reason.pnp_failed, candidates, n, pnp), confidence=confidence), pnp
     result = RelocalizationResult(
         status=Status.localized, T_map_camera=pnp.T_map_camera, inliers=pnp.n_inliers, n_correspondences=n,
         inlier_ratio=pnp.inlier_ratio, reprojection_error_px=pnp.median_inlier_error_px,
-        covariance=pnp.covariance, candidates=list(candidates),
+        covariance=pnp.covariance, confidence=confidence, candidates=list(candidates),
     )
     return result, pnp
 
@@ -256,7 +273,7 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
 def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view: MapView,
                   points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
                   refiner: Refiner | None = None, timings: dict[str, float] | None = None,
-                  trace: FineTrace | None = None) -> RelocalizationResult:
+                  trace: FineTrace | None = None, gate: GateModel | None = None) -> RelocalizationResult:
     """Fine relocalization of a preprocessed query against its retrieved candidates.
 
     query: full-resolution and working gray images of the query (coordinates of ``camera``, the input
@@ -283,7 +300,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         traces[-1].candidate = candidate
     trace.rounds.append(traces)
     result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
-                         _viewpoints(traces))
+                         _viewpoints(traces), gate)
     if result.localized and config.rival_distance_m is not None and len(traces) > 1:
         tic = time.perf_counter()
         rivalry = view_rivalry(traces, result.T_map_camera, camera, config)
@@ -301,7 +318,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         traces = [correspondences_from_view(matcher, query, image, points, config, timings)]
         trace.rounds.append(traces)
         refined, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
-                              _viewpoints(traces))
+                              _viewpoints(traces), gate)
         if not refined.localized:
             if result.localized:
                 break  # keep the last pose that passed the thresholds
@@ -353,6 +370,7 @@ class Relocalizer:
                                   source="LocalizationConfig.map_view")
         self.retriever = Retriever(db, backend, retrieval_config)
         self.refiner = refiner
+        self.gate = load_gate(getattr(self.matcher, "model_dir", None))  # the matcher's calibrated gate, if any
         self.up = map_up_direction(db.panorama_poses)  # headings of poses against a prior's heading
 
     def _view(self, query, window_columns) -> MapView:
@@ -424,7 +442,7 @@ class Relocalizer:
                                  self._matchable(features, query.camera_scaled, upsample))
         trace = FineTrace()
         result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
-                               self.db, self.matcher, self.config, self.refiner, timings, trace)
+                               self.db, self.matcher, self.config, self.refiner, timings, trace, self.gate)
         result = self.check_prior(result, prior)
         timings["total"] = _elapsed_ms(start)
         result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
