@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 from pose_scenes import street_database
+from test_relocalizer import CAMERA
 
 from app.errors import ModelError
 from app.features.classical import OpenCVBackend
@@ -15,8 +16,6 @@ from app.localization.gate import GATE_FILE, GateModel, fit_gate, load_gate, roc
 from app.localization.pipeline import Relocalizer
 from app.localization.types import Reason
 from app.localization.views import level_camera_pose
-
-from test_relocalizer import CAMERA
 
 
 def _answers(seed: int = 0):
