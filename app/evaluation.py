@@ -91,7 +91,7 @@ class EvaluationOptions:
     stored_map_features: bool = False  # LocalizationConfig.stored_map_features
     # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
     # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
-    model_dir: Path | None = None
+    model_dir: Path | str | None = None  # "general", "bundled" (None) or a model folder (resolve_model_dir)
     # With model_dir and refine "render": which model matches the renders, "bundled" (an independent check of
     # the adapted panorama stage; see RenderToQueryRelocalizer) or "model" (model_dir's).
     render_model: str = "bundled"
@@ -335,6 +335,9 @@ def evaluate_kitti(
     from app.io.kitti import KittiSequence, parse_frames
 
     options = options or EvaluationOptions()
+    from app.features import resolve_model_dir
+
+    options = replace(options, model_dir=resolve_model_dir(options.model_dir))
     if options.render_model not in RENDER_MODELS:
         raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
                               f"{', '.join(RENDER_MODELS)}", source="render_model")
@@ -721,7 +724,8 @@ def evaluate_command(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
     model_dir: _opt(
-        Path | None, help_text="Learned backend's model folder (e.g. from train-features); default: bundled."
+        str | None, help_text="Learned backend's model: general (trained on generated towns), bundled, or a model "
+                              "folder (e.g. from train-features); default: bundled."
     ) = None,
     render_model: _opt(
         str, help_text="With --model-dir and --refine render: the model that matches the renders, bundled or "

@@ -12,6 +12,21 @@ from pathlib import Path
 from app.features.base import FeatureBackend, Features, ImageSize
 
 BACKEND_NAMES = ("xfeat", "aliked", "sift", "orb")
+# XFeat with descriptors trained on generated towns only (lidar-reloc train-features --synthetic-towns): the
+# cross-modal model for streets nobody trained on. Its folder ships the extractor; matching is the bundled
+# LighterGlue's.
+GENERAL_MODEL_DIR = Path(__file__).resolve().parent / "models" / "general"
+MODEL_NAMES = ("general", "bundled")
+
+
+def resolve_model_dir(model: str | Path | None) -> Path | None:
+    """A model choice as a folder: "general" -> GENERAL_MODEL_DIR, "bundled" or None -> None (the package's
+    XFeat), anything else a model folder path (e.g. from train-features)."""
+    if model is None or str(model) == "bundled":
+        return None
+    if str(model) == "general":
+        return GENERAL_MODEL_DIR
+    return Path(model)
 
 _cache: dict[tuple[str, int, bool, str | None], FeatureBackend] = {}
 _lock = threading.Lock()
@@ -65,4 +80,5 @@ def backend_from_config(config) -> FeatureBackend:
     return get_backend(config.backend, config.threads, adaptive_matching=config.adaptive_matching)
 
 
-__all__ = ["BACKEND_NAMES", "FeatureBackend", "Features", "ImageSize", "backend_from_config", "get_backend"]
+__all__ = ["BACKEND_NAMES", "GENERAL_MODEL_DIR", "MODEL_NAMES", "FeatureBackend", "Features", "ImageSize", "backend_from_config", "get_backend",
+           "resolve_model_dir"]

@@ -63,7 +63,9 @@ class LightGlueMatcher:
         depth_confidence: float, width_confidence: float, adaptive: bool = True,
         threshold: float = MATCH_THRESHOLD,
     ) -> None:
-        paths = [model_file(model_dir, name, backend) for name in matcher_files(folder, n_layers)]
+        # A model folder that ships only its extractor (the general model) is matched by the bundled matcher.
+        source = model_dir if (Path(model_dir) / folder).is_dir() else MODELS_DIR
+        paths = [model_file(source, name, backend) for name in matcher_files(folder, n_layers)]
         sessions = [create_session(str(path), threads) for path in paths]
         self._encoder = sessions[0]
         self._layers = sessions[1 : n_layers + 1]

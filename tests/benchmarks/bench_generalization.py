@@ -35,7 +35,7 @@ from bench_crossmodal import correct_mask
 
 from app.config import MapBuildConfig, ProjectionConfig
 from app.evaluation import ERROR_GATE, EvaluationOptions, default_cache_dir, evaluate_kitti
-from app.features import get_backend
+from app.features import get_backend, resolve_model_dir
 from app.features.invariant import camera_to_gray
 from app.io.kitti import KittiSequence
 from app.projection.panorama import MapProjector
@@ -45,12 +45,13 @@ MAX_KEYPOINTS = 2048
 
 
 def parse_model(spec: str) -> dict:
-    """``LABEL`` or ``LABEL=DIR:STREET+STREET`` -> {label, model_dir, trained_on}."""
+    """``LABEL`` or ``LABEL=DIR:STREET+STREET`` -> {label, model_dir, trained_on} (DIR may be general)."""
     if "=" not in spec:
         return {"label": spec, "model_dir": None, "trained_on": []}
     label, rest = spec.split("=", 1)
     directory, _, streets = rest.partition(":")
-    return {"label": label, "model_dir": Path(directory), "trained_on": [s for s in streets.split("+") if s]}
+    return {"label": label, "model_dir": resolve_model_dir(directory),
+            "trained_on": [s for s in streets.split("+") if s]}
 
 
 def precision_at_true_pose(sequence: KittiSequence, frames: list[int], queries: list[int], model_dir,

@@ -1,0 +1,39 @@
+"""Model choices and folders: "general" / "bundled" / a path, and a folder that ships only its extractor."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from app.checksums import file_sha256
+from app.features import GENERAL_MODEL_DIR, get_backend, resolve_model_dir
+from app.features.runtime import MODELS_DIR
+from app.features.testimage import textured_image
+
+
+def test_model_choices_resolve_to_folders(tmp_path):
+    assert resolve_model_dir(None) is None and resolve_model_dir("bundled") is None
+    assert resolve_model_dir("general") == GENERAL_MODEL_DIR
+    assert resolve_model_dir(str(tmp_path)) == Path(tmp_path)
+
+
+def test_a_folder_without_its_own_matcher_is_matched_by_the_bundled_lighterglue(tmp_path):
+    """An extractor-only folder (what the general model ships) loads, checks its extractor against its
+    manifest, and matches with the bundled LighterGlue: same features and matches as the bundled model when
+    the extractor is the bundled one."""
+    shutil.copyfile(MODELS_DIR / "xfeat.onnx", tmp_path / "xfeat.onnx")
+    manifest = {"format": 1, "files": {"xfeat.onnx": {"backend": "xfeat", "sha256": file_sha256(tmp_path / "xfeat.onnx")}}}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    folder, bundled = get_backend("xfeat", model_dir=tmp_path), get_backend("xfeat")
+    assert folder is not bundled
+    image = textured_image(320, 240, seed=5)
+    a, b = folder.extract(image, 512), bundled.extract(image, 512)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    shifted = np.roll(image, 7, axis=1)
+    pairs_a, _ = folder.match(a, (320, 240), folder.extract(shifted, 512), (320, 240))
+    pairs_b, _ = bundled.match(b, (320, 240), bundled.extract(shifted, 512), (320, 240))
+    np.testing.assert_array_equal(pairs_a, pairs_b)
+    assert len(pairs_a) > 50
