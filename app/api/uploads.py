@@ -24,22 +24,46 @@ IMAGE_FORMATS = {"PNG": "png", "JPEG": "jpeg"}
 CLOUD_SUFFIXES = (".pcd", ".ply", ".las", ".laz", ".bin", ".npy", ".npz")
 TRAJECTORY_SUFFIXES = (".txt", ".tum", ".kitti", ".csv", "")
 COPY_CHUNK = 1 << 20
+# The deepest JSON part accepted: every request model is at most 3 levels deep (params.localization.x).
+MAX_JSON_DEPTH = 16
 
 
 def too_large(what: str, size: int, limit: int, unit: str = "bytes") -> ApiError:
     return ApiError(413, "payload_too_large", f"{what}: {size} {unit} exceeds the limit of {limit} {unit}")
 
 
+def _nesting_depth(value: object) -> int:
+    """How deeply arrays and objects nest in a decoded JSON value (0 for a scalar); iterative."""
+    deepest, stack = 0, [(value, 1)]
+    while stack:
+        item, depth = stack.pop()
+        children = item.values() if isinstance(item, dict) else item if isinstance(item, list) else None
+        if children is not None:
+            deepest = max(deepest, depth)
+            stack.extend((child, depth + 1) for child in children)
+    return deepest
+
+
 def _load_json(name: str, raw: str | None) -> object | None:
-    """The decoded JSON of a form field (None when absent or blank); 422 naming the field when malformed."""
+    """The decoded JSON of a form field (None when absent or blank); 422 naming the field when malformed or
+    nested deeper than MAX_JSON_DEPTH (json.loads itself raises RecursionError from ~1000 levels on: a 2 KB
+    part would otherwise be a 500)."""
     if raw is None or raw.strip() == "":
         return None
+    too_deep = ApiError(
+        422, "invalid_request", f"{name}: JSON nested deeper than {MAX_JSON_DEPTH} levels of arrays/objects"
+    )
     try:
-        return json.loads(raw)
+        value = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise ApiError(
             422, "invalid_request", f"{name}: not valid JSON ({exc.msg} at char {exc.pos})"
         ) from None
+    except RecursionError:
+        raise too_deep from None
+    if _nesting_depth(value) > MAX_JSON_DEPTH:
+        raise too_deep
+    return value
 
 
 def parse_json_part(name: str, raw: str | None, model: type[ModelT]) -> ModelT | None:

@@ -19,6 +19,7 @@ MAX_IMAGE_BYTES = 1_000_000
 MAX_IMAGE_PIXELS = 2_000_000
 MAX_CLOUD_BYTES = 1_000_000
 CAMERA = {"width": 640, "height": 360, "fx": 420.0, "fy": 420.0, "cx": 320.0, "cy": 180.0}
+DEEP_JSON = "[" * 1000 + "]" * 1000  # 2 KB that json.loads cannot decode (RecursionError)
 
 
 @pytest.fixture(scope="module")
@@ -219,6 +220,18 @@ def test_bad_prior_or_options_answer_422(served, before, query_png, field, value
     _assert_error(response, 422, "invalid_request", *words)
 
 
+@pytest.mark.parametrize("part", ["camera", "prior", "options"])
+def test_deeply_nested_json_parts_answer_422(served, before, query_png, part):
+    server, seed = served
+    path, files = f"/v1/maps/{seed.map_id}/relocalize", {"image": ("q.png", query_png)}
+    for value, words in (
+        (DEEP_JSON, f"{part}: JSON nested deeper than"),  # beyond what json.loads can decode
+        ('{"position": ' + "[" * 20 + "]" * 20 + "}", f"{part}: JSON nested deeper than 16 levels"),
+    ):
+        data = {"camera": json.dumps(CAMERA), part: value}
+        _assert_error(_post(server, path, files=files, data=data), 422, "invalid_request", words)
+
+
 def test_unknown_ids_answer_404(served, before, query_png):
     server, seed = served
     headers = {"Authorization": f"Bearer {OPERATOR_KEY}"}
@@ -262,6 +275,7 @@ def test_unknown_ids_answer_404(served, before, query_png):
             "invalid_params",
             ["localization", "min_match_scor"],
         ),
+        ({"params": DEEP_JSON}, 422, "invalid_request", ["params: JSON nested deeper than"]),
         ({"cloud_name": "cloud.xyz"}, 422, "invalid_point_cloud", [".xyz"]),
         ({"trajectory": b"1 2 3\n4 5 6\n"}, 422, "invalid_trajectory", ["trajectory", "columns"]),
         ({"trajectory": b"0 0 0 0 0 0 0 5\n"}, 422, "invalid_trajectory", ["trajectory"]),
