@@ -36,6 +36,7 @@ from app.api.uploads import (
     TRAJECTORY_SUFFIXES,
     check_camera_fits_image,
     check_image_header,
+    check_working_size,
     copy_limited,
     decode_image,
     parse_json_part,
@@ -83,6 +84,16 @@ def _ready_map(service: Service, map_id: str):
         detail = f" ({row.message})" if row.message else ""
         raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}{detail}")
     return row
+
+
+def _invalid_stored_settings(map_id: str, exc: MapParamsError) -> ApiError:
+    """A map whose stored settings no longer pass the checks (stored before a check existed)."""
+    return ApiError(
+        503,
+        "map_unavailable",
+        f"map {map_id}: its stored settings are invalid ({exc}); an operator can replace them with "
+        f"PATCH /v1/maps/{map_id}",
+    )
 
 
 def _map_info(service: Service, row) -> MapInfo:
@@ -397,7 +408,7 @@ async def relocalize(
     received = time.perf_counter()
     service = service_of(request)
     settings = service.settings
-    await run_in_threadpool(_ready_map, service, map_id)  # a database query: off the event loop
+    row = await run_in_threadpool(_ready_map, service, map_id)  # a database query: off the event loop
     camera_in = parse_json_part("camera", camera, CameraIn)
     if camera_in is None:
         raise ApiError(422, "invalid_camera", "camera: required")
@@ -406,6 +417,11 @@ async def relocalize(
     data = await image.read(settings.max_image_bytes + 1)
     width, height = check_image_header(data, settings.max_image_bytes, settings.max_image_pixels)
     check_camera_fits_image(camera_in, width, height)
+    try:
+        projection = map_config_from_params(row.params, row.backend).projection  # what the map was built with
+    except MapParamsError as exc:
+        raise _invalid_stored_settings(map_id, exc) from None
+    check_working_size(camera_in, projection.face_px, projection.hec, settings.max_image_pixels)
     validated = time.perf_counter()
     try:
         async with service.gate.slot():

@@ -129,6 +129,20 @@ def check_camera_fits_image(camera: CameraIn, width: int, height: int) -> None:
         )
 
 
+def check_working_size(camera: CameraIn, face_px: int, hec: bool, max_pixels: int) -> None:
+    """422 invalid_camera when the working image (the query resized by the map faces' focal length / fy, as
+    app.retrieval.query.preprocess_query does) would hold more than ``max_pixels`` pixels: the image pixel
+    limit bounds the upload, this bounds what the relocalization allocates for it (fy = 30 would cost ~2 GB
+    for a VGA image). Checked before the image is decoded."""
+    from app.errors import CameraError
+    from app.retrieval.query import working_size
+
+    try:
+        working_size(camera.to_camera(), face_px, hec, max_pixels, source="camera")
+    except CameraError as exc:
+        raise ApiError(422, "invalid_camera", str(exc)) from None
+
+
 def decode_image(data: bytes) -> np.ndarray:
     """Full decode (after the header checks) to 8-bit gray (H, W) or BGR (H, W, 3)."""
     import cv2

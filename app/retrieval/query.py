@@ -11,6 +11,12 @@ from app.errors import CameraError, ImageError
 from app.io.types import PinholeCamera
 from app.projection.hec import face_focal_px
 
+# The largest working image preprocess_query makes (pixels; the service's default max_image_pixels): the
+# working image is the query resized by face focal / fy, so a focal length far below the image's size asks
+# for gigapixels (fy = 1e-300: more than fit in memory or in an int). The service checks the same size
+# against its own max_image_pixels before it decodes the upload.
+MAX_WORKING_PIXELS = 40_000_000
+
 
 @dataclass(frozen=True)
 class QueryImage:
@@ -72,6 +78,36 @@ def scale_camera(camera: PinholeCamera, scale: float, width: int, height: int) -
     )
 
 
+def _size(value: float) -> str:
+    return str(round(value)) if np.isfinite(value) and value < 1e9 else f"{value:.3g}"
+
+
+def working_size(
+    camera: PinholeCamera,
+    face_px: int = 480,
+    hec: bool = True,
+    max_pixels: int = MAX_WORKING_PIXELS,
+    source: str | None = None,
+) -> tuple[float, int, int]:
+    """(scale, width, height) of the working image preprocess_query resizes the query to: scale = the face's
+    focal length / fy, aspect kept, at least 8 px a side. CameraError naming the focal length and the
+    working size when that image would hold more than ``max_pixels`` pixels (checked in floats, before any
+    allocation)."""
+    focal = face_focal_px(face_px, hec)
+    scale = focal / camera.fy
+    width, height = camera.width * scale, camera.height * scale
+    pixels = max(8.0, width) * max(8.0, height)
+    if not np.isfinite(pixels) or pixels > max_pixels:
+        raise CameraError(
+            f"fy={camera.fy:g} resizes the {camera.width}x{camera.height} image by {scale:.3g} (the map faces' "
+            f"focal length {focal:.1f} px / fy) to a {_size(width)}x{_size(height)} working image "
+            f"({_size(pixels)} pixels), more than the limit of {max_pixels} pixels: is the focal length in "
+            "pixels?",
+            source=source,
+        )
+    return scale, max(8, round(width)), max(8, round(height))
+
+
 def preprocess_query(
     image: np.ndarray,
     camera: PinholeCamera,
@@ -87,14 +123,13 @@ def preprocess_query(
     (2 * face_px / pi for HEC, face_px / 2 for the plain cube): the query's vertical field of view then covers
     exactly as many rows as the same elevation range does in a face (not a stretch to 480 rows, which
     would make the same object appear at a different size in the query and in the map). Aspect is kept.
+    CameraError when that working image would exceed MAX_WORKING_PIXELS (see working_size).
     """
     gray = to_gray_u8(image)
     validate_camera(camera, gray.shape)
+    scale, width, height = working_size(camera, face_px, hec)
     if clahe:
         gray = cv2.createCLAHE(clipLimit=clahe_clip, tileGridSize=(clahe_tiles, clahe_tiles)).apply(gray)
-    scale = face_focal_px(face_px, hec) / camera.fy
-    width = max(8, round(camera.width * scale))
-    height = max(8, round(camera.height * scale))
     interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
     resized = cv2.resize(gray, (width, height), interpolation=interpolation)
     scaled = scale_camera(camera, width / camera.width, width, height)

@@ -4,6 +4,7 @@ other maps exactly as they were. Runs against a real server (uvicorn subprocess)
 from __future__ import annotations
 
 import json
+import math
 import struct
 import zlib
 
@@ -20,6 +21,7 @@ MAX_IMAGE_PIXELS = 2_000_000
 MAX_CLOUD_BYTES = 1_000_000
 CAMERA = {"width": 640, "height": 360, "fx": 420.0, "fy": 420.0, "cx": 320.0, "cy": 180.0}
 DEEP_JSON = "[" * 1000 + "]" * 1000  # 2 KB that json.loads cannot decode (RecursionError)
+FACE_FOCAL = 2 * 320 / math.pi  # the street map's HEC faces (face_px 320): the query is resized by this / fy
 
 
 @pytest.fixture(scope="module")
@@ -163,6 +165,18 @@ def test_image_limits_answer_413(served, before):
         ("query", {**CAMERA, "cx": 900.0}, "invalid_camera", ["principal point"]),
         ("query", {**CAMERA, "distortion": [0.1, 0.0, 0.0]}, "invalid_camera", ["distortion"]),
         ("query", {**CAMERA, "focal": 1.0}, "invalid_camera", ["focal"]),
+        # The working image (the query resized by FACE_FOCAL / fy) is bounded by max_image_pixels too.
+        ("query", {**CAMERA, "fx": 1e-300, "fy": 1e-300}, "invalid_camera", ["fy=1e-300", "working image"]),
+        (
+            "query",
+            {**CAMERA, "fx": 30.0, "fy": 30.0},
+            "invalid_camera",
+            [
+                "fy=30 ",
+                f"{round(640 * FACE_FOCAL / 30)}x{round(360 * FACE_FOCAL / 30)} working image",
+                f"limit of {MAX_IMAGE_PIXELS} pixels",
+            ],
+        ),
     ],
 )
 def test_bad_image_or_camera_answers_422(served, before, query_png, image, camera, code, words):
@@ -218,6 +232,19 @@ def test_bad_prior_or_options_answer_422(served, before, query_png, field, value
         server, f"/v1/maps/{seed.map_id}/relocalize", files={"image": ("q.png", query_png)}, data=data
     )
     _assert_error(response, 422, "invalid_request", *words)
+
+
+def test_largest_working_image_within_the_pixel_limit_is_served(served, before, query_png):
+    """The working-size bound refuses no more than it must: a focal length whose working image is just
+    under max_image_pixels gets an answer (a 200, localized or not)."""
+    server, seed = served
+    fy = FACE_FOCAL * math.sqrt(640 * 360 / (MAX_IMAGE_PIXELS * 0.9))  # a working image of 0.9 x the limit
+    camera = {**CAMERA, "fx": fy, "fy": fy}
+    data = {"camera": json.dumps(camera), "options": json.dumps({"top_k_prime": 1})}
+    response = _post(
+        server, f"/v1/maps/{seed.map_id}/relocalize", files={"image": ("q.png", query_png)}, data=data
+    )
+    assert response.status_code == 200, response.text
 
 
 @pytest.mark.parametrize("part", ["camera", "prior", "options"])

@@ -6,7 +6,7 @@ import pytest
 from app.config import RetrievalConfig
 from app.errors import CameraError
 from app.io.types import PinholeCamera
-from app.retrieval.query import preprocess_query
+from app.retrieval.query import preprocess_query, working_size
 from app.retrieval.windows import (
     WindowGeometry,
     camera_elevation_band_deg,
@@ -110,3 +110,17 @@ def test_preprocess_query_matches_face_angular_resolution():
     assert query.gray.dtype == np.uint8
     with pytest.raises(CameraError):
         preprocess_query(image[:100], camera)
+
+
+@pytest.mark.parametrize("fy", [1e-300, 5e-324, 1.0])
+def test_preprocess_query_refuses_a_working_image_beyond_the_pixel_limit(fy):
+    # The working image is the query resized by face focal / fy: fy = 1 asks for a 122k x 61k image, and
+    # 1e-300 for more pixels than an int holds; refused before anything is allocated, naming fy and the size.
+    camera = PinholeCamera(400, 200, fy, fy, 199.5, 99.5)
+    image = np.zeros((200, 400), np.uint8)
+    with pytest.raises(CameraError, match=rf"fy={fy:g} resizes the 400x200 image .* working image"):
+        preprocess_query(image, camera, face_px=FACE)
+    scale, width, height = working_size(PinholeCamera(400, 200, 300.0, 300.0, 199.5, 99.5), FACE)
+    assert (width, height) == (round(400 * scale), round(200 * scale))
+    with pytest.raises(CameraError, match=r"more than the limit of 1000 pixels"):
+        working_size(PinholeCamera(400, 200, 300.0, 300.0, 199.5, 99.5), FACE, max_pixels=1000)
