@@ -365,16 +365,23 @@ def _read_camera_poses(service: Service, row, path: Path, n_images: int):
 @router.get(
     "/maps/{map_id}/panoramas/{index}.png",
     response_class=FileResponse,
-    responses={200: {"content": {"image/png": {}}}, 404: _ERRORS[404], 409: _ERRORS[409]},
+    responses={200: {"content": {"image/png": {}}}, 404: _ERRORS[404], 409: _ERRORS[409], 503: _ERRORS[503]},
     summary="One panorama of the map as a PNG (HEC faces front, right, back, left).",
 )
 def panorama_png(request: Request, map_id: str, index: int) -> FileResponse:
     service = service_of(request)
-    _ready_map(service, map_id)
-    row = service.repository.panorama(map_id, index)
+    map_row = _ready_map(service, map_id)
+    n_panoramas = map_row.n_panoramas or 0
+    # Checked before the query: SQLite cannot bind an index beyond int64 (OverflowError).
+    row = service.repository.panorama(map_id, index) if 0 <= index < n_panoramas else None
     if row is None:
-        raise ApiError(404, "panorama_not_found", f"map {map_id}: no panorama {index}")
-    return FileResponse(service.worker.map_dir(map_id) / row.image_path, media_type="image/png")
+        raise ApiError(
+            404, "panorama_not_found", f"map {map_id}: no panorama {index} (it has 0..{n_panoramas - 1})"
+        )
+    path = service.worker.map_dir(map_id) / row.image_path
+    if not path.is_file():
+        raise ApiError(503, "map_unavailable", f"map {map_id}: file missing: {row.image_path}")
+    return FileResponse(path, media_type="image/png")
 
 
 @router.get("/jobs/{job_id}", response_model=JobInfo, responses={404: _ERRORS[404]})

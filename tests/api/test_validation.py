@@ -281,6 +281,36 @@ def test_unknown_ids_answer_404(served, before, query_png):
     _assert_error(httpx.get(f"{server.url}/v1/nothing-here", headers=headers), 404, "not_found")
 
 
+@pytest.mark.parametrize(
+    "index", ["-1", "1180591620717411303424", "-1180591620717411303424", "9223372036854775807"]
+)
+def test_panorama_indices_out_of_any_range_answer_404(served, before, index):
+    server, seed = served
+    response = httpx.get(
+        f"{server.url}/v1/maps/{seed.map_id}/panoramas/{index}.png",
+        headers={"Authorization": f"Bearer {ROBOT_KEY}"},
+    )
+    _assert_error(
+        response, 404, "panorama_not_found", f"no panorama {index}", f"0..{seed.info.n_panoramas - 1}"
+    )
+
+
+def test_missing_preview_png_answers_503_naming_the_map_and_the_file(served, before):
+    server, seed = served
+    url = f"{server.url}/v1/maps/{seed.map_id}/panoramas/1.png"
+    headers = {"Authorization": f"Bearer {ROBOT_KEY}"}
+    png = server.data_dir / "maps" / seed.map_id / "panoramas" / "00001.png"
+    away = png.with_name("00001.png.away")
+    png.rename(away)
+    try:
+        response = httpx.get(url, headers=headers)
+    finally:
+        away.rename(png)
+    _assert_error(response, 503, "map_unavailable", f"map {seed.map_id}", "panoramas/00001.png")
+    assert str(server.data_dir) not in response.json()["message"]
+    assert httpx.get(url, headers=headers).status_code == 200
+
+
 # --- map uploads -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("parts", "status", "code", "words"),
