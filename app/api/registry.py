@@ -10,6 +10,7 @@ against the sizes recorded at ingest, so a damaged map is refused instead of hal
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -123,14 +124,40 @@ class MapRegistry:
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
         disk_bytes = self.verify_files(map_id, map_dir)
-        database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
-        backend = self._backends.get(str(database.manifest.get("backend", "xfeat")), database.feature_model_dir)
-        row = self._repository.get_map(map_id)
-        config = localization_config_from_params(row.params if row is not None else {})
-        relocalizer = Relocalizer(database, backend=backend, config=config)
+        try:
+            database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
+            backend = self._backends.get(
+                str(database.manifest.get("backend", "xfeat")), database.feature_model_dir
+            )
+            row = self._repository.get_map(map_id)
+            config = localization_config_from_params(row.params if row is not None else {})
+            relocalizer = Relocalizer(database, backend=backend, config=config)
+        except MapDatabaseError as exc:
+            raise self._relative_error(map_id, map_dir, exc) from exc
         seconds = time.perf_counter() - started
         log.info("map %s loaded in %.2f s (%d bytes on disk)", map_id, seconds, disk_bytes)
         return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes)
+
+    def _relative_error(self, map_id: str, map_dir: Path, exc: MapDatabaseError) -> MapDatabaseError:
+        """The same error naming the map and the file (or folder) relative to the map's directory: the
+        message reaches robot clients (503 map_unavailable), the server's directories must not."""
+        message, source = str(exc), exc.source
+        if source == f"map {map_id}":  # already in these terms (verify_files)
+            return exc
+        map_dirs = [map_dir.resolve(), map_dir]  # the data directory may be given relative
+        if source and message.startswith(f"{source}: "):
+            message = message[len(source) + 2 :]
+            where = Path(source).name
+            for directory in map_dirs:
+                if Path(source).is_relative_to(directory):
+                    where = Path(source).relative_to(directory).as_posix()
+                    break
+            message = f"{where}: {message}"
+        # Paths inside the message (an OSError's text): relative to the map's directory, else hidden.
+        for directory in map_dirs:
+            message = message.replace(f"{directory}{os.sep}", "").replace(f"{directory}", ".")
+        message = message.replace(str(self._data_dir.resolve()), "<data dir>")
+        return MapDatabaseError(message, source=f"map {map_id}")
 
     def verify_files(self, map_id: str, map_dir: Path) -> int:
         """Every file recorded at ingest is present with its recorded size; returns the total bytes."""

@@ -463,7 +463,7 @@ def _relocalize_blocking(
     started = time.perf_counter()
     try:
         loaded = service.registry.get(map_id)
-    except MapDatabaseError as exc:
+    except MapDatabaseError as exc:  # its message names the map and its files relative to the map's directory
         if service.repository.get_map(map_id) is None:
             raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
         raise ApiError(503, "map_unavailable", str(exc)) from None

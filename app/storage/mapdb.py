@@ -488,15 +488,15 @@ class MapDatabase:
                 source=str(root),
             )
         for name, entry in manifest.get("files", {}).items():
-            path = root / name
+            path = root / name  # each file's error names the file itself (the service shows it relative)
             if not path.is_file():
-                raise MapDatabaseError(f"missing file {name}", source=str(root))
+                raise MapDatabaseError("missing (manifest.json lists it)", source=str(path))
             if path.stat().st_size != entry["bytes"]:
                 raise MapDatabaseError(
-                    f"{name} has {path.stat().st_size} bytes, expected {entry['bytes']}", source=str(root)
+                    f"has {path.stat().st_size} bytes, manifest.json records {entry['bytes']}", source=str(path)
                 )
             if verify and file_sha256(path) != entry["sha256"]:
-                raise MapDatabaseError(f"{name} does not match its checksum", source=str(root))
+                raise MapDatabaseError("does not match its checksum in manifest.json", source=str(path))
         return cls(root, manifest)
 
     def _check_consistency(self) -> None:
