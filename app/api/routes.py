@@ -467,6 +467,8 @@ def _relocalize_blocking(
         if service.repository.get_map(map_id) is None:
             raise ApiError(404, "map_not_found", f"map {map_id}: no such map") from None
         raise ApiError(503, "map_unavailable", str(exc)) from None
+    except MapParamsError as exc:
+        raise _invalid_stored_settings(map_id, exc) from None
     load_ms = (time.perf_counter() - started) * 1000.0
     if load_ms > 1.0:
         timings["map_load"] = load_ms

@@ -162,7 +162,85 @@ def localization_config_from_params(params: dict) -> LocalizationConfig:
     nested = params.get("localization") or {}
     if not isinstance(nested, dict):
         raise MapParamsError(f"params.localization: expected a JSON object, got {type(nested).__name__}")
-    return _override(LocalizationConfig(), dict(nested), "localization")
+    config = _override(LocalizationConfig(), dict(nested), "localization")
+    _check_localization(config)
+    return config
+
+
+# The range of each LocalizationConfig field that the type alone does not bound: (low, high, low inclusive,
+# high inclusive), None for no bound; a None value (where the field allows it: "off") is always accepted.
+# Counts are >= 1, or >= 0 where 0 switches the check off (min_inliers, min_covisibility, min_cluster_matches,
+# rival_min_inliers, refine_iterations); probabilities and ratios lie in [0, 1]. A bad value here would make
+# every later relocalization of the map fail (cluster_min_samples 0: DBSCAN raises; crop_max_side_px below
+# the backends' 32 px: every crop is refused as too small) or silently change nothing (confidence 5).
+# Upper bounds only where a value costs memory or time per query (disc radii grow the lifting arrays
+# quadratically, stage1_upsample the stage-1 images, render_rounds the renders).
+_LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
+    "max_keypoints": (1, None, True, True),
+    "stage1_upsample": (0, 4, False, True),
+    "crop_max_keypoints": (1, None, True, True),
+    "min_match_score": (0, 1, True, True),
+    "query_elevation_margin_deg": (0, 90, True, True),
+    "window_elevation_margin_deg": (0, 90, True, True),
+    "render_rounds": (1, 10, True, True),
+    "cluster_eps_px": (0, None, False, True),
+    "cluster_min_samples": (1, None, True, True),
+    "min_cluster_matches": (0, None, True, True),
+    "crop_margin_frac": (0, 1, True, True),
+    "crop_margin_px": (0, None, True, True),
+    "crop_max_side_px": (32, None, True, True),  # app.features.runtime.MIN_IMAGE_SIDE
+    "dedup_px": (0, None, True, True),
+    "lift_radius_px": (0, 32, True, True),
+    "subpixel_radius_px": (0, 32, True, True),
+    "subpixel_neighbours": (1, None, True, True),
+    "subpixel_band_m": (0, None, True, True),
+    "subpixel_band_rel": (0, 1, True, True),
+    "min_covisibility": (0, None, True, True),
+    "ransac_threshold_deg": (0, 90, False, False),
+    "ransac_confidence": (0, 1, True, True),
+    "ransac_max_iterations": (1, None, True, True),
+    "refine_iterations": (0, None, True, True),
+    "min_inliers": (0, None, True, True),
+    "min_inlier_ratio": (0, 1, True, True),
+    "max_view_distance_m": (0, None, False, True),
+    "max_view_angle_deg": (0, 180, True, True),
+    "max_tilt_deg": (0, 180, True, True),
+    "prior_margin_m": (0, None, True, True),
+    "prior_margin_deg": (0, 180, True, True),
+    "rival_distance_m": (0, None, True, True),
+    "rival_min_inliers": (0, None, True, True),
+}
+
+
+def _range_text(low: float | None, high: float | None, low_in: bool, high_in: bool) -> str:
+    if high is None:
+        return f"must be {'>=' if low_in else '>'} {low:g}"
+    return f"must lie in {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+
+
+def _check_localization(config: LocalizationConfig) -> None:
+    """Ranges and choices of the fine-stage settings (MapParamsError naming the field): every float finite,
+    the bounds of _LOCALIZATION_RANGES, solver one of app.localization.pnp.SOLVERS, map_view one of
+    app.localization.pipeline.MAP_VIEWS."""
+    from app.localization.pipeline import MAP_VIEWS
+    from app.localization.pnp import SOLVERS
+
+    choices = {"solver": SOLVERS, "map_view": MAP_VIEWS}
+    for field in dataclasses.fields(config):
+        name, value = field.name, getattr(config, field.name)
+        where = f"params.localization.{name}"
+        if name in choices and value not in choices[name]:
+            raise MapParamsError(f"{where}: {value!r} is not one of {list(choices[name])}")
+        if value is None or isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if isinstance(value, float) and not np.isfinite(value):
+            raise MapParamsError(f"{where}: must be a finite number, got {value}")
+        if name in _LOCALIZATION_RANGES:
+            low, high, low_in, high_in = _LOCALIZATION_RANGES[name]
+            above = low is None or (value >= low if low_in else value > low)
+            below = high is None or (value <= high if high_in else value < high)
+            if not (above and below):
+                raise MapParamsError(f"{where}: {_range_text(low, high, low_in, high_in)}, got {value:g}")
 
 
 _BACKENDS = ("xfeat", "aliked", "sift", "orb")

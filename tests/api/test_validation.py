@@ -346,6 +346,38 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
     assert str(server.data_dir) not in message and "/maps/" not in message, message
 
 
+# --- map settings (PATCH /v1/maps/{id}) ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("localization", "words"),
+    [
+        ({"cluster_min_samples": 0}, ["localization.cluster_min_samples", ">= 1"]),
+        ({"max_keypoints": -1}, ["localization.max_keypoints", ">= 1"]),
+        ({"crop_max_keypoints": 0}, ["localization.crop_max_keypoints"]),
+        ({"solver": "bogus"}, ["localization.solver", "'bogus'", "poselib"]),
+        ({"map_view": "sketch"}, ["localization.map_view", "panorama", "render"]),
+        ({"crop_max_side_px": 0}, ["localization.crop_max_side_px", ">= 32"]),
+        ({"ransac_confidence": 5}, ["localization.ransac_confidence", "[0, 1]"]),
+        ({"min_match_score": float("nan")}, ["localization.min_match_score", "finite"]),
+        ({"min_match_score": 1.5}, ["localization.min_match_score", "[0, 1]"]),
+        ({"min_inlier_ratio": -0.1}, ["localization.min_inlier_ratio"]),
+        ({"max_view_distance_m": float("inf")}, ["localization.max_view_distance_m", "finite"]),
+        ({"ransac_threshold_deg": 0}, ["localization.ransac_threshold_deg", "(0, 90)"]),
+        ({"lift_radius_px": 1000}, ["localization.lift_radius_px"]),
+        ({"stage1_upsample": 0}, ["localization.stage1_upsample"]),
+        ({"min_inliers": -5}, ["localization.min_inliers", ">= 0"]),
+    ],
+)
+def test_out_of_range_fine_stage_settings_answer_422_and_change_nothing(served, before, localization, words):
+    server, seed = served
+    operator = {"Authorization": f"Bearer {OPERATOR_KEY}"}
+    url = f"{server.url}/v1/maps/{seed.map_id}"
+    params_before = httpx.get(url, headers=operator).json()["params"]
+    body = json.dumps({"localization": localization})  # NaN and Infinity as Python's json writes them
+    response = httpx.patch(url, headers={**operator, "Content-Type": "application/json"}, content=body)
+    _assert_error(response, 422, "invalid_params", *words)
+    assert httpx.get(url, headers=operator).json()["params"] == params_before
+
+
 # --- map uploads -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("parts", "status", "code", "words"),
@@ -366,6 +398,18 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
             422,
             "invalid_params",
             ["localization", "min_match_scor"],
+        ),
+        (
+            {"params": json.dumps({"localization": {"cluster_min_samples": 0}})},
+            422,
+            "invalid_params",
+            ["localization.cluster_min_samples", ">= 1"],
+        ),
+        (
+            {"params": json.dumps({"localization": {"solver": "bogus"}})},
+            422,
+            "invalid_params",
+            ["localization.solver", "bogus"],
         ),
         ({"params": DEEP_JSON}, 422, "invalid_request", ["params: JSON nested deeper than"]),
         ({"cloud_name": "cloud.xyz"}, 422, "invalid_point_cloud", [".xyz"]),

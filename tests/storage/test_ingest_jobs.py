@@ -8,11 +8,18 @@ import time
 import numpy as np
 import pytest
 
-from app.config import MapDatabaseConfig
+from app.config import LocalizationConfig, MapDatabaseConfig
 from app.io.trajectory import write_tum
 from app.io.types import Trajectory
 from app.storage.db import make_engine, upgrade_database
-from app.storage.jobs import IngestRequest, IngestWorker, MapParamsError, _Progress, map_config_from_params
+from app.storage.jobs import (
+    IngestRequest,
+    IngestWorker,
+    MapParamsError,
+    _Progress,
+    localization_config_from_params,
+    map_config_from_params,
+)
 from app.storage.repository import Repository
 
 
@@ -130,6 +137,53 @@ def test_bad_params_name_the_key(params, words):
     with pytest.raises(MapParamsError) as error:
         map_config_from_params(params, "sift")
     assert words in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("localization", "words"),
+    [
+        ({"cluster_min_samples": 0}, "params.localization.cluster_min_samples: must be >= 1, got 0"),
+        ({"max_keypoints": -1}, "params.localization.max_keypoints: must be >= 1"),
+        ({"solver": "bogus"}, "params.localization.solver: 'bogus' is not one of"),
+        (
+            {"map_view": "sketch"},
+            "params.localization.map_view: 'sketch' is not one of ['panorama', 'render']",
+        ),
+        ({"crop_max_side_px": 0}, "params.localization.crop_max_side_px: must be >= 32"),
+        ({"ransac_confidence": 5}, "params.localization.ransac_confidence: must lie in [0, 1], got 5"),
+        ({"min_match_score": float("nan")}, "params.localization.min_match_score: must be a finite number"),
+        ({"prior_margin_m": float("-inf")}, "params.localization.prior_margin_m: must be a finite number"),
+        ({"subpixel_band_rel": 2.0}, "params.localization.subpixel_band_rel: must lie in [0, 1]"),
+        ({"render_rounds": 0}, "params.localization.render_rounds: must lie in [1, 10]"),
+    ],
+)
+def test_bad_localization_settings_name_the_field(localization, words):
+    for params in ({"localization": localization}, {"face_px": 320, "localization": localization}):
+        with pytest.raises(MapParamsError) as error:
+            map_config_from_params(params, "sift")
+        assert words in str(error.value)
+    with pytest.raises(MapParamsError):
+        localization_config_from_params({"localization": localization})
+
+
+def test_localization_settings_at_their_edges_are_accepted():
+    edges = {
+        "min_inliers": 0,
+        "min_covisibility": 0,
+        "min_cluster_matches": 0,
+        "refine_iterations": 0,
+        "rival_min_inliers": 0,
+        "min_match_score": 1.0,
+        "ransac_confidence": 0.0,
+        "crop_max_side_px": 32,
+        "max_view_distance_m": None,
+        "prior_margin_m": None,
+        "solver": "opencv_accurate",
+        "map_view": "render",
+    }
+    config = localization_config_from_params({"localization": edges})
+    assert (config.min_inliers, config.solver, config.map_view) == (0, "opencv_accurate", "render")
+    assert localization_config_from_params({}) == LocalizationConfig()
 
 
 def test_progress_is_monotonic_across_per_stage_fractions(worker):
