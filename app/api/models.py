@@ -92,8 +92,10 @@ class MapSettingsIn(_Strict):
     """Settings of a map that can change after its ingest."""
 
     localization: dict = Field(
+        default_factory=dict,
         description="Fine-stage settings (any field of app.config.LocalizationConfig, e.g. min_match_score, "
-        "min_inliers, rival_distance_m); replaces the map's previous ones ({} restores the defaults)."
+        "min_inliers, rival_distance_m), each checked against its range or choices (422 invalid_params naming "
+        "the field); replaces the map's previous ones ({}, or leaving localization out, restores the defaults).",
     )
 
 

@@ -378,6 +378,29 @@ def test_out_of_range_fine_stage_settings_answer_422_and_change_nothing(served, 
     assert httpx.get(url, headers=operator).json()["params"] == params_before
 
 
+def test_patch_with_an_empty_body_restores_the_defaults(served, before):
+    server, seed = served
+    operator = {"Authorization": f"Bearer {OPERATOR_KEY}"}
+    url = f"{server.url}/v1/maps/{seed.map_id}"
+    edges = {
+        "min_inliers": 0,
+        "min_covisibility": 0,
+        "min_match_score": 0.0,
+        "ransac_confidence": 1.0,
+        "map_view": "panorama",
+        "solver": "opencv_magsac",
+        "max_tilt_deg": None,
+    }
+    changed = httpx.patch(url, headers=operator, json={"localization": edges})
+    assert changed.status_code == 200, changed.text
+    assert changed.json()["params"]["localization"] == edges
+    restored = httpx.patch(url, headers=operator, json={})
+    assert restored.status_code == 200, restored.text
+    assert restored.json()["params"]["localization"] == {}
+    again = httpx.patch(url, headers=operator, json={"localization": {}})
+    assert again.status_code == 200 and again.json()["params"]["localization"] == {}
+
+
 # --- map uploads -------------------------------------------------------------------------------------------
 @pytest.mark.parametrize(
     ("parts", "status", "code", "words"),
