@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator
+from pydantic import (
+    AllowInfNan,
+    BaseModel,
+    ConfigDict,
+    Field,
+    FiniteFloat,
+    Strict,
+    StrictInt,
+    field_validator,
+)
 
 from app.io.types import PinholeCamera
 from app.localization.types import PosePrior, RelocalizationResult
@@ -22,6 +31,10 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+# A JSON number, never a string or a boolean ("707.0912" is refused); an integer is accepted; finite.
+StrictFiniteFloat = Annotated[float, Strict(), AllowInfNan(False)]
+
+
 class ErrorBody(BaseModel):
     code: str = Field(description="Machine-readable error code, e.g. invalid_camera, map_not_ready.")
     message: str = Field(description="What is wrong, naming the field or file.")
@@ -31,13 +44,13 @@ class ErrorBody(BaseModel):
 class CameraIn(_Strict):
     """Pinhole intrinsics of the query image; width and height must equal the image's."""
 
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
-    fx: FiniteFloat = Field(gt=0)
-    fy: FiniteFloat = Field(gt=0)
-    cx: FiniteFloat
-    cy: FiniteFloat
-    distortion: list[FiniteFloat] = Field(default_factory=list)
+    width: StrictInt = Field(gt=0)
+    height: StrictInt = Field(gt=0)
+    fx: StrictFiniteFloat = Field(gt=0)
+    fy: StrictFiniteFloat = Field(gt=0)
+    cx: StrictFiniteFloat
+    cy: StrictFiniteFloat
+    distortion: list[StrictFiniteFloat] = Field(default_factory=list)
 
     @field_validator("distortion")
     @classmethod
@@ -53,14 +66,14 @@ class CameraIn(_Strict):
 
     @classmethod
     def from_camera(cls, camera: PinholeCamera) -> CameraIn:
-        return cls(
-            width=camera.width,
-            height=camera.height,
-            fx=camera.fx,
-            fy=camera.fy,
-            cx=camera.cx,
-            cy=camera.cy,
-            distortion=list(camera.distortion),
+        return cls(  # numpy scalars are not int/float: converted here, the model itself is strict
+            width=int(camera.width),
+            height=int(camera.height),
+            fx=float(camera.fx),
+            fy=float(camera.fy),
+            cx=float(camera.cx),
+            cy=float(camera.cy),
+            distortion=[float(k) for k in camera.distortion],
         )
 
 

@@ -166,6 +166,12 @@ def test_image_limits_answer_413(served, before):
         ("query", {**CAMERA, "cx": 900.0}, "invalid_camera", ["principal point"]),
         ("query", {**CAMERA, "distortion": [0.1, 0.0, 0.0]}, "invalid_camera", ["distortion"]),
         ("query", {**CAMERA, "focal": 1.0}, "invalid_camera", ["focal"]),
+        # Numbers only: a string or a boolean is refused; an integer is a number (refused here for cx alone).
+        ("query", {**CAMERA, "fx": "707.0912"}, "invalid_camera", ["camera.fx", "number"]),
+        ("query", {**CAMERA, "fy": True}, "invalid_camera", ["camera.fy"]),
+        ("query", {**CAMERA, "width": "640"}, "invalid_camera", ["camera.width", "integer"]),
+        ("query", {**CAMERA, "distortion": [0.1, "0", 0.0, 0.0]}, "invalid_camera", ["camera.distortion.1"]),
+        ("query", {**CAMERA, "fx": 420, "fy": 420, "cx": 900}, "invalid_camera", ["principal point"]),
         # The working image (the query resized by FACE_FOCAL / fy) is bounded by max_image_pixels too.
         ("query", {**CAMERA, "fx": 1e-300, "fy": 1e-300}, "invalid_camera", ["fy=1e-300", "working image"]),
         (
