@@ -1,7 +1,7 @@
 """Trajectory readers/writer: TUM (``t x y z qx qy qz qw``) and KITTI (3×4 row-major ``T_world_sensor``).
 
-Malformed lines raise TrajectoryError naming the file and the 1-based line number. Blank lines and lines
-starting with ``#`` are skipped in both formats.
+Malformed lines raise TrajectoryError naming the file and the 1-based line number (in TUM files also a
+timestamp that does not increase). Blank lines and lines starting with ``#`` are skipped in both formats.
 """
 
 from __future__ import annotations
@@ -60,6 +60,15 @@ def read_tum(path: str | Path) -> Trajectory:
     """Read a TUM trajectory: one ``timestamp x y z qx qy qz qw`` line per pose (T_world_sensor)."""
     path = Path(path)
     rows, line_numbers = _numeric_rows(path, (8,))
+    times = rows[:, 0]
+    backwards = np.flatnonzero(np.diff(times) <= 0)
+    if backwards.size:  # shuffled or duplicated lines: the poses are read in file order as a path
+        i = backwards[0] + 1
+        raise TrajectoryError(
+            f"line {line_numbers[i]}: timestamp {times[i]:.9g} does not increase on the previous pose's "
+            f"{times[i - 1]:.9g} (line {line_numbers[i - 1]}); TUM poses must be in time order, each time once",
+            source=str(path),
+        )
     quaternions = rows[:, 4:8]
     norms = np.linalg.norm(quaternions, axis=1)
     bad = np.flatnonzero(np.abs(norms - 1.0) > UNIT_TOLERANCE)

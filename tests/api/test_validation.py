@@ -441,6 +441,18 @@ def test_patch_with_an_empty_body_restores_the_defaults(served, before):
             ["localization.solver", "bogus"],
         ),
         ({"params": DEEP_JSON}, 422, "invalid_request", ["params: JSON nested deeper than"]),
+        (
+            {"trajectory": b"0 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 1\n1 2 0 0 0 0 0 1\n"},
+            422,
+            "invalid_trajectory",
+            ["trajectory: line 3: timestamp 1 does not increase", "line 2"],
+        ),
+        (
+            {"trajectory": b"# t x y z qx qy qz qw\n5 0 0 0 0 0 0 1\n5 1 0 0 0 0 0 1\n"},
+            422,
+            "invalid_trajectory",
+            ["trajectory: line 3: timestamp 5 does not increase"],
+        ),
         ({"cloud_name": "cloud.xyz"}, 422, "invalid_point_cloud", [".xyz"]),
         ({"trajectory": b"1 2 3\n4 5 6\n"}, 422, "invalid_trajectory", ["trajectory", "columns"]),
         ({"trajectory": b"0 0 0 0 0 0 0 5\n"}, 422, "invalid_trajectory", ["trajectory"]),

@@ -56,6 +56,11 @@ def test_kitti_round_trip(tmp_path, trajectory):
         ("0 1 2 3 0 0 0 2\n", r"line 1: quaternion norm 2\.000000 is not 1"),
         ("0 1 2 nan 0 0 0 1\n", r"line 1: NaN/Inf"),
         ("# only a comment\n", r"no poses"),
+        (
+            "0 1 2 3 0 0 0 1\n0.5 1 2 3 0 0 0 1\n\n0.2 1 2 3 0 0 0 1\n",
+            r"line 4: timestamp 0\.2 does not increase on the previous pose's 0\.5 \(line 2\)",
+        ),
+        ("1 1 2 3 0 0 0 1\n1 1 2 3 0 0 0 1\n", r"line 2: timestamp 1 does not increase"),
     ],
 )
 def test_bad_tum_lines(tmp_path, content, message):
