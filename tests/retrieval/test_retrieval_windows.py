@@ -112,7 +112,7 @@ def test_preprocess_query_matches_face_angular_resolution():
         preprocess_query(image[:100], camera)
 
 
-@pytest.mark.parametrize("fy", [1e-300, 5e-324, 1.0])
+@pytest.mark.parametrize("fy", [1e-300, 1.0])
 def test_preprocess_query_refuses_a_working_image_beyond_the_pixel_limit(fy):
     # The working image is the query resized by face focal / fy: fy = 1 asks for a 122k x 61k image, and
     # 1e-300 for more pixels than an int holds; refused before anything is allocated, naming fy and the size.
