@@ -264,7 +264,8 @@ class RelocalizeResponse(BaseModel):
                                "too_few_inliers, not_converged, ambiguous (a candidate far from the pose found "
                                "fits the image better on its own: a look-alike place), or outside_prior (the pose "
                                "found lies outside "
-                               "the request's prior region or heading).")
+                               "the request's prior region or heading), low_confidence (below the map model's "
+                               "calibrated gate).")
     pose: Pose | None
     covariance: list[list[float]] | None = Field(
         None, description="6x6 pose covariance, ROS order (x, y, z, rot x, rot y, rot z), or null."
@@ -272,6 +273,10 @@ class RelocalizeResponse(BaseModel):
     inliers: int
     n_correspondences: int
     inlier_ratio: float
+    confidence: float | None = Field(
+        None, description="Probability that the pose is within 3 m / 5 deg, from the map model's calibrated "
+                          "acceptance gate (gate.json of its model folder); null when the model has none."
+    )
     reprojection_error_px: float | None
     candidates: list[CandidateOut]
     timings_ms: dict[str, float]
@@ -301,6 +306,7 @@ class RelocalizeResponse(BaseModel):
             inliers=int(result.inliers),
             n_correspondences=int(result.n_correspondences),
             inlier_ratio=float(result.inlier_ratio),
+            confidence=None if result.confidence is None else float(result.confidence),
             reprojection_error_px=None
             if result.reprojection_error_px is None
             else float(result.reprojection_error_px),

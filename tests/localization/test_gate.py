@@ -88,3 +88,14 @@ def test_the_fine_stage_decides_by_the_gate_where_the_model_has_one(street_db):
     # gate "thresholds" ignores the calibration and applies min_inliers / min_inlier_ratio.
     relocalizer.config = replace(relocalizer.config, gate="thresholds")
     assert relocalizer.relocalize(image, CAMERA).localized
+
+
+def test_the_answer_carries_the_confidence_and_the_reason():
+    from app.api.models import RelocalizeResponse
+    from app.localization.types import RelocalizationResult, Status
+
+    refused = RelocalizationResult(Status.not_localized, Reason.low_confidence, inliers=40, n_correspondences=400,
+                                   inlier_ratio=0.1, confidence=0.31)
+    answer = RelocalizeResponse.from_result("m", refused, {})
+    assert answer.reason == "low_confidence" and answer.confidence == pytest.approx(0.31) and answer.pose is None
+    assert RelocalizeResponse.from_result("m", RelocalizationResult(Status.not_localized), {}).confidence is None
