@@ -37,3 +37,41 @@ def test_a_folder_without_its_own_matcher_is_matched_by_the_bundled_lighterglue(
     pairs_b, _ = bundled.match(b, (320, 240), bundled.extract(shifted, 512), (320, 240))
     np.testing.assert_array_equal(pairs_a, pairs_b)
     assert len(pairs_a) > 50
+
+
+def test_the_shipped_general_model_is_trained_on_generated_towns_and_keeps_the_keypoints():
+    from app.features.runtime import read_manifest
+
+    manifest = read_manifest(GENERAL_MODEL_DIR)
+    entry = manifest["files"]["xfeat.onnx"]
+    data = entry["training_data"]
+    assert entry["shipped"] and data["shippable"] and data["kitti"] == [] and data["synthetic_towns"]["seeds"]
+    assert "CC BY-NC" not in entry["licence"]
+    assert manifest["backends"]["xfeat"]["parity"]["passed"]
+    image = textured_image(320, 240, seed=9)
+    general, bundled = get_backend("xfeat", model_dir=GENERAL_MODEL_DIR), get_backend("xfeat")
+    a, b = general.extract(image, 512), bundled.extract(image, 512)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)  # detection is the bundled network's
+    assert np.mean(np.sum(a.descriptors * b.descriptors, axis=1)) < 0.99  # the descriptors are its own
+
+
+def test_packaging_refuses_models_that_may_not_ship(tmp_path):
+    import pytest
+
+    from app.errors import ModelError
+    from app.features.general import package_general_model
+
+    source = tmp_path / "kitti_model"
+    source.mkdir()
+    for name in ("xfeat.onnx", "adapted_branch.pt"):
+        shutil.copyfile(GENERAL_MODEL_DIR / name, source / name)
+    manifest = json.loads((GENERAL_MODEL_DIR / "manifest.json").read_text())
+    entry = manifest["files"]["xfeat.onnx"]
+    entry["training_data"] = {**entry["training_data"], "kitti": [{"sequence": "kitti-odom04"}], "shippable": False}
+    (source / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="may not ship"):
+        package_general_model(source, tmp_path / "out")
+    (source / "adapted_branch.pt").unlink()
+    with pytest.raises(ModelError, match="not a train-features model folder"):
+        package_general_model(source, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

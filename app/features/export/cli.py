@@ -34,3 +34,21 @@ def export_command(
         typer.echo(f"error: {exc}; install the export extra (see app/features/export/__init__.py)", err=True)
         raise typer.Exit(1) from exc
     typer.echo("parity passed" if report.get("passed") else "parity FAILED")
+
+
+@models_app.command("package-general")
+def package_general_command(
+    source: Annotated[Path, typer.Argument(help="A train-features folder trained on generated towns only.")],
+    out: Annotated[Path | None, typer.Option("--out", help="Default: the package's app/features/models/general")
+                   ] = None,
+) -> None:
+    """Make a synthetic-only train-features folder the package's general model (refuses KITTI-trained ones)."""
+    from app.features import GENERAL_MODEL_DIR
+    from app.features.general import package_general_model
+
+    try:
+        manifest = package_general_model(source, out or GENERAL_MODEL_DIR)
+    except LidarRelocError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    typer.echo(f"packaged {source} -> {out or GENERAL_MODEL_DIR} ({manifest['files']['xfeat.onnx']['sha256'][:12]})")

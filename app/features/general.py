@@ -1,0 +1,50 @@
+"""Packaging the general model: a train-features folder trained on generated towns only, as the package's
+``models/general`` (extractor + trainable weights + manifest; matched by the bundled LighterGlue).
+
+Refuses any folder whose manifest does not say its training data may ship: weights trained on KITTI
+(CC BY-NC-SA) must never be committed or shipped.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from app.checksums import file_sha256
+from app.errors import ModelError
+from app.features.runtime import MANIFEST_NAME, read_manifest
+
+EXTRACTOR, WEIGHTS = "xfeat.onnx", "adapted_branch.pt"
+
+
+def package_general_model(source: Path, target: Path) -> dict:
+    """Copy the extractor and its weights from ``source`` to ``target`` with a manifest naming the source
+    weights, the training data and its licence, and the parity check of the export; returns the manifest."""
+    source, target = Path(source), Path(target)
+    manifest = read_manifest(source)
+    entry = manifest.get("files", {}).get(EXTRACTOR)
+    if entry is None or not (source / EXTRACTOR).is_file() or not (source / WEIGHTS).is_file():
+        raise ModelError(f"not a train-features model folder ({EXTRACTOR}, {WEIGHTS}, manifest)", source=str(source))
+    data = entry.get("training_data") or {}
+    if not data.get("shippable") or data.get("kitti"):
+        raise ModelError("its training data may not ship (only generated towns may: KITTI is CC BY-NC-SA)",
+                         source=str(source))
+    if file_sha256(source / EXTRACTOR) != entry.get("sha256"):
+        raise ModelError(f"{EXTRACTOR} does not match its manifest", source=str(source))
+    xfeat = manifest["backends"]["xfeat"]
+    if not (xfeat.get("parity") or {}).get("passed"):
+        raise ModelError("the export's parity check did not pass", source=str(source))
+    target.mkdir(parents=True, exist_ok=True)
+    for name in (EXTRACTOR, WEIGHTS):
+        shutil.copyfile(source / name, target / name)
+    files = {EXTRACTOR: {**entry, "model": "XFeat, descriptors trained on generated towns (the general model)",
+                         "shipped": True, "bytes": (target / EXTRACTOR).stat().st_size}}
+    packaged = {
+        "format": 1, "exporter": manifest.get("exporter"), "files": files,
+        "backends": {"xfeat": {**{k: v for k, v in xfeat.items() if k not in ("files", "bytes")},
+                               "files": [EXTRACTOR], "bytes": files[EXTRACTOR]["bytes"],
+                               "matcher_files": "the bundled LighterGlue (app/features/models/lighterglue_xfeat)"}},
+    }
+    (target / MANIFEST_NAME).write_text(json.dumps(packaged, indent=2, default=str) + "\n")
+    return packaged
