@@ -20,9 +20,8 @@ from app.evaluation import ERROR_GATE, EvaluationOptions, default_cache_dir, eva
 from app.io.kitti import KittiSequence
 from app.localization.gate import GATE_FILE, fit_gate
 
-# The gate off: every pose that passes the view-consistency and rival checks is an answer to label.
-GATE_OFF = ("localization.min_inliers=4", "localization.min_inlier_ratio=0", "localization.gate=thresholds",
-            "localization.prior_margin_m=null")
+# The gate off: every pose that passes the other checks (views, rivals, the prior) is an answer to label.
+GATE_OFF = ("localization.min_inliers=4", "localization.min_inlier_ratio=0", "localization.gate=thresholds")
 CONDITIONS = {"prior_10m": {"prior_radius_m": 10.0}, "no_prior": {},
               "prior_30m_off": {"prior_radius_m": 10.0, "prior_offset_m": 30.0}}
 
@@ -47,7 +46,8 @@ def collect_answers(streets: list[Path], model_dir: Path | None, log=print) -> l
                          and q["r_err_deg"] < ERROR_GATE[1])
                 rows.append({"street": map_street.name, "condition": name, "frame": q["frame"],
                              "inliers": q["inliers"], "inlier_ratio": q["inlier_ratio"],
-                             "correspondences": q["n_correspondences"], "right": bool(right)})
+                             "correspondences": q["n_correspondences"], "right": bool(right),
+                             "t_err_m": q["t_err_m"], "r_err_deg": q["r_err_deg"]})
             log(f"{map_street.name} {name}: {sum(1 for r in rows if r['condition'] == name)} answers so far")
     return rows
 

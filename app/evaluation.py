@@ -91,7 +91,9 @@ class EvaluationOptions:
     stored_map_features: bool = False  # LocalizationConfig.stored_map_features
     # A learned backend's model folder (e.g. from `lidar-reloc train-features`); None: the bundled models.
     # The map is built and queried with it; its manifest's sha256 is part of the map cache key.
-    model_dir: Path | str | None = None  # "general", "bundled" (None) or a model folder (resolve_model_dir)
+    # XFeat's model: "general" (trained on generated towns; new maps' default), "bundled" / None (the package's
+    # XFeat) or a model folder (resolve_model_dir). The other backends have no model folder.
+    model_dir: Path | str | None = "general"
     # With model_dir and refine "render": which model matches the renders, "bundled" (an independent check of
     # the adapted panorama stage; see RenderToQueryRelocalizer) or "model" (model_dir's).
     render_model: str = "bundled"
@@ -337,7 +339,8 @@ def evaluate_kitti(
     options = options or EvaluationOptions()
     from app.features import resolve_model_dir
 
-    options = replace(options, model_dir=resolve_model_dir(options.model_dir))
+    model_dir = options.model_dir if options.backend == "xfeat" or options.model_dir != "general" else None
+    options = replace(options, model_dir=resolve_model_dir(model_dir))
     if options.render_model not in RENDER_MODELS:
         raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
                               f"{', '.join(RENDER_MODELS)}", source="render_model")
@@ -724,9 +727,9 @@ def evaluate_command(
         Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
     ) = None,
     model_dir: _opt(
-        str | None, help_text="Learned backend's model: general (trained on generated towns), bundled, or a model "
-                              "folder (e.g. from train-features); default: bundled."
-    ) = None,
+        str, help_text="XFeat's model: general (trained on generated towns, the default of new maps), bundled "
+                       "(the package's XFeat), or a model folder (e.g. from train-features)."
+    ) = "general",
     render_model: _opt(
         str, help_text="With --model-dir and --refine render: the model that matches the renders, bundled or "
                        "model (--model-dir's)."

@@ -33,6 +33,10 @@ class Settings(BaseSettings):
         None, description="File with one role:key (or role:sha256:<hex>) per line; # starts a comment."
     )
     backend: str = Field("xfeat", description="Feature backend for new maps: xfeat, aliked, sift or orb.")
+    feature_model: str = Field(
+        "general", description="XFeat model of new maps: general (trained on generated towns), bundled (the "
+                               "package's XFeat) or a model folder; a map keeps the model it was built with."
+    )
     threads: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1, description="OpenCV / onnxruntime threads."
     )
@@ -69,6 +73,22 @@ class Settings(BaseSettings):
         if value not in ("xfeat", "aliked", "sift", "orb"):
             raise ValueError(f"unknown feature backend {value!r} (xfeat, aliked, sift, orb)")
         return value
+
+    @field_validator("feature_model")
+    @classmethod
+    def _known_model(cls, value: str) -> str:
+        from app.features import resolve_model_dir
+
+        folder = resolve_model_dir(value)
+        if folder is not None and not (folder / "manifest.json").is_file():
+            raise ValueError(f"feature model {value!r}: no model folder with a manifest.json there")
+        return value
+
+    def new_map_model_dir(self, backend: str) -> Path | None:
+        """The model folder new maps of ``backend`` are built with (None: the bundled files)."""
+        from app.features import resolve_model_dir
+
+        return resolve_model_dir(self.feature_model) if backend == "xfeat" else None
 
     @property
     def resolved_database_url(self) -> str:

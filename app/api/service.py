@@ -63,7 +63,7 @@ class Service:
             self.repository,
             settings.data_dir,
             settings.ingest_workers,
-            backend_for=self.backends.get,
+            backend_for=self.new_map_backend,
             adapt_features=self.adapt_features,
             exclusive=self.registry.exclusive,
         )
@@ -85,9 +85,13 @@ class Service:
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
 
+    def new_map_backend(self, name: str):
+        """The backend new maps of ``name`` are built with (xfeat: the configured feature model)."""
+        return self.backends.get(name, self.settings.new_map_model_dir(name))
+
     def _load_default_backend(self) -> None:
         try:
-            self.backends.get(self.settings.backend)
+            self.new_map_backend(self.settings.backend)
             self.backend_error = None
         except Exception as exc:  # noqa: BLE001 - reported by /readyz, the service still answers
             self.backend_error = f"{type(exc).__name__}: {exc}"

@@ -18,6 +18,7 @@ import numpy as np
 from app.errors import ModelError
 
 GATE_FILE = "gate.json"
+GATE_MODES = ("auto", "thresholds")  # LocalizationConfig.gate
 FEATURES = ("log1p_inliers", "inlier_ratio", "log1p_correspondences")
 
 

@@ -353,8 +353,8 @@ class Relocalizer:
         from app.retrieval.retriever import Retriever
 
         built_with = str(db.manifest["backend"])
-        if backend is None or isinstance(backend, str):
-            backend = get_backend(backend or built_with)
+        if backend is None or isinstance(backend, str):  # by name: with the model folder the map carries
+            backend = get_backend(backend or built_with, model_dir=getattr(db, "feature_model_dir", None))
         if backend.name != built_with:
             raise MapDatabaseError(f"the map was built with the {built_with!r} backend; retrieval with "
                                    f"{backend.name!r} would compare unrelated descriptors", source=str(db.root))

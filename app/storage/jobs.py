@@ -196,6 +196,7 @@ _LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] =
     "subpixel_band_m": (0, None, True, True),
     "subpixel_band_rel": (0, 1, True, True),
     "min_covisibility": (0, None, True, True),
+    "min_confidence": (0, 1, True, True),
     "ransac_threshold_deg": (0, 90, False, False),
     "ransac_confidence": (0, 1, True, True),
     "ransac_max_iterations": (1, None, True, True),
@@ -222,10 +223,11 @@ def _check_localization(config: LocalizationConfig) -> None:
     """Ranges and choices of the fine-stage settings (MapParamsError naming the field): every float finite,
     the bounds of _LOCALIZATION_RANGES, solver one of app.localization.pnp.SOLVERS, map_view one of
     app.localization.pipeline.MAP_VIEWS."""
+    from app.localization.gate import GATE_MODES
     from app.localization.pipeline import MAP_VIEWS
     from app.localization.pnp import SOLVERS
 
-    choices = {"solver": SOLVERS, "map_view": MAP_VIEWS}
+    choices = {"solver": SOLVERS, "map_view": MAP_VIEWS, "gate": GATE_MODES}
     for field in dataclasses.fields(config):
         name, value = field.name, getattr(config, field.name)
         where = f"params.localization.{name}"
@@ -288,7 +290,8 @@ def _no_lock(_map_id: str) -> Iterator[None]:
 
 
 def _model_summary(database: Any) -> dict:
-    """What GET /v1/maps/{id} shows of an adapted map's model (from the model folder's manifest)."""
+    """What GET /v1/maps/{id} shows of the map's own model (from the model folder's manifest): the general
+    model of a new map, or the model an adaptation trained."""
     folder = database.feature_model_dir
     try:
         manifest = json.loads((folder / "manifest.json").read_text())
@@ -296,13 +299,15 @@ def _model_summary(database: Any) -> dict:
     except (OSError, ValueError, KeyError, TypeError):
         return {}
     config, training = adaptation.get("config", {}), adaptation.get("training", {})
-    return {
+    general = bool((training.get("training_data") or {}).get("shippable"))
+    summary = {
         "backend": "xfeat",
+        "kind": "general" if general else "adapted",  # trained on generated towns, or on this map's images
         "iterations": config.get("iterations"),
         "branch": config.get("branch"),
-        "adapted_at": database.manifest.get("created"),
         "final_loss": (training.get("history") or [{}])[-1].get("loss"),
     }
+    return summary if general else {**summary, "adapted_at": database.manifest.get("created")}
 
 
 def write_png_atomic(path: Path, image: np.ndarray) -> None:
@@ -560,7 +565,9 @@ class IngestWorker:
         )
         if self._stop.is_set():
             raise IngestStopped("the service stopped during the ingest")
-        self.repository.complete_ingest(job_id, summary, panoramas, files)
+        model = database.manifest.get("feature_model")
+        model = {**model, **_model_summary(database)} if model else None
+        self.repository.complete_ingest(job_id, summary, panoramas, files, model)
         shutil.rmtree(self.upload_dir(map_id), ignore_errors=True)
         log.info("map %s ready: %d points, %d panoramas", map_id, summary.n_points, summary.n_panoramas)
         if self._on_ready is not None:
@@ -591,6 +598,9 @@ class IngestWorker:
         if trainer is None:
             from app.features.adapt.train import adapt_to_map as trainer
         model_dir = work / "model"
+        # Start from the map's own model where it has trainable weights (the general model of a new map).
+        start = database.feature_model_dir
+        start_model = {"start_model": start} if start is not None and (start / "adapted_branch.pt").is_file() else {}
         report = trainer(
             database.projector(),
             views,
@@ -598,6 +608,7 @@ class IngestWorker:
             request.config,
             lambda line: log.info("adaptation %s: %s", job_id, line),
             lambda fraction: progress("training", fraction),
+            **start_model,
         )
         threads = max(1, min(os.cpu_count() or 1, 4))
         backend = XFeatBackend(model_dir=model_dir, threads=threads)  # this job's only: not cached

@@ -301,7 +301,8 @@ def build_map_database(
         report("retrieval_index", 1.0)
         report("writing", 0.0)
         _write_arrays(staging_dir, cloud, staging, arrays, poses, index)
-        manifest = _manifest(staging_dir, config, backend, cloud, poses, arrays)
+        feature_model = carry_model_folder(staging_dir, getattr(backend, "model_dir", None))
+        manifest = _manifest(staging_dir, config, backend, cloud, poses, arrays, feature_model)
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
         publish_directory(staging_dir, out_dir, overwrite)
     except BaseException:
@@ -370,6 +371,22 @@ def _link_or_copy(source: Path, target: Path) -> None:
         shutil.copy2(source, target)
 
 
+def carry_model_folder(staging_dir: Path, model_dir: Path | None) -> dict | None:
+    """Copy a model folder other than the package's bundled one into the database being written, under
+    ``models/<first 12 hex of its manifest's SHA-256>/``; returns the manifest's ``feature_model`` entry
+    (None for the bundled model, which every install has)."""
+    from app.features.runtime import MANIFEST_NAME
+    from app.features.runtime import MODELS_DIR as BUNDLED_DIR
+
+    if model_dir is None or Path(model_dir).resolve() == BUNDLED_DIR.resolve():
+        return None
+    model_dir = Path(model_dir)
+    model_sha = file_sha256(model_dir / MANIFEST_NAME)
+    relative = f"{MODELS_DIR}/{model_sha[:12]}"
+    shutil.copytree(model_dir, staging_dir / relative)
+    return {"path": relative, "manifest_sha256": model_sha}
+
+
 def refeature_map_database(
     database: MapDatabase,
     out_dir: Path,
@@ -385,8 +402,6 @@ def refeature_map_database(
     database carries the model it was built with (a content-named folder: a later model never reuses the
     path of an earlier one, whose sessions a process may still cache). Written atomically like
     build_map_database."""
-    from app.features.runtime import MANIFEST_NAME
-
     out_dir = Path(out_dir)
     report = progress or (lambda stage, fraction: None)
     if out_dir.exists():
@@ -418,13 +433,7 @@ def refeature_map_database(
         for name, array in arrays.items():
             np.save(staging_dir / "features" / f"{name}.npy", array)
         save_window_index(index, staging_dir / "retrieval")
-        feature_model = None
-        if model_dir is not None:
-            model_dir = Path(model_dir)
-            model_sha = file_sha256(model_dir / MANIFEST_NAME)
-            relative = f"{MODELS_DIR}/{model_sha[:12]}"
-            shutil.copytree(model_dir, staging_dir / relative)
-            feature_model = {"path": relative, "manifest_sha256": model_sha}
+        feature_model = carry_model_folder(staging_dir, model_dir)
         cloud = PointCloud(np.asarray(database.points_xyz), np.asarray(database.points_intensity),
                            source=str(database.manifest.get("source", database.root)))
         manifest = _manifest(staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model)

@@ -189,8 +189,10 @@ class Repository:
         summary: IngestSummary,
         panoramas: Iterable[PanoramaRecord],
         files: Iterable[FileRecord],
+        feature_model: dict | None = None,
     ) -> None:
-        """running -> succeeded, map ingesting -> ready, panorama and file rows stored: one transaction."""
+        """running -> succeeded, map ingesting -> ready, panorama and file rows stored, the model the map
+        carries (its database's feature_model, None for the bundled model): one transaction."""
         with self._sessions.begin() as session:
             job = self._job(session, job_id)
             map_row = session.get(MapRow, job.map_id)
@@ -218,6 +220,7 @@ class Repository:
             map_row.status = MapStatus.ready.value
             map_row.n_points, map_row.n_panoramas = summary.n_points, summary.n_panoramas
             map_row.extent, map_row.ready_at, map_row.message = summary.extent, utcnow(), None
+            map_row.feature_model = feature_model
 
     def create_adaptation_job(self, map_id: str) -> JobRow:
         """A queued adaptation job of a ready map with no unfinished job (MapBusy otherwise, NotFound when the

@@ -61,7 +61,9 @@ def _renders(data_dir: Path, map_id: str, xs) -> list[tuple[np.ndarray, np.ndarr
 def server(tmp_path_factory):
     root = tmp_path_factory.mktemp("adaptation")
     cloud, trajectory = write_street(root / "street")
-    env = service_env(backend="xfeat")
+    # The bundled XFeat for new maps: the stand-in trainer writes the bundled weights, so the re-extracted
+    # features must equal the first ones.
+    env = service_env(backend="xfeat", feature_model="bundled")
     env["STANDIN_TRAIN_S"] = str(STANDIN_TRAIN_S)
     process = ServerProcess(root / "data", env, script=HARNESS).start()
     with LidarRelocClient(process.url, OPERATOR_KEY) as client:
@@ -248,6 +250,31 @@ def test_adaptation_is_refused_where_the_trainer_is_missing(tmp_path, monkeypatc
     worker.adapt_features = lambda *args: {}
     assert worker.adaptation_unavailable() is None
     worker.shutdown()
+
+
+def test_a_new_xfeat_map_carries_the_general_model(tmp_path):
+    """The default feature model of new maps is the general one: the map database carries its folder, the
+    map says so, and a query is localized with it (the general descriptors on both sides)."""
+    from app.features import GENERAL_MODEL_DIR
+    from app.features.runtime import read_manifest
+
+    cloud, trajectory = write_street(tmp_path / "street")
+    server = ServerProcess(tmp_path / "data", service_env(backend="xfeat")).start()
+    try:
+        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=120) as client:
+            created = client.create_map(cloud, trajectory, name="street-general", params=XFEAT_PARAMS)
+            client.wait_for_job(created.job_id, timeout_s=300)
+            model = client.get_map(created.map_id).feature_model
+            assert model["kind"] == "general" and "adapted_at" not in model
+            db_dir = server.data_dir / "maps" / created.map_id / "db"
+            carried = read_manifest(db_dir / model["path"])["files"]["xfeat.onnx"]["sha256"]
+            assert carried == read_manifest(GENERAL_MODEL_DIR)["files"]["xfeat.onnx"]["sha256"]
+            (image, truth), = _renders(server.data_dir, created.map_id, [QUERY_X])
+            result = client.relocalize(created.map_id, image, QUERY_CAMERA)
+            assert result.status == "localized", result.reason
+            assert np.linalg.norm(result.T_map_camera()[:3, 3] - truth[:3, 3]) < 0.1
+    finally:
+        server.stop()
 
 
 @pytest.mark.skipif(

@@ -87,6 +87,19 @@ def test_settings_from_environment(monkeypatch, tmp_path):
         Settings()
 
 
+def test_feature_model_of_new_maps(monkeypatch, tmp_path):
+    from app.features import GENERAL_MODEL_DIR
+
+    assert Settings().feature_model == "general"
+    assert Settings().new_map_model_dir("xfeat") == GENERAL_MODEL_DIR
+    assert Settings().new_map_model_dir("sift") is None  # no model folder for the other backends
+    monkeypatch.setenv("LIDAR_RELOC_FEATURE_MODEL", "bundled")
+    assert Settings().new_map_model_dir("xfeat") is None
+    monkeypatch.setenv("LIDAR_RELOC_FEATURE_MODEL", str(tmp_path))
+    with pytest.raises(ValueError, match="no model folder with a manifest.json"):
+        Settings()
+
+
 def test_loopback_detection():
     assert (
         is_loopback("127.0.0.1")
