@@ -223,6 +223,11 @@ def test_synthetic_town_views_are_pixel_aligned_with_their_map_renders():
 
     config = replace(town_config(7, 2), map_length_m=40.0, lidar_azimuth_steps=512)
     assert config.lidar_beams == 64 and town_config(8, 2).appearance_change != config.appearance_change
+    noisy = town_config(7, 2, version=2)
+    assert noisy.lidar_intensity_noise >= 0.15 > town_config(7, 2).lidar_intensity_noise
+    assert noisy.map_length_m == town_config(7, 2).map_length_m  # the same town, a noisier LiDAR
+    with pytest.raises(ValueError, match="generator version"):
+        town_config(7, 2, version=9)
     projector, views = synthetic_views(config)
     assert len(views) == 2 and all(v.gray.dtype == np.uint8 and v.gray.ndim == 2 for v in views)
     pairs = view_pairs(views, projector, [0.5])

@@ -28,6 +28,8 @@ def train_features_command(
                                                       "--synthetic-seed, +1, ...).")] = 0,
     synthetic_seed: Annotated[int, typer.Option(help="First synthetic town seed.")] = 1000,
     views_per_town: Annotated[int, typer.Option(help="Camera views per synthetic town.")] = 24,
+    synthetic_generator: Annotated[int, typer.Option(help="Town generator version: 1 (the general model's) or 2 "
+                                                          "(HDL-64E-like speckle).")] = 1,
     start_model: Annotated[Path | None, typer.Option(help="Start from this model folder's descriptors (e.g. the "
                                                           "general model) instead of the bundled ones.")] = None,
     iterations: Annotated[int | None, typer.Option(help="Training iterations (one crop pair each).")] = None,
@@ -66,7 +68,8 @@ def train_features_command(
                    for d, f in zip(directories, specs, strict=True)]
         seeds = list(range(synthetic_seed, synthetic_seed + synthetic_towns))
         report = train_features(sources, camera, out, config, log=typer.echo, synthetic_seeds=seeds,
-                                views_per_town=views_per_town, start_model=start_model)
+                                views_per_town=views_per_town, start_model=start_model,
+                                generator_version=synthetic_generator)
     except (LidarRelocError, ValueError, ImportError) as exc:  # ImportError: torch / the export extra missing
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc

@@ -21,27 +21,36 @@ from app.io.types import PointCloud
 Log = Callable[[str], None]
 
 
-GENERATOR_VERSION = 2  # recorded in a model's training data; 1 had clean LiDAR returns (0.03 speckle)
+# Town generator versions (recorded in a model's training data): 1, the shipped general model's, has the
+# town's own LiDAR noise (0.03 speckle); 2 adds HDL-64E-like speckle and range / pointing noise.
+GENERATOR_VERSIONS = (1, 2)
+GENERATOR_VERSION = 1
 
 
-def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None) -> SyntheticTownConfig:
+def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None,
+                version: int = GENERATOR_VERSION) -> SyntheticTownConfig:
     """A town per seed, with its appearance drawn from the seed: KITTI HDL-64E geometry (64 rings,
     ~2000 firings per turn), mapping scans ~2.7 m apart like KITTI's map frames, and a query day whose
     light, exposure, blur and noise vary from town to town."""
+    if version not in GENERATOR_VERSIONS:
+        raise ValueError(f"unknown town generator version {version} (known: {GENERATOR_VERSIONS})")
     rng = np.random.default_rng([seed, 2026])
     base = base or SyntheticTownConfig()
-    return replace(
+    config = replace(
         base, seed=seed, map_length_m=float(rng.uniform(120, 180)), scan_rate_hz=3.0, lidar_beams=64,
         lidar_azimuth_steps=2048, lidar_ring_gain_spread=float(rng.uniform(0.04, 0.15)),
-        lidar_keep_fraction=float(rng.uniform(0.5, 1.0)), parked_car_density=float(rng.uniform(0.2, 0.8)),
-        # HDL-64E returns are noisy: renders of a real map show speckle, not clean paint (v2 of the generator).
-        lidar_intensity_noise=float(rng.uniform(0.15, 0.4)), lidar_range_noise_m=float(rng.uniform(0.02, 0.05)),
-        lidar_angle_noise_deg=float(rng.uniform(0.02, 0.06)),
+        lidar_keep_fraction=float(rng.uniform(0.6, 1.0)), parked_car_density=float(rng.uniform(0.2, 0.8)),
         query_count=views, query_lateral_offset_m=2.0, query_heading_change_deg=15.0,
         query_reverse_fraction=0.3, appearance_change=float(rng.uniform(0.2, 0.9)),
         exposure=float(rng.uniform(0.7, 1.4)), camera_noise=float(rng.uniform(0.005, 0.03)),
         camera_blur_px=float(rng.uniform(0.0, 1.2)), sun_elevation_deg=float(rng.uniform(20, 65)),
     )
+    if version == 2:  # HDL-64E returns are noisy: renders of a real map show speckle, not clean paint
+        config = replace(config, lidar_keep_fraction=float(rng.uniform(0.5, 1.0)),
+                         lidar_intensity_noise=float(rng.uniform(0.15, 0.4)),
+                         lidar_range_noise_m=float(rng.uniform(0.02, 0.05)),
+                         lidar_angle_noise_deg=float(rng.uniform(0.02, 0.06)))
+    return config
 
 
 def synthetic_views(config: SyntheticTownConfig, projection: ProjectionConfig | None = None,
