@@ -257,15 +257,68 @@ class CandidateOut(BaseModel):
                                                         "panorama's frame (deg from its +x towards +y)")
 
 
+_PATCH = 'PATCH /v1/maps/{map_id} {"localization": {"%s": ...}}'
+
+
+class Thresholds(BaseModel):
+    """The acceptance gate that applied to this answer: the map's LocalizationConfig (its defaults, or what
+    PATCH /v1/maps/{map_id} set) and whether its model's calibrated gate decided."""
+
+    decided_by: Literal["inlier_thresholds", "calibrated_gate"] = Field(
+        description="What accepted or refused the pose: calibrated_gate where gate is auto and the map's model "
+        "carries a calibrated gate (gate.json; refusal: low_confidence), else inlier_thresholds (min_inliers "
+        "and min_inlier_ratio; refusal: too_few_matches or too_few_inliers)."
+    )
+    gate: Literal["auto", "thresholds"] = Field(
+        description="The map's gate setting: auto (the calibrated gate where the model has one, else the inlier "
+        "thresholds) or thresholds (always the inlier thresholds). Changed by " + _PATCH % "gate" + "."
+    )
+    min_inliers: int = Field(
+        description="With inlier_thresholds: the pose needs at least this many PnP inliers (too_few_inliers), "
+        "and the query at least this many 2D-3D correspondences (too_few_matches). Changed by "
+        + _PATCH % "min_inliers" + "."
+    )
+    min_inlier_ratio: float = Field(
+        description="With inlier_thresholds: the pose needs at least this share of its correspondences as "
+        "inliers (too_few_inliers). Changed by " + _PATCH % "min_inlier_ratio" + "."
+    )
+    min_confidence: float | None = Field(
+        None,
+        description="With calibrated_gate: the confidence the pose needs (low_confidence below it): the map's "
+        "min_confidence setting, or the gate's calibrated threshold when that is unset; null with "
+        "inlier_thresholds (not applied). Changed by " + _PATCH % "min_confidence" + ".",
+    )
+
+    @classmethod
+    def of(cls, config, gate=None) -> Thresholds:
+        """The thresholds a relocalizer with this LocalizationConfig and calibrated gate (GateModel or None)
+        applies (app.localization.pipeline.gate_decision)."""
+        calibrated = gate is not None and config.gate == "auto"
+        threshold = None
+        if calibrated:
+            threshold = gate.threshold if config.min_confidence is None else config.min_confidence
+        return cls(
+            decided_by="calibrated_gate" if calibrated else "inlier_thresholds",
+            gate=config.gate,
+            min_inliers=int(config.min_inliers),
+            min_inlier_ratio=float(config.min_inlier_ratio),
+            min_confidence=None if threshold is None else float(threshold),
+        )
+
+
 class RelocalizeResponse(BaseModel):
     map_id: str
     status: Literal["localized", "not_localized"]
-    reason: str | None = Field(None, description="Why not localized: no_candidate, too_few_matches, pnp_failed, "
-                               "too_few_inliers, not_converged, ambiguous (a candidate far from the pose found "
-                               "fits the image better on its own: a look-alike place), or outside_prior (the pose "
-                               "found lies outside "
-                               "the request's prior region or heading), low_confidence (below the map model's "
-                               "calibrated gate).")
+    reason: str | None = Field(
+        None,
+        description="Why not localized: no_candidate (retrieval kept no panorama), too_few_matches (fewer "
+        "than 4 2D-3D correspondences or, with inlier_thresholds, than thresholds.min_inliers), pnp_failed (no pose, or one no matched "
+        "view could have seen), too_few_inliers (below thresholds.min_inliers or min_inlier_ratio), "
+        "not_converged (render-to-query did not settle; evaluate only), outside_prior (the pose lies outside the "
+        "request's prior region or heading), ambiguous (a candidate far from the pose fits the image better "
+        "on its own: a look-alike place), low_confidence (below thresholds.min_confidence, the map model's "
+        "calibrated gate).",
+    )
     pose: Pose | None
     covariance: list[list[float]] | None = Field(
         None, description="6x6 pose covariance, ROS order (x, y, z, rot x, rot y, rot z), or null."
@@ -278,13 +331,27 @@ class RelocalizeResponse(BaseModel):
                           "acceptance gate (gate.json of its model folder); null when the model has none."
     )
     reprojection_error_px: float | None
+    thresholds: Thresholds = Field(
+        description="The acceptance thresholds that applied to this answer (the map's settings): what a "
+        "not_localized answer missed, e.g. inliers 40 against min_inliers 50."
+    )
     candidates: list[CandidateOut]
     timings_ms: dict[str, float]
 
     @classmethod
     def from_result(
-        cls, map_id: str, result: RelocalizationResult, extra_timings: dict[str, float]
+        cls,
+        map_id: str,
+        result: RelocalizationResult,
+        extra_timings: dict[str, float],
+        thresholds: Thresholds | None = None,
     ) -> RelocalizeResponse:
+        """thresholds: those of the relocalizer that gave the result (default: LocalizationConfig's defaults
+        without a calibrated gate)."""
+        if thresholds is None:
+            from app.config import LocalizationConfig
+
+            thresholds = Thresholds.of(LocalizationConfig())
         pose = None
         if result.T_map_camera is not None:
             from app.geometry import quaternion_xyzw
@@ -310,6 +377,7 @@ class RelocalizeResponse(BaseModel):
             reprojection_error_px=None
             if result.reprojection_error_px is None
             else float(result.reprojection_error_px),
+            thresholds=thresholds,
             candidates=[
                 CandidateOut(
                     panorama_id=int(c.panorama_id),

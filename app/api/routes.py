@@ -29,6 +29,7 @@ from app.api.models import (
     Readiness,
     RelocalizeOptions,
     RelocalizeResponse,
+    Thresholds,
 )
 from app.api.service import Service
 from app.api.uploads import (
@@ -433,7 +434,7 @@ async def relocalize(
     try:
         async with service.gate.slot():
             started = time.perf_counter()
-            result, timings = await asyncio.get_running_loop().run_in_executor(
+            result, timings, thresholds = await asyncio.get_running_loop().run_in_executor(
                 service.executor, _relocalize_blocking, service, map_id, data, camera_in, prior_in, options_in
             )
     except ApiError as exc:
@@ -443,7 +444,7 @@ async def relocalize(
     timings["validation"] = (validated - received) * 1000.0
     timings["queue"] = (started - validated) * 1000.0
     timings["request_total"] = (time.perf_counter() - received) * 1000.0
-    response = RelocalizeResponse.from_result(map_id, result, timings)
+    response = RelocalizeResponse.from_result(map_id, result, timings, thresholds)
     service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms)
     return response
 
@@ -472,14 +473,16 @@ def _relocalize_blocking(
     load_ms = (time.perf_counter() - started) * 1000.0
     if load_ms > 1.0:
         timings["map_load"] = load_ms
-    result = loaded.relocalizer.relocalize(
+    relocalizer = loaded.relocalizer
+    result = relocalizer.relocalize(
         image,
         camera.to_camera(),
         None if prior is None else prior.to_prior(),
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
     )
-    return result, timings
+    # The gate of the relocalizer that answered: the map's settings as loaded (a PATCH reloads the map).
+    return result, timings, Thresholds.of(relocalizer.config, relocalizer.gate)
 
 
 # --- probes ----------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from service_server import ROBOT_KEY
 from service_street import QUERY_CAMERA
 
+from app.api.models import CameraIn
 from app.client import LidarRelocClient, ServiceError
 from app.geometry import pose_error, pose_from_quaternion
 
@@ -202,3 +203,73 @@ def test_fine_stage_settings_change_the_next_answers(served, operator, robot, qu
     result = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
     assert result.status == "localized"
     assert pose_error(result.T_map_camera(), truth)[0] < MAX_TRANSLATION_ERROR_M
+
+
+def test_answers_carry_the_thresholds_that_applied_and_patch_changes_them(served, operator, robot, queries):
+    from app.config import LocalizationConfig
+
+    _server, seed = served
+    png, _truth = queries[1]
+    defaults = LocalizationConfig()
+    localized = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+    assert localized.status == "localized"
+    assert localized.thresholds.model_dump() == {  # a SIFT map: no calibrated gate, the inlier thresholds
+        "decided_by": "inlier_thresholds",
+        "gate": "auto",
+        "min_inliers": defaults.min_inliers,
+        "min_inlier_ratio": defaults.min_inlier_ratio,
+        "min_confidence": None,
+    }
+    assert localized.inliers >= defaults.min_inliers and localized.inlier_ratio >= defaults.min_inlier_ratio
+    assert localized.inlier_ratio < 1.0
+    try:
+        # Enough correspondences, one inlier too few: too_few_inliers, and the answer names what it missed.
+        needed = localized.inliers + 1
+        assert needed <= localized.n_correspondences
+        operator.update_map(seed.map_id, {"min_inliers": needed, "gate": "thresholds", "min_confidence": 0.9})
+        refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+        assert (refused.status, refused.reason) == ("not_localized", "too_few_inliers")
+        assert refused.thresholds.min_inliers == needed and refused.inliers < needed
+        assert refused.thresholds.gate == "thresholds" and refused.thresholds.decided_by == "inlier_thresholds"
+        assert refused.thresholds.min_confidence is None  # set, but not applied without a calibrated gate
+        operator.update_map(seed.map_id, {"min_inlier_ratio": 1.0})
+        refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+        assert (refused.status, refused.reason) == ("not_localized", "too_few_inliers")
+        assert refused.thresholds.min_inlier_ratio == 1.0 and refused.inlier_ratio < 1.0
+        assert refused.thresholds.min_inliers == defaults.min_inliers  # a PATCH replaces the previous settings
+        # The raw body carries them too (what a non-Python client reads).
+        body = httpx.post(
+            f"{_server.url}/v1/maps/{seed.map_id}/relocalize",
+            headers={"Authorization": f"Bearer {ROBOT_KEY}"},
+            files={"image": ("q.png", png, "image/png")},
+            data={"camera": CameraIn.from_camera(QUERY_CAMERA).model_dump_json()},
+            timeout=60,
+        ).json()
+        assert body["thresholds"]["min_inlier_ratio"] == 1.0 and body["reason"] == "too_few_inliers"
+    finally:
+        assert operator.update_map(seed.map_id, {}).params["localization"] == {}
+    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).thresholds.min_inlier_ratio == defaults.min_inlier_ratio
+
+
+def test_thresholds_of_a_calibrated_gate_are_those_gate_decision_applies():
+    from app.api.models import Thresholds
+    from app.config import LocalizationConfig
+    from app.localization.gate import GateModel
+    from app.localization.pipeline import gate_decision
+    from app.localization.types import Reason
+
+    gate = GateModel(coefficients=(1.0, 2.0, 0.0), intercept=-5.0, threshold=0.8)
+    auto = LocalizationConfig()
+    thresholds = Thresholds.of(auto, gate)
+    assert (thresholds.decided_by, thresholds.min_confidence) == ("calibrated_gate", 0.8)
+    # Evidence between the two: refused by the gate exactly when its confidence is below min_confidence.
+    decisions = []
+    for inliers in (20, 60, 200, 2000):
+        refused, confidence = gate_decision(inliers, 0.3, 3 * inliers, auto, gate)
+        assert (refused is Reason.low_confidence) == (confidence < thresholds.min_confidence)
+        decisions.append(refused)
+    assert Reason.low_confidence in decisions and None in decisions  # both sides of the threshold seen
+    own = Thresholds.of(LocalizationConfig(min_confidence=0.5), gate)
+    assert own.min_confidence == 0.5
+    off = Thresholds.of(LocalizationConfig(gate="thresholds", min_confidence=0.5), gate)
+    assert (off.decided_by, off.gate, off.min_confidence) == ("inlier_thresholds", "thresholds", None)
