@@ -14,6 +14,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AuthMiddleware
+from app.api.docs import install_docs
 from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit, route_body_limits
 from app.api.metrics import MetricsMiddleware
@@ -47,8 +48,16 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
         finally:
             await run_in_threadpool(service.stop)
 
-    app = FastAPI(title="lidar-reloc", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(
+        title="lidar-reloc",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        docs_url=None,  # /docs and /redoc from the package's assets, not a CDN (app/api/docs.py)
+        redoc_url=None,
+    )
     app.state.service = service
+    install_docs(app)
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(probes)
