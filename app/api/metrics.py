@@ -19,6 +19,7 @@ from prometheus_client import (
     generate_latest,
 )
 from prometheus_client.core import GaugeMetricFamily
+from starlette.routing import Mount
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +102,25 @@ class ServiceMetrics:
         return generate_latest(self.registry)
 
 
+def route_label(scope) -> str:
+    """The template of the route that answered, "unmatched" where none did (404s of unknown paths).
+
+    FastAPI's own routes leave themselves in ``scope["route"]``; routes added with ``add_route`` (FastAPI's
+    /openapi.json) and mounts (the docs' assets, /docs/static) leave only their ``endpoint``: the app's route
+    holding that endpoint names them."""
+    path = getattr(scope.get("route"), "path", None)
+    if path:
+        return path
+    endpoint = scope.get("endpoint")
+    if endpoint is not None:
+        for route in getattr(scope.get("app"), "routes", ()):
+            if getattr(route, "endpoint", None) is endpoint or (
+                isinstance(route, Mount) and route.app is endpoint
+            ):
+                return route.path
+    return "unmatched"
+
+
 class MetricsMiddleware:
     """ASGI middleware counting every HTTP request by method, route template and status."""
 
@@ -122,8 +142,7 @@ class MetricsMiddleware:
         try:
             await self.app(scope, receive, recording_send)
         finally:
-            route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
+            template = route_label(scope)
             method = scope.get("method", "")
             self.metrics.requests.labels(method=method, route=template, status=str(status["code"])).inc()
             self.metrics.request_latency.labels(method=method, route=template).observe(
