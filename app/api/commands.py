@@ -28,6 +28,30 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def listen_error(host: str, port: int) -> str | None:
+    """Why uvicorn could not listen on host:port (e.g. "address already in use"), None where it can: every
+    address host resolves to is bound and closed again, as asyncio's create_server binds them (SO_REUSEADDR,
+    IPv6 sockets v6-only). Checked before any start-up work, so that a busy port is not found only after
+    the migrations ran and "Application startup complete" was logged."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        return str(exc.strerror or exc).lower()
+    for family, kind, proto, _name, address in dict.fromkeys(infos):
+        try:
+            with socket.socket(family, kind, proto) as sock:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                if family == socket.AF_INET6:
+                    sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+                sock.bind(address)
+        except OSError as exc:
+            reason = exc.strerror or str(exc)
+            return reason[:1].lower() + reason[1:]
+    return None
+
+
 def serve(
     host: Annotated[
         str, typer.Option(help="Address to bind; anything but loopback needs API keys.")
@@ -51,14 +75,19 @@ def serve(
     except KeyConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if not keys.enabled and not is_loopback(host):
+        typer.echo(
+            f"error: refusing to listen on {host} without API keys; set LIDAR_RELOC_API_KEYS "
+            '("operator:<key>,robot:<key>") or LIDAR_RELOC_API_KEYS_FILE, or bind to 127.0.0.1',
+            err=True,
+        )
+        raise typer.Exit(2)
+    problem = listen_error(host, port)
+    if problem is not None:
+        where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        typer.echo(f"error: cannot listen on {where}: {problem}", err=True)
+        raise typer.Exit(1)
     if not keys.enabled:
-        if not is_loopback(host):
-            typer.echo(
-                f"error: refusing to listen on {host} without API keys; set LIDAR_RELOC_API_KEYS "
-                '("operator:<key>,robot:<key>") or LIDAR_RELOC_API_KEYS_FILE, or bind to 127.0.0.1',
-                err=True,
-            )
-            raise typer.Exit(2)
         logging.getLogger("lidar_reloc").warning(
             "no API keys configured: authentication is off; listening on %s only", host
         )

@@ -109,3 +109,42 @@ def test_gate_refuses_after_the_queue_timeout():
             await task
 
     assert "within 0.05 s" in asyncio.run(scenario())
+
+
+@pytest.mark.parametrize("keys", [True, False], ids=["with-keys", "no-keys"])
+def test_serve_on_a_busy_port_exits_at_once_with_one_line(tmp_path, keys):
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from service_server import REPO_ROOT, service_env
+
+    env = service_env()
+    if not keys:
+        env.pop("LIDAR_RELOC_API_KEYS")
+    data_dir = tmp_path / "data"
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        command = [sys.executable, "-m", "app.cli", "serve", "--port", str(port), "--data-dir", str(data_dir)]
+        started = time.monotonic()
+        result = subprocess.run(
+            command, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=60, check=False
+        )
+        elapsed = time.monotonic() - started
+    assert result.returncode == 1, result.stderr
+    assert elapsed < 15, elapsed  # the import of the CLI, nothing else (no migrations, no start-up)
+    lines = (result.stdout + result.stderr).splitlines()
+    assert lines == [f"error: cannot listen on 127.0.0.1:{port}: address already in use"]
+    assert not (data_dir / "lidar_reloc.sqlite3").exists() and not data_dir.exists()
+
+
+def test_listen_error_is_none_for_a_free_port():
+    from service_server import free_port
+
+    from app.api.commands import listen_error
+
+    assert listen_error("127.0.0.1", free_port()) is None
+    assert listen_error("192.0.2.1", free_port()) == "cannot assign requested address"  # TEST-NET-1: not ours
