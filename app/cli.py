@@ -2,9 +2,36 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
+
+
+def package_version() -> str:
+    """The installed lidar-reloc distribution's version (pyproject.toml's, through the package metadata)."""
+    from importlib.metadata import version
+
+    return version("lidar-reloc")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"lidar-reloc {package_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", help="Print the version and exit.", is_eager=True, callback=_print_version, metavar=""
+        ),
+    ] = False,
+) -> None:
+    """Camera relocalization in LiDAR maps."""
 
 from app.features.export.cli import models_app
 

@@ -679,7 +679,9 @@ def write_report(report: dict, json_path: Path) -> tuple[Path, Path]:
 
 # ---- CLI ----------------------------------------------------------------------------------------------------
 def _opt(kind, *names: str, help_text: str):
-    return Annotated[kind, typer.Option(*names, help=help_text)]
+    # A bool option is a flag (--no-hec, no value): metavar "" keeps typer's rich help from showing "<bool>".
+    flag = {"metavar": ""} if kind is bool else {}
+    return Annotated[kind, typer.Option(*names, help=help_text, **flag)]
 
 
 def evaluate_command(

@@ -12,6 +12,8 @@ import typer
 
 DEFAULT_OPENAPI_PATH = Path(__file__).resolve().parents[2] / "openapi" / "openapi.json"
 
+FLAG = ""  # metavar of bool flags: typer's rich help would show "<bool>" as if they took a value
+
 DataDirOption = Annotated[
     Path | None, typer.Option(help="Data directory (default LIDAR_RELOC_DATA_DIR or ./data).")
 ]
@@ -58,7 +60,9 @@ def serve(
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="TCP port.")] = 8000,
     data_dir: DataDirOption = None,
-    preload: Annotated[bool, typer.Option(help="Load the ready maps into memory at start-up.")] = False,
+    preload: Annotated[
+        bool, typer.Option(help="Load the ready maps into memory at start-up.", metavar=FLAG)
+    ] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
 ) -> None:
     """Run the REST service (one process; N relocalizations in threads, ingest jobs in the background)."""
@@ -175,7 +179,7 @@ def render_openapi() -> str:
 def openapi(
     out: Annotated[Path, typer.Option(help="Where to write the document.")] = DEFAULT_OPENAPI_PATH,
     check: Annotated[
-        bool, typer.Option(help="Only check that the file is up to date (exit 1 if stale).")
+        bool, typer.Option(help="Only check that the file is up to date (exit 1 if stale).", metavar=FLAG)
     ] = False,
 ) -> None:
     """Write (or --check) openapi/openapi.json from the app."""

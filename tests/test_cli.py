@@ -1,0 +1,54 @@
+"""The lidar-reloc command itself: --version, and bool options shown as flags in --help."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from app.cli import app as cli
+
+PYPROJECT = Path(__file__).resolve().parents[1] / "pyproject.toml"
+
+
+def test_version_prints_the_package_version():
+    result = CliRunner().invoke(cli, ["--version"])
+    assert result.exit_code == 0, result.output
+    assert result.output == f"lidar-reloc {version('lidar-reloc')}\n"
+    assert version("lidar-reloc") == tomllib.loads(PYPROJECT.read_text())["project"]["version"]
+
+
+def _help_lines(*args: str) -> list[str]:
+    result = CliRunner().invoke(cli, [*args, "--help"], env={"COLUMNS": "220"})
+    assert result.exit_code == 0, result.output
+    return result.output.splitlines()
+
+
+def _row(lines: list[str], option: str) -> str:
+    rows = [line for line in lines if line.lstrip("│ ").startswith(f"{option} ")]  # the option's own row
+    assert len(rows) == 1, (option, rows)
+    return rows[0]
+
+
+@pytest.mark.parametrize("command", ["evaluate", "serve", "openapi"])
+def test_bool_options_show_as_flags_in_help(command):
+    click_command = typer.main.get_command(cli).commands[command]
+    flags = [p for p in click_command.params if getattr(p, "is_flag", False) and p.name != "help"]
+    assert flags, command
+    lines = _help_lines(command)
+    for flag in flags:
+        assert "<bool>" not in _row(lines, flag.opts[0]), flag.opts[0]
+    valued = [p for p in click_command.params if p.param_type_name == "option" and not p.is_flag]
+    for option in valued:  # options that take a value still show its type
+        assert "<" in _row(lines, option.opts[0]), option.opts[0]
+
+
+def test_evaluate_flags_still_take_no_value(tmp_path):
+    click_command = typer.main.get_command(cli).commands["evaluate"]
+    context = click_command.make_context("evaluate", [str(tmp_path), "--no-hec", "--deskew", "--camera", "3"])
+    assert context.params["no_hec"] is True and context.params["deskew"] is True
+    assert context.params["camera"] == 3 and context.params["no_clustering"] is False
