@@ -10,6 +10,7 @@ the real trainer and skips without torch.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -252,29 +253,36 @@ def test_adaptation_is_refused_where_the_trainer_is_missing(tmp_path, monkeypatc
     worker.shutdown()
 
 
+@contextlib.contextmanager
+def _served_xfeat_map(tmp_path: Path):
+    """(server, operator client, map id) of the street ingested as an XFeat map by a default service."""
+    cloud, trajectory = write_street(tmp_path / "street")
+    server = ServerProcess(tmp_path / "data", service_env(backend="xfeat")).start()
+    try:
+        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=120) as client:
+            created = client.create_map(cloud, trajectory, name="street-xfeat", params=XFEAT_PARAMS)
+            client.wait_for_job(created.job_id, timeout_s=300)
+            yield server, client, created.map_id
+    finally:
+        server.stop()
+
+
 def test_a_new_xfeat_map_carries_the_general_model(tmp_path):
     """The default feature model of new maps is the general one: the map database carries its folder, the
     map says so, and a query is localized with it (the general descriptors on both sides)."""
     from app.features import GENERAL_MODEL_DIR
     from app.features.runtime import read_manifest
 
-    cloud, trajectory = write_street(tmp_path / "street")
-    server = ServerProcess(tmp_path / "data", service_env(backend="xfeat")).start()
-    try:
-        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=120) as client:
-            created = client.create_map(cloud, trajectory, name="street-general", params=XFEAT_PARAMS)
-            client.wait_for_job(created.job_id, timeout_s=300)
-            model = client.get_map(created.map_id).feature_model
-            assert model["kind"] == "general" and "adapted_at" not in model
-            db_dir = server.data_dir / "maps" / created.map_id / "db"
-            carried = read_manifest(db_dir / model["path"])["files"]["xfeat.onnx"]["sha256"]
-            assert carried == read_manifest(GENERAL_MODEL_DIR)["files"]["xfeat.onnx"]["sha256"]
-            (image, truth), = _renders(server.data_dir, created.map_id, [QUERY_X])
-            result = client.relocalize(created.map_id, image, QUERY_CAMERA)
-            assert result.status == "localized", result.reason
-            assert np.linalg.norm(result.T_map_camera()[:3, 3] - truth[:3, 3]) < 0.1
-    finally:
-        server.stop()
+    with _served_xfeat_map(tmp_path) as (server, client, map_id):
+        model = client.get_map(map_id).feature_model
+        assert model["kind"] == "general" and "adapted_at" not in model
+        db_dir = server.data_dir / "maps" / map_id / "db"
+        carried = read_manifest(db_dir / model["path"])["files"]["xfeat.onnx"]["sha256"]
+        assert carried == read_manifest(GENERAL_MODEL_DIR)["files"]["xfeat.onnx"]["sha256"]
+        (image, truth), = _renders(server.data_dir, map_id, [QUERY_X])
+        result = client.relocalize(map_id, image, QUERY_CAMERA)
+        assert result.status == "localized", result.reason
+        assert np.linalg.norm(result.T_map_camera()[:3, 3] - truth[:3, 3]) < 0.1
 
 
 @pytest.mark.skipif(
@@ -283,24 +291,19 @@ def test_a_new_xfeat_map_carries_the_general_model(tmp_path):
 )
 def test_real_training_adapts_the_served_map(tmp_path):
     """The service's default trainer end to end: a few iterations, exported, checked, swapped in."""
-    cloud, trajectory = write_street(tmp_path / "street")
-    server = ServerProcess(tmp_path / "data", service_env(backend="xfeat")).start()
-    try:
-        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=120) as client:
-            created = client.create_map(cloud, trajectory, name="street-xfeat", params=XFEAT_PARAMS)
-            client.wait_for_job(created.job_id, timeout_s=300)
-            views = _renders(server.data_dir, created.map_id, MAPPING_XS[:3])
-            job = client.adapt_map(created.map_id, [v[0] for v in views], np.stack([v[1] for v in views]),
-                                   QUERY_CAMERA, params={"iterations": 3, "scales": [0.5]})
-            client.wait_for_job(job.job_id, timeout_s=600)
-            model = client.get_map(created.map_id).feature_model
-            assert model["iterations"] == 3 and model["views"] == 3
-            manifest = json.loads((server.data_dir / "maps" / created.map_id / "db" / model["path"] /
-                                   "manifest.json").read_text())
-            assert manifest["backends"]["xfeat"]["parity"]["passed"] is True
-            (image, truth), = _renders(server.data_dir, created.map_id, [QUERY_X])
-            result = client.relocalize(created.map_id, image, QUERY_CAMERA)
-            assert result.status == "localized", result.reason
-            assert np.linalg.norm(result.T_map_camera()[:3, 3] - truth[:3, 3]) < 0.1
-    finally:
-        server.stop()
+    with _served_xfeat_map(tmp_path) as (server, client, map_id):
+        views = _renders(server.data_dir, map_id, MAPPING_XS[:3])
+        job = client.adapt_map(map_id, [v[0] for v in views], np.stack([v[1] for v in views]),
+                               QUERY_CAMERA, params={"iterations": 3, "scales": [0.5]})
+        client.wait_for_job(job.job_id, timeout_s=600)
+        model = client.get_map(map_id).feature_model
+        assert model["iterations"] == 3 and model["views"] == 3
+        manifest = json.loads((server.data_dir / "maps" / map_id / "db" / model["path"] /
+                               "manifest.json").read_text())
+        assert manifest["backends"]["xfeat"]["parity"]["passed"] is True
+        # It started from the map's general model, not from the bundled descriptors.
+        assert "/models/" in manifest["backends"]["xfeat"]["adaptation"]["training"]["start_model"]
+        (image, truth), = _renders(server.data_dir, map_id, [QUERY_X])
+        result = client.relocalize(map_id, image, QUERY_CAMERA)
+        assert result.status == "localized", result.reason
+        assert np.linalg.norm(result.T_map_camera()[:3, 3] - truth[:3, 3]) < 0.1
