@@ -344,7 +344,9 @@ def evaluate_kitti(
     if options.render_model not in RENDER_MODELS:
         raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
                               f"{', '.join(RENDER_MODELS)}", source="render_model")
-    retrieval_config(MapDatabaseConfig(), options), _localization_config(options)  # bad --set: fail first
+    # A bad --set fails here, before any map is built.
+    retrieval_config(MapDatabaseConfig(), options)
+    _localization_config(options)
     if options.frames_per_query < 1:
         raise LidarRelocError(f"frames per query must be at least 1, got {options.frames_per_query}",
                               source="frames_per_query")
