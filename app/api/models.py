@@ -82,10 +82,25 @@ class PriorIn(_Strict):
     degrees counter-clockwise about the map's up axis from its +x axis (for a z-up map, the xy-plane heading
     from +x)."""
 
-    position: list[FiniteFloat] = Field(min_length=3, max_length=3)
-    radius_m: FiniteFloat = Field(gt=0)
-    heading_deg: FiniteFloat | None = None
-    heading_tolerance_deg: FiniteFloat = Field(45.0, gt=0, le=180)
+    position: list[FiniteFloat] = Field(
+        min_length=3, max_length=3, description="Centre [x, y, z] of the prior region in the map frame (m)."
+    )
+    radius_m: FiniteFloat = Field(gt=0, description="Radius of the prior region around position (m).")
+    heading_deg: FiniteFloat | None = Field(
+        None,
+        description="Heading of the camera's optical axis in the map frame: degrees counter-clockwise about the "
+        "map's up axis (the mean z axis of the mapping trajectory's LiDAR poses) from the map's +x axis "
+        "projected on the horizontal plane (for a z-up map, the xy-plane heading from +x; on a KITTI map, up "
+        "is about -y and forward (+z) is +90). Not the panorama-frame heading of "
+        "candidates[].heading_deg in answers. null: no heading constraint.",
+    )
+    heading_tolerance_deg: FiniteFloat = Field(
+        45.0,
+        gt=0,
+        le=180,
+        description="Half-width (deg) of the accepted heading interval heading_deg +- this, in the same map "
+        "frame convention (counter-clockwise about the map's up axis); used only with heading_deg.",
+    )
 
     def to_prior(self) -> PosePrior:
         return PosePrior(
@@ -94,6 +109,17 @@ class PriorIn(_Strict):
             self.heading_deg,
             self.heading_tolerance_deg,
         )
+
+
+def json_part_description(model: type[BaseModel], example: str) -> str:
+    """Description of a multipart form part holding ``model`` as JSON: the example, then each field with its
+    description (multipart parts are strings in OpenAPI, so the model's own schema would not show)."""
+    fields = "; ".join(
+        f"{name}: {field.description.rstrip('.')}"
+        for name, field in model.model_fields.items()
+        if field.description
+    )
+    return f"JSON: {example}. {fields}" if fields else f"JSON: {example}"
 
 
 class RelocalizeOptions(_Strict):
@@ -249,12 +275,18 @@ class Pose(BaseModel):
 
 class CandidateOut(BaseModel):
     panorama_id: int
-    score: float = Field(description="Retrieval score: the share of query keypoints whose matches voted for "
-                                     "the candidate's heading (heading voting), else the window similarity")
+    score: float = Field(
+        description="Retrieval score: the share of query keypoints whose matches voted for "
+        "the candidate's heading (heading voting), else the window similarity"
+    )
     position: list[float]
     window: int
-    heading_deg: float | None = Field(None, description="Camera heading retrieval voted for, in the "
-                                                        "panorama's frame (deg from its +x towards +y)")
+    heading_deg: float | None = Field(
+        None,
+        description="Camera heading retrieval voted for, in the panorama's own frame (x forward, y left, z up): "
+        "degrees from the panorama's +x towards its +y. Not the map-frame convention of prior.heading_deg. "
+        "null: no heading voting.",
+    )
 
 
 _PATCH = 'PATCH /v1/maps/{map_id} {"localization": {"%s": ...}}'

@@ -30,6 +30,7 @@ from app.api.models import (
     RelocalizeOptions,
     RelocalizeResponse,
     Thresholds,
+    json_part_description,
 )
 from app.api.service import Service
 from app.api.uploads import (
@@ -409,7 +410,11 @@ async def relocalize(
     ],
     prior: Annotated[
         str | None,
-        Form(description='JSON: {"position": [x, y, z], "radius_m", "heading_deg", "heading_tolerance_deg"}'),
+        Form(
+            description=json_part_description(
+                PriorIn, '{"position": [x, y, z], "radius_m", "heading_deg", "heading_tolerance_deg"}'
+            )
+        ),
     ] = None,
     options: Annotated[str | None, Form(description='JSON: {"top_k", "top_k_prime"}')] = None,
 ) -> RelocalizeResponse:
