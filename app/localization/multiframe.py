@@ -209,5 +209,7 @@ def _finish(result: RelocalizationResult, timings: dict[str, float], start: floa
 
 def unique_candidates(candidates: list[Candidate]) -> list[Candidate]:
     """Candidates once each by panorama id, in first-seen order."""
-    seen: set[int] = set()
-    return [c for c in candidates if not (c.panorama_id in seen or seen.add(c.panorama_id))]
+    first = {}
+    for candidate in candidates:
+        first.setdefault(candidate.panorama_id, candidate)
+    return list(first.values())
