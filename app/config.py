@@ -191,6 +191,10 @@ class LocalizationConfig:
     # None disables the check.
     rival_distance_m: float | None = 3.0
     rival_min_inliers: int = 25
+    # Tracking (a prior with a pose guess): no retrieval; the fine stage matches the tracking_views panoramas
+    # nearest the guess inside the prior, each at the window facing its heading (retrieval.selection.
+    # tracking_candidates). 2: one view lost half the tracks on kitti-odom04 (docs/results.md).
+    tracking_views: int = 2
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,22 @@ def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return pose
 
 
+def rigid_pose_problem(pose) -> str | None:
+    """What makes ``pose`` not a rigid 4x4 transform (shape, non-finite, last row, rotation not orthonormal
+    within 1e-3 or a reflection), or None when it is one."""
+    pose = np.asarray(pose, np.float64)
+    if pose.shape != (4, 4):
+        return f"must be 4x4, got shape {pose.shape}"
+    if not np.all(np.isfinite(pose)):
+        return "must be finite"
+    if not np.allclose(pose[3], [0.0, 0.0, 0.0, 1.0]):
+        return "its last row must be [0, 0, 0, 1]"
+    rotation = pose[:3, :3]
+    if not np.allclose(rotation.T @ rotation, np.eye(3), atol=1e-3) or np.linalg.det(rotation) <= 0:
+        return "its upper-left 3x3 must be a rotation (orthonormal, determinant +1)"
+    return None
+
+
 def invert_pose(pose: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (R^T, -R^T t), exact for orthonormal R."""
     rotation = pose[:3, :3]

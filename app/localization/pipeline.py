@@ -30,7 +30,7 @@ import numpy as np
 from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend, Features
-from app.geometry import headings_about_up_deg, map_up_direction, pose_error
+from app.geometry import headings_about_up_deg, map_up_direction, pose_error, rigid_pose_problem
 from app.io.types import PinholeCamera
 from app.localization.gate import GateModel, load_gate
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
@@ -419,25 +419,32 @@ class Relocalizer:
 
     def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                             top_k: int | None = None, top_k_prime: int | None = None):
-        """relocalize(), plus the retrieval result and the fine stage's trace (for evaluation/drawing)."""
+        """relocalize(), plus the retrieval result and the fine stage's trace (for evaluation/drawing).
+        A prior with a pose guess tracks (tracking_candidates instead of retrieval; top_k ignored)."""
         from app.retrieval.query import preprocess_query
 
         start = time.perf_counter()
         timings: dict[str, float] = {}
+        prior = self.tracking_prior(prior)
         query = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec)
         timings["preprocess"] = _elapsed_ms(start)
-        tic = time.perf_counter()
-        retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime)
-        timings["retrieval"] = _elapsed_ms(tic)
-        timings.update(retrieval.timings_ms)
         upsample = self.config.stage1_upsample
         working = query.gray
         if upsample != 1.0:
             working = MatchImage.at_scale(query.original_gray, query.gray.shape[1] * upsample
                                           / query.original_gray.shape[1]).working
-        features = retrieval.query_features if self.matcher is self.backend and upsample == 1.0 else None
-        if features is None:
-            features = self.matcher.extract(working, self.config.max_keypoints)
+        tic = time.perf_counter()
+        if prior is not None and prior.tracking:
+            retrieval = self._tracking_retrieval(query, prior, self.matcher.extract(working, self.config.max_keypoints))
+            timings["tracking_views"] = _elapsed_ms(tic)
+            features = retrieval.query_features
+        else:
+            retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime)
+            timings["retrieval"] = _elapsed_ms(tic)
+            timings.update(retrieval.timings_ms)
+            features = retrieval.query_features if self.matcher is self.backend and upsample == 1.0 else None
+            if features is None:
+                features = self.matcher.extract(working, self.config.max_keypoints)
         match_image = MatchImage(query.original_gray, working,
                                  self._matchable(features, query.camera_scaled, upsample))
         trace = FineTrace()
@@ -446,4 +453,30 @@ class Relocalizer:
         result = self.check_prior(result, prior)
         timings["total"] = _elapsed_ms(start)
         result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
+        if prior is not None and prior.tracking:
+            result.mode = "tracking"
         return result, retrieval, trace
+
+    def tracking_prior(self, prior: PosePrior | None) -> PosePrior | None:
+        """``prior``, with the heading of its pose guess's optical axis (about the map's up axis) when it has a
+        guess and no heading of its own; LidarRelocError for a guess that is not a rigid 4x4 transform."""
+        if prior is None or prior.pose is None:
+            return prior
+        pose = np.asarray(prior.pose, np.float64)
+        problem = rigid_pose_problem(pose)
+        if problem is not None:
+            raise LidarRelocError(f"the guess T_map_camera {problem}", source="prior.pose")
+        if prior.heading_deg is not None:
+            return prior
+        return replace(prior, heading_deg=float(headings_about_up_deg(pose[:3, 2], self.up)))
+
+    def _tracking_retrieval(self, query, prior: PosePrior, features: Features):
+        """What retrieval would return, for a tracked query: the tracking candidates at the guess."""
+        from app.retrieval.retriever import RetrievalResult
+        from app.retrieval.selection import tracking_candidates
+        from app.retrieval.windows import geometry_for_camera
+
+        geometry = geometry_for_camera(query.camera_scaled, self.db.face_px, self.db.hec, self.retriever.config)
+        candidates = tracking_candidates(self.retriever.positions, self.retriever.window_headings(geometry), prior,
+                                         self.config.tracking_views)
+        return RetrievalResult(candidates, candidates, geometry, features)

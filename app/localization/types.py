@@ -35,6 +35,13 @@ class PosePrior:
     radius_m: float
     heading_deg: float | None = None
     heading_tolerance_deg: float = 45.0
+    # A guess of T_map_camera (4x4), e.g. the last answer of a robot that streams: the query is tracked
+    # (app/localization/tracking.py: no global retrieval) instead of searched for.
+    pose: np.ndarray | None = None
+
+    @property
+    def tracking(self) -> bool:
+        return self.pose is not None
 
 
 @dataclass(frozen=True)
@@ -65,6 +72,7 @@ class RelocalizationResult:
     confidence: float | None = None  # P(within 3 m / 5 deg) from the model's calibrated gate; None without one
     candidates: list[Candidate] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    mode: str = "global"  # "tracking" when the prior carried a pose guess (no global retrieval)
 
     @property
     def localized(self) -> bool:

@@ -148,7 +148,8 @@ class Retriever:
         base = self._encoders[key]
         return GlobalEncoder(base.kind, base.local_dim, base.vocabulary, base.power_norm_alpha)
 
-    def _window_headings(self, geometry: WindowGeometry) -> np.ndarray:
+    def window_headings(self, geometry: WindowGeometry) -> np.ndarray:
+        """Map-frame heading (deg) of every window centre of every panorama, (N, n_windows) (cached)."""
         with self._lock:
             if geometry.key not in self._headings:
                 centres = geometry.centre_columns()
@@ -205,7 +206,7 @@ class Retriever:
         tic = time.perf_counter()
         descriptors = self.query_descriptors(query, features)
         allowed_panoramas = panoramas_in_prior(self.positions, prior)
-        allowed = windows_in_prior(self._window_headings(geometry), prior) & allowed_panoramas[:, None]
+        allowed = windows_in_prior(self.window_headings(geometry), prior) & allowed_panoramas[:, None]
         n_candidates = int(min(top_k, np.count_nonzero(allowed.any(axis=1))))
         hits = []
         if len(descriptors) > 0 and n_candidates > 0:

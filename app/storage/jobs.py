@@ -210,6 +210,7 @@ _LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] =
     "prior_margin_deg": (0, 180, True, True),
     "rival_distance_m": (0, None, True, True),
     "rival_min_inliers": (0, None, True, True),
+    "tracking_views": (1, 20, True, True),
 }
 
 

@@ -195,3 +195,53 @@ def test_distorted_camera_is_relocalized(street_db, relocalizer):
     # Read as a pinhole camera, the same image gives a clearly worse pose (measured: ~1 m / 2 deg).
     ignored = relocalizer.relocalize(image, CAMERA)
     assert not ignored.localized or pose_error(ignored.T_map_camera, T_true)[0] > max(5 * dt, 0.2)
+
+
+def perturbed_guess(T_true: np.ndarray, offset_m, yaw_deg: float) -> np.ndarray:
+    """T_true moved by offset_m (map frame) and turned by yaw_deg about the map's up (z) axis."""
+    from scipy.spatial.transform import Rotation
+
+    guess = T_true.copy()
+    guess[:3, :3] = Rotation.from_euler("z", yaw_deg, degrees=True).as_matrix() @ T_true[:3, :3]
+    guess[:3, 3] += np.asarray(offset_m, np.float64)
+    return guess
+
+
+def test_a_pose_guess_tracks_without_retrieval(street_db, relocalizer):
+    """A prior with a guess 0.8 m and 6 deg off the truth: no retrieval runs; the fine stage matches the two
+    panoramas nearest the guess, at the windows facing its heading, and finds the true pose."""
+    image, T_true = render_query(street_db, *QUERIES[0])  # x = 1, looking along +x
+    guess = perturbed_guess(T_true, [-0.8, 0.0, 0.0], 6.0)
+    result = relocalizer.relocalize(image, CAMERA, PosePrior(guess[:3, 3], 3.0, None, 15.0, pose=guess))
+    assert result.localized and result.mode == "tracking", result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    assert "retrieval" not in result.timings_ms and "tracking_views" in result.timings_ms
+    positions = street_db.panorama_poses[:, :3, 3]
+    nearest = np.argsort(np.linalg.norm(positions - guess[:3, 3], axis=1))[:2]
+    assert [c.panorama_id for c in result.candidates] == nearest.tolist()  # x = 0, then x = -3
+    global_result = relocalizer.relocalize(image, CAMERA)
+    assert global_result.mode == "global" and "retrieval" in global_result.timings_ms
+
+
+def test_a_lost_track_is_not_localized_with_its_reason(street_db, relocalizer):
+    """A guess facing the wrong way down the street matches the windows behind the camera: not localized
+    (never a pose from the wrong view); a guess where the map has no panorama: no_candidate."""
+    image, T_true = render_query(street_db, *QUERIES[0])
+    backwards = perturbed_guess(T_true, [0.0, 0.0, 0.0], 180.0)
+    result = relocalizer.relocalize(image, CAMERA, PosePrior(backwards[:3, 3], 3.0, None, 15.0, pose=backwards))
+    assert result.mode == "tracking" and not result.localized and result.T_map_camera is None
+    assert result.reason in (Reason.too_few_matches, Reason.too_few_inliers, Reason.pnp_failed,
+                             Reason.outside_prior)
+    away = perturbed_guess(T_true, [60.0, 0.0, 0.0], 0.0)
+    result = relocalizer.relocalize(image, CAMERA, PosePrior(away[:3, 3], 3.0, None, 15.0, pose=away))
+    assert result.reason is Reason.no_candidate and result.candidates == []
+
+
+def test_a_guess_that_is_not_a_rigid_transform_is_refused(street_db, relocalizer):
+    from app.errors import LidarRelocError
+
+    image, T_true = render_query(street_db, *QUERIES[0])
+    for bad in (T_true * 2.0, T_true[:3], np.full((4, 4), np.nan)):
+        with pytest.raises(LidarRelocError, match="prior.pose"):
+            relocalizer.relocalize(image, CAMERA, PosePrior(np.zeros(3), 3.0, pose=bad))

@@ -7,6 +7,7 @@ from app.retrieval.selection import (
     covisibility_clusters,
     panoramas_in_prior,
     select_by_covisibility,
+    tracking_candidates,
     window_headings_deg,
     windows_in_prior,
 )
@@ -97,3 +98,24 @@ def test_headings_are_measured_about_the_maps_up_axis_on_a_y_down_map():
     keep = windows_in_prior(headings, PosePrior(np.zeros(3), 100.0, heading_deg=forward + 10.0,
                                                 heading_tolerance_deg=30.0))
     np.testing.assert_array_equal(keep[0], [True, False, False, False])
+
+
+def test_tracking_candidates_are_the_nearest_panoramas_facing_the_guess():
+    """Panoramas every 1 m along x, four windows per panorama facing 0, 90, 180, -90 deg: a guess at x = 2.3
+    facing 80 deg takes x = 2 then x = 3 (nearest first), each at its 90-deg window; beyond the radius
+    nothing is taken, and a prior without a heading is refused."""
+    import pytest
+
+    positions = np.column_stack([np.arange(6.0), np.zeros(6), np.zeros(6)])
+    headings = np.tile([0.0, 90.0, 180.0, -90.0], (6, 1))
+    prior = PosePrior(np.array([2.3, 0.0, 0.0]), radius_m=3.0, heading_deg=80.0)
+    chosen = tracking_candidates(positions, headings, prior, n_views=2)
+    assert [c.panorama_id for c in chosen] == [2, 3] and [c.window for c in chosen] == [1, 1]
+    assert abs(chosen[0].score - 1.0 / 1.3) < 1e-9 and chosen[0].score > chosen[1].score
+    wrapped = tracking_candidates(positions, headings, PosePrior(prior.position, 3.0, heading_deg=-170.0), 1)
+    assert wrapped[0].window == 2  # -170 is 10 deg from 180
+    assert [c.panorama_id for c in tracking_candidates(positions, headings, PosePrior(
+        np.array([2.3, 0.0, 0.0]), radius_m=0.5, heading_deg=80.0), n_views=3)] == [2]
+    assert tracking_candidates(positions, headings, PosePrior(np.array([50.0, 0, 0]), 3.0, heading_deg=0.0), 2) == []
+    with pytest.raises(ValueError, match="heading"):
+        tracking_candidates(positions, headings, PosePrior(prior.position, 3.0), 2)
