@@ -230,12 +230,59 @@ def _camera_json(camera: PinholeCamera | CameraIn | dict) -> str:
 
 def _prior_json(prior: PosePrior | PriorIn | dict) -> str:
     if isinstance(prior, PosePrior):
-        return json.dumps(
-            {
-                "position": np.asarray(prior.position, float).tolist(),
-                "radius_m": prior.radius_m,
-                "heading_deg": prior.heading_deg,
-                "heading_tolerance_deg": prior.heading_tolerance_deg,
-            }
-        )
-    return prior.model_dump_json() if isinstance(prior, PriorIn) else json.dumps(prior)
+        fields = {
+            "position": np.asarray(prior.position, float).tolist(),
+            "radius_m": prior.radius_m,
+            "heading_deg": prior.heading_deg,
+            "heading_tolerance_deg": prior.heading_tolerance_deg,
+        }
+        if prior.pose is not None:
+            fields["pose"] = np.asarray(prior.pose, float).tolist()
+        return json.dumps(fields)
+    if isinstance(prior, PriorIn):
+        return prior.model_dump_json(exclude_none=True)
+    return json.dumps(prior)
+
+
+class Tracker:
+    """Tracking for a robot that streams images: after a localized answer, the next image is sent with that
+    pose (moved by the robot's odometry, when given) as a tracking prior of radius_m / heading_tolerance_deg
+    (no global retrieval on the server); when the track is lost (not localized), the same image is sent
+    again as a global query with ``fallback_prior``, and tracking resumes from its answer.
+
+        tracker = Tracker(client, map_id, camera)
+        for image, motion in stream:          # motion: T_previous_current from odometry, or None
+            answer = tracker.localize(image, motion)
+    """
+
+    def __init__(self, client: LidarRelocClient, map_id: str, camera: PinholeCamera | CameraIn | dict,
+                 radius_m: float = 3.0, heading_tolerance_deg: float = 15.0,
+                 fallback_prior: PosePrior | PriorIn | dict | None = None) -> None:
+        self.client, self.map_id, self.camera = client, map_id, camera
+        self.radius_m, self.heading_tolerance_deg = float(radius_m), float(heading_tolerance_deg)
+        self.fallback_prior = fallback_prior
+        self.pose: np.ndarray | None = None  # T_map_camera of the last localized answer, moved by the odometry
+        self.n_tracked = self.n_lost = self.n_global = 0
+
+    def reset(self) -> None:
+        """Forget the track: the next image is a global query."""
+        self.pose = None
+
+    def localize(self, image: str | Path | bytes | np.ndarray,
+                 motion: np.ndarray | None = None) -> RelocalizeResponse:
+        """The answer for one image; motion: the camera's motion since the previous image (4x4
+        T_previous_current, e.g. from wheel odometry), applied to the tracked pose."""
+        if self.pose is not None:
+            guess = self.pose if motion is None else self.pose @ np.asarray(motion, np.float64)
+            prior = PosePrior(guess[:3, 3].copy(), self.radius_m, None, self.heading_tolerance_deg, pose=guess)
+            answer = self.client.relocalize(self.map_id, image, self.camera, prior)
+            if answer.status == "localized":
+                self.n_tracked += 1
+                self.pose = answer.T_map_camera()
+                return answer
+            self.n_lost += 1
+            self.pose = None
+        answer = self.client.relocalize(self.map_id, image, self.camera, self.fallback_prior)
+        self.n_global += 1
+        self.pose = answer.T_map_camera() if answer.status == "localized" else None
+        return answer

@@ -15,8 +15,10 @@ from pydantic import (
     Strict,
     StrictInt,
     field_validator,
+    model_validator,
 )
 
+from app.geometry import rigid_pose_problem
 from app.io.types import PinholeCamera
 from app.localization.types import PosePrior, RelocalizationResult
 
@@ -80,10 +82,12 @@ class CameraIn(_Strict):
 class PriorIn(_Strict):
     """Restrict retrieval to panoramas within radius_m of position (map frame); optional camera heading:
     degrees counter-clockwise about the map's up axis from its +x axis (for a z-up map, the xy-plane heading
-    from +x)."""
+    from +x). With pose (a guess of T_map_camera, e.g. the last answer): tracking, no global retrieval."""
 
-    position: list[FiniteFloat] = Field(
-        min_length=3, max_length=3, description="Centre [x, y, z] of the prior region in the map frame (m)."
+    position: list[FiniteFloat] | None = Field(
+        None, min_length=3, max_length=3,
+        description="Centre [x, y, z] of the prior region in the map frame (m). Required without pose; with "
+        "pose it defaults to the pose's translation.",
     )
     radius_m: FiniteFloat = Field(gt=0, description="Radius of the prior region around position (m).")
     heading_deg: FiniteFloat | None = Field(
@@ -92,23 +96,45 @@ class PriorIn(_Strict):
         "map's up axis (the mean z axis of the mapping trajectory's LiDAR poses) from the map's +x axis "
         "projected on the horizontal plane (for a z-up map, the xy-plane heading from +x; on a KITTI map, up "
         "is about -y and forward (+z) is +90). Not the panorama-frame heading of "
-        "candidates[].heading_deg in answers. null: no heading constraint.",
+        "candidates[].heading_deg in answers. null: no heading constraint (with pose: the pose's heading).",
     )
     heading_tolerance_deg: FiniteFloat = Field(
         45.0,
         gt=0,
         le=180,
         description="Half-width (deg) of the accepted heading interval heading_deg +- this, in the same map "
-        "frame convention (counter-clockwise about the map's up axis); used only with heading_deg.",
+        "frame convention (counter-clockwise about the map's up axis); used only with heading_deg or pose.",
+    )
+    pose: list[list[FiniteFloat]] | None = Field(
+        None,
+        description="Tracking: a guess of the camera's 4x4 T_map_camera, row-major (the pose of an earlier "
+        "answer, moved by the robot's odometry where it has one). The service skips global retrieval and "
+        "matches the map views nearest the guess, facing its heading (mode: tracking in the answer); the "
+        "answer must lie within radius_m and heading_tolerance_deg of it (e.g. 3 m / 15 deg), else it is "
+        "not localized and the client falls back to a global query (LidarRelocClient's Tracker does).",
     )
 
+    @model_validator(mode="after")
+    def _position_or_pose(self) -> PriorIn:
+        if self.pose is not None:
+            problem = rigid_pose_problem(self.pose if _rectangular(self.pose) else [[0.0]])
+            if problem is not None:
+                raise ValueError(f"pose {problem}")
+            translation = np.asarray(self.pose, np.float64)[:3, 3]
+            if self.position is not None and np.linalg.norm(np.asarray(self.position) - translation) > 1e-3:
+                raise ValueError("position and pose disagree: give one, or the pose's translation as position")
+        elif self.position is None:
+            raise ValueError("position is required without pose")
+        return self
+
     def to_prior(self) -> PosePrior:
-        return PosePrior(
-            np.asarray(self.position, dtype=np.float64),
-            self.radius_m,
-            self.heading_deg,
-            self.heading_tolerance_deg,
-        )
+        pose = None if self.pose is None else np.asarray(self.pose, dtype=np.float64)
+        position = pose[:3, 3].copy() if self.position is None else np.asarray(self.position, dtype=np.float64)
+        return PosePrior(position, self.radius_m, self.heading_deg, self.heading_tolerance_deg, pose=pose)
+
+
+def _rectangular(rows: list[list[float]]) -> bool:
+    return len({len(row) for row in rows}) == 1
 
 
 def json_part_description(model: type[BaseModel], example: str) -> str:
@@ -277,7 +303,8 @@ class CandidateOut(BaseModel):
     panorama_id: int
     score: float = Field(
         description="Retrieval score: the share of query keypoints whose matches voted for "
-        "the candidate's heading (heading voting), else the window similarity"
+        "the candidate's heading (heading voting), else the window similarity; tracking: 1 / (1 + the "
+        "panorama's distance from the guess in m)"
     )
     position: list[float]
     window: int
@@ -341,9 +368,14 @@ class Thresholds(BaseModel):
 class RelocalizeResponse(BaseModel):
     map_id: str
     status: Literal["localized", "not_localized"]
+    mode: Literal["global", "tracking"] = Field(
+        "global", description="global: retrieval over the map (within the prior's region); tracking: the prior "
+        "carried a pose guess, matched against the map views nearest it (no retrieval)."
+    )
     reason: str | None = Field(
         None,
-        description="Why not localized: no_candidate (retrieval kept no panorama), too_few_matches (fewer "
+        description="Why not localized: no_candidate (retrieval kept no panorama; tracking: no panorama within "
+        "radius_m of the guess), too_few_matches (fewer "
         "than 4 2D-3D correspondences or, with inlier_thresholds, than thresholds.min_inliers), pnp_failed (no pose, or one no matched "
         "view could have seen), too_few_inliers (below thresholds.min_inliers or min_inlier_ratio), "
         "not_converged (render-to-query did not settle; evaluate only), outside_prior (the pose lies outside the "
@@ -399,6 +431,7 @@ class RelocalizeResponse(BaseModel):
         return cls(
             map_id=map_id,
             status=result.status.value,
+            mode=result.mode,
             reason=None if result.reason is None else result.reason.value,
             pose=pose,
             covariance=covariance,

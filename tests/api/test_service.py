@@ -96,6 +96,43 @@ def test_prior_restricts_retrieval(served, robot, queries):
     assert len(few.candidates) <= 3
 
 
+def test_a_pose_guess_tracks_and_the_tracker_falls_back_to_global(served, robot, queries):
+    """prior.pose: tracking (mode tracking, candidates = the panoramas nearest the guess, no retrieval). The
+    Tracker: the first image is global, the next ones are tracked from the last answer moved by the (true)
+    odometry; a guess on the wrong side of the map loses the track and the same image is answered globally."""
+    from app.client import Tracker
+    from app.geometry import invert_pose
+
+    _server, seed = served
+    png, truth = queries[1]
+    guess = truth.copy()
+    guess[:3, 3] += [0.6, -0.3, 0.0]
+    tracked = robot.relocalize(seed.map_id, png, QUERY_CAMERA,
+                               prior={"pose": guess.tolist(), "radius_m": 3.0, "heading_tolerance_deg": 15.0})
+    assert (tracked.status, tracked.mode) == ("localized", "tracking"), tracked.reason
+    dt, dr = pose_error(tracked.T_map_camera(), truth)
+    assert dt < MAX_TRANSLATION_ERROR_M and dr < MAX_ROTATION_ERROR_DEG, (dt, dr)
+    assert "retrieval" not in tracked.timings_ms and "tracking_views" in tracked.timings_ms
+    assert 1 <= len(tracked.candidates) <= 2
+    assert all(np.linalg.norm(np.asarray(c.position) - guess[:3, 3]) <= 3.0 for c in tracked.candidates)
+    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).mode == "global"
+
+    tracker = Tracker(robot, seed.map_id, QUERY_CAMERA)
+    previous = None
+    for png, truth in queries:
+        motion = None if previous is None else invert_pose(previous) @ truth
+        answer = tracker.localize(png, motion)
+        assert answer.status == "localized", answer.reason
+        assert pose_error(answer.T_map_camera(), truth)[0] < MAX_TRANSLATION_ERROR_M
+        previous = truth
+    assert (tracker.n_global, tracker.n_tracked, tracker.n_lost) == (1, len(queries) - 1, 0)
+    tracker.pose = invert_pose(queries[0][1]) @ queries[0][1]  # identity: a guess far from queries[0]
+    tracker.pose[:3, 3] = [500.0, 0.0, 0.0]
+    answer = tracker.localize(queries[0][0])
+    assert answer.status == "localized" and answer.mode == "global"
+    assert (tracker.n_global, tracker.n_lost) == (2, 1)
+
+
 def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
     server, seed = served
     answers: list[tuple[int, dict, dict]] = []
