@@ -107,6 +107,11 @@ class EvaluationOptions:
     # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
     # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
     frames_per_query: int = 1
+    # Tracking (issue 15): queries in order; after a localized answer the next query's prior is a pose guess
+    # (PosePrior.pose, TRACK_RADIUS_M / TRACK_HEADING_TOLERANCE_DEG): that answer's pose, moved by the
+    # wheel odometry since its frame (ODOMETRY_NOISE) when track_odometry; else the usual prior.
+    track: bool = False
+    track_odometry: bool = True
     # "section.field=value" overrides of the fine stage ("localization.") and retrieval ("retrieval."),
     # applied after the switches above (app.config.override_config).
     overrides: tuple[str, ...] = ()
@@ -381,6 +386,8 @@ def evaluate_kitti(
         if scratch is not None:
             scratch.cleanup()
     report = summarize(records, options.retrieval_only)
+    if options.track:
+        report["track"] = track_summary(records)
     report["settings"] = {
         "sequence": str(Path(root)),
         "options": {
@@ -420,6 +427,37 @@ def _render_config(options: EvaluationOptions) -> RenderToQueryConfig:
     return replace(RenderToQueryConfig(), heading_sweep=options.heading_sweep)
 
 
+TRACK_RADIUS_M, TRACK_HEADING_TOLERANCE_DEG = 3.0, 15.0
+
+
+def tracking_guess(last: tuple[np.ndarray, np.ndarray] | None, truth: np.ndarray, options: EvaluationOptions,
+                   rng: np.random.Generator) -> PosePrior | None:
+    """The tracking prior of a query whose true pose is ``truth``, given the last localized answer (its pose,
+    the true pose of its frame) or None (then no tracking prior)."""
+    if not options.track or last is None:
+        return None
+    answer, answer_truth = last
+    guess = answer @ odometry_with_noise(answer_truth, truth, rng) if options.track_odometry else answer
+    return PosePrior(guess[:3, 3].copy(), TRACK_RADIUS_M, None, TRACK_HEADING_TOLERANCE_DEG, pose=guess)
+
+
+def track_summary(records: list[dict]) -> dict:
+    """evaluate --track's figures: queries answered in tracking mode (localized: n_tracked; not: n_lost),
+    their latency and their RR."""
+    tracked = [r for r in records if r.get("mode") == "tracking"]
+    latencies = np.array([r["latency_ms"] for r in tracked])
+    t = np.array([r["t_err_m"] if r["t_err_m"] is not None else np.inf for r in tracked])
+    rot = np.array([r["r_err_deg"] if r["r_err_deg"] is not None else np.inf for r in tracked])
+    return {
+        "n_tracked": sum(1 for r in tracked if r["status"] == "localized"),
+        "n_lost": sum(1 for r in tracked if r["status"] != "localized"),
+        "latency_ms": {"p50": float(np.percentile(latencies, 50)) if len(tracked) else None,
+                       "p95": float(np.percentile(latencies, 95)) if len(tracked) else None},
+        "rr": {name: float(np.mean((t < tt) & (rot < rt))) if len(tracked) else None
+               for name, (tt, rt) in RR_THRESHOLDS.items()},
+    }
+
+
 def _run_queries(sequence, db, backend, camera, frames, options, db_config, log) -> list[dict]:
     config = retrieval_config(db_config, options)
     retriever = Retriever(db, backend, config)
@@ -439,12 +477,14 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
     up = up_direction(np.asarray(db.panorama_poses))
     records = []
+    last_answer = None  # (T_map_camera, true pose of its frame) of the last localized answer, for --track
     for number, frame in enumerate(frames, start=1):
         truth = sequence.T_world_camera(frame, options.camera)
         image = read_query_image(sequence.image_path(frame, options.camera))
-        prior = None
+        search_prior = None  # the query's usual prior; Recall@K is always measured with it
         if options.prior_radius_m:
-            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m)
+            search_prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m)
+        prior = tracking_guess(last_answer, truth, options, odometry_rng) or search_prior
         record = {"frame": frame, "gt_position": _rounded(truth[:3, 3]), "prior_position": None}
         if prior is not None:
             record["prior_position"] = _rounded(prior.position)
@@ -466,14 +506,15 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
             tic = time.perf_counter()
             if hasattr(relocalizer, "relocalize_detailed"):
                 result, retrieval, _ = relocalizer.relocalize_detailed(image, camera, prior)
-                ranked = retrieval.ranked if options.top_k >= max(RECALL_KS) else None
+                ranked = retrieval.ranked if options.top_k >= max(RECALL_KS) and result.mode != "tracking" else None
             else:
                 result = relocalizer.relocalize(image, camera, prior)
             record["latency_ms"] = round((time.perf_counter() - tic) * 1e3, 1)
             record.update(result_record_fields(result, truth))
+            last_answer = (result.T_map_camera, truth) if result.localized else None
         if ranked is None:  # Recall@K needs the top-50 whatever K the pipeline uses
             query = preprocess_query(image, camera, face_px=db.face_px, hec=db.hec)
-            ranked = retriever.retrieve(query, prior, top_k=max(RECALL_KS)).ranked
+            ranked = retriever.retrieve(query, search_prior, top_k=max(RECALL_KS)).ranked
         record["first_correct_rank"] = first_correct_rank(ranked, truth[:3, 3])
         record["top1_panorama"] = ranked[0].panorama_id if ranked else None
         record["top1_position"] = _rounded(ranked[0].position) if ranked else None
@@ -506,6 +547,7 @@ def result_record_fields(result, truth: np.ndarray) -> dict:
     and the synthetic demo write the same records)."""
     fields = {
         "status": result.status.value,
+        "mode": result.mode,
         "reason": result.reason.value if result.reason is not None else None,
         "inliers": int(result.inliers),
         "n_correspondences": int(result.n_correspondences),
@@ -588,6 +630,15 @@ def format_table(report: dict) -> str:
                 f"latency per query: p50 {_fmt(report['latency_ms']['p50'], '.0f')} ms, "
                 f"p95 {_fmt(report['latency_ms']['p95'], '.0f')} ms"
             ),
+        ]
+        if "track" in report:
+            track = report["track"]
+            lines.append(
+                f"tracking: {track['n_tracked']} tracked, {track['n_lost']} lost, latency p50 "
+                f"{_fmt(track['latency_ms']['p50'], '.0f')} ms, p95 {_fmt(track['latency_ms']['p95'], '.0f')} ms, RR "
+                + "  ".join(f"{name}: {_fmt(value)}" for name, value in track["rr"].items())
+            )
+        lines += [
             "",
             (
                 f"{'frame':>5} {'rank':>4} {'status':<14} {'reason':<16} {'t_err m':>8} {'r_err deg':>9} "
@@ -599,6 +650,7 @@ def format_table(report: dict) -> str:
                 f"{r['frame']:>5} {_fmt(r['first_correct_rank'], 'd'):>4} {r['status']:<14} {r['reason'] or '':<16} "
                 f"{_fmt(r['t_err_m'], '.2f'):>8} {_fmt(r['r_err_deg'], '.2f'):>9} {r['inliers']:>7} "
                 f"{r['n_correspondences']:>5} {r['latency_ms']:>6.0f}"
+                + (" tracked" if r.get("mode") == "tracking" else "")
             )
     return "\n".join(lines)
 
@@ -758,6 +810,13 @@ def evaluate_command(
         list[str] | None, "--set", help_text="Override a setting: localization.FIELD=VALUE or retrieval.FIELD=VALUE "
                                              "(repeatable; any field of LocalizationConfig / RetrievalConfig)."
     ) = None,
+    track: _opt(
+        bool, "--track", help_text="Tracking: after a localized answer, the next query's prior is that pose moved by "
+                                   "the wheel odometry (3 m / 15 deg; no global retrieval); else the usual prior."
+    ) = False,
+    track_without_odometry: _opt(
+        bool, "--track-without-odometry", help_text="--track with the last answer's pose itself as the guess."
+    ) = False,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -793,6 +852,8 @@ def evaluate_command(
         polish=polish,
         stored_map_features=stored_map_features,
         frames_per_query=frames_per_query,
+        track=track or track_without_odometry,
+        track_odometry=not track_without_odometry,
         overrides=tuple(set_ or ()),
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )

@@ -151,3 +151,42 @@ def test_odometry_noise_is_one_percent_and_half_a_degree_per_ten_metres():
         assert np.linalg.norm(noisy[:3, 3] - truth[:3, 3]) == pytest.approx(ODOMETRY_NOISE[0] * distance)
         assert rotation_angle_deg(noisy[:3, :3], truth[:3, :3]) == pytest.approx(ODOMETRY_NOISE[1] * distance)
     assert np.allclose(odometry_with_noise(ref, ref, rng), np.eye(4))
+
+
+def test_tracking_guess_is_the_last_answer_moved_by_the_odometry():
+    """--track: no guess before a localized answer; then the answer's pose times the noisy relative motion
+    (1 % of the 10 m driven: 0.1 m from answer @ true motion), or the answer itself without odometry."""
+    from scipy.spatial.transform import Rotation
+
+    from app.evaluation import TRACK_HEADING_TOLERANCE_DEG, TRACK_RADIUS_M, tracking_guess
+    from app.geometry import invert_pose, make_pose
+
+    rng = np.random.default_rng(0)
+    answer_truth = make_pose(np.eye(3), [0.0, 0.0, 0.0])
+    answer = make_pose(Rotation.from_rotvec([0, 0, 0.02]).as_matrix(), [0.3, -0.2, 0.0])  # the answer's error
+    truth = make_pose(np.eye(3), [10.0, 0.0, 0.0])
+    options = EvaluationOptions(track=True)
+    assert tracking_guess(None, truth, options, rng) is None
+    assert tracking_guess((answer, answer_truth), truth, EvaluationOptions(), rng) is None
+    prior = tracking_guess((answer, answer_truth), truth, options, rng)
+    expected = answer @ invert_pose(answer_truth) @ truth
+    assert np.linalg.norm(prior.pose[:3, 3] - expected[:3, 3]) == pytest.approx(0.1, abs=1e-6)
+    assert np.allclose(prior.position, prior.pose[:3, 3]) and prior.heading_deg is None
+    assert (prior.radius_m, prior.heading_tolerance_deg) == (TRACK_RADIUS_M, TRACK_HEADING_TOLERANCE_DEG)
+    still = tracking_guess((answer, answer_truth), truth, EvaluationOptions(track=True, track_odometry=False), rng)
+    assert np.allclose(still.pose, answer)
+
+
+def test_track_summary_counts_tracked_and_lost_queries():
+    from app.evaluation import track_summary
+
+    records = [{**r, "mode": mode} for r, mode in zip(RECORDS, ["global", "tracking", "tracking", "global",
+                                                                 "tracking"], strict=False)]
+    summary = track_summary(records)
+    tracked = [r for r in records if r["mode"] == "tracking"]
+    localized = sum(r["status"] == "localized" for r in tracked)
+    assert (summary["n_tracked"], summary["n_lost"]) == (localized, len(tracked) - localized)
+    assert summary["latency_ms"]["p50"] == float(np.median([r["latency_ms"] for r in tracked]))
+    inside = sum(1 for r in tracked if r["t_err_m"] is not None and r["t_err_m"] < 1 and r["r_err_deg"] < 3)
+    assert summary["rr"]["1m_3deg"] == inside / len(tracked)
+    assert track_summary(RECORDS)["n_tracked"] == 0 and track_summary(RECORDS)["latency_ms"]["p50"] is None
