@@ -195,6 +195,11 @@ class LocalizationConfig:
     # nearest the guess inside the prior, each at the window facing its heading (retrieval.selection.
     # tracking_candidates). 2: one view lost half the tracks on kitti-odom04 (docs/results.md).
     tracking_views: int = 2
+    # Early exit: candidates are matched in retrieval order, and the loop stops once the views matched so far
+    # give a pose with this many inliers that one of them could have seen (None: every candidate is matched).
+    # 150 = 3 x min_inliers, twice the most inliers a wrong KITTI pose had: on kitti-odom04 (10 m prior)
+    # matching fell from 1.54 to 1.18 s per query at the same RR; on kitti-raw0005 it rarely triggers.
+    early_exit_inliers: int | None = 150
 
 
 @dataclass(frozen=True)

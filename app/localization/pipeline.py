@@ -270,6 +270,22 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
     return result, pnp
 
 
+def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: LocalizationConfig,
+                   timings: dict[str, float]) -> bool:
+    """Early exit of the candidate loop: the views matched so far already give a pose with at least
+    config.early_exit_inliers inliers that one of them could have seen (None: never stop early)."""
+    if config.early_exit_inliers is None:
+        return False
+    correspondences = gather(traces)
+    if len(correspondences) < max(MIN_CORRESPONDENCES, config.early_exit_inliers):
+        return False
+    tic = time.perf_counter()
+    pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+    timings["early_exit"] = timings.get("early_exit", 0.0) + _elapsed_ms(tic)
+    return (pnp.success and pnp.n_inliers >= config.early_exit_inliers
+            and consistent_with_views(pnp.T_map_camera, _viewpoints(traces), config))
+
+
 def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view: MapView,
                   points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
                   refiner: Refiner | None = None, timings: dict[str, float] | None = None,
@@ -298,6 +314,8 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
             continue
         traces.append(correspondences_from_view(matcher, query, image, points, config, timings))
         traces[-1].candidate = candidate
+        if len(traces) < len(candidates) and enough_to_stop(traces, camera, config, timings):
+            break
     trace.rounds.append(traces)
     result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
                          _viewpoints(traces), gate)

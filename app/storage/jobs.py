@@ -211,6 +211,7 @@ _LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] =
     "rival_distance_m": (0, None, True, True),
     "rival_min_inliers": (0, None, True, True),
     "tracking_views": (1, 20, True, True),
+    "early_exit_inliers": (1, None, True, True),
 }
 
 

@@ -245,3 +245,17 @@ def test_a_guess_that_is_not_a_rigid_transform_is_refused(street_db, relocalizer
     for bad in (T_true * 2.0, T_true[:3], np.full((4, 4), np.nan)):
         with pytest.raises(LidarRelocError, match="prior.pose"):
             relocalizer.relocalize(image, CAMERA, PosePrior(np.zeros(3), 3.0, pose=bad))
+
+
+def test_early_exit_stops_matching_once_the_pose_is_certain(street_db):
+    """A render gives hundreds of inliers on its first candidate: with early_exit_inliers the fine stage
+    matches that candidate only, and the pose is as accurate as with every candidate matched."""
+    image, T_true = render_query(street_db, *QUERIES[0])
+    views = {}
+    for threshold in (None, 60):
+        relocalizer = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(early_exit_inliers=threshold))
+        result, retrieval, trace = relocalizer.relocalize_detailed(image, CAMERA)
+        assert result.localized, (threshold, result.reason)
+        assert pose_error(result.T_map_camera, T_true)[0] < 0.1
+        views[threshold] = len(trace.rounds[0])
+    assert views[None] == len(retrieval.selected) >= 2 and views[60] == 1
