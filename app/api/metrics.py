@@ -26,13 +26,19 @@ log = logging.getLogger(__name__)
 LATENCY_BUCKETS_S = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 1.5, 2.5, 5.0, 10.0, 30.0, 60.0)
 
 
+# Timings that are parts of another one (retrieval's sub-stages) or the sum of all (total): kept out of the
+# stage histogram so that its stages add up; total has its own histogram.
+NESTED_STAGES = frozenset({"total", "retrieval_index", "retrieval_features", "retrieval_search"})
+
+
 class _DatabaseCollector:
-    """Ingest jobs by state and maps by status, counted in the database when Prometheus scrapes."""
+    """Ingest jobs by state, maps by status (counted in the database) and readiness, when Prometheus scrapes."""
 
     def __init__(
-        self, job_counts: Callable[[], dict[str, int]], map_counts: Callable[[], dict[str, int]]
+        self, job_counts: Callable[[], dict[str, int]], map_counts: Callable[[], dict[str, int]],
+        readiness: Callable[[], dict[str, str]] | None = None,
     ) -> None:
-        self._job_counts, self._map_counts = job_counts, map_counts
+        self._job_counts, self._map_counts, self._readiness = job_counts, map_counts, readiness
 
     def collect(self):
         jobs = GaugeMetricFamily("lidar_reloc_ingest_jobs", "Ingest jobs by state.", labels=["state"])
@@ -46,6 +52,14 @@ class _DatabaseCollector:
             log.warning("metrics: database counts unavailable (%s)", exc)
         yield jobs
         yield maps
+        if self._readiness is not None:
+            ready = GaugeMetricFamily("lidar_reloc_ready", "1 when /readyz would answer ready, else 0.",
+                                      labels=["check"])
+            checks = self._readiness()
+            for check, value in checks.items():
+                ready.add_metric([check], 1.0 if value == "ok" else 0.0)
+            ready.add_metric(["all"], 1.0 if all(v == "ok" for v in checks.values()) else 0.0)
+            yield ready
 
 
 class ServiceMetrics:
@@ -67,11 +81,19 @@ class ServiceMetrics:
             registry=r,
         )
         self.relocalizations = Counter(
-            "lidar_reloc_relocalizations", "Relocalization outcomes.", ["status", "reason"], registry=r
+            "lidar_reloc_relocalizations", "Relocalization outcomes.", ["mode", "status", "reason"], registry=r
+        )
+        self.relocalization_latency = Histogram(
+            "lidar_reloc_relocalization_seconds",
+            "Relocalization latency (the pipeline's total, without upload and decoding) by mode.",
+            ["mode"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=r,
         )
         self.stage_latency = Histogram(
             "lidar_reloc_relocalization_stage_seconds",
-            "Per-stage relocalization latency.",
+            "Per-stage relocalization latency; the stages do not overlap (decode, map_load, preprocess, "
+            "retrieval or tracking_views, views, matching, lifting, pnp, rivals, ...).",
             ["stage"],
             buckets=LATENCY_BUCKETS_S,
             registry=r,
@@ -87,16 +109,20 @@ class ServiceMetrics:
         )
         self.maps_loaded = Gauge("lidar_reloc_maps_loaded", "Maps held in memory.", registry=r)
 
-    def watch(self, gate, loaded_count: Callable[[], int], job_counts, map_counts) -> None:
+    def watch(self, gate, loaded_count: Callable[[], int], job_counts, map_counts, readiness=None) -> None:
         self.running.set_function(lambda: gate.running)
         self.queued.set_function(lambda: gate.waiting)
         self.maps_loaded.set_function(loaded_count)
-        self.registry.register(_DatabaseCollector(job_counts, map_counts))
+        self.registry.register(_DatabaseCollector(job_counts, map_counts, readiness))
 
-    def observe_relocalization(self, status: str, reason: str | None, timings_ms: dict[str, float]) -> None:
-        self.relocalizations.labels(status=status, reason=reason or "").inc()
+    def observe_relocalization(self, status: str, reason: str | None, timings_ms: dict[str, float],
+                               mode: str = "global") -> None:
+        self.relocalizations.labels(mode=mode, status=status, reason=reason or "").inc()
+        if "total" in timings_ms:
+            self.relocalization_latency.labels(mode=mode).observe(timings_ms["total"] / 1000.0)
         for stage, ms in timings_ms.items():
-            self.stage_latency.labels(stage=stage).observe(ms / 1000.0)
+            if stage not in NESTED_STAGES:
+                self.stage_latency.labels(stage=stage).observe(ms / 1000.0)
 
     def render(self) -> bytes:
         return generate_latest(self.registry)

@@ -450,7 +450,7 @@ async def relocalize(
     timings["queue"] = (started - validated) * 1000.0
     timings["request_total"] = (time.perf_counter() - received) * 1000.0
     response = RelocalizeResponse.from_result(map_id, result, timings, thresholds)
-    service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms)
+    service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms, response.mode)
     return response
 
 

@@ -79,7 +79,8 @@ class Service:
         self.executor = ThreadPoolExecutor(
             settings.max_concurrent_relocalizations, thread_name_prefix="reloc"
         )
-        self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts)
+        self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts,
+                           self.readiness)
         self._load_default_backend()
         self.started = True
         if not self.keys.enabled:
