@@ -61,6 +61,10 @@ from app.calibration import register as _register_calibration
 
 _register_calibration(app)
 
+from app.batch import register as _register_batch
+
+_register_batch(app)
+
 
 def main() -> None:
     app()

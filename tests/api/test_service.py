@@ -3,6 +3,7 @@ priors and options, 16 concurrent requests under back-pressure, metrics."""
 
 from __future__ import annotations
 
+import json
 import threading
 
 import cv2
@@ -199,9 +200,14 @@ def test_metrics_count_requests_outcomes_and_maps(served, robot, queries):
         'lidar_reloc_http_requests_total{method="POST",route="/v1/maps/{map_id}/relocalize",status="200"}'
         in text
     )
-    assert 'lidar_reloc_relocalizations_total{reason="",status="localized"}' in text
-    assert 'lidar_reloc_relocalizations_total{reason="no_candidate",status="not_localized"}' in text
+    assert 'lidar_reloc_relocalizations_total{mode="global",reason="",status="localized"}' in text
+    assert 'lidar_reloc_relocalizations_total{mode="global",reason="no_candidate",status="not_localized"}' in text
     assert 'lidar_reloc_relocalization_stage_seconds_bucket{le="+Inf",stage="decode"}' in text
+    assert 'lidar_reloc_relocalization_seconds_bucket{le="+Inf",mode="global"}' in text
+    assert 'lidar_reloc_ready{check="all"} 1.0' in text and 'lidar_reloc_ready{check="database"} 1.0' in text
+    # The stage histogram's stages do not overlap: no total, no retrieval sub-stage beside retrieval.
+    for nested in ("total", "retrieval_search", "retrieval_index", "retrieval_features"):
+        assert f'stage="{nested}"' not in text
     assert 'lidar_reloc_ingest_jobs{state="succeeded"} 1.0' in text
     assert 'lidar_reloc_maps{status="ready"} 1.0' in text
     assert "lidar_reloc_maps_loaded 1.0" in text
@@ -310,3 +316,29 @@ def test_thresholds_of_a_calibrated_gate_are_those_gate_decision_applies():
     assert own.min_confidence == 0.5
     off = Thresholds.of(LocalizationConfig(gate="thresholds", min_confidence=0.5), gate)
     assert (off.decided_by, off.gate, off.min_confidence) == ("inlier_thresholds", "thresholds", None)
+
+
+def test_batch_relocalize_through_the_service(served, queries, tmp_path):
+    """`lidar-reloc relocalize http://.../v1/maps/<id> IMAGES --track`: the same answers through HTTP,
+    the first global, the others tracked; the TUM poses match the truth."""
+    from typer.testing import CliRunner
+
+    from app.cli import app
+
+    server, seed = served
+    paths = []
+    for k, (png, _truth) in enumerate(queries):
+        paths.append(tmp_path / f"{k:06d}.png")
+        paths[-1].write_bytes(png)
+    camera = CameraIn.from_camera(QUERY_CAMERA).model_dump_json()
+    out = tmp_path / "poses.tum"
+    result = CliRunner().invoke(app, ["relocalize", f"{server.url}/v1/maps/{seed.map_id}", *map(str, paths),
+                                      "--camera", camera, "--out", str(out), "--track", "--api-key", ROBOT_KEY])
+    assert result.exit_code == 0, result.output
+    rows = [np.array(line.split(), np.float64) for line in out.read_text().splitlines()]
+    assert [row[0] for row in rows] == [0.0, 1.0, 2.0]
+    for row, (_png, truth) in zip(rows, queries, strict=True):
+        dt, dr = pose_error(pose_from_quaternion(row[1:4], row[4:]), truth)
+        assert dt < MAX_TRANSLATION_ERROR_M and dr < MAX_ROTATION_ERROR_DEG, (dt, dr)
+    modes = [json.loads(line)["mode"] for line in out.with_suffix(".jsonl").read_text().splitlines()]
+    assert modes[0] == "global" and len(modes) == 3
