@@ -66,6 +66,16 @@ class Settings(BaseSettings):
     max_adaptation_bytes: int = Field(
         4_000_000_000, gt=0, description="Largest adaptation upload, all images and poses together (bytes)."
     )
+    max_concurrent_uploads: int = Field(
+        4, ge=1, description="Map and adaptation uploads read at once; one more is answered 503 at once."
+    )
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="A request's line and headers must arrive within this (else the connection "
+        "is closed: slow or stalled clients)."
+    )
+    body_idle_timeout_s: float = Field(
+        30.0, gt=0, description="Longest pause while a request body is sent (else the connection is closed)."
+    )
 
     @field_validator("backend")
     @classmethod

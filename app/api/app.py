@@ -16,7 +16,7 @@ from starlette.concurrency import run_in_threadpool
 from app.api.auth import AuthMiddleware
 from app.api.docs import install_docs
 from app.api.errors import install_error_handlers
-from app.api.limits import BodySizeLimit, route_body_limits
+from app.api.limits import BodySizeLimit, UploadSlots, route_body_limits
 from app.api.metrics import MetricsMiddleware
 from app.api.routes import probes, router
 from app.api.service import Service
@@ -71,6 +71,7 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
             settings.max_adaptation_bytes,
         ),
     )
+    app.add_middleware(UploadSlots, max_uploads=settings.max_concurrent_uploads, retry_after_s=settings.retry_after_s)
     app.add_middleware(AuthMiddleware, keys=service.keys)
     app.add_middleware(MetricsMiddleware, metrics=service.metrics)
     return app

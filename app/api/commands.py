@@ -95,8 +95,12 @@ def serve(
         logging.getLogger("lidar_reloc").warning(
             "no API keys configured: authentication is off; listening on %s only", host
         )
+    from app.api.slow_clients import DeadlineH11Protocol
+
+    protocol = DeadlineH11Protocol.with_timeouts(settings.header_timeout_s, settings.body_idle_timeout_s)
     uvicorn.run(
-        create_app(settings, preload_maps=preload), host=host, port=port, log_level=log_level, workers=1
+        create_app(settings, preload_maps=preload), host=host, port=port, log_level=log_level, workers=1,
+        http=protocol,
     )
 
 

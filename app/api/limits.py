@@ -102,6 +102,36 @@ def route_body_limits(
     return limit_for
 
 
+class UploadSlots:
+    """ASGI middleware: at most ``max_uploads`` map and adaptation uploads (POST /v1/maps, POST
+    /v1/maps/{id}/adaptation) read at once; one more is refused at once with 503 overloaded + Retry-After,
+    before its body is read (slow uploads must not hold every connection and disk)."""
+
+    def __init__(self, app, max_uploads: int, retry_after_s: int) -> None:
+        self.app, self.max_uploads, self.retry_after_s = app, max_uploads, retry_after_s
+        self.active = 0  # on the event loop: no lock needed
+
+    async def __call__(self, scope, receive, send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or scope.get("method") != "POST" or not (
+                _MAPS.match(path) or ADAPTATION_PATH.match(path)):
+            await self.app(scope, receive, send)
+            return
+        if self.active >= self.max_uploads:
+            body = json.dumps({"code": "overloaded", "message": f"{self.active} uploads in progress (limit "
+                               f"{self.max_uploads}); retry later"}).encode()
+            await send({"type": "http.response.start", "status": 503, "headers": [
+                (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                (b"retry-after", str(self.retry_after_s).encode()), (b"connection", b"close")]})
+            await send({"type": "http.response.body", "body": body})
+            return
+        self.active += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.active -= 1
+
+
 class Overloaded(ApiError):
     def __init__(self, message: str, retry_after_s: int) -> None:
         super().__init__(503, "overloaded", message, {"Retry-After": str(retry_after_s)})
