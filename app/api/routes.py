@@ -147,7 +147,7 @@ async def create_map(
         await run_in_threadpool(
             copy_limited, trajectory.file, trajectory_path, settings.max_trajectory_bytes, "trajectory"
         )
-        await run_in_threadpool(_check_trajectory, trajectory_path)
+        await run_in_threadpool(_check_trajectory, trajectory_path, cloud_path)
         _, job = await run_in_threadpool(
             service.repository.create_map_with_job, name, config.backend, params_dict, map_id
         )
@@ -161,14 +161,22 @@ async def create_map(
     return MapCreated(map_id=map_id, job_id=job.id)
 
 
-def _check_trajectory(path: Path) -> None:
-    """The trajectory is small: read it now so that a bad one is a 422 instead of a failed job."""
-    from app.io.trajectory import read_trajectory
+def _check_trajectory(path: Path, cloud_path: Path) -> None:
+    """Read the trajectory and check it against the cloud's extent now, so that a bad one, or one in another
+    frame or unit than the cloud, is a 422 instead of a failed job (point_cloud_extent: LAS headers and
+    memory-mapped .bin/.npy are cheap; the other formats are read once more by the job)."""
+    from app.errors import PointCloudError
+    from app.io.pointcloud import point_cloud_extent
+    from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
 
     try:
-        read_trajectory(path)
+        trajectory = read_trajectory(path)
+        low, high = point_cloud_extent(cloud_path)
+        check_trajectory_fits_extent(trajectory, low, high, cloud_source="cloud")
     except TrajectoryError as exc:
         raise TrajectoryError(str(exc).replace(str(path), "trajectory")) from None
+    except PointCloudError as exc:
+        raise PointCloudError(str(exc).replace(str(cloud_path), "cloud")) from None
 
 
 @router.get("/maps", response_model=MapList, summary="All maps with their status.")

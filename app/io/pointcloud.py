@@ -156,6 +156,48 @@ def read_point_cloud(path: str | Path) -> PointCloud:
     return validate_point_cloud(cloud, str(path))
 
 
+def point_cloud_extent(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(min xyz, max xyz) of a cloud file without keeping the whole cloud: LAS/LAZ from the header,
+    KITTI .bin and .npy memory-mapped; the other formats are read in full. PointCloudError as
+    read_point_cloud raises it (an empty or non-finite cloud included)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".las", ".laz"):
+            import laspy
+
+            with laspy.open(str(path)) as reader:
+                header = reader.header
+                if header.point_count == 0:
+                    raise PointCloudError("the point cloud is empty")
+                low, high = np.asarray(header.mins, np.float64), np.asarray(header.maxs, np.float64)
+        elif suffix in (".bin", ".npy"):
+            if suffix == ".bin":
+                if path.stat().st_size % 16:
+                    raise PointCloudError(f"size {path.stat().st_size} bytes is not a whole number of float32 "
+                                          "x,y,z,i rows")
+                xyz = np.memmap(path, dtype=np.float32, mode="r").reshape(-1, 4)[:, :3]
+            else:
+                array = np.load(path, mmap_mode="r", allow_pickle=False)
+                if array.ndim != 2 or array.shape[1] != 4 or not np.issubdtype(array.dtype, np.number):
+                    raise PointCloudError(f"expected an N×4 numeric array, got {array.shape} {array.dtype}")
+                xyz = array[:, :3]
+            if len(xyz) == 0:
+                raise PointCloudError("the point cloud is empty")
+            low, high = np.asarray(xyz.min(axis=0), np.float64), np.asarray(xyz.max(axis=0), np.float64)
+        else:
+            cloud = read_point_cloud(path)
+            return cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+    except PointCloudError as error:
+        raise PointCloudError(str(error), source=str(path)) from error
+    except Exception as error:
+        raise PointCloudError(f"unreadable {path.suffix} file ({type(error).__name__}: {error})",
+                              source=str(path)) from error
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise PointCloudError("the point cloud has non-finite coordinates", source=str(path))
+    return low, high
+
+
 def validate_point_cloud(cloud: PointCloud, source: str) -> PointCloud:
     """Check shapes, emptiness and finiteness; return the cloud with canonical dtypes.
 

@@ -155,10 +155,17 @@ def check_trajectory_fits_cloud(
     The check is on the axis-aligned bounding box grown by ``margin_m`` on every side (default 5 m): it
     catches a trajectory in another frame, unit or axis order, at the cost of one min/max over the cloud.
     """
+    check_trajectory_fits_extent(trajectory, cloud.xyz.min(axis=0), cloud.xyz.max(axis=0), margin_m,
+                                 cloud.source)
+
+
+def check_trajectory_fits_extent(trajectory: Trajectory, low: np.ndarray, high: np.ndarray,
+                                 margin_m: float = DEFAULT_FIT_MARGIN_M, cloud_source: str | None = None) -> None:
+    """check_trajectory_fits_cloud against a cloud's (min, max) corners (point_cloud_extent)."""
     if len(trajectory) == 0:
         raise TrajectoryError("the trajectory is empty", source=trajectory.source or None)
-    low = cloud.xyz.min(axis=0) - margin_m
-    high = cloud.xyz.max(axis=0) + margin_m
+    low = np.asarray(low, np.float64) - margin_m
+    high = np.asarray(high, np.float64) + margin_m
     positions = trajectory.positions
     outside = np.flatnonzero(((positions < low) | (positions > high)).any(axis=1))
     if outside.size:
@@ -168,5 +175,5 @@ def check_trajectory_fits_cloud(
             f"{outside.size} of {len(trajectory)} poses lie outside the cloud's extent "
             f"(bounding box {np.round(low + margin_m, 2).tolist()}..{np.round(high - margin_m, 2).tolist()} "
             f"+ {margin_m} m); pose {i} at {np.round(positions[i], 2).tolist()} is {distance:.1f} m beyond it",
-            source=trajectory.source or cloud.source or None,
+            source=trajectory.source or cloud_source or None,
         )

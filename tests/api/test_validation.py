@@ -484,10 +484,43 @@ def test_bad_map_uploads_answer_4xx_and_leave_nothing(
     assert sorted(p.name for p in (server.data_dir / "maps").iterdir()) == [_seed.map_id]
 
 
+@pytest.mark.parametrize("what", ["trajectory 1 km away", "NaN coordinates"])
+def test_a_trajectory_outside_the_cloud_or_a_cloud_without_extent_is_a_422_before_any_job(
+    served, before, street_files, tmp_path, what
+):
+    """The trajectory is checked against the cloud's extent at upload (another frame or unit), and a cloud
+    whose extent cannot be had is refused there too: a 422 naming the part, no map row, no files."""
+    server, seed = served
+    trajectory_path = street_files[1]
+    cloud_path = tmp_path / "small.npy"  # covers the street's trajectory, small enough for this server's limit
+    np.save(cloud_path, np.random.default_rng(0).uniform([-5, -10, 0, 0], [35, 10, 5, 1], (500, 4)))
+    if what == "NaN coordinates":
+        cloud_path = tmp_path / "nan.npy"
+        np.save(cloud_path, np.full((500, 4), np.nan, dtype=np.float32))
+        expected = ("invalid_point_cloud", ["cloud", "non-finite"])
+    else:
+        rows = np.loadtxt(trajectory_path, ndmin=2)
+        rows[:, 1] += 1000.0
+        trajectory_path = tmp_path / "moved.tum"
+        np.savetxt(trajectory_path, rows)
+        expected = ("invalid_trajectory", ["trajectory", "outside the cloud's extent", "beyond it"])
+    files = {"cloud": (cloud_path.name, cloud_path.read_bytes()), "trajectory": ("t.tum", trajectory_path.read_bytes())}
+    response = _post(server, "/v1/maps", OPERATOR_KEY, files=files, data={"name": what})
+    _assert_error(response, 422, expected[0], *expected[1])
+    assert str(server.data_dir) not in response.text and str(tmp_path) not in response.text
+    assert sorted(p.name for p in (server.data_dir / "maps").iterdir()) == [seed.map_id]
+    with LidarRelocClient(server.url, OPERATOR_KEY) as client:
+        assert [m.id for m in client.list_maps()] == [seed.map_id]
+
+
 def test_map_whose_ingest_fails_is_never_served(served, before, street_files, query_png, tmp_path):
     server, _seed = served
     bad_cloud = tmp_path / "broken.npy"
-    np.save(bad_cloud, np.full((500, 4), np.nan, dtype=np.float32))  # a readable file of unusable points
+    # Coordinates that cover the trajectory (the upload's extent check passes), intensities that are NaN:
+    # only the job's full read finds them.
+    points = np.random.default_rng(0).uniform([-5, -10, 0, 0], [35, 10, 5, 1], (500, 4)).astype(np.float32)
+    points[:, 3] = np.nan
+    np.save(bad_cloud, points)
     with LidarRelocClient(server.url, OPERATOR_KEY) as client:
         created = client.create_map(bad_cloud, street_files[1], name="broken")
         with pytest.raises(ServiceError) as failure:

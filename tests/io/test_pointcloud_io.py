@@ -8,7 +8,7 @@ import pytest
 from plyfile import PlyData, PlyElement
 
 from app.errors import PointCloudError
-from app.io.pointcloud import read_point_cloud, validate_point_cloud, write_pcd
+from app.io.pointcloud import point_cloud_extent, read_point_cloud, validate_point_cloud, write_pcd
 from app.io.types import PointCloud
 
 
@@ -186,3 +186,31 @@ def test_validate_rejects_mismatched_shapes():
         validate_point_cloud(
             PointCloud(np.zeros((3, 3)), np.zeros(3, np.float32), scan_id=np.zeros(4, np.int32)), "upload"
         )
+
+
+def test_point_cloud_extent_is_the_clouds_bounding_box_in_every_format(tmp_path, cloud):
+    """LAS from its header, .bin / .npy memory-mapped, the others read: the same min / max corners as the
+    cloud (LAS to its 1 mm scale); empty, non-finite and malformed files raise PointCloudError."""
+    rows = np.column_stack([cloud.xyz, cloud.intensity]).astype(np.float32)
+    rows.tofile(tmp_path / "c.bin")
+    np.save(tmp_path / "c.npy", rows)
+    write_pcd(tmp_path / "c.pcd", PointCloud(rows[:, :3].astype(np.float64), rows[:, 3]))
+    las = laspy.create(point_format=3, file_version="1.2")
+    las.header.scales, las.header.offsets = np.array([0.001] * 3), np.zeros(3)
+    las.x, las.y, las.z = rows[:, 0], rows[:, 1], rows[:, 2]
+    las.intensity = np.round(rows[:, 3] * 65535).astype(np.uint16)
+    las.write(str(tmp_path / "c.las"))
+    low, high = rows[:, :3].min(axis=0), rows[:, :3].max(axis=0)
+    for name in ("c.bin", "c.npy", "c.pcd", "c.las"):
+        got_low, got_high = point_cloud_extent(tmp_path / name)
+        np.testing.assert_allclose(got_low, low, atol=1.1e-3, err_msg=name)
+        np.testing.assert_allclose(got_high, high, atol=1.1e-3, err_msg=name)
+    np.save(tmp_path / "nan.npy", np.full((5, 4), np.nan, np.float32))
+    np.save(tmp_path / "empty.npy", np.zeros((0, 4), np.float32))
+    np.save(tmp_path / "wide.npy", np.zeros((5, 5), np.float32))
+    np.arange(10, dtype=np.float32).tofile(tmp_path / "short.bin")
+    (tmp_path / "junk.npy").write_bytes(b"not an array")
+    for name, words in (("nan.npy", "non-finite"), ("empty.npy", "empty"), ("wide.npy", "N×4"),
+                        ("short.bin", "whole number"), ("junk.npy", "unreadable")):
+        with pytest.raises(PointCloudError, match=words):
+            point_cloud_extent(tmp_path / name)
