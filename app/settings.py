@@ -66,6 +66,10 @@ class Settings(BaseSettings):
     max_adaptation_bytes: int = Field(
         4_000_000_000, gt=0, description="Largest adaptation upload, all images and poses together (bytes)."
     )
+    failed_map_retention_s: float = Field(
+        7 * 86400.0, ge=0, description="Failed maps (their rows and job) are deleted this long after their ingest "
+        "failed (GET /v1/jobs/{id} says why until then)."
+    )
     max_concurrent_uploads: int = Field(
         4, ge=1, description="Map and adaptation uploads read at once; one more is answered 503 at once."
     )

@@ -10,17 +10,20 @@ from __future__ import annotations
 import fcntl
 import logging
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
+from datetime import timedelta
 from pathlib import Path
 
 from app.api.auth import KeyStore
 from app.api.limits import RelocalizationGate
 from app.api.metrics import ServiceMetrics
 from app.api.registry import BackendCache, MapRegistry
+from app.api.uploads import remove_tree
 from app.settings import Settings
-from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database
+from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database, utcnow
 from app.storage.jobs import IngestWorker
-from app.storage.repository import Repository
+from app.storage.repository import NotFound, Repository
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +85,7 @@ class Service:
         self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts,
                            self.readiness)
         self._load_default_backend()
+        self._start_failed_map_purge()
         self.started = True
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
@@ -105,6 +109,41 @@ class Service:
             except Exception as exc:  # noqa: BLE001 - a broken map must not stop the others
                 log.error("map %s could not be loaded: %s", row.id, exc)
 
+    def purge_failed_maps(self) -> list[str]:
+        """Delete the failed maps whose ingest finished more than failed_map_retention_s ago (rows, then any
+        files left); their ids."""
+        cutoff = utcnow() - timedelta(seconds=self.settings.failed_map_retention_s)
+        purged = []
+        for map_id in self.repository.failed_maps_finished_before(cutoff):
+            self.registry.evict(map_id)
+            try:
+                self.repository.delete_map(map_id)
+            except NotFound:  # deleted by an operator meanwhile
+                continue
+            remove_tree(self.worker.map_dir(map_id))
+            purged.append(map_id)
+        if purged:
+            log.info("purged %d failed map(s) older than %g s: %s", len(purged),
+                     self.settings.failed_map_retention_s, ", ".join(purged))
+        return purged
+
+    def _start_failed_map_purge(self) -> None:
+        """Purge now and then every quarter of the retention (at most every 10 min, at least every 1 s)."""
+        self._purge_stop = threading.Event()
+        interval = min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))
+
+        def loop() -> None:
+            while True:
+                try:
+                    self.purge_failed_maps()
+                except Exception as exc:  # noqa: BLE001 - a busy database must not end the purge thread
+                    log.warning("failed-map purge: %s", exc)
+                if self._purge_stop.wait(interval):
+                    return
+
+        self._purge_thread = threading.Thread(target=loop, name="failed-map-purge", daemon=True)
+        self._purge_thread.start()
+
     def map_counts(self) -> dict[str, int]:
         counts = {status.value: 0 for status in MapStatus}
         for row in self.repository.list_maps():
@@ -126,6 +165,8 @@ class Service:
     def stop(self) -> None:
         if not self.started:
             return
+        self._purge_stop.set()
+        self._purge_thread.join(timeout=10)
         self.worker.shutdown()
         self.executor.shutdown(wait=True, cancel_futures=True)
         self.engine.dispose()

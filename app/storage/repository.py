@@ -17,6 +17,7 @@ from __future__ import annotations
 import uuid
 from collections.abc import Iterable
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 from sqlalchemy import delete, func, select
 from sqlalchemy.engine import Engine
@@ -145,6 +146,20 @@ class Repository:
         query = select(MapFileRow).where(MapFileRow.map_id == map_id).order_by(MapFileRow.path)
         with self._sessions() as session:
             return list(session.scalars(query))
+
+    def failed_maps_finished_before(self, cutoff: datetime) -> list[str]:
+        """Ids of failed maps whose last job finished before ``cutoff`` (aware; SQLite returns naive UTC)."""
+        ids = []
+        for row in self.list_maps(MapStatus.failed):
+            job = self.latest_job_for_map(row.id)
+            finished = None if job is None else job.finished_at
+            if finished is None:
+                continue
+            if finished.tzinfo is None:
+                finished = finished.replace(tzinfo=UTC)
+            if finished < cutoff:
+                ids.append(row.id)
+        return ids
 
     def delete_map(self, map_id: str) -> None:
         """Remove a map and (by cascade) its jobs, panoramas and file rows."""
