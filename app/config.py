@@ -198,7 +198,7 @@ class LocalizationConfig:
     # Early exit: candidates are matched in retrieval order, and the loop stops once the views matched so far
     # give a pose with this many inliers that one of them could have seen (None: every candidate is matched).
     # 150 = 3 x min_inliers, twice the most inliers a wrong KITTI pose had: on kitti-odom04 (10 m prior)
-    # matching fell from 1.54 to 1.18 s per query at the same RR; on kitti-raw0005 it rarely triggers.
+    # it skips 6 of 65 views (~12 % CPU) at the same RR; 100 lost 0.04 of RR (docs/results.md).
     early_exit_inliers: int | None = 150
 
 

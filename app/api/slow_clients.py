@@ -74,6 +74,6 @@ class DeadlineH11Protocol(H11Protocol):
             self._arm("body", self.body_idle_timeout_s)
             return
         if not self.transport.is_closing():
-            self.logger.warning("closing a connection from %s: its request %s did not arrive in time",
-                                "%s:%d" % self.client if self.client else "?", phase)
+            client = f"{self.client[0]}:{self.client[1]}" if self.client else "?"
+            self.logger.warning("closing a connection from %s: its request %s did not arrive in time", client, phase)
             self.transport.close()

@@ -10,13 +10,7 @@ A result is "localized" only when PnP over all candidates' correspondences toget
 and inlier-ratio thresholds and the pose is consistent with a view it was matched against; it never falls
 back to a candidate's pose. Not localized results carry no pose.
 
-Latency (kitti-odom04, camera 2, default xfeat, K' = 5; tests/benchmarks/bench_latency.py on the shared
-2-core development machine, load average ~13 from other work): median 1.07 s wall / 0.95 s process CPU per
-query, p95 2.0 s. Nearly all of it is LighterGlue (~0.45 s CPU per 1024 x 1024 pair, up to 10 pairs per
-query); extraction is ~0.03 s per image. Set OMP_NUM_THREADS=1 / OPENBLAS_NUM_THREADS=1 when several
-processes share the cores: with them unset the same run measured 1.6 s median wall at the same CPU time.
-``stored_map_features`` (stage 1 against the database's per-face features) and smaller keypoint budgets cut
-CPU by a further ~30-45 %, at fewer matches.
+Latency: docs/results.md (tests/benchmarks/bench_latency.py measures it through the service).
 """
 
 from __future__ import annotations

@@ -1,78 +1,151 @@
-"""Per-query latency of the Relocalizer on kitti-odom04 (camera 2 of the odd frames, map from the even ones).
+"""Relocalization latency through the HTTP service, per mode, for 1 and 4 concurrent clients, against the
+previous code path in the same server process (a ratio: this machine is shared and noisy).
 
-python3 tests/benchmarks/bench_latency.py [--backend xfeat] [--threads 1 2] [--frames 1:51:2]
-    [--set max_keypoints=512 ...] [--cache-dir DIR]
+    python3 tests/benchmarks/bench_latency.py [--clients 1,4] [--query-frames 1:51:4] [--baseline JSON]
 
-For each onnxruntime thread count: wall time and process CPU time per query (one warm-up query first),
-the per-stage wall times (median), and the load average while it ran: on a shared machine the wall time
-depends on the other processes, the single-thread CPU time much less. Prints one JSON object last.
+kitti-odom04: map from the even frames (ingested through POST /v1/maps), queries camera 2 of --query-frames.
+Modes: global_prior (a 10 m prior around the truth), global_none (no prior), tracking (each client streams
+the frames in order through LidarRelocClient's Tracker, with the true motion plus wheel-odometry noise; the
+tracked requests are timed, a lost track's global fallback counts as global_prior). Paths: "current" (the
+map's default settings) and "baseline" (PATCH {"localization": --baseline}; default: early exit off, the
+fine stage before it). Prints per (path, clients, mode) p50/p95 ms, throughput (answers/s), localized
+share, 5xx count; then the current/baseline p50 ratios; one JSON object on the last line.
 """
 
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from app.config import LocalizationConfig
-from app.evaluation import EvaluationOptions, map_database_config, open_map_database, retrieval_config
-from app.features import get_backend
+REPO_ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
+sys.path.insert(0, str(REPO_ROOT))
+sys.path.insert(0, str(REPO_ROOT / "tests" / "benchmarks"))
+
+from bench_service import run_in_threads
+from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
+
+from app.client import LidarRelocClient, ServiceError, Tracker
+from app.evaluation import odometry_with_noise, perturbed_prior, up_direction
 from app.io.kitti import KittiSequence, parse_frames
-from app.localization.pipeline import Relocalizer
 
-KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-odom04"
+DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data" / "kitti-odom04"
+MODES = ("global_prior", "global_none", "tracking")
 
 
-def run(args) -> dict:
-    sequence = KittiSequence(args.root)
+def client_run(url: str, map_id: str, camera, queries: list, mode: str, seed: int, up: np.ndarray) -> list[dict]:
+    """One client's requests of one mode over the queries in order: [{mode, ms, status, code}]."""
+    rng = np.random.default_rng(seed)
+    records = []
+    with LidarRelocClient(url, ROBOT_KEY, timeout_s=300) as client:
+        tracker = Tracker(client, map_id, camera, fallback_prior=None)
+        previous_truth = None
+        for png, truth in queries:
+            prior = perturbed_prior(truth[:3, 3], 10.0, up, rng)
+            started = time.perf_counter()
+            try:
+                if mode == "tracking":
+                    tracker.fallback_prior = prior
+                    motion = None if previous_truth is None else odometry_with_noise(previous_truth, truth, rng)
+                    answer = tracker.localize(png, motion)
+                    kind = "tracking" if answer.mode == "tracking" else "global_prior"
+                else:
+                    answer = client.relocalize(map_id, png, camera, prior if mode == "global_prior" else None)
+                    kind = mode
+                records.append({"mode": kind, "ms": (time.perf_counter() - started) * 1e3, "status": 200,
+                                "localized": answer.status == "localized"})
+            except ServiceError as error:
+                records.append({"mode": mode, "ms": (time.perf_counter() - started) * 1e3, "status": error.status,
+                                "localized": False})
+            previous_truth = truth
+    return records
+
+
+def measure(url: str, map_id: str, camera, queries: list, mode: str, n_clients: int, up: np.ndarray) -> dict:
+    results: list[list[dict]] = [[] for _ in range(n_clients)]
+
+    def one(k: int) -> None:  # client k starts k / n_clients of the way through the frames
+        shift = k * len(queries) // n_clients
+        results[k] = client_run(url, map_id, camera, queries[shift:] + queries[:shift], mode, 100 + k, up)
+
+    wall = run_in_threads(one, list(range(n_clients)))
+    records = [r for rs in results for r in rs]
+    timed = [r for r in records if r["status"] == 200 and r["mode"] == mode]
+    ms = np.array([r["ms"] for r in timed])
+    return {
+        "mode": mode, "clients": n_clients, "requests": len(records), "timed": len(timed),
+        "p50_ms": round(float(np.percentile(ms, 50)), 1) if len(ms) else None,
+        "p95_ms": round(float(np.percentile(ms, 95)), 1) if len(ms) else None,
+        "throughput_per_s": round(sum(r["status"] == 200 for r in records) / wall, 3),
+        "localized_share": round(float(np.mean([r["localized"] for r in timed])), 3) if timed else None,
+        "errors_5xx": sum(r["status"] >= 500 and r["status"] != 503 for r in records),
+        "overloaded_503": sum(r["status"] == 503 for r in records),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    parser.add_argument("--query-frames", default="1:51:4")
+    parser.add_argument("--clients", default="1,4")
+    parser.add_argument("--baseline", default='{"early_exit_inliers": null}',
+                        help="localization settings of the previous code path (PATCH body's localization)")
+    args = parser.parse_args()
+    if not (args.data / "poses.txt").is_file():
+        print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
+        return
+    work = Path(tempfile.mkdtemp(prefix="bench-latency-"))
+    subprocess.run([sys.executable, "-m", "app.cli", "ingest-kitti", str(args.data), "--frames", "0:51:2",
+                    "--out", str(work / "map")], cwd=REPO_ROOT, check=True)
+    sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(2)
-    options = EvaluationOptions(backend=args.backend)
-    db_config = map_database_config(options, camera)
-    cache = Path(args.cache_dir) if args.cache_dir else Path.home() / ".cache" / "lidar-reloc" / "evaluate"
-    overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.set)}
-    config = replace(LocalizationConfig(), **overrides)
-    images = [cv2.imread(str(sequence.image_path(f, 2)), cv2.IMREAD_COLOR) for f in parse_frames(args.frames)]
-    report = {"backend": args.backend, "overrides": args.set, "n_queries": len(images), "cpus": os.cpu_count(),
-              "runs": []}
-    for threads in args.threads:
-        backend = get_backend(args.backend, threads)
-        db, _ = open_map_database(sequence, list(parse_frames("0:51:2")), db_config, backend, cache,
-                                  lambda line: print(line, file=sys.stderr))
-        relocalizer = Relocalizer(db, backend, config, retrieval_config(db_config, options))
-        relocalizer.relocalize(images[0], camera)  # warm-up: sessions, caches
-        walls, cpus, stages, loads, localized = [], [], {}, [], 0
-        for image in images:
-            tic, cpu = time.perf_counter(), time.process_time()
-            result = relocalizer.relocalize(image, camera)
-            walls.append(time.perf_counter() - tic)
-            cpus.append(time.process_time() - cpu)
-            loads.append(os.getloadavg()[0])
-            localized += result.localized
-            for stage, ms in result.timings_ms.items():
-                stages.setdefault(stage, []).append(ms)
-        run_report = {"threads": threads, "wall_s_p50": float(np.median(walls)),
-                      "wall_s_p95": float(np.percentile(walls, 95)), "cpu_s_p50": float(np.median(cpus)),
-                      "cpu_s_p95": float(np.percentile(cpus, 95)), "load_avg_1min_mean": float(np.mean(loads)),
-                      "stage_ms_p50": {k: float(np.median(v)) for k, v in stages.items()}, "localized": localized}
-        print(json.dumps(run_report), file=sys.stderr)
-        report["runs"].append(run_report)
-    return report
+    queries = [(sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
+               for i in parse_frames(args.query_frames)]
+    cores = os.cpu_count() or 1
+    env = service_env(threads=cores, max_concurrent_relocalizations=cores, max_queued_relocalizations=8)
+    server = ServerProcess(work / "data", env).start()
+    rows = []
+    try:
+        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=3600) as operator:
+            created = operator.create_map(work / "map" / "cloud.pcd", work / "map" / "trajectory.tum", "odom04")
+            operator.wait_for_job(created.job_id, timeout_s=3600)
+            poses = np.stack([sequence.T_world_lidar(i) for i in parse_frames("0:51:2")])
+            up = up_direction(poses)
+            for path, settings in (("baseline", json.loads(args.baseline)), ("current", {})):
+                operator.update_map(created.map_id, settings)
+                operator.relocalize(created.map_id, queries[0][0], camera)  # warm-up: load the map
+                for n_clients in (int(c) for c in args.clients.split(",")):
+                    for mode in MODES:
+                        row = {"path": path, **measure(server.url, created.map_id, camera, queries, mode,
+                                                       n_clients, up)}
+                        print(json.dumps(row), file=sys.stderr)
+                        rows.append(row)
+    finally:
+        server.stop()
+    ratios = {}
+    for row in rows:
+        if row["path"] != "current":
+            continue
+        base = next(r for r in rows if r["path"] == "baseline" and r["mode"] == row["mode"]
+                    and r["clients"] == row["clients"])
+        if row["p50_ms"] and base["p50_ms"]:
+            ratios[f"{row['mode']}@{row['clients']}"] = round(base["p50_ms"] / row["p50_ms"], 3)
+    print(f"{'path':<9} {'clients':>7} {'mode':<13} {'p50 ms':>8} {'p95 ms':>8} {'ans/s':>6} {'loc':>5} {'5xx':>4}")
+    for r in rows:
+        print(f"{r['path']:<9} {r['clients']:>7} {r['mode']:<13} {r['p50_ms']!s:>8} {r['p95_ms']!s:>8} "
+              f"{r['throughput_per_s']:>6} {r['localized_share']!s:>5} {r['errors_5xx']:>4}")
+    print("speedup (baseline p50 / current p50): " + ", ".join(f"{k} {v}" for k, v in ratios.items()))
+    print(json.dumps({"cores": cores, "query_frames": args.query_frames, "baseline": json.loads(args.baseline),
+                      "rows": rows, "speedup_p50": ratios}))
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--root", default=str(KITTI))
-    parser.add_argument("--backend", default="xfeat")
-    parser.add_argument("--frames", default="1:51:2")
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--set", nargs="*", default=[])
-    parser.add_argument("--cache-dir", default=None)
-    print(json.dumps(run(parser.parse_args())))
+    main()

@@ -45,6 +45,17 @@ def rss_mb(pid: int) -> tuple[float, float]:
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
 
 
+def run_in_threads(target, arguments: list) -> float:
+    """Run target(argument) for every argument in its own thread at once; the wall seconds until all end."""
+    threads = [threading.Thread(target=target, args=(argument,)) for argument in arguments]
+    wall = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return time.perf_counter() - wall
+
+
 def run_clients(
     url: str, map_id: str, queries: list, camera: dict, n_clients: int, duration_s: float
 ) -> dict:
@@ -72,13 +83,7 @@ def run_clients(
                 with lock:
                     records.append((time.perf_counter() - started, status, t_err, r_err, outcome))
 
-    threads = [threading.Thread(target=client_loop, args=(k * 7,)) for k in range(n_clients)]
-    wall = time.perf_counter()
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    wall = time.perf_counter() - wall
+    wall = run_in_threads(client_loop, [k * 7 for k in range(n_clients)])
     latencies = np.array([r[0] for r in records if r[1] == 200]) * 1000.0
     t_errors = [r[2] for r in records if r[2] is not None]
     r_errors = [r[3] for r in records if r[3] is not None]
