@@ -866,6 +866,16 @@ def evaluate_command(
     if json_out is not None:
         json_path, png_path = write_report(report, json_out)
         typer.echo(f"wrote {json_path} and {png_path}")
+    if options.cache_dir is not None:
+        typer.echo(cache_line(Path(options.cache_dir)), err=True)
+
+
+def cache_line(cache: Path) -> str:
+    """Where evaluate's cache of map clouds and databases is and how large it is (it grows with every new
+    setting: delete the folder, or run with --no-cache, to reclaim it)."""
+    size = sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else 0
+    shown = f"{size / 2**30:.1f} GiB" if size >= 2**30 else f"{size / 2**20:.0f} MiB"
+    return f"cache: {cache} holds {shown} of map clouds and databases (delete it to reclaim; --no-cache)"
 
 
 def register(app: typer.Typer) -> None:

@@ -190,3 +190,14 @@ def test_track_summary_counts_tracked_and_lost_queries():
     inside = sum(1 for r in tracked if r["t_err_m"] is not None and r["t_err_m"] < 1 and r["r_err_deg"] < 3)
     assert summary["rr"]["1m_3deg"] == inside / len(tracked)
     assert track_summary(RECORDS)["n_tracked"] == 0 and track_summary(RECORDS)["latency_ms"]["p50"] is None
+
+
+def test_cache_line_names_the_folder_and_its_size(tmp_path):
+    from app.evaluation import cache_line
+
+    (tmp_path / "mapdb-x").mkdir()
+    (tmp_path / "mapdb-x" / "a.npy").write_bytes(b"\0" * (3 << 20))
+    (tmp_path / "cloud-y.npz").write_bytes(b"\0" * (1 << 20))
+    line = cache_line(tmp_path)
+    assert str(tmp_path) in line and "holds 4 MiB" in line
+    assert "holds 0 MiB" in cache_line(tmp_path / "absent")
