@@ -66,6 +66,7 @@ class Service:
             self.repository,
             settings.data_dir,
             settings.ingest_workers,
+            on_ready=self._load_new_map,
             backend_for=self.new_map_backend,
             adapt_features=self.adapt_features,
             exclusive=self.registry.exclusive,
@@ -101,6 +102,16 @@ class Service:
         except Exception as exc:  # noqa: BLE001 - reported by /readyz, the service still answers
             self.backend_error = f"{type(exc).__name__}: {exc}"
             log.error("feature backend %s unavailable: %s", self.settings.backend, self.backend_error)
+
+    def _load_new_map(self, map_id: str) -> None:
+        """Load a map that just became ready while the registry has room (max_loaded_maps), so that its
+        first relocalization does not pay the loading; never evicts a loaded map for it."""
+        if len(self.registry) >= self.settings.max_loaded_maps:
+            return
+        try:
+            self.registry.get(map_id)
+        except Exception as exc:  # noqa: BLE001 - the map is still served, loaded on its first request
+            log.warning("map %s could not be loaded after its ingest: %s", map_id, exc)
 
     def preload(self) -> None:
         for row in self.repository.list_maps(MapStatus.ready)[-self.settings.max_loaded_maps :]:

@@ -37,6 +37,7 @@ class SeedMap:
     job: JobInfo
     info: MapInfo
     progress_seen: list[tuple[str, str | None, float]]  # (state, stage, progress) as polled
+    first_answer_timings_ms: dict[str, float]  # the first relocalization after the ingest, same server
     cloud_path: Path
     trajectory_path: Path
 
@@ -63,10 +64,16 @@ def seed_map(tmp_path_factory, street_files) -> SeedMap:
                     break
                 time.sleep(0.05)
             info = client.get_map(created.map_id)
+            first = {}
+            if job.state == "succeeded":  # the ingest loads the map: wait for it without any request
+                while time.monotonic() < deadline and "lidar_reloc_maps_loaded 1.0" not in client.metrics():
+                    time.sleep(0.05)
+                image = np.zeros((QUERY_CAMERA.height, QUERY_CAMERA.width), np.uint8)
+                first = client.relocalize(created.map_id, encode_png(image), QUERY_CAMERA).timings_ms
     finally:
         server.stop()
     assert job.state == "succeeded", f"seed ingest failed: {job.message}\n{server.log()}"
-    return SeedMap(data_dir, created.map_id, job, info, seen, *street_files)
+    return SeedMap(data_dir, created.map_id, job, info, seen, first, *street_files)
 
 
 def copy_data_dir(seed: SeedMap, destination: Path) -> Path:

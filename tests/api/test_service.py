@@ -35,6 +35,8 @@ def test_ingest_job_reported_progress_and_the_map_holds_what_was_built(seed_map,
     panorama = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     assert panorama.shape == (320, 4 * 320) and panorama.std() > 10
     assert [m.id for m in operator.list_maps()] == [seed_map.map_id]
+    # The ingest loaded the map: its first relocalization paid no loading.
+    assert "map_load" not in seed_map.first_answer_timings_ms and "total" in seed_map.first_answer_timings_ms
 
 
 def test_relocalize_matches_ground_truth(served, robot, queries):
