@@ -110,7 +110,8 @@ def main() -> None:
     queries = [(sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
                for i in parse_frames(args.query_frames)]
     cores = os.cpu_count() or 1
-    env = service_env(threads=cores, max_concurrent_relocalizations=cores, max_queued_relocalizations=8)
+    env = service_env(backend="xfeat", threads=cores, max_concurrent_relocalizations=cores,
+                      max_queued_relocalizations=8)
     server = ServerProcess(work / "data", env).start()
     rows = []
     try:
