@@ -70,6 +70,10 @@ class Settings(BaseSettings):
         7 * 86400.0, ge=0, description="Failed maps (their rows and job) are deleted this long after their ingest "
         "failed (GET /v1/jobs/{id} says why until then)."
     )
+    map_recheck_interval_s: float = Field(
+        30.0, gt=0, description="How often the loaded maps' files are compared with their state at load (size, "
+        "time, inode); a changed one is verified in full and marked damaged when it fails."
+    )
     max_concurrent_uploads: int = Field(
         4, ge=1, description="Map and adaptation uploads read at once; one more is answered 503 at once."
     )

@@ -23,7 +23,7 @@ from app.io.types import PinholeCamera
 from app.localization.types import PosePrior, RelocalizationResult
 
 JobStateName = Literal["queued", "running", "succeeded", "failed"]
-MapStatusName = Literal["ingesting", "ready", "failed"]
+MapStatusName = Literal["ingesting", "ready", "failed", "damaged"]
 
 # OpenCV distortion vectors come in these lengths (k1 k2 p1 p2 [k3 [k4 k5 k6 [s1..s4 [tx ty]]]]).
 DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)

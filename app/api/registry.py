@@ -16,7 +16,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ class LoadedMap:
     relocalizer: Any  # app.localization.Relocalizer
     load_seconds: float
     disk_bytes: int
+    file_stats: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # path: (size, mtime_ns, inode)
 
 
 class BackendCache:
@@ -136,7 +137,37 @@ class MapRegistry:
             raise self._relative_error(map_id, map_dir, exc) from exc
         seconds = time.perf_counter() - started
         log.info("map %s loaded in %.2f s (%d bytes on disk)", map_id, seconds, disk_bytes)
-        return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes)
+        return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes, self.file_stats(map_id, map_dir))
+
+    def file_stats(self, map_id: str, map_dir: Path) -> dict[str, tuple[int, int, int]]:
+        """(size, mtime_ns, inode) of every file recorded at ingest (missing: -1s): a cheap change signal."""
+        stats = {}
+        for row in self._repository.map_files(map_id):
+            try:
+                st = (map_dir / row.path).stat()
+                stats[row.path] = (st.st_size, st.st_mtime_ns, st.st_ino)
+            except OSError:
+                stats[row.path] = (-1, -1, -1)
+        return stats
+
+    def changed_on_disk(self) -> list[str]:
+        """The loaded maps one of whose files changed (size, time or inode) since they were loaded."""
+        with self._lock:
+            entries = list(self._entries.values())
+        return [e.map_id for e in entries
+                if self.file_stats(e.map_id, self._data_dir / "maps" / e.map_id) != e.file_stats]
+
+    def verify_now(self, map_id: str) -> None:
+        """Every file of the map present with its recorded size and checksum (MapDatabaseError naming the map
+        and the file relative to its directory)."""
+        from app.storage.mapdb import MapDatabase
+
+        map_dir = self._data_dir / "maps" / map_id
+        self.verify_files(map_id, map_dir)
+        try:
+            MapDatabase.load(map_dir / DATABASE_DIR, verify=True)
+        except MapDatabaseError as exc:
+            raise self._relative_error(map_id, map_dir, exc) from exc
 
     def _relative_error(self, map_id: str, map_dir: Path, exc: MapDatabaseError) -> MapDatabaseError:
         """The same error naming the map and the file (or folder) relative to the map's directory: the

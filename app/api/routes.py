@@ -82,6 +82,8 @@ def _map_or_404(service: Service, map_id: str):
 
 def _ready_map(service: Service, map_id: str):
     row = _map_or_404(service, map_id)
+    if row.status == MapStatus.damaged.value:  # a file changed on disk since it was ready (Service.recheck_maps)
+        raise ApiError(503, "map_unavailable", row.message or f"map {map_id}: damaged on disk")
     if row.status != MapStatus.ready.value:
         detail = f" ({row.message})" if row.message else ""
         raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}{detail}")

@@ -11,6 +11,7 @@ import fcntl
 import logging
 import os
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from pathlib import Path
@@ -20,6 +21,7 @@ from app.api.limits import RelocalizationGate
 from app.api.metrics import ServiceMetrics
 from app.api.registry import BackendCache, MapRegistry
 from app.api.uploads import remove_tree
+from app.errors import MapDatabaseError
 from app.settings import Settings
 from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database, utcnow
 from app.storage.jobs import IngestWorker
@@ -86,7 +88,7 @@ class Service:
         self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts,
                            self.readiness)
         self._load_default_backend()
-        self._start_failed_map_purge()
+        self._start_maintenance()
         self.started = True
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
@@ -138,22 +140,54 @@ class Service:
                      self.settings.failed_map_retention_s, ", ".join(purged))
         return purged
 
-    def _start_failed_map_purge(self) -> None:
-        """Purge now and then every quarter of the retention (at most every 10 min, at least every 1 s)."""
-        self._purge_stop = threading.Event()
-        interval = min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))
+    def recheck_maps(self) -> dict[str, str]:
+        """Loaded maps whose files changed on disk since their load are verified in full (sizes and
+        checksums): a damaged one is dropped from memory and marked damaged (503 map_unavailable naming the
+        file); damaged maps whose files verify again are ready again. {map_id: new status}."""
+        changed = {}
+        for map_id in self.registry.changed_on_disk():
+            try:
+                self.registry.verify_now(map_id)
+            except MapDatabaseError as exc:
+                self.registry.evict(map_id)
+                self.repository.set_map_damaged(map_id, True, str(exc))
+                changed[map_id] = MapStatus.damaged.value
+                log.error("map %s is damaged on disk: %s", map_id, exc)
+            else:
+                self.registry.evict(map_id)  # the files changed but verify: reload them on the next request
+        for row in self.repository.list_maps(MapStatus.damaged):
+            try:
+                self.registry.verify_now(row.id)
+            except MapDatabaseError:
+                continue
+            self.repository.set_map_damaged(row.id, False)
+            changed[row.id] = MapStatus.ready.value
+            log.warning("map %s verifies again: ready", row.id)
+        return changed
+
+    def _start_maintenance(self) -> None:
+        """A thread that purges failed maps (every quarter of their retention, 1 s to 10 min) and rechecks the
+        maps' files (every map_recheck_interval_s)."""
+        self._maintenance_stop = threading.Event()
+        tasks = [(self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
+                 (self.recheck_maps, self.settings.map_recheck_interval_s)]
+        due = [0.0] * len(tasks)
 
         def loop() -> None:
             while True:
-                try:
-                    self.purge_failed_maps()
-                except Exception as exc:  # noqa: BLE001 - a busy database must not end the purge thread
-                    log.warning("failed-map purge: %s", exc)
-                if self._purge_stop.wait(interval):
+                now = time.monotonic()
+                for k, (task, interval) in enumerate(tasks):
+                    if now >= due[k]:
+                        due[k] = now + interval
+                        try:
+                            task()
+                        except Exception as exc:  # noqa: BLE001 - a busy database must not end the thread
+                            log.warning("%s: %s", task.__name__, exc)
+                if self._maintenance_stop.wait(max(0.05, min(due) - time.monotonic())):
                     return
 
-        self._purge_thread = threading.Thread(target=loop, name="failed-map-purge", daemon=True)
-        self._purge_thread.start()
+        self._maintenance_thread = threading.Thread(target=loop, name="maintenance", daemon=True)
+        self._maintenance_thread.start()
 
     def map_counts(self) -> dict[str, int]:
         counts = {status.value: 0 for status in MapStatus}
@@ -176,8 +210,8 @@ class Service:
     def stop(self) -> None:
         if not self.started:
             return
-        self._purge_stop.set()
-        self._purge_thread.join(timeout=10)
+        self._maintenance_stop.set()
+        self._maintenance_thread.join(timeout=10)
         self.worker.shutdown()
         self.executor.shutdown(wait=True, cancel_futures=True)
         self.engine.dispose()

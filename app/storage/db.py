@@ -37,6 +37,7 @@ class MapStatus(str, Enum):
     ingesting = "ingesting"
     ready = "ready"
     failed = "failed"
+    damaged = "damaged"  # ready once; a file changed on disk since (MapRegistry.verify_now); not served
 
 
 class JobState(str, Enum):

@@ -449,7 +449,8 @@ class IngestWorker:
                 job.map_id,
                 was,
             )
-        claimed = {row.id for row in self.repository.list_maps() if row.status == MapStatus.ready.value}
+        claimed = {row.id for row in self.repository.list_maps()
+                   if row.status in (MapStatus.ready.value, MapStatus.damaged.value)}
         maps_root = self.data_dir / "maps"
         if maps_root.is_dir():
             for entry in maps_root.iterdir():

@@ -147,6 +147,14 @@ class Repository:
         with self._sessions() as session:
             return list(session.scalars(query))
 
+    def set_map_damaged(self, map_id: str, damaged: bool, message: str | None = None) -> None:
+        """ready -> damaged (with the reason) or damaged -> ready; any other status is left alone."""
+        source, target = (MapStatus.ready, MapStatus.damaged) if damaged else (MapStatus.damaged, MapStatus.ready)
+        with self._sessions.begin() as session:
+            row = session.get(MapRow, map_id)
+            if row is not None and row.status == source.value:
+                row.status, row.message = target.value, message
+
     def failed_maps_finished_before(self, cutoff: datetime) -> list[str]:
         """Ids of failed maps whose last job finished before ``cutoff`` (aware; SQLite returns naive UTC)."""
         ids = []
