@@ -657,6 +657,17 @@ def format_table(report: dict) -> str:
 
 def plot_positions(report: dict, path: Path) -> Path:
     """Top view of ground-truth vs estimated camera positions (and the panoramas) as a PNG."""
+    import matplotlib.pyplot as plt
+
+    figure = trajectory_figure(report)
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
+    return path
+
+
+def trajectory_figure(report: dict):
+    """The top-view figure of plot_positions: panoramas, ground truth labelled with the query frame, estimates
+    (green inside the gate, red outside) and the queries that were not localized."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -678,11 +689,17 @@ def plot_positions(report: dict, path: Path) -> Path:
 
     figure, axes = plt.subplots(figsize=(10, 4.5))
     axes.scatter(*top(panoramas).T, s=8, c="0.7", label="map panoramas")
-    truth = top([q["gt_position"] for q in report["queries"]])
+    queries = report["queries"]
+    truth = top([q["gt_position"] for q in queries])
     axes.scatter(*truth.T, s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
+    every = max(1, len(queries) // 40)  # at most ~40 frame labels
+    for k, (q, (x, y)) in enumerate(zip(queries, truth, strict=True)):
+        if k % every == 0:
+            axes.annotate(str(q["frame"]), (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6,
+                          color="tab:blue")
     retrieval_only = "rr" not in report
     key = "top1_position" if retrieval_only else "est_position"
-    estimated = [q for q in report["queries"] if q.get(key) is not None]
+    estimated = [q for q in queries if q.get(key) is not None]
     for q in estimated:
         gt, est = top(q["gt_position"])[0], top(q[key])[0]
         if retrieval_only:
@@ -695,6 +712,10 @@ def plot_positions(report: dict, path: Path) -> Path:
     limit = "< 5 m" if retrieval_only else "inside 3 m / 5 deg"
     axes.scatter([], [], marker="x", color="tab:green", label=f"{what} {limit}")
     axes.scatter([], [], marker="x", color="tab:red", label=f"{what} outside")
+    missing = [q for q in queries if q.get(key) is None]
+    if missing:
+        axes.scatter(*top([q["gt_position"] for q in missing]).T, s=28, marker="o", color="tab:orange",
+                     label="not localized" if not retrieval_only else "no panorama retrieved")
     axes.set_xlabel("along the map's first-to-last panorama direction (m)")
     axes.set_ylabel("left (m)")
     axes.set_aspect("equal", adjustable="datalim")
@@ -706,9 +727,7 @@ def plot_positions(report: dict, path: Path) -> Path:
     axes.set_title(title)
     axes.legend(loc="best", fontsize=8)
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-    return path
+    return figure
 
 
 def _to_json(value):

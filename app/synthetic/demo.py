@@ -6,7 +6,8 @@
 3. relocalize every query with the Relocalizer and score it against the ground truth with the evaluation's
    metrics (Recall@K, RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, errors, latency);
 4. print the metrics table, write report.json, a top-view plot of ground truth vs estimates, and match
-   drawings for a few queries (green: the match agrees with the ground-truth pose within 4 px).
+   drawings for a few queries (matches_q<query>_<status>.png; green: the match agrees with the ground-truth
+   pose within 4 px; thick: a PnP inlier).
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ from app.evaluation import (
     up_direction,
 )
 from app.geometry import invert_pose, transform_points
+from app.localization.pipeline import gather
+from app.localization.types import PosePrior
 from app.synthetic.camera import SyntheticQuery
 from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
 
@@ -91,24 +94,41 @@ def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, options: E
     return db, config, len(cloud)
 
 
+MAX_PRIOR_DRAWS = 100
+
+
+def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
+                            panorama_positions: np.ndarray) -> tuple[PosePrior, int]:
+    """A GPS-like prior around ``position`` (perturbed_prior) whose region holds at least one panorama, and
+    how many draws it took: a prior off the map cannot be answered, and would lower the demo's score without
+    saying why. After MAX_PRIOR_DRAWS the last draw is kept (then answered no_candidate, and counted)."""
+    for draws in range(1, MAX_PRIOR_DRAWS + 1):
+        prior = perturbed_prior(position, radius_m, up, rng)
+        if np.any(np.linalg.norm(panorama_positions - prior.position, axis=1) <= prior.radius_m):
+            break
+    return prior, draws
+
+
 def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions, log: Log):
-    """Relocalize every query; per-query records in the evaluation's format, and the traces for drawing."""
+    """Relocalize every query; per-query records in the evaluation's format (with ``prior_draws``: 1 when
+    the first prior held a panorama), and the traces for drawing."""
     from app.localization.pipeline import Relocalizer
 
     relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
     up = up_direction(np.asarray(db.panorama_poses))
+    positions = np.asarray(db.panorama_poses[:, :3, 3], np.float64)
     rng = np.random.default_rng(options.seed)
     records, traces = [], []
     for number, query in enumerate(queries):
         truth = query.T_world_camera
-        prior = None
+        prior, draws = None, 0
         if options.prior_radius_m:
-            prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng)
+            prior, draws = prior_holding_panoramas(truth[:3, 3], options.prior_radius_m, up, rng, positions)
         tic = time.perf_counter()
         result, retrieval, trace = relocalizer.relocalize_detailed(query.image_bgr, query.camera, prior)
         record = {"frame": number, "gt_position": truth[:3, 3].round(4).tolist(),
                   "prior_position": None if prior is None else prior.position.round(4).tolist(),
-                  "latency_ms": round((time.perf_counter() - tic) * 1e3, 1)}
+                  "prior_draws": draws, "latency_ms": round((time.perf_counter() - tic) * 1e3, 1)}
         record.update(result_record_fields(result, truth))
         record["first_correct_rank"] = first_correct_rank(retrieval.ranked, truth[:3, 3])
         records.append(record)
@@ -120,10 +140,12 @@ def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: Ev
     return records, traces
 
 
-def draw_matches(query: SyntheticQuery, trace, path: Path) -> Path | None:
+def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None = None) -> Path | None:
     """Query (top) and the map view with most kept matches (bottom); a line per kept match, green where its
-    3D point projects within CORRECT_MATCH_PX of the query keypoint through the ground-truth pose."""
-    views = [v for rnd in trace.rounds for v in rnd if v.kept.any()]
+    3D point projects within CORRECT_MATCH_PX of the query keypoint through the ground-truth pose, red
+    where not; the final PnP's inliers drawn thick with a dot at the query end. The caption (on a dark band,
+    readable over sky) counts both and gives the answer."""
+    views = [v for v in (trace.rounds[-1] if trace.rounds else []) if v.kept.any()]  # the final PnP's round
     if not views:
         return None
     best = max(views, key=lambda v: int(v.kept.sum()))
@@ -134,19 +156,55 @@ def draw_matches(query: SyntheticQuery, trace, path: Path) -> Path | None:
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = local[:, :2] / local[:, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
     correct = (local[:, 2] > 0) & (np.linalg.norm(proj - q_xy, axis=1) < CORRECT_MATCH_PX)
+    inlier = inlier_matches(trace.rounds[-1], best, trace.pnp[-1] if trace.pnp else None)[best.kept]
     top = query.image_bgr
     map_image = best.view.image
     scale = top.shape[1] / map_image.shape[1]  # query above, map view below, same width
     bottom = cv2.cvtColor(cv2.resize(map_image, None, fx=scale, fy=scale), cv2.COLOR_GRAY2BGR)
-    canvas = np.vstack([top, bottom])
-    offset = top.shape[0]
-    for (qx, qy), (mx, my), ok in zip(q_xy, m_xy, correct, strict=True):
+    band = 34
+    canvas = np.vstack([np.zeros((band, top.shape[1], 3), np.uint8), top, bottom])
+    offset = band + top.shape[0]
+    for (qx, qy), (mx, my), ok, used in zip(q_xy, m_xy, correct, inlier, strict=True):
         colour = (60, 200, 60) if ok else (60, 60, 230)
-        cv2.line(canvas, (int(qx), int(qy)), (int(mx * scale), int(offset + my * scale)), colour, 1, cv2.LINE_AA)
-    label = f"{int(correct.sum())}/{len(correct)} matches agree with the ground truth; {best.view.label or 'map'}"
-    cv2.putText(canvas, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (255, 255, 255), 2, cv2.LINE_AA)
+        start, end = (int(qx), int(band + qy)), (int(mx * scale), int(offset + my * scale))
+        cv2.line(canvas, start, end, colour, 2 if used else 1, cv2.LINE_AA)
+        if used:
+            cv2.circle(canvas, start, 3, colour, -1, cv2.LINE_AA)
+    answer = ""
+    if record is not None:
+        answer = f"query {record['frame']}: {record['status']}"
+        answer += (f" {record['t_err_m']:.2f} m / {record['r_err_deg']:.2f} deg" if record.get("t_err_m") is not None
+                   else f" ({record.get('reason')})")
+        answer += "; "
+    label = (f"{answer}{int(correct.sum())}/{len(correct)} matches agree with the truth, {int(inlier.sum())} PnP "
+             f"inliers (thick); {best.view.label or 'map'}")
+    cv2.putText(canvas, label, (8, 23), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), canvas)
     return path
+
+
+def inlier_matches(round_views: list, view, pnp) -> np.ndarray:
+    """(M,) bool over ``view``'s matches: kept, and counted by ``pnp`` among its inliers. ``pnp`` solved
+    pipeline.gather(round_views), whose correspondences are keyed by rounded query pixel and map point."""
+    inliers = np.zeros(len(view.point_ids), bool)
+    if pnp is None or not pnp.success or not view.kept.any():
+        return inliers
+    solved = gather(round_views)
+    if len(solved) != len(pnp.inlier_mask):
+        return inliers
+    used = {(int(x), int(y), int(k)) for (x, y), k in
+            zip(np.rint(solved.query_xy[pnp.inlier_mask]).astype(np.int64), solved.point_ids[pnp.inlier_mask],
+                strict=True)}
+    kept = np.flatnonzero(view.kept)
+    pixels = np.rint(view.matches.query_xy[kept]).astype(np.int64)
+    inliers[kept] = [(int(x), int(y), int(k)) in used for (x, y), k in zip(pixels, view.point_ids[kept],
+                                                                            strict=True)]
+    return inliers
+
+
+def matches_file_name(record: dict) -> str:
+    """matches_q<query>_<status>.png: which query, and whether it was localized."""
+    return f"matches_q{record['frame']:03d}_{record['status']}.png"
 
 
 def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
@@ -185,10 +243,11 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
     report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
     report["queries"] = records
+    report["priors_redrawn"] = sum(1 for r in records if r["prior_draws"] > 1)  # first draw held no panorama
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     plot_positions(report, out / "trajectory.png")
-    drawn = [draw_matches(q, t, out / f"matches_{k:02d}.png") for k, (q, t) in enumerate(zip(queries, traces))
-             if k < options.drawings]
+    drawn = [draw_matches(q, t, out / matches_file_name(r), r)
+             for k, (q, t, r) in enumerate(zip(queries, traces, records, strict=True)) if k < options.drawings]
     report["outputs"] = [str(out / "report.json"), str(out / "trajectory.png")] + [str(p) for p in drawn if p]
     return report
 
@@ -218,6 +277,8 @@ def demo_command(
     print(format_table(report))
     timings = report["settings"]["timings_s"]
     print(f"\ngenerate {timings['generate']:.1f} s, ingest {timings['ingest']:.1f} s")
+    if report["priors_redrawn"]:
+        print(f"{report['priors_redrawn']} prior(s) were drawn again: their first draw held no panorama")
     for path in report["outputs"]:
         print(f"wrote {path}")
 

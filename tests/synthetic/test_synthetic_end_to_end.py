@@ -64,13 +64,20 @@ def test_camera_matches_the_map_render_at_the_true_pose(dataset):
 
 
 @pytest.fixture(scope="module")
-def relocalized(dataset):
-    from app.localization.pipeline import Relocalizer
-
+def ingested(dataset):
     root, paths, queries = dataset
     options = EvaluationOptions(backend="xfeat")
     db, db_config, _ = ingest_dataset(paths.map_pcd, paths.trajectory_tum, root / "db", options, queries[0].camera,
                                       interval_m=2.0, log=lambda line: None)
+    return db, db_config, options
+
+
+@pytest.fixture(scope="module")
+def relocalized(dataset, ingested):
+    from app.localization.pipeline import Relocalizer
+
+    _root, _paths, queries = dataset
+    db, db_config, options = ingested
     relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
     rng = np.random.default_rng(0)
     up = up_direction(np.asarray(db.panorama_poses))
@@ -98,3 +105,60 @@ def test_localized_poses_are_camera_to_map_in_the_generators_frame(relocalized):
             R = result.T_map_camera[:3, :3]
             assert R[:, 1] @ [0, 0, -1] > 0.95  # camera y points down in the map: same convention
             np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-6)
+
+
+def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested, tmp_path):
+    """The demo's drawings: named after the query and its status, a caption on a dark band (readable over
+    sky) that counts the PnP inliers, which are exactly the final PnP's; its records count redrawn priors;
+    its trajectory plot labels the frames and has a legend entry for queries that were not localized."""
+    from dataclasses import replace
+
+    from app.evaluation import summarize, trajectory_figure
+    from app.localization.pipeline import gather
+    from app.synthetic.demo import draw_matches, inlier_matches, matches_file_name, relocalize_queries
+
+    _root, _paths, queries = dataset
+    db, db_config, options = ingested
+    records, traces = relocalize_queries(db, db_config, queries, replace(options, prior_radius_m=10.0),
+                                         lambda line: None)
+    assert all(r["prior_draws"] >= 1 for r in records)
+    k = next(i for i, r in enumerate(records) if r["status"] == "localized")
+    trace = traces[k]
+    views = [v for v in trace.rounds[-1] if v.kept.any()]
+    marked = sum(int(inlier_matches(trace.rounds[-1], v, trace.pnp[-1]).sum()) for v in views)
+    # Every PnP inlier is marked on the view(s) it came from (a correspondence seen through two views twice).
+    assert trace.pnp[-1].n_inliers <= marked <= 2 * trace.pnp[-1].n_inliers
+    assert len(gather(trace.rounds[-1])) == len(trace.pnp[-1].inlier_mask)
+    path = draw_matches(queries[k], trace, tmp_path / matches_file_name(records[k]), records[k])
+    assert path.name == f"matches_q{k:03d}_localized.png"
+    image = cv2.imread(str(path))
+    band = image[:34]
+    assert (band.max(axis=2) < 40).mean() > 0.8 and (band > 200).any()  # dark band, white caption text
+
+    report = summarize(records, retrieval_only=False)
+    report.update(settings={"sequence": "town"}, map_positions=np.asarray(db.panorama_poses[:, :3, 3]).tolist(),
+                  up=[0.0, 0.0, 1.0], queries=[*records, {**records[0], "frame": 99, "est_position": None,
+                                                          "status": "not_localized", "t_err_m": None}])
+    figure = trajectory_figure(report)
+    labels = figure.axes[0].get_legend_handles_labels()[1]
+    assert "not localized" in labels and "ground truth" in labels
+    texts = {t.get_text() for t in figure.axes[0].texts}
+    assert {"0", "99"} <= texts
+
+
+def test_demo_priors_hold_a_panorama():
+    """A prior drawn off the map is drawn again (and counted): here the only panorama lies 9 m east of the
+    truth, so draws whose centre falls west of it miss it with a 10 m radius."""
+    from app.synthetic.demo import MAX_PRIOR_DRAWS, prior_holding_panoramas
+
+    rng = np.random.default_rng(3)
+    panoramas = np.array([[9.0, 0.0, 0.0]])
+    draws = []
+    for _ in range(40):
+        prior, n = prior_holding_panoramas(np.zeros(3), 10.0, np.array([0.0, 0.0, 1.0]), rng, panoramas)
+        assert np.linalg.norm(panoramas[0] - prior.position) <= 10.0
+        draws.append(n)
+    assert max(draws) > 1 and min(draws) == 1
+    far = np.array([[500.0, 0.0, 0.0]])
+    _, n = prior_holding_panoramas(np.zeros(3), 10.0, np.array([0.0, 0.0, 1.0]), rng, far)
+    assert n == MAX_PRIOR_DRAWS
