@@ -14,6 +14,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from app.api.auth import AuthMiddleware
+from app.api.console import install_console
 from app.api.docs import install_docs
 from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit, UploadSlots, route_body_limits
@@ -58,6 +59,7 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
     )
     app.state.service = service
     install_docs(app)
+    install_console(app)
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(probes)

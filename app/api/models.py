@@ -460,6 +460,25 @@ class RelocalizeResponse(BaseModel):
         return None if self.pose is None else np.asarray(self.pose.T_map_camera, dtype=np.float64)
 
 
+class PanoramaOut(BaseModel):
+    index: int
+    position: list[float] = Field(description="Projection centre in the map frame (m).")
+    top_view: list[float] = Field(description="[u, v]: position on the map's horizontal plane (m, the basis of "
+                                              "PanoramaList.top_view_basis).")
+
+
+class PanoramaList(BaseModel):
+    """Where a map's panoramas are: what a console needs to draw the mapping trajectory from above."""
+
+    map_id: str
+    up: list[float] = Field(description="The map's up axis (mean z axis of the trajectory's LiDAR poses).")
+    top_view_basis: list[list[float]] = Field(
+        description="Two horizontal unit axes [e_u, e_v] (map frame): top_view = [p . e_u, p . e_v]; e_u is "
+        "the heading-0 direction of prior.heading_deg, e_v heading 90."
+    )
+    panoramas: list[PanoramaOut]
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
 

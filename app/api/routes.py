@@ -7,10 +7,12 @@ import time
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Request, Response, UploadFile
 from fastapi.responses import FileResponse
 from fastapi.security import HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST
+from scipy.spatial.transform import Rotation
 from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError
@@ -25,6 +27,8 @@ from app.api.models import (
     MapInfo,
     MapList,
     MapSettingsIn,
+    PanoramaList,
+    PanoramaOut,
     PriorIn,
     Readiness,
     RelocalizeOptions,
@@ -47,6 +51,7 @@ from app.api.uploads import (
     upload_suffix,
 )
 from app.errors import MapDatabaseError, TrajectoryError
+from app.geometry import horizontal_basis, map_up_direction
 from app.storage.db import MapStatus
 from app.storage.jobs import (
     ADAPTATION_DIR,
@@ -372,6 +377,31 @@ def _read_camera_poses(service: Service, row, path: Path, n_images: int):
             f"reach ({len(far)} of {len(poses)} poses are): poses must be T_map_camera in this map's frame",
         )
     return poses
+
+
+@router.get(
+    "/maps/{map_id}/panoramas",
+    response_model=PanoramaList,
+    responses={404: _ERRORS[404], 409: _ERRORS[409]},
+    summary="The map's panoramas: positions in the map frame and on its horizontal plane (robot).",
+)
+def list_panoramas(request: Request, map_id: str) -> PanoramaList:
+    service = service_of(request)
+    _ready_map(service, map_id)
+    rows = service.repository.panoramas(map_id)
+    positions = np.array([[r.x, r.y, r.z] for r in rows], np.float64).reshape(-1, 3)
+    rotations = Rotation.from_quat([[r.qx, r.qy, r.qz, r.qw] for r in rows]) if rows else None
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    if rotations is not None:
+        poses[:, :3, :3] = rotations.as_matrix()
+    poses[:, :3, 3] = positions
+    up = map_up_direction(poses) if rows else np.array([0.0, 0.0, 1.0])
+    basis = np.stack(horizontal_basis(up))
+    return PanoramaList(
+        map_id=map_id, up=up.tolist(), top_view_basis=basis.tolist(),
+        panoramas=[PanoramaOut(index=r.index, position=p.tolist(), top_view=(basis @ p).tolist())
+                   for r, p in zip(rows, positions, strict=True)],
+    )
 
 
 @router.get(

@@ -20,6 +20,7 @@ def test_openapi_documents_every_route_with_its_errors():
     assert set(paths) == {
         "/v1/maps",
         "/v1/maps/{map_id}",
+        "/v1/maps/{map_id}/panoramas",
         "/v1/maps/{map_id}/panoramas/{index}.png",
         "/v1/jobs/{job_id}",
         "/v1/maps/{map_id}/relocalize",

@@ -344,3 +344,21 @@ def test_batch_relocalize_through_the_service(served, queries, tmp_path):
         assert dt < MAX_TRANSLATION_ERROR_M and dr < MAX_ROTATION_ERROR_DEG, (dt, dr)
     modes = [json.loads(line)["mode"] for line in out.with_suffix(".jsonl").read_text().splitlines()]
     assert modes[0] == "global" and len(modes) == 3
+
+
+def test_panorama_list_gives_positions_and_the_top_view(served, robot):
+    """GET /v1/maps/{id}/panoramas (the console's trajectory): every panorama in index order, the street's
+    1.7 m-high trajectory along +x every 2 m, z up, and top_view = the basis applied to the position."""
+    server, seed = served
+    listed = httpx.get(f"{server.url}/v1/maps/{seed.map_id}/panoramas",
+                       headers={"Authorization": f"Bearer {ROBOT_KEY}"}).json()
+    panoramas = listed["panoramas"]
+    assert [p["index"] for p in panoramas] == list(range(15))
+    positions = np.array([p["position"] for p in panoramas])
+    assert np.allclose(np.diff(positions[:, 0]), 2.0, atol=0.05) and np.allclose(positions[:, 2], 1.7, atol=0.3)
+    assert np.allclose(listed["up"], [0.0, 0.0, 1.0], atol=1e-6)
+    basis = np.array(listed["top_view_basis"])
+    assert np.allclose(basis @ basis.T, np.eye(2)) and np.allclose(basis @ np.array(listed["up"]), 0.0)
+    assert np.allclose([p["top_view"] for p in panoramas], positions @ basis.T)
+    missing = httpx.get(f"{server.url}/v1/maps/nope/panoramas", headers={"Authorization": f"Bearer {ROBOT_KEY}"})
+    assert missing.status_code == 404
