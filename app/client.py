@@ -204,9 +204,10 @@ class LidarRelocClient:
         prior: PosePrior | PriorIn | dict | None = None,
         top_k: int | None = None,
         top_k_prime: int | None = None,
+        return_matches: bool = False,
     ) -> RelocalizeResponse:
         """Pose of one query image (robot key). image: a file path, encoded PNG/JPEG bytes or an 8-bit array
-        (gray or BGR, sent as PNG)."""
+        (gray or BGR, sent as PNG). return_matches: the answer's ``matches`` (lifted matches, inliers marked)."""
         if isinstance(image, np.ndarray):
             part = ("query.png", encode_png(image))
         else:
@@ -214,10 +215,10 @@ class LidarRelocClient:
         data = {"camera": _camera_json(camera)}
         if prior is not None:
             data["prior"] = _prior_json(prior)
-        if top_k is not None or top_k_prime is not None:
-            data["options"] = RelocalizeOptions(top_k=top_k, top_k_prime=top_k_prime).model_dump_json(
-                exclude_none=True
-            )
+        if top_k is not None or top_k_prime is not None or return_matches:
+            data["options"] = RelocalizeOptions(
+                top_k=top_k, top_k_prime=top_k_prime, return_matches=return_matches
+            ).model_dump_json(exclude_none=True)
         response = self._request("POST", f"/v1/maps/{map_id}/relocalize", files={"image": part}, data=data)
         return RelocalizeResponse.model_validate(response.json())
 

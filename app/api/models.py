@@ -151,6 +151,35 @@ def json_part_description(model: type[BaseModel], example: str) -> str:
 class RelocalizeOptions(_Strict):
     top_k: int | None = Field(None, ge=1, le=1000, description="Panoramas kept by retrieval (default 50).")
     top_k_prime: int | None = Field(None, ge=1, le=100, description="Candidates matched finely (default 5).")
+    return_matches: bool = Field(False, description="Also return the 2D-2D matches that were lifted to 3D, per "
+                                 "matched panorama window, with the PnP inliers marked (for drawing them).")
+
+
+class ViewMatchesOut(BaseModel):
+    """The matches of the query with one panorama window that survived lifting and the covisibility filter."""
+
+    panorama_id: int | None
+    window: list[int] | None = Field(
+        description="[x0, y0, width, height] of the window in its panorama's pixels (x wraps around)."
+    )
+    query_xy: list[list[float]] = Field(description="Query pixels (input image, full resolution).")
+    panorama_xy: list[list[float]] = Field(description="The matched panorama pixels (x modulo its width).")
+    inlier: list[bool] = Field(description="Whether the final PnP counted the match among its inliers.")
+
+    @classmethod
+    def from_trace(cls, trace, inliers, panorama_width: int) -> ViewMatchesOut:
+        kept = np.flatnonzero(trace.kept)
+        window = trace.view.window
+        map_xy = np.asarray(trace.matches.map_xy[kept], np.float64)
+        if window is not None:
+            map_xy = np.column_stack([np.mod(map_xy[:, 0] + window[0], panorama_width), map_xy[:, 1] + window[1]])
+        return cls(
+            panorama_id=None if trace.candidate is None else int(trace.candidate.panorama_id),
+            window=None if window is None else list(window),
+            query_xy=np.round(trace.matches.query_xy[kept], 2).tolist(),
+            panorama_xy=np.round(map_xy, 2).tolist(),
+            inlier=[bool(v) for v in inliers[kept]],
+        )
 
 
 class MapSettingsIn(_Strict):
@@ -401,6 +430,9 @@ class RelocalizeResponse(BaseModel):
     )
     candidates: list[CandidateOut]
     timings_ms: dict[str, float]
+    matches: list[ViewMatchesOut] | None = Field(
+        None, description="With options.return_matches: the lifted matches per matched window (else null)."
+    )
 
     @classmethod
     def from_result(

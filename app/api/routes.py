@@ -34,6 +34,7 @@ from app.api.models import (
     RelocalizeOptions,
     RelocalizeResponse,
     Thresholds,
+    ViewMatchesOut,
     json_part_description,
 )
 from app.api.service import Service
@@ -52,6 +53,8 @@ from app.api.uploads import (
 )
 from app.errors import MapDatabaseError, TrajectoryError
 from app.geometry import horizontal_basis, map_up_direction
+from app.localization.pipeline import view_inliers
+from app.projection.hec import N_FACES
 from app.storage.db import MapStatus
 from app.storage.jobs import (
     ADAPTATION_DIR,
@@ -479,7 +482,7 @@ async def relocalize(
     try:
         async with service.gate.slot():
             started = time.perf_counter()
-            result, timings, thresholds = await asyncio.get_running_loop().run_in_executor(
+            result, timings, thresholds, matches = await asyncio.get_running_loop().run_in_executor(
                 service.executor, _relocalize_blocking, service, map_id, data, camera_in, prior_in, options_in
             )
     except ApiError as exc:
@@ -490,6 +493,7 @@ async def relocalize(
     timings["queue"] = (started - validated) * 1000.0
     timings["request_total"] = (time.perf_counter() - received) * 1000.0
     response = RelocalizeResponse.from_result(map_id, result, timings, thresholds)
+    response.matches = matches
     service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms, response.mode)
     return response
 
@@ -519,15 +523,20 @@ def _relocalize_blocking(
     if load_ms > 1.0:
         timings["map_load"] = load_ms
     relocalizer = loaded.relocalizer
-    result = relocalizer.relocalize(
+    result, _retrieval, trace = relocalizer.relocalize_detailed(
         image,
         camera.to_camera(),
         None if prior is None else prior.to_prior(),
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
     )
+    matches = None
+    if options.return_matches and trace.rounds:
+        views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None
+        width = N_FACES * loaded.database.face_px
+        matches = [ViewMatchesOut.from_trace(view, view_inliers(views, view, pnp), width) for view in views]
     # The gate of the relocalizer that answered: the map's settings as loaded (a PATCH reloads the map).
-    return result, timings, Thresholds.of(relocalizer.config, relocalizer.gate)
+    return result, timings, Thresholds.of(relocalizer.config, relocalizer.gate), matches
 
 
 # --- probes ----------------------------------------------------------------------------------------------

@@ -130,6 +130,24 @@ def gather(traces: list[ViewTrace]) -> Correspondences:
     return Correspondences(query_xy[first], point_ids[first], positions[first])
 
 
+def view_inliers(round_traces: list[ViewTrace], trace: ViewTrace, pnp: PnPResult | None) -> np.ndarray:
+    """(M,) bool over ``trace``'s matches: kept, and counted by ``pnp`` among its inliers, where ``pnp`` solved
+    gather(round_traces) (its correspondences are keyed by rounded query pixel and map point)."""
+    inliers = np.zeros(len(trace.point_ids), bool)
+    if pnp is None or not pnp.success or not trace.kept.any():
+        return inliers
+    solved = gather(round_traces)
+    if len(solved) != len(pnp.inlier_mask):
+        return inliers
+    mask = pnp.inlier_mask
+    used = {(int(x), int(y), int(k)) for (x, y), k in
+            zip(np.rint(solved.query_xy[mask]).astype(np.int64), solved.point_ids[mask], strict=True)}
+    kept = np.flatnonzero(trace.kept)
+    pixels = np.rint(trace.matches.query_xy[kept]).astype(np.int64)
+    inliers[kept] = [(int(x), int(y), int(k)) in used for (x, y), k in zip(pixels, trace.point_ids[kept], strict=True)]
+    return inliers
+
+
 def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
     """Viewpoints of the views that contributed correspondences (all views must have one to be checked)."""
     if any(t.view.viewpoint is None for t in traces):

@@ -48,6 +48,7 @@ class ViewImage:
     project: Projection | None = None
     label: str = ""
     viewpoint: np.ndarray | None = None
+    window: tuple[int, int, int, int] | None = None  # (x0, y0, width, height) in its panorama (window views)
 
 
 class MapView(Protocol):
@@ -149,6 +150,7 @@ class PanoramaWindowView:
             project=partial(project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec),
             label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",
             viewpoint=window_viewpoint(self.db.panorama_poses[k], x0, width, self.db.face_px, self.db.hec),
+            window=(int(x0), int(y0), int(width), int(height)),
         )
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:

@@ -39,7 +39,7 @@ from app.evaluation import (
     up_direction,
 )
 from app.geometry import invert_pose, transform_points
-from app.localization.pipeline import gather
+from app.localization.pipeline import view_inliers
 from app.localization.types import PosePrior
 from app.synthetic.camera import SyntheticQuery
 from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
@@ -156,7 +156,7 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None =
     with np.errstate(divide="ignore", invalid="ignore"):
         proj = local[:, :2] / local[:, 2:3] * [cam.fx, cam.fy] + [cam.cx, cam.cy]
     correct = (local[:, 2] > 0) & (np.linalg.norm(proj - q_xy, axis=1) < CORRECT_MATCH_PX)
-    inlier = inlier_matches(trace.rounds[-1], best, trace.pnp[-1] if trace.pnp else None)[best.kept]
+    inlier = view_inliers(trace.rounds[-1], best, trace.pnp[-1] if trace.pnp else None)[best.kept]
     top = query.image_bgr
     map_image = best.view.image
     scale = top.shape[1] / map_image.shape[1]  # query above, map view below, same width
@@ -181,25 +181,6 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None =
     cv2.putText(canvas, label, (8, 23), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), canvas)
     return path
-
-
-def inlier_matches(round_views: list, view, pnp) -> np.ndarray:
-    """(M,) bool over ``view``'s matches: kept, and counted by ``pnp`` among its inliers. ``pnp`` solved
-    pipeline.gather(round_views), whose correspondences are keyed by rounded query pixel and map point."""
-    inliers = np.zeros(len(view.point_ids), bool)
-    if pnp is None or not pnp.success or not view.kept.any():
-        return inliers
-    solved = gather(round_views)
-    if len(solved) != len(pnp.inlier_mask):
-        return inliers
-    used = {(int(x), int(y), int(k)) for (x, y), k in
-            zip(np.rint(solved.query_xy[pnp.inlier_mask]).astype(np.int64), solved.point_ids[pnp.inlier_mask],
-                strict=True)}
-    kept = np.flatnonzero(view.kept)
-    pixels = np.rint(view.matches.query_xy[kept]).astype(np.int64)
-    inliers[kept] = [(int(x), int(y), int(k)) in used for (x, y), k in zip(pixels, view.point_ids[kept],
-                                                                            strict=True)]
-    return inliers
 
 
 def matches_file_name(record: dict) -> str:

@@ -113,6 +113,14 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     red = (after[..., 0] > 180) & (after[..., 1] < 90) & (after[..., 2] < 90)
     blue = (after[..., 2] > 150) & (after[..., 0] < 60)
     assert red.sum() > 20 and blue.sum() > 20, "estimate (red) or prior (blue) not drawn"
+    # The matches: the query over the panorama window, the PnP inliers in green.
+    page.wait_for_function("Number(document.getElementById('matches-canvas').dataset.inliers) > 0", timeout=15000)
+    inliers = int(page.evaluate("document.getElementById('matches-canvas').dataset.inliers"))
+    assert 0 < inliers <= answer["inliers"] * 2
+    matches = canvas_pixels(page, "#matches-canvas")
+    green = (matches[..., 1] > 100) & (matches[..., 0] < 80) & (matches[..., 2] < 80)
+    assert matches.shape[0] > 300 and green.sum() > 100, "no inlier lines drawn"
+    assert f"{inliers} PnP inliers" in page.inner_text("#matches-label")
     final = screenshot(page, tmp_path, "console_relocalized.png")
     # The screenshots differ where the answer, the estimate and the panorama appeared.
     assert final.shape[0] >= trajectory.shape[0]

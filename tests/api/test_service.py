@@ -362,3 +362,30 @@ def test_panorama_list_gives_positions_and_the_top_view(served, robot):
     assert np.allclose([p["top_view"] for p in panoramas], positions @ basis.T)
     missing = httpx.get(f"{server.url}/v1/maps/nope/panoramas", headers={"Authorization": f"Bearer {ROBOT_KEY}"})
     assert missing.status_code == 404
+
+
+def test_return_matches_gives_the_lifted_matches_with_the_pnp_inliers(served, robot, queries):
+    """options.return_matches: per matched window, the query and panorama pixels of the lifted matches; the
+    marked inliers number the answer's inliers (a correspondence seen through two windows may count twice),
+    and an inlier's panorama pixel shows a map point that projects onto its query pixel at the true pose."""
+    from app.geometry import invert_pose, transform_points
+    from app.storage.mapdb import MapDatabase
+
+    _server, seed = served
+    png, truth = queries[1]
+    answer = robot.relocalize(seed.map_id, png, QUERY_CAMERA, return_matches=True)
+    assert answer.status == "localized" and answer.matches
+    marked = sum(sum(view.inlier) for view in answer.matches)
+    assert answer.inliers <= marked <= 2 * answer.inliers
+    database = MapDatabase.load(seed.data_dir / "maps" / seed.map_id / "db")
+    view = max(answer.matches, key=lambda v: sum(v.inlier))
+    assert view.panorama_id in [c.panorama_id for c in answer.candidates] and len(view.window) == 4
+    index = database.panorama_point_index(view.panorama_id)
+    inliers = np.flatnonzero(view.inlier)
+    pixels = np.rint(np.asarray(view.panorama_xy)[inliers]).astype(int)
+    ids = index[pixels[:, 1], pixels[:, 0] % index.shape[1]]
+    local = transform_points(invert_pose(truth), database.points_xyz[ids[ids >= 0]])
+    projected = local[:, :2] / local[:, 2:3] * [QUERY_CAMERA.fx, QUERY_CAMERA.fy] + [QUERY_CAMERA.cx, QUERY_CAMERA.cy]
+    errors = np.linalg.norm(projected - np.asarray(view.query_xy)[inliers][ids >= 0], axis=1)
+    assert np.median(errors) < 3.0, np.median(errors)
+    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).matches is None

@@ -220,7 +220,7 @@ def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_n
     from app.features.runtime import MANIFEST_NAME
     from app.storage.mapdb import refeature_map_database
 
-    db, root, _ = built
+    db, _root, _ = built
     model_dir = tmp_path / "model"  # any folder with a manifest stands for the backend's model here
     model_dir.mkdir()
     (model_dir / MANIFEST_NAME).write_text('{"format": 1, "note": "stand-in model folder"}')
@@ -236,7 +236,7 @@ def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_n
     for k in range(db.n_panoramas):
         np.testing.assert_array_equal(new.panorama_image(k), db.panorama_image(k))
     # ORB descriptors (32 bytes) replace SIFT's (128 floats), and they still lift to the points under them.
-    features, ids = new.face_features(0, 0)
+    features, _ids = new.face_features(0, 0)
     assert features.descriptors.shape[1] == 32 and len(features) > 20
     assert new.retrieval_index is not None and {"panoramas", "retrieval_index", "done"} <= set(stages)
     assert new.feature_model_dir.name == new.manifest["feature_model"]["manifest_sha256"][:12]

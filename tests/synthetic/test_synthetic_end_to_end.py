@@ -114,8 +114,8 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
     from dataclasses import replace
 
     from app.evaluation import summarize, trajectory_figure
-    from app.localization.pipeline import gather
-    from app.synthetic.demo import draw_matches, inlier_matches, matches_file_name, relocalize_queries
+    from app.localization.pipeline import gather, view_inliers
+    from app.synthetic.demo import draw_matches, matches_file_name, relocalize_queries
 
     _root, _paths, queries = dataset
     db, db_config, options = ingested
@@ -125,7 +125,7 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
     k = next(i for i, r in enumerate(records) if r["status"] == "localized")
     trace = traces[k]
     views = [v for v in trace.rounds[-1] if v.kept.any()]
-    marked = sum(int(inlier_matches(trace.rounds[-1], v, trace.pnp[-1]).sum()) for v in views)
+    marked = sum(int(view_inliers(trace.rounds[-1], v, trace.pnp[-1]).sum()) for v in views)
     # Every PnP inlier is marked on the view(s) it came from (a correspondence seen through two views twice).
     assert trace.pnp[-1].n_inliers <= marked <= 2 * trace.pnp[-1].n_inliers
     assert len(gather(trace.rounds[-1])) == len(trace.pnp[-1].inlier_mask)
