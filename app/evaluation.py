@@ -112,6 +112,9 @@ class EvaluationOptions:
     # wheel odometry since its frame (ODOMETRY_NOISE) when track_odometry; else the usual prior.
     track: bool = False
     track_odometry: bool = True
+    # --track: the first query starts from its true pose (the track "initialised from a right pose") instead
+    # of a global query; later lost tracks fall back to the usual prior.
+    track_from_truth: bool = False
     # "section.field=value" overrides of the fine stage ("localization.") and retrieval ("retrieval."),
     # applied after the switches above (app.config.override_config).
     overrides: tuple[str, ...] = ()
@@ -441,6 +444,15 @@ def tracking_guess(last: tuple[np.ndarray, np.ndarray] | None, truth: np.ndarray
     return PosePrior(guess[:3, 3].copy(), TRACK_RADIUS_M, None, TRACK_HEADING_TOLERANCE_DEG, pose=guess)
 
 
+def initial_track(sequence, frames: list[int], options: EvaluationOptions) -> tuple[np.ndarray, np.ndarray] | None:
+    """What --track starts from: the first query's true pose as a localized answer with --track-from-truth
+    (so its guess is exact), else nothing (the first query is global)."""
+    if not (options.track and options.track_from_truth and frames):
+        return None
+    first = sequence.T_world_camera(frames[0], options.camera)
+    return first, first
+
+
 def track_summary(records: list[dict]) -> dict:
     """evaluate --track's figures: queries answered in tracking mode (localized: n_tracked; not: n_lost),
     their latency and their RR."""
@@ -477,7 +489,7 @@ def _run_queries(sequence, db, backend, camera, frames, options, db_config, log)
     odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
     up = up_direction(np.asarray(db.panorama_poses))
     records = []
-    last_answer = None  # (T_map_camera, true pose of its frame) of the last localized answer, for --track
+    last_answer = initial_track(sequence, frames, options)  # (T_map_camera, its frame's truth), for --track
     for number, frame in enumerate(frames, start=1):
         truth = sequence.T_world_camera(frame, options.camera)
         image = read_query_image(sequence.image_path(frame, options.camera))
@@ -836,6 +848,10 @@ def evaluate_command(
     track_without_odometry: _opt(
         bool, "--track-without-odometry", help_text="--track with the last answer's pose itself as the guess."
     ) = False,
+    track_from_truth: _opt(
+        bool, "--track-from-truth", help_text="--track starting from the first query's true pose (a track "
+                                              "initialised from a right pose) instead of a global query."
+    ) = False,
     no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
@@ -871,8 +887,9 @@ def evaluate_command(
         polish=polish,
         stored_map_features=stored_map_features,
         frames_per_query=frames_per_query,
-        track=track or track_without_odometry,
+        track=track or track_without_odometry or track_from_truth,
         track_odometry=not track_without_odometry,
+        track_from_truth=track_from_truth,
         overrides=tuple(set_ or ()),
         cache_dir=None if no_cache else (cache_dir or default_cache_dir()),
     )

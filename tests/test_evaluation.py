@@ -201,3 +201,20 @@ def test_cache_line_names_the_folder_and_its_size(tmp_path):
     line = cache_line(tmp_path)
     assert str(tmp_path) in line and "holds 4 MiB" in line
     assert "holds 0 MiB" in cache_line(tmp_path / "absent")
+
+
+def test_a_track_from_truth_starts_at_the_first_querys_true_pose():
+    from types import SimpleNamespace
+
+    from app.evaluation import initial_track, tracking_guess
+    from app.geometry import make_pose
+
+    poses = {5: make_pose(np.eye(3), [1.0, 2.0, 3.0]), 7: make_pose(np.eye(3), [3.0, 2.0, 3.0])}
+    sequence = SimpleNamespace(T_world_camera=lambda frame, camera: poses[frame])
+    assert initial_track(sequence, [5, 7], EvaluationOptions(track=True)) is None
+    assert initial_track(sequence, [5, 7], EvaluationOptions(track_from_truth=True)) is None  # needs --track
+    start = initial_track(sequence, [5, 7], EvaluationOptions(track=True, track_from_truth=True))
+    assert np.allclose(start[0], poses[5]) and np.allclose(start[1], poses[5])
+    # The first query's guess is then its true pose exactly (no motion between a frame and itself).
+    guess = tracking_guess(start, poses[5], EvaluationOptions(track=True), np.random.default_rng(0))
+    assert np.allclose(guess.pose, poses[5])
