@@ -66,8 +66,27 @@ from app.batch import register as _register_batch
 _register_batch(app)
 
 
+def cli_command():
+    """The click command of ``app`` with every built-in --help shown as the flag it is: typer's rich help
+    prints a bool option's type ("<bool>") unless its metavar is empty, and its help option has none."""
+    import typer.main
+
+    root = typer.main.get_command(app)
+
+    def blank_help_metavar(command, parent) -> None:
+        context = command.make_context(command.name or "lidar-reloc", [], parent=parent, resilient_parsing=True)
+        option = command.get_help_option(context)
+        if option is not None:
+            option.metavar = ""
+        for child in getattr(command, "commands", {}).values():
+            blank_help_metavar(child, context)
+
+    blank_help_metavar(root, None)
+    return root
+
+
 def main() -> None:
-    app()
+    cli_command()()
 
 
 if __name__ == "__main__":

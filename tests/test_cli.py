@@ -52,3 +52,26 @@ def test_evaluate_flags_still_take_no_value(tmp_path):
     context = click_command.make_context("evaluate", [str(tmp_path), "--no-hec", "--deskew", "--camera", "3"])
     assert context.params["no_hec"] is True and context.params["deskew"] is True
     assert context.params["camera"] == 3 and context.params["no_clustering"] is False
+
+
+def _all_commands(command, path=()):
+    yield path, command
+    for name, child in getattr(command, "commands", {}).items():
+        yield from _all_commands(child, (*path, name))
+
+
+def test_no_help_shows_a_flag_as_taking_a_value(capsys, monkeypatch):
+    """Through the entry point's command (app.cli.cli_command): no --help of any command or group shows
+    "<bool>", typer's built-in --help included."""
+    from app.cli import cli_command
+
+    monkeypatch.setenv("COLUMNS", "220")
+    root = cli_command()
+    paths = [path for path, _ in _all_commands(root)]
+    assert len(paths) >= 10 and ("relocalize",) in paths and ("models", "package-general") in paths
+    for path in paths:
+        with pytest.raises(SystemExit) as done:
+            root.main([*path, "--help"], prog_name="lidar-reloc")
+        assert done.value.code == 0
+        shown = capsys.readouterr().out
+        assert "--help" in shown and "<bool>" not in shown, (path, [l for l in shown.splitlines() if "<bool>" in l])

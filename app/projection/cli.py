@@ -24,10 +24,12 @@ OutOption = Annotated[Path, typer.Option(help="Output directory (created if miss
 IntervalOption = Annotated[float, typer.Option(help="Distance between projection poses along the trajectory (m).")]
 RadiusOption = Annotated[float, typer.Option(help="Map points within this range of a pose are projected (m).")]
 FaceOption = Annotated[int, typer.Option(help="Face size in px (a panorama is 4*face x face).")]
-HecOption = Annotated[bool, typer.Option("--hec/--cube", help="HEC faces, or the plain perspective cube.")]
-EqualizeOption = Annotated[bool, typer.Option(help="Rank-equalize the map's intensities.")]
-ClaheOption = Annotated[bool, typer.Option(help="CLAHE on each panorama.")]
-SoftOption = Annotated[bool, typer.Option(help="Soft z-buffer (depth-band mean) instead of the nearest point.")]
+# Bool options are flags (metavar "": typer's rich help would show "<bool>" as if they took a value).
+HecOption = Annotated[bool, typer.Option("--hec/--cube", help="HEC faces, or the plain perspective cube.", metavar="")]
+EqualizeOption = Annotated[bool, typer.Option(help="Rank-equalize the map's intensities.", metavar="")]
+ClaheOption = Annotated[bool, typer.Option(help="CLAHE on each panorama.", metavar="")]
+SoftOption = Annotated[bool, typer.Option(help="Soft z-buffer (depth-band mean) instead of the nearest point.",
+                                          metavar="")]
 LimitOption = Annotated[int | None, typer.Option(help="Write only the first N panoramas.")]
 
 
@@ -85,7 +87,7 @@ def project_kitti(
     static_min_scans: Annotated[
         int, typer.Option(help="Static-map filter: drop cells seen by fewer scans (0: off).")
     ] = MapBuildConfig().static_min_scans,
-    ring_normalization: Annotated[bool, typer.Option(help="Per-laser intensity normalization.")] = True,
+    ring_normalization: Annotated[bool, typer.Option(help="Per-laser intensity normalization.", metavar="")] = True,
     limit: LimitOption = None,
 ) -> None:
     """Build the map of a KITTI sequence and write its HEC panoramas (PNG) and index arrays (npz)."""

@@ -6,6 +6,7 @@ Skipped where /usr/bin/chromium is absent (`apt-get install -y chromium`, see th
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 from pathlib import Path
@@ -80,6 +81,21 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     drawn = (pixels[..., 3] > 0) & (pixels[..., :3].max(axis=2) < 200)
     assert drawn.sum() > 200, "the trajectory was not drawn"
     trajectory = screenshot(page, tmp_path, "console_map.png")
+
+    # Thumbnails of the panoramas (every one of 15: at most 12 shown, so every 2nd), fetched with the key.
+    page.wait_for_function("document.querySelectorAll('#thumbnails img').length === 8 && "
+                           "[...document.querySelectorAll('#thumbnails img')].every((i) => i.naturalWidth > 0)",
+                           timeout=15000)
+    # The covered area is shaded: pixels tinted blue-grey beyond the trajectory line.
+    tinted = (pixels[..., 2] > pixels[..., 0] + 5) & (pixels[..., 3] > 0)
+    assert tinted.mean() > 0.2, "coverage not shaded"
+    # A dropped image becomes the query (drag and drop onto the drop zone).
+    page.evaluate("""(data) => { const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));
+        const transfer = new DataTransfer(); transfer.items.add(new File([bytes], 'dropped.png', {type: 'image/png'}));
+        document.getElementById('drop-zone').dispatchEvent(new DragEvent('drop', {dataTransfer: transfer})); }""",
+                  base64.b64encode(png).decode())
+    assert page.evaluate("document.getElementById('query-file').files[0].name") == "dropped.png"
+    page.wait_for_function("document.getElementById('query-preview').naturalWidth > 0", timeout=15000)
 
     # Click the first panorama's dot: its image is fetched with the key and shown.
     first = page.evaluate("""() => state.view.toPixel(...state.panoramas.panoramas[0].top_view)""")

@@ -20,7 +20,7 @@ def export_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Output folder (default: the package's app/features/models)")
     ] = None,
-    check: Annotated[bool, typer.Option("--check", help="Only check the existing files against PyTorch")] = False,
+    check: Annotated[bool, typer.Option("--check", help="Only check the existing files against PyTorch", metavar="")] = False,
 ) -> None:
     """Export the backend's ONNX files from the weights in the scm-* wheels and check them against PyTorch."""
     from app.features.export import export_backend
