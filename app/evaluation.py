@@ -457,16 +457,12 @@ def track_summary(records: list[dict]) -> dict:
     """evaluate --track's figures: queries answered in tracking mode (localized: n_tracked; not: n_lost),
     their latency and their RR."""
     tracked = [r for r in records if r.get("mode") == "tracking"]
-    latencies = np.array([r["latency_ms"] for r in tracked])
-    t = np.array([r["t_err_m"] if r["t_err_m"] is not None else np.inf for r in tracked])
-    rot = np.array([r["r_err_deg"] if r["r_err_deg"] is not None else np.inf for r in tracked])
+    metrics = summarize(tracked, retrieval_only=False) if tracked else None  # the same RR and latency figures
     return {
         "n_tracked": sum(1 for r in tracked if r["status"] == "localized"),
         "n_lost": sum(1 for r in tracked if r["status"] != "localized"),
-        "latency_ms": {"p50": float(np.percentile(latencies, 50)) if len(tracked) else None,
-                       "p95": float(np.percentile(latencies, 95)) if len(tracked) else None},
-        "rr": {name: float(np.mean((t < tt) & (rot < rt))) if len(tracked) else None
-               for name, (tt, rt) in RR_THRESHOLDS.items()},
+        "latency_ms": metrics["latency_ms"] if metrics else {"p50": None, "p95": None},
+        "rr": metrics["rr"] if metrics else dict.fromkeys(RR_THRESHOLDS),
     }
 
 

@@ -120,13 +120,11 @@ class MapRegistry:
 
     def _load(self, map_id: str) -> LoadedMap:
         from app.localization.pipeline import Relocalizer
-        from app.storage.mapdb import MapDatabase
 
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
-        disk_bytes = self.verify_files(map_id, map_dir)
+        database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
         try:
-            database = MapDatabase.load(map_dir / DATABASE_DIR, verify=self._verify)
             backend = self._backends.get(
                 str(database.manifest.get("backend", "xfeat")), database.feature_model_dir
             )
@@ -160,12 +158,16 @@ class MapRegistry:
     def verify_now(self, map_id: str) -> None:
         """Every file of the map present with its recorded size and checksum (MapDatabaseError naming the map
         and the file relative to its directory)."""
+        self._open_database(map_id, self._data_dir / "maps" / map_id, verify=True)
+
+    def _open_database(self, map_id: str, map_dir: Path, verify: bool):
+        """(MapDatabase, bytes on disk) after the ingest's file records and the manifest's sizes (and, with
+        verify, checksums) are checked; errors name the map and the file relative to its directory."""
         from app.storage.mapdb import MapDatabase
 
-        map_dir = self._data_dir / "maps" / map_id
-        self.verify_files(map_id, map_dir)
+        disk_bytes = self.verify_files(map_id, map_dir)
         try:
-            MapDatabase.load(map_dir / DATABASE_DIR, verify=True)
+            return MapDatabase.load(map_dir / DATABASE_DIR, verify=verify), disk_bytes
         except MapDatabaseError as exc:
             raise self._relative_error(map_id, map_dir, exc) from exc
 

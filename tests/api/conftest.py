@@ -3,6 +3,7 @@ copied into each module's own data directory so that every module starts from th
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -74,6 +75,13 @@ def seed_map(tmp_path_factory, street_files) -> SeedMap:
         server.stop()
     assert job.state == "succeeded", f"seed ingest failed: {job.message}\n{server.log()}"
     return SeedMap(data_dir, created.map_id, job, info, seen, first, *street_files)
+
+
+def replace_file(path: Path, data: bytes) -> None:
+    """New contents under a new inode (a loaded map's memory-mapped arrays keep the old one)."""
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_bytes(data)
+    os.replace(temporary, path)
 
 
 def copy_data_dir(seed: SeedMap, destination: Path) -> Path:

@@ -4,11 +4,10 @@ file relative to the map), and when the file is restored it is ready and answers
 
 from __future__ import annotations
 
-import os
 import time
 
 import pytest
-from conftest import copy_data_dir
+from conftest import copy_data_dir, replace_file
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 from service_street import QUERY_CAMERA
 
@@ -23,12 +22,6 @@ def wait_for_status(client: LidarRelocClient, map_id: str, status: str, timeout_
             return current
         time.sleep(0.1)
     return client.get_map(map_id).status
-
-
-def replace_file(path, data: bytes) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
 
 
 def test_a_map_damaged_while_loaded_is_reported_and_recovers_when_repaired(seed_map, queries, tmp_path):

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import struct
 import zlib
 
 import httpx
 import numpy as np
 import pytest
-from conftest import copy_data_dir
+from conftest import copy_data_dir, replace_file
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 
 from app.client import LidarRelocClient, ServiceError, encode_png
@@ -327,13 +326,6 @@ def test_missing_preview_png_answers_503_naming_the_map_and_the_file(served, bef
     assert httpx.get(url, headers=headers).status_code == 200
 
 
-def _replace_file(path, data: bytes) -> None:
-    """New contents under a new inode (a loaded map's memory-mapped arrays keep the old one)."""
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_bytes(data)
-    os.replace(temporary, path)
-
-
 def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(served, before, query_png):
     server, seed = served
     path = server.data_dir / "maps" / seed.map_id / "db" / "panoramas" / "poses.npy"
@@ -341,7 +333,7 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
     damaged = bytearray(original)
     damaged[-1] ^= 0xFF  # the same size: only the checksum can tell
     operator = {"Authorization": f"Bearer {OPERATOR_KEY}"}
-    _replace_file(path, bytes(damaged))
+    replace_file(path, bytes(damaged))
     try:
         # A PATCH drops the loaded map: the next request loads it from disk, checksums included.
         patched = httpx.patch(
@@ -355,7 +347,7 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
             data={"camera": json.dumps(CAMERA)},
         )
     finally:
-        _replace_file(path, original)
+        replace_file(path, original)
     _assert_error(response, 503, "map_unavailable", f"map {seed.map_id}: db/panoramas/poses.npy", "checksum")
     message = response.json()["message"]
     assert str(server.data_dir) not in message and "/maps/" not in message, message
