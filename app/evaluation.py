@@ -31,7 +31,6 @@ from app.config import (
     MapBuildConfig,
     MapDatabaseConfig,
     ProjectionConfig,
-    RenderToQueryConfig,
     RetrievalConfig,
     override_config,
     parse_assignments,
@@ -40,6 +39,7 @@ from app.errors import ImageError, LidarRelocError
 from app.geometry import invert_pose, pose_error
 from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
 from app.io.types import PinholeCamera, PointCloud
+from app.localization.pipeline import Relocalizer
 from app.localization.types import PosePrior
 from app.projection.hec import face_focal_px
 from app.retrieval.query import preprocess_query, scale_camera
@@ -53,6 +53,7 @@ RR_THRESHOLDS = {"0.5m_1deg": (0.5, 1.0), "1m_3deg": (1.0, 3.0), "3m_5deg": (3.0
 ERROR_GATE = (3.0, 5.0)  # position-error statistics over the queries inside 3 m / 5 deg
 ODOMETRY_NOISE = (0.01, 0.05)  # multi-frame queries: translation error per metre, rotation error (deg) per metre
 Log = Callable[[str], None]
+RelocalizerFactory = Callable[..., Relocalizer]
 
 
 @dataclass(frozen=True)
@@ -79,10 +80,6 @@ class EvaluationOptions:
     top_k_prime: int = 5
     retrieval_only: bool = False
     cache_dir: Path | None = None
-    map_view: str = (
-        "panorama"  # LocalizationConfig.map_view: the retrieved window, or a render at the estimate
-    )
-    refine: str = "none"  # final step after PnP: none, render, dense, render+dense (app/localization/render_to_query.py)
     # Fine-stage knobs of LocalizationConfig (None: its default).
     stage1_upsample: float | None = None
     max_keypoints: int | None = None
@@ -94,15 +91,6 @@ class EvaluationOptions:
     # XFeat's model: "general" (trained on generated towns; new maps' default), "bundled" / None (the package's
     # XFeat) or a model folder (resolve_model_dir). The other backends have no model folder.
     model_dir: Path | str | None = "general"
-    # With model_dir and refine "render": which model matches the renders, "bundled" (an independent check of
-    # the adapted panorama stage; see RenderToQueryRelocalizer) or "model" (model_dir's).
-    render_model: str = "bundled"
-    # refine "render": RenderToQueryConfig.heading_sweep (None: its default; 0: start a failed panorama stage's
-    # render-to-query at the candidates' voted window headings instead of an all-around NMI sweep).
-    heading_sweep: int | None = None
-    # Polish the accepted pose with render-to-query matched by the bundled model (render_to_query.PolishRefiner;
-    # meant for --model-dir).
-    polish: bool = False
     # Multi-frame queries (app/localization/multiframe.py): each query also uses the images of up to N-1
     # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
     # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
@@ -123,8 +111,6 @@ class EvaluationOptions:
     prior_offset_m: float | None = None
     query_sequence: Path | None = None
 
-
-RENDER_MODELS = ("bundled", "model")
 
 
 def default_cache_dir() -> Path:
@@ -339,9 +325,11 @@ def summarize(records: list[dict], retrieval_only: bool) -> dict:
 
 
 def evaluate_kitti(
-    root: str | Path, options: EvaluationOptions | None = None, log: Log | None = None
+    root: str | Path, options: EvaluationOptions | None = None, log: Log | None = None,
+    make_relocalizer: RelocalizerFactory | None = None,
 ) -> dict:
-    """Run the evaluation; returns the report (metrics, settings, per-query records)."""
+    """Run the evaluation; returns the report (metrics, settings, per-query records). ``make_relocalizer``
+    (db, backend, localization config, retrieval config) replaces the Relocalizer (research/ plugs in there)."""
     from app.io.kitti import KittiSequence, parse_frames
 
     options = options or EvaluationOptions()
@@ -349,9 +337,6 @@ def evaluate_kitti(
 
     model_dir = options.model_dir if options.backend == "xfeat" or options.model_dir != "general" else None
     options = replace(options, model_dir=resolve_model_dir(model_dir))
-    if options.render_model not in RENDER_MODELS:
-        raise LidarRelocError(f"unknown render model {options.render_model!r}, expected one of "
-                              f"{', '.join(RENDER_MODELS)}", source="render_model")
     # A bad --set fails here, before any map is built.
     retrieval_config(MapDatabaseConfig(), options)
     _localization_config(options)
@@ -384,7 +369,7 @@ def evaluate_kitti(
     try:
         db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log, model_key)
         records = _run_queries(queries, db, backend, queries.camera_intrinsics(options.camera), query_frames,
-                               options, db_config, log)
+                               options, db_config, log, make_relocalizer or Relocalizer)
     finally:
         if scratch is not None:
             scratch.cleanup()
@@ -400,7 +385,6 @@ def evaluate_kitti(
         "map_database": {**db_info, "n_panoramas": db.n_panoramas, "n_points": int(db.manifest["n_points"])},
         "retrieval": dataclasses.asdict(retrieval_config(db_config, options)),
         "localization": None if options.retrieval_only else dataclasses.asdict(_localization_config(options)),
-        "render_to_query": dataclasses.asdict(_render_config(options)) if "render" in options.refine else None,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
     }
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
@@ -418,16 +402,9 @@ def _localization_config(options: EvaluationOptions) -> LocalizationConfig:
         stored_map_features=options.stored_map_features,
         two_stage=options.two_stage,
         covisibility_filter=options.covisibility_filter,
-        map_view=options.map_view,
         **knobs,
     )
     return override_config(switched, _overrides(options, "localization"), "localization")
-
-
-def _render_config(options: EvaluationOptions) -> RenderToQueryConfig:
-    if options.heading_sweep is None:
-        return RenderToQueryConfig()
-    return replace(RenderToQueryConfig(), heading_sweep=options.heading_sweep)
 
 
 TRACK_RADIUS_M, TRACK_HEADING_TOLERANCE_DEG = 3.0, 15.0
@@ -466,20 +443,13 @@ def track_summary(records: list[dict]) -> dict:
     }
 
 
-def _run_queries(sequence, db, backend, camera, frames, options, db_config, log) -> list[dict]:
+def _run_queries(sequence, db, backend, camera, frames, options, db_config, log,
+                 make_relocalizer: RelocalizerFactory) -> list[dict]:
     config = retrieval_config(db_config, options)
     retriever = Retriever(db, backend, config)
     relocalizer = None
     if not options.retrieval_only:
-        from app.features import get_backend
-        from app.localization.render_to_query import make_relocalizer
-
-        render_matcher = None
-        if options.model_dir is not None and options.render_model == "bundled":
-            render_matcher = get_backend(options.backend)
-        relocalizer = make_relocalizer(options.refine, db, backend, _localization_config(options), config,
-                                       render_config=_render_config(options), render_matcher=render_matcher,
-                                       polish_matcher=get_backend(options.backend) if options.polish else None)
+        relocalizer = make_relocalizer(db, backend, _localization_config(options), config)
         retriever = relocalizer.retriever
     rng = np.random.default_rng(options.seed)
     odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
@@ -609,15 +579,11 @@ def format_table(report: dict) -> str:
             f"descriptor {o['descriptor']}{' + rerank' if o['rerank'] else ''}"
             f"{' + pca ' + str(o['pca_dim']) if o.get('pca_dim') else ''}, hec {o['hec']}, equalization "
             f"{o['equalization']}, heading vote {o.get('heading_vote')}, clustering {o['clustering']}, two-stage "
-            f"{o['two_stage']}, covisibility filter {o['covisibility_filter']}, map view {o.get('map_view')}, "
-            f"refine {o.get('refine')}"
+            f"{o['two_stage']}, covisibility filter {o['covisibility_filter']}"
             + "".join(f", {name} {o[name]}" for name in ("stage1_upsample", "max_keypoints", "ransac_threshold_deg",
                                                            "min_match_score")
                       if o.get(name) is not None)
-            + (f", model {o['model_dir']} (renders matched with the {o.get('render_model', 'model')} model)"
-               if o.get("model_dir") else "")
-            + (f", heading sweep {o['heading_sweep']}" if o.get("heading_sweep") is not None else "")
-            + (", polished with the bundled model" if o.get("polish") else "")
+            + (f", model {o['model_dir']}" if o.get("model_dir") else "")
             + (", stored map features" if o.get("stored_map_features") else "")
         ),
         "",
@@ -792,10 +758,6 @@ def evaluate_command(
     top_k: _opt(int, help_text="K retrieved candidates.") = 50,
     top_k_prime: _opt(int, help_text="K' candidates kept for the fine stage.") = 5,
     retrieval_only: _opt(bool, "--retrieval-only", help_text="Recall@K only, no fine stage.") = False,
-    map_view: _opt(
-        str, help_text="Fine-stage map image: panorama (window) or render (at the estimate)."
-    ) = "panorama",
-    refine: _opt(str, help_text="Final step after PnP: none, render, dense, render+dense.") = "none",
     stage1_upsample: _opt(
         float | None, help_text="Stage-1 matching at the working resolution times this (default: aliked 2, others 1)."
     ) = None,
@@ -813,21 +775,9 @@ def evaluate_command(
         str, help_text="XFeat's model: general (trained on generated towns, the default of new maps), bundled "
                        "(the package's XFeat), or a model folder (e.g. from train-features)."
     ) = "general",
-    render_model: _opt(
-        str, help_text="With --model-dir and --refine render: the model that matches the renders, bundled or "
-                       "model (--model-dir's)."
-    ) = "bundled",
-    heading_sweep: _opt(
-        int | None, help_text="--refine render: headings of the NMI sweep for starts when the panorama stage fails "
-                              "(default 24; 0: the candidates' voted window headings)."
-    ) = None,
     stored_map_features: _opt(
         bool, "--stored-map-features", help_text="Stage 1 against the map database's stored per-face features "
                                                  "(no feature extraction on the windows per query)."
-    ) = False,
-    polish: _opt(
-        bool, "--polish", help_text="Polish the pose with render-to-query matched by the bundled model (kept only "
-                                    "when it converges within 2 m / 3 deg of the pose)."
     ) = False,
     frames_per_query: _opt(
         int, help_text="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses "
@@ -871,16 +821,11 @@ def evaluate_command(
         top_k=top_k,
         top_k_prime=top_k_prime,
         retrieval_only=retrieval_only,
-        map_view=map_view,
-        refine=refine,
         stage1_upsample=stage1_upsample,
         max_keypoints=max_keypoints,
         ransac_threshold_deg=ransac_threshold_deg,
         min_match_score=min_match_score,
         model_dir=model_dir,
-        render_model=render_model,
-        heading_sweep=heading_sweep,
-        polish=polish,
         stored_map_features=stored_map_features,
         frames_per_query=frames_per_query,
         track=track or track_without_odometry or track_from_truth,

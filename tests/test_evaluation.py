@@ -126,15 +126,6 @@ def test_kitti_retrieval_only_smoke(tmp_path):
     assert again["recall_at_k"] == report["recall_at_k"]
 
 
-def test_an_unknown_render_model_is_refused_before_any_work(tmp_path):
-    from app.errors import LidarRelocError
-
-    options = EvaluationOptions(render_model="adapted-ish", cache_dir=tmp_path)
-    with pytest.raises(LidarRelocError, match="render model"):
-        evaluate_kitti(tmp_path / "no-such-sequence", options, log=lambda line: None)
-    assert not any(tmp_path.iterdir())
-
-
 def test_odometry_noise_is_one_percent_and_half_a_degree_per_ten_metres():
     from scipy.spatial.transform import Rotation
 

@@ -28,6 +28,8 @@ def resolve_model_dir(model: str | Path | None) -> Path | None:
         return GENERAL_MODEL_DIR
     return Path(model)
 
+# The process's one backend cache (the service's maps and ingest worker share it too), keyed by
+# (name, threads, adaptive matching, resolved model folder); built under the lock, so once per key.
 _cache: dict[tuple[str, int, bool, str | None], FeatureBackend] = {}
 _lock = threading.Lock()
 
@@ -75,10 +77,5 @@ def _build(name: str, threads: int, adaptive: bool, model_dir: str | None = None
     return OpenCVBackend(name)
 
 
-def backend_from_config(config) -> FeatureBackend:
-    """get_backend for an app.config.FeatureConfig."""
-    return get_backend(config.backend, config.threads, adaptive_matching=config.adaptive_matching)
-
-
-__all__ = ["BACKEND_NAMES", "GENERAL_MODEL_DIR", "MODEL_NAMES", "FeatureBackend", "Features", "ImageSize", "backend_from_config", "get_backend",
+__all__ = ["BACKEND_NAMES", "GENERAL_MODEL_DIR", "MODEL_NAMES", "FeatureBackend", "Features", "ImageSize", "get_backend",
            "resolve_model_dir"]

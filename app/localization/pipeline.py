@@ -1,4 +1,4 @@
-"""The relocalization pipeline: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> refiner).
+"""The relocalization pipeline: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> a refiner plug-in).
 
 :func:`fine_localize` is the fine stage on its own (candidates in, result out) so that it can be run and
 tested without retrieval; :class:`Relocalizer` ties it to query preprocessing and retrieval over one map
@@ -24,7 +24,7 @@ import numpy as np
 from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
 from app.features.base import FeatureBackend, Features
-from app.geometry import headings_about_up_deg, map_up_direction, pose_error, rigid_pose_problem
+from app.geometry import headings_about_up_deg, map_up_direction, rigid_pose_problem
 from app.io.types import PinholeCamera
 from app.localization.gate import GateModel, load_gate
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
@@ -34,7 +34,6 @@ from app.localization.types import Candidate, PosePrior, Reason, RelocalizationR
 from app.localization.views import (
     MapView,
     PanoramaWindowView,
-    PerspectiveRenderView,
     Refiner,
     ViewImage,
     view_consistency,
@@ -42,9 +41,6 @@ from app.localization.views import (
 from app.retrieval.retriever import covered_elevation_band, query_elevations_deg
 from app.retrieval.selection import windows_in_prior
 from app.retrieval.windows import camera_elevation_band_deg
-
-MAP_VIEWS = ("panorama", "render")
-CONVERGED_M, CONVERGED_DEG = 0.01, 0.05  # render rounds stop when the pose moves less than this
 
 
 class MapPoints(Protocol):
@@ -256,8 +252,8 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
            gate: GateModel | None = None) -> tuple[RelocalizationResult, PnPResult | None]:
     """PnP over the gathered correspondences and the localized / not-localized decision (pnp_failed also
     when the pose is inconsistent with every contributing view's viewpoint). PnP runs from 4
-    correspondences on, so that a view that can render gets a start pose for the next round even when
-    there are fewer than min_inliers (the result is then too_few_matches)."""
+    correspondences on, so that a plug-in that renders (research/render_view.py) gets a start pose even
+    when there are fewer than min_inliers (the result is then too_few_matches)."""
     n = len(correspondences)
     if n < MIN_CORRESPONDENCES:
         return _not_localized(Reason.too_few_matches, candidates, n), None
@@ -306,11 +302,8 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
 
     query: full-resolution and working gray images of the query (coordinates of ``camera``, the input
     camera with its distortion); view: what each candidate is matched against; points: map points and
-    covisibility. Aggregates every candidate's correspondences into one PnP, then, when the view can
-    render at a pose, repeats at the latest PnP pose for ``config.render_rounds`` rounds in total (also
-    from a pose below the thresholds, as a better place to render from; stopping once a passing pose moves
-    < 1 cm / 0.05 deg, or when a round fails after one passed: the last passing pose stands). Then the
-    optional refiner. ``timings`` (ms) and ``trace`` are filled in when given."""
+    covisibility. Aggregates every candidate's correspondences into one PnP, then runs the optional
+    refiner. ``timings`` (ms) and ``trace`` are filled in when given."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
@@ -337,27 +330,6 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         timings["rivals"] = _elapsed_ms(tic)
         if rivalry.ambiguous(config):
             return _not_localized(Reason.ambiguous, candidates, result.n_correspondences, pnp)
-    for _ in range(1, config.render_rounds):
-        if pnp is None or not pnp.success:
-            break
-        tic = time.perf_counter()
-        image = view.at_pose(pnp.T_map_camera)
-        timings["views"] = timings.get("views", 0.0) + _elapsed_ms(tic)
-        if image is None:
-            break
-        traces = [correspondences_from_view(matcher, query, image, points, config, timings)]
-        trace.rounds.append(traces)
-        refined, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
-                              _viewpoints(traces), gate)
-        if not refined.localized:
-            if result.localized:
-                break  # keep the last pose that passed the thresholds
-            result = refined
-            continue
-        moved = pose_error(refined.T_map_camera, result.T_map_camera) if result.localized else (np.inf, np.inf)
-        result = refined
-        if moved[0] < CONVERGED_M and moved[1] < CONVERGED_DEG:
-            break
     if refiner is not None and result.localized:
         tic = time.perf_counter()
         refined_pose = refiner.refine(result.T_map_camera, query.full, camera, view)
@@ -395,9 +367,6 @@ class Relocalizer:
         if self.config.stage1_upsample is None:
             upsample = STAGE1_UPSAMPLE_BY_BACKEND.get(getattr(self.matcher, "name", ""), 1.0)
             self.config = replace(self.config, stage1_upsample=upsample)
-        if self.config.map_view not in MAP_VIEWS:
-            raise LidarRelocError(f"unknown map view {self.config.map_view!r}, expected one of {MAP_VIEWS}",
-                                  source="LocalizationConfig.map_view")
         self.retriever = Retriever(db, backend, retrieval_config)
         self.refiner = refiner
         self.gate = load_gate(getattr(self.matcher, "model_dir", None))  # the matcher's calibrated gate, if any
@@ -405,9 +374,6 @@ class Relocalizer:
 
     def _view(self, query, window_columns) -> MapView:
         upsample = self.config.stage1_upsample
-        if self.config.map_view == "render":
-            return PerspectiveRenderView(self.db.projector(), query.camera, query.scale * upsample,
-                                         self.db.panorama_poses, window_columns, self.db.face_px, self.db.hec)
         band = None
         if self.config.window_elevation_margin_deg is not None:
             low, high = camera_elevation_band_deg(query.camera_scaled)

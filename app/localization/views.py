@@ -1,21 +1,14 @@
 """What a query is matched against: pluggable map views.
 
-A map view turns a retrieved candidate (or, for views that can render, a pose estimate) into a gray image
-of the map plus its per-pixel map-point index. Two views exist:
-
-- :class:`PanoramaWindowView` (the method's default): the columns of the candidate's HEC panorama that the
-  retriever's best sliding window covers, wrapping around the panorama's right edge.
-- :class:`PerspectiveRenderView` (render-to-query): a pinhole render of the map with the query's
-  intrinsics, at the candidate's pose looking along its window's centre (camera level), then at each new
-  PnP estimate. The render has the query's geometry, so no panorama warp separates the two images.
-
-A refiner (:class:`Refiner`) is an optional last step after PnP (e.g. dense NMI alignment); none by default.
+A map view turns a retrieved candidate into a gray image of the map plus its per-pixel map-point index;
+:class:`PanoramaWindowView` (the method's) shows the columns of the candidate's HEC panorama that its window
+covers. A refiner (:class:`Refiner`) is an optional plug-in after PnP (research/ has render and NMI ones).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import lru_cache, partial
 from typing import Protocol
 
@@ -52,15 +45,11 @@ class ViewImage:
 
 
 class MapView(Protocol):
-    """for_candidate: the map image for a retrieved candidate (None: nothing to match against).
-    at_pose: the map image seen from a pose estimate, or None when the view cannot render (then the
-    pipeline stops after one PnP)."""
+    """for_candidate: the map image for a retrieved candidate (None: nothing to match against)."""
 
     name: str
 
     def for_candidate(self, candidate: Candidate) -> ViewImage | None: ...
-
-    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None: ...
 
 
 class Refiner(Protocol):
@@ -221,41 +210,3 @@ def view_consistency(T_map_camera: np.ndarray, viewpoint: np.ndarray) -> tuple[f
                                                  -1.0, 1.0))))
     tilt = float(np.degrees(np.arccos(np.clip(-T_map_camera[:3, 1] @ up, -1.0, 1.0))))
     return distance, heading, tilt
-
-
-class PerspectiveRenderView:
-    """Renders the map with the query camera (full resolution; working_scale brings it to the query's
-    working resolution). A candidate is rendered from its panorama's origin looking along its window."""
-
-    name = "render"
-
-    def __init__(self, renderer: Renderer, camera: PinholeCamera, working_scale: float,
-                 panorama_poses: np.ndarray, window_columns: Callable[[int], tuple[int, int]],
-                 face_px: int, hec: bool = True) -> None:
-        self.renderer = renderer
-        self.camera = camera
-        self.working_scale = working_scale
-        self.panorama_poses = panorama_poses
-        self.window_columns = window_columns
-        self.face_px = face_px
-        self.hec = hec
-
-    def candidate_pose(self, candidate: Candidate) -> np.ndarray:
-        """A level camera at the candidate's panorama, facing its voted heading when it has one, else its
-        window's centre."""
-        if candidate.heading_deg is not None:
-            heading = np.radians(candidate.heading_deg)
-            direction = np.array([np.cos(heading), np.sin(heading), 0.0])
-            return level_camera_pose(self.panorama_poses[candidate.panorama_id], direction)
-        x0, width = self.window_columns(candidate.window)
-        return window_viewpoint(self.panorama_poses[candidate.panorama_id], x0, width, self.face_px, self.hec)
-
-    def for_candidate(self, candidate: Candidate) -> ViewImage:
-        view = self.at_pose(self.candidate_pose(candidate))
-        return replace(view, label=f"render at panorama {candidate.panorama_id} window {candidate.window}")
-
-    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage:
-        render = self.renderer.render_perspective(T_map_camera, self.camera)
-        return ViewImage(render.image, render.point_index, self.working_scale,
-                         project=partial(project_to_camera, T_map_camera, self.camera), label="render at estimate",
-                         viewpoint=np.asarray(T_map_camera, np.float64))

@@ -174,7 +174,7 @@ def localization_config_from_params(params: dict) -> LocalizationConfig:
 # every later relocalization of the map fail (cluster_min_samples 0: DBSCAN raises; crop_max_side_px below
 # the backends' 32 px: every crop is refused as too small) or silently change nothing (confidence 5).
 # Upper bounds only where a value costs memory or time per query (disc radii grow the lifting arrays
-# quadratically, stage1_upsample the stage-1 images, render_rounds the renders).
+# quadratically, stage1_upsample the stage-1 images).
 _LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] = {
     "max_keypoints": (1, None, True, True),
     "stage1_upsample": (0, 4, False, True),
@@ -182,7 +182,6 @@ _LOCALIZATION_RANGES: dict[str, tuple[float | None, float | None, bool, bool]] =
     "min_match_score": (0, 1, True, True),
     "query_elevation_margin_deg": (0, 90, True, True),
     "window_elevation_margin_deg": (0, 90, True, True),
-    "render_rounds": (1, 10, True, True),
     "cluster_eps_px": (0, None, False, True),
     "cluster_min_samples": (1, None, True, True),
     "min_cluster_matches": (0, None, True, True),
@@ -223,13 +222,11 @@ def _range_text(low: float | None, high: float | None, low_in: bool, high_in: bo
 
 def _check_localization(config: LocalizationConfig) -> None:
     """Ranges and choices of the fine-stage settings (MapParamsError naming the field): every float finite,
-    the bounds of _LOCALIZATION_RANGES, solver one of app.localization.pnp.SOLVERS, map_view one of
-    app.localization.pipeline.MAP_VIEWS."""
+    the bounds of _LOCALIZATION_RANGES, solver one of app.localization.pnp.SOLVERS, gate one of GATE_MODES."""
     from app.localization.gate import GATE_MODES
-    from app.localization.pipeline import MAP_VIEWS
     from app.localization.pnp import SOLVERS
 
-    choices = {"solver": SOLVERS, "map_view": MAP_VIEWS, "gate": GATE_MODES}
+    choices = {"solver": SOLVERS, "gate": GATE_MODES}
     for field in dataclasses.fields(config):
         name, value = field.name, getattr(config, field.name)
         where = f"params.localization.{name}"
@@ -580,7 +577,7 @@ class IngestWorker:
         import cv2
 
         from app.features.adapt.pairs import CameraView
-        from app.features.invariant import camera_to_gray
+        from app.features.camera_input import camera_to_gray
         from app.features.learned import XFeatBackend
         from app.storage.mapdb import MapDatabase, publish_directory, refeature_map_database
 

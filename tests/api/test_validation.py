@@ -361,7 +361,7 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
         ({"max_keypoints": -1}, ["localization.max_keypoints", ">= 1"]),
         ({"crop_max_keypoints": 0}, ["localization.crop_max_keypoints"]),
         ({"solver": "bogus"}, ["localization.solver", "'bogus'", "poselib"]),
-        ({"map_view": "sketch"}, ["localization.map_view", "panorama", "render"]),
+        ({"gate": "sketch"}, ["localization.gate", "auto", "thresholds"]),
         ({"crop_max_side_px": 0}, ["localization.crop_max_side_px", ">= 32"]),
         ({"ransac_confidence": 5}, ["localization.ransac_confidence", "[0, 1]"]),
         ({"min_match_score": float("nan")}, ["localization.min_match_score", "finite"]),
@@ -394,7 +394,7 @@ def test_patch_with_an_empty_body_restores_the_defaults(served, before):
         "min_covisibility": 0,
         "min_match_score": 0.0,
         "ransac_confidence": 1.0,
-        "map_view": "panorama",
+        "gate": "thresholds",
         "solver": "opencv_magsac",
         "max_tilt_deg": None,
     }

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from app.config import MapBuildConfig, ProjectionConfig
 from app.errors import ModelError
 from app.features import get_backend
-from app.features.invariant import camera_to_gray
+from app.features.camera_input import camera_to_gray
 from app.geometry import invert_pose, transform_points
 from app.io.kitti import KittiSequence
 from app.projection.panorama import MapProjector

@@ -36,7 +36,7 @@ from bench_crossmodal import correct_mask
 from app.config import MapBuildConfig, ProjectionConfig
 from app.evaluation import ERROR_GATE, EvaluationOptions, default_cache_dir, evaluate_kitti
 from app.features import get_backend, resolve_model_dir
-from app.features.invariant import camera_to_gray
+from app.features.camera_input import camera_to_gray
 from app.io.kitti import KittiSequence
 from app.projection.panorama import MapProjector
 

@@ -2,7 +2,7 @@
 
 A textured street is projected into a HEC panorama with MapProjector; the query is a perspective render of
 the same map at a known pose (the method's assumption holding exactly). fine_localize must recover that
-pose through the panorama window (also across the panorama's wrap-around) and through render-to-query.
+pose through the panorama window (also across the panorama's wrap-around).
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from app.localization.pipeline import FineTrace, consistent_with_views, fine_loc
 from app.localization.types import Candidate, Reason
 from app.localization.views import (
     PanoramaWindowView,
-    PerspectiveRenderView,
     features_in_window,
     level_camera_pose,
     view_consistency,
@@ -111,20 +110,6 @@ def test_panorama_window_recovers_the_render_pose(street, heading):
     assert result.inliers >= 100 and result.inlier_ratio > 0.5
     assert result.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(result.covariance) > 0)
     assert {"views", "matching", "lifting", "pnp"} <= set(timings)
-
-
-def test_render_to_query_rounds_recover_the_pose(street):
-    T_true, query, geometry, candidate = query_at(street, [1.5, -0.8, 1.6], (1.0, -0.15, 0.0))
-    view = PerspectiveRenderView(street.projector, CAMERA, query.scale, street.panorama_pose[None],
-                                 geometry.columns, FACE_PX)
-    trace = FineTrace()
-    result = run(street, query, view, [candidate], LocalizationConfig(map_view="render", render_rounds=3), trace)
-    assert result.localized, result.reason
-    dt, dr = pose_error(result.T_map_camera, T_true)
-    assert dt < 0.1 and dr < 0.5, (dt, dr)
-    # The first render is from the panorama's origin (1.8 m away); later rounds render at the estimate.
-    assert len(trace.rounds) >= 2 and len(trace.pnp) == len(trace.rounds)
-    assert trace.rounds[1][0].view.label == "render at estimate"
 
 
 def test_covisibility_filter_drops_points_seen_from_few_panoramas(street):

@@ -61,15 +61,6 @@ def test_render_of_the_map_is_relocalized_within_10cm_half_degree(street_db, rel
     assert result.timings_ms["total"] >= result.timings_ms["matching"]
 
 
-def test_render_to_query_view_through_the_database(street_db):
-    image, T_true = render_query(street_db, *QUERIES[0])
-    config = LocalizationConfig(map_view="render", render_rounds=2)
-    result = Relocalizer(street_db, OpenCVBackend("sift"), config).relocalize(image, CAMERA)
-    assert result.localized, result.reason
-    dt, dr = pose_error(result.T_map_camera, T_true)
-    assert dt < 0.1 and dr < 0.5, (dt, dr)
-
-
 def test_upsampled_stage_one_keeps_the_coordinates_right(street_db):
     """Stage 1 at twice the working resolution (query and window alike): other keypoints, same frames, so
     the pose is as good; a wrong coordinate mapping would show up as a failure or a large error."""

@@ -146,15 +146,15 @@ def test_bad_params_name_the_key(params, words):
         ({"max_keypoints": -1}, "params.localization.max_keypoints: must be >= 1"),
         ({"solver": "bogus"}, "params.localization.solver: 'bogus' is not one of"),
         (
-            {"map_view": "sketch"},
-            "params.localization.map_view: 'sketch' is not one of ['panorama', 'render']",
+            {"gate": "sketch"},
+            "params.localization.gate: 'sketch' is not one of ['auto', 'thresholds']",
         ),
         ({"crop_max_side_px": 0}, "params.localization.crop_max_side_px: must be >= 32"),
         ({"ransac_confidence": 5}, "params.localization.ransac_confidence: must lie in [0, 1], got 5"),
         ({"min_match_score": float("nan")}, "params.localization.min_match_score: must be a finite number"),
         ({"prior_margin_m": float("-inf")}, "params.localization.prior_margin_m: must be a finite number"),
         ({"subpixel_band_rel": 2.0}, "params.localization.subpixel_band_rel: must lie in [0, 1]"),
-        ({"render_rounds": 0}, "params.localization.render_rounds: must lie in [1, 10]"),
+        ({"tracking_views": 0}, "params.localization.tracking_views: must lie in [1, 20]"),
     ],
 )
 def test_bad_localization_settings_name_the_field(localization, words):
@@ -179,10 +179,10 @@ def test_localization_settings_at_their_edges_are_accepted():
         "max_view_distance_m": None,
         "prior_margin_m": None,
         "solver": "opencv_accurate",
-        "map_view": "render",
+        "gate": "thresholds",
     }
     config = localization_config_from_params({"localization": edges})
-    assert (config.min_inliers, config.solver, config.map_view) == (0, "opencv_accurate", "render")
+    assert (config.min_inliers, config.solver, config.gate) == (0, "opencv_accurate", "thresholds")
     assert localization_config_from_params({}) == LocalizationConfig()
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from app.config import ProjectionConfig, SyntheticTownConfig
 from app.features.adapt.pairs import CameraView
-from app.features.invariant import camera_to_gray
+from app.features.camera_input import camera_to_gray
 from app.io.mapbuild import normalize_ring_intensity
 from app.io.types import PointCloud
 

@@ -37,12 +37,12 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from app.config import DenseRefineConfig
 from app.errors import CameraError, ImageError
-from app.features.invariant import camera_to_gray
 from app.geometry import invert_pose, make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.retrieval.query import scale_camera
+from research.config import DenseRefineConfig
+from research.invariant import camera_to_gray
 
 GROUND_MIN_POINTS = 50
 _SEARCH_DOFS = {True: (0, 1, 5), False: (0, 1, 2, 3, 4, 5)}  # (tx, ty, tz, roll, pitch, yaw) in the ground frame

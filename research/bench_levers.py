@@ -1,6 +1,6 @@
 """The cross-modal levers, one at a time, on kitti-odom04: precision at the true pose and RR after PnP.
 
-    python3 tests/benchmarks/bench_levers.py [--frames 1:51:2] [--levers baseline,ws07,...] [--backend xfeat]
+    python3 research/bench_levers.py [--frames 1:51:2] [--levers baseline,ws07,...] [--backend xfeat]
         [--model-dir DIR]
 
 Map: the even scans 0..50 (MapBuildConfig defaults: per-ring normalization, static filter, 5 cm voxels),
@@ -36,29 +36,24 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.config import (
-    CameraInputConfig,
-    DenseRefineConfig,
-    LocalizationConfig,
-    MapBuildConfig,
-    RenderToQueryConfig,
-)
+from app.config import LocalizationConfig, MapBuildConfig
 from app.features import get_backend
-from app.features.invariant import camera_to_gray
 from app.geometry import make_pose, pose_error
 from app.io.kitti import KittiSequence, parse_frames
-from app.localization.dense import DenseNMIRefiner
 from app.localization.lifting import lift_to_3d
 from app.localization.matching import MatchImage, two_stage_match
 from app.localization.pipeline import FineTrace
 from app.localization.pnp import project_points
-from app.localization.render_to_query import QueryRenderView, converged, render_to_query
 from app.localization.types import Reason, Status
 from app.projection.hec import face_focal_px
 from app.projection.panorama import MapProjector
+from research.config import DenseRefineConfig, InvariantInputConfig, RenderToQueryConfig
+from research.dense import DenseNMIRefiner
+from research.invariant import camera_to_gray
+from research.render_to_query import QueryRenderView, converged, render_to_query
 
 DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
 CORRECT_PX = 4.0
@@ -173,7 +168,7 @@ def run(frames: list[int], lever_names: list[str], backend_name: str, model_dir:
         records = []
         for i in frames:
             truth = sequence.T_world_camera(i, 2)
-            gray = camera_to_gray(images[i], CameraInputConfig(mode=lever.camera_input))
+            gray = camera_to_gray(images[i], InvariantInputConfig(mode=lever.camera_input))
             key = (i, lever.camera_input, lever.working_scale, lever.render_scale, lever.max_keypoints,
                    lever.two_stage)
             if key not in precision_cache:

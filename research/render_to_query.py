@@ -1,8 +1,8 @@
 """Render-to-query from a given start pose: render the map with the query's intrinsics, match, PnP, re-render
 at the new estimate, until the pose stops moving.
 
-The pipeline (app.localization.pipeline.fine_localize with ``map_view="render"``) starts the iteration at a
-retrieved candidate's panorama; :func:`render_to_query` starts it at any pose — a pose prior that carries an
+research.render_view.localize_in_rounds starts the iteration at a retrieved candidate's panorama;
+:func:`render_to_query` starts it at any pose — a pose prior that carries an
 orientation (odometry, the previous fix), or, in benchmarks and tests, a perturbed ground truth — and reuses
 the same fine stage (two-stage matching, lifting, covisibility filter, PnP, localized/not-localized rules),
 so what is measured here is what the pipeline runs.
@@ -20,17 +20,19 @@ from dataclasses import replace
 
 import numpy as np
 
-from app.config import DenseRefineConfig, LocalizationConfig, RenderToQueryConfig
+from app.config import LocalizationConfig
 from app.errors import LidarRelocError
 from app.features.base import FeatureBackend
 from app.geometry import pose_error
 from app.io.types import PinholeCamera
-from app.localization.dense import DenseNMIRefiner
 from app.localization.matching import MatchImage
-from app.localization.pipeline import FineTrace, MapPoints, Relocalizer, fine_localize
+from app.localization.pipeline import FineTrace, MapPoints, Relocalizer
 from app.localization.types import Candidate, Reason, RelocalizationResult, Status
-from app.localization.views import PerspectiveRenderView, Refiner, Renderer, ViewImage, level_camera_pose
+from app.localization.views import Refiner, ViewImage, level_camera_pose
 from app.retrieval.query import preprocess_query, scale_camera
+from research.config import DenseRefineConfig, RenderToQueryConfig
+from research.dense import DenseNMIRefiner
+from research.render_view import PerspectiveRenderView, Renderer, localize_in_rounds
 
 
 class QueryRenderView:
@@ -71,17 +73,18 @@ def render_to_query(query: MatchImage, camera: PinholeCamera, T_start: np.ndarra
                     trace: FineTrace | None = None) -> RelocalizationResult:
     """Localize ``query`` by iterating render -> match -> PnP from ``T_start`` for at most ``rounds`` rounds.
 
-    The loop (inside fine_localize) stops early when the pose moves < 1 cm / 0.05 deg, and keeps the last
+    The loop (localize_in_rounds) stops early when the pose moves < 1 cm / 0.05 deg, and keeps the last
     pose that passed the localized thresholds when a later round fails. ``trace`` records each round's
     matches and PnP results (round 0 is the render at ``T_start``).
     """
-    config = replace(config or LocalizationConfig(), render_rounds=max(1, int(rounds)))
+    config = config or LocalizationConfig()
     if query.features is None:  # extracted once, matched against every round's render
         query = MatchImage(query.full, query.working, matcher.extract(query.working, config.max_keypoints))
     working_scale = float(query.scale_xy.mean())
     view = QueryRenderView(renderer, camera, working_scale, T_start, render_scale)
     start = Candidate(panorama_id=-1, score=1.0, position=np.asarray(T_start, np.float64)[:3, 3].copy())
-    return fine_localize(query, camera, [start], view, points, matcher, config, refiner, timings, trace)
+    return localize_in_rounds(query, camera, [start], view, points, matcher, config, max(1, int(rounds)), refiner,
+                              timings, trace)
 
 
 class RenderToQueryRefiner:

@@ -12,12 +12,12 @@ import pytest
 from pose_scenes import street_cloud
 from scipy.spatial.transform import Rotation
 
-from app.config import DenseRefineConfig
 from app.errors import CameraError
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
-from app.localization.dense import DenseNMIRefiner, fit_ground_plane, ground_frame, image_nmi, perturbed_pose
 from app.projection.panorama import MapProjector
+from research.config import DenseRefineConfig
+from research.dense import DenseNMIRefiner, fit_ground_plane, ground_frame, image_nmi, perturbed_pose
 
 CAMERA = PinholeCamera(width=320, height=100, fx=160.0, fy=160.0, cx=159.5, cy=49.5)
 R_MAP_CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # level, looking along +x

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.config import CameraInputConfig
 from app.errors import ImageError
-from app.features.invariant import alpha_from_peaks, camera_to_gray, illumination_invariant
+from research.config import InvariantInputConfig
+from research.invariant import alpha_from_peaks, camera_to_gray, illumination_invariant
 
 PEAKS_NM = {"b": 470.0, "g": 540.0, "r": 620.0}
 C2_NM_K = 1.4388e7  # second radiation constant in nm K
@@ -85,7 +85,7 @@ def test_a_wrong_alpha_leaves_the_shadow_in(patch):
 
 def test_camera_to_gray_modes_shadow_contrast(patch):
     def edge_contrast(mode: str) -> float:
-        out = camera_to_gray(patch, CameraInputConfig(mode=mode))
+        out = camera_to_gray(patch, InvariantInputConfig(mode=mode))
         assert out.dtype == np.uint8 and out.shape == patch.shape[:2]
         q = _quadrant_means(out.astype(np.float64))
         return float(np.abs(q[0] - q[1]).max() / max(np.abs(q[:, 0] - q[:, 1]).min(), 1.0))
@@ -98,13 +98,13 @@ def test_camera_to_gray_modes_shadow_contrast(patch):
 
 
 def test_gray_modes_accept_gray_and_invariant_modes_refuse_it(patch):
-    gray = camera_to_gray(patch, CameraInputConfig(mode="gray"))
-    assert np.array_equal(camera_to_gray(gray, CameraInputConfig(mode="gray")), gray)
+    gray = camera_to_gray(patch, InvariantInputConfig(mode="gray"))
+    assert np.array_equal(camera_to_gray(gray, InvariantInputConfig(mode="gray")), gray)
     with pytest.raises(ImageError, match="colour"):
-        camera_to_gray(gray, CameraInputConfig(mode="invariant"))
+        camera_to_gray(gray, InvariantInputConfig(mode="invariant"))
     with pytest.raises(ImageError, match="8-bit"):
         illumination_invariant(patch.astype(np.float32))
     with pytest.raises(ImageError, match="unknown camera input mode"):
-        camera_to_gray(patch, CameraInputConfig(mode="sepia"))
+        camera_to_gray(patch, InvariantInputConfig(mode="sepia"))
     with pytest.raises(ImageError, match="blue < green < red"):
         alpha_from_peaks(620.0, 540.0, 470.0)

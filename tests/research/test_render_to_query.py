@@ -10,14 +10,16 @@ import pytest
 from pose_scenes import street_cloud
 from scipy.spatial.transform import Rotation
 
-from app.config import LocalizationConfig, RenderToQueryConfig
+from app.config import LocalizationConfig
 from app.errors import LidarRelocError
 from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace
-from app.localization.render_to_query import (
+from app.projection.panorama import MapProjector
+from research.config import RenderToQueryConfig
+from research.render_to_query import (
     ChainedRefiner,
     PolishRefiner,
     QueryRenderView,
@@ -27,7 +29,6 @@ from app.localization.render_to_query import (
     make_relocalizer,
     render_to_query,
 )
-from app.projection.panorama import MapProjector
 
 CAMERA = PinholeCamera(width=640, height=240, fx=320.0, fy=320.0, cx=319.5, cy=119.5)
 R_MAP_CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # level, looking along +x

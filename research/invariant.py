@@ -16,7 +16,7 @@ The price, seen on kitti-odom04: achromatic materials (rho equal in every channe
 asphalt) all map to the same constant, so the invariant erases the contrast of lane markings, the render's
 strongest structure. ``mode="blend"`` therefore mixes the (percentile-stretched) invariant with the
 grayscale image; ``mode="invariant_clahe"`` adds CLAHE on top. Measured against grayscale + CLAHE in
-tests/benchmarks/bench_levers.py.
+research/bench_levers.py.
 """
 
 from __future__ import annotations
@@ -26,8 +26,11 @@ import numpy as np
 
 from app.config import CameraInputConfig
 from app.errors import ImageError
+from app.features import camera_input
+from app.features.camera_input import apply_camera_clahe, check_bgr
+from research.config import InvariantInputConfig
 
-CAMERA_INPUT_MODES = ("gray", "gray_clahe", "invariant", "invariant_clahe", "blend")
+CAMERA_INPUT_MODES = (*camera_input.CAMERA_INPUT_MODES, "invariant", "invariant_clahe", "blend")
 
 
 def alpha_from_peaks(blue_nm: float, green_nm: float, red_nm: float) -> float:
@@ -41,25 +44,13 @@ def alpha_from_peaks(blue_nm: float, green_nm: float, red_nm: float) -> float:
     return float((1.0 / green_nm - 1.0 / red_nm) / (1.0 / blue_nm - 1.0 / red_nm))
 
 
-def _check_bgr(image: np.ndarray, source: str) -> np.ndarray:
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise ImageError(f"expected an 8-bit image, got dtype {image.dtype}", source=source)
-    if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ImageError(f"the illumination-invariant transform needs a colour (H, W, 3) BGR image, got shape "
-                         f"{image.shape}", source=source)
-    if image.shape[0] < 2 or image.shape[1] < 2:
-        raise ImageError(f"image of {image.shape[1]}x{image.shape[0]} px is too small", source=source)
-    return image[:, :, :3]
-
-
 def illumination_invariant(image_bgr: np.ndarray, alpha: float = 0.48, *, source: str = "image") -> np.ndarray:
     """Raw invariant 0.5 + log G - alpha log B - (1 - alpha) log R of an 8-bit BGR image, float32 (H, W).
 
     Channels are taken as (value + 0.5) / 256 so that log never sees 0. Not stretched: values are roughly
     in [-1, 2] and only differences matter.
     """
-    image = _check_bgr(image_bgr, source)
+    image = check_bgr(image_bgr, source)
     if not 0.0 <= alpha <= 1.0:
         raise ImageError(f"alpha must lie in [0, 1], got {alpha}", source=source)
     logs = np.log((image.astype(np.float32) + 0.5) * np.float32(1.0 / 256.0))
@@ -81,15 +72,8 @@ def stretch_to_u8(values: np.ndarray, low_percentile: float = 1.0, high_percenti
     return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
 
 
-def _clahe(image_u8: np.ndarray, config: CameraInputConfig) -> np.ndarray:
-    # Same tiling rule as the map side (app.projection.intensity.apply_clahe): square-ish tiles.
-    height, width = image_u8.shape
-    rows = max(1, int(config.clahe_tiles))
-    cols = max(1, round(rows * width / max(height, 1)))
-    return cv2.createCLAHE(clipLimit=float(config.clahe_clip), tileGridSize=(cols, rows)).apply(image_u8)
-
-
-def camera_to_gray(image: np.ndarray, config: CameraInputConfig | None = None, *, source: str = "image") -> np.ndarray:
+def camera_to_gray(image: np.ndarray, config: InvariantInputConfig | CameraInputConfig | None = None, *,
+                   source: str = "image") -> np.ndarray:
     """The one-channel uint8 image the camera side is matched with, per ``config.mode``:
 
     - ``gray``: plain luminance; ``gray_clahe``: luminance + CLAHE (the pipeline's default preprocessing);
@@ -100,26 +84,19 @@ def camera_to_gray(image: np.ndarray, config: CameraInputConfig | None = None, *
 
     A gray (H, W) input is accepted for the gray modes only (ImageError for the others).
     """
-    config = config or CameraInputConfig()
+    config = config or InvariantInputConfig()
+    if config.mode in camera_input.CAMERA_INPUT_MODES:
+        return camera_input.camera_to_gray(image, CameraInputConfig(config.mode, config.clahe_clip, config.clahe_tiles),
+                                           source=source)
     if config.mode not in CAMERA_INPUT_MODES:
         raise ImageError(f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",
                          source="CameraInputConfig.mode")
-    image = np.asarray(image)
-    if config.mode in ("gray", "gray_clahe") and image.ndim == 2:
-        if image.dtype != np.uint8:
-            raise ImageError(f"expected an 8-bit image, got dtype {image.dtype}", source=source)
-        gray = image
-    elif config.mode in ("gray", "gray_clahe"):
-        gray = cv2.cvtColor(_check_bgr(image, source), cv2.COLOR_BGR2GRAY)
-    else:
-        low, high = config.stretch_percentiles
-        invariant = stretch_to_u8(illumination_invariant(image, config.alpha, source=source), low, high)
-        if config.mode == "blend":
-            luminance = cv2.cvtColor(_check_bgr(image, source), cv2.COLOR_BGR2GRAY)
-            w = float(np.clip(config.blend_weight, 0.0, 1.0))
-            gray = cv2.addWeighted(invariant, w, luminance, 1.0 - w, 0.0)
-        else:
-            gray = invariant
-    if config.mode in ("gray_clahe", "invariant_clahe", "blend"):
-        gray = _clahe(np.ascontiguousarray(gray), config)
+    low, high = config.stretch_percentiles
+    gray = stretch_to_u8(illumination_invariant(image, config.alpha, source=source), low, high)
+    if config.mode == "blend":
+        luminance = cv2.cvtColor(check_bgr(image, source), cv2.COLOR_BGR2GRAY)
+        w = float(np.clip(config.blend_weight, 0.0, 1.0))
+        gray = cv2.addWeighted(gray, w, luminance, 1.0 - w, 0.0)
+    if config.mode in ("invariant_clahe", "blend"):
+        gray = apply_camera_clahe(gray, config.clahe_clip, config.clahe_tiles)
     return np.ascontiguousarray(gray)
