@@ -80,6 +80,14 @@ def parse_json_part(name: str, raw: str | None, model: type[ModelT]) -> ModelT |
         raise ApiError(422, code, f"{name}{'.' + where if where else ''}: {first['msg']}") from None
 
 
+def parse_camera(raw: str | None) -> CameraIn:
+    """The required ``camera`` JSON field (422 invalid_camera when absent or invalid)."""
+    camera = parse_json_part("camera", raw, CameraIn)
+    if camera is None:
+        raise ApiError(422, "invalid_camera", "camera: required")
+    return camera
+
+
 def parse_params(raw: str | None) -> dict:
     """The map upload's ``params`` field: a JSON object (empty when absent)."""
     value = _load_json("params", raw)

@@ -1,0 +1,431 @@
+"""What the service does for each route, as plain functions over the Service and already parsed inputs.
+
+Why: the routes only turn HTTP into these calls and their results into response models; the work (map
+checks, upload staging, relocalization) reads and tests without FastAPI.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, BinaryIO
+
+import numpy as np
+from fastapi import UploadFile
+from scipy.spatial.transform import Rotation
+from starlette.concurrency import run_in_threadpool
+
+from app.api.errors import ApiError
+from app.api.models import CameraIn, PriorIn, RelocalizeOptions, Thresholds, ViewMatchesOut
+from app.api.service import Service
+from app.api.uploads import (
+    CLOUD_SUFFIXES,
+    TRAJECTORY_SUFFIXES,
+    check_camera_fits_image,
+    check_image_header,
+    check_working_size,
+    copy_limited,
+    decode_image,
+    remove_tree,
+    upload_suffix,
+)
+from app.errors import MapDatabaseError, TrajectoryError
+from app.geometry import horizontal_basis, map_up_direction
+from app.localization.pipeline import view_inliers
+from app.projection.hec import N_FACES
+from app.storage.db import JobRow, MapRow, MapStatus
+from app.storage.jobs import (
+    ADAPTATION_DIR,
+    AdaptationRequest,
+    IngestRequest,
+    MapParamsError,
+    localization_config_from_params,
+    map_config_from_params,
+)
+from app.storage.repository import MapBusy, NotFound, new_id
+
+if TYPE_CHECKING:
+    from app.config import AdaptationConfig, MapDatabaseConfig
+    from app.localization.types import RelocalizationResult
+
+
+# --- maps --------------------------------------------------------------------------------------------------
+def map_or_404(service: Service, map_id: str) -> MapRow:
+    row = service.repository.get_map(map_id)
+    if row is None:
+        raise _map_not_found(map_id)
+    return row
+
+
+def ready_map(service: Service, map_id: str) -> MapRow:
+    """The map, if it is ready (404 unknown, 503 damaged on disk, 409 ingesting or failed)."""
+    row = map_or_404(service, map_id)
+    if row.status == MapStatus.damaged.value:  # a file changed on disk since it was ready (Service.recheck_maps)
+        raise ApiError(503, "map_unavailable", row.message or f"map {map_id}: damaged on disk")
+    if row.status != MapStatus.ready.value:
+        detail = f" ({row.message})" if row.message else ""
+        raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}{detail}")
+    return row
+
+
+def latest_job_id(service: Service, map_id: str) -> str | None:
+    job = service.repository.latest_job_for_map(map_id)
+    return None if job is None else job.id
+
+
+def list_maps(service: Service) -> list[tuple[MapRow, str | None]]:
+    """Every map with its latest job's id."""
+    return [(row, latest_job_id(service, row.id)) for row in service.repository.list_maps()]
+
+
+def _map_config(params: dict, default_backend: str) -> MapDatabaseConfig:
+    """The map settings of an upload's params (422 invalid_params)."""
+    try:
+        return map_config_from_params(params, default_backend)
+    except MapParamsError as exc:
+        raise ApiError(422, "invalid_params", str(exc)) from None
+
+
+async def create_map(
+    service: Service, name: str, params: dict, cloud: UploadFile, trajectory: UploadFile
+) -> tuple[str, str]:
+    """Check the params and file formats, stage the uploaded cloud and trajectory, check the trajectory
+    against the cloud, record the map and queue its ingest job: (map id, job id). A failed step leaves
+    nothing on disk."""
+    settings = service.settings
+    config = _map_config(params, settings.backend)
+    cloud_suffix = upload_suffix(cloud.filename, CLOUD_SUFFIXES, "cloud", "invalid_point_cloud")
+    upload_suffix(trajectory.filename, TRAJECTORY_SUFFIXES, "trajectory", "invalid_trajectory")
+    map_id = new_id()
+    upload_dir = service.worker.upload_dir(map_id)
+    cloud_path, trajectory_path = upload_dir / f"cloud{cloud_suffix}", upload_dir / "trajectory.txt"
+    try:
+        upload_dir.mkdir(parents=True)
+        await run_in_threadpool(copy_limited, cloud.file, cloud_path, settings.max_cloud_bytes, "cloud")
+        await run_in_threadpool(
+            copy_limited, trajectory.file, trajectory_path, settings.max_trajectory_bytes, "trajectory"
+        )
+        await run_in_threadpool(check_trajectory, trajectory_path, cloud_path)
+        _, job = await run_in_threadpool(
+            service.repository.create_map_with_job, name, config.backend, params, map_id
+        )
+    except BaseException:
+        remove_tree(upload_dir.parent)
+        raise
+    service.worker.submit(IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend))
+    return map_id, job.id
+
+
+def check_trajectory(path: Path, cloud_path: Path) -> None:
+    """Read the trajectory and check it against the cloud's extent now, so that a bad one, or one in another
+    frame or unit than the cloud, is a 422 instead of a failed job (point_cloud_extent: LAS headers and
+    memory-mapped .bin/.npy are cheap; the other formats are read once more by the job)."""
+    from app.errors import PointCloudError
+    from app.io.pointcloud import point_cloud_extent
+    from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
+
+    try:
+        trajectory = read_trajectory(path)
+        low, high = point_cloud_extent(cloud_path)
+        check_trajectory_fits_extent(trajectory, low, high, cloud_source="cloud")
+    except TrajectoryError as exc:
+        raise TrajectoryError(str(exc).replace(str(path), "trajectory")) from None
+    except PointCloudError as exc:
+        raise PointCloudError(str(exc).replace(str(cloud_path), "cloud")) from None
+
+
+def update_map_settings(service: Service, map_id: str, localization: dict) -> MapRow:
+    """Replace a map's fine-stage settings (409 while it ingests, 422 invalid); its next request reloads it."""
+    row = map_or_404(service, map_id)
+    if row.status == MapStatus.ingesting.value:
+        raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}")
+    params = {**row.params, "localization": localization}
+    try:
+        localization_config_from_params(params)
+    except MapParamsError as exc:
+        raise ApiError(422, "invalid_params", str(exc)) from None
+    with service.registry.exclusive(map_id):  # reloaded with the new settings on its next request
+        return service.repository.set_map_params(map_id, params)
+
+
+def delete_map(service: Service, map_id: str) -> None:
+    """Rows first, files second: a crash in between leaves an unclaimed directory, removed at start-up."""
+    row = map_or_404(service, map_id)
+    if row.status == MapStatus.ingesting.value:
+        raise ApiError(
+            409, "map_busy", f"map {map_id}: its ingest job is still running; delete it afterwards"
+        )
+    _refuse_if_busy(service, map_id)
+    service.registry.evict(map_id)
+    try:
+        service.repository.delete_map(map_id)
+    except NotFound:
+        raise _map_not_found(map_id) from None
+    remove_tree(service.worker.map_dir(map_id))
+
+
+def _refuse_if_busy(service: Service, map_id: str) -> None:
+    running = service.repository.unfinished_job_for_map(map_id)
+    if running is not None:
+        raise ApiError(
+            409, "map_busy", f"map {map_id}: its {running.kind} job {running.id} is still {running.state}"
+        )
+
+
+def _map_not_found(map_id: str) -> ApiError:
+    return ApiError(404, "map_not_found", f"map {map_id}: no such map")
+
+
+# --- adaptation --------------------------------------------------------------------------------------------
+def adaptable_map(service: Service, map_id: str) -> MapRow:
+    """The map, if it can be adapted now: ready, adaptation installed (501), built with xfeat (422), no job
+    running on it (409)."""
+    row = ready_map(service, map_id)
+    unavailable = service.worker.adaptation_unavailable()
+    if unavailable is not None:
+        raise ApiError(501, "adaptation_unavailable", unavailable)
+    if row.backend != "xfeat":
+        raise ApiError(
+            422,
+            "invalid_request",
+            f"map {map_id} uses the {row.backend} backend; adaptation fine-tunes XFeat (maps built with xfeat)",
+        )
+    _refuse_if_busy(service, map_id)
+    return row
+
+
+async def adapt_map(
+    service: Service,
+    row: MapRow,
+    images: Sequence[UploadFile],
+    poses: BinaryIO,
+    camera: CameraIn,
+    config: AdaptationConfig,
+) -> str:
+    """Stage the images (each checked against the camera) and their poses (checked against the map), record
+    the adaptation job and queue it: its id. Nothing is left on disk when a step fails."""
+    settings, map_id = service.settings, row.id
+    if len(images) > settings.max_adaptation_images:
+        raise ApiError(
+            413, "payload_too_large", f"images: {len(images)} exceeds the limit of {settings.max_adaptation_images}"
+        )
+    staging = service.worker.map_dir(map_id) / ADAPTATION_DIR / f".upload-{new_id()}"
+    try:
+        (staging / "images").mkdir(parents=True)
+        image_paths = [await _save_adaptation_image(service, camera, k, part, staging) for k, part in
+                       enumerate(images)]
+        poses_path = staging / "poses.txt"
+        await run_in_threadpool(copy_limited, poses, poses_path, settings.max_trajectory_bytes, "poses")
+        pose_array = await run_in_threadpool(_read_camera_poses, service, row, poses_path, len(image_paths))
+        try:
+            job = await run_in_threadpool(service.repository.create_adaptation_job, map_id)
+        except MapBusy as exc:
+            raise ApiError(409, "map_busy", str(exc)) from None
+        except NotFound:  # deleted while its images were uploading
+            raise _map_not_found(map_id) from None
+        work_dir = service.worker.adaptation_dir(map_id, job.id)
+        staging.rename(work_dir)
+    except BaseException:
+        remove_tree(staging)
+        raise
+    image_names = tuple(work_dir / "images" / p.name for p in image_paths)
+    service.worker.submit(
+        AdaptationRequest(job.id, map_id, work_dir, image_names, pose_array, camera.to_camera(), config)
+    )
+    return job.id
+
+
+async def _save_adaptation_image(
+    service: Service, camera: CameraIn, k: int, part: UploadFile, staging: Path
+) -> Path:
+    """Header and intrinsics checks of one uploaded image (422/413 naming it), then written to staging."""
+    settings = service.settings
+    name = f"images[{k}] ({part.filename or 'unnamed'})"
+    data = await part.read(settings.max_image_bytes + 1)
+    try:
+        width, height = check_image_header(data, settings.max_image_bytes, settings.max_image_pixels)
+        check_camera_fits_image(camera, width, height)
+    except ApiError as exc:
+        message = exc.message.removeprefix("image: ").removeprefix("image ")
+        raise ApiError(exc.status, exc.code, f"{name}: {message}") from None
+    suffix = ".png" if data[:8] == b"\x89PNG\r\n\x1a\n" else ".jpg"
+    path = staging / "images" / f"{k:05d}{suffix}"
+    await run_in_threadpool(path.write_bytes, data)
+    return path
+
+
+def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int) -> np.ndarray:
+    """(N, 4, 4) T_map_camera, one per image, each within the map's reach of a panorama (422 otherwise)."""
+    from app.io.trajectory import read_trajectory
+
+    try:
+        poses = np.asarray(read_trajectory(path).poses, np.float64)
+    except TrajectoryError as exc:
+        raise TrajectoryError(str(exc).replace(str(path), "poses")) from None
+    if len(poses) != n_images:
+        raise ApiError(
+            422, "invalid_trajectory", f"poses: {len(poses)} poses for {n_images} images (one per image, in order)"
+        )
+    panoramas = service.repository.panoramas(row.id)
+    centres = np.array([[p.x, p.y, p.z] for p in panoramas], np.float64)
+    reach = map_config_from_params(row.params, row.backend).projection.radius_m
+    distance = np.linalg.norm(poses[:, None, :3, 3] - centres[None], axis=2).min(axis=1)
+    far = np.flatnonzero(distance > reach)
+    if len(far):
+        k = int(far[0])
+        raise ApiError(
+            422,
+            "invalid_trajectory",
+            f"poses: pose {k} lies {distance[k]:.1f} m from the nearest panorama, beyond the map's {reach:g} m "
+            f"reach ({len(far)} of {len(poses)} poses are): poses must be T_map_camera in this map's frame",
+        )
+    return poses
+
+
+# --- panoramas and jobs ------------------------------------------------------------------------------------
+@dataclass
+class PanoramaLayout:
+    """A ready map's panoramas in the map frame and on its horizontal plane."""
+
+    up: np.ndarray  # (3,) the map's up direction
+    basis: np.ndarray  # (2, 3) the horizontal plane's axes (top view = basis @ position)
+    indices: list[int]
+    positions: np.ndarray  # (N, 3)
+    top_views: list[np.ndarray]  # (2,) each
+
+
+def panorama_layout(service: Service, map_id: str) -> PanoramaLayout:
+    ready_map(service, map_id)
+    rows = service.repository.panoramas(map_id)
+    positions = np.array([[r.x, r.y, r.z] for r in rows], np.float64).reshape(-1, 3)
+    rotations = Rotation.from_quat([[r.qx, r.qy, r.qz, r.qw] for r in rows]) if rows else None
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    if rotations is not None:
+        poses[:, :3, :3] = rotations.as_matrix()
+    poses[:, :3, 3] = positions
+    up = map_up_direction(poses) if rows else np.array([0.0, 0.0, 1.0])
+    basis = np.stack(horizontal_basis(up))
+    return PanoramaLayout(up, basis, [r.index for r in rows], positions, [basis @ p for p in positions])
+
+
+def panorama_file(service: Service, map_id: str, index: int) -> Path:
+    """The PNG of a ready map's panorama ``index`` (404 no such panorama, 503 file missing)."""
+    map_row = ready_map(service, map_id)
+    n_panoramas = map_row.n_panoramas or 0
+    # Checked before the query: SQLite cannot bind an index beyond int64 (OverflowError).
+    row = service.repository.panorama(map_id, index) if 0 <= index < n_panoramas else None
+    if row is None:
+        raise ApiError(
+            404, "panorama_not_found", f"map {map_id}: no panorama {index} (it has 0..{n_panoramas - 1})"
+        )
+    path = service.worker.map_dir(map_id) / row.image_path
+    if not path.is_file():
+        raise ApiError(503, "map_unavailable", f"map {map_id}: file missing: {row.image_path}")
+    return path
+
+
+def get_job(service: Service, job_id: str) -> JobRow:
+    row = service.repository.get_job(job_id)
+    if row is None:
+        raise ApiError(404, "job_not_found", f"job {job_id}: no such job")
+    return row
+
+
+# --- relocalization ----------------------------------------------------------------------------------------
+@dataclass
+class Query:
+    """One relocalization request, parsed."""
+
+    camera: CameraIn
+    prior: PriorIn | None
+    options: RelocalizeOptions
+    data: bytes  # the image file as uploaded (PNG or JPEG)
+
+
+@dataclass
+class Relocalization:
+    result: RelocalizationResult
+    timings: dict[str, float]  # ms per stage
+    thresholds: Thresholds  # the gate of the relocalizer that answered
+    matches: list[ViewMatchesOut] | None  # with options.return_matches
+
+
+def check_query(service: Service, row: MapRow, query: Query) -> None:
+    """The query image's header against the limits and the camera, and the camera's working size against
+    the map's projection (422/413; 503 when the map's stored settings no longer pass the checks)."""
+    settings, camera = service.settings, query.camera
+    width, height = check_image_header(query.data, settings.max_image_bytes, settings.max_image_pixels)
+    check_camera_fits_image(camera, width, height)
+    try:
+        projection = map_config_from_params(row.params, row.backend).projection  # what the map was built with
+    except MapParamsError as exc:
+        raise _invalid_stored_settings(row.id, exc) from None
+    check_working_size(camera, projection.face_px, projection.hec, settings.max_image_pixels)
+
+
+async def relocalize(service: Service, map_id: str, query: Query, received: float) -> Relocalization:
+    """One relocalization through the gate (503 overloaded) on the service's relocalization threads;
+    ``received``: the request's perf_counter, for the validation, queue and request_total timings."""
+    validated = time.perf_counter()
+    try:
+        async with service.gate.slot():
+            started = time.perf_counter()
+            answer = await asyncio.get_running_loop().run_in_executor(
+                service.executor, _relocalize_blocking, service, map_id, query
+            )
+    except ApiError as exc:
+        if exc.code == "overloaded":
+            service.metrics.rejected.inc()
+        raise
+    answer.timings["validation"] = (validated - received) * 1000.0
+    answer.timings["queue"] = (started - validated) * 1000.0
+    answer.timings["request_total"] = (time.perf_counter() - received) * 1000.0
+    return answer
+
+
+def _relocalize_blocking(service: Service, map_id: str, query: Query) -> Relocalization:
+    prior, options = query.prior, query.options
+    timings: dict[str, float] = {}
+    started = time.perf_counter()
+    image = decode_image(query.data)
+    timings["decode"] = (time.perf_counter() - started) * 1000.0
+    started = time.perf_counter()
+    try:
+        loaded = service.registry.get(map_id)
+    except MapDatabaseError as exc:  # its message names the map and its files relative to the map's directory
+        if service.repository.get_map(map_id) is None:
+            raise _map_not_found(map_id) from None
+        raise ApiError(503, "map_unavailable", str(exc)) from None
+    except MapParamsError as exc:
+        raise _invalid_stored_settings(map_id, exc) from None
+    load_ms = (time.perf_counter() - started) * 1000.0
+    if load_ms > 1.0:
+        timings["map_load"] = load_ms
+    relocalizer = loaded.relocalizer
+    result, _retrieval, trace = relocalizer.relocalize_detailed(
+        image,
+        query.camera.to_camera(),
+        None if prior is None else prior.to_prior(),
+        top_k=options.top_k,
+        top_k_prime=options.top_k_prime,
+    )
+    matches = None
+    if options.return_matches and trace.rounds:
+        views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None
+        width = N_FACES * loaded.database.face_px
+        matches = [ViewMatchesOut.from_trace(view, view_inliers(views, view, pnp), width) for view in views]
+    # The gate of the relocalizer that answered: the map's settings as loaded (a PATCH reloads the map).
+    return Relocalization(result, timings, Thresholds.of(relocalizer.config, relocalizer.gate), matches)
+
+
+def _invalid_stored_settings(map_id: str, exc: MapParamsError) -> ApiError:
+    """A map whose stored settings no longer pass the checks (stored before a check existed)."""
+    return ApiError(
+        503,
+        "map_unavailable",
+        f"map {map_id}: its stored settings are invalid ({exc}); an operator can replace them with "
+        f"PATCH /v1/maps/{map_id}",
+    )
