@@ -1,10 +1,7 @@
-"""Maps held in memory between requests: an LRU of (MapDatabase, Relocalizer) per map id.
+"""Maps held in memory between requests: an LRU of (MapDatabase, Relocalizer) per map id, loaded once.
 
-A map is loaded on its first relocalization (or at start-up when preloading) and stays until it is deleted
-or pushed out by more recently used maps (``max_loaded_maps``). Loading one map happens once even when many
-requests for it arrive together (a lock per map id). Feature backends are shared between maps of the same
-backend (one ONNX session per backend name, not per map). Before loading, the files on disk are checked
-against the sizes recorded at ingest, so a damaged map is refused instead of half-served.
+Why: loading a map costs seconds; a lock per map id loads it once however many requests arrive together,
+and its files are checked against the ingest's records first, so a damaged map is refused, not half-served.
 """
 
 from __future__ import annotations
@@ -18,11 +15,16 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from app.errors import MapDatabaseError
+from app.features import get_backend
 from app.storage.jobs import DATABASE_DIR, localization_config_from_params
 from app.storage.repository import Repository
+
+if TYPE_CHECKING:
+    from app.localization.pipeline import Relocalizer
+    from app.storage.mapdb import MapDatabase
 
 log = logging.getLogger(__name__)
 
@@ -30,32 +32,11 @@ log = logging.getLogger(__name__)
 @dataclass
 class LoadedMap:
     map_id: str
-    database: Any  # app.storage.mapdb.MapDatabase
-    relocalizer: Any  # app.localization.Relocalizer
+    database: MapDatabase
+    relocalizer: Relocalizer
     load_seconds: float
     disk_bytes: int
     file_stats: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # path: (size, mtime_ns, inode)
-
-
-class BackendCache:
-    """One feature backend instance per (name, model folder) on the configured thread count, created on first
-    use; shared by the ingest worker and every loaded map. A map adapted to its own model (its database's
-    ``feature_model``) gets a backend of its own."""
-
-    def __init__(self, threads: int | None = None) -> None:
-        self._threads = threads
-        self._backends: dict[tuple[str, str | None], Any] = {}
-        self._lock = threading.Lock()
-
-    def get(self, name: str, model_dir: Path | None = None) -> Any:
-        key = (name, None if model_dir is None else str(Path(model_dir).resolve()))
-        with self._lock:
-            if key not in self._backends:
-                from app.features import get_backend
-
-                self._backends[key] = get_backend(name, threads=self._threads, model_dir=model_dir)
-            return self._backends[key]
-
 
 
 class MapRegistry:
@@ -64,12 +45,12 @@ class MapRegistry:
         repository: Repository,
         data_dir: Path,
         capacity: int,
-        backends: BackendCache,
+        threads: int | None = None,
         verify: bool = True,
     ) -> None:
         self._repository, self._data_dir, self._capacity = repository, Path(data_dir), capacity
         self._verify = verify
-        self._backends = backends
+        self._threads = threads  # of the feature backends (app.features.get_backend's cache shares them)
         self._entries: OrderedDict[str, LoadedMap] = OrderedDict()
         self._lock = threading.Lock()
         self._load_locks: dict[str, threading.Lock] = {}
@@ -125,8 +106,12 @@ class MapRegistry:
         map_dir = self._data_dir / "maps" / map_id
         database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
         try:
-            backend = self._backends.get(
-                str(database.manifest.get("backend", "xfeat")), database.feature_model_dir
+            # One backend per (name, model folder), shared with the other maps and the ingest worker; a map
+            # adapted to its own model (its database's feature_model) gets one of its own.
+            backend = get_backend(
+                str(database.manifest.get("backend", "xfeat")),
+                threads=self._threads,
+                model_dir=database.feature_model_dir,
             )
             row = self._repository.get_map(map_id)
             config = localization_config_from_params(row.params if row is not None else {})
@@ -160,7 +145,7 @@ class MapRegistry:
         and the file relative to its directory)."""
         self._open_database(map_id, self._data_dir / "maps" / map_id, verify=True)
 
-    def _open_database(self, map_id: str, map_dir: Path, verify: bool):
+    def _open_database(self, map_id: str, map_dir: Path, verify: bool) -> tuple[MapDatabase, int]:
         """(MapDatabase, bytes on disk) after the ingest's file records and the manifest's sizes (and, with
         verify, checksums) are checked; errors name the map and the file relative to its directory."""
         from app.storage.mapdb import MapDatabase

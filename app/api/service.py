@@ -1,8 +1,7 @@
-"""The running service's parts and their start/stop order (used by the FastAPI lifespan).
+"""The running service: every part a request needs, built by ``Service(settings)``, run by start()/stop().
 
-Start: data dir lock (one service per data dir) -> Alembic upgrade -> crash recovery of ingest jobs ->
-ingest worker -> default feature backend (for /readyz) -> optional preload of ready maps.
-Stop: ingest worker (the running job fails and cleans up) -> relocalization threads -> database.
+Why: construction only wires objects (cheap, no disk), so the lifespan's start() and stop() are the whole
+story of what runs: data dir lock -> migrations -> job recovery -> default backend -> maintenance thread.
 """
 
 from __future__ import annotations
@@ -15,16 +14,18 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from pathlib import Path
+from typing import IO
 
 from app.api.auth import KeyStore
 from app.api.limits import RelocalizationGate
 from app.api.metrics import ServiceMetrics
-from app.api.registry import BackendCache, MapRegistry
+from app.api.registry import MapRegistry
 from app.api.uploads import remove_tree
 from app.errors import MapDatabaseError
+from app.features import FeatureBackend, get_backend
 from app.settings import Settings
 from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database, utcnow
-from app.storage.jobs import IngestWorker
+from app.storage.jobs import AdaptFeatures, IngestWorker
 from app.storage.repository import NotFound, Repository
 
 log = logging.getLogger(__name__)
@@ -42,26 +43,15 @@ class Service:
         self.keys = KeyStore.from_config(settings.api_keys, settings.api_keys_file)
         self.metrics = ServiceMetrics()
         self.backend_error: str | None = "not started"
-        # The adaptation trainer (None: app.features.adapt.train.adapt_to_map); set before start().
-        self.adapt_features = None
         self.started = False
-        self._lock_file = None
-
-    def start(self) -> None:
-        settings = self.settings
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        settings.maps_dir.mkdir(parents=True, exist_ok=True)
-        self._lock_data_dir(settings.data_dir)
-        _set_threads(settings.threads)
-        self.engine = make_engine(settings.resolved_database_url)
-        upgrade_database(self.engine)
+        self._lock_file: IO[str] | None = None
+        self.engine = make_engine(settings.resolved_database_url)  # connects on first use (start)
         self.repository = Repository(self.engine)
-        self.backends = BackendCache(settings.threads)
         self.registry = MapRegistry(
             self.repository,
             settings.data_dir,
             settings.max_loaded_maps,
-            self.backends,
+            settings.threads,
             verify=settings.verify_map_checksums,
         )
         self.worker = IngestWorker(
@@ -70,32 +60,52 @@ class Service:
             settings.ingest_workers,
             on_ready=self._load_new_map,
             backend_for=self.new_map_backend,
-            adapt_features=self.adapt_features,
             exclusive=self.registry.exclusive,
         )
-        failed = self.worker.recover()
-        if failed:
-            log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))
         self.gate = RelocalizationGate(
             settings.max_concurrent_relocalizations,
             settings.max_queued_relocalizations,
             settings.queue_timeout_s,
             settings.retry_after_s,
         )
-        self.executor = ThreadPoolExecutor(
+        self.executor = ThreadPoolExecutor(  # its threads start with the first relocalization
             settings.max_concurrent_relocalizations, thread_name_prefix="reloc"
         )
         self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts,
                            self.readiness)
+        self._maintenance_stop = threading.Event()
+        self._maintenance_thread = threading.Thread(target=self._maintenance_loop, name="maintenance", daemon=True)
+
+    @property
+    def adapt_features(self) -> AdaptFeatures | None:
+        """The adaptation trainer (None: app.features.adapt.train.adapt_to_map); the worker runs it."""
+        return self.worker.adapt_features
+
+    @adapt_features.setter
+    def adapt_features(self, trainer: AdaptFeatures | None) -> None:
+        self.worker.adapt_features = trainer
+
+    def start(self) -> None:
+        """Lock the data dir (one service per data dir), migrate, fail interrupted jobs, load the default
+        backend (for /readyz), start the maintenance thread."""
+        settings = self.settings
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        settings.maps_dir.mkdir(parents=True, exist_ok=True)
+        self._lock_data_dir(settings.data_dir)
+        _set_threads(settings.threads)
+        upgrade_database(self.engine)
+        failed = self.worker.recover()
+        if failed:
+            log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))
         self._load_default_backend()
-        self._start_maintenance()
+        self._maintenance_thread.start()
         self.started = True
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
 
-    def new_map_backend(self, name: str):
+    def new_map_backend(self, name: str) -> FeatureBackend:
         """The backend new maps of ``name`` are built with (xfeat: the configured feature model)."""
-        return self.backends.get(name, self.settings.new_map_model_dir(name))
+        return get_backend(name, threads=self.settings.threads, model_dir=self.settings.new_map_model_dir(name))
 
     def _load_default_backend(self) -> None:
         try:
@@ -165,29 +175,23 @@ class Service:
             log.warning("map %s verifies again: ready", row.id)
         return changed
 
-    def _start_maintenance(self) -> None:
-        """A thread that purges failed maps (every quarter of their retention, 1 s to 10 min) and rechecks the
-        maps' files (every map_recheck_interval_s)."""
-        self._maintenance_stop = threading.Event()
+    def _maintenance_loop(self) -> None:
+        """Purge failed maps (every quarter of their retention, 1 s to 10 min) and recheck the maps' files
+        (every map_recheck_interval_s) until stop()."""
         tasks = [(self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
                  (self.recheck_maps, self.settings.map_recheck_interval_s)]
         due = [0.0] * len(tasks)
-
-        def loop() -> None:
-            while True:
-                now = time.monotonic()
-                for k, (task, interval) in enumerate(tasks):
-                    if now >= due[k]:
-                        due[k] = now + interval
-                        try:
-                            task()
-                        except Exception as exc:  # noqa: BLE001 - a busy database must not end the thread
-                            log.warning("%s: %s", task.__name__, exc)
-                if self._maintenance_stop.wait(max(0.05, min(due) - time.monotonic())):
-                    return
-
-        self._maintenance_thread = threading.Thread(target=loop, name="maintenance", daemon=True)
-        self._maintenance_thread.start()
+        while True:
+            now = time.monotonic()
+            for k, (task, interval) in enumerate(tasks):
+                if now >= due[k]:
+                    due[k] = now + interval
+                    try:
+                        task()
+                    except Exception as exc:  # noqa: BLE001 - a busy database must not end the thread
+                        log.warning("%s: %s", task.__name__, exc)
+            if self._maintenance_stop.wait(max(0.05, min(due) - time.monotonic())):
+                return
 
     def map_counts(self) -> dict[str, int]:
         counts = {status.value: 0 for status in MapStatus}
@@ -208,6 +212,8 @@ class Service:
         return checks
 
     def stop(self) -> None:
+        """Maintenance thread, ingest worker (the running job fails and cleans up), relocalization threads,
+        database, data dir lock."""
         if not self.started:
             return
         self._maintenance_stop.set()
@@ -238,9 +244,8 @@ class Service:
 
 
 def _set_threads(threads: int) -> None:
-    """OpenCV and FAISS (OpenMP) thread pools. FAISS left at its default spins one OpenMP thread per core in
-    every call; with several requests and the ingest running at once that oversubscribes the cores badly
-    (k-means of a small map's vocabulary: 12 s instead of under 1 s on 2 busy cores)."""
+    """OpenCV and FAISS (OpenMP) thread pools: FAISS's default of one OpenMP thread per core in every call
+    oversubscribes the cores when requests and an ingest run at once."""
     import cv2
     import faiss
 

@@ -177,12 +177,12 @@ def test_adaptation_swaps_in_features_of_the_map_model_while_the_map_keeps_answe
         error = np.linalg.norm(result.T_map_camera()[:3, 3] - query_truth[:3, 3])
         assert error < 0.1, error
     # The relocalization after the swap ran on the new database and the map's own model folder.
-    from app.api.registry import BackendCache, MapRegistry
+    from app.api.registry import MapRegistry
     from app.storage.db import make_engine
     from app.storage.repository import Repository
 
     repository = Repository(make_engine(f"sqlite:///{process.data_dir / 'lidar_reloc.sqlite3'}"))
-    registry = MapRegistry(repository, process.data_dir, 1, BackendCache(1))
+    registry = MapRegistry(repository, process.data_dir, 1, threads=1)
     loaded = registry.get(map_id)  # checks every file against the rows the job recorded
     assert loaded.relocalizer.backend.model_dir.resolve() == model_dir.resolve()
     moved = loaded.relocalizer.relocalize(query_image, QUERY_CAMERA)
