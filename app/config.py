@@ -360,3 +360,209 @@ class AdaptationConfig:
     threads: int = 1
     seed: int = 0
     camera_input: CameraInputConfig = CameraInputConfig()
+
+
+# ---- the method's configuration as a whole: named presets and the one override path ------------------------
+BACKENDS = ("xfeat", "aliked", "sift", "orb")  # every feature backend (app.features builds them)
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """Every stage's settings. ``map`` decides a map database's content (its projection and retrieval too)."""
+
+    mapbuild: MapBuildConfig = MapBuildConfig()
+    map: MapDatabaseConfig = MapDatabaseConfig()
+    localization: LocalizationConfig = LocalizationConfig()
+    adaptation: AdaptationConfig = AdaptationConfig()
+
+    @property
+    def projection(self) -> ProjectionConfig:
+        return self.map.projection
+
+    @property
+    def retrieval(self) -> RetrievalConfig:
+        return self.map.retrieval
+
+
+# Named presets: overrides over the defaults, as {section: {field: value}}; figures in docs/results.md.
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    # The method's defaults (the general model of new maps; early exit at 150 inliers).
+    "default": {},
+    # A per-map adapted model (train-features): matches scored < 0.3 dropped, p50 1.57 s vs 1.76 s on
+    # kitti-odom04 (10 m prior) for RR 0.88 / 0.92 / 0.96 vs 0.92 / 0.92 / 0.96.
+    "adapted-fast": {"localization": {"min_match_score": 0.3}},
+    # Every retrieved candidate matched (no early exit): the fine stage before the latency work, the
+    # baseline of tests/benchmarks/bench_latency.py.
+    "full-matching": {"localization": {"early_exit_inliers": None}},
+}
+# Where each section lives in MethodConfig (projection and retrieval are parts of the map's config).
+SECTIONS = ("mapbuild", "map", "projection", "retrieval", "localization", "adaptation")
+
+# The range of each field that the type alone does not bound: (low, high, low inclusive, high inclusive),
+# None for no bound; None values (where a field allows "off") always pass. A bad value here would make every
+# later query of a map fail (cluster_min_samples 0: DBSCAN raises) or silently change nothing (confidence 5);
+# upper bounds only where a value costs memory or time per query.
+RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
+    "localization": {
+        "max_keypoints": (1, None, True, True),
+        "stage1_upsample": (0, 4, False, True),
+        "crop_max_keypoints": (1, None, True, True),
+        "min_match_score": (0, 1, True, True),
+        "query_elevation_margin_deg": (0, 90, True, True),
+        "window_elevation_margin_deg": (0, 90, True, True),
+        "cluster_eps_px": (0, None, False, True),
+        "cluster_min_samples": (1, None, True, True),
+        "min_cluster_matches": (0, None, True, True),
+        "crop_margin_frac": (0, 1, True, True),
+        "crop_margin_px": (0, None, True, True),
+        "crop_max_side_px": (32, None, True, True),  # app.features.runtime.MIN_IMAGE_SIDE
+        "dedup_px": (0, None, True, True),
+        "lift_radius_px": (0, 32, True, True),
+        "subpixel_radius_px": (0, 32, True, True),
+        "subpixel_neighbours": (1, None, True, True),
+        "subpixel_band_m": (0, None, True, True),
+        "subpixel_band_rel": (0, 1, True, True),
+        "min_covisibility": (0, None, True, True),
+        "min_confidence": (0, 1, True, True),
+        "ransac_threshold_deg": (0, 90, False, False),
+        "ransac_confidence": (0, 1, True, True),
+        "ransac_max_iterations": (1, None, True, True),
+        "refine_iterations": (0, None, True, True),
+        "min_inliers": (0, None, True, True),
+        "min_inlier_ratio": (0, 1, True, True),
+        "max_view_distance_m": (0, None, False, True),
+        "max_view_angle_deg": (0, 180, True, True),
+        "max_tilt_deg": (0, 180, True, True),
+        "prior_margin_m": (0, None, True, True),
+        "prior_margin_deg": (0, 180, True, True),
+        "rival_distance_m": (0, None, True, True),
+        "rival_min_inliers": (0, None, True, True),
+        "tracking_views": (1, 20, True, True),
+        "early_exit_inliers": (1, None, True, True),
+    },
+    "map": {"max_keypoints_per_face": (1, None, True, True)},
+    "projection": {"interval_m": (0, None, False, True), "radius_m": (0, None, False, True),
+                   "face_px": (32, 4096, True, True)},
+}
+CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
+    "localization": {"solver": ("poselib", "opencv_magsac", "opencv_accurate"), "gate": ("auto", "thresholds")},
+    "map": {"backend": BACKENDS},
+    "adaptation": {"branch": ("block3", "fusion")},
+    "retrieval": {"descriptor": ("vlad", "mean")},
+}
+
+
+def _range_text(low: float | None, high: float | None, low_in: bool, high_in: bool) -> str:
+    if high is None:
+        return f"must be {'>=' if low_in else '>'} {low:g}"
+    return f"must lie in {'[' if low_in else '('}{low:g}, {high:g}{']' if high_in else ')'}"
+
+
+def check_section(name: str, section: Any, prefix: str = "") -> None:
+    """ConfigOverrideError naming ``prefix + name.field`` for a value outside CHOICES / RANGES or not finite."""
+    import math
+
+    for field in dataclasses.fields(section):
+        value = getattr(section, field.name)
+        where = f"{prefix}{name}.{field.name}"
+        choices = CHOICES.get(name, {}).get(field.name)
+        if choices is not None and value not in choices:
+            raise ConfigOverrideError(f"{where}: {value!r} is not one of {list(choices)}")
+        if value is None or isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigOverrideError(f"{where}: must be a finite number, got {value}")
+        if field.name in RANGES.get(name, {}):
+            low, high, low_in, high_in = RANGES[name][field.name]
+            above = low is None or (value >= low if low_in else value > low)
+            below = high is None or (value <= high if high_in else value < high)
+            if not (above and below):
+                raise ConfigOverrideError(f"{where}: {_range_text(low, high, low_in, high_in)}, got {value:g}")
+
+
+def section_of(config: MethodConfig, name: str) -> Any:
+    return getattr(config.map, name) if name in ("projection", "retrieval") else getattr(config, name)
+
+
+def apply_overrides(config: MethodConfig, sections: dict[str, dict[str, Any]], prefix: str = "") -> MethodConfig:
+    """``config`` with ``{section: {field: value}}`` applied and every touched section checked (the one path
+    by which the CLI, the service and the presets change the method's settings)."""
+    unknown = sorted(set(sections) - set(SECTIONS))
+    if unknown:
+        raise ConfigOverrideError(f"{prefix.rstrip('.') or 'settings'}: unknown section(s) {unknown} (known: "
+                                  f"{list(SECTIONS)})")
+    for name in SECTIONS:  # the map's own fields first: projection / retrieval then replace inside it
+        if name not in sections:
+            continue
+        overrides = dict(sections[name])
+        if name == "map":
+            nested = {k for k in overrides if k in ("projection", "retrieval")}
+            if nested:
+                raise ConfigOverrideError(f"{prefix}map: set {sorted(nested)} as their own sections")
+        updated = override_config(section_of(config, name), overrides, f"{prefix}{name}")
+        check_section(name, updated, prefix)
+        if name in ("projection", "retrieval"):
+            config = dataclasses.replace(config, map=dataclasses.replace(config.map, **{name: updated}))
+        else:
+            config = dataclasses.replace(config, **{name: updated})
+    return config
+
+
+def resolve_config(preset: str | None = None, sections: dict[str, dict[str, Any]] | None = None,
+                   prefix: str = "") -> MethodConfig:
+    """The preset's settings (default: "default") with ``sections`` on top; ConfigOverrideError naming the
+    offending preset, section or field."""
+    name = preset or "default"
+    if name not in PRESETS:
+        raise ConfigOverrideError(f"{prefix}preset: unknown preset {name!r} (known: {list(PRESETS)})")
+    config = apply_overrides(MethodConfig(), PRESETS[name], prefix)
+    return apply_overrides(config, sections or {}, prefix)
+
+
+def preset_names() -> list[str]:
+    return list(PRESETS)
+
+
+class MapParamsError(ConfigOverrideError):
+    """A map's ``params`` JSON names an unknown preset or setting, or gives one a bad value."""
+
+
+# Top-level keys of a map's params that stand for a field of a section.
+PARAMS_SHORTCUTS = {
+    "interval_m": ("projection", "interval_m"),
+    "radius_m": ("projection", "radius_m"),
+    "face_px": ("projection", "face_px"),
+    "backend": ("map", "backend"),
+    "max_keypoints_per_face": ("map", "max_keypoints_per_face"),
+}
+PARAMS_SECTIONS = ("projection", "retrieval", "localization")
+
+
+def config_from_params(params: dict, default_backend: str = "xfeat") -> MethodConfig:
+    """A map's MethodConfig from its ``params`` (the upload's JSON, stored with the map): ``preset`` (a name
+    of PRESETS), shortcut keys (PARAMS_SHORTCUTS) and nested ``projection`` / ``retrieval`` /
+    ``localization`` objects with any field of their section. MapParamsError naming the offending key."""
+    params = dict(params or {})
+    preset = params.pop("preset", None)
+    if preset is not None and not isinstance(preset, str):
+        raise MapParamsError(f"params.preset: expected a preset name, got {type(preset).__name__}")
+    sections: dict[str, dict[str, Any]] = {"map": {"backend": default_backend}}
+    for name in PARAMS_SECTIONS:
+        nested = params.pop(name, None) or {}
+        if not isinstance(nested, dict):
+            raise MapParamsError(f"params.{name}: expected a JSON object, got {type(nested).__name__}")
+        sections[name] = dict(nested)
+    for key, value in params.items():
+        if key not in PARAMS_SHORTCUTS:
+            known = sorted([*PARAMS_SHORTCUTS, *PARAMS_SECTIONS, "preset"])
+            raise MapParamsError(f"params: unknown key {key!r} (known: {known})")
+        section, field = PARAMS_SHORTCUTS[key]
+        sections[section][field] = value
+    try:
+        return resolve_config(preset, sections, prefix="params.")
+    except ConfigOverrideError as exc:
+        message = str(exc)
+        for key, (section, field) in PARAMS_SHORTCUTS.items():  # name the key the caller sent
+            if key in params:
+                message = message.replace(f"params.{section}.{field}:", f"params.{key}:")
+        raise MapParamsError(message) from None

@@ -39,3 +39,54 @@ def test_evaluate_refuses_a_bad_override_before_any_work(tmp_path):
     for overrides, message in ((("foo.x=1",), "unknown section"), (("localization.bogus=1",), "bogus")):
         with pytest.raises(ConfigOverrideError, match=message):
             evaluate_kitti(tmp_path / "absent", EvaluationOptions(overrides=overrides))
+
+
+def test_presets_are_overrides_over_the_defaults_and_sets_go_on_top():
+    from app.config import PRESETS, MethodConfig, resolve_config
+
+    assert resolve_config() == MethodConfig() == resolve_config("default")
+    fast = resolve_config("adapted-fast")
+    assert fast.localization.min_match_score == 0.3
+    assert fast.retrieval == MethodConfig().retrieval  # nothing else moves
+    full = resolve_config("full-matching", parse_assignments(["localization.min_inliers=30", "projection.face_px=320",
+                                                              "retrieval.top_k=20", "map.backend=sift"]))
+    assert full.localization.early_exit_inliers is None and full.localization.min_inliers == 30
+    assert (full.projection.face_px, full.map.projection.face_px, full.retrieval.top_k) == (320, 320, 20)
+    assert full.map.backend == "sift"
+    for name in PRESETS:  # every preset is valid as it stands
+        resolve_config(name)
+    with pytest.raises(ConfigOverrideError, match=r"preset: unknown preset 'fastest' \(known: \['default'"):
+        resolve_config("fastest")
+
+
+@pytest.mark.parametrize(
+    ("assignment", "words"),
+    [
+        ("localization.cluster_min_samples=0", "localization.cluster_min_samples: must be >= 1, got 0"),
+        ("projection.face_px=8", "projection.face_px: must lie in [32, 4096], got 8"),
+        ("map.backend=superpoint", "map.backend: 'superpoint' is not one of"),
+        ("localization.solver=bogus", "localization.solver: 'bogus' is not one of"),
+        ("localization.min_match_score=NaN", "localization.min_match_score: must be a finite number"),
+        ("render.rounds=3", "unknown section(s) ['render']"),
+    ],
+)
+def test_every_section_is_range_checked_on_the_one_path(assignment, words):
+    from app.config import resolve_config
+
+    with pytest.raises(ConfigOverrideError) as error:
+        resolve_config(None, parse_assignments([assignment]))
+    assert words in str(error.value)
+
+
+def test_a_map_params_preset_decides_its_settings_and_keys_name_what_the_caller_sent():
+    from app.config import MapParamsError, config_from_params
+
+    config = config_from_params({"preset": "adapted-fast", "face_px": 320, "localization": {"min_inliers": 30}})
+    assert config.localization.min_match_score == 0.3 and config.localization.min_inliers == 30
+    assert config.projection.face_px == 320
+    with pytest.raises(MapParamsError, match="params.preset: unknown preset 'quick'"):
+        config_from_params({"preset": "quick"})
+    with pytest.raises(MapParamsError, match="params.preset: expected a preset name"):
+        config_from_params({"preset": 3})
+    with pytest.raises(MapParamsError, match=r"params.face_px: must lie in \[32, 4096\]"):
+        config_from_params({"face_px": 8})

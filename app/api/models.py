@@ -20,7 +20,7 @@ from pydantic import (
 
 from app.geometry import rigid_pose_problem
 from app.io.types import PinholeCamera
-from app.localization.types import PosePrior, RelocalizationResult
+from app.types import PosePrior, RelocalizationResult
 
 JobStateName = Literal["queued", "running", "succeeded", "failed"]
 MapStatusName = Literal["ingesting", "ready", "failed", "damaged"]
@@ -211,10 +211,8 @@ class AdaptationParamsIn(_Strict):
         return value
 
     def to_config(self):
-        """The AdaptationConfig these settings give."""
-        from dataclasses import replace
-
-        from app.config import AdaptationConfig
+        """The AdaptationConfig these settings give (app.config's one override path)."""
+        from app.config import resolve_config
 
         overrides = {
             "iterations": self.iterations,
@@ -224,7 +222,8 @@ class AdaptationParamsIn(_Strict):
             "scales": None if self.scales is None else tuple(self.scales),
             "seed": self.seed,
         }
-        return replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
+        chosen = {k: v for k, v in overrides.items() if v is not None}
+        return resolve_config(sections={"adaptation": chosen}).adaptation
 
 
 # --- responses ---------------------------------------------------------------------------------------------

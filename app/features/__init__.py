@@ -9,9 +9,10 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+from app.config import BACKENDS
 from app.features.base import FeatureBackend, Features, ImageSize
 
-BACKEND_NAMES = ("xfeat", "aliked", "sift", "orb")
+BACKEND_NAMES = BACKENDS
 # XFeat with descriptors trained on generated towns only (lidar-reloc train-features --synthetic-towns): the
 # cross-modal model for streets nobody trained on. Its folder ships the extractor; matching is the bundled
 # LighterGlue's.

@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
+from app.config import CHOICES
 from app.errors import ModelError
 
 GATE_FILE = "gate.json"
-GATE_MODES = ("auto", "thresholds")  # LocalizationConfig.gate
+GATE_MODES = CHOICES["localization"]["gate"]  # LocalizationConfig.gate
 FEATURES = ("log1p_inliers", "inlier_ratio", "log1p_correspondences")
 
 

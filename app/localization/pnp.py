@@ -28,12 +28,12 @@ import cv2
 import numpy as np
 import poselib
 
-from app.config import LocalizationConfig
+from app.config import CHOICES, LocalizationConfig
 from app.errors import CameraError, LidarRelocError
 from app.geometry import invert_pose, make_pose
 from app.io.types import PinholeCamera
 
-SOLVERS = ("poselib", "opencv_magsac", "opencv_accurate")
+SOLVERS = CHOICES["localization"]["solver"]
 _OPENCV_FLAGS = {"opencv_magsac": cv2.USAC_MAGSAC, "opencv_accurate": cv2.USAC_ACCURATE}
 MIN_CORRESPONDENCES = 4  # P3P needs 3, plus one to disambiguate
 

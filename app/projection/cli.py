@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import typer
 
-from app.config import MapBuildConfig, ProjectionConfig
+from app.config import ConfigOverrideError, MapBuildConfig, ProjectionConfig, resolve_config
 
 OutOption = Annotated[Path, typer.Option(help="Output directory (created if missing).")]
 IntervalOption = Annotated[float, typer.Option(help="Distance between projection poses along the trajectory (m).")]
@@ -35,10 +35,13 @@ LimitOption = Annotated[int | None, typer.Option(help="Write only the first N pa
 
 def _projection_config(interval: float, radius: float, face_px: int, hec: bool, equalize: bool, clahe: bool,
                        soft_zbuffer: bool) -> ProjectionConfig:
-    return dataclasses.replace(
-        ProjectionConfig(), interval_m=interval, radius_m=radius, face_px=face_px, hec=hec,
-        equalization=equalize, clahe=clahe, soft_zbuffer=soft_zbuffer,
-    )
+    fields = {"interval_m": interval, "radius_m": radius, "face_px": face_px, "hec": hec, "equalization": equalize,
+              "clahe": clahe, "soft_zbuffer": soft_zbuffer}
+    try:
+        return resolve_config(sections={"projection": fields}).projection
+    except ConfigOverrideError as exc:  # e.g. --face-px 8
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
 
 def write_panoramas(cloud, trajectory, config: ProjectionConfig, out: Path, cloud_file: str,
