@@ -53,7 +53,7 @@ def local_answerer(map_dir: Path, camera: CameraIn) -> Answerer:
     import cv2
 
     from app.localization.pipeline import Relocalizer
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
     root = map_dir / "db" if (map_dir / "db" / "manifest.json").is_file() else map_dir
     relocalizer = Relocalizer(MapDatabase.load(root))

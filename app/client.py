@@ -34,7 +34,7 @@ from app.api.models import (
     RelocalizeResponse,
 )
 from app.io.types import PinholeCamera
-from app.localization.types import PosePrior
+from app.types import PosePrior
 
 
 class ServiceError(Exception):

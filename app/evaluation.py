@@ -40,12 +40,12 @@ from app.geometry import invert_pose, pose_error
 from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
 from app.io.types import PinholeCamera, PointCloud
 from app.localization.pipeline import Relocalizer
-from app.localization.types import PosePrior
+from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
 from app.projection.hec import face_focal_px
 from app.retrieval.query import preprocess_query, scale_camera
 from app.retrieval.retriever import Retriever
 from app.retrieval.windows import camera_elevation_band_deg
-from app.storage.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
+from app.types import PosePrior
 
 RECALL_KS = (1, 5, 10, 30, 50)
 RECALL_RADIUS_M = 5.0
@@ -124,7 +124,7 @@ def code_fingerprint() -> str:
         [*package.glob("io/*.py"), *package.glob("projection/*.py"), *package.glob("features/*.py")]
         + [
             *package.glob("retrieval/*.py"),
-            package / "storage" / "mapdb.py",
+            package / "mapdb.py",
             package / "features/models/manifest.json",
         ]
     )

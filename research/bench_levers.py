@@ -47,9 +47,9 @@ from app.localization.lifting import lift_to_3d
 from app.localization.matching import MatchImage, two_stage_match
 from app.localization.pipeline import FineTrace
 from app.localization.pnp import project_points
-from app.localization.types import Reason, Status
 from app.projection.hec import face_focal_px
 from app.projection.panorama import MapProjector
+from app.types import Reason, Status
 from research.config import DenseRefineConfig, InvariantInputConfig, RenderToQueryConfig
 from research.dense import DenseNMIRefiner
 from research.invariant import camera_to_gray

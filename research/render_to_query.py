@@ -27,9 +27,9 @@ from app.geometry import pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace, MapPoints, Relocalizer
-from app.localization.types import Candidate, Reason, RelocalizationResult, Status
 from app.localization.views import Refiner, ViewImage, level_camera_pose
 from app.retrieval.query import preprocess_query, scale_camera
+from app.types import Candidate, Reason, RelocalizationResult, Status
 from research.config import DenseRefineConfig, RenderToQueryConfig
 from research.dense import DenseNMIRefiner
 from research.render_view import PerspectiveRenderView, Renderer, localize_in_rounds

@@ -21,8 +21,8 @@ from app.io.types import PinholeCamera
 from app.localization.gate import GateModel
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace, MapPoints, fine_localize
-from app.localization.types import Candidate, Reason, RelocalizationResult
 from app.localization.views import Refiner, ViewImage, level_camera_pose, project_to_camera, window_viewpoint
+from app.types import Candidate, Reason, RelocalizationResult
 
 CONVERGED_M, CONVERGED_DEG = 0.01, 0.05  # render rounds stop when the pose moves less than this
 

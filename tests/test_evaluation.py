@@ -16,7 +16,7 @@ from app.evaluation import (
     up_direction,
     write_report,
 )
-from app.localization.types import Candidate
+from app.types import Candidate
 
 KITTI = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti-odom04"
 

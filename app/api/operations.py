@@ -49,7 +49,7 @@ from app.storage.repository import MapBusy, NotFound, new_id
 
 if TYPE_CHECKING:
     from app.config import AdaptationConfig, MapDatabaseConfig
-    from app.localization.types import RelocalizationResult
+    from app.types import RelocalizationResult
 
 
 # --- maps --------------------------------------------------------------------------------------------------

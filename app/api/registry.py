@@ -24,7 +24,7 @@ from app.storage.repository import Repository
 
 if TYPE_CHECKING:
     from app.localization.pipeline import Relocalizer
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
 log = logging.getLogger(__name__)
 
@@ -148,7 +148,7 @@ class MapRegistry:
     def _open_database(self, map_id: str, map_dir: Path, verify: bool) -> tuple[MapDatabase, int]:
         """(MapDatabase, bytes on disk) after the ingest's file records and the manifest's sizes (and, with
         verify, checksums) are checked; errors name the map and the file relative to its directory."""
-        from app.storage.mapdb import MapDatabase
+        from app.mapdb import MapDatabase
 
         disk_bytes = self.verify_files(map_id, map_dir)
         try:

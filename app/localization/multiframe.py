@@ -28,7 +28,7 @@ from app.localization.pnp import (
     undistort_points,
     validate_camera,
 )
-from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
+from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,6 @@ from app.localization.gate import GateModel, load_gate
 from app.localization.lifting import covisibility_mask, lift_to_3d, subpixel_points
 from app.localization.matching import Matches, MatchImage, two_stage_match
 from app.localization.pnp import MIN_CORRESPONDENCES, PnPResult, estimate_pose, validate_camera
-from app.localization.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 from app.localization.views import (
     MapView,
     PanoramaWindowView,
@@ -41,6 +40,7 @@ from app.localization.views import (
 from app.retrieval.retriever import covered_elevation_band, query_elevations_deg
 from app.retrieval.selection import windows_in_prior
 from app.retrieval.windows import camera_elevation_band_deg
+from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 
 class MapPoints(Protocol):

@@ -19,9 +19,9 @@ from app.features.base import Features
 from app.geometry import invert_pose, make_pose, transform_points
 from app.io.types import PinholeCamera
 from app.localization.lifting import Projection
-from app.localization.types import Candidate
 from app.projection.hec import N_FACES, directions_to_panorama_pixels, panorama_pixels_to_directions
 from app.retrieval.windows import crop_window, pixel_elevations_deg
+from app.types import Candidate
 
 
 @dataclass(frozen=True)

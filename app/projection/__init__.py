@@ -4,7 +4,8 @@
 - :mod:`app.projection.intensity`: whole-map rank equalization, CLAHE.
 - :mod:`app.projection.sampling`: projection poses every ``interval_m`` along a trajectory.
 - :mod:`app.projection.render`: the splat z-buffer (soft z-buffer, hole filling) and perspective renders.
-- :mod:`app.projection.panorama`: :class:`MapProjector` (one prepared map) and :class:`Panorama`.
+- :mod:`app.projection.panorama`: :class:`MapProjector` (one prepared map), :class:`Panorama` and
+  :func:`render_perspective`.
 """
 
 from app.projection.hec import (
@@ -17,8 +18,8 @@ from app.projection.hec import (
     panorama_pixels_to_directions,
 )
 from app.projection.intensity import apply_clahe, equalize_map_intensity
-from app.projection.panorama import MapProjector, Panorama, project_hec
-from app.projection.render import Render, render_perspective
+from app.projection.panorama import MapProjector, Panorama, project_hec, render_perspective
+from app.projection.render import Render
 from app.projection.sampling import sample_poses_by_distance
 
 __all__ = [

@@ -208,6 +208,25 @@ class MapProjector:
         return out
 
 
+def render_perspective(
+    projector_or_cloud: MapProjector | PointCloud,
+    T_map_camera: np.ndarray,
+    camera: PinholeCamera,
+    config: ProjectionConfig | None = None,
+) -> Render:
+    """Render the map as a pinhole camera at ``T_map_camera`` would see it (see MapProjector.render_perspective).
+
+    Pass a MapProjector when rendering more than once: a PointCloud builds one (equalization + index) per call.
+    """
+    if isinstance(projector_or_cloud, MapProjector):
+        projector = projector_or_cloud
+        if config is not None and config != projector.config:
+            projector = projector.with_config(config)
+    else:
+        projector = MapProjector(projector_or_cloud, config or ProjectionConfig())
+    return projector.render_perspective(T_map_camera, camera)
+
+
 def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float) -> np.ndarray:
     """(5, 4) inside-half-space planes n.p + d >= 0 (unit n, p in the map frame) of a pinhole frustum."""
     left = (camera.cx + 0.5) / camera.fx

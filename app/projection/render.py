@@ -39,18 +39,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from app.config import ProjectionConfig
 from app.errors import CameraError
-from app.io.types import PinholeCamera, PointCloud
+from app.io.types import PinholeCamera
 from app.projection.intensity import apply_clahe
-
-if TYPE_CHECKING:
-    from app.projection.panorama import MapProjector
 
 
 @dataclass(frozen=True)
@@ -434,24 +430,3 @@ def check_camera(camera: PinholeCamera) -> None:
         raise CameraError(f"image size must be positive, got {camera.width}x{camera.height}")
     if not all(np.isfinite(v) for v in values) or camera.fx <= 0 or camera.fy <= 0:
         raise CameraError(f"intrinsics must be finite with positive focal lengths, got {values}")
-
-
-def render_perspective(
-    projector_or_cloud: MapProjector | PointCloud,
-    T_map_camera: np.ndarray,
-    camera: PinholeCamera,
-    config: ProjectionConfig | None = None,
-) -> Render:
-    """Render the map as a pinhole camera at ``T_map_camera`` would see it (see MapProjector.render_perspective).
-
-    Pass a MapProjector when rendering more than once: a PointCloud builds one (equalization + index) per call.
-    """
-    from app.projection.panorama import MapProjector
-
-    if isinstance(projector_or_cloud, MapProjector):
-        projector = projector_or_cloud
-        if config is not None and config != projector.config:
-            projector = projector.with_config(config)
-    else:
-        projector = MapProjector(projector_or_cloud, config or ProjectionConfig())
-    return projector.render_perspective(T_map_camera, camera)

@@ -19,7 +19,6 @@ from app.config import RetrievalConfig
 from app.errors import MapDatabaseError
 from app.features.base import FeatureBackend, Features
 from app.io.types import PinholeCamera
-from app.localization.types import Candidate, PosePrior
 from app.projection.hec import panorama_pixels_to_directions
 from app.retrieval.descriptors import GlobalEncoder, build_encoder, normalize_local_descriptors
 from app.retrieval.heading import column_azimuths_deg, nearest_window, query_azimuth_offsets_deg, vote_heading
@@ -32,6 +31,7 @@ from app.retrieval.selection import (
     windows_in_prior,
 )
 from app.retrieval.windows import WindowGeometry, geometry_for_camera
+from app.types import Candidate, PosePrior
 
 # Settings that decide the content of a window index (the others only change how it is searched).
 _INDEX_FIELDS = ("descriptor", "power_norm_alpha", "pca_dim", "window_stride_px")
@@ -39,7 +39,7 @@ _VOCABULARY_FIELDS = ("vocabulary_size", "kmeans_iterations", "kmeans_max_traini
 
 
 class RetrievalSource(Protocol):
-    """What the retriever needs from a map database (app.storage.mapdb.MapDatabase provides it)."""
+    """What the retriever needs from a map database (app.mapdb.MapDatabase provides it)."""
 
     panorama_poses: np.ndarray
     face_px: int

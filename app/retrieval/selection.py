@@ -6,7 +6,7 @@ import numpy as np
 from sklearn.cluster import DBSCAN
 
 from app.geometry import headings_about_up_deg, map_up_direction
-from app.localization.types import Candidate, PosePrior
+from app.types import Candidate, PosePrior
 
 
 def panoramas_in_prior(positions: np.ndarray, prior: PosePrior | None) -> np.ndarray:

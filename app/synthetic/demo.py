@@ -2,7 +2,7 @@
 
 1. generate a small town and write it as a dataset (map.pcd, trajectory.tum, query PNGs + queries.json);
 2. ingest it through the same code path as an uploaded map (app.io readers, the trajectory-fits-cloud
-   check, app.storage.mapdb.build_map_database);
+   check, app.mapdb.build_map_database);
 3. relocalize every query with the Relocalizer and score it against the ground truth with the evaluation's
    metrics (Recall@K, RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, errors, latency);
 4. print the metrics table, write report.json, a top-view plot of ground truth vs estimates, and match
@@ -40,9 +40,9 @@ from app.evaluation import (
 )
 from app.geometry import invert_pose, transform_points
 from app.localization.pipeline import view_inliers
-from app.localization.types import PosePrior
 from app.synthetic.camera import SyntheticQuery
 from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
+from app.types import PosePrior
 
 Log = Callable[[str], None]
 CORRECT_MATCH_PX = 4.0
@@ -76,7 +76,7 @@ def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, options: E
     """Read a map as the service does and build its map database (windows sized for `camera`)."""
     from app.io.pointcloud import read_point_cloud
     from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
-    from app.storage.mapdb import build_map_database
+    from app.mapdb import build_map_database
 
     cloud = read_point_cloud(map_pcd)
     trajectory = read_trajectory(trajectory_tum)

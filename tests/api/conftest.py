@@ -94,7 +94,7 @@ def copy_data_dir(seed: SeedMap, destination: Path) -> Path:
 def queries(seed_map) -> list[tuple[bytes, np.ndarray]]:
     """(PNG bytes, ground-truth T_map_camera) of perspective renders of the map, at poses between and beside
     the panoramas (none sits on one)."""
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
     database = MapDatabase.load(seed_map.data_dir / "maps" / seed_map.map_id / "db")
     rendered = []

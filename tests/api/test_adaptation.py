@@ -48,7 +48,7 @@ def _wait(client: LidarRelocClient, job_id: str, timeout_s: float = 300.0) -> tu
 
 def _renders(data_dir: Path, map_id: str, xs) -> list[tuple[np.ndarray, np.ndarray]]:
     """(image, T_map_camera) of perspective renders of the map: the stand-ins of camera images."""
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
     database = MapDatabase.load(data_dir / "maps" / map_id / "db", verify=False)
     out = []

@@ -17,7 +17,7 @@ from service_server import ROBOT_KEY
 from service_street import QUERY_CAMERA, query_pose
 
 from app.client import LidarRelocClient, encode_png
-from app.storage.mapdb import MapDatabase
+from app.mapdb import MapDatabase
 
 DOCKER = Path(__file__).resolve().parents[2] / "docker"
 METRIC = re.compile(r"\b(lidar_reloc_[a-z_]+)(\{[^}]*\})?")

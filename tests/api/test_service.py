@@ -301,7 +301,7 @@ def test_thresholds_of_a_calibrated_gate_are_those_gate_decision_applies():
     from app.config import LocalizationConfig
     from app.localization.gate import GateModel
     from app.localization.pipeline import gate_decision
-    from app.localization.types import Reason
+    from app.types import Reason
 
     gate = GateModel(coefficients=(1.0, 2.0, 0.0), intercept=-5.0, threshold=0.8)
     auto = LocalizationConfig()
@@ -369,7 +369,7 @@ def test_return_matches_gives_the_lifted_matches_with_the_pnp_inliers(served, ro
     marked inliers number the answer's inliers (a correspondence seen through two windows may count twice),
     and an inlier's panorama pixel shows a map point that projects onto its query pixel at the true pose."""
     from app.geometry import invert_pose, transform_points
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
     _server, seed = served
     png, truth = queries[1]

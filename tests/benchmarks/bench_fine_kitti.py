@@ -38,9 +38,9 @@ from app.geometry import pose_error
 from app.io.kitti import KittiSequence, parse_frames
 from app.localization.pipeline import Relocalizer, consistent_with_views, gather
 from app.localization.pnp import SOLVERS, estimate_pose, project_points
-from app.localization.types import PosePrior
 from app.localization.views import view_consistency
-from app.storage.mapdb import resolve_backend
+from app.mapdb import resolve_backend
+from app.types import PosePrior
 
 KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-odom04"
 

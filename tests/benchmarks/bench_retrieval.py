@@ -36,9 +36,9 @@ from app.evaluation import (
     up_direction,
 )
 from app.io.kitti import KittiSequence, parse_frames
+from app.mapdb import resolve_backend
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
-from app.storage.mapdb import resolve_backend
 
 DATA = ROOT.parent / "shared" / "data" / "kitti-odom04"
 OPTIONS = {

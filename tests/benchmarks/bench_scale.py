@@ -74,7 +74,7 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
     ingest_s = time.perf_counter() - tic
     ingest_peak = _rss_mb()
     from app.localization.pipeline import Relocalizer
-    from app.storage.mapdb import MapDatabase
+    from app.mapdb import MapDatabase
 
     del db
     db = MapDatabase.load(out / "db", verify=False)

@@ -78,7 +78,7 @@ def street_database(out_dir):
     from app.config import MapDatabaseConfig, ProjectionConfig
     from app.features.classical import OpenCVBackend
     from app.io.types import Trajectory
-    from app.storage.mapdb import build_map_database
+    from app.mapdb import build_map_database
 
     poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
     config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")

@@ -21,7 +21,6 @@ from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace, consistent_with_views, fine_localize
-from app.localization.types import Candidate, Reason
 from app.localization.views import (
     PanoramaWindowView,
     features_in_window,
@@ -32,6 +31,7 @@ from app.projection.hec import panorama_pixels_to_directions
 from app.projection.panorama import MapProjector
 from app.retrieval.query import preprocess_query
 from app.retrieval.windows import geometry_for_camera
+from app.types import Candidate, Reason
 
 CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
 FACE_PX = 480

@@ -14,8 +14,8 @@ from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.localization.gate import GATE_FILE, GateModel, fit_gate, load_gate, roc_points
 from app.localization.pipeline import Relocalizer
-from app.localization.types import Reason
 from app.localization.views import level_camera_pose
+from app.types import Reason
 
 
 def _answers(seed: int = 0):
@@ -92,7 +92,7 @@ def test_the_fine_stage_decides_by_the_gate_where_the_model_has_one(street_db):
 
 def test_the_answer_carries_the_confidence_and_the_reason():
     from app.api.models import RelocalizeResponse
-    from app.localization.types import RelocalizationResult, Status
+    from app.types import RelocalizationResult, Status
 
     refused = RelocalizationResult(Status.not_localized, Reason.low_confidence, inliers=40, n_correspondences=400,
                                    inlier_ratio=0.1, confidence=0.31)

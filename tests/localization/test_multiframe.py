@@ -16,8 +16,8 @@ from app.geometry import invert_pose, make_pose, pose_error, transform_points
 from app.io.types import PinholeCamera
 from app.localization.multiframe import QueryFrame, estimate_rig_pose, frame_prior, relocalize_frames
 from app.localization.pipeline import Correspondences, Relocalizer
-from app.localization.types import PosePrior, Reason
 from app.localization.views import level_camera_pose
+from app.types import PosePrior, Reason
 
 CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
 

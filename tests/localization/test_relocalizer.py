@@ -21,9 +21,9 @@ from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.pipeline import Relocalizer, pose_within_prior
-from app.localization.types import PosePrior, Reason, Status
 from app.localization.views import level_camera_pose
-from app.storage.mapdb import build_map_database
+from app.mapdb import build_map_database
+from app.types import PosePrior, Reason, Status
 
 CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
 KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti-odom04"

@@ -8,10 +8,10 @@ import pytest
 from app.config import ProjectionConfig
 from app.errors import CameraError
 from app.io.types import PinholeCamera, PointCloud
+from app.projection.panorama import render_perspective
 from app.projection.render import (
     fill_holes,
     rasterize,
-    render_perspective,
     render_points_perspective,
     splat_radius_px,
     to_uint8,

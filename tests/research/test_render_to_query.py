@@ -153,7 +153,7 @@ def street_db(tmp_path_factory):
     """Three panoramas 3 m apart along the textured street, SIFT features (no model file needed)."""
     from app.config import MapDatabaseConfig, ProjectionConfig
     from app.io.types import Trajectory
-    from app.storage.mapdb import build_map_database
+    from app.mapdb import build_map_database
 
     cloud = street_cloud(length_m=40.0, half_width_m=6.0)
     poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])

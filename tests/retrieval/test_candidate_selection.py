@@ -2,7 +2,6 @@
 
 import numpy as np
 
-from app.localization.types import Candidate, PosePrior
 from app.retrieval.selection import (
     covisibility_clusters,
     panoramas_in_prior,
@@ -11,6 +10,7 @@ from app.retrieval.selection import (
     window_headings_deg,
     windows_in_prior,
 )
+from app.types import Candidate, PosePrior
 
 
 def candidate(pid, score, x, y=0.0):

@@ -9,12 +9,12 @@ from app.config import RetrievalConfig
 from app.errors import MapDatabaseError
 from app.features.base import Features
 from app.io.types import PinholeCamera
-from app.localization.types import PosePrior
 from app.retrieval.descriptors import build_encoder
 from app.retrieval.index import MapKeypoints, build_window_index
 from app.retrieval.query import QueryImage
 from app.retrieval.retriever import Retriever, covered_elevation_band, mutual_nn_count
 from app.retrieval.windows import geometry_for_camera
+from app.types import PosePrior
 
 FACE = 64  # panorama 64 x 256; window stride 40 * 64 / 480 -> 5 px
 N_PANORAMAS = 8

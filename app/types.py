@@ -1,4 +1,5 @@
-"""What the relocalization pipeline returns (the service serializes exactly this)."""
+"""Types shared across the layers: the pose prior and the retrieved candidates (retrieval works with
+both), and what the relocalization pipeline returns (the service serializes exactly this)."""
 
 from __future__ import annotations
 

@@ -15,11 +15,11 @@ from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features.classical import OpenCVBackend
 from app.io.types import PinholeCamera, PointCloud, Trajectory
+from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database
 from app.projection import MapProjector
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
 from app.retrieval.windows import crop_window
-from app.storage.mapdb import FORMAT_VERSION, MapDatabase, build_map_database
 
 FACE = 96
 CONFIG = MapDatabaseConfig(
@@ -218,7 +218,7 @@ def test_bad_inputs_are_typed_errors(tmp_path, cloud):
 
 def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_new_model(built, tmp_path):
     from app.features.runtime import MANIFEST_NAME
-    from app.storage.mapdb import refeature_map_database
+    from app.mapdb import refeature_map_database
 
     db, _root, _ = built
     model_dir = tmp_path / "model"  # any folder with a manifest stands for the backend's model here
@@ -249,7 +249,7 @@ def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_n
 
 
 def test_a_failed_refeature_leaves_nothing(built, tmp_path):
-    from app.storage.mapdb import refeature_map_database
+    from app.mapdb import refeature_map_database
 
     db, _, _ = built
 
