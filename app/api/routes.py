@@ -34,6 +34,7 @@ from app.api.models import (
     json_part_description,
 )
 from app.api.uploads import parse_camera, parse_json_part, parse_params
+from app.config import PRESETS
 
 _ERRORS = {status: {"model": ErrorBody} for status in (401, 403, 404, 409, 413, 422, 501, 503)}
 
@@ -44,6 +45,11 @@ probes = APIRouter()
 
 
 # --- maps ------------------------------------------------------------------------------------------------
+MAP_PARAMS_DESCRIPTION = (
+    f'JSON: {{"preset" (one of {", ".join(PRESETS)}), "interval_m", "radius_m", "face_px", "backend", '
+    '"max_keypoints_per_face", "projection": {...}, "retrieval": {...}, "localization": {...}}; stored with the map'
+)
+
 @router.post(
     "/maps",
     status_code=202,
@@ -64,8 +70,7 @@ async def create_map(
     params: Annotated[
         str | None,
         Form(
-            description='JSON: {"interval_m", "radius_m", "face_px", "backend", "max_keypoints_per_face", '
-            '"projection": {...}, "retrieval": {...}}'
+            description=MAP_PARAMS_DESCRIPTION,
         ),
     ] = None,
 ) -> MapCreated:

@@ -416,6 +416,7 @@ def test_patch_with_an_empty_body_restores_the_defaults(served, before):
         ({"params": "[1, 2]"}, 422, "invalid_request", ["params", "object"]),
         ({"params": json.dumps({"interval": 1.0})}, 422, "invalid_params", ["interval"]),
         ({"params": json.dumps({"face_px": 8})}, 422, "invalid_params", ["face_px"]),
+        ({"params": json.dumps({"preset": "quick"})}, 422, "invalid_params", ["params.preset", "adapted-fast"]),
         (
             {"params": json.dumps({"projection": {"splat_max_px": "big"}})},
             422,

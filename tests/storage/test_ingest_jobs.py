@@ -205,3 +205,13 @@ def test_progress_is_monotonic_across_per_stage_fractions(worker):
         seen.append(progress.value)
     assert seen == sorted(seen) and 0.0 < seen[-1] < 1.0
     assert worker.repository.get_job(job.id).stage == "previews"
+
+
+def test_a_stored_preset_decides_the_maps_settings_under_its_overrides():
+    params = {"preset": "full-matching", "face_px": 320, "localization": {"min_inliers": 30}}
+    localization = localization_config_from_params(params)  # what the service's registry loads a map with
+    assert localization.early_exit_inliers is None and localization.min_inliers == 30
+    assert map_config_from_params(params, "sift").projection.face_px == 320
+    assert localization_config_from_params({"localization": {"min_inliers": 30}}).early_exit_inliers == 150
+    with pytest.raises(MapParamsError, match="params.preset: unknown preset 'quick'"):
+        map_config_from_params({"preset": "quick"}, "sift")
