@@ -1,10 +1,4 @@
-"""``lidar-reloc calibrate-gate``: fit a model's acceptance gate on its own right and wrong answers.
-
-Answers are collected with the gate off (every PnP pose that passes the other checks) under conditions
-that produce both kinds: the query's street with a 10 m prior and without one, a prior 30 m from the truth
-(look-alike places), and another street's images against the map (all wrong). The fitted GateModel is
-written as the model folder's gate.json, where the Relocalizer picks it up.
-"""
+"""``lidar-reloc calibrate-gate``: fit a model's gate.json on its own right and wrong answers."""
 
 from __future__ import annotations
 
@@ -20,7 +14,7 @@ from app.evaluation import ERROR_GATE, EvaluationOptions, default_cache_dir, eva
 from app.io.kitti import KittiSequence
 from app.localization.gate import GATE_FILE, fit_gate
 
-# The gate off: every pose that passes the other checks (views, rivals, the prior) is an answer to label.
+# Gate off: every pose that passes the other checks is an answer to label.
 GATE_OFF = ("localization.min_inliers=4", "localization.min_inlier_ratio=0", "localization.gate=thresholds")
 CONDITIONS = {"prior_10m": {"prior_radius_m": 10.0}, "no_prior": {},
               "prior_30m_off": {"prior_radius_m": 10.0, "prior_offset_m": 30.0}}

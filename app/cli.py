@@ -10,7 +10,7 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera reloc
 
 
 def package_version() -> str:
-    """The installed lidar-reloc distribution's version (pyproject.toml's, through the package metadata)."""
+    """The installed distribution's version."""
     from importlib.metadata import version
 
     return version("lidar-reloc")
@@ -67,8 +67,7 @@ _register_batch(app)
 
 
 def cli_command():
-    """The click command of ``app`` with every built-in --help shown as the flag it is: typer's rich help
-    prints a bool option's type ("<bool>") unless its metavar is empty, and its help option has none."""
+    """The click command of ``app``; empty metavars keep typer's rich help from printing "<bool>"."""
     import typer.main
 
     root = typer.main.get_command(app)

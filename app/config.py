@@ -1,8 +1,4 @@
-"""Every tunable of the method in one place, one dataclass per stage (hloc-style config per stage).
-
-Stages read only their own section. The CLI and the service build these from defaults plus user overrides
-(``dataclasses.replace``); the service's runtime settings (paths, keys, limits) live in ``app.settings``.
-"""
+"""Every tunable of the method, one frozen dataclass per stage (service runtime settings: app.settings)."""
 
 from __future__ import annotations
 
@@ -19,8 +15,7 @@ class ConfigOverrideError(ValueError):
 
 
 def override_config(section: Section, overrides: dict[str, Any], where: str = "") -> Section:
-    """``section`` (a config dataclass) with ``overrides`` applied, each value validated against the field's
-    type (pydantic); the one way the CLI and the service change the method's settings."""
+    """``section`` with ``overrides`` applied, each value validated against its field's type (pydantic)."""
     from pydantic import TypeAdapter, ValidationError
 
     prefix = where or type(section).__name__
@@ -38,8 +33,7 @@ def override_config(section: Section, overrides: dict[str, Any], where: str = ""
 
 
 def parse_assignments(assignments: list[str]) -> dict[str, dict[str, Any]]:
-    """``["localization.min_inliers=30", ...]`` -> {"localization": {"min_inliers": 30}}; values are JSON
-    (numbers, true/false/null, lists), anything else a string."""
+    """``["localization.min_inliers=30"]`` -> {"localization": {"min_inliers": 30}}; JSON values, else str."""
     sections: dict[str, dict[str, Any]] = {}
     for text in assignments:
         key, sep, raw = text.partition("=")
@@ -59,8 +53,7 @@ class MapBuildConfig:
     """Turning scans (or an uploaded cloud) into a map cloud. See app/io/mapbuild.py."""
 
     voxel_size_m: float = 0.05
-    # Static-map filtering: drop points in cells observed by fewer than `static_min_scans` scans
-    # (moving cars otherwise leave trails through the map). 0 disables it.
+    # Drop points in cells seen by fewer than static_min_scans scans (0: off): moving cars leave trails.
     static_cell_m: float = 0.30
     static_min_scans: int = 3
     # Per-laser (ring) intensity normalization for spinning LiDARs.
@@ -80,9 +73,7 @@ class ProjectionConfig:
     clahe: bool = True
     clahe_clip: float = 2.5
     clahe_tiles: int = 8
-    # Splat radius in px = clip(floor(splat_radius_m * focal_px / depth_m), 0, splat_max_px): a point's physical
-    # footprint on the surface, so it scales with resolution (at KITTI's fx 707: ~21/depth px; at a 480 px HEC
-    # face, 2*480/pi px per radian: ~9/depth px). See app/projection/render.py.
+    # Splat radius px = clip(floor(splat_radius_m * focal_px / depth_m), 0, splat_max_px): a fixed footprint.
     splat_radius_m: float = 0.03
     splat_max_px: int = 4
     near_m: float = 0.1  # points closer than this to the projection centre (range or camera z) are dropped
@@ -95,9 +86,7 @@ class ProjectionConfig:
     fill_min_neighbours: int = 3
 
 
-# kitti-odom04, 10 m prior: ALIKED+LightGlue localized 0 of 25 queries at 1x (~300 keypoints on the working
-# query, 0-16 matches per window), 9 (none wrong) at 2x. XFeat: 9 at 1x, 10 at 1.6x (one wrong each) for
-# twice the matching time, so it stays at 1x.
+# Stage-1 upsampling per matcher: ALIKED finds too few keypoints on the working query at 1x (docs/results.md).
 STAGE1_UPSAMPLE_BY_BACKEND = {"aliked": 2.0}
 
 
@@ -106,26 +95,20 @@ class LocalizationConfig:
     """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
 
     max_keypoints: int = 1024  # stage 1, per image (the query reuses retrieval's features when it can)
-    # Stage 1 runs at the working resolution times this factor, query and map view alike: the working
-    # query is small (shrunk to the face's angular resolution, 0.43 of a KITTI image), and detectors with
-    # a fixed score threshold (ALIKED: 0.2) find few keypoints there. Cluster and duplicate radii scale
-    # with it. 1 = the method's working resolution (and retrieval's query features are reused); None = the
-    # matcher's entry in STAGE1_UPSAMPLE_BY_BACKEND (1 for the others).
+    # Stage 1 runs at working resolution x this (None: STAGE1_UPSAMPLE_BY_BACKEND, else 1; 1 reuses
+    # retrieval's features): fixed-threshold detectors find few keypoints on the small working query.
     stage1_upsample: float | None = None
     crop_max_keypoints: int = 1024  # stage 2, per crop
-    # Matches scored below this are dropped in both stages (None: all the matcher returns; LighterGlue's own
-    # threshold is 0.1). See tests/benchmarks/bench_crossmodal.py's precision-by-score table.
+    # Matches scored below this are dropped in both stages (None: keep all; LighterGlue's own cut is 0.1).
     min_match_score: float | None = None
     # Stage 1 matches only query keypoints within the elevations the map covers, widened by this margin.
     query_elevation_margin_deg: float = 3.0
-    # Panorama windows keep the rows within the query's vertical field of view plus this margin (the camera
-    # is assumed roughly level, as retrieval does); None keeps the whole face height.
+    # Windows keep the rows in the query's vertical FOV plus this margin (camera assumed level; None: all).
     window_elevation_margin_deg: float | None = 10.0
-    # Stage 1 matches against the map database's stored per-face features of the window instead of
-    # extracting features on the window for every query (faster; see the latency note in pipeline.py).
+    # Stage 1 matches the database's stored per-face features instead of extracting on each window (faster).
     stored_map_features: bool = False
-    # Two-stage matching: DBSCAN over the stage-1 matches' joint (query x, y, map x, y) positions in
-    # working-resolution pixels; a pair whose largest cluster is smaller than min_cluster_matches is dropped.
+    # DBSCAN over stage-1 matches' (query x, y, map x, y) in working px; views whose largest cluster is small
+    # are dropped.
     two_stage: bool = True
     cluster_eps_px: float = 48.0
     cluster_min_samples: int = 4
@@ -135,19 +118,14 @@ class LocalizationConfig:
     crop_max_side_px: int = 1024  # both crops are zoomed by one common factor, capped by this
     dedup_px: float = 2.0  # stage-2 matches this close (query and map side) to a kept match are duplicates
     lift_radius_px: int = 2  # a keypoint on an empty pixel takes the nearest valid pixel within this radius
-    # Sub-pixel lifting: average the map points that project nearest to the keypoint (within this radius,
-    # >= the largest splat, on the same surface: range within max(band_m, band_rel * range)) instead of the
-    # splat that won the pixel's z-buffer (see app/localization/lifting.py).
+    # Sub-pixel lifting: average the nearest-projecting points on the same surface, not the z-buffer's winner.
     subpixel_lift: bool = True
     subpixel_radius_px: int = 4
     subpixel_neighbours: int = 3
     subpixel_band_m: float = 0.25
     subpixel_band_rel: float = 0.05
     covisibility_filter: bool = True
-    # Capped at the number of panoramas in the map. 3 = the smallest non-vacuous bound (with panoramas every
-    # 1 m, a point seen from fewer is visible over < 2 m of travel: transient, grazing or occluded). On
-    # kitti-odom04 it drops ~1 % of correct and ~1-2 % of wrong correspondences: harmless, no measured gain
-    # (tests/benchmarks/bench_fine_kitti.py, "covisibility_filter").
+    # Points seen from fewer panoramas (capped at the map's count) are dropped: transient or grazing.
     min_covisibility: int = 3
     # PnP: "poselib" (LO-RANSAC + LM), "opencv_magsac" or "opencv_accurate" (USAC + solvePnPRefineLM).
     solver: str = "poselib"
@@ -155,63 +133,37 @@ class LocalizationConfig:
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
     refine_iterations: int = 100
-    # Calibrated on wrong solutions: on kitti-odom04 (camera queries without prior, with a 10 m prior, and
-    # with a prior 30 m off the truth) no PnP pose more than 3 m / 5 deg off had more than 43 inliers;
-    # correct ones had 52-166 (bench_fine_kitti.py). Rendered queries give hundreds.
+    # Above the most inliers a wrong KITTI pose had (docs/results.md).
     min_inliers: int = 50
     min_inlier_ratio: float = 0.1
-    # "auto": where the model folder has a calibrated gate (gate.json, `lidar-reloc calibrate-gate`), a pose
-    # is accepted when its confidence reaches the gate's threshold (or min_confidence) instead of the two
-    # thresholds above; "thresholds": always the thresholds.
+    # "auto": the model folder's gate.json decides (threshold or min_confidence); "thresholds": the two above.
     gate: str = "auto"
     min_confidence: float | None = None
-    # Pose consistency: the pose must lie near one of the matched views' viewpoints (a window's panorama
-    # origin, a render's pose), looking the same way and as level (None disables a bound). The tilt bound
-    # is the window row margin above: a camera tilted more would have lost the rows it was matched on.
+    # The pose must lie near, face like and be as level as a matched view (None: no bound); the tilt bound is
+    # the window row margin: a camera tilted more would have lost the rows it matched on.
     max_view_distance_m: float | None = 20.0
     max_view_angle_deg: float | None = 60.0
     max_tilt_deg: float | None = 10.0
     covariance: bool = True
-    # A pose prior bounds the answer, not only retrieval: a pose farther than radius_m + this from the prior's
-    # position (or facing outside its heading tolerance + prior_margin_deg) is not localized (outside_prior).
-    # kitti-odom04, adapted XFeat, 10 m prior: the 3 wrong poses lay 10.1-10.5 m from the prior's centre,
-    # the 12 right ones <= 8.6 m. None disables the check.
+    # A pose beyond the prior's radius + this (or heading tolerance + prior_margin_deg) is outside_prior.
     prior_margin_m: float | None = 0.0
     prior_margin_deg: float = 0.0
-    # Rival views: each matched view's correspondences are also solved on their own; when a view whose pose
-    # lies farther than rival_distance_m from the answer has more inliers than every view agreeing with the
-    # answer, the answer is a place that looks like another (repeated facades along a street) and is not
-    # localized (ambiguous). Rivals need rival_min_inliers. kitti-odom04, adapted XFeat: with a 10 m prior
-    # the one wrong pose (frame 17, 15.6 m off: 4 of 5 candidates at the look-alike place, none with more
-    # than 79 inliers alone; the right one alone 91) is withdrawn and no right one is; see pipeline.py.
-    # None disables the check.
+    # A view posed > rival_distance_m from the answer with more inliers than every agreeing view makes the
+    # answer ambiguous: a look-alike place (docs/decisions.md). None: off.
     rival_distance_m: float | None = 3.0
     rival_min_inliers: int = 25
-    # Tracking (a prior with a pose guess): no retrieval; the fine stage matches the tracking_views panoramas
-    # nearest the guess inside the prior, each at the window facing its heading (retrieval.selection.
-    # tracking_candidates). 2: one view lost half the tracks on kitti-odom04 (docs/results.md).
+    # Tracking: match the tracking_views panoramas nearest the pose guess, no retrieval (docs/results.md).
     tracking_views: int = 2
-    # Early exit: candidates are matched in retrieval order, and the loop stops once the views matched so far
-    # give a pose with this many inliers that one of them could have seen (None: every candidate is matched).
-    # 150 = 3 x min_inliers, twice the most inliers a wrong KITTI pose had: on kitti-odom04 (10 m prior)
-    # it skips 6 of 65 views (~12 % CPU) at the same RR; 100 lost 0.04 of RR (docs/results.md).
+    # Stop matching candidates once a consistent pose has this many inliers (None: all; docs/results.md).
     early_exit_inliers: int | None = 150
 
 
 @dataclass(frozen=True)
 class SyntheticTownConfig:
-    """The procedural test town of app/synthetic: layout, sensors, query day. Everything follows from `seed`.
-
-    Difficulty knobs (what each does, honestly): `appearance_change` (0..1) widens the gap between the map
-    day (LiDAR) and the query day (camera): longer, harder shadows, stronger colour cast and exposure error,
-    surface weathering that the LiDAR never saw, and parked cars that moved. LiDAR density: `lidar_beams`,
-    `lidar_azimuth_steps` (the sensor pattern) and `lidar_keep_fraction` (random thinning of the returns).
-    `map_length_m`: length of the mapping drive (more places, more look-alike revisits for retrieval).
-    """
+    """The procedural test town of app/synthetic (layout, sensors, query day), all drawn from ``seed``."""
 
     seed: int = 0
-    # Layout: a grid of blocks_x x blocks_y blocks between streets (plus one ring of outer blocks); streets
-    # run at a pitch of block_size_m + street_width_m, so the drive can loop and revisit.
+    # Layout: a blocks_x x blocks_y grid (plus an outer ring) of streets, so the drive can loop and revisit.
     blocks_x: int = 3
     blocks_y: int = 3
     block_size_m: float = 60.0
@@ -231,8 +183,7 @@ class SyntheticTownConfig:
     lidar_azimuth_steps: int = 1024  # firings per revolution
     lidar_range_m: float = 80.0
     lidar_range_noise_m: float = 0.02  # Gaussian, 1 sigma
-    lidar_angle_noise_deg: float = 0.02  # beam pointing jitter, 1 sigma (the point is reported on the
-    # nominal direction, so it lands off the surface by about range x jitter)
+    lidar_angle_noise_deg: float = 0.02  # beam pointing jitter, 1 sigma (points land off the surface)
     lidar_intensity_noise: float = 0.03  # relative speckle, 1 sigma (a tenth of it is added as absolute noise)
     lidar_ring_gain_spread: float = 0.08  # per-laser gain, 1 sigma: the banding per-ring normalization fixes
     lidar_intensity_levels: int = 256  # quantization of intensity in [0, 1]
@@ -251,7 +202,7 @@ class SyntheticTownConfig:
     query_heading_change_deg: float = 10.0  # uniform in +-this from the road direction
     query_tilt_deg: float = 1.0  # pitch and roll jitter, 1 sigma
     query_reverse_fraction: float = 0.0  # share of queries facing against the mapping drive's direction
-    # Query day's appearance.
+    # Query day: appearance_change (0..1) adds shadows, colour cast, exposure error, weathering, moved cars.
     appearance_change: float = 0.5
     sun_elevation_deg: float = 40.0  # lowered by up to 25 deg as appearance_change grows
     sun_azimuth_deg: float | None = None  # None: drawn from the seed
@@ -265,36 +216,28 @@ class SyntheticTownConfig:
 class RetrievalConfig:
     """Coarse retrieval: global window descriptors, prior filtering, covisibility clustering. See app/retrieval."""
 
-    # Global descriptor of a sliding window: "vlad" (VLAD over the local descriptors with a vocabulary
-    # k-means-trained on the map's own panoramas) or "mean" (L2-normalized sum of the local descriptors).
+    # Window descriptor: "vlad" (vocabulary k-means-trained on the map's panoramas) or "mean" (normed sum).
     descriptor: str = "vlad"
     vocabulary_size: int = 32
     kmeans_iterations: int = 20
     kmeans_max_training_points: int = 100_000
     power_norm_alpha: float = 0.5  # signed power normalization after intra-normalization; 1.0 = off
     pca_dim: int = 0  # 0 = no PCA; otherwise PCA-whitening (faiss.PCAMatrix) to this many dimensions
-    # Re-rank the top-K panoramas by the number of mutual nearest-neighbour local-descriptor matches
-    # (cosine similarity >= rerank_min_similarity) between the query and the best window.
+    # Re-rank the top-K by mutual-NN local matches (cosine >= rerank_min_similarity) with the best window.
     rerank: bool = False
     rerank_min_similarity: float = 0.5
-    # Sliding windows: one starts every window_stride_px panorama columns (at face_px 480; scaled with it)
-    # and is as wide as the query's horizontal field of view; only keypoints within the query's vertical
-    # field of view (camera assumed level) count. The map database stores the index for this nominal camera;
-    # other cameras get theirs computed from the stored features on first use.
+    # Windows every window_stride_px columns (at face_px 480), as wide as the query's HFOV; the stored index
+    # is for this nominal camera, other cameras get theirs from the stored features on first use.
     window_stride_px: int = 40
     window_hfov_deg: float = 80.0
     window_elevation_deg: tuple[float, float] = (-15.0, 15.0)
-    # Query keypoints above or below the elevations the map covers (rows whose mean valid-pixel fraction
-    # over the map's panoramas is below this) are left out of the query descriptor; 0 keeps them all.
+    # Query keypoints in rows the map barely covers (valid fraction < this) leave the descriptor; 0: keep all.
     min_row_coverage: float = 0.2
     query_max_keypoints: int = 1024
     top_k: int = 50  # capped by the number of panoramas (after prior filtering)
     top_k_prime: int = 5
-    # Heading voting (app/retrieval/heading.py): for the top heading_vote_candidates panoramas by window
-    # descriptor, mutual-NN matches between the query and the panorama's keypoints each imply a camera
-    # heading; the window facing the histogram's peak replaces the best-descriptor window and the peak's
-    # vote count re-ranks these panoramas. On kitti-odom04 with a 10 m prior the best VLAD window faced
-    # the right way (within 30 deg, panorama < 5 m) for 6 of 25 queries, the voted one for 17.
+    # Heading voting: the top candidates' mutual-NN matches vote a heading; the peak's window and vote count
+    # replace the descriptor's, which often faces the wrong way (app/retrieval/heading.py, docs/results.md).
     heading_vote: bool = True
     heading_vote_candidates: int = 30
     heading_vote_bin_deg: float = 4.0
@@ -329,34 +272,24 @@ class CameraInputConfig:
 
 @dataclass(frozen=True)
 class AdaptationConfig:
-    """Per-map fine-tuning of XFeat's descriptors on camera/render pairs (``lidar-reloc train-features``).
+    """Per-map fine-tuning of a copy of XFeat's descriptor path (app/features/adapt); detection is kept."""
 
-    See app/features/adapt. Detection (keypoint logits and reliability map) stays the bundled network's;
-    only a trainable copy of the descriptor part is tuned, so the keypoints do not move.
-    """
-
-    # Trainable copy of the descriptor path: "block3" (block3, block4, block5 and the fusion block: the
-    # 1/8-resolution part of the backbone) or "fusion" (the fusion block only: cheaper, less capacity).
+    # "block3" (block3-5 and fusion: the 1/8-resolution part) or "fusion" (cheaper, less capacity).
     branch: str = "block3"
-    # kitti-odom04 (shifted crops, 10 m prior, panorama stage): 300 -> RR(0.5m/1deg) 0.60, 1000 -> 0.64,
-    # 2500 -> 0.88, 5000 -> 0.92; correct matches at the true pose 172, 241, 316, 543 (bench_crossmodal).
-    # ~0.11 s per iteration on one core (5000: ~9.5 min).
+    # RR still rose from 2500 to 5000 iterations (docs/results.md).
     iterations: int = 5000
     learning_rate: float = 1e-4
-    # Pairs are made at these fractions of the camera's resolution (the matcher meets both: the cross-modal
-    # benchmark matches at 1.0, render-to-query at 0.7); each iteration draws one pair and one crop.
+    # Pairs at these fractions of the camera resolution (the matcher meets several); one pair per step.
     scales: tuple[float, ...] = (0.5, 0.7, 1.0)
     crop_px: tuple[int, int] = (160, 512)  # (height, width), multiples of 32
     min_valid_fraction: float = 0.15  # a crop must have at least this share of render pixels on the map
     points_per_crop: int = 768  # correspondences sampled per crop (detected keypoints first, then uniform)
-    # The camera crop is cut up to this fraction of the crop size away from the render crop, so that matching
-    # the same image position is no shortcut (app/features/adapt/train.py: random_crop). 0: aligned crops.
+    # Camera crop shifted up to this fraction against the render crop: position is no shortcut (0: aligned).
     max_shift_frac: float = 0.25
     temperature: float = 0.05  # InfoNCE temperature on cosine similarities
     negative_radius_px: float = 8.0  # sampled points closer than this are not used as each other's negatives
     keep_weight: float = 0.5  # weight of mean(1 - cos(adapted, original)): stay where LighterGlue was trained
-    # torch intra-op threads. 1: on the shared 2-core dev machine 2 threads made a training step ~30x slower
-    # (0.1 s -> 3 s for a 160x512 crop pair) while other processes ran.
+    # torch intra-op threads; more were much slower on a shared machine (docs/results.md).
     threads: int = 1
     seed: int = 0
     camera_input: CameraInputConfig = CameraInputConfig()
@@ -388,20 +321,16 @@ class MethodConfig:
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     # The method's defaults (the general model of new maps; early exit at 150 inliers).
     "default": {},
-    # A per-map adapted model (train-features): matches scored < 0.3 dropped, p50 1.57 s vs 1.76 s on
-    # kitti-odom04 (10 m prior) for RR 0.88 / 0.92 / 0.96 vs 0.92 / 0.92 / 0.96.
+    # A per-map adapted model (train-features): matches scored < 0.3 dropped, faster (docs/results.md).
     "adapted-fast": {"localization": {"min_match_score": 0.3}},
-    # Every retrieved candidate matched (no early exit): the fine stage before the latency work, the
-    # baseline of tests/benchmarks/bench_latency.py.
+    # Every retrieved candidate matched (no early exit): the baseline of tests/benchmarks/bench_latency.py.
     "full-matching": {"localization": {"early_exit_inliers": None}},
 }
 # Where each section lives in MethodConfig (projection and retrieval are parts of the map's config).
 SECTIONS = ("mapbuild", "map", "projection", "retrieval", "localization", "adaptation")
 
-# The range of each field that the type alone does not bound: (low, high, low inclusive, high inclusive),
-# None for no bound; None values (where a field allows "off") always pass. A bad value here would make every
-# later query of a map fail (cluster_min_samples 0: DBSCAN raises) or silently change nothing (confidence 5);
-# upper bounds only where a value costs memory or time per query.
+# Bounds the type does not give: (low, high, low inclusive, high inclusive), None = unbounded; None values
+# pass. A bad value would fail (or silently not change) every later query of the map.
 RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
     "localization": {
         "max_keypoints": (1, None, True, True),
@@ -485,8 +414,7 @@ def section_of(config: MethodConfig, name: str) -> Any:
 
 
 def apply_overrides(config: MethodConfig, sections: dict[str, dict[str, Any]], prefix: str = "") -> MethodConfig:
-    """``config`` with ``{section: {field: value}}`` applied and every touched section checked (the one path
-    by which the CLI, the service and the presets change the method's settings)."""
+    """``config`` with ``{section: {field: value}}`` applied and every touched section checked."""
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
         raise ConfigOverrideError(f"{prefix.rstrip('.') or 'settings'}: unknown section(s) {unknown} (known: "
@@ -510,8 +438,7 @@ def apply_overrides(config: MethodConfig, sections: dict[str, dict[str, Any]], p
 
 def resolve_config(preset: str | None = None, sections: dict[str, dict[str, Any]] | None = None,
                    prefix: str = "") -> MethodConfig:
-    """The preset's settings (default: "default") with ``sections`` on top; ConfigOverrideError naming the
-    offending preset, section or field."""
+    """The preset's settings (default: "default") with ``sections`` on top."""
     name = preset or "default"
     if name not in PRESETS:
         raise ConfigOverrideError(f"{prefix}preset: unknown preset {name!r} (known: {list(PRESETS)})")
@@ -539,9 +466,7 @@ PARAMS_SECTIONS = ("projection", "retrieval", "localization")
 
 
 def config_from_params(params: dict, default_backend: str = "xfeat") -> MethodConfig:
-    """A map's MethodConfig from its ``params`` (the upload's JSON, stored with the map): ``preset`` (a name
-    of PRESETS), shortcut keys (PARAMS_SHORTCUTS) and nested ``projection`` / ``retrieval`` /
-    ``localization`` objects with any field of their section. MapParamsError naming the offending key."""
+    """A map's MethodConfig from its ``params`` JSON: ``preset``, PARAMS_SHORTCUTS keys, nested sections."""
     params = dict(params or {})
     preset = params.pop("preset", None)
     if preset is not None and not isinstance(preset, str):

@@ -1,8 +1,4 @@
-"""Typed errors raised by every stage.
-
-Each error names the input it is about (a file, a request field) and the problem, so that the CLI prints
-one readable line and the service maps it to a 4xx answer with a machine-readable ``code``.
-"""
+"""Typed input errors: each names its input and problem; the service maps it to a 4xx with a ``code``."""
 
 from __future__ import annotations
 

@@ -1,15 +1,9 @@
-"""Rigid-transform helpers shared by every stage.
+"""Rigid-transform helpers. Conventions used throughout the project:
 
-Conventions used throughout the project:
 - A pose ``T_a_b`` is a 4x4 float64 matrix mapping points in frame ``b`` to frame ``a``.
 - Camera frames: x right, y down, z forward (OpenCV). LiDAR / panorama local frames: x forward, y left, z up.
 - Quaternions are ordered (x, y, z, w), as in scipy and ROS.
-
-KD-TREE NOTE: every scipy cKDTree in the package is built with ``balanced_tree=False`` (sliding midpoint).
-onnxruntime sessions are created with ``session.set_denormal_as_zero`` (much faster matchers), which leaves
-flush-to-zero / denormals-are-zero set on the calling thread; afterwards the default median-split build
-recursed until the stack overflowed (SIGSEGV) on a map with duplicate points. The sliding-midpoint build
-does not, builds faster, and queries as fast on point clouds.
+- Every scipy cKDTree is built with ``balanced_tree=False`` (why: docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -27,8 +21,7 @@ def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 
 def rigid_pose_problem(pose) -> str | None:
-    """What makes ``pose`` not a rigid 4x4 transform (shape, non-finite, last row, rotation not orthonormal
-    within 1e-3 or a reflection), or None when it is one."""
+    """Why ``pose`` is not a rigid 4x4 transform (orthonormal within 1e-3, no reflection), or None."""
     pose = np.asarray(pose, np.float64)
     if pose.shape != (4, 4):
         return f"must be 4x4, got shape {pose.shape}"
@@ -76,16 +69,14 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
 
 
 def map_up_direction(lidar_poses: np.ndarray) -> np.ndarray:
-    """A map's up direction: the mean z axis of its (z-up) LiDAR or panorama poses (N, 4, 4). A KITTI map
-    keeps the first camera's frame (y down), so the map's own z is not up in general."""
+    """Mean z axis of the (z-up) LiDAR poses (N, 4, 4): a KITTI map's own z is not up (camera frame)."""
     up = np.asarray(lidar_poses, np.float64)[:, :3, 2].mean(axis=0)
     return up / np.linalg.norm(up)
 
 
 def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(east, north)-like unit axes of the plane perpendicular to ``up``: the first is the map's +x projected
-    onto that plane (+y when x is nearly vertical), the second up x first, so that headings about ``up``
-    count counter-clockwise seen from above, from +x (exactly the xy-plane heading when up is +z)."""
+    """Unit axes (e1, e2) of the plane normal to ``up``: e1 = +x projected (+y if x is near vertical),
+    e2 = up x e1, so headings count counter-clockwise from +x seen from above."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
     reference = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     first = reference - (reference @ up) * up

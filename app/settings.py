@@ -1,9 +1,4 @@
-"""Runtime settings of the service, in one place (pydantic-settings).
-
-Every field can be set from the environment with the prefix ``LIDAR_RELOC_`` (``LIDAR_RELOC_DATA_DIR``,
-``LIDAR_RELOC_API_KEYS="operator:k1,robot:k2"``, ...). The method's own tunables live in ``app.config``;
-this module holds only what the service needs to run (paths, keys, limits, threads, default backend).
-"""
+"""The service's runtime settings (paths, keys, limits); the method's tunables live in ``app.config``."""
 
 from __future__ import annotations
 
@@ -110,7 +105,7 @@ class Settings(BaseSettings):
 
     @property
     def resolved_database_url(self) -> str:
-        """The database URL, defaulting to an SQLite file inside the data directory."""
+        """The database URL (default: an SQLite file in the data directory)."""
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / DATABASE_FILE).resolve()}"
@@ -121,5 +116,5 @@ class Settings(BaseSettings):
 
 
 def load_settings(**overrides: object) -> Settings:
-    """Settings from the environment, with explicit overrides (CLI flags, tests) taking precedence."""
+    """Settings from the environment; explicit overrides win."""
     return Settings(**{k: v for k, v in overrides.items() if v is not None})
