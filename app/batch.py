@@ -1,10 +1,4 @@
-"""Offline batch relocalization: ``lidar-reloc relocalize MAP IMAGES... --camera camera.json --out poses.tum``.
-
-MAP is a local map database (the ``db`` folder a service keeps per map, or what ``build_map_database``
-wrote; a service map folder holding ``db/`` works too) or a running service's map URL
-(``http://host:8000/v1/maps/<map_id>``, robot key from ``--api-key`` or ``LIDAR_RELOC_API_KEY``). Both go
-through the same answer type (RelocalizeResponse), so the log lines are what the service would answer.
-"""
+"""``lidar-reloc relocalize``: images against a local map database or a service map URL, one answer type."""
 
 from __future__ import annotations
 
@@ -34,8 +28,7 @@ class BatchSummary:
 
 
 def tum_timestamp(path: Path, index: int) -> float:
-    """The TUM timestamp of an image: its file stem when that is a number (KITTI's 000021.png -> 21.0,
-    1702912345.123.png), else its position in the list."""
+    """The image's file stem when it is a number (000021.png -> 21.0), else its index."""
     try:
         return float(path.stem)
     except ValueError:
@@ -93,9 +86,8 @@ def service_answerer(url: str, api_key: str | None, camera: CameraIn) -> tuple[A
 def relocalize_images(answer: Answerer, images: list[Path], prior: PriorIn | None, tum_path: Path,
                       log_path: Path, track: bool = False,
                       progress: Callable[[Iterator[Path]], Iterator[Path]] = iter) -> BatchSummary:
-    """Answer every image in order; write the localized poses to ``tum_path`` and one JSON line per image
-    (the answer with ``image`` and ``timestamp``, or ``error``) to ``log_path``. track: after a localized
-    answer, the next image is tracked from its pose (3 m / 15 deg), falling back to ``prior`` when lost."""
+    """Localized poses to ``tum_path``, one JSON line per image to ``log_path``; ``track``: each next image
+    is tracked from the last localized pose (3 m / 15 deg), back to ``prior`` when lost."""
     localized = errors = 0
     last_pose: np.ndarray | None = None
     tum_path.parent.mkdir(parents=True, exist_ok=True)
@@ -186,5 +178,4 @@ def relocalize_command(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``relocalize`` to the typer app."""
     app.command("relocalize")(relocalize_command)

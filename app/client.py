@@ -1,14 +1,4 @@
-"""A small typed synchronous client of the lidar-reloc REST service (httpx).
-
-    with LidarRelocClient("http://127.0.0.1:8000", api_key="...") as client:
-        created = client.create_map("cloud.pcd", "trajectory.tum", name="odom04")
-        client.wait_for_job(created.job_id)
-        result = client.relocalize(created.map_id, "query.png", camera)
-        print(result.status, result.pose.position if result.pose else result.reason)
-
-Every non-2xx answer raises ServiceError with the status, the service's ``code`` and ``message`` and, for
-503, the Retry-After seconds.
-"""
+"""Typed synchronous client of the lidar-reloc REST service (httpx); a non-2xx answer raises ServiceError."""
 
 from __future__ import annotations
 
@@ -139,9 +129,8 @@ class LidarRelocClient:
         camera: PinholeCamera | CameraIn | dict,
         params: AdaptationParamsIn | dict | None = None,
     ) -> AdaptationCreated:
-        """Start adapting a ready map's features to the mapping run's camera images (operator key).
-        images: paths, encoded PNG/JPEG bytes or 8-bit arrays (sent as PNG); poses: a TUM/KITTI file (path or
-        bytes) or an (N, 4, 4) array of T_map_camera, one per image in order."""
+        """Start adapting a ready map to camera images (paths, PNG/JPEG bytes or 8-bit arrays) with their
+        poses: a TUM/KITTI file (path or bytes) or (N, 4, 4) T_map_camera, one per image (operator key)."""
         parts = []
         for k, image in enumerate(images):
             if isinstance(image, np.ndarray):
@@ -206,8 +195,7 @@ class LidarRelocClient:
         top_k_prime: int | None = None,
         return_matches: bool = False,
     ) -> RelocalizeResponse:
-        """Pose of one query image (robot key). image: a file path, encoded PNG/JPEG bytes or an 8-bit array
-        (gray or BGR, sent as PNG). return_matches: the answer's ``matches`` (lifted matches, inliers marked)."""
+        """Pose of one query image (robot key): a file path, PNG/JPEG bytes or an 8-bit gray or BGR array."""
         if isinstance(image, np.ndarray):
             part = ("query.png", encode_png(image))
         else:
@@ -246,15 +234,8 @@ def _prior_json(prior: PosePrior | PriorIn | dict) -> str:
 
 
 class Tracker:
-    """Tracking for a robot that streams images: after a localized answer, the next image is sent with that
-    pose (moved by the robot's odometry, when given) as a tracking prior of radius_m / heading_tolerance_deg
-    (no global retrieval on the server); when the track is lost (not localized), the same image is sent
-    again as a global query with ``fallback_prior``, and tracking resumes from its answer.
-
-        tracker = Tracker(client, map_id, camera)
-        for image, motion in stream:          # motion: T_previous_current from odometry, or None
-            answer = tracker.localize(image, motion)
-    """
+    """Streams images with the last localized pose (moved by odometry) as tracking prior; when the track is
+    lost, the same image is resent as a global query with ``fallback_prior``."""
 
     def __init__(self, client: LidarRelocClient, map_id: str, camera: PinholeCamera | CameraIn | dict,
                  radius_m: float = 3.0, heading_tolerance_deg: float = 15.0,
@@ -271,8 +252,7 @@ class Tracker:
 
     def localize(self, image: str | Path | bytes | np.ndarray,
                  motion: np.ndarray | None = None) -> RelocalizeResponse:
-        """The answer for one image; motion: the camera's motion since the previous image (4x4
-        T_previous_current, e.g. from wheel odometry), applied to the tracked pose."""
+        """The answer for one image; ``motion``: 4x4 T_previous_current since the previous image, or None."""
         if self.pose is not None:
             guess = self.pose if motion is None else self.pose @ np.asarray(motion, np.float64)
             prior = PosePrior(guess[:3, 3].copy(), self.radius_m, None, self.heading_tolerance_deg, pose=guess)
