@@ -38,11 +38,11 @@ from app.config import (
 from app.errors import ImageError, LidarRelocError
 from app.geometry import invert_pose, pose_error
 from app.geometry import map_up_direction as up_direction  # used here, and by the demo and benchmarks
-from app.io.types import PinholeCamera, PointCloud
+from app.io.types import PinholeCamera, PointCloud, scale_camera
 from app.localization.pipeline import Relocalizer
 from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
 from app.projection.hec import face_focal_px
-from app.retrieval.query import preprocess_query, scale_camera
+from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
 from app.retrieval.windows import camera_elevation_band_deg
 from app.types import PosePrior

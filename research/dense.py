@@ -39,8 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from app.errors import CameraError, ImageError
 from app.geometry import invert_pose, make_pose, pose_error
-from app.io.types import PinholeCamera
-from app.retrieval.query import scale_camera
+from app.io.types import PinholeCamera, scale_camera
 from research.config import DenseRefineConfig
 from research.invariant import camera_to_gray
 

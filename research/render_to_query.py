@@ -24,11 +24,11 @@ from app.config import LocalizationConfig
 from app.errors import LidarRelocError
 from app.features.base import FeatureBackend
 from app.geometry import pose_error
-from app.io.types import PinholeCamera
+from app.io.types import PinholeCamera, scale_camera
 from app.localization.matching import MatchImage
 from app.localization.pipeline import FineTrace, MapPoints, Relocalizer
 from app.localization.views import Refiner, ViewImage, level_camera_pose
-from app.retrieval.query import preprocess_query, scale_camera
+from app.retrieval.query import preprocess_query
 from app.types import Candidate, Reason, RelocalizationResult, Status
 from research.config import DenseRefineConfig, RenderToQueryConfig
 from research.dense import DenseNMIRefiner

@@ -78,3 +78,16 @@ class PinholeCamera:
     @property
     def horizontal_fov_rad(self) -> float:
         return float(np.arctan(self.cx / self.fx) + np.arctan((self.width - self.cx) / self.fx))
+
+
+def scale_camera(camera: PinholeCamera, scale: float, width: int, height: int) -> PinholeCamera:
+    """Intrinsics of the image resized by ``scale`` to width x height (pixel centres kept consistent)."""
+    return PinholeCamera(
+        width=width,
+        height=height,
+        fx=camera.fx * scale,
+        fy=camera.fy * scale,
+        cx=(camera.cx + 0.5) * scale - 0.5,
+        cy=(camera.cy + 0.5) * scale - 0.5,
+        distortion=camera.distortion,
+    )

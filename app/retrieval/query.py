@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from app.errors import CameraError, ImageError
-from app.io.types import PinholeCamera
+from app.io.types import PinholeCamera, scale_camera
 from app.projection.hec import face_focal_px
 
 # The largest working image preprocess_query makes (pixels; the service's default max_image_pixels): the
@@ -63,19 +63,6 @@ def to_gray_u8(image: np.ndarray) -> np.ndarray:
     if gray.shape[0] < 8 or gray.shape[1] < 8:
         raise ImageError(f"image of {gray.shape[1]}x{gray.shape[0]} px is too small")
     return np.ascontiguousarray(gray)
-
-
-def scale_camera(camera: PinholeCamera, scale: float, width: int, height: int) -> PinholeCamera:
-    """Intrinsics of the image resized by ``scale`` to width x height (pixel centres kept consistent)."""
-    return PinholeCamera(
-        width=width,
-        height=height,
-        fx=camera.fx * scale,
-        fy=camera.fy * scale,
-        cx=(camera.cx + 0.5) * scale - 0.5,
-        cy=(camera.cy + 0.5) * scale - 0.5,
-        distortion=camera.distortion,
-    )
 
 
 def _size(value: float) -> str:

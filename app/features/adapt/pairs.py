@@ -15,8 +15,7 @@ import numpy as np
 from app.config import CameraInputConfig
 from app.errors import ImageError, ModelError
 from app.features.camera_input import camera_to_gray
-from app.io.types import PinholeCamera
-from app.retrieval.query import scale_camera
+from app.io.types import PinholeCamera, scale_camera
 
 Log = Callable[[str], None]
 
