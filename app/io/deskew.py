@@ -1,9 +1,7 @@
-"""Motion compensation ("untwisting") of spinning-LiDAR sweeps recorded while the sensor moves.
+"""De-skewing of spinning-LiDAR sweeps: each point moved to the forward-facing moment along the twist.
 
-A KITTI raw sweep takes 0.1 s, clockwise seen from above, starting behind the car; the frame's pose belongs
-to the moment the laser faces forward (the cameras are triggered then). A point's time offset from that
-moment follows from its azimuth, and the sensor's motion over the offset from the trajectory's twist.
-KITTI *odometry* scans are already compensated: never de-skew them (``PointCloud.motion_compensated``).
+KITTI raw sweeps: 0.1 s, clockwise, starting behind the car, posed when the laser faces forward. KITTI
+odometry scans are already compensated: never de-skew them (``PointCloud.motion_compensated``).
 """
 
 from __future__ import annotations
@@ -19,16 +17,13 @@ SWEEP_S = 0.1  # HDL-64E at 10 Hz
 
 
 def point_time_offsets_s(xyz: np.ndarray, sweep_s: float = SWEEP_S) -> np.ndarray:
-    """Capture time of every point relative to the forward-facing moment, (N,) seconds in [-sweep/2, sweep/2].
-
-    Clockwise rotation: azimuth atan2(y, x) falls with time, +180 deg (behind, first) -> 0 (ahead) -> -180."""
+    """(N,) capture time (s) from the forward-facing moment, in [-sweep/2, sweep/2] (azimuth falls)."""
     azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
     return -azimuth / (2 * np.pi) * sweep_s
 
 
 def sensor_twist(T_world_sensor: np.ndarray, times_s: np.ndarray, index: int) -> np.ndarray:
-    """(6,) body-frame velocity (angular rad/s, then linear m/s) of the sensor at pose ``index``, from the
-    central difference of its neighbours (one-sided at the ends)."""
+    """(6,) body-frame velocity (rad/s, then m/s) at pose ``index``: central difference of its neighbours."""
     n = len(T_world_sensor)
     if n < 2:
         raise PointCloudError("de-skewing needs at least two poses to know the motion")
@@ -45,8 +40,7 @@ def sensor_twist(T_world_sensor: np.ndarray, times_s: np.ndarray, index: int) ->
 
 
 def deskew_scan(scan: PointCloud, twist: np.ndarray, sweep_s: float = SWEEP_S) -> PointCloud:
-    """The scan with every point moved to where the sensor frame was at the forward-facing moment (constant
-    twist over the sweep). Raises when the scan is already motion compensated: applying it twice smears."""
+    """The scan in the sensor frame of the forward-facing moment (constant twist); raises if already done."""
     if scan.motion_compensated:
         raise PointCloudError("the scan is already motion compensated; de-skewing it again would smear it",
                               source=scan.source or None)

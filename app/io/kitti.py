@@ -1,9 +1,5 @@
-"""KITTI odometry sequences: calibration, poses, scans, images, and the map build from a subset of frames.
-
-Layout (as in ``../shared/data/kitti-odom04``): ``calib.txt`` (P0..P3 rectified 3×4 projections, ``Tr``
-LiDAR -> cam0), ``poses.txt`` (3×4 ``T_world_cam0`` per frame), ``times.txt``, ``velodyne/NNNNNN.bin``,
-``image_K/NNNNNN.png``.
-"""
+"""KITTI odometry sequences: ``calib.txt`` (P0..P3 rectified 3×4, ``Tr`` LiDAR -> cam0), ``poses.txt``
+(3×4 ``T_world_cam0`` per frame), ``times.txt``, ``velodyne/NNNNNN.bin``, ``image_K/NNNNNN.png``."""
 
 from __future__ import annotations
 
@@ -58,10 +54,7 @@ def _camera_index(camera: int | str) -> int:
 
 
 class KittiSequence:
-    """One KITTI odometry sequence directory. Raises SequenceError when a required file is missing/corrupt.
-
-    deskew: motion-compensate every scan along the trajectory (app/io/deskew.py); for KITTI *raw* drives,
-    whose sweeps are recorded while moving. Odometry releases are compensated already: leave it off there."""
+    """One KITTI sequence directory; ``deskew`` only for raw drives (odometry scans are compensated)."""
 
     def __init__(self, root: str | Path, deskew: bool = False) -> None:
         self.root = Path(root)
@@ -136,8 +129,7 @@ class KittiSequence:
         return self.root / f"image_{_camera_index(camera)}" / f"{self._check_frame(i):06d}.png"
 
     def read_scan(self, i: int) -> PointCloud:
-        """Scan i in the LiDAR frame, with ring ids from its point order (see estimate_rings), de-skewed
-        when the sequence was opened with ``deskew``."""
+        """Scan i in the LiDAR frame, with ring ids from its point order (de-skewed with ``deskew``)."""
         cloud = read_point_cloud(self.scan_path(i))
         scan = PointCloud(cloud.xyz, cloud.intensity, estimate_rings(cloud.xyz), None, cloud.source)
         if not self.deskew:
@@ -148,7 +140,7 @@ class KittiSequence:
 
     @cached_property
     def image_size(self) -> tuple[int, int]:
-        """(width, height) of the rectified images, read from the first image found (all cameras share it)."""
+        """(width, height) of the rectified images (all cameras share it)."""
         import cv2
 
         for camera in range(4):
@@ -195,11 +187,7 @@ class KittiSequence:
         config: MapBuildConfig | None = None,
         progress: Callable[[int, int], None] | None = None,
     ) -> tuple[PointCloud, Trajectory]:
-        """Map cloud (world frame) from the scans of ``frames`` and the LiDAR trajectory of those frames.
-
-        progress(done, total) is called after each scan is read. See mapbuild.build_map_from_scans for the
-        steps; config defaults to MapBuildConfig().
-        """
+        """Map cloud (world frame) from the scans of ``frames``; progress(done, total) after each scan."""
         config = config or MapBuildConfig()
         frames = list(self.frames if frames is None else frames)
         if not frames:

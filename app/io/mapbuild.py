@@ -1,10 +1,4 @@
-"""Turning scans (or one uploaded cloud) into a map cloud: rings, per-ring normalization, static filter, voxels.
-
-All functions are vectorized over points (integer cell keys + np.unique / np.bincount); the only Python
-loops run over rings or scans. The order used by ``build_map_from_scans`` is:
-rings per scan -> scans to world -> per-ring intensity normalization (pooled over all scans) ->
-static-map filtering (needs the scan id of every point) -> voxel downsampling (means).
-"""
+"""Scans (or one uploaded cloud) to a map cloud: rings, per-ring normalization, static filter, voxels."""
 
 from __future__ import annotations
 
@@ -37,11 +31,7 @@ def _cell_index(xyz: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray,
 
 
 def voxel_downsample(cloud: PointCloud, voxel_m: float) -> PointCloud:
-    """One point per occupied voxel of size ``voxel_m``: the centroid of its points and their mean intensity.
-
-    ring and scan_id (when present) are those of the voxel's first point in input order: a voxel mixes
-    lasers and scans, so these are kept only as a representative label, not as an exact attribute.
-    """
+    """One point per ``voxel_m`` voxel: centroid, mean intensity, and its first point's ring/scan_id."""
     if voxel_m <= 0 or len(cloud) == 0:
         return cloud
     inverse, first, n_voxels = _cell_index(cloud.xyz, voxel_m)
@@ -65,13 +55,8 @@ def _rings_from_elevation(scan_xyz: np.ndarray, n_rings: int) -> np.ndarray:
 
 
 def _refine_ring_starts(elevation: np.ndarray, starts: np.ndarray, half_window: int = 100) -> np.ndarray:
-    """Move each ring start to the sharpest elevation drop within ``half_window`` points of it.
-
-    The HDL-64E lasers fire at azimuth offsets of a few degrees from one another, so a ring's sweep may end
-    past the seam or the next one start before it; the seam only places a boundary to within ~0.1 rad.
-    The true start is where the mean elevation of the next ``h`` points falls below that of the previous
-    ``h`` (ring 0 is the highest laser).
-    """
+    """Move each ring start to the sharpest elevation drop within ``half_window`` points: lasers fire at
+    azimuth offsets, so the seam places a boundary only to within ~0.1 rad."""
     if starts.size == 0:
         return starts
     ring_lengths = np.diff(np.concatenate([[0], starts, [elevation.size]]))
@@ -87,21 +72,8 @@ def _refine_ring_starts(elevation: np.ndarray, starts: np.ndarray, half_window: 
 
 
 def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: float = 0.1) -> np.ndarray:
-    """Laser (ring) index of every point of one scan in its native point order, (N,) int16.
-
-    A spinning LiDAR's scan (KITTI's HDL-64E .bin files) lists the points ring by ring, each ring one sweep
-    in azimuth starting near the same seam; so a ring starts wherever the azimuth, measured from the seam
-    (the first point's azimuth minus ``seam_margin_rad`` for jitter), jumps back by more than half a turn.
-    Each start is then moved to the sharpest elevation drop nearby (see _refine_ring_starts).
-    Measured on kitti-odom04: exactly 64 rings in every one of the 51 scans; beyond 20 m the p5-p95
-    elevation spread within a ring is 0.27-0.36° (below the 0.33-0.5° laser spacing); within 0.4 rad of the
-    seam it is 0.23-0.32° with the refinement and 0.43-0.49° without (every 10th scan). 64 uniform elevation
-    bins instead are
-    only 52 % pure with respect to these rings (near points of neighbouring lasers overlap in elevation
-    because the lasers sit off the spin axis), so binning would mix lasers. When the point order shows no
-    sweeps (fewer than 2 or more than 1.25·n_rings, e.g. a shuffled or voxelized cloud), the rings fall back
-    to ``n_rings`` uniform elevation bins.
-    """
+    """(N,) int16 laser index of one scan's points in native order: a ring starts where the azimuth from the
+    seam jumps back by over half a turn; without sweeps in the order, ``n_rings`` uniform elevation bins."""
     xyz = np.asarray(scan_xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise PointCloudError(f"scan coordinates must be (N, 3), got {xyz.shape}")
@@ -110,7 +82,7 @@ def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: flo
     azimuth = np.arctan2(xyz[:, 1], xyz[:, 0])
     from_seam = np.mod(azimuth - (azimuth[0] - seam_margin_rad), 2 * np.pi)
     starts = np.flatnonzero(np.diff(from_seam) < -np.pi) + 1
-    if not 1 <= starts.size < 1.25 * n_rings:  # not in sweep order (kitti-odom04: 63 in every scan)
+    if not 1 <= starts.size < 1.25 * n_rings:  # not in sweep order
         return _rings_from_elevation(xyz, n_rings)
     # Jitter across the seam fakes a start a few points after a real one, or just before the scan's end.
     starts = starts[np.diff(np.concatenate([[0], starts])) >= MIN_POINTS_PER_SWEEP]
@@ -123,12 +95,9 @@ def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: flo
 
 
 def normalize_ring_intensity(intensity: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """Quantile-map each ring's intensity distribution onto the distribution of all points, (N,) float32.
+    """(N,) float32: each ring's intensities quantile-mapped onto all points' (per-laser gains band renders).
 
-    Every laser of a spinning LiDAR has its own gain/offset, which shows as banding in renders. A point's
-    value becomes the global quantile at its mid-rank within its ring (ties share a value, so the ~10 %
-    exact zeros of KITTI stay one value). Points with ring < 0 (unknown) and rings with fewer than
-    MIN_POINTS_PER_RING points keep their value.
+    Ties share a value; ring < 0 and rings under MIN_POINTS_PER_RING points keep theirs.
     """
     intensity = np.asarray(intensity, dtype=np.float32)
     ring = np.asarray(ring)
@@ -157,12 +126,7 @@ def normalize_ring_intensity(intensity: np.ndarray, ring: np.ndarray) -> np.ndar
 
 
 def static_filter(cloud: PointCloud, cell_m: float, min_scans: int) -> PointCloud:
-    """Drop the points in ``cell_m`` cells observed by fewer than ``min_scans`` distinct scans.
-
-    A parked wall is seen by every scan that passes it; a moving car occupies any one cell in only one or
-    two scans, so this removes the trails moving objects leave through an accumulated map. Needs scan_id.
-    ``min_scans <= 1`` returns the cloud unchanged.
-    """
+    """Drop points in ``cell_m`` cells seen by fewer than ``min_scans`` scans: moving objects' trails."""
     if min_scans <= 1 or len(cloud) == 0:
         return cloud
     if cloud.scan_id is None:
@@ -182,12 +146,8 @@ def static_filter(cloud: PointCloud, cell_m: float, min_scans: int) -> PointClou
 def build_map_from_scans(
     scans: Sequence[PointCloud], poses: np.ndarray, config: MapBuildConfig, source: str = "map"
 ) -> PointCloud:
-    """Accumulate sensor-frame scans at their poses T_world_sensor (N, 4, 4) into one map cloud.
-
-    Each scan keeps its ring ids (estimated from the point order when the scan has none) and gets its index
-    as scan_id; then per-ring normalization, static filtering and voxel downsampling follow ``config``.
-    The returned cloud carries the representative ring/scan_id of each voxel (see voxel_downsample).
-    """
+    """Scans in their sensor frames at T_world_sensor (N, 4, 4) -> one map cloud: rings and scan_id, then
+    per-ring normalization, static filter and voxels per ``config``."""
     poses = np.asarray(poses, dtype=np.float64)
     if len(scans) == 0:
         raise PointCloudError("no scans to build a map from", source=source)

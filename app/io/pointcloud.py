@@ -1,9 +1,4 @@
-"""Point-cloud readers and writer (PCD, PLY, LAS/LAZ, KITTI .bin, .npy/.npz), all returning a PointCloud.
-
-Every reader turns any failure of the underlying library (truncated file, unknown header, missing field)
-into a PointCloudError that names the file and the problem; ``validate_point_cloud`` then checks shapes,
-emptiness and finiteness, so that the rest of the pipeline can trust what it gets.
-"""
+"""Point-cloud readers and writer (PCD, PLY, LAS/LAZ, KITTI .bin, .npy/.npz); errors are PointCloudError."""
 
 from __future__ import annotations
 
@@ -129,12 +124,8 @@ _READERS: dict[str, Callable[[Path], PointCloud]] = {
 
 
 def read_point_cloud(path: str | Path) -> PointCloud:
-    """Read a point cloud with per-point intensity; the format follows the file extension.
-
-    Supported: .pcd (ascii, binary, binary_compressed), .ply (ascii/binary), .las/.laz, KITTI .bin
-    (float32 x, y, z, reflectance), .npy (N×4) and .npz (one N×4 array, or 'xyz' + 'intensity' [+ 'ring']).
-    A ring/laser field (ring, laser_id, channel) and a scan_id field are kept when present. Raises PointCloudError naming the
-    file for anything unreadable or unusable.
+    """A cloud with per-point intensity, by file extension: .pcd, .ply, .las/.laz, KITTI .bin (float32 x, y,
+    z, reflectance), .npy (N×4), .npz (one N×4 array, or 'xyz' + 'intensity' [+ 'ring']); keeps ring/scan_id.
     """
     path = Path(path)
     reader = _READERS.get(path.suffix.lower())
@@ -157,9 +148,7 @@ def read_point_cloud(path: str | Path) -> PointCloud:
 
 
 def point_cloud_extent(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """(min xyz, max xyz) of a cloud file without keeping the whole cloud: LAS/LAZ from the header,
-    KITTI .bin and .npy memory-mapped; the other formats are read in full. PointCloudError as
-    read_point_cloud raises it (an empty or non-finite cloud included)."""
+    """(min xyz, max xyz) of a cloud file: LAS/LAZ from the header, .bin/.npy memory-mapped, others read."""
     path = Path(path)
     suffix = path.suffix.lower()
     try:
@@ -199,11 +188,7 @@ def point_cloud_extent(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def validate_point_cloud(cloud: PointCloud, source: str) -> PointCloud:
-    """Check shapes, emptiness and finiteness; return the cloud with canonical dtypes.
-
-    Raises PointCloudError("<source>: <problem>") for an empty cloud, xyz not (N, 3), intensity or
-    ring/scan_id not (N,), or any NaN/Inf coordinate or intensity (with the count and first index).
-    """
+    """The cloud with canonical dtypes; PointCloudError if empty, not (N, 3) / (N,), or not finite."""
     xyz = np.asarray(cloud.xyz)
     intensity = np.asarray(cloud.intensity)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -230,11 +215,7 @@ def validate_point_cloud(cloud: PointCloud, source: str) -> PointCloud:
 
 
 def write_pcd(path: str | Path, cloud: PointCloud, encoding: str = "binary") -> None:
-    """Write a PCD file with fields x y z (float64) intensity (float32) [ring (int16)] [scan_id (int32)].
-
-    encoding: "ascii", "binary" or "binary_compressed". Coordinates stay float64 so that georeferenced maps
-    keep millimetre precision.
-    """
+    """PCD with x y z (float64: georeferenced maps keep mm), intensity float32 [ring int16] [scan_id int32]."""
     import pypcd4
 
     try:

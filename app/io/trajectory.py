@@ -1,8 +1,4 @@
-"""Trajectory readers/writer: TUM (``t x y z qx qy qz qw``) and KITTI (3×4 row-major ``T_world_sensor``).
-
-Malformed lines raise TrajectoryError naming the file and the 1-based line number (in TUM files also a
-timestamp that does not increase). Blank lines and lines starting with ``#`` are skipped in both formats.
-"""
+"""Trajectory readers/writer: TUM (``t x y z qx qy qz qw``) and KITTI (3×4 row-major ``T_world_sensor``)."""
 
 from __future__ import annotations
 
@@ -14,12 +10,9 @@ from app.errors import TrajectoryError
 from app.geometry import pose_from_quaternion, quaternion_xyzw
 from app.io.types import PointCloud, Trajectory
 
-# Quaternions and rotations written with 6 significant digits are unit/orthonormal to ~1e-6; 1e-3 accepts
-# any sane file and still rejects swapped columns or a missing component.
+# 1e-3 accepts 6-digit files and still rejects swapped columns or a missing component.
 UNIT_TOLERANCE = 1e-3
-# Default slack around the cloud's bounding box within which trajectory positions are accepted: a
-# projection pose a few metres beyond the last mapped point still sees the map (radius ~50 m), but a
-# trajectory in another frame or unit is off by far more than this.
+# Slack around the cloud's box for trajectory positions; a wrong frame or unit is off by far more.
 DEFAULT_FIT_MARGIN_M = 5.0
 
 
@@ -96,10 +89,7 @@ def _check_rotations(poses: np.ndarray, line_numbers: list[int], source: str) ->
 
 
 def read_kitti_poses(path: str | Path, timestamps: np.ndarray | None = None) -> Trajectory:
-    """Read KITTI poses: one 3×4 row-major ``T_world_sensor`` (12 numbers) per line.
-
-    KITTI files carry no timestamps; pass them (e.g. from times.txt) to attach them.
-    """
+    """KITTI poses: one 3×4 row-major ``T_world_sensor`` per line; timestamps (times.txt) optional."""
     path = Path(path)
     rows, line_numbers = _numeric_rows(path, (12,))
     poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
@@ -150,11 +140,7 @@ def write_tum(path: str | Path, trajectory: Trajectory) -> None:
 def check_trajectory_fits_cloud(
     trajectory: Trajectory, cloud: PointCloud, margin_m: float = DEFAULT_FIT_MARGIN_M
 ) -> None:
-    """Raise TrajectoryError when any trajectory position lies outside the cloud's bounding box + margin.
-
-    The check is on the axis-aligned bounding box grown by ``margin_m`` on every side (default 5 m): it
-    catches a trajectory in another frame, unit or axis order, at the cost of one min/max over the cloud.
-    """
+    """TrajectoryError when a position lies outside the cloud's bounding box grown by ``margin_m``."""
     check_trajectory_fits_extent(trajectory, cloud.xyz.min(axis=0), cloud.xyz.max(axis=0), margin_m,
                                  cloud.source)
 
