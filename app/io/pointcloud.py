@@ -215,7 +215,7 @@ def validate_point_cloud(cloud: PointCloud, source: str) -> PointCloud:
 
 
 def write_pcd(path: str | Path, cloud: PointCloud, encoding: str = "binary") -> None:
-    """PCD with x y z (float64: georeferenced maps keep mm), intensity float32 [ring int16] [scan_id int32]."""
+    """PCD with x y z (float64 keeps georeferenced mm), intensity float32 [ring int16] [scan_id int32]."""
     import pypcd4
 
     try:
