@@ -1,11 +1,4 @@
-"""The acceptance gate as a calibrated confidence: P(pose within 3 m / 5 deg | its PnP evidence), per model.
-
-A model folder may carry ``gate.json`` (written by ``lidar-reloc calibrate-gate``): a logistic model over the
-PnP evidence fitted on right and wrong answers of that model, and the confidence threshold that let through
-at most ``max_false_accept`` of the wrong ones. Without it the inlier thresholds of LocalizationConfig decide.
-Why per model: an adapted model gives right poses with 113-200 inliers at ratios below 0.1, which the
-thresholds calibrated on the bundled model reject.
-"""
+"""Per-model acceptance gate (gate.json): P(pose within 3 m / 5 deg | PnP evidence) and its threshold."""
 
 from __future__ import annotations
 
@@ -31,8 +24,7 @@ def gate_features(inliers: np.ndarray, inlier_ratio: np.ndarray, correspondences
 
 @dataclass(frozen=True)
 class GateModel:
-    """Logistic confidence over gate_features and the threshold a pose needs; calibration: what it was
-    fitted on (counts, streets, conditions) and its ROC."""
+    """Logistic confidence over gate_features, the threshold a pose needs, and what it was fitted on."""
 
     coefficients: tuple[float, ...]
     intercept: float

@@ -1,9 +1,4 @@
-"""From 2D map-image keypoints to 3D map points, and the covisibility inlier selection.
-
-Every map image (panorama, window crop, perspective render) comes with a per-pixel index into the map
-cloud (-1 where no point was drawn). A keypoint lifts to the point drawn at its pixel, or, when that pixel
-is empty (detectors like corners on the edge of a hole), to the nearest drawn pixel within a small radius.
-"""
+"""Map-image keypoints to 3D map points through each image's per-pixel point index (-1: none drawn)."""
 
 from __future__ import annotations
 
@@ -56,10 +51,7 @@ def lift_to_3d(keypoints_xy: np.ndarray, point_index: np.ndarray, radius_px: flo
 
 
 def covisibility_mask(point_ids: np.ndarray, covisibility: np.ndarray, min_covisibility: int) -> np.ndarray:
-    """True for correspondences whose map point is seen in at least ``min_covisibility`` panoramas.
-
-    Points seen from few panoramas are mostly transient (moving objects), thin or far structure, or lie on
-    occlusion edges where the splat of a nearer point hides them; their matches are unreliable."""
+    """True where the map point is seen from >= ``min_covisibility`` panoramas (others are unreliable)."""
     ids = np.asarray(point_ids, np.int64)
     if np.any(ids < 0) or np.any(ids >= len(covisibility)):
         raise LidarRelocError(f"point ids outside 0..{len(covisibility) - 1}", source="covisibility_mask")
@@ -72,16 +64,9 @@ Projection = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index: np.ndarray,
                     project: Projection, points_xyz: np.ndarray, radius_px: float = 4.0, neighbours: int = 3,
                     band_m: float = 0.25, band_rel: float = 0.05) -> np.ndarray:
-    """3D positions (N, 3) under each keypoint, interpolated from the map points that *project* nearest
-    to it (NaN where ``point_ids`` is -1).
-
-    Why: a rendered pixel holds the nearest-depth splat disc covering it, and near surfaces are drawn as
-    discs several pixels wide, so the pixel's point can lie several pixels from the keypoint's ray (and
-    systematically nearer the camera on oblique surfaces such as the road). Here the candidates are the
-    points drawn within ``radius_px`` of the keypoint (>= the largest splat radius) on the same surface as
-    the lifted point (range within max(band_m, band_rel * range) of it); each is projected exactly with
-    ``project`` (map points -> (view pixels (M, 2), range or depth (M,))), and the ``neighbours`` nearest
-    projections are averaged with inverse-distance weights."""
+    """(N, 3) points under each keypoint (NaN where ``point_ids`` is -1): the inverse-distance mean of the
+    ``neighbours`` nearest projections (``project``: points -> (pixels (M, 2), range (M,))) among points
+    drawn within ``radius_px`` on the lifted point's surface (why: docs/decisions.md)."""
     keypoints = np.asarray(keypoints_xy, np.float64).reshape(-1, 2)
     anchors = np.asarray(point_ids, np.int64)
     out = np.full((len(keypoints), 3), np.nan)

@@ -1,15 +1,7 @@
-"""Two-stage 2D-2D matching of a query image against one map image.
+"""Two-stage 2D-2D matching of a query image against one map image (design: docs/decisions.md).
 
-Stage 1 matches the two images at the working resolution (the query resized so that its pixels subtend the
-same angle as the map's). The matches are clustered with DBSCAN over their joint image positions
-(query x, y, map x, y); when the largest cluster is too small the pair is discarded (no overlap worth
-trusting). Otherwise both clusters' bounding boxes, with a margin, are cropped from the full-resolution
-images, zoomed by one common factor (so both crops keep the same angular scale), and matched again: the
-detector now spends its keypoint budget on the overlap. Crop coordinates are mapped back to full-resolution
-pixels and both stages' matches are concatenated, without duplicates.
-
-Coordinates: every position reported here is in full-resolution pixels of its image (pixel centres at
-integers); ``scale`` converts full to working pixels (working = (full + 0.5) * scale - 0.5 per axis).
+Positions are in full-resolution pixels of their image (pixel centres at integers); ``scale`` converts
+full to working pixels (working = (full + 0.5) * scale - 0.5 per axis).
 """
 
 from __future__ import annotations
@@ -27,8 +19,7 @@ from app.features.base import FeatureBackend, Features
 
 @dataclass(frozen=True)
 class MatchImage:
-    """One side of a pair: the full-resolution gray image (coordinates are reported in its pixels), the
-    working image for stage 1, and optionally features already extracted on the working image."""
+    """One side of a pair: full-resolution gray image, stage-1 working image, optional working features."""
 
     full: np.ndarray
     working: np.ndarray
@@ -183,8 +174,8 @@ def deduplicate(matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.n
 
 def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage,
                     config: LocalizationConfig) -> Matches:
-    """Matches between a query and one map image (see the module docstring); empty when the pair is
-    discarded because the largest stage-1 cluster has fewer than ``config.min_cluster_matches`` matches."""
+    """Stage-1 matches, then the largest cluster's crops matched again; empty when that cluster has fewer
+    than ``config.min_cluster_matches`` matches."""
     query_features = query.features
     if query_features is None:
         query_features = backend.extract(query.working, config.max_keypoints)
@@ -207,8 +198,7 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
                              config.crop_margin_frac, config.crop_margin_px / q_scale.mean())
     view_box = bounding_box(stage1.map_xy[cluster], view.full.shape[1], view.full.shape[0],
                             config.crop_margin_frac, config.crop_margin_px / m_scale.mean())
-    # One zoom relative to the working resolution for both crops: the query back at full resolution,
-    # capped so that neither crop exceeds crop_max_side_px.
+    # One zoom for both crops (the query back at full resolution), capped by crop_max_side_px.
     largest_side_working = max(query_box.width * q_scale[0], query_box.height * q_scale[1],
                                view_box.width * m_scale[0], view_box.height * m_scale[1])
     zoom = min(1.0 / q_scale.mean(), config.crop_max_side_px / max(largest_side_working, 1.0))

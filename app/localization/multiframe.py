@@ -1,10 +1,4 @@
-"""Multi-frame queries: a few consecutive images with their relative poses solve one generalized-camera pose.
-
-A robot that streams knows how its camera moved between frames (wheel or visual odometry). Each frame is
-retrieved and matched on its own; their 2D-3D correspondences are then solved together as one rig
-(PoseLib's generalized absolute pose), so that frames too weak to pass the gate alone can pass together.
-The answer is the pose of the first (newest) frame.
-"""
+"""Multi-frame queries: consecutive images with odometry solve one generalized-camera pose (first frame's)."""
 
 from __future__ import annotations
 
@@ -66,8 +60,7 @@ class RigPnPResult:
 
 
 def frame_prior(prior: PosePrior | None, T_ref_camera: np.ndarray) -> PosePrior | None:
-    """The prior of a frame that lies T_ref_camera from the first one: the region grows by the distance
-    travelled and the heading tolerance by the rotation (the map-frame direction of the offset is unknown)."""
+    """The prior widened by the distance and rotation of T_ref_camera (its map-frame direction is unknown)."""
     if prior is None:
         return None
     distance = float(np.linalg.norm(T_ref_camera[:3, 3]))
@@ -112,12 +105,8 @@ def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[Pinh
 
 def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | None = None,
                       top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
-    """The first frame's pose from every frame's correspondences (relocalizer: a pipeline.Relocalizer).
-
-    Each frame runs retrieval and the fine stage with its own (widened) prior; the joint pose must pass the
-    same gate as a single image (min_inliers, min_inlier_ratio over all frames), each contributing frame's
-    pose must be consistent with one of its matched views, and the first frame's pose must agree with the
-    prior. A single frame gives relocalize()'s answer."""
+    """The first frame's pose from every frame's correspondences (relocalizer: a pipeline.Relocalizer), under
+    the single-image gate, view-consistency and prior checks."""
     if not frames:
         raise LidarRelocError("a multi-frame query needs at least one frame", source="frames")
     if not np.allclose(frames[0].T_ref_camera, np.eye(4), atol=1e-9):

@@ -1,16 +1,6 @@
-"""The relocalization pipeline: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> a refiner plug-in).
+"""Relocalization: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> optional refiner).
 
-:func:`fine_localize` is the fine stage on its own (candidates in, result out) so that it can be run and
-tested without retrieval; :class:`Relocalizer` ties it to query preprocessing and retrieval over one map
-database. Nothing per query is stored on the Relocalizer: concurrent calls on one instance are safe as long
-as the feature backend and the map database are (onnxruntime sessions and read-only arrays are; the
-retriever guards its caches with a lock).
-
-A result is "localized" only when PnP over all candidates' correspondences together passes the inlier-count
-and inlier-ratio thresholds and the pose is consistent with a view it was matched against; it never falls
-back to a candidate's pose. Not localized results carry no pose.
-
-Latency: docs/results.md (tests/benchmarks/bench_latency.py measures it through the service).
+Localized only when the joint PnP passes the gate and agrees with a matched view; never a candidate's pose.
 """
 
 from __future__ import annotations
@@ -23,6 +13,7 @@ import numpy as np
 
 from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
+from app.features import get_backend
 from app.features.base import FeatureBackend, Features
 from app.geometry import headings_about_up_deg, map_up_direction, rigid_pose_problem
 from app.io.types import PinholeCamera
@@ -37,9 +28,10 @@ from app.localization.views import (
     ViewImage,
     view_consistency,
 )
-from app.retrieval.retriever import covered_elevation_band, query_elevations_deg
-from app.retrieval.selection import windows_in_prior
-from app.retrieval.windows import camera_elevation_band_deg
+from app.retrieval.query import preprocess_query
+from app.retrieval.retriever import RetrievalResult, Retriever, covered_elevation_band, query_elevations_deg
+from app.retrieval.selection import tracking_candidates, windows_in_prior
+from app.retrieval.windows import camera_elevation_band_deg, geometry_for_camera
 from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 
@@ -162,11 +154,8 @@ def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondence
 
 def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray],
                           config: LocalizationConfig) -> bool:
-    """True when the pose could have seen one of the map views its correspondences came from: within
-    max_view_distance_m of its viewpoint, heading within max_view_angle_deg of it, camera up within
-    max_tilt_deg of its up (None disables a bound; no viewpoints: no check). Appearance matching does not
-    survive large viewpoint changes, so a PnP pose far from every matched view is a self-consistent set of
-    wrong matches (repetitive road markings, a road seen the other way), not a localization."""
+    """True when the pose could have seen a matched view (distance, heading, tilt bounds; no viewpoints:
+    True): matching fails across large viewpoint changes, so a pose far from all is wrong matches."""
     if not viewpoints:
         return True
     bounds = (config.max_view_distance_m, config.max_view_angle_deg, config.max_tilt_deg)
@@ -179,11 +168,8 @@ def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray]
 
 def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray, margin_m: float = 0.0,
                       margin_deg: float = 0.0) -> bool:
-    """Whether a camera pose agrees with a pose prior: its position within radius_m + margin_m of the prior's
-    position and, when the prior has a heading, its optical axis's heading about ``up`` (the map's up
-    direction) within heading_tolerance_deg + margin_deg of it. Retrieval only searched the prior's region,
-    so a PnP pose outside it was solved from correspondences that put the camera where the caller says it
-    is not: repeated structure, not a localization."""
+    """Whether the pose lies within radius_m + margin_m of the prior and, given a heading, faces within
+    heading_tolerance_deg + margin_deg of it about ``up``: retrieval searched only there."""
     T = np.asarray(T_map_camera, np.float64)
     if np.linalg.norm(T[:3, 3] - np.asarray(prior.position, np.float64).reshape(3)) > prior.radius_m + margin_m:
         return False
@@ -208,14 +194,8 @@ class Rivalry:
 
 def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: PinholeCamera,
                  config: LocalizationConfig) -> Rivalry:
-    """Solve each view's correspondences on their own and compare the views that agree with the pose (within
-    rival_distance_m) with those that put the camera elsewhere.
-
-    Why: one PnP over every candidate's correspondences lets several views of a look-alike place outvote the
-    one view of the right place. On kitti-odom04 (frame 17, adapted XFeat, 10 m prior) four candidates 14-19 m
-    away gave 51-79 inliers each and a joint pose 15.6 m off with 150; the right candidate alone gave 91 at
-    0.09 m. Right answers have rivals too (repeated structure), but weaker than their best supporter: at most
-    0.77 of it over the 23 right poses of that run."""
+    """Each view solved alone: the best inlier counts within rival_distance_m of the pose and away from it;
+    a look-alike place's views can outvote the right one in the joint PnP (docs/decisions.md)."""
     supporting, rival, rival_at = 0, 0, None
     for trace in traces:
         correspondences = gather([trace])
@@ -234,9 +214,8 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
 
 def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, config: LocalizationConfig,
                   gate: GateModel | None) -> tuple[Reason | None, float | None]:
-    """(the reason to refuse, or None to accept; the confidence, None without a gate) for PnP evidence that
-    passed every other check: the calibrated gate where the model has one (config.gate "auto"), else the
-    inlier-count and inlier-ratio thresholds."""
+    """(refusal reason or None, confidence or None): the calibrated gate where there is one (gate "auto"),
+    else the inlier-count and inlier-ratio thresholds."""
     confidence = None if gate is None else gate.confidence(inliers, inlier_ratio, n_correspondences)
     if gate is not None and config.gate == "auto":
         threshold = gate.threshold if config.min_confidence is None else config.min_confidence
@@ -250,10 +229,8 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
            trace: FineTrace, viewpoints: list[np.ndarray],
            gate: GateModel | None = None) -> tuple[RelocalizationResult, PnPResult | None]:
-    """PnP over the gathered correspondences and the localized / not-localized decision (pnp_failed also
-    when the pose is inconsistent with every contributing view's viewpoint). PnP runs from 4
-    correspondences on, so that a plug-in that renders (research/render_view.py) gets a start pose even
-    when there are fewer than min_inliers (the result is then too_few_matches)."""
+    """PnP over the gathered correspondences and the decision; it runs from 4 correspondences so that a
+    refiner gets a start pose even below min_inliers (too_few_matches)."""
     n = len(correspondences)
     if n < MIN_CORRESPONDENCES:
         return _not_localized(Reason.too_few_matches, candidates, n), None
@@ -280,8 +257,7 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
 
 def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: LocalizationConfig,
                    timings: dict[str, float]) -> bool:
-    """Early exit of the candidate loop: the views matched so far already give a pose with at least
-    config.early_exit_inliers inliers that one of them could have seen (None: never stop early)."""
+    """Whether the views so far give a consistent pose with config.early_exit_inliers inliers."""
     if config.early_exit_inliers is None:
         return False
     correspondences = gather(traces)
@@ -298,12 +274,8 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
                   points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
                   refiner: Refiner | None = None, timings: dict[str, float] | None = None,
                   trace: FineTrace | None = None, gate: GateModel | None = None) -> RelocalizationResult:
-    """Fine relocalization of a preprocessed query against its retrieved candidates.
-
-    query: full-resolution and working gray images of the query (coordinates of ``camera``, the input
-    camera with its distortion); view: what each candidate is matched against; points: map points and
-    covisibility. Aggregates every candidate's correspondences into one PnP, then runs the optional
-    refiner. ``timings`` (ms) and ``trace`` are filled in when given."""
+    """One PnP over every candidate's correspondences, then the optional refiner. ``query`` is in the pixels
+    of ``camera`` (the input camera, distorted); ``timings`` (ms) and ``trace`` are filled in when given."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
@@ -340,20 +312,14 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
 
 
 class Relocalizer:
-    """Relocalizes camera images in one map database.
+    """Relocalizes camera images in one map database; thread-safe (nothing per query is stored).
 
-    backend: the feature backend the map database was built with (retrieval compares its descriptors), by
-    name or instance; None (default) takes the database's own (``manifest["backend"]``, "xfeat" unless the
-    map was built otherwise); another name raises MapDatabaseError. matcher: the backend of the fine stage
-    (default: the same); refiner: an optional final step (views.Refiner). relocalize() is safe to call from
-    several threads at once."""
+    backend: the database's backend (None: its manifest's; another name raises MapDatabaseError); matcher:
+    the fine stage's (default: the same); refiner: an optional views.Refiner."""
 
     def __init__(self, db, backend: FeatureBackend | str | None = None, config: LocalizationConfig | None = None,
                  retrieval_config: RetrievalConfig | None = None, matcher: FeatureBackend | None = None,
                  refiner: Refiner | None = None) -> None:
-        from app.features import get_backend
-        from app.retrieval.retriever import Retriever
-
         built_with = str(db.manifest["backend"])
         if backend is None or isinstance(backend, str):  # by name: with the model folder the map carries
             backend = get_backend(backend or built_with, model_dir=getattr(db, "feature_model_dir", None))
@@ -384,10 +350,8 @@ class Relocalizer:
         return PanoramaWindowView(self.db, window_columns, band, stored, working_scale=upsample)
 
     def _matchable(self, features: Features, camera_scaled: PinholeCamera, upsample: float = 1.0) -> Features:
-        """The query keypoints worth matching in stage 1: those within the elevations the map covers (a
-        LiDAR map has nothing above the sensor's upper field of view, e.g. the top half of a KITTI image;
-        the same band retrieval uses), at most ``max_keypoints`` of them by score. ``features`` lie on the
-        working image ``upsample`` times the size of ``camera_scaled``'s."""
+        """The best ``max_keypoints`` query keypoints within the map's elevations (a LiDAR map has nothing
+        above the sensor's FOV); ``features`` lie on ``camera_scaled``'s image times ``upsample``."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.retriever.config.min_row_coverage)
         elevation = query_elevations_deg((features.keypoints + 0.5) / upsample - 0.5, camera_scaled)
@@ -397,8 +361,7 @@ class Relocalizer:
         return features.subset(np.sort(keep))
 
     def check_prior(self, result: RelocalizationResult, prior: PosePrior | None) -> RelocalizationResult:
-        """``result``, or not_localized (outside_prior, pose dropped) when its pose contradicts ``prior``
-        (pose_within_prior with the config's margins; no prior or prior_margin_m None: unchanged)."""
+        """``result``, or not_localized (outside_prior) when its pose contradicts ``prior``."""
         if prior is None or not result.localized or self.config.prior_margin_m is None:
             return result
         if pose_within_prior(result.T_map_camera, prior, self.up, self.config.prior_margin_m,
@@ -417,8 +380,6 @@ class Relocalizer:
                             top_k: int | None = None, top_k_prime: int | None = None):
         """relocalize(), plus the retrieval result and the fine stage's trace (for evaluation/drawing).
         A prior with a pose guess tracks (tracking_candidates instead of retrieval; top_k ignored)."""
-        from app.retrieval.query import preprocess_query
-
         start = time.perf_counter()
         timings: dict[str, float] = {}
         prior = self.tracking_prior(prior)
@@ -468,10 +429,6 @@ class Relocalizer:
 
     def _tracking_retrieval(self, query, prior: PosePrior, features: Features):
         """What retrieval would return, for a tracked query: the tracking candidates at the guess."""
-        from app.retrieval.retriever import RetrievalResult
-        from app.retrieval.selection import tracking_candidates
-        from app.retrieval.windows import geometry_for_camera
-
         geometry = geometry_for_camera(query.camera_scaled, self.db.face_px, self.db.hec, self.retriever.config)
         candidates = tracking_candidates(self.retriever.positions, self.retriever.window_headings(geometry), prior,
                                          self.config.tracking_views)

@@ -1,23 +1,7 @@
-"""Absolute camera pose from 2D-3D correspondences: RANSAC, then non-linear refinement on the inliers.
+"""Absolute camera pose from 2D-3D correspondences: RANSAC, then refinement on the inliers.
 
-Two interchangeable solvers behind ``LocalizationConfig.solver``:
-- ``"poselib"``: PoseLib's ``estimate_absolute_pose`` (P3P LO-RANSAC, then Levenberg-Marquardt with a
-  Cauchy loss on the inliers);
-- ``"opencv_magsac"`` / ``"opencv_accurate"``: OpenCV's ``solvePnPRansac`` with the USAC MAGSAC++ or
-  GC-RANSAC (USAC_ACCURATE) framework, then ``solvePnPRefineLM`` on the inliers.
-
-Distortion is removed from the 2D points first (``cv2.undistortPoints`` back into pixels of the same K),
-so both solvers and every error below work on an ideal pinhole camera. The inlier threshold is an angle
-(``ransac_threshold_deg``) turned into pixels with the focal length, so it means the same for any camera.
-After refinement the inliers and reprojection errors are recomputed at the final pose, the same way for
-both solvers.
-
-Default "poselib", measured: on constructed scenes (tests/benchmarks/bench_pnp.py, 40 trials per cell) it
-is as accurate as OpenCV's USAC at 40-80 % outliers and better at 3 px noise with 80-90 % outliers
-(e.g. n = 300, 90 %: 3.7 cm vs 6.5 / 5.3 cm median), and 2-10x faster; on kitti-odom04 (same
-correspondences for every solver, tests/benchmarks/bench_fine_kitti.py) renders at the true pose: median
-9 mm vs 11-13 mm, 23/23 vs 22-23/23 within 1 m / 3 deg; camera images with a 10 m prior: median 0.14 m vs
-0.22-0.24 m over the localized queries, the same number within 1 m / 3 deg.
+Solvers (``LocalizationConfig.solver``): PoseLib LO-RANSAC + LM, or OpenCV USAC + solvePnPRefineLM; both
+work on undistorted pixels with an angular inlier threshold (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -40,10 +24,8 @@ MIN_CORRESPONDENCES = 4  # P3P needs 3, plus one to disambiguate
 
 @dataclass(frozen=True)
 class PnPResult:
-    """T_map_camera maps camera coordinates into the map; None when the solver found no pose.
-
-    inlier_mask (N,) bool and reprojection_errors (N,) px (inf behind the camera) are evaluated at the
-    final pose in undistorted pixels; covariance is 6x6 in ROS order (x, y, z, rot x, rot y, rot z)."""
+    """T_map_camera (camera -> map; None: no pose); inlier_mask (N,) and reprojection_errors (N,) px (inf
+    behind) at the final pose, undistorted; covariance 6x6 in ROS order (x, y, z, rot x, rot y, rot z)."""
 
     success: bool
     T_map_camera: np.ndarray | None
@@ -138,9 +120,8 @@ def reprojection_jacobian(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np
 
 def pose_covariance(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
                     K: np.ndarray) -> np.ndarray | None:
-    """First-order 6x6 covariance sigma^2 (J^T J)^-1 of T_map_camera (ROS order x, y, z, rot x, rot y,
-    rot z; rotations about the map axes) from the given (inlier, undistorted) correspondences, with
-    sigma^2 the residuals' variance per coordinate. None when the problem is degenerate."""
+    """6x6 sigma^2 (J^T J)^-1 of T_map_camera (ROS order, rotations about the map axes) from inlier,
+    undistorted correspondences; None when degenerate."""
     n = len(points_3d)
     if n < MIN_CORRESPONDENCES:
         return None
@@ -198,10 +179,8 @@ def _failed(n: int, solver: str) -> PnPResult:
 
 def estimate_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
                   config: LocalizationConfig | None = None) -> PnPResult:
-    """RANSAC PnP + refinement of T_map_camera from (N, 2) pixels of `camera` and their (N, 3) map points.
-
-    Returns success=False (never raises) when there are fewer than 4 correspondences or RANSAC finds no
-    pose; raises CameraError for unusable intrinsics and LidarRelocError for mismatched arrays."""
+    """T_map_camera from (N, 2) pixels of ``camera`` and their (N, 3) map points; success=False when there
+    is no pose, CameraError / LidarRelocError for bad intrinsics or arrays."""
     config = config or LocalizationConfig()
     if config.solver not in SOLVERS:
         raise LidarRelocError(f"unknown PnP solver {config.solver!r}, expected one of {SOLVERS}",

@@ -1,9 +1,4 @@
-"""What a query is matched against: pluggable map views.
-
-A map view turns a retrieved candidate into a gray image of the map plus its per-pixel map-point index;
-:class:`PanoramaWindowView` (the method's) shows the columns of the candidate's HEC panorama that its window
-covers. A refiner (:class:`Refiner`) is an optional plug-in after PnP (research/ has render and NMI ones).
-"""
+"""Map views (a candidate's map image and per-pixel point index) and optional post-PnP refiners."""
 
 from __future__ import annotations
 
@@ -26,13 +21,10 @@ from app.types import Candidate
 
 @dataclass(frozen=True)
 class ViewImage:
-    """A map image: gray u8 (H, W); point_index (H, W) map-point ids aligned with it (-1 empty);
-    working_scale: the factor that brings it to the working resolution of stage-1 matching (where one
-    pixel subtends the same angle as one query working pixel); features: already extracted at that
-    working resolution, if any; project: map points (M, 3) -> (pixels of this image (M, 2), range or depth
-    (M,)), for sub-pixel lifting (None: lift through the index only); label: what it shows; viewpoint:
-    T_map_view of a camera that sees this image (optical axis along its centre, y down; the panorama's
-    origin for windows), for the pose-consistency check (None: no check)."""
+    """A map image: gray u8 (H, W); point_index (H, W) map-point ids (-1 empty); working_scale: to stage-1
+    resolution (one pixel per query working pixel's angle); features: at that resolution, if any; project:
+    map points (M, 3) -> (pixels (M, 2), range or depth (M,)) for sub-pixel lifting; viewpoint: T_map_view
+    of a camera seeing this image (axis through its centre, y down) for the consistency check."""
 
     image: np.ndarray
     point_index: np.ndarray
@@ -53,8 +45,7 @@ class MapView(Protocol):
 
 
 class Refiner(Protocol):
-    """Final pose refinement after PnP. Returns the refined T_map_camera, or None to keep the PnP pose
-    (a refiner must only return a pose it judges clearly better)."""
+    """Post-PnP refinement: a clearly better T_map_camera, or None to keep the PnP pose."""
 
     name: str
 
@@ -87,8 +78,7 @@ def features_in_window(features: Features, x0: int, y0: int, width: int, height:
 
 
 def window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
-    """(y0, height) of the rows of window [x0, x0 + width) that contain any viewing elevation inside the band
-    (HEC rows are not at one elevation across a face, so every column of the window is checked)."""
+    """(y0, height) of the rows of window [x0, x0 + width) with any elevation in the band (HEC rows vary)."""
     # The geometry repeats every face: cache by the window's offset within its face.
     return _window_rows(int(x0) % face_px, int(width), int(face_px), bool(hec),
                         (float(elevation_deg[0]), float(elevation_deg[1])))
@@ -106,8 +96,7 @@ def _window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tu
 
 
 class PanoramaWindowView:
-    """The retrieved window of a candidate's panorama (columns [x0, x0 + width) modulo the width), cut to
-    the rows inside ``elevation_deg`` (the query's vertical field of view plus a margin; None: all rows)."""
+    """A candidate panorama's window (columns [x0, x0 + width) mod width), rows within ``elevation_deg``."""
 
     name = "panorama"
 
@@ -148,8 +137,7 @@ class PanoramaWindowView:
 
 def project_to_window(T_map_pano: np.ndarray, x0: int, y0: int, face_px: int, hec: bool,
                       points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (M, 2) of map points in the window crop whose top-left is panorama pixel (x0, y0), and their
-    range."""
+    """Pixels (M, 2) of map points in the window crop at panorama pixel (x0, y0), and their range (M,)."""
     local = transform_points(invert_pose(T_map_pano), points_xyz)
     x, y, valid = directions_to_panorama_pixels(local, face_px, hec)
     xy = np.column_stack([np.mod(x - x0 + 0.5, N_FACES * face_px) - 0.5, y - y0])
@@ -179,8 +167,8 @@ class Renderer(Protocol):
 
 
 def level_camera_pose(T_map_pano: np.ndarray, direction_local: np.ndarray) -> np.ndarray:
-    """T_map_camera of a level camera at the panorama's origin whose optical axis points along the
-    horizontal part of ``direction_local`` (panorama frame: x forward, y left, z up)."""
+    """T_map_camera of a level camera at the panorama's origin facing ``direction_local``'s horizontal part
+    (panorama frame: x forward, y left, z up)."""
     forward = np.array([direction_local[0], direction_local[1], 0.0])
     forward /= max(np.linalg.norm(forward), 1e-12)
     up = np.array([0.0, 0.0, 1.0])
