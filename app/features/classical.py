@@ -1,7 +1,4 @@
-"""Classical backends that need no model file: OpenCV SIFT and ORB with Lowe's ratio test.
-
-Used by tests that must run anywhere and as the baseline in evaluations.
-"""
+"""OpenCV SIFT and ORB with Lowe's ratio test: no model file, so tests run anywhere."""
 
 from __future__ import annotations
 
@@ -25,8 +22,8 @@ class OpenCVBackend:
 
     def _detector(self, max_keypoints: int):
         if self.name == "sift":
-            return cv2.SIFT_create(nfeatures=max_keypoints)
-        return cv2.ORB_create(nfeatures=max_keypoints)
+            return cv2.SIFT.create(nfeatures=max_keypoints)
+        return cv2.ORB.create(nfeatures=max_keypoints)
 
     def extract(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features:
         image = check_gray_u8(image_gray_u8, f"{self.name}.extract")

@@ -1,8 +1,4 @@
-"""Learned backends run through onnxruntime: XFeat + LighterGlue (default) and ALIKED-n16 + LightGlue.
-
-The ONNX files come from ``lidar-reloc models export`` (app/features/export); their graphs are described in
-app/features/export/graphs.py. Sessions are created once per process (runtime.create_session).
-"""
+"""onnxruntime backends: XFeat + LighterGlue (default) and ALIKED-n16 + LightGlue (app/features/export)."""
 
 from __future__ import annotations
 
@@ -49,14 +45,8 @@ def confidence_thresholds(n_layers: int) -> np.ndarray:
 
 
 class LightGlueMatcher:
-    """Runs an exported (Lighter/Light)Glue layer by layer on one pair, with LightGlue's adaptive tests.
-
-    After each layer but the last: early stopping when the share of confident points (token confidence above
-    the layer's threshold) exceeds ``depth_confidence``, and point pruning of points whose matchability is
-    below ``1 - width_confidence`` (and that are confident, when early stopping is on); a value <= 0 turns a
-    test off, ``adaptive=False`` turns both off (full depth, every point). The assignment of the last layer run
-    gives the matches (``score > threshold``), as in LightGlue's forward.
-    """
+    """An exported (Lighter/Light)Glue run layer by layer on one pair with LightGlue's early stopping
+    (``depth_confidence``) and point pruning (``width_confidence``); <= 0 or ``adaptive=False``: off."""
 
     def __init__(
         self, model_dir: Path, folder: str, backend: str, n_layers: int, threads: int, descriptor_dim: int,
@@ -146,7 +136,7 @@ class _LearnedBackend:
     matcher_confidence: tuple[float, float]  # (depth_confidence, width_confidence) of the package's matcher
 
     def __init__(
-        self, model_dir: Path | None = None, threads: int | None = None, adaptive_matching: bool = True
+        self, model_dir: Path | str | None = None, threads: int | None = None, adaptive_matching: bool = True
     ) -> None:
         model_dir = Path(model_dir) if model_dir is not None else MODELS_DIR
         self.model_dir = model_dir  # which model folder this backend runs (the bundled one or an adapted one)
@@ -174,11 +164,7 @@ class _LearnedBackend:
 
 
 class XFeatBackend(_LearnedBackend):
-    """XFeat keypoints + 64-d descriptors, matched with LighterGlue.
-
-    The image is resized (bilinear, as XFeat's own preprocess_tensor) to the largest multiples of 32 not above
-    its size, and keypoints are scaled back to the input's pixels; TopK padding rows are dropped.
-    """
+    """XFeat keypoints + 64-d descriptors, LighterGlue matching; input resized down to multiples of 32."""
 
     name = "xfeat"
     descriptor_dim = 64
@@ -191,7 +177,7 @@ class XFeatBackend(_LearnedBackend):
         """(1, 1, H32, W32) float32 in [0, 1] and the (x, y) factors from model pixels to input pixels."""
         height, width = image.shape
         h32, w32 = (height // 32) * 32, (width // 32) * 32
-        x = image.astype(np.float32) / np.float32(255.0)
+        x: np.ndarray = image.astype(np.float32) / np.float32(255.0)
         if (h32, w32) != (height, width):
             x = cv2.resize(x, (w32, h32), interpolation=cv2.INTER_LINEAR)
         return x[None, None], (width / w32, height / h32)
@@ -204,11 +190,7 @@ class XFeatBackend(_LearnedBackend):
 
 
 class AlikedBackend(_LearnedBackend):
-    """ALIKED-n16 keypoints (sub-pixel) + 128-d descriptors, matched with LightGlue (ALIKED weights).
-
-    The image is replicate-padded to multiples of 32 here (ALIKED's InputPadder split: half before, half
-    after), keypoints are shifted back and those that fall in the padding are dropped.
-    """
+    """ALIKED-n16 keypoints + 128-d descriptors, LightGlue matching; input padded to multiples of 32."""
 
     name = "aliked"
     descriptor_dim = 128

@@ -1,8 +1,4 @@
-"""Comparison of two feature/match results (ONNX vs PyTorch) and the parity fixture files.
-
-Keypoints are compared as sets (each ONNX keypoint paired with its nearest reference keypoint): the exported
-TopK returns detections by score while the references return them in their own order.
-"""
+"""ONNX vs PyTorch result comparison and parity fixtures; keypoints compare as sets (TopK reorders them)."""
 
 from __future__ import annotations
 
@@ -30,8 +26,7 @@ class FeatureParity:
 
 
 def pair_keypoints(reference: np.ndarray, candidate: np.ndarray, tol_px: float) -> np.ndarray | None:
-    """Index into ``reference`` for every candidate keypoint, or None unless the two sets are equal within
-    ``tol_px`` (same count, each candidate within tol of a distinct reference keypoint)."""
+    """Index into ``reference`` per candidate keypoint, or None unless the sets match within ``tol_px``."""
     if reference.shape != candidate.shape:
         return None
     if len(reference) == 0:
@@ -66,7 +61,7 @@ def fixture_path(model_dir: Path, backend: str) -> Path:
 
 def save_fixture(path: Path, **arrays: np.ndarray) -> None:
     tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
+    np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]  # numpy stub: **arrays vs allow_pickle
     tmp.replace(path)
 
 

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from app.config import AdaptationConfig
 from app.errors import LidarRelocError
+from app.io.kitti import parse_frames
 
 
 def train_features_command(
@@ -45,26 +46,25 @@ def train_features_command(
 ) -> None:
     """Fine-tune XFeat's descriptors on camera images against map renders at their poses (KITTI mapping runs
     and/or synthetic towns) and export the result as a model folder (use it with --model-dir)."""
-    from app.io.kitti import parse_frames
-
-    overrides = {"iterations": iterations, "branch": branch, "learning_rate": learning_rate,
-                 "keep_weight": keep_weight, "threads": threads, "seed": seed, "max_shift_frac": max_shift}
+    overrides: dict[str, Any] = {"iterations": iterations, "branch": branch, "learning_rate": learning_rate,
+                                 "keep_weight": keep_weight, "threads": threads, "seed": seed, "max_shift_frac": max_shift}
     config = replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
-    directories, frames, deskew = directories or [], frames or [], set(deskew or [])
+    directories, frames, deskewed = directories or [], frames or [], set(deskew or [])
     try:
         if scales is not None:
             config = replace(config, scales=tuple(float(s) for s in scales.split(",")))
         if len(frames) not in (0, 1, len(directories)):
             raise LidarRelocError(f"{len(frames)} --frames for {len(directories)} sequences: give one for all "
                                   "or one per sequence", source="--frames")
-        unknown = deskew - {d.name for d in directories}
+        unknown = deskewed - {d.name for d in directories}
         if unknown:
             raise LidarRelocError(f"--deskew names no given sequence: {', '.join(sorted(unknown))}",
                                   source="--deskew")
-        from app.features.adapt.train import KittiSource, train_features
+        from app.features.adapt.train import KittiSource, train_features  # imports torch: only when training
 
-        specs = frames * len(directories) if len(frames) == 1 else frames or [None] * len(directories)
-        sources = [KittiSource(d, None if f is None else tuple(parse_frames(f)), d.name in deskew)
+        specs: list[str | None] = (
+            [*frames] * len(directories) if len(frames) == 1 else [*frames] or [None] * len(directories))
+        sources = [KittiSource(d, None if f is None else tuple(parse_frames(f)), d.name in deskewed)
                    for d, f in zip(directories, specs, strict=True)]
         seeds = list(range(synthetic_seed, synthetic_seed + synthetic_towns))
         report = train_features(sources, camera, out, config, log=typer.echo, synthetic_seeds=seeds,

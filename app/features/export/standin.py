@@ -96,12 +96,10 @@ def torchvision_standin() -> Iterator[None]:
     ops = types.ModuleType("torchvision.ops")
     models = types.ModuleType("torchvision.models")
     resnet = types.ModuleType("torchvision.models.resnet")
-    ops.deform_conv2d = deform_conv2d
-    resnet.conv1x1 = conv1x1
-    resnet.conv3x3 = conv3x3
-    models.resnet = resnet
-    root.ops = ops
-    root.models = models
+    for target, attribute, value in ((ops, "deform_conv2d", deform_conv2d), (resnet, "conv1x1", conv1x1),
+                                     (resnet, "conv3x3", conv3x3), (models, "resnet", resnet),
+                                     (root, "ops", ops), (root, "models", models)):
+        setattr(target, attribute, value)  # ModuleType has no declared attributes for mypy
     sys.modules.update(zip(names, (root, ops, models, resnet)))
     try:
         yield

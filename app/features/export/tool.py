@@ -80,12 +80,14 @@ class Reference:
     name: str
     export_net: torch.nn.Module
 
-    def extract(self, image: np.ndarray, max_keypoints: int) -> Features: ...
+    def extract(self, image: np.ndarray, max_keypoints: int) -> Features:
+        raise NotImplementedError
 
     def match(self, fa: Features, size_a, fb: Features, size_b, adaptive: bool) -> tuple[np.ndarray, np.ndarray]:
-        ...
+        raise NotImplementedError
 
-    def extractor_graph(self) -> torch.nn.Module: ...
+    def extractor_graph(self) -> torch.nn.Module:
+        raise NotImplementedError
 
 
 def _to_tensor(image: np.ndarray) -> torch.Tensor:
@@ -235,7 +237,7 @@ def _match_parity(reference: Reference, backends: dict, feats: list[Features]) -
     for adaptive, key in ((False, "full_depth"), (True, "adaptive")):
         ref_pairs, ref_scores = reference.match(feats[0], CHECK_SIZE, feats[1], CHECK_SIZE, adaptive)
         got_pairs, got_scores = backends[adaptive].match(feats[0], CHECK_SIZE, feats[1], CHECK_SIZE)
-        entry = {"matches_reference": len(ref_pairs), "matches_onnx": len(got_pairs),
+        entry: dict[str, object] = {"matches_reference": len(ref_pairs), "matches_onnx": len(got_pairs),
                  "same_matches": same_matches(ref_pairs, got_pairs)}
         if entry["same_matches"] and len(ref_pairs):
             by_pair = {tuple(p): s for p, s in zip(ref_pairs.tolist(), ref_scores)}
