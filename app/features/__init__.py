@@ -1,8 +1,4 @@
-"""Local features and matchers behind one interface (see base.FeatureBackend).
-
-``get_backend("xfeat")`` (default: XFeat + LighterGlue), ``"aliked"`` (ALIKED-n16 + LightGlue), ``"sift"`` and
-``"orb"`` (OpenCV, no model file). Backends are cached per process: their onnxruntime sessions are created once.
-"""
+"""Local features and matchers behind one interface (base.FeatureBackend), built once per process."""
 
 from __future__ import annotations
 
@@ -11,18 +7,18 @@ from pathlib import Path
 
 from app.config import BACKENDS
 from app.features.base import FeatureBackend, Features, ImageSize
+from app.features.classical import OpenCVBackend
+from app.features.learned import AlikedBackend, XFeatBackend
+from app.features.runtime import default_threads
 
 BACKEND_NAMES = BACKENDS
-# XFeat with descriptors trained on generated towns only (lidar-reloc train-features --synthetic-towns): the
-# cross-modal model for streets nobody trained on. Its folder ships the extractor; matching is the bundled
-# LighterGlue's.
+# XFeat descriptors trained on generated towns only: the cross-modal model for streets nobody trained on.
 GENERAL_MODEL_DIR = Path(__file__).resolve().parent / "models" / "general"
 MODEL_NAMES = ("general", "bundled")
 
 
 def resolve_model_dir(model: str | Path | None) -> Path | None:
-    """A model choice as a folder: "general" -> GENERAL_MODEL_DIR, "bundled" or None -> None (the package's
-    XFeat), anything else a model folder path (e.g. from train-features)."""
+    """"general" -> GENERAL_MODEL_DIR, "bundled" or None -> None (the package's XFeat), else a folder."""
     if model is None or str(model) == "bundled":
         return None
     if str(model) == "general":
@@ -46,8 +42,6 @@ def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_mat
     Raises ModelError (with the export command to run) when a learned backend's model file is missing, and
     ValueError for an unknown name.
     """
-    from app.features.runtime import default_threads
-
     if name not in BACKEND_NAMES:
         raise ValueError(f"unknown feature backend {name!r}; expected one of {', '.join(BACKEND_NAMES)}")
     if threads is not None and (not isinstance(threads, int) or threads < 1):
@@ -66,15 +60,9 @@ def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_mat
 
 def _build(name: str, threads: int, adaptive: bool, model_dir: str | None = None) -> FeatureBackend:
     if name == "xfeat":
-        from app.features.learned import XFeatBackend
-
         return XFeatBackend(model_dir=model_dir, threads=threads, adaptive_matching=adaptive)
     if name == "aliked":
-        from app.features.learned import AlikedBackend
-
         return AlikedBackend(model_dir=model_dir, threads=threads, adaptive_matching=adaptive)
-    from app.features.classical import OpenCVBackend
-
     return OpenCVBackend(name)
 
 

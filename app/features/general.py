@@ -1,9 +1,4 @@
-"""Packaging the general model: a train-features folder trained on generated towns only, as the package's
-``models/general`` (extractor + trainable weights + manifest; matched by the bundled LighterGlue).
-
-Refuses any folder whose manifest does not say its training data may ship: weights trained on KITTI
-(CC BY-NC-SA) must never be committed or shipped.
-"""
+"""Packaging a train-features folder as ``models/general``; only if its training data may ship (not KITTI)."""
 
 from __future__ import annotations
 
@@ -19,8 +14,7 @@ EXTRACTOR, WEIGHTS = "xfeat.onnx", "adapted_branch.pt"
 
 
 def package_general_model(source: Path, target: Path) -> dict:
-    """Copy the extractor and its weights from ``source`` to ``target`` with a manifest naming the source
-    weights, the training data and its licence, and the parity check of the export; returns the manifest."""
+    """Copy extractor and weights to ``target`` with a manifest (source, data, licence, parity); return it."""
     source, target = Path(source), Path(target)
     manifest = read_manifest(source)
     entry = manifest.get("files", {}).get(EXTRACTOR)

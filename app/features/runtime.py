@@ -1,9 +1,6 @@
-"""onnxruntime plumbing shared by the learned backends: model files, manifest checks, sessions, input checks.
+"""onnxruntime plumbing of the learned backends: model files, manifest checks, sessions, input checks.
 
-Every session is created here, so every session gets the same options: one shared CPU arena, no
-spin-waiting, ``session.set_denormal_as_zero``
-(onnxruntime applies it process-wide from the first session created, and it makes the matchers 1.5-2.7x
-faster on real features), a fixed intra-op thread count, and one inter-op thread.
+Every session is created here with the same options (why: docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -48,10 +45,7 @@ def read_manifest(model_dir: Path) -> dict:
 
 
 def model_file(model_dir: Path, filename: str, backend: str) -> Path:
-    """Path of one model file, checked against the manifest's sha256 when the manifest lists it.
-
-    Raises ModelError naming the file and the export command to run when it is missing or altered.
-    """
+    """Path of one model file, checked against the manifest's sha256; ModelError when missing or altered."""
     path = model_dir / filename
     if not path.is_file():
         raise ModelError(
@@ -70,12 +64,7 @@ def model_file(model_dir: Path, filename: str, backend: str) -> Path:
 
 @cache
 def _shared_cpu_arena() -> None:
-    """Register one process-wide CPU arena that every session allocates from.
-
-    A layered matcher is 13-19 sessions; with an arena each, every one keeps its own peak (the M x N attention
-    buffers) and XFeat's process grew to ~850 MB after one 2048 x 2048 match; one shared arena kept it at ~320 MB
-    at the same speed.
-    """
+    """Register one process-wide CPU arena for every session: an arena each keeps every session's peak."""
     import onnxruntime as ort
 
     info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
@@ -92,9 +81,7 @@ def create_session(path: str, threads: int):
     options.add_session_config_entry("session.use_env_allocators", "1")
     options.add_session_config_entry("session.set_denormal_as_zero", "1")
     options.intra_op_num_threads = threads
-    # No spin-waiting after a run: a layered matcher hands over from session to session, and the service runs
-    # several requests at once, so spinning pools fight over the cores. Measured on the (loaded) 2-core dev
-    # machine: XFeat extraction 740 -> 411 ms, LighterGlue 2048x2048 adaptive 3254 -> 1371 ms.
+    # No spin-waiting: layered matchers and concurrent requests would fight over the cores.
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     options.inter_op_num_threads = 1
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL

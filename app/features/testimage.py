@@ -1,7 +1,4 @@
-"""A deterministic, textured synthetic test image and a known homography warp of it.
-
-Used by the export tool (parity fixtures) and by the behavioural tests: no real data needs to be shipped.
-"""
+"""A deterministic textured test image and a known homography warp of it: no real data to ship."""
 
 from __future__ import annotations
 

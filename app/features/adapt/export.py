@@ -1,10 +1,4 @@
-"""Export of an adapted XFeat: extractor ONNX + the bundled LighterGlue graphs + manifest, then a check.
-
-The folder has the bundled model folder's layout, so ``XFeatBackend(model_dir=...)`` loads it, checked against
-its manifest's sha256 like the bundled one. The check runs the exported extractor through the runtime on the
-export tool's synthetic image: keypoints identical to the bundled model's (detection kept), descriptors within
-1e-4 of the PyTorch adapted model.
-"""
+"""Export of an adapted XFeat in the bundled folder's layout, checked against bundled and PyTorch outputs."""
 
 from __future__ import annotations
 

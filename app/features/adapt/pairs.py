@@ -1,8 +1,4 @@
-"""Training pairs for descriptor adaptation: a camera image and the map rendered at that camera's true pose.
-
-Both images have the camera's (scaled) geometry, so every render pixel that shows a map point shows it at the
-same pixel of the camera image: dense correspondences with no matching at all.
-"""
+"""Training pairs: a camera image and the map rendered at its true pose (same pixel, same map point)."""
 
 from __future__ import annotations
 
@@ -98,8 +94,7 @@ def kitti_views(sequence, frames: Sequence[int], camera_index: int,
 
 def kitti_pairs(sequence, frames: Sequence[int], camera_index: int, projector, scales: Sequence[float],
                 camera_input: CameraInputConfig | None = None, log: Log | None = None) -> list[TrainingPair]:
-    """One pair per (mapping frame, scale): the frame's camera image (preprocessed like the query path's
-    camera_to_gray) and the map rendered at the frame's ground-truth camera pose."""
+    """One pair per (mapping frame, scale): its preprocessed camera image and the render at its true pose."""
     return view_pairs(kitti_views(sequence, frames, camera_index, camera_input), projector, scales, log)
 
 
@@ -117,14 +112,8 @@ def reprojection_error_px(render, projector, T_map_camera: np.ndarray, camera: P
 
 def random_crop(pair: TrainingPair, crop_px: tuple[int, int], min_valid: float, rng: np.random.Generator,
                 tries: int = 8, max_shift_frac: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(camera, render, valid, offset) crops of one pair, as large as crop_px allows (multiples of 32): the
-    render crop with the most map coverage of up to ``tries`` random ones (the first reaching ``min_valid``),
-    and the camera crop shifted from it by up to max_shift_frac of the crop size (clipped to the image).
-    offset (2,) int: camera-crop pixel = render-crop pixel + offset (x, y); valid is on the render crop.
-
-    Why the shift: with both crops cut at the same place, a descriptor can match by *where* a pixel is (CNNs
-    encode position through padding) instead of what it shows. Trained that way on kitti-odom04, render-to-query
-    "converged" from starts 3-12 m off to poses next to each start, with 240-410 inliers."""
+    """(camera, render, valid, offset) crops: the best-covered of ``tries`` render crops, the camera crop
+    shifted by up to max_shift_frac (why: docs/decisions.md); camera px = render px + offset (x, y)."""
     height, width = pair.valid.shape
     ch = min(crop_px[0], (height // 32) * 32)
     cw = min(crop_px[1], (width // 32) * 32)

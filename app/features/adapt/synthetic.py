@@ -1,9 +1,4 @@
-"""Training views from synthetic towns: the data a shipped cross-modal model may be trained on.
-
-KITTI is CC BY-NC-SA, so a model the package ships is trained only on data the project generates: towns of
-app/synthetic with an HDL-64E-like LiDAR (64 rings, per-ring gains, NIR reflectance per material) and a
-KITTI-like camera on another day (sun, shadows, exposure, blur, noise), one layout and appearance per seed.
-"""
+"""Training views from synthetic towns: what a shipped model may be trained on (KITTI is CC BY-NC-SA)."""
 
 from __future__ import annotations
 
@@ -17,21 +12,20 @@ from app.features.adapt.pairs import CameraView
 from app.features.camera_input import camera_to_gray
 from app.io.mapbuild import normalize_ring_intensity
 from app.io.types import PointCloud
+from app.projection.panorama import MapProjector
+from app.synthetic import generate_town, simulate_mapping_drive, simulate_queries
 
 Log = Callable[[str], None]
 
 
-# Town generator versions (recorded in a model's training data): 1, the shipped general model's, has the
-# town's own LiDAR noise (0.03 speckle); 2 adds HDL-64E-like speckle and range / pointing noise.
+# Generator versions (in a model's training data): 1, the general model's; 2 adds HDL-64E-like noise.
 GENERATOR_VERSIONS = (1, 2)
 GENERATOR_VERSION = 1
 
 
 def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None,
                 version: int = GENERATOR_VERSION) -> SyntheticTownConfig:
-    """A town per seed, with its appearance drawn from the seed: KITTI HDL-64E geometry (64 rings,
-    ~2000 firings per turn), mapping scans ~2.7 m apart like KITTI's map frames, and a query day whose
-    light, exposure, blur and noise vary from town to town."""
+    """A town per seed: KITTI-like LiDAR and scan spacing, a query day varied from town to town."""
     if version not in GENERATOR_VERSIONS:
         raise ValueError(f"unknown town generator version {version} (known: {GENERATOR_VERSIONS})")
     rng = np.random.default_rng([seed, 2026])
@@ -57,9 +51,6 @@ def synthetic_views(config: SyntheticTownConfig, projection: ProjectionConfig | 
                     workers: int = 1) -> tuple[object, list[CameraView]]:
     """(MapProjector of the town's mapping drive, its camera views at their true poses): the same
     (projector, views) a real map gives app.features.adapt.train.adapt_to_map."""
-    from app.projection.panorama import MapProjector
-    from app.synthetic import generate_town, simulate_mapping_drive, simulate_queries
-
     town = generate_town(config)
     cloud, _ = simulate_mapping_drive(town, config, workers=workers)
     if cloud.ring is not None:  # the per-ring normalization a KITTI map build applies

@@ -13,6 +13,7 @@ import torch
 
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.errors import ModelError
+from app.features.adapt.export import BRANCH_WEIGHTS, export_adapted
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net, detection_map, losses_from_maps
 from app.features.adapt.pairs import (
     CameraView,
@@ -22,6 +23,9 @@ from app.features.adapt.pairs import (
     shifted_into,
     view_pairs,
 )
+from app.features.adapt.synthetic import GENERATOR_VERSION, GENERATOR_VERSIONS, synthetic_views, town_config
+from app.io.kitti import KittiSequence
+from app.projection.panorama import MapProjector
 
 Log = Callable[[str], None]
 Progress = Callable[[float], None]  # fraction 0..1 of the training done; may raise to stop it
@@ -39,11 +43,8 @@ def _check_config(config: AdaptationConfig) -> None:
 
 
 def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(M, 2) float32 pixel positions (x, y), M <= n, all on map pixels: the detections of either image
-    (scores (2, H, W), > 0 at a detection), strongest first, up to half of n, then uniform map pixels.
-
-    Descriptors matter where the extractor puts keypoints; the uniform share keeps the rest of the map in the
-    loss (a render keypoint matched to any camera pixel)."""
+    """(M <= n, 2) float32 x, y on map pixels: up to n/2 strongest detections of either image (scores
+    (2, H, W)), then uniform map pixels, so the rest of the map stays in the loss."""
     detected = (scores.max(axis=0) > 0) & valid
     flat = np.flatnonzero(detected)
     order = np.argsort(-scores.max(axis=0).ravel()[flat], kind="stable")
@@ -114,8 +115,7 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
 
 def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: Sequence[float],
                    log: Log = print) -> tuple[list[TrainingPair], int]:
-    """Pairs of every (projector, views) set, rendered one set at a time (a generator of sets keeps one
-    map in memory at once); returns the pairs and the number of views."""
+    """(pairs of every (projector, views) set, number of views), one set (map) in memory at a time."""
     pairs: list[TrainingPair] = []
     n_views = 0
     for projector, views in sets:
@@ -126,8 +126,6 @@ def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: 
 
 def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
     """Start the trainable branch from an earlier adapted model folder (its adapted_branch.pt)."""
-    from app.features.adapt.export import BRANCH_WEIGHTS
-
     path = Path(model_dir) / BRANCH_WEIGHTS
     if not path.is_file():
         raise ModelError(f"no {BRANCH_WEIGHTS} in the start model folder", source=str(model_dir))
@@ -141,11 +139,8 @@ def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
 def adapt_to_maps(sets: Iterable[tuple[object, Sequence[CameraView]]], out_dir: str | Path,
                   config: AdaptationConfig | None = None, log: Log = print, progress: Progress | None = None,
                   start_model: str | Path | None = None, training_data: dict | None = None) -> dict:
-    """Pairs of every set's views with its map's renders, fine-tuning (from the bundled descriptors, or from
-    ``start_model``'s), export to ``out_dir``; returns the training report (also in the folder's manifest).
-    training_data: what the pairs came from, recorded in the manifest (it decides whether it may ship)."""
-    from app.features.adapt.export import export_adapted
-
+    """Pairs, fine-tuning (from bundled or ``start_model``), export to ``out_dir``; returns the report.
+    ``training_data`` is recorded in the manifest: it decides whether the model may ship."""
     config = config or AdaptationConfig()
     _check_config(config)
     torch.set_num_threads(config.threads)
@@ -183,9 +178,6 @@ class KittiSource:
 
 
 def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: AdaptationConfig, log: Log):
-    from app.io.kitti import KittiSequence
-    from app.projection.panorama import MapProjector
-
     for source in sources:
         t0 = time.perf_counter()
         sequence = KittiSequence(source.root, deskew=source.deskew)
@@ -198,8 +190,6 @@ def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: Adapt
 
 def _synthetic_sets(seeds: Sequence[int], views_per_town: int, version: int, log: Log):
     """(projector, views) of one generated town at a time."""
-    from app.features.adapt.synthetic import synthetic_views, town_config
-
     for seed in seeds:
         t0 = time.perf_counter()
         projector, views = synthetic_views(town_config(seed, views_per_town, version=version))
@@ -217,7 +207,6 @@ def train_features(sources: Sequence[KittiSource], camera_index: int, out_dir: s
     _check_config(config)
     if not sources and not synthetic_seeds:
         raise ModelError("nothing to train on: give KITTI sequences or synthetic towns", source="train-features")
-    from app.features.adapt.synthetic import GENERATOR_VERSION, GENERATOR_VERSIONS
 
     version = GENERATOR_VERSION if generator_version is None else generator_version
     if version not in GENERATOR_VERSIONS:

@@ -8,6 +8,9 @@ from typing import Annotated
 import typer
 
 from app.errors import LidarRelocError
+from app.features import GENERAL_MODEL_DIR
+from app.features.export import export_backend
+from app.features.general import package_general_model
 
 models_app = typer.Typer(no_args_is_help=True, add_completion=False, help="Feature model files (ONNX).")
 
@@ -23,8 +26,6 @@ def export_command(
     check: Annotated[bool, typer.Option("--check", help="Only check the existing files against PyTorch", metavar="")] = False,
 ) -> None:
     """Export the backend's ONNX files from the weights in the scm-* wheels and check them against PyTorch."""
-    from app.features.export import export_backend
-
     try:
         report = export_backend(backend, out, check_only=check, log=typer.echo)
     except LidarRelocError as exc:
@@ -43,9 +44,6 @@ def package_general_command(
                    ] = None,
 ) -> None:
     """Make a synthetic-only train-features folder the package's general model (refuses KITTI-trained ones)."""
-    from app.features import GENERAL_MODEL_DIR
-    from app.features.general import package_general_model
-
     try:
         manifest = package_general_model(source, out or GENERAL_MODEL_DIR)
     except LidarRelocError as exc:

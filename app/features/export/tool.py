@@ -1,7 +1,4 @@
-"""The export itself: PyTorch weights from the scm-* wheels -> ONNX files, parity check, fixture, manifest.
-
-Imported only by ``lidar-reloc models export`` (it needs torch and the export extra); see __init__.py.
-"""
+"""The export itself: scm-* wheels' PyTorch weights -> ONNX files, parity check, fixture, manifest."""
 
 from __future__ import annotations
 
