@@ -1,11 +1,4 @@
-"""Synthetic town with ground truth: procedural geometry and textures, a spinning LiDAR on a mapping drive,
-query camera images under another day's light, and dataset writers in the real input formats.
-
-    town = generate_town(SyntheticTownConfig(seed=3))
-    cloud, trajectory = simulate_mapping_drive(town)          # PointCloud (world), Trajectory T_world_lidar
-    queries = simulate_queries(town, n=5)                     # SyntheticQuery(image_bgr, camera, T_world_camera)
-    paths = write_synthetic_dataset("out/", config)           # map.pcd, trajectory.tum, queries/*.png, queries.json
-"""
+"""Synthetic town with ground truth: geometry, textures, a mapping LiDAR, query images, dataset writers."""
 
 from app.synthetic.camera import (
     CameraRender,

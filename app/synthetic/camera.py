@@ -1,13 +1,6 @@
 """Query camera: pinhole images ray-cast against the town under another day's light, and their true poses.
 
-Rendering: one ray per pixel through the pixel centre (OpenCV convention: pixel (u, v) is centred at
-integer coordinates, ray = K^-1 (u, v, 1)), nearest surface, its albedo and colour from textures.py with
-the query day's weathering, lit by a sun (direction, colour) with cast shadows from shadow rays plus a
-blue-ish sky ambient; sky pixels get a gradient with clouds. Then auto-exposure (mid-grey at 0.18, shifted by
-`exposure` and a day-specific error), gamma, Poisson-like and Gaussian sensor noise, optional blur, 8-bit BGR.
-
-Query poses follow the mapping route with lateral offsets and heading changes; T_world_camera has the
-camera axes x right, y down, z forward (app.geometry conventions).
+One ray per pixel centre (K^-1 (u, v, 1)); T_world_camera axes: x right, y down, z forward.
 """
 
 from __future__ import annotations
@@ -24,8 +17,7 @@ from app.synthetic.raycast import Scene, cast_from_point, cast_rays
 from app.synthetic.textures import fbm, shade_surfaces
 from app.synthetic.town import Town
 
-# Vehicle frame (x forward, y left, z up) -> camera frame (x right, y down, z forward): columns are the
-# camera axes expressed in the vehicle frame.
+# Vehicle (x forward, y left, z up) -> camera (x right, y down, z forward): columns are the camera axes.
 R_VEHICLE_CAMERA = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 _SHADOW_OFFSET_M = 0.02
 _LUMA_BGR = np.array([0.0722, 0.7152, 0.2126])

@@ -1,11 +1,7 @@
-"""Write a synthetic town as a dataset on disk, in the formats a real map arrives in, and read it back.
+"""A synthetic town written as a dataset in the real input formats, and read back.
 
-Layout of `out_dir`:
-- map.pcd: the accumulated mapping-drive cloud (x y z intensity ring scan_id), via app.io.pointcloud;
-- trajectory.tum: T_world_lidar of every scan (x forward, y left, z up), via app.io.trajectory;
-- queries/NNNN.png: query images (8-bit BGR written by OpenCV);
-- queries.json: intrinsics, every query's image path and ground-truth T_world_camera (4x4, camera x right,
-  y down, z forward; also position + quaternion x, y, z, w), and the config that generated it all.
+map.pcd, trajectory.tum (T_world_lidar: x forward, y left, z up), queries/NNNN.png (BGR) and queries.json
+(intrinsics, each query's T_world_camera (x right, y down, z forward), the generating config).
 """
 
 from __future__ import annotations

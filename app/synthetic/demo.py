@@ -1,14 +1,4 @@
-"""``lidar-reloc demo``: the whole job on a synthetic town, with no data of your own.
-
-1. generate a small town and write it as a dataset (map.pcd, trajectory.tum, query PNGs + queries.json);
-2. ingest it through the same code path as an uploaded map (app.io readers, the trajectory-fits-cloud
-   check, app.mapdb.build_map_database);
-3. relocalize every query with the Relocalizer and score it against the ground truth with the evaluation's
-   metrics (Recall@K, RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, errors, latency);
-4. print the metrics table, write report.json, a top-view plot of ground truth vs estimates, and match
-   drawings for a few queries (matches_q<query>_<status>.png; green: the match agrees with the ground-truth
-   pose within 4 px; thick: a PnP inlier).
-"""
+"""``lidar-reloc demo``: a synthetic town ingested as an uploaded map, its queries relocalized and scored."""
 
 from __future__ import annotations
 
@@ -25,21 +15,26 @@ import cv2
 import numpy as np
 import typer
 
-from app.config import LocalizationConfig, SyntheticTownConfig
+from app.config import MethodConfig, SyntheticTownConfig
 from app.evaluation import (
     EvaluationOptions,
+    QueryRecord,
     first_correct_rank,
     format_table,
     map_database_config,
+    method_config,
     perturbed_prior,
     plot_positions,
-    result_record_fields,
     retrieval_config,
+    score_result,
     summarize,
     up_direction,
 )
 from app.geometry import invert_pose, transform_points
-from app.localization.pipeline import view_inliers
+from app.io.pointcloud import read_point_cloud
+from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
+from app.localization.pipeline import Relocalizer, view_inliers
+from app.mapdb import build_map_database
 from app.synthetic.camera import SyntheticQuery
 from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
 from app.types import PosePrior
@@ -71,17 +66,13 @@ def demo_town_config(options: DemoOptions) -> SyntheticTownConfig:
                                appearance_change=options.appearance_change)
 
 
-def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, options: EvaluationOptions, camera,
+def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, method: MethodConfig, camera,
                    interval_m: float, log: Log):
     """Read a map as the service does and build its map database (windows sized for `camera`)."""
-    from app.io.pointcloud import read_point_cloud
-    from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
-    from app.mapdb import build_map_database
-
     cloud = read_point_cloud(map_pcd)
     trajectory = read_trajectory(trajectory_tum)
     check_trajectory_fits_cloud(trajectory, cloud)
-    config = map_database_config(options, camera)
+    config = map_database_config(method, camera)
     config = replace(config, projection=replace(config.projection, interval_m=interval_m))
     last = [-1.0]
 
@@ -99,9 +90,8 @@ MAX_PRIOR_DRAWS = 100
 
 def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
                             panorama_positions: np.ndarray) -> tuple[PosePrior, int]:
-    """A GPS-like prior around ``position`` (perturbed_prior) whose region holds at least one panorama, and
-    how many draws it took: a prior off the map cannot be answered, and would lower the demo's score without
-    saying why. After MAX_PRIOR_DRAWS the last draw is kept (then answered no_candidate, and counted)."""
+    """(A GPS-like prior around ``position`` holding a panorama, draws taken): a prior off the map cannot be
+    answered; after MAX_PRIOR_DRAWS the last draw is kept."""
     for draws in range(1, MAX_PRIOR_DRAWS + 1):
         prior = perturbed_prior(position, radius_m, up, rng)
         if np.any(np.linalg.norm(panorama_positions - prior.position, axis=1) <= prior.radius_m):
@@ -109,12 +99,11 @@ def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarra
     return prior, draws
 
 
-def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions, log: Log):
-    """Relocalize every query; per-query records in the evaluation's format (with ``prior_draws``: 1 when
-    the first prior held a panorama), and the traces for drawing."""
-    from app.localization.pipeline import Relocalizer
-
-    relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
+def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions,
+                       log: Log) -> tuple[list[QueryRecord], list]:
+    """The evaluation's per-query records (with ``prior_draws``) and the traces for drawing."""
+    method = method_config(options)
+    relocalizer = Relocalizer(db, db_config.backend, method.localization, retrieval_config(method, db_config))
     up = up_direction(np.asarray(db.panorama_poses))
     positions = np.asarray(db.panorama_poses[:, :3, 3], np.float64)
     rng = np.random.default_rng(options.seed)
@@ -126,25 +115,23 @@ def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: Ev
             prior, draws = prior_holding_panoramas(truth[:3, 3], options.prior_radius_m, up, rng, positions)
         tic = time.perf_counter()
         result, retrieval, trace = relocalizer.relocalize_detailed(query.image_bgr, query.camera, prior)
-        record = {"frame": number, "gt_position": truth[:3, 3].round(4).tolist(),
-                  "prior_position": None if prior is None else prior.position.round(4).tolist(),
-                  "prior_draws": draws, "latency_ms": round((time.perf_counter() - tic) * 1e3, 1)}
-        record.update(result_record_fields(result, truth))
-        record["first_correct_rank"] = first_correct_rank(retrieval.ranked, truth[:3, 3])
+        latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
+        answer = score_result(result, truth)
+        record = QueryRecord(frame=number, gt_position=truth[:3, 3].round(4).tolist(),
+                             prior_position=None if prior is None else prior.position.round(4).tolist(),
+                             first_correct_rank=first_correct_rank(retrieval.ranked, truth[:3, 3]),
+                             answer=answer, latency_ms=latency_ms, prior_draws=draws)
         records.append(record)
         traces.append(trace)
-        status = record["status"] + (f" {record['t_err_m']:.2f} m {record['r_err_deg']:.2f} deg"
-                                     if record["t_err_m"] is not None else f" ({record['reason']})")
-        log(f"[{number + 1}/{len(queries)}] rank {record['first_correct_rank']}, {status}, "
-            f"{record['latency_ms']:.0f} ms")
+        status = answer.status + (f" {answer.t_err_m:.2f} m {answer.r_err_deg:.2f} deg"
+                                  if answer.t_err_m is not None else f" ({answer.reason})")
+        log(f"[{number + 1}/{len(queries)}] rank {record.first_correct_rank}, {status}, {latency_ms:.0f} ms")
     return records, traces
 
 
-def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None = None) -> Path | None:
-    """Query (top) and the map view with most kept matches (bottom); a line per kept match, green where its
-    3D point projects within CORRECT_MATCH_PX of the query keypoint through the ground-truth pose, red
-    where not; the final PnP's inliers drawn thick with a dot at the query end. The caption (on a dark band,
-    readable over sky) counts both and gives the answer."""
+def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord | None = None) -> Path | None:
+    """Query above the map view with most kept matches: green where the point reprojects (true pose) within
+    CORRECT_MATCH_PX, else red; PnP inliers thick."""
     views = [v for v in (trace.rounds[-1] if trace.rounds else []) if v.kept.any()]  # the final PnP's round
     if not views:
         return None
@@ -171,10 +158,11 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None =
         if used:
             cv2.circle(canvas, start, 3, colour, -1, cv2.LINE_AA)
     answer = ""
-    if record is not None:
-        answer = f"query {record['frame']}: {record['status']}"
-        answer += (f" {record['t_err_m']:.2f} m / {record['r_err_deg']:.2f} deg" if record.get("t_err_m") is not None
-                   else f" ({record.get('reason')})")
+    if record is not None and record.answer is not None:
+        scored = record.answer
+        answer = f"query {record.frame}: {scored.status}"
+        answer += (f" {scored.t_err_m:.2f} m / {scored.r_err_deg:.2f} deg" if scored.t_err_m is not None
+                   else f" ({scored.reason})")
         answer += "; "
     label = (f"{answer}{int(correct.sum())}/{len(correct)} matches agree with the truth, {int(inlier.sum())} PnP "
              f"inliers (thick); {best.view.label or 'map'}")
@@ -183,9 +171,9 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: dict | None =
     return path
 
 
-def matches_file_name(record: dict) -> str:
+def matches_file_name(record: QueryRecord) -> str:
     """matches_q<query>_<status>.png: which query, and whether it was localized."""
-    return f"matches_q{record['frame']:03d}_{record['status']}.png"
+    return f"matches_q{record.frame:03d}_{record.answer.status}.png"
 
 
 def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
@@ -201,12 +189,14 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     queries = read_synthetic_queries(paths.queries_json)
     if not queries:
         raise typer.BadParameter("the demo needs at least one query", param_hint="--queries")
-    eval_options = EvaluationOptions(backend=options.backend, map_frames="synthetic mapping drive",
+    eval_options = EvaluationOptions(map_frames="synthetic mapping drive",
                                      query_frames=f"{len(queries)} synthetic queries", camera=0,
-                                     prior_radius_m=options.prior_radius_m, seed=options.seed)
+                                     prior_radius_m=options.prior_radius_m, seed=options.seed,
+                                     overrides=(f"map.backend={options.backend}",))
     log("ingesting the map (panoramas, features, retrieval index) ...")
     tic = time.perf_counter()
-    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "map_db", eval_options,
+    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "map_db",
+                                             method_config(eval_options),
                                              queries[0].camera, options.interval_m, log)
     ingest_s = time.perf_counter() - tic
     log(f"  {db.n_panoramas} panoramas from {n_points} points in {ingest_s:.1f} s")
@@ -223,8 +213,8 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     }
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
     report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
-    report["queries"] = records
-    report["priors_redrawn"] = sum(1 for r in records if r["prior_draws"] > 1)  # first draw held no panorama
+    report["queries"] = [r.to_dict() for r in records]
+    report["priors_redrawn"] = sum(1 for r in records if r.prior_draws > 1)  # first draw held no panorama
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     plot_positions(report, out / "trajectory.png")
     drawn = [draw_matches(q, t, out / matches_file_name(r), r)

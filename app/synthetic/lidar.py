@@ -1,15 +1,7 @@
 """Spinning multi-beam LiDAR on the mapping drive: scans, intensities, and the accumulated map cloud.
 
-Sensor model (one revolution per scan, taken at one instant: no motion distortion): `lidar_beams` lasers at
-elevations evenly spread over `lidar_vfov_deg`, `lidar_azimuth_steps` firings per revolution starting at a
-random phase. Each beam's true direction jitters by `lidar_angle_noise_deg`; the range to the first surface
-gets Gaussian noise; the point is reported along the nominal direction (so angular jitter moves it off the
-surface by about range x jitter, as on a real sensor). Returns closer than 2 m (the vehicle) or beyond
-`lidar_range_m` are dropped.
-
-Intensity = reflectivity (textures.py) x an incidence-angle term (0.4 + 0.6 cos) x a soft range falloff x the laser's own gain, with
-speckle and additive noise, clipped to [0, 1] and quantized to `lidar_intensity_levels`. Per-laser gains are
-drawn once per town (the banding that per-ring normalization exists to remove). Ring 0 is the lowest beam.
+One instant per revolution (no motion distortion); intensity = reflectivity x incidence term x range falloff
+x per-laser gain (the banding ring normalization removes), noisy and quantized. Ring 0 is the lowest beam.
 """
 
 from __future__ import annotations
@@ -28,10 +20,9 @@ from app.synthetic.town import Town
 
 MIN_RANGE_M = 2.0
 BEAM_DIVERGENCE_RAD = 0.002  # laser spot grows by 2 mm per metre; textures are averaged over it
-RANGE_FALLOFF_M = 60.0
-# Rough surfaces are not Lambertian: intensity falls with incidence as floor + (1 - floor) cos, not cos
-# (with pure cos, a road at 5 deg grazing angle would return 9 % of its reflectivity; KITTI's roads do not).
-INCIDENCE_FLOOR = 0.4  # residual falloff after the sensor's own calibration: 1 / (1 + (r / this)^2)
+RANGE_FALLOFF_M = 60.0  # residual falloff after the sensor's own calibration: 1 / (1 + (r / this)^2)
+# Intensity falls as floor + (1 - floor) cos(incidence), not cos: rough surfaces are not Lambertian.
+INCIDENCE_FLOOR = 0.4
 _VOXEL_BITS = 21
 _CHUNK_SCANS = 32
 
@@ -152,13 +143,8 @@ def _worker_chunk(args: tuple[int, int]) -> tuple:
 
 def simulate_mapping_drive(town: Town, config: SyntheticTownConfig | None = None,
                            workers: int = 1) -> tuple[PointCloud, Trajectory]:
-    """Scan at scan_rate_hz along the route; return the accumulated world-frame map cloud and T_world_lidar.
-
-    With map_voxel_m > 0 the cloud is voxel-averaged (centroid and mean intensity per voxel; ring and scan id
-    of the voxel's earliest return), which keeps a kilometre of town in memory; map_voxel_m = 0 keeps every
-    return. Each scan's noise comes from its own seed, so the result does not depend on `workers` (processes
-    forked to scan in parallel; 1 = in this process).
-    """
+    """(world-frame map cloud, T_world_lidar) scanned at scan_rate_hz along the route, voxel-averaged when
+    map_voxel_m > 0; per-scan seeds make it independent of ``workers``."""
     config = town.config if config is None else config
     trajectory = mapping_trajectory(town, config)
     n = len(trajectory)

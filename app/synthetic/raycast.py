@@ -1,13 +1,6 @@
 """Vectorized ray casting against the town's primitives (numpy, no OpenGL).
 
-Intersection kernels test a batch of rays against a batch of primitives at once ((rays, primitives) arrays):
-the slab test for boxes, a quadratic in xy plus a top cap for vertical cylinders, a unit-sphere test in scaled
-coordinates for ellipsoids, and the plane z = 0 for the ground. Culling keeps those batches small:
-- rays from one origin (a LiDAR scan, a camera image) are grouped by azimuth sector and by an upper bound on
-  their length (where they meet the ground or leave the height of the tallest primitive); a group is only
-  tested against the primitives whose footprint's azimuth span overlaps its sector within that length;
-- rays from many origins (shadow rays) are grouped by the ground tile of their origin and tested against the
-  primitives whose footprint overlaps the box spanned by the group's segments.
+Kernels test (rays, primitives) batches; culling groups rays by azimuth sector (one origin) or ground tile.
 """
 
 from __future__ import annotations
@@ -75,9 +68,7 @@ def _expanders(pairwise: bool):
 
 
 def _boxes_t(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, pairwise: bool = True) -> np.ndarray:
-    """Slab test: distance at which each ray enters each box, inf where it misses (or starts inside).
-
-    One axis at a time on (k, m) arrays: numpy reduces a trailing axis of length 3 slowly."""
+    """Slab test: distance at which each ray enters each box, inf on a miss (one axis at a time: faster)."""
     ray, prim = _expanders(pairwise)
     inv = _safe_inverse(d)
     t_near = t_far = None
@@ -131,8 +122,7 @@ def _ellipsoids_t(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radii: np.nd
 
 
 def _refine(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Recompute each hit's distance in float64 against its own primitive (the search ran in float32,
-    which at grazing incidence is off by millimetres)."""
+    """Each hit's distance recomputed in float64 (the float32 search is off by mm at grazing incidence)."""
     t = t.astype(np.float64)
     p = scene.prims
     n_b, n_c = p.n_boxes, p.n_cylinders
@@ -252,8 +242,8 @@ def _normals(scene: Scene, point: np.ndarray, local: np.ndarray) -> np.ndarray:
 
 
 def _angular_spans(scene: Scene, origin: np.ndarray):
-    """Azimuth interval of every primitive's footprint rectangle seen from `origin`, relative to the azimuth
-    of its centre (lo <= 0 <= hi), the centre azimuth, and the rectangle's distance from the origin in xy."""
+    """Per primitive footprint seen from `origin`: azimuth span about its centre (lo <= 0 <= hi), the
+    centre azimuth, and the xy distance."""
     o = origin[:2]
     lo, hi = scene.xy_lo, scene.xy_hi
     gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
@@ -271,8 +261,7 @@ def _angular_spans(scene: Scene, origin: np.ndarray):
 
 
 def _sector_width_deg(ray_az: np.ndarray) -> float:
-    """Sector width that puts about _RAYS_PER_SECTOR rays in each sector (measured: per-group overhead and
-    kernel cost balance there, for LiDAR scans and camera images alike)."""
+    """Sector width for about _RAYS_PER_SECTOR rays per sector (group overhead and kernel cost balance)."""
     occupied = np.count_nonzero(np.bincount(((np.degrees(ray_az) + 180.0) % 360.0).astype(np.int64), minlength=360))
     density = ray_az.size / max(occupied, 1)  # rays per degree of azimuth actually covered
     return float(np.clip(_RAYS_PER_SECTOR / density, 0.25, 45.0))
@@ -280,9 +269,7 @@ def _sector_width_deg(ray_az: np.ndarray) -> float:
 
 def cast_from_point(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: float = 200.0,
                     sector_deg: float | None = None) -> RayHits:
-    """Nearest hit of rays sharing one origin (3,), directions (N, 3) unit vectors; misses beyond t_max.
-
-    sector_deg: azimuth sector width used for culling (None: chosen from the ray density)."""
+    """Nearest hit of rays from one origin (3,) along unit dirs (N, 3); sector_deg None: from ray density."""
     origin = np.asarray(origin, dtype=np.float64).reshape(3)
     dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
     n = dirs.shape[0]

@@ -1,17 +1,7 @@
-"""Procedural surface appearance: albedo, colour, LiDAR reflectivity, as functions of surface coordinates.
+"""Procedural surface appearance (albedo, colour, LiDAR reflectivity), pure functions of surface coordinates.
 
-Every pattern is a pure function of (surface coordinates, primitive seed), evaluated per hit point with
-integer hashing (no stored images): value noise / fBm, bricks, paving tiles, windows and doors, shop signs and
-posters with glyph-like characters, lane markings, crosswalks, stop lines, arrows and road text.
-
-Patterns are box-filtered by the sample footprint (metres on the surface covered by one pixel or one laser
-beam): stripes and rectangles use the exact 1D box filter of a pulse, noise octaves finer than the footprint
-fade out. A camera far from a wall therefore sees mortar lines merge into a mean tone instead of aliasing,
-and a LiDAR beam averages what its spot covers, as real sensors do.
-
-Albedo (visible, grey) is the common cause of what both sensors see. Reflectivity (near infrared, what the
-LiDAR measures) follows from it through a per-material response curve, plus effects the camera does not
-share: retro-reflective paint and sign plates are far brighter, glass returns little, foliage is bright.
+Patterns are box-filtered by the sample footprint (no aliasing; a beam averages its spot); reflectivity
+follows albedo per material, plus NIR-only effects (retro-reflectors, glass, foliage).
 """
 
 from __future__ import annotations
@@ -284,8 +274,8 @@ def _sidewalk(p, n_hat, lo, hi, seed, fp, sidewalk_width) -> _Pattern:
 
 
 def _facade(u, v, width, top, seed, fp) -> _Pattern:
-    """Building walls: plaster / brick / panels, a dark base band, shop fronts or doors with posters on the
-    ground floor (what a LiDAR at 1.7 m sees), a sign band with lettering, and windows on the upper floors."""
+    """Walls: plaster / brick / panels, shop fronts, doors and posters low down (a LiDAR at 1.7 m sees them),
+    a sign band with lettering, upper-floor windows."""
     n = u.size
     style = hash01(seed, 1)
     is_brick, is_panel = (style >= 0.5) & (style < 0.8), style >= 0.8
@@ -357,8 +347,7 @@ def _facade(u, v, width, top, seed, fp) -> _Pattern:
 
 
 def _car(u, v, n_hat, seed, fp, cabin: np.ndarray, u_len: np.ndarray) -> _Pattern:
-    """Parked cars: paint, dark bumpers and wheels low down, lights and a retro-reflective plate at the ends,
-    glass around the cabin."""
+    """Parked cars: paint, dark bumpers and wheels, lights and a retro-reflective plate, cabin glass."""
     colour = (hash_u32(seed, 1) % len(_CAR_COLOURS)).astype(np.int64)
     paint = _CAR_COLOURS[colour] + 0.03 * fbm(u, v, 0.5, seed, fp, 2)
     tint = _CAR_TINTS[colour]

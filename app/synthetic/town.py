@@ -1,10 +1,5 @@
-"""Procedural town layout: a street grid with blocks of buildings, street furniture, parked cars and a route.
-
-Everything is drawn from one ``numpy.random.Generator`` seeded by ``SyntheticTownConfig.seed``, so a town is
-a pure function of its config. Streets are a regular grid (so that places look alike, as in real towns);
-the mapping drive is a random walk on the grid that prefers streets it has not driven yet, so it closes loops
-and revisits streets (sometimes in the other direction).
-"""
+"""Procedural town layout, a pure function of its config: a street grid (places look alike, as in real towns),
+buildings, furniture, parked cars, and a route that loops and revisits streets."""
 
 from __future__ import annotations
 

@@ -1,14 +1,7 @@
-"""Geometry of the synthetic town: primitive sets, materials, per-day scenes, exact surface distances.
+"""Town geometry: ground z = 0 plus boxes, capped vertical cylinders and ellipsoids as flat arrays.
 
-The world is the ground plane z = 0 plus three kinds of primitives, all stored as flat arrays so that the ray
-caster can test many rays against many primitives at once:
-- axis-aligned boxes (buildings, block plinths with their kerbs, parked cars, hedges, sign plates, lamps),
-- vertical cylinders with a top cap (poles, tree trunks),
-- axis-aligned ellipsoids (tree crowns).
-
-Primitive ids are global: boxes first, then cylinders, then ellipsoids; the ground has id ``n_primitives``
-(``GROUND``-style sentinel per town) and a miss is -1. Every primitive carries a material, a 32-bit texture
-seed and a day mask (which day it exists on: parked cars move between the mapping day and the query day).
+Ids: boxes, then cylinders, then ellipsoids; the ground is ``n_primitives``, a miss -1. Each primitive has a
+material, a texture seed and a day mask (parked cars move between the map and query days).
 """
 
 from __future__ import annotations
@@ -165,11 +158,7 @@ class PrimitiveBuilder:
 
 
 def surface_distance(prims: Primitives, prim: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Unsigned distance (m) from each point to the surface of its primitive (ground: the plane z = 0).
-
-    Exact for boxes, cylinders and the ground; first-order (|f| / |grad f|) for ellipsoids, which is exact to
-    second order near the surface. Used to check that simulated returns lie on what they hit.
-    """
+    """Unsigned distance (m) from each point to its primitive's surface (first-order for ellipsoids)."""
     prim = np.asarray(prim)
     points = np.asarray(points, dtype=np.float64)
     out = np.full(prim.shape, np.inf)
