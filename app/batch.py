@@ -14,7 +14,11 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from app.api.models import CameraIn, PriorIn, RelocalizeResponse
+from app.api.models import CameraIn, PriorIn, RelocalizeResponse, Thresholds
+from app.client import LidarRelocClient
+from app.errors import ImageError, MapDatabaseError
+from app.localization.pipeline import Relocalizer
+from app.mapdb import MapDatabase
 
 Answerer = Callable[[Path, PriorIn | None], RelocalizeResponse]
 _MAP_URL = re.compile(r"^(?P<base>https?://[^/]+(?:/.*?)?)/v1/maps/(?P<map_id>[^/]+)/?$")
@@ -45,18 +49,12 @@ def local_answerer(map_dir: Path, camera: CameraIn) -> Answerer:
     """Relocalize against a map database on disk with the map's own feature model and default settings."""
     import cv2
 
-    from app.localization.pipeline import Relocalizer
-    from app.mapdb import MapDatabase
-
     root = map_dir / "db" if (map_dir / "db" / "manifest.json").is_file() else map_dir
     relocalizer = Relocalizer(MapDatabase.load(root))
     pinhole = camera.to_camera()
     map_id = map_dir.name if root != map_dir else root.name
 
     def answer(path: Path, prior: PriorIn | None) -> RelocalizeResponse:
-        from app.api.models import Thresholds
-        from app.errors import ImageError
-
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise ImageError("the file is corrupt or not an image", source=str(path))
@@ -70,8 +68,6 @@ def local_answerer(map_dir: Path, camera: CameraIn) -> Answerer:
 
 def service_answerer(url: str, api_key: str | None, camera: CameraIn) -> tuple[Answerer, Callable[[], None]]:
     """Relocalize through a running service's map URL; returns (answer, close)."""
-    from app.client import LidarRelocClient
-
     match = _MAP_URL.match(url)
     if match is None:
         raise typer.BadParameter(f"{url!r} is not a map URL (http://host:port/v1/maps/<map_id>)", param_hint="MAP")
@@ -122,7 +118,6 @@ def _nothing() -> None:
 
 
 def _read_json_model(value: str, model, what: str):
-    """A pydantic model from inline JSON or from a JSON file's path."""
     text = Path(value).read_text() if not value.lstrip().startswith("{") and Path(value).is_file() else value
     try:
         return model.model_validate_json(text)
@@ -155,8 +150,6 @@ def relocalize_command(
     if map_source.startswith(("http://", "https://")):
         answer, close = service_answerer(map_source, api_key or os.environ.get("LIDAR_RELOC_API_KEY"), camera_in)
     else:
-        from app.errors import MapDatabaseError
-
         try:
             answer = local_answerer(Path(map_source), camera_in)
         except MapDatabaseError as exc:

@@ -10,7 +10,6 @@ app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera reloc
 
 
 def package_version() -> str:
-    """The installed distribution's version."""
     from importlib.metadata import version
 
     return version("lidar-reloc")

@@ -247,7 +247,6 @@ class Tracker:
         self.n_tracked = self.n_lost = self.n_global = 0
 
     def reset(self) -> None:
-        """Forget the track: the next image is a global query."""
         self.pose = None
 
     def localize(self, image: str | Path | bytes | np.ndarray,

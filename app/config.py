@@ -56,7 +56,6 @@ class MapBuildConfig:
     # Drop points in cells seen by fewer than static_min_scans scans (0: off): moving cars leave trails.
     static_cell_m: float = 0.30
     static_min_scans: int = 3
-    # Per-laser (ring) intensity normalization for spinning LiDARs.
     ring_normalization: bool = True
     n_rings: int = 64
 
@@ -107,8 +106,7 @@ class LocalizationConfig:
     window_elevation_margin_deg: float | None = 10.0
     # Stage 1 matches the database's stored per-face features instead of extracting on each window (faster).
     stored_map_features: bool = False
-    # DBSCAN over stage-1 matches' (query x, y, map x, y) in working px; views whose largest cluster is small
-    # are dropped.
+    # DBSCAN over stage-1 matches' (query x, y, map x, y) working px; views with small clusters are dropped.
     two_stage: bool = True
     cluster_eps_px: float = 48.0
     cluster_min_samples: int = 4
@@ -139,8 +137,7 @@ class LocalizationConfig:
     # "auto": the model folder's gate.json decides (threshold or min_confidence); "thresholds": the two above.
     gate: str = "auto"
     min_confidence: float | None = None
-    # The pose must lie near, face like and be as level as a matched view (None: no bound); the tilt bound is
-    # the window row margin: a camera tilted more would have lost the rows it matched on.
+    # The pose must lie near, face like and be as level as a matched view (None: no bound; docs/decisions.md).
     max_view_distance_m: float | None = 20.0
     max_view_angle_deg: float | None = 60.0
     max_tilt_deg: float | None = 10.0
@@ -148,8 +145,7 @@ class LocalizationConfig:
     # A pose beyond the prior's radius + this (or heading tolerance + prior_margin_deg) is outside_prior.
     prior_margin_m: float | None = 0.0
     prior_margin_deg: float = 0.0
-    # A view posed > rival_distance_m from the answer with more inliers than every agreeing view makes the
-    # answer ambiguous: a look-alike place (docs/decisions.md). None: off.
+    # A view > rival_distance_m off with more inliers than every agreeing view: ambiguous (docs/decisions.md).
     rival_distance_m: float | None = 3.0
     rival_min_inliers: int = 25
     # Tracking: match the tracking_views panoramas nearest the pose guess, no retrieval (docs/results.md).
@@ -226,8 +222,7 @@ class RetrievalConfig:
     # Re-rank the top-K by mutual-NN local matches (cosine >= rerank_min_similarity) with the best window.
     rerank: bool = False
     rerank_min_similarity: float = 0.5
-    # Windows every window_stride_px columns (at face_px 480), as wide as the query's HFOV; the stored index
-    # is for this nominal camera, other cameras get theirs from the stored features on first use.
+    # Windows every window_stride_px columns (at face_px 480), as wide as the query's HFOV (this camera's).
     window_stride_px: int = 40
     window_hfov_deg: float = 80.0
     window_elevation_deg: tuple[float, float] = (-15.0, 15.0)
@@ -236,8 +231,7 @@ class RetrievalConfig:
     query_max_keypoints: int = 1024
     top_k: int = 50  # capped by the number of panoramas (after prior filtering)
     top_k_prime: int = 5
-    # Heading voting: the top candidates' mutual-NN matches vote a heading; the peak's window and vote count
-    # replace the descriptor's, which often faces the wrong way (app/retrieval/heading.py, docs/results.md).
+    # Heading voting: mutual-NN matches vote the window heading (the descriptor's often faces wrong).
     heading_vote: bool = True
     heading_vote_candidates: int = 30
     heading_vote_bin_deg: float = 4.0
@@ -329,8 +323,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 # Where each section lives in MethodConfig (projection and retrieval are parts of the map's config).
 SECTIONS = ("mapbuild", "map", "projection", "retrieval", "localization", "adaptation")
 
-# Bounds the type does not give: (low, high, low inclusive, high inclusive), None = unbounded; None values
-# pass. A bad value would fail (or silently not change) every later query of the map.
+# (low, high, low inclusive, high inclusive), None = unbounded: a bad value would break every later query.
 RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
     "localization": {
         "max_keypoints": (1, None, True, True),

@@ -9,11 +9,11 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 
-def make_pose(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
-    """4x4 pose from a 3x3 rotation and a 3-vector translation."""
+def make_pose(rotation: np.ndarray, translation: ArrayLike) -> np.ndarray:
     pose = np.eye(4)
     pose[:3, :3] = rotation
     pose[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
@@ -42,7 +42,6 @@ def invert_pose(pose: np.ndarray) -> np.ndarray:
 
 
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a 4x4 pose to (N, 3) points."""
     return points @ pose[:3, :3].T + pose[:3, 3]
 
 
@@ -55,7 +54,6 @@ def quaternion_xyzw(pose: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> float:
-    """Angle of the relative rotation between two 3x3 rotations, in degrees."""
     cos = (np.trace(rotation_a.T @ rotation_b) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
