@@ -98,6 +98,7 @@ class KittiSequence:
         missing = [k for k in CALIB_KEYS if k not in entries] + (["Tr"] if tr is None else [])
         if missing:
             raise SequenceError(f"missing {', '.join(missing)}", source=str(path))
+        assert tr is not None
         calib = {k: entries[k] for k in CALIB_KEYS}
         calib["Tr"] = np.vstack([tr, [0.0, 0.0, 0.0, 1.0]])
         return calib
@@ -135,6 +136,7 @@ class KittiSequence:
         if not self.deskew:
             return scan
         poses = np.stack([self.T_world_lidar(f) for f in self.frames])
+        assert self.times is not None  # __init__ requires times.txt to de-skew
         twist = sensor_twist(poses, self.times[self.frames], self.frames.index(i))
         return deskew_scan(scan, twist)
 

@@ -36,7 +36,7 @@ def voxel_downsample(cloud: PointCloud, voxel_m: float) -> PointCloud:
         return cloud
     inverse, first, n_voxels = _cell_index(cloud.xyz, voxel_m)
     counts = np.bincount(inverse, minlength=n_voxels).astype(np.float64)
-    xyz = np.stack(
+    xyz: np.ndarray = np.stack(
         [np.bincount(inverse, weights=cloud.xyz[:, k], minlength=n_voxels) for k in range(3)], axis=1
     )
     xyz /= counts[:, None]
@@ -95,10 +95,8 @@ def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: flo
 
 
 def normalize_ring_intensity(intensity: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """(N,) float32: each ring's intensities quantile-mapped onto all points' (per-laser gains band renders).
-
-    Ties share a value; ring < 0 and rings under MIN_POINTS_PER_RING points keep theirs.
-    """
+    """(N,) float32: each ring's intensities quantile-mapped onto all points' (per-laser gains band renders);
+    ring < 0 and rings under MIN_POINTS_PER_RING points keep theirs."""
     intensity = np.asarray(intensity, dtype=np.float32)
     ring = np.asarray(ring)
     if ring.shape != intensity.shape:

@@ -30,14 +30,14 @@ def _missing_intensity(names: list[str]) -> PointCloudError:
 
 
 def _from_columns(columns: Callable[[str], np.ndarray], names: list[str], source: str) -> PointCloud:
-    """Assemble a PointCloud from a table with named columns (PCD, PLY)."""
-    missing = [axis for axis in ("x", "y", "z") if _pick_field(names, (axis,)) is None]
+    axes = [_pick_field(names, (axis,)) for axis in ("x", "y", "z")]
+    missing = [axis for axis, name in zip(("x", "y", "z"), axes) if name is None]
     if missing:
         raise PointCloudError(f"no {'/'.join(missing)} field (the file has {', '.join(names)})")
     intensity_name = _pick_field(names, INTENSITY_FIELDS)
     if intensity_name is None:
         raise _missing_intensity(names)
-    xyz = np.stack([columns(_pick_field(names, (axis,))) for axis in ("x", "y", "z")], axis=1)
+    xyz = np.stack([columns(name) for name in axes if name is not None], axis=1)
     ring_name = _pick_field(names, RING_FIELDS)
     ring = None if ring_name is None else columns(ring_name).astype(np.int16)
     scan_name = _pick_field(names, ("scan_id",))

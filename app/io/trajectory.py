@@ -17,7 +17,6 @@ DEFAULT_FIT_MARGIN_M = 5.0
 
 
 def _numeric_rows(path: Path, n_columns: tuple[int, ...]) -> tuple[np.ndarray, list[int]]:
-    """Parse every data line into floats; return (rows, 1-based line numbers)."""
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as error:

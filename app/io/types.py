@@ -9,13 +9,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PointCloud:
-    """A point cloud with one intensity per point.
-
-    xyz: (N, 3) float64 coordinates (metres). intensity: (N,) float32, in the sensor's own scale until the
-    map build normalizes it. ring: optional (N,) int16 laser index for spinning LiDARs (-1 unknown).
-    scan_id: optional (N,) int32 index of the scan each point came from (used by static filtering).
-    motion_compensated: the points were already de-skewed for the sensor's motion (app/io/deskew.py).
-    """
+    """xyz (N, 3) float64 m; intensity (N,) float32 (sensor scale until the map build); optional ring (N,)
+    int16 laser (-1 unknown) and scan_id (N,) int32; motion_compensated: already de-skewed."""
 
     xyz: np.ndarray
     intensity: np.ndarray

@@ -12,7 +12,7 @@ from app.config import CHOICES
 from app.errors import ModelError
 
 GATE_FILE = "gate.json"
-GATE_MODES = CHOICES["localization"]["gate"]  # LocalizationConfig.gate
+GATE_MODES = CHOICES["localization"]["gate"]
 FEATURES = ("log1p_inliers", "inlier_ratio", "log1p_correspondences")
 
 

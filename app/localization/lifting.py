@@ -81,7 +81,6 @@ def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index
     inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
     ids = np.full(x.shape, -1, np.int64)
     ids[inside] = point_index[y[inside], x[inside]]
-    # Project every distinct candidate (and every anchor) once.
     unique, inverse = np.unique(np.concatenate([ids[ids >= 0], anchors]), return_inverse=True)
     xy, depth = project(points_xyz[unique])
     slot = np.full(ids.shape, -1, np.int64)

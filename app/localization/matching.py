@@ -94,11 +94,9 @@ class Crop:
     zoom_xy: np.ndarray
 
     def to_full(self, xy: np.ndarray) -> np.ndarray:
-        """Crop pixel coordinates -> full-resolution pixel coordinates."""
         return (np.asarray(xy, np.float64) + 0.5) / self.zoom_xy - 0.5 + np.array([self.box.x0, self.box.y0])
 
     def from_full(self, xy: np.ndarray) -> np.ndarray:
-        """Full-resolution pixel coordinates -> crop pixel coordinates."""
         return (np.asarray(xy, np.float64) - np.array([self.box.x0, self.box.y0]) + 0.5) * self.zoom_xy - 0.5
 
 
@@ -132,7 +130,6 @@ def make_crop(full: np.ndarray, box: Box, zoom: float) -> Crop:
 
 
 def largest_cluster(positions: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
-    """Boolean mask of the members of the largest DBSCAN cluster (all False when there is none)."""
     if len(positions) < max(min_samples, 1):
         return np.zeros(len(positions), bool)
     labels = DBSCAN(eps=eps, min_samples=min_samples).fit_predict(positions)

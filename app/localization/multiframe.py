@@ -197,7 +197,6 @@ def _finish(result: RelocalizationResult, timings: dict[str, float], start: floa
 
 
 def unique_candidates(candidates: list[Candidate]) -> list[Candidate]:
-    """Candidates once each by panorama id, in first-seen order."""
     first = {}
     for candidate in candidates:
         first.setdefault(candidate.panorama_id, candidate)

@@ -137,7 +137,6 @@ def view_inliers(round_traces: list[ViewTrace], trace: ViewTrace, pnp: PnPResult
 
 
 def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
-    """Viewpoints of the views that contributed correspondences (all views must have one to be checked)."""
     if any(t.view.viewpoint is None for t in traces):
         return []
     return [t.view.viewpoint for t in traces if t.kept.any()]
@@ -428,7 +427,6 @@ class Relocalizer:
         return replace(prior, heading_deg=float(headings_about_up_deg(pose[:3, 2], self.up)))
 
     def _tracking_retrieval(self, query, prior: PosePrior, features: Features):
-        """What retrieval would return, for a tracked query: the tracking candidates at the guess."""
         geometry = geometry_for_camera(query.camera_scaled, self.db.face_px, self.db.hec, self.retriever.config)
         candidates = tracking_candidates(self.retriever.positions, self.retriever.window_headings(geometry), prior,
                                          self.config.tracking_views)

@@ -50,7 +50,6 @@ class PnPResult:
 
 
 def validate_camera(camera: PinholeCamera) -> None:
-    """CameraError unless the intrinsics are finite, positive and the image size is positive."""
     values = np.array([camera.fx, camera.fy, camera.cx, camera.cy], np.float64)
     if not np.all(np.isfinite(values)) or camera.fx <= 0 or camera.fy <= 0:
         raise CameraError(f"focal lengths must be finite and positive, got fx={camera.fx}, fy={camera.fy}",
@@ -139,7 +138,6 @@ def pose_covariance(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: 
 
 
 def threshold_px(camera: PinholeCamera, config: LocalizationConfig) -> float:
-    """The angular inlier threshold in pixels of this camera."""
     return float(np.sqrt(camera.fx * camera.fy) * np.tan(np.radians(config.ransac_threshold_deg)))
 
 

@@ -107,7 +107,7 @@ class PanoramaWindowView:
         self.window_columns = window_columns
         self.elevation_deg = elevation_deg
         self.stored_features = stored_features and working_scale == 1.0  # stored at face resolution
-        self.working_scale = float(working_scale)  # the panorama's face resolution is the working one times
+        self.working_scale = float(working_scale)
 
     def for_candidate(self, candidate: Candidate) -> ViewImage:
         x0, width = self.window_columns(candidate.window)
