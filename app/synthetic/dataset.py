@@ -105,5 +105,7 @@ def read_synthetic_queries(queries_json: str | Path) -> list[SyntheticQuery]:
         pose = np.asarray(record["T_world_camera"], dtype=np.float64)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise SyntheticDatasetError(f"queries[{k}].T_world_camera is not a finite 4x4 matrix", source=str(path))
+        if camera is None:
+            raise SyntheticDatasetError(f"queries[{k}] but no camera", source=str(path))
         queries.append(SyntheticQuery(image, camera, pose, float(record.get("route_s_m", 0.0))))
     return queries

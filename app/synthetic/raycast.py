@@ -76,10 +76,11 @@ def _boxes_t(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, pairw
         t1 = (prim(lo[:, axis]) - ray(o[:, axis])) * ray(inv[:, axis])
         t2 = (prim(hi[:, axis]) - ray(o[:, axis])) * ray(inv[:, axis])
         near, far = np.minimum(t1, t2), np.maximum(t1, t2)
-        if t_near is None:
+        if t_near is None or t_far is None:
             t_near, t_far = near, far
         else:
             t_near, t_far = np.maximum(t_near, near), np.minimum(t_far, far)
+    assert t_near is not None and t_far is not None
     return np.where((t_near <= t_far) & (t_near > _EPS), t_near, np.inf)
 
 
@@ -263,7 +264,7 @@ def _angular_spans(scene: Scene, origin: np.ndarray):
 def _sector_width_deg(ray_az: np.ndarray) -> float:
     """Sector width for about _RAYS_PER_SECTOR rays per sector (group overhead and kernel cost balance)."""
     occupied = np.count_nonzero(np.bincount(((np.degrees(ray_az) + 180.0) % 360.0).astype(np.int64), minlength=360))
-    density = ray_az.size / max(occupied, 1)  # rays per degree of azimuth actually covered
+    density = ray_az.size / max(int(occupied), 1)  # rays per degree of azimuth actually covered
     return float(np.clip(_RAYS_PER_SECTOR / density, 0.25, 45.0))
 
 

@@ -259,7 +259,7 @@ def _route(rng, layout: TownLayout, length_m: float) -> tuple[np.ndarray, np.nda
     node = np.array([int(rng.integers(0, nx + 1)), int(rng.integers(0, ny + 1))])
     moves = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])
     pitch_x = np.diff(layout.street_x).mean() if nx else 1.0
-    visited: set[tuple[tuple[int, int], tuple[int, int]]] = set()
+    visited: set[tuple[tuple[int, int], ...]] = set()
     edge_of = lambda a, c: tuple(sorted([(int(a[0]), int(a[1])), (int(c[0]), int(c[1]))]))
     heading: np.ndarray | None = None
     nodes, dirs = [node.copy()], []
@@ -275,6 +275,7 @@ def _route(rng, layout: TownLayout, length_m: float) -> tuple[np.ndarray, np.nda
             options.append(m)
             weights.append(1.0 if edge_of(node, nxt) in visited else 6.0)
         if not options:  # a 1-block-wide grid end: turn around
+            assert heading is not None  # the first move always has options
             options, weights = [-heading], [1.0]
         m = options[int(rng.choice(len(options), p=np.asarray(weights) / np.sum(weights)))]
         nxt = node + m
