@@ -42,7 +42,6 @@ class GateModel:
 
 
 def load_gate(model_dir: str | Path | None) -> GateModel | None:
-    """The model folder's gate.json, None when the folder has none; ModelError when it is malformed."""
     if model_dir is None or not (Path(model_dir) / GATE_FILE).is_file():
         return None
     path = Path(model_dir) / GATE_FILE
@@ -72,8 +71,7 @@ def roc_points(confidence: np.ndarray, right: np.ndarray) -> list[dict]:
 
 def fit_gate(inliers: np.ndarray, inlier_ratio: np.ndarray, correspondences: np.ndarray, right: np.ndarray,
              max_false_accept: float = 0.01, calibration: dict | None = None) -> GateModel:
-    """Logistic regression (balanced classes) of right vs wrong answers, then the lowest threshold whose
-    false-accept rate on these answers is at most max_false_accept."""
+    """Balanced logistic regression of right vs wrong, then the lowest threshold within max_false_accept."""
     from sklearn.linear_model import LogisticRegression
 
     right = np.asarray(right, bool)

@@ -10,7 +10,6 @@ from app.errors import LidarRelocError
 
 
 def _disc_offsets(radius_px: float) -> np.ndarray:
-    """(K, 2) integer (dx, dy) offsets within the radius, nearest first (ties in a fixed order)."""
     r = int(np.floor(radius_px))
     dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
     offsets = np.column_stack([dx.ravel(), dy.ravel()])
@@ -22,9 +21,8 @@ def _disc_offsets(radius_px: float) -> np.ndarray:
 
 def lift_to_3d(keypoints_xy: np.ndarray, point_index: np.ndarray, radius_px: float = 2.0, *,
                wrap_x: bool = False) -> np.ndarray:
-    """Map-point id (N,) int64 for each (N, 2) keypoint x, y (pixel centres at integers) of an image whose
-    per-pixel point index is ``point_index`` (H, W), -1 empty; -1 where no drawn pixel lies within
-    ``radius_px`` of the keypoint. ``wrap_x``: columns wrap around (a full panorama)."""
+    """Map-point id (N,) int64 per keypoint (N, 2) via ``point_index`` (H, W) (-1 empty), from the nearest
+    drawn pixel within ``radius_px`` (-1: none); ``wrap_x``: columns wrap (full panorama)."""
     if point_index.ndim != 2:
         raise LidarRelocError(f"point index must be (H, W), got shape {point_index.shape}", source="lift_to_3d")
     keypoints = np.asarray(keypoints_xy, np.float64).reshape(-1, 2)
@@ -51,7 +49,6 @@ def lift_to_3d(keypoints_xy: np.ndarray, point_index: np.ndarray, radius_px: flo
 
 
 def covisibility_mask(point_ids: np.ndarray, covisibility: np.ndarray, min_covisibility: int) -> np.ndarray:
-    """True where the map point is seen from >= ``min_covisibility`` panoramas (others are unreliable)."""
     ids = np.asarray(point_ids, np.int64)
     if np.any(ids < 0) or np.any(ids >= len(covisibility)):
         raise LidarRelocError(f"point ids outside 0..{len(covisibility) - 1}", source="covisibility_mask")

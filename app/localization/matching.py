@@ -32,7 +32,6 @@ class MatchImage:
 
     @staticmethod
     def at_scale(full: np.ndarray, scale: float, features: Features | None = None) -> MatchImage:
-        """A MatchImage whose working image is ``full`` resized by ``scale`` (the same array when 1)."""
         if abs(scale - 1.0) < 1e-9:
             return MatchImage(full, full, features)
         size = (max(1, round(full.shape[1] * scale)), max(1, round(full.shape[0] * scale)))
@@ -41,8 +40,7 @@ class MatchImage:
 
 @dataclass(frozen=True)
 class Matches:
-    """Matched positions in full-resolution pixels: query_xy (M, 2), map_xy (M, 2), scores (M,), and the
-    stage (1 or 2) each match came from."""
+    """Matches in full-resolution pixels: query_xy (M, 2), map_xy (M, 2), scores (M,), stage 1 or 2."""
 
     query_xy: np.ndarray
     map_xy: np.ndarray
@@ -101,7 +99,6 @@ class Crop:
 
 
 def resize(image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
-    """cv2.resize with area averaging when shrinking (no aliasing) and bilinear when enlarging."""
     shrinking = size_wh[0] * size_wh[1] < image.shape[0] * image.shape[1]
     return cv2.resize(image, size_wh, interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR)
 
@@ -115,7 +112,6 @@ def full_to_working(xy: np.ndarray, scale_xy: np.ndarray) -> np.ndarray:
 
 
 def bounding_box(points_xy: np.ndarray, width: int, height: int, margin_frac: float, margin_px: float) -> Box:
-    """Integer box around points, grown by margin_frac of its size plus margin_px on each side, clipped."""
     low, high = points_xy.min(axis=0), points_xy.max(axis=0)
     margin = margin_frac * (high - low) + margin_px
     x0, y0 = np.floor(low - margin).astype(int)
@@ -141,8 +137,7 @@ def largest_cluster(positions: np.ndarray, eps: float, min_samples: int) -> np.n
 
 def match_features(backend: FeatureBackend, features_a: Features, image_a: np.ndarray, features_b: Features,
                    image_b: np.ndarray, min_score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xy_a (M, 2), xy_b (M, 2), scores (M,)) of the backend's matches between two images' features, those
-    scored below ``min_score`` dropped (None: all the backend returns)."""
+    """(xy_a (M, 2), xy_b (M, 2), scores (M,)) of the backend's matches scored >= ``min_score``."""
     pairs, scores = backend.match(features_a, (image_a.shape[1], image_a.shape[0]), features_b,
                                   (image_b.shape[1], image_b.shape[0]))
     if min_score is not None and len(pairs):
@@ -155,8 +150,7 @@ def match_features(backend: FeatureBackend, features_a: Features, image_a: np.nd
 
 
 def deduplicate(matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.ndarray, radius_px: float) -> Matches:
-    """Drop matches within radius_px (working pixels, query and map position jointly) of a better-scored one,
-    stage-1 matches winning ties."""
+    """Drop matches within radius_px (working px, both sides jointly) of a better one; stage 1 wins ties."""
     if len(matches) < 2:
         return matches
     order = np.lexsort((matches.stage, -matches.scores))
@@ -171,8 +165,7 @@ def deduplicate(matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.n
 
 def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage,
                     config: LocalizationConfig) -> Matches:
-    """Stage-1 matches, then the largest cluster's crops matched again; empty when that cluster has fewer
-    than ``config.min_cluster_matches`` matches."""
+    """Stage-1 matches, then the largest cluster's crops matched again; empty when that cluster is small."""
     query_features = query.features
     if query_features is None:
         query_features = backend.extract(query.working, config.max_keypoints)

@@ -27,8 +27,7 @@ from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 @dataclass(frozen=True)
 class QueryFrame:
-    """One image of a multi-frame query: T_ref_camera is this frame's camera pose in the first frame's
-    camera frame (odometry; identity for the first frame)."""
+    """One frame: T_ref_camera is its camera's pose in the first frame's camera frame (odometry)."""
 
     image: np.ndarray
     camera: PinholeCamera
@@ -71,8 +70,7 @@ def frame_prior(prior: PosePrior | None, T_ref_camera: np.ndarray) -> PosePrior 
 
 def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[PinholeCamera],
                       T_ref_cameras: list[np.ndarray], config: LocalizationConfig) -> RigPnPResult:
-    """Generalized absolute pose of the rig (the first frame's camera) from every frame's correspondences:
-    PoseLib LO-RANSAC over all of them, then LM with a Cauchy loss; inliers re-evaluated at the final pose."""
+    """The rig's (first frame's camera) pose from all frames' correspondences: generalized LO-RANSAC + LM."""
     ideal = [undistort_points(c.query_xy, cam) for c, cam in zip(correspondences, cameras, strict=True)]
     points = [np.asarray(c.positions, np.float64) for c in correspondences]
     # One angular threshold for the rig, in the pixels of the first camera (all frames share the threshold).
@@ -105,8 +103,7 @@ def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[Pinh
 
 def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | None = None,
                       top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
-    """The first frame's pose from every frame's correspondences (relocalizer: a pipeline.Relocalizer), under
-    the single-image gate, view-consistency and prior checks."""
+    """The first frame's pose from all frames' correspondences (relocalizer: a pipeline.Relocalizer)."""
     if not frames:
         raise LidarRelocError("a multi-frame query needs at least one frame", source="frames")
     if not np.allclose(frames[0].T_ref_camera, np.eye(4), atol=1e-9):

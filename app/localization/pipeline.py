@@ -1,7 +1,4 @@
-"""Relocalization: preprocessing -> retrieval -> fine 2D-3D association -> PnP (-> optional refiner).
-
-Localized only when the joint PnP passes the gate and agrees with a matched view; never a candidate's pose.
-"""
+"""Relocalization: preprocessing -> retrieval -> 2D-3D association -> PnP; a pose only past the gate."""
 
 from __future__ import annotations
 
@@ -36,8 +33,6 @@ from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 
 class MapPoints(Protocol):
-    """The map's points as the fine stage needs them (MapDatabase provides these)."""
-
     points_xyz: np.ndarray
     covisibility: np.ndarray
     n_panoramas: int
@@ -45,8 +40,7 @@ class MapPoints(Protocol):
 
 @dataclass
 class ViewTrace:
-    """What one map view contributed: its image, the 2D-2D matches, each match's map point (-1 unlifted),
-    whether it survived lifting and the covisibility filter, and the 3D position used for it."""
+    """One view's image, 2D-2D matches, their map points (-1 unlifted), kept mask, 3D positions."""
 
     view: ViewImage
     candidate: Candidate | None
@@ -58,8 +52,6 @@ class ViewTrace:
 
 @dataclass
 class FineTrace:
-    """Per-round view traces and PnP results, for drawings, diagnostics and the evaluation records."""
-
     rounds: list[list[ViewTrace]] = field(default_factory=list)
     pnp: list[PnPResult] = field(default_factory=list)
 
@@ -82,7 +74,6 @@ def _elapsed_ms(start: float) -> float:
 
 def correspondences_from_view(matcher: FeatureBackend, query: MatchImage, view: ViewImage, points: MapPoints,
                               config: LocalizationConfig, timings: dict[str, float]) -> ViewTrace:
-    """Two-stage match one map view, lift its side to map points, apply the covisibility filter."""
     tic = time.perf_counter()
     matches = two_stage_match(matcher, query, MatchImage.at_scale(view.image, view.working_scale, view.features),
                               config)
@@ -105,7 +96,6 @@ def correspondences_from_view(matcher: FeatureBackend, query: MatchImage, view: 
 
 
 def gather(traces: list[ViewTrace]) -> Correspondences:
-    """All views' kept correspondences, one per (query pixel, map point) pair."""
     if not traces or not any(t.kept.any() for t in traces):
         return Correspondences(np.zeros((0, 2)), np.zeros((0,), np.int64), np.zeros((0, 3)))
     query_xy = np.concatenate([t.matches.query_xy[t.kept] for t in traces])
@@ -119,8 +109,7 @@ def gather(traces: list[ViewTrace]) -> Correspondences:
 
 
 def view_inliers(round_traces: list[ViewTrace], trace: ViewTrace, pnp: PnPResult | None) -> np.ndarray:
-    """(M,) bool over ``trace``'s matches: kept, and counted by ``pnp`` among its inliers, where ``pnp`` solved
-    gather(round_traces) (its correspondences are keyed by rounded query pixel and map point)."""
+    """(M,) bool: ``trace``'s kept matches among ``pnp``'s inliers (pnp solved gather(round_traces))."""
     inliers = np.zeros(len(trace.point_ids), bool)
     if pnp is None or not pnp.success or not trace.kept.any():
         return inliers
@@ -153,8 +142,7 @@ def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondence
 
 def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray],
                           config: LocalizationConfig) -> bool:
-    """True when the pose could have seen a matched view (distance, heading, tilt bounds; no viewpoints:
-    True): matching fails across large viewpoint changes, so a pose far from all is wrong matches."""
+    """True when the pose could have seen one of the views (distance, heading, tilt bounds; none: True)."""
     if not viewpoints:
         return True
     bounds = (config.max_view_distance_m, config.max_view_angle_deg, config.max_tilt_deg)
@@ -167,8 +155,7 @@ def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray]
 
 def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray, margin_m: float = 0.0,
                       margin_deg: float = 0.0) -> bool:
-    """Whether the pose lies within radius_m + margin_m of the prior and, given a heading, faces within
-    heading_tolerance_deg + margin_deg of it about ``up``: retrieval searched only there."""
+    """Whether the pose lies within the prior's radius and heading tolerance (plus margins) about ``up``."""
     T = np.asarray(T_map_camera, np.float64)
     if np.linalg.norm(T[:3, 3] - np.asarray(prior.position, np.float64).reshape(3)) > prior.radius_m + margin_m:
         return False
@@ -181,8 +168,6 @@ def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray
 
 @dataclass(frozen=True)
 class Rivalry:
-    """The best single-view PnP inlier counts near a pose (supporting) and away from it (rival)."""
-
     supporting_inliers: int
     rival_inliers: int
     rival_distance_m: float | None
@@ -193,8 +178,7 @@ class Rivalry:
 
 def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: PinholeCamera,
                  config: LocalizationConfig) -> Rivalry:
-    """Each view solved alone: the best inlier counts within rival_distance_m of the pose and away from it;
-    a look-alike place's views can outvote the right one in the joint PnP (docs/decisions.md)."""
+    """Best single-view inliers near the pose and away from it (look-alike places, docs/decisions.md)."""
     supporting, rival, rival_at = 0, 0, None
     for trace in traces:
         correspondences = gather([trace])
@@ -213,8 +197,7 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
 
 def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, config: LocalizationConfig,
                   gate: GateModel | None) -> tuple[Reason | None, float | None]:
-    """(refusal reason or None, confidence or None): the calibrated gate where there is one (gate "auto"),
-    else the inlier-count and inlier-ratio thresholds."""
+    """(refusal reason or None, confidence or None): the calibrated gate if any, else the thresholds."""
     confidence = None if gate is None else gate.confidence(inliers, inlier_ratio, n_correspondences)
     if gate is not None and config.gate == "auto":
         threshold = gate.threshold if config.min_confidence is None else config.min_confidence
@@ -228,8 +211,7 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
            config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
            trace: FineTrace, viewpoints: list[np.ndarray],
            gate: GateModel | None = None) -> tuple[RelocalizationResult, PnPResult | None]:
-    """PnP over the gathered correspondences and the decision; it runs from 4 correspondences so that a
-    refiner gets a start pose even below min_inliers (too_few_matches)."""
+    """PnP and the decision; runs from 4 correspondences so that a refiner gets a start pose."""
     n = len(correspondences)
     if n < MIN_CORRESPONDENCES:
         return _not_localized(Reason.too_few_matches, candidates, n), None
@@ -256,7 +238,6 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
 
 def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: LocalizationConfig,
                    timings: dict[str, float]) -> bool:
-    """Whether the views so far give a consistent pose with config.early_exit_inliers inliers."""
     if config.early_exit_inliers is None:
         return False
     correspondences = gather(traces)
@@ -273,8 +254,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
                   points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
                   refiner: Refiner | None = None, timings: dict[str, float] | None = None,
                   trace: FineTrace | None = None, gate: GateModel | None = None) -> RelocalizationResult:
-    """One PnP over every candidate's correspondences, then the optional refiner. ``query`` is in the pixels
-    of ``camera`` (the input camera, distorted); ``timings`` (ms) and ``trace`` are filled in when given."""
+    """One PnP over all candidates' correspondences, then the refiner; ``query`` in ``camera``'s pixels."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
@@ -311,10 +291,7 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
 
 
 class Relocalizer:
-    """Relocalizes camera images in one map database; thread-safe (nothing per query is stored).
-
-    backend: the database's backend (None: its manifest's; another name raises MapDatabaseError); matcher:
-    the fine stage's (default: the same); refiner: an optional views.Refiner."""
+    """Relocalizes camera images in one map database (thread-safe); backend None: the database's own."""
 
     def __init__(self, db, backend: FeatureBackend | str | None = None, config: LocalizationConfig | None = None,
                  retrieval_config: RetrievalConfig | None = None, matcher: FeatureBackend | None = None,
@@ -349,8 +326,7 @@ class Relocalizer:
         return PanoramaWindowView(self.db, window_columns, band, stored, working_scale=upsample)
 
     def _matchable(self, features: Features, camera_scaled: PinholeCamera, upsample: float = 1.0) -> Features:
-        """The best ``max_keypoints`` query keypoints within the map's elevations (a LiDAR map has nothing
-        above the sensor's FOV); ``features`` lie on ``camera_scaled``'s image times ``upsample``."""
+        """The best ``max_keypoints`` query keypoints within the map's elevations."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.retriever.config.min_row_coverage)
         elevation = query_elevations_deg((features.keypoints + 0.5) / upsample - 0.5, camera_scaled)
@@ -360,7 +336,6 @@ class Relocalizer:
         return features.subset(np.sort(keep))
 
     def check_prior(self, result: RelocalizationResult, prior: PosePrior | None) -> RelocalizationResult:
-        """``result``, or not_localized (outside_prior) when its pose contradicts ``prior``."""
         if prior is None or not result.localized or self.config.prior_margin_m is None:
             return result
         if pose_within_prior(result.T_map_camera, prior, self.up, self.config.prior_margin_m,
@@ -371,14 +346,12 @@ class Relocalizer:
 
     def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                    top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
-        """T_map_camera of the camera that took ``image`` (H, W, 3 BGR or H, W gray, uint8), or a
-        not_localized result with its reason. ImageError / CameraError for unusable input."""
+        """T_map_camera for ``image`` (H, W, 3 BGR or H, W gray, uint8), or not_localized with a reason."""
         return self.relocalize_detailed(image, camera, prior, top_k, top_k_prime)[0]
 
     def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
                             top_k: int | None = None, top_k_prime: int | None = None):
-        """relocalize(), plus the retrieval result and the fine stage's trace (for evaluation/drawing).
-        A prior with a pose guess tracks (tracking_candidates instead of retrieval; top_k ignored)."""
+        """relocalize() plus retrieval and trace; a prior with a pose guess tracks (no retrieval)."""
         start = time.perf_counter()
         timings: dict[str, float] = {}
         prior = self.tracking_prior(prior)
@@ -414,8 +387,7 @@ class Relocalizer:
         return result, retrieval, trace
 
     def tracking_prior(self, prior: PosePrior | None) -> PosePrior | None:
-        """``prior``, with the heading of its pose guess's optical axis (about the map's up axis) when it has a
-        guess and no heading of its own; LidarRelocError for a guess that is not a rigid 4x4 transform."""
+        """``prior`` with its pose guess's heading (about the map's up) when it has none of its own."""
         if prior is None or prior.pose is None:
             return prior
         pose = np.asarray(prior.pose, np.float64)

@@ -119,8 +119,7 @@ def reprojection_jacobian(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np
 
 def pose_covariance(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
                     K: np.ndarray) -> np.ndarray | None:
-    """6x6 sigma^2 (J^T J)^-1 of T_map_camera (ROS order, rotations about the map axes) from inlier,
-    undistorted correspondences; None when degenerate."""
+    """6x6 sigma^2 (J^T J)^-1 of T_map_camera (ROS order, rotations about map axes); None if degenerate."""
     n = len(points_3d)
     if n < MIN_CORRESPONDENCES:
         return None
@@ -177,8 +176,7 @@ def _failed(n: int, solver: str) -> PnPResult:
 
 def estimate_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
                   config: LocalizationConfig | None = None) -> PnPResult:
-    """T_map_camera from (N, 2) pixels of ``camera`` and their (N, 3) map points; success=False when there
-    is no pose, CameraError / LidarRelocError for bad intrinsics or arrays."""
+    """T_map_camera from (N, 2) pixels and (N, 3) map points; success=False when there is no pose."""
     config = config or LocalizationConfig()
     if config.solver not in SOLVERS:
         raise LidarRelocError(f"unknown PnP solver {config.solver!r}, expected one of {SOLVERS}",

@@ -54,8 +54,6 @@ class Refiner(Protocol):
 
 
 class PanoramaSource(Protocol):
-    """What the panorama view reads from a map database (panorama_features only with stored_features)."""
-
     panorama_poses: np.ndarray
     face_px: int
     hec: bool
@@ -69,7 +67,6 @@ class PanoramaSource(Protocol):
 
 def features_in_window(features: Features, x0: int, y0: int, width: int, height: int,
                        panorama_width: int) -> Features:
-    """The panorama features (panorama pixel coordinates) inside a window crop, in crop coordinates."""
     x = np.mod(features.keypoints[:, 0].astype(np.float64) - x0 + 0.5, panorama_width) - 0.5
     y = features.keypoints[:, 1].astype(np.float64) - y0
     inside = (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
@@ -161,14 +158,11 @@ def project_to_camera(T_map_camera: np.ndarray, camera: PinholeCamera,
 
 
 class Renderer(Protocol):
-    """MapProjector.render_perspective's shape: a Render with image_u8/image, point_index."""
-
     def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera): ...
 
 
 def level_camera_pose(T_map_pano: np.ndarray, direction_local: np.ndarray) -> np.ndarray:
-    """T_map_camera of a level camera at the panorama's origin facing ``direction_local``'s horizontal part
-    (panorama frame: x forward, y left, z up)."""
+    """T_map_camera of a level camera at the panorama's origin facing ``direction_local`` (panorama frame)."""
     forward = np.array([direction_local[0], direction_local[1], 0.0])
     forward /= max(np.linalg.norm(forward), 1e-12)
     up = np.array([0.0, 0.0, 1.0])
@@ -178,15 +172,13 @@ def level_camera_pose(T_map_pano: np.ndarray, direction_local: np.ndarray) -> np
 
 
 def window_viewpoint(T_map_pano: np.ndarray, x0: int, width: int, face_px: int, hec: bool) -> np.ndarray:
-    """T_map_camera of a level camera at the panorama's origin looking along the window's centre column."""
     centre = np.array([x0 + 0.5 * width - 0.5])
     direction = panorama_pixels_to_directions(centre, np.array([0.5 * face_px - 0.5]), face_px, hec)[0]
     return level_camera_pose(T_map_pano, direction)
 
 
 def view_consistency(T_map_camera: np.ndarray, viewpoint: np.ndarray) -> tuple[float, float, float]:
-    """(distance m, heading difference deg, tilt difference deg) of a camera pose from a view's viewpoint:
-    heading about the viewpoint's up axis (its -y), tilt = angle between the two cameras' up axes."""
+    """(distance m, heading diff deg about the viewpoint's up (-y), tilt diff deg) from a viewpoint."""
     up = -viewpoint[:3, 1]
     distance = float(np.linalg.norm(T_map_camera[:3, 3] - viewpoint[:3, 3]))
 
