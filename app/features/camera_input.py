@@ -32,8 +32,7 @@ def apply_camera_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndar
 
 
 def camera_to_gray(image: np.ndarray, config: CameraInputConfig | None = None, *, source: str = "image") -> np.ndarray:
-    """(H, W) uint8 luminance (``gray``) or luminance + CLAHE (``gray_clahe``) of an (H, W) or (H, W, 3|4)
-    BGR uint8 image."""
+    """(H, W) uint8 luminance (+ CLAHE for ``gray_clahe``) of an (H, W) or (H, W, 3|4) BGR uint8 image."""
     config = config or CameraInputConfig()
     if config.mode not in CAMERA_INPUT_MODES:
         raise ImageError(f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",

@@ -30,7 +30,6 @@ LIGHTGLUE_ALIKED_DIR = "lightglue_aliked"
 
 
 def matcher_files(folder: str, n_layers: int) -> list[str]:
-    """The graphs of a layered matcher, relative to the model folder."""
     return (
         [f"{folder}/encoder.onnx"]
         + [f"{folder}/layer_{i}.onnx" for i in range(n_layers)]
@@ -127,8 +126,6 @@ class LightGlueMatcher:
 
 
 class _LearnedBackend:
-    """Shared part of the learned backends: one extractor and one matcher session."""
-
     name: str
     descriptor_dim: int
     files: tuple[str, str]  # extractor file, matcher folder
@@ -139,7 +136,7 @@ class _LearnedBackend:
         self, model_dir: Path | str | None = None, threads: int | None = None, adaptive_matching: bool = True
     ) -> None:
         model_dir = Path(model_dir) if model_dir is not None else MODELS_DIR
-        self.model_dir = model_dir  # which model folder this backend runs (the bundled one or an adapted one)
+        self.model_dir = model_dir
         threads = threads or default_threads()
         extractor, folder = self.files
         self._extractor = create_session(str(model_file(model_dir, extractor, self.name)), threads)

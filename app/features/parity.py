@@ -49,7 +49,6 @@ def compare_features(reference: Features, candidate: Features, tol_px: float) ->
 
 
 def same_matches(reference_pairs: np.ndarray, candidate_pairs: np.ndarray) -> bool:
-    """Equal as sets of (index_a, index_b) pairs."""
     a = {tuple(p) for p in np.asarray(reference_pairs).reshape(-1, 2).tolist()}
     b = {tuple(p) for p in np.asarray(candidate_pairs).reshape(-1, 2).tolist()}
     return len(a) == len(reference_pairs) and a == b

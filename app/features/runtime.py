@@ -22,7 +22,6 @@ MIN_IMAGE_SIDE = 32
 
 
 def default_threads() -> int:
-    """All cores this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux

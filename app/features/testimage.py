@@ -51,7 +51,6 @@ def warp(image: np.ndarray, homography: np.ndarray) -> np.ndarray:
 
 
 def apply_homography(homography: np.ndarray, points_xy: np.ndarray) -> np.ndarray:
-    """Map (N, 2) pixel points through a 3x3 homography."""
     ones = np.ones((points_xy.shape[0], 1))
     mapped = np.hstack([points_xy.astype(np.float64), ones]) @ homography.T
     return mapped[:, :2] / mapped[:, 2:3]

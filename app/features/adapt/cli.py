@@ -77,5 +77,4 @@ def train_features_command(
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``train-features`` to the typer app (torch is imported only when it runs)."""
     app.command("train-features")(train_features_command)

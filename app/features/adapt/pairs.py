@@ -32,15 +32,13 @@ class TrainingPair:
 
 
 def scaled_camera(camera: PinholeCamera, scale: float) -> PinholeCamera:
-    """The camera's intrinsics for its image resized by ``scale`` (sizes rounded)."""
     width, height = max(8, round(camera.width * scale)), max(8, round(camera.height * scale))
     return scale_camera(camera, width / camera.width, width, height)
 
 
 def render_pair(camera_gray: np.ndarray, projector, T_map_camera: np.ndarray, camera: PinholeCamera,
                 frame: int = -1, scale: float = 1.0) -> tuple[TrainingPair, object]:
-    """Pair a camera image (already preprocessed, full resolution of ``camera``) with the map's render at the
-    same pose, both at ``scale``; returns the pair and the Render (for its point indices)."""
+    """(pair, Render): a preprocessed camera image and the map's render at its pose, both at ``scale``."""
     if camera_gray.shape != (camera.height, camera.width):
         raise ImageError(f"camera image is {camera_gray.shape[1]}x{camera_gray.shape[0]} but the camera is "
                          f"{camera.width}x{camera.height}", source=f"frame {frame}")
@@ -56,8 +54,7 @@ def render_pair(camera_gray: np.ndarray, projector, T_map_camera: np.ndarray, ca
 
 @dataclass(frozen=True)
 class CameraView:
-    """One training view: a camera image already preprocessed like the query path's camera_to_gray (H, W)
-    uint8 at the camera's full resolution, its pose in the map (T_map_camera) and its intrinsics."""
+    """A preprocessed (camera_to_gray) full-resolution camera image, its T_map_camera and intrinsics."""
 
     gray: np.ndarray
     T_map_camera: np.ndarray
@@ -67,7 +64,6 @@ class CameraView:
 
 def view_pairs(views: Sequence[CameraView], projector, scales: Sequence[float],
                log: Log | None = None) -> list[TrainingPair]:
-    """One pair per (view, scale): the view's image and the map rendered at the view's pose."""
     pairs = [render_pair(view.gray, projector, view.T_map_camera, view.camera, view.frame, scale)[0]
              for view in views for scale in scales]
     if log is not None and pairs:
@@ -79,7 +75,6 @@ def view_pairs(views: Sequence[CameraView], projector, scales: Sequence[float],
 
 def kitti_views(sequence, frames: Sequence[int], camera_index: int,
                 camera_input: CameraInputConfig | None = None) -> list[CameraView]:
-    """The mapping frames' camera images (preprocessed) at their ground-truth camera poses."""
     camera = sequence.camera_intrinsics(camera_index)
     views = []
     for frame in frames:
@@ -99,8 +94,7 @@ def kitti_pairs(sequence, frames: Sequence[int], camera_index: int, projector, s
 
 
 def reprojection_error_px(render, projector, T_map_camera: np.ndarray, camera: PinholeCamera) -> np.ndarray:
-    """For every render pixel on the map: distance (px) between the pixel and where its map point projects
-    into ``camera`` at ``T_map_camera`` (the render's own geometry). Checks that a pair is pixel-aligned."""
+    """Per render pixel on the map: px from where its map point projects at ``T_map_camera`` (alignment)."""
     rows, cols = np.nonzero(render.point_index >= 0)
     points = projector.points_xyz(render.point_index[rows, cols])
     rotation, translation = T_map_camera[:3, :3], T_map_camera[:3, 3]
@@ -139,8 +133,7 @@ def random_crop(pair: TrainingPair, crop_px: tuple[int, int], min_valid: float, 
 
 
 def shifted_into(image: np.ndarray, offset: np.ndarray, fill: float = 0.0) -> np.ndarray:
-    """``image`` (of the camera crop) resampled onto the render crop's pixels: out[y, x] = image[y + oy,
-    x + ox] where that lies inside, else ``fill``."""
+    """``image`` (camera crop) on the render crop: out[y, x] = image[y + oy, x + ox], else ``fill``."""
     out = np.full_like(image, fill)
     height, width = image.shape[-2:]
     ox, oy = int(offset[0]), int(offset[1])

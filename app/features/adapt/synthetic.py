@@ -49,8 +49,7 @@ def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None,
 
 def synthetic_views(config: SyntheticTownConfig, projection: ProjectionConfig | None = None,
                     workers: int = 1) -> tuple[object, list[CameraView]]:
-    """(MapProjector of the town's mapping drive, its camera views at their true poses): the same
-    (projector, views) a real map gives app.features.adapt.train.adapt_to_map."""
+    """(MapProjector, camera views at true poses) of a town: what a real map gives adapt_to_map."""
     town = generate_town(config)
     cloud, _ = simulate_mapping_drive(town, config, workers=workers)
     if cloud.ring is not None:  # the per-ring normalization a KITTI map build applies

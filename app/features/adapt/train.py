@@ -60,8 +60,7 @@ def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: n
 def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, valid: np.ndarray,
                offset: np.ndarray | None, config: AdaptationConfig,
                rng: np.random.Generator) -> dict[str, torch.Tensor] | None:
-    """Forward one crop pair and its loss (None when the crops share too few map pixels to sample).
-    offset: camera-crop pixel = render-crop pixel + offset (random_crop); None: the same pixels."""
+    """One crop pair's loss (None: too few shared map pixels); camera px = render px + offset."""
     offset = np.zeros(2, int) if offset is None else np.asarray(offset, int)
     # Render pixels on the map whose camera counterpart lies inside the camera crop.
     shared = valid & shifted_into(np.ones(valid.shape, bool), offset, fill=False)
@@ -80,8 +79,7 @@ def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, vali
 
 def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: AdaptationConfig,
           log: Log = print, progress: Progress | None = None) -> dict:
-    """Fine-tune the model's branch on random crops of the pairs; returns the loss history (means per
-    ``log_every`` iterations) and the time taken. ``progress`` is called after every iteration."""
+    """(loss history per ``log_every`` iterations, seconds) of fine-tuning on random crops of the pairs."""
     if not pairs:
         raise ModelError("no training pairs", source="train-features")
     _check_config(config)
@@ -125,7 +123,6 @@ def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: 
 
 
 def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
-    """Start the trainable branch from an earlier adapted model folder (its adapted_branch.pt)."""
     path = Path(model_dir) / BRANCH_WEIGHTS
     if not path.is_file():
         raise ModelError(f"no {BRANCH_WEIGHTS} in the start model folder", source=str(model_dir))
@@ -139,8 +136,7 @@ def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
 def adapt_to_maps(sets: Iterable[tuple[object, Sequence[CameraView]]], out_dir: str | Path,
                   config: AdaptationConfig | None = None, log: Log = print, progress: Progress | None = None,
                   start_model: str | Path | None = None, training_data: dict | None = None) -> dict:
-    """Pairs, fine-tuning (from bundled or ``start_model``), export to ``out_dir``; returns the report.
-    ``training_data`` is recorded in the manifest: it decides whether the model may ship."""
+    """Pairs, fine-tuning, export to ``out_dir``; ``training_data`` (manifest) decides whether it may ship."""
     config = config or AdaptationConfig()
     _check_config(config)
     torch.set_num_threads(config.threads)
@@ -189,7 +185,6 @@ def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: Adapt
 
 
 def _synthetic_sets(seeds: Sequence[int], views_per_town: int, version: int, log: Log):
-    """(projector, views) of one generated town at a time."""
     for seed in seeds:
         t0 = time.perf_counter()
         projector, views = synthetic_views(town_config(seed, views_per_town, version=version))
@@ -201,8 +196,7 @@ def train_features(sources: Sequence[KittiSource], camera_index: int, out_dir: s
                    config: AdaptationConfig | None = None, log: Log = print, synthetic_seeds: Sequence[int] = (),
                    views_per_town: int = 24, start_model: str | Path | None = None,
                    generator_version: int | None = None) -> dict:
-    """``lidar-reloc train-features``: for every KITTI source the map of its frames' scans and views from
-    their camera images, plus ``synthetic_seeds`` towns, then adapt_to_maps; returns the manifest's report."""
+    """``lidar-reloc train-features``: KITTI sources and ``synthetic_seeds`` towns, then adapt_to_maps."""
     config = config or AdaptationConfig()
     _check_config(config)
     if not sources and not synthetic_seeds:

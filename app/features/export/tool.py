@@ -36,13 +36,13 @@ Log = Callable[[str], None]
 
 @dataclass
 class ModelSpec:
-    extractor: str  # file name
-    matcher: str  # folder of the layered matcher graphs
+    extractor: str
+    matcher: str  # folder of the layered graphs
     n_layers: int
     package: str
     extractor_model: str
     matcher_model: str
-    extractor_weights: str  # path inside the installed package
+    extractor_weights: str
     matcher_weights: str
     extractor_licence: str
     matcher_licence: str
@@ -69,10 +69,8 @@ LAYER_IO = (["desc0", "desc1", "enc0", "enc1"], ["desc0_out", "desc1_out", "toke
 ASSIGN_IO = (["desc0", "desc1"], ["best", "score"])
 
 
-# ----------------------------------------------------------------------------------------------- references
 class Reference:
-    """The packages' own PyTorch models, used as they are: the matcher once at full depth (no early stop, no
-    pruning) and once with the package's adaptive settings; ``export_net`` is the network the graphs wrap."""
+    """The packages' PyTorch models (matcher at full depth and adaptive); ``export_net``: the wrapped net."""
 
     name: str
     export_net: torch.nn.Module
@@ -180,7 +178,6 @@ def load_reference(name: str) -> Reference:
         ) from exc
 
 
-# ------------------------------------------------------------------------------------------------- export
 def _export_one(module: torch.nn.Module, args: tuple, dynamic_shapes, io_names, path: Path) -> None:
     program = torch.export.export(module, args, dynamic_shapes=dynamic_shapes, strict=True)
     tmp = path.with_name(path.name + ".tmp")
@@ -221,7 +218,6 @@ def export_files(reference: Reference, out_dir: Path, log: Log) -> None:
         log(f"  wrote {spec.matcher}/ ({1 + 2 * spec.n_layers} graphs, {time.perf_counter() - t0:.0f} s)")
 
 
-# -------------------------------------------------------------------------------------------------- check
 def _runtime_backend(name: str, out_dir: Path, adaptive: bool):
     create_session.cache_clear()  # a re-export in this process must not reuse old sessions
     cls = learned.XFeatBackend if name == "xfeat" else learned.AlikedBackend
@@ -288,7 +284,6 @@ def check_parity(reference: Reference, out_dir: Path, log: Log, write_fixture: b
     return report
 
 
-# ----------------------------------------------------------------------------------------------- manifest
 def _package_file_sha(relative: str) -> str:
     package, _, rest = relative.partition("/")
     return file_sha256(Path(str(importlib.resources.files(package).joinpath(rest))))
