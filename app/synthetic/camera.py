@@ -25,8 +25,6 @@ _LUMA_BGR = np.array([0.0722, 0.7152, 0.2126])
 
 @dataclass(frozen=True)
 class Lighting:
-    """The query day's light and camera response."""
-
     sun_direction: np.ndarray  # (3,) unit vector towards the sun
     sun_rgb: np.ndarray
     ambient_rgb: np.ndarray
@@ -88,7 +86,6 @@ def pixel_rays(camera: PinholeCamera, T_world_camera: np.ndarray) -> np.ndarray:
 
 
 def _sky(dirs: np.ndarray, lighting: Lighting) -> np.ndarray:
-    """Linear RGB of the sky: horizon-to-zenith gradient, a sun glow, soft clouds."""
     el = np.clip(dirs[:, 2], 0.0, 1.0)[:, None]
     horizon, zenith = np.array([0.85, 0.9, 0.95]), np.array([0.35, 0.55, 0.95])
     sky = horizon * (1 - el**0.5) + zenith * el**0.5
@@ -139,7 +136,6 @@ def render_camera(town: Town, camera: PinholeCamera, T_world_camera: np.ndarray,
 
 
 def _develop(radiance: np.ndarray, surface_idx: np.ndarray, lighting: Lighting, rng) -> np.ndarray:
-    """Auto-exposure on the surfaces' median luminance, gamma, sensor noise; returns RGB in [0, 1]."""
     luma = radiance @ np.array([0.2126, 0.7152, 0.0722])
     reference = np.median(luma[surface_idx]) if surface_idx.size else np.median(luma)
     x = radiance * (0.18 / max(reference, 1e-6)) * lighting.exposure
@@ -184,7 +180,6 @@ def _rot_z(a: float) -> np.ndarray:
 
 
 def simulate_queries(town: Town, config: SyntheticTownConfig | None = None, n: int | None = None) -> list[SyntheticQuery]:
-    """Render n query images (default config.query_count) on the query day along the mapped streets."""
     config = town.config if config is None else config
     n = config.query_count if n is None else n
     camera = camera_from_config(config)

@@ -28,8 +28,6 @@ FORMAT_VERSION = 1
 
 
 class SyntheticDatasetError(LidarRelocError):
-    """A synthetic dataset's queries.json is missing or malformed."""
-
     code = "invalid_synthetic_dataset"
 
 
@@ -85,7 +83,6 @@ def camera_to_dict(camera: PinholeCamera) -> dict:
 
 
 def read_synthetic_queries(queries_json: str | Path) -> list[SyntheticQuery]:
-    """Load the queries (images, intrinsics, ground-truth poses) of a dataset written above."""
     path = Path(queries_json)
     try:
         document = json.loads(path.read_text())

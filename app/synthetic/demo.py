@@ -68,7 +68,6 @@ def demo_town_config(options: DemoOptions) -> SyntheticTownConfig:
 
 def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, method: MethodConfig, camera,
                    interval_m: float, log: Log):
-    """Read a map as the service does and build its map database (windows sized for `camera`)."""
     cloud = read_point_cloud(map_pcd)
     trajectory = read_trajectory(trajectory_tum)
     check_trajectory_fits_cloud(trajectory, cloud)
@@ -90,8 +89,7 @@ MAX_PRIOR_DRAWS = 100
 
 def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
                             panorama_positions: np.ndarray) -> tuple[PosePrior, int]:
-    """(A GPS-like prior around ``position`` holding a panorama, draws taken): a prior off the map cannot be
-    answered; after MAX_PRIOR_DRAWS the last draw is kept."""
+    """(prior around ``position`` holding a panorama, draws): a prior off the map cannot be answered."""
     for draws in range(1, MAX_PRIOR_DRAWS + 1):
         prior = perturbed_prior(position, radius_m, up, rng)
         if np.any(np.linalg.norm(panorama_positions - prior.position, axis=1) <= prior.radius_m):
@@ -130,8 +128,7 @@ def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: Ev
 
 
 def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord | None = None) -> Path | None:
-    """Query above the map view with most kept matches: green where the point reprojects (true pose) within
-    CORRECT_MATCH_PX, else red; PnP inliers thick."""
+    """Query above its best map view: green within CORRECT_MATCH_PX of the truth, else red; inliers thick."""
     views = [v for v in (trace.rounds[-1] if trace.rounds else []) if v.kept.any()]  # the final PnP's round
     if not views:
         return None
@@ -172,7 +169,6 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord |
 
 
 def matches_file_name(record: QueryRecord) -> str:
-    """matches_q<query>_<status>.png: which query, and whether it was localized."""
     return f"matches_q{record.frame:03d}_{record.answer.status}.png"
 
 

@@ -110,7 +110,6 @@ def _voxel_keys(xyz: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def _reduce_voxels(key, xyz_sum, i_sum, count, ring, scan):
-    """Merge entries sharing a voxel key: sums add up; ring and scan id come from the earliest scan."""
     order = np.lexsort((scan, key))
     key, xyz_sum, i_sum, count, ring, scan = (a[order] for a in (key, xyz_sum, i_sum, count, ring, scan))
     first = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
@@ -119,7 +118,6 @@ def _reduce_voxels(key, xyz_sum, i_sum, count, ring, scan):
 
 
 def _scan_chunk(town: Town, config: SyntheticTownConfig, poses: np.ndarray, first: int) -> tuple:
-    """Scan poses[i] (scan id first + i) and return them voxel-reduced (or raw when map_voxel_m = 0)."""
     gains = ring_gains(config)
     parts = []
     for i, pose in enumerate(poses):
@@ -143,8 +141,7 @@ def _worker_chunk(args: tuple[int, int]) -> tuple:
 
 def simulate_mapping_drive(town: Town, config: SyntheticTownConfig | None = None,
                            workers: int = 1) -> tuple[PointCloud, Trajectory]:
-    """(world-frame map cloud, T_world_lidar) scanned at scan_rate_hz along the route, voxel-averaged when
-    map_voxel_m > 0; per-scan seeds make it independent of ``workers``."""
+    """(world map cloud, T_world_lidar) along the route; per-scan seeds: independent of ``workers``."""
     config = town.config if config is None else config
     trajectory = mapping_trajectory(town, config)
     n = len(trajectory)
@@ -175,5 +172,4 @@ def simulate_mapping_drive(town: Town, config: SyntheticTownConfig | None = None
 
 
 def lidar_frame_points(scan: LidarScan, T_world_lidar: np.ndarray) -> np.ndarray:
-    """A scan's points in the sensor frame (x forward, y left, z up)."""
     return transform_points(invert_pose(T_world_lidar), scan.points)

@@ -61,7 +61,6 @@ def _safe_inverse(d: np.ndarray) -> np.ndarray:
 
 
 def _expanders(pairwise: bool):
-    """Kernels run on (rays, primitives) pairs (pairwise) or on one primitive per ray (elementwise)."""
     if pairwise:
         return (lambda a: a[:, None]), (lambda a: a[None, :])
     return (lambda a: a), (lambda a: a)
@@ -142,7 +141,6 @@ def _refine(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, 
 
 
 def _nearest(scene: Scene, o: np.ndarray, d: np.ndarray, boxes, cyls, ells) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest hit of rays (o, d) among the given scene-local primitive subsets: (t, scene-local index)."""
     k = d.shape[0]
     best_t = np.full(k, np.inf, dtype=np.float32)
     best_i = np.full(k, MISS, dtype=np.int64)
@@ -177,7 +175,6 @@ def _split_kinds(scene: Scene, local: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def _ray_limits(origins: np.ndarray, dirs: np.ndarray, t_max: float, z_top: float) -> np.ndarray:
-    """Per-ray upper bound: the ground hit, the exit above the tallest primitive, or t_max."""
     oz, dz = origins[:, 2], dirs[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t_ground = np.where(dz < 0, -oz / dz, np.inf)
@@ -188,7 +185,6 @@ def _ray_limits(origins: np.ndarray, dirs: np.ndarray, t_max: float, z_top: floa
 
 def _finish(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray,
             t_max: float) -> RayHits:
-    """Refine, add the ground, convert to global ids, compute points and normals."""
     t = _refine(scene, origins, dirs, t, local)
     oz, dz = origins[:, 2], dirs[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -243,8 +239,7 @@ def _normals(scene: Scene, point: np.ndarray, local: np.ndarray) -> np.ndarray:
 
 
 def _angular_spans(scene: Scene, origin: np.ndarray):
-    """Per primitive footprint seen from `origin`: azimuth span about its centre (lo <= 0 <= hi), the
-    centre azimuth, and the xy distance."""
+    """Per primitive seen from `origin`: footprint azimuth span about its centre azimuth, xy distance."""
     o = origin[:2]
     lo, hi = scene.xy_lo, scene.xy_hi
     gap = np.maximum(np.maximum(lo - o, o - hi), 0.0)
@@ -262,7 +257,6 @@ def _angular_spans(scene: Scene, origin: np.ndarray):
 
 
 def _sector_width_deg(ray_az: np.ndarray) -> float:
-    """Sector width for about _RAYS_PER_SECTOR rays per sector (group overhead and kernel cost balance)."""
     occupied = np.count_nonzero(np.bincount(((np.degrees(ray_az) + 180.0) % 360.0).astype(np.int64), minlength=360))
     density = ray_az.size / max(int(occupied), 1)  # rays per degree of azimuth actually covered
     return float(np.clip(_RAYS_PER_SECTOR / density, 0.25, 45.0))

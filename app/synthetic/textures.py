@@ -20,8 +20,7 @@ _LUMA = np.array([0.2126, 0.7152, 0.0722])
 
 @dataclass(frozen=True)
 class SurfaceSample:
-    """Appearance at each hit: grey albedo, RGB tint (luminance 1), LiDAR reflectivity, material id, and a
-    zero-mean low-frequency field the query day uses for weathering (dirt, wetness) the LiDAR never saw."""
+    """Per hit: grey albedo, RGB tint, LiDAR reflectivity, material, and the query day's weathering field."""
 
     albedo: np.ndarray
     tint: np.ndarray
@@ -30,7 +29,6 @@ class SurfaceSample:
     weathering: np.ndarray
 
 
-# ----------------------------------------------------------------------------------------------- primitives
 
 
 def hash_u32(*keys, seed=0) -> np.ndarray:
@@ -49,7 +47,6 @@ def hash_u32(*keys, seed=0) -> np.ndarray:
 
 
 def hash01(*keys, seed=0) -> np.ndarray:
-    """Uniform [0, 1) float from an integer hash."""
     return (hash_u32(*keys, seed=seed) >> np.uint32(8)).astype(np.float64) / float(1 << 24)
 
 
@@ -59,7 +56,6 @@ def _u32(a) -> np.ndarray:
 
 
 def _lattice01(ix: np.ndarray, iy: np.ndarray, seed: np.ndarray) -> np.ndarray:
-    """Fast [0, 1) hash of uint32 lattice coordinates (multiply-xor, then one avalanche round)."""
     h = (ix * np.uint32(0x8DA6B343)) ^ (iy * np.uint32(0xD8163841)) ^ seed
     h ^= h >> np.uint32(15)
     h *= np.uint32(0x2C1B3C6D)
@@ -173,8 +169,6 @@ _RESPONSE = {
 
 @dataclass
 class _Pattern:
-    """What a material function returns for its subset of hits."""
-
     albedo: np.ndarray
     tint: np.ndarray
     retro: np.ndarray  # 0..1 share of retro-reflective surface (LiDAR-bright paint, sign sheeting, plates)
@@ -186,7 +180,6 @@ def _plain(albedo, tint, n) -> _Pattern:
                     np.zeros(n))
 
 
-# ------------------------------------------------------------------------------------------------ materials
 
 
 def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
@@ -256,7 +249,6 @@ def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
 
 
 def _sidewalk(p, n_hat, lo, hi, seed, fp, sidewalk_width) -> _Pattern:
-    """Block plinth: paving tiles and kerb stones on top, concrete kerb faces on the sides."""
     x, y, z = p[:, 0], p[:, 1], p[:, 2]
     top = n_hat[:, 2] > 0.5
     edge = np.minimum.reduce([x - lo[:, 0], hi[:, 0] - x, y - lo[:, 1], hi[:, 1] - y])
@@ -274,8 +266,6 @@ def _sidewalk(p, n_hat, lo, hi, seed, fp, sidewalk_width) -> _Pattern:
 
 
 def _facade(u, v, width, top, seed, fp) -> _Pattern:
-    """Walls: plaster / brick / panels, shop fronts, doors and posters low down (a LiDAR at 1.7 m sees them),
-    a sign band with lettering, upper-floor windows."""
     n = u.size
     style = hash01(seed, 1)
     is_brick, is_panel = (style >= 0.5) & (style < 0.8), style >= 0.8
@@ -347,7 +337,6 @@ def _facade(u, v, width, top, seed, fp) -> _Pattern:
 
 
 def _car(u, v, n_hat, seed, fp, cabin: np.ndarray, u_len: np.ndarray) -> _Pattern:
-    """Parked cars: paint, dark bumpers and wheels, lights and a retro-reflective plate, cabin glass."""
     colour = (hash_u32(seed, 1) % len(_CAR_COLOURS)).astype(np.int64)
     paint = _CAR_COLOURS[colour] + 0.03 * fbm(u, v, 0.5, seed, fp, 2)
     tint = _CAR_TINTS[colour]
@@ -375,7 +364,6 @@ def _sign(u, v, n_hat, seed, fp, u_len, v0, v1) -> _Pattern:
     return _Pattern(albedo, _SIGN_TINTS[style], face * 1.0, np.zeros(n))
 
 
-# ----------------------------------------------------------------------------------------------- dispatcher
 
 
 def _face_coordinates(p, n_hat, lo, hi):
@@ -471,8 +459,7 @@ def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceS
 
 
 def _reflectivity(albedo, material, retro, glass, hits: RayHits, fp) -> np.ndarray:
-    """Near-infrared reflectivity: the material's response curve of the albedo, then retro-reflective
-    boost, glass loss, and a small NIR-only texture (what the camera does not see)."""
+    """NIR reflectivity: the material's curve of the albedo, retro boost, glass loss, NIR-only texture."""
     refl = np.zeros(albedo.shape)
     for mat, (offset, gain, power) in _RESPONSE.items():
         sel = material == int(mat)

@@ -22,8 +22,6 @@ ROUTE_STEP_M = 0.05
 
 
 class SyntheticConfigError(LidarRelocError):
-    """A SyntheticTownConfig value is out of range."""
-
     code = "invalid_synthetic_config"
 
 
@@ -79,7 +77,6 @@ class Town:
 
 
 def validate_config(config: SyntheticTownConfig) -> None:
-    """Reject knob values the generator cannot honour, naming the field."""
     checks = {
         "blocks_x": config.blocks_x >= 1,
         "blocks_y": config.blocks_y >= 1,
@@ -113,7 +110,6 @@ def _seed_of(rng: np.random.Generator) -> int:
 
 
 def _add_buildings(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo: np.ndarray, hi: np.ndarray) -> None:
-    """Buildings along the four sides of one block's inner rectangle (inside the sidewalks)."""
     s = cfg.sidewalk_width_m
     ilo, ihi = lo + s, hi - s
     h_lo, h_hi = cfg.building_height_m
@@ -146,7 +142,6 @@ def _add_buildings(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo: np.nd
 
 
 def _add_park(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo: np.ndarray, hi: np.ndarray) -> None:
-    """A park block: a hedge ring behind the sidewalk and trees inside."""
     s = cfg.sidewalk_width_m
     ilo, ihi = lo + s, hi - s
     t, h = 0.8, rng.uniform(0.9, 1.6)
@@ -168,7 +163,6 @@ def _add_tree(b: PrimitiveBuilder, rng, x: float, y: float, scale: float = 1.0) 
 
 
 def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
-    """Lamps, trees and street signs along the kerbs of one block."""
     for side in ("south", "north", "west", "east"):
         along = 0 if side in ("south", "north") else 1
         other = 1 - along
@@ -203,7 +197,6 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
                 plate_lo[along], plate_hi[along] = a + 0.05, a + 0.09
                 plate_lo[other], plate_hi[other] = p[other] - w / 2, p[other] + w / 2
                 b.box(plate_lo, plate_hi, Material.SIGN, _seed_of(rng))
-        # A few bins / boxes by the buildings.
         for _ in range(int(rng.integers(0, 3))):
             p = np.zeros(2)
             p[along] = rng.uniform(a0 + 5, a1 - 5)
@@ -214,7 +207,6 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
 
 
 def _add_parked_cars(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, layout: TownLayout) -> None:
-    """Cars in the parking strips of every street segment; some differ between the map and the query day."""
     w = cfg.street_width_m
     moved = 0.35 * cfg.appearance_change  # share of slots whose occupancy changes between the days
     segments = []
@@ -292,7 +284,6 @@ def _route(rng, layout: TownLayout, length_m: float) -> tuple[np.ndarray, np.nda
 
 
 def _lane_polyline(layout: TownLayout, nodes, dirs) -> np.ndarray:
-    """Lane-centre points: straight through intersections, Bezier-rounded corners where the walk turns."""
     xy = lambda n: np.array([layout.street_x[n[0]], layout.street_y[n[1]]])
     right = lambda u: np.array([u[1], -u[0]])
     pts = [xy(nodes[0]) + right(dirs[0]) * LANE_OFFSET_M]

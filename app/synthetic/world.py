@@ -96,7 +96,6 @@ class Primitives:
         return lo, hi
 
     def for_day(self, day: int) -> tuple[Primitives, np.ndarray]:
-        """The primitives present on `day` and, for each of them, its id in this set."""
         keep = (self.days & day) != 0
         b, c = self.n_boxes, self.n_cylinders
         kb, kc, ke = keep[:b], keep[b : b + c], keep[b + c :]
@@ -116,8 +115,6 @@ class Primitives:
 
 
 class PrimitiveBuilder:
-    """Collects primitives one by one while the town is laid out, then packs them into arrays."""
-
     def __init__(self) -> None:
         self._boxes: list[tuple[tuple[float, ...], tuple[float, ...], int, int, int]] = []
         self._cylinders: list[tuple[float, float, float, float, float, int, int, int]] = []
