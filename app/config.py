@@ -168,10 +168,8 @@ class SyntheticTownConfig:
     building_height_m: tuple[float, float] = (6.0, 24.0)
     parked_car_density: float = 0.5  # probability that a parking slot (6 m) holds a car
     tree_spacing_m: float = 14.0  # along the streets that have trees (about half of them)
-    # Mapping drive: a random walk on the street grid that prefers unvisited streets, right-hand lane.
     map_length_m: float = 400.0
     drive_speed_mps: float = 8.0
-    # LiDAR (spinning, KITTI HDL-64-like geometry); scans at scan_rate_hz along the drive.
     scan_rate_hz: float = 10.0
     lidar_height_m: float = 1.73
     lidar_beams: int = 32
@@ -270,7 +268,6 @@ class AdaptationConfig:
 
     # "block3" (block3-5 and fusion: the 1/8-resolution part) or "fusion" (cheaper, less capacity).
     branch: str = "block3"
-    # RR still rose from 2500 to 5000 iterations (docs/results.md).
     iterations: int = 5000
     learning_rate: float = 1e-4
     # Pairs at these fractions of the camera resolution (the matcher meets several); one pair per step.
@@ -289,7 +286,6 @@ class AdaptationConfig:
     camera_input: CameraInputConfig = CameraInputConfig()
 
 
-# ---- the method's configuration as a whole: named presets and the one override path ------------------------
 BACKENDS = ("xfeat", "aliked", "sift", "orb")  # every feature backend (app.features builds them)
 
 

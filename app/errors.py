@@ -20,8 +20,6 @@ class PointCloudError(LidarRelocError):
 
 
 class TrajectoryError(LidarRelocError):
-    """A trajectory cannot be read or does not fit its cloud."""
-
     code = "invalid_trajectory"
 
 
@@ -32,8 +30,6 @@ class SequenceError(LidarRelocError):
 
 
 class ImageError(LidarRelocError):
-    """A query image cannot be decoded or is unusable."""
-
     code = "invalid_image"
 
 

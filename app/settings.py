@@ -8,6 +8,8 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.features import resolve_model_dir
+
 DATABASE_FILE = "lidar_reloc.sqlite3"
 
 
@@ -90,8 +92,6 @@ class Settings(BaseSettings):
     @field_validator("feature_model")
     @classmethod
     def _known_model(cls, value: str) -> str:
-        from app.features import resolve_model_dir
-
         folder = resolve_model_dir(value)
         if folder is not None and not (folder / "manifest.json").is_file():
             raise ValueError(f"feature model {value!r}: no model folder with a manifest.json there")
@@ -99,8 +99,6 @@ class Settings(BaseSettings):
 
     def new_map_model_dir(self, backend: str) -> Path | None:
         """The model folder new maps of ``backend`` are built with (None: the bundled files)."""
-        from app.features import resolve_model_dir
-
         return resolve_model_dir(self.feature_model) if backend == "xfeat" else None
 
     @property
@@ -116,5 +114,4 @@ class Settings(BaseSettings):
 
 
 def load_settings(**overrides: object) -> Settings:
-    """Settings from the environment; explicit overrides win."""
     return Settings(**{k: v for k, v in overrides.items() if v is not None})

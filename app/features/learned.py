@@ -38,7 +38,6 @@ def matcher_files(folder: str, n_layers: int) -> list[str]:
 
 
 def confidence_thresholds(n_layers: int) -> np.ndarray:
-    """LightGlue's per-layer token-confidence thresholds (float32, as its buffer)."""
     i = np.arange(n_layers)
     return np.clip(0.8 + 0.1 * np.exp(-4.0 * i / n_layers), 0, 1).astype(np.float32)
 

@@ -65,7 +65,6 @@ def save_fixture(path: Path, **arrays: np.ndarray) -> None:
 
 
 def load_fixture(path: Path) -> dict[str, np.ndarray]:
-    """Reference outputs written by the export tool (images, PyTorch features of both, PyTorch matches)."""
     if not Path(path).is_file():
         raise ModelError("parity fixture is missing; it is written by `lidar-reloc models export`", source=str(path))
     with np.load(path) as data:

@@ -33,7 +33,6 @@ def export_command(backend: str) -> str:
 
 
 def read_manifest(model_dir: Path) -> dict:
-    """The manifest of a model folder ({} when there is none)."""
     path = model_dir / MANIFEST_NAME
     if not path.is_file():
         return {}

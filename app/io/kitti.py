@@ -177,7 +177,6 @@ class KittiSequence:
         return self.poses_cam0[self._check_frame(i)] @ self.calib["Tr"]
 
     def lidar_trajectory(self, frames: Sequence[int] | None = None) -> Trajectory:
-        """T_world_lidar of the given frames (default all) as a Trajectory with timestamps."""
         frames = list(self.frames if frames is None else frames)
         poses = np.stack([self.T_world_lidar(i) for i in frames])
         times = None if self.times is None else self.times[frames]

@@ -47,8 +47,6 @@ class CameraRender:
 
 @dataclass(frozen=True)
 class SyntheticQuery:
-    """A query image with its intrinsics and ground-truth pose T_world_camera."""
-
     image_bgr: np.ndarray
     camera: PinholeCamera
     T_world_camera: np.ndarray

@@ -143,7 +143,7 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord |
     inlier = view_inliers(trace.rounds[-1], best, trace.pnp[-1] if trace.pnp else None)[best.kept]
     top = query.image_bgr
     map_image = best.view.image
-    scale = top.shape[1] / map_image.shape[1]  # query above, map view below, same width
+    scale = top.shape[1] / map_image.shape[1]
     bottom = cv2.cvtColor(cv2.resize(map_image, None, fx=scale, fy=scale), cv2.COLOR_GRAY2BGR)
     band = 34
     canvas = np.vstack([np.zeros((band, top.shape[1], 3), np.uint8), top, bottom])

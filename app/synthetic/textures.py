@@ -190,7 +190,7 @@ def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
     xy = np.stack([x, y], axis=1)
     inside = np.all((xy >= layout.extent_lo) & (xy <= layout.extent_hi), axis=1)
     sx, sy = layout.street_x, layout.street_y
-    ix = np.abs(x[:, None] - sx[None]).argmin(axis=1)  # nearest street axis (a handful of streets)
+    ix = np.abs(x[:, None] - sx[None]).argmin(axis=1)
     iy = np.abs(y[:, None] - sy[None]).argmin(axis=1)
     dx, dy = x - sx[ix], y - sy[iy]
     on_ns, on_ew = np.abs(dx) < w / 2, np.abs(dy) < w / 2
@@ -202,7 +202,7 @@ def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
     a = np.where(ns, dy, dx)
     axis = ns.astype(np.int64)
     arm = np.sign(a).astype(np.int64)
-    dist = np.abs(a) - w / 2  # distance from the crossing's edge along the street
+    dist = np.abs(a) - w / 2
     lane = -np.sign(a) * np.sign(across) > 0  # the half of the road that drives into this crossing
     lateral = np.abs(across) - LANE_OFFSET_M
     key = (ix, iy, axis, arm)
@@ -292,7 +292,7 @@ def _facade(u, v, width, top, seed, fp) -> _Pattern:
     margin = (width - n_cells * cell) / 2
     cu = (u - margin) / cell
     ci = np.floor(cu)
-    fu = (cu - ci - 0.5) * cell  # metres from the cell centre
+    fu = (cu - ci - 0.5) * cell
     in_grid = (ci >= 0) & (ci < n_cells)
     ci = ci.astype(np.int64)
 
@@ -418,7 +418,7 @@ def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceS
             pat = _sign(u, v, nh, seed, fp[sel], u_len, lo[:, 2], hi[:, 2])
         elif m == Material.HEDGE:
             pat = _plain(0.1 + 0.1 * fbm(u, v + p[:, 0] + p[:, 1], 0.25, seed, fp[sel]), _TINT[m], sel.size)
-        else:  # lamps, bins
+        else:
             pat = _plain(0.45 + 0.1 * fbm(u, v, 0.5, seed, fp[sel]), _TINT.get(m, _TINT[Material.POLE]), sel.size)
         put(sel, pat, int(mat))
         weathering[sel] = fbm(u, v, 3.0, seed + 99, fp[sel], 2)

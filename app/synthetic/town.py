@@ -314,7 +314,6 @@ def _resample(points: np.ndarray, step: float, length_m: float) -> tuple[np.ndar
 
 
 def generate_town(config: SyntheticTownConfig) -> Town:
-    """Lay out the town of `config` (deterministic from config.seed): geometry, layout and route."""
     validate_config(config)
     rng = np.random.default_rng(config.seed)
     nx, ny, w = config.blocks_x, config.blocks_y, config.street_width_m

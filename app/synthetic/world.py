@@ -90,7 +90,6 @@ class Primitives:
         return lo, hi
 
     def z_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(P,) lowest and highest z of every primitive."""
         lo = np.concatenate([self.box_lo[:, 2], self.cyl_z[:, 0], self.ell_center[:, 2] - self.ell_radii[:, 2]])
         hi = np.concatenate([self.box_hi[:, 2], self.cyl_z[:, 1], self.ell_center[:, 2] + self.ell_radii[:, 2]])
         return lo, hi

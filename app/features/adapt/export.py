@@ -43,7 +43,6 @@ def _torch_features(model: AdaptedXFeat, image: np.ndarray, max_keypoints: int) 
 
 
 def check_adapted(model: AdaptedXFeat, out_dir: Path) -> dict:
-    """Runtime (ONNX) features of the exported folder vs the bundled model and vs PyTorch."""
     create_session.cache_clear()  # a re-export in this process must not reuse old sessions
     image = textured_image(*tool.CHECK_SIZE)
     adapted = learned.XFeatBackend(model_dir=out_dir).extract(image, tool.CHECK_MAX_KEYPOINTS)

@@ -113,7 +113,6 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
 
 def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: Sequence[float],
                    log: Log = print) -> tuple[list[TrainingPair], int]:
-    """(pairs of every (projector, views) set, number of views), one set (map) in memory at a time."""
     pairs: list[TrainingPair] = []
     n_views = 0
     for projector, views in sets:

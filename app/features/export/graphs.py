@@ -253,7 +253,6 @@ def use_two_call_cross_attention(lightglue: PackageModel) -> None:
 
 
 def _normalize_keypoints(kpts: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
-    """LightGlue's normalize_keypoints: (k - size/2) / (max(size)/2)."""
     shift = size / 2
     scale = size.max(-1).values / 2
     return (kpts - shift[:, None, :]) / scale[:, None, None]

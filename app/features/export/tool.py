@@ -225,7 +225,6 @@ def _runtime_backend(name: str, out_dir: Path, adaptive: bool):
 
 
 def _match_parity(reference: Reference, backends: dict, feats: list[Features]) -> dict:
-    """Matches of the ONNX matcher vs PyTorch, at full depth and with the adaptive tests, on the same features."""
     out = {}
     for adaptive, key in ((False, "full_depth"), (True, "adaptive")):
         ref_pairs, ref_scores = reference.match(feats[0], CHECK_SIZE, feats[1], CHECK_SIZE, adaptive)
@@ -311,7 +310,6 @@ def _file_entries(reference: Reference, out_dir: Path) -> dict[str, dict]:
 
 
 def update_manifest(reference: Reference, out_dir: Path, report: dict | None) -> dict:
-    """Record the backend's files (sha256, sources, licences) and, once checked, its parity report."""
     spec = SPECS[reference.name]
     manifest = read_manifest(out_dir) or {"format": 1}
     manifest["exporter"] = {
@@ -340,7 +338,6 @@ def update_manifest(reference: Reference, out_dir: Path, report: dict | None) ->
 
 
 def run(name: str, out_dir: Path, check_only: bool, log: Log = print) -> dict:
-    """Export (unless check_only) and check one backend; returns the parity report."""
     if name not in SPECS:
         raise ModelError(f"unknown backend {name!r}; expected one of {', '.join(SPECS)}", source="models export")
     out_dir.mkdir(parents=True, exist_ok=True)
