@@ -1,7 +1,4 @@
-"""onnxruntime plumbing of the learned backends: model files, manifest checks, sessions, input checks.
-
-Every session is created here with the same options (why: docs/decisions.md).
-"""
+"""onnxruntime plumbing: model files, manifest checks, sessions (one set of options), input checks."""
 
 from __future__ import annotations
 

@@ -1,8 +1,4 @@
-"""Spinning multi-beam LiDAR on the mapping drive: scans, intensities, and the accumulated map cloud.
-
-One instant per revolution (no motion distortion); intensity = reflectivity x incidence term x range falloff
-x per-laser gain (the banding ring normalization removes), noisy and quantized. Ring 0 is the lowest beam.
-"""
+"""Spinning multi-beam LiDAR on the mapping drive (no motion distortion); ring 0 is the lowest beam."""
 
 from __future__ import annotations
 

@@ -1,7 +1,4 @@
-"""Vectorized ray casting against the town's primitives (numpy, no OpenGL).
-
-Kernels test (rays, primitives) batches; culling groups rays by azimuth sector (one origin) or ground tile.
-"""
+"""Vectorized ray casting of (rays, primitives) batches against the town, culled by sector or tile."""
 
 from __future__ import annotations
 

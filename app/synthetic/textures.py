@@ -1,8 +1,4 @@
-"""Procedural surface appearance (albedo, colour, LiDAR reflectivity), pure functions of surface coordinates.
-
-Patterns are box-filtered by the sample footprint (no aliasing; a beam averages its spot); reflectivity
-follows albedo per material, plus NIR-only effects (retro-reflectors, glass, foliage).
-"""
+"""Procedural albedo, colour and LiDAR reflectivity, box-filtered by the sample footprint."""
 
 from __future__ import annotations
 

@@ -1,5 +1,4 @@
-"""Procedural town layout, a pure function of its config: a street grid (places look alike, as in real towns),
-buildings, furniture, parked cars, and a route that loops and revisits streets."""
+"""Procedural town layout from its config: a look-alike street grid, buildings, cars, a looping route."""
 
 from __future__ import annotations
 

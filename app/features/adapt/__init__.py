@@ -1,4 +1,1 @@
-"""Per-map adaptation of XFeat's descriptors on camera/render pairs (design: docs/decisions.md).
-
-Only ``pairs`` imports without torch.
-"""
+"""Per-map adaptation of XFeat's descriptors (docs/decisions.md); only ``pairs`` imports without torch."""

@@ -1,7 +1,4 @@
-"""``lidar-reloc models export``: ONNX files from the PyPI wheels' weights, checked against PyTorch.
-
-Install: README.md; steps and why ALIKED is built on demand: docs/decisions.md. Imports torch only when run.
-"""
+"""``lidar-reloc models export``: ONNX files from the wheels' weights, checked (docs/decisions.md)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,4 @@
-"""Static, exportable forward passes of XFeat, ALIKED-n16 and (Lighter/Light)Glue.
-
-They reuse the packages' trained submodules and rewrite only what one static ONNX graph cannot hold
-(docs/decisions.md); TopK rows past the real detections are padding.
-"""
+"""Static, exportable forward passes of XFeat, ALIKED-n16 and (Lighter/Light)Glue (docs/decisions.md)."""
 
 from __future__ import annotations
 
