@@ -96,7 +96,6 @@ class LidarRelocClient:
         _raise_for(response)
         return response
 
-    # --- probes ---------------------------------------------------------------------------------------------
     def healthy(self) -> bool:
         return self._http.get("/healthz").status_code == 200
 
@@ -109,7 +108,6 @@ class LidarRelocClient:
     def metrics(self) -> str:
         return self._request("GET", "/metrics").text
 
-    # --- maps -----------------------------------------------------------------------------------------------
     def create_map(
         self, cloud: str | Path | bytes, trajectory: str | Path | bytes, name: str, params: dict | None = None
     ) -> MapCreated:
@@ -184,7 +182,6 @@ class LidarRelocClient:
     def panorama_png(self, map_id: str, index: int) -> bytes:
         return self._request("GET", f"/v1/maps/{map_id}/panoramas/{index}.png").content
 
-    # --- relocalization -------------------------------------------------------------------------------------
     def relocalize(
         self,
         map_id: str,
