@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from app.config import CHOICES
 from app.errors import ModelError
@@ -16,7 +17,7 @@ GATE_MODES = CHOICES["localization"]["gate"]
 FEATURES = ("log1p_inliers", "inlier_ratio", "log1p_correspondences")
 
 
-def gate_features(inliers: np.ndarray, inlier_ratio: np.ndarray, correspondences: np.ndarray) -> np.ndarray:
+def gate_features(inliers: ArrayLike, inlier_ratio: ArrayLike, correspondences: ArrayLike) -> np.ndarray:
     """(N, 3) evidence of N PnP results, in FEATURES order."""
     return np.column_stack([np.log1p(np.asarray(inliers, np.float64)), np.asarray(inlier_ratio, np.float64),
                             np.log1p(np.asarray(correspondences, np.float64))])

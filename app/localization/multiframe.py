@@ -136,7 +136,7 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
     tic = time.perf_counter()
     rig = estimate_rig_pose(correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config)
     timings["pnp"] = round((time.perf_counter() - tic) * 1e3, 2)
-    if not rig.success:
+    if not rig.success or rig.T_map_ref is None:
         return _finish(replace(base, reason=Reason.pnp_failed), timings, start)
     scored = replace(base, inliers=rig.n_inliers, inlier_ratio=rig.n_inliers / max(n, 1),
                      reprojection_error_px=rig.median_inlier_error_px)
@@ -194,7 +194,7 @@ def _finish(result: RelocalizationResult, timings: dict[str, float], start: floa
 
 
 def unique_candidates(candidates: list[Candidate]) -> list[Candidate]:
-    first = {}
+    first: dict[int, Candidate] = {}
     for candidate in candidates:
         first.setdefault(candidate.panorama_id, candidate)
     return list(first.values())

@@ -128,7 +128,7 @@ def view_inliers(round_traces: list[ViewTrace], trace: ViewTrace, pnp: PnPResult
 def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
     if any(t.view.viewpoint is None for t in traces):
         return []
-    return [t.view.viewpoint for t in traces if t.kept.any()]
+    return [t.view.viewpoint for t in traces if t.kept.any() and t.view.viewpoint is not None]
 
 
 def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondences: int = 0,
@@ -180,15 +180,17 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
                  config: LocalizationConfig) -> Rivalry:
     """Best single-view inliers near the pose and away from it (look-alike places, docs/decisions.md)."""
     supporting, rival, rival_at = 0, 0, None
+    rival_distance_m = config.rival_distance_m
+    assert rival_distance_m is not None  # callers check it: None turns the test off
     for trace in traces:
         correspondences = gather([trace])
         if len(correspondences) < max(MIN_CORRESPONDENCES, config.rival_min_inliers):
             continue
         pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
-        if not pnp.success:
+        if not pnp.success or pnp.T_map_camera is None:
             continue
         distance = float(np.linalg.norm(pnp.T_map_camera[:3, 3] - T_map_camera[:3, 3]))
-        if distance <= config.rival_distance_m:
+        if distance <= rival_distance_m:
             supporting = max(supporting, pnp.n_inliers)
         elif pnp.n_inliers > rival:
             rival, rival_at = pnp.n_inliers, distance
@@ -199,7 +201,7 @@ def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, con
                   gate: GateModel | None) -> tuple[Reason | None, float | None]:
     """(refusal reason or None, confidence or None): the calibrated gate if any, else the thresholds."""
     confidence = None if gate is None else gate.confidence(inliers, inlier_ratio, n_correspondences)
-    if gate is not None and config.gate == "auto":
+    if gate is not None and confidence is not None and config.gate == "auto":
         threshold = gate.threshold if config.min_confidence is None else config.min_confidence
         return (None if confidence >= threshold else Reason.low_confidence), confidence
     if inliers < config.min_inliers or inlier_ratio < config.min_inlier_ratio:
@@ -221,7 +223,7 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
     trace.pnp.append(pnp)
     if n < config.min_inliers and (gate is None or config.gate != "auto"):
         return _not_localized(Reason.too_few_matches, candidates, n, pnp), pnp
-    if not pnp.success:
+    if not pnp.success or pnp.T_map_camera is None:
         return _not_localized(Reason.pnp_failed, candidates, n, pnp), pnp
     refused, confidence = gate_decision(pnp.n_inliers, pnp.inlier_ratio, n, config, gate)
     if refused is not None:
@@ -246,7 +248,7 @@ def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: Local
     tic = time.perf_counter()
     pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
     timings["early_exit"] = timings.get("early_exit", 0.0) + _elapsed_ms(tic)
-    return (pnp.success and pnp.n_inliers >= config.early_exit_inliers
+    return (pnp.success and pnp.T_map_camera is not None and pnp.n_inliers >= config.early_exit_inliers
             and consistent_with_views(pnp.T_map_camera, _viewpoints(traces), config))
 
 
@@ -275,13 +277,14 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
     trace.rounds.append(traces)
     result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
                          _viewpoints(traces), gate)
-    if result.localized and config.rival_distance_m is not None and len(traces) > 1:
+    if (result.localized and result.T_map_camera is not None and config.rival_distance_m is not None
+            and len(traces) > 1):
         tic = time.perf_counter()
         rivalry = view_rivalry(traces, result.T_map_camera, camera, config)
         timings["rivals"] = _elapsed_ms(tic)
         if rivalry.ambiguous(config):
             return _not_localized(Reason.ambiguous, candidates, result.n_correspondences, pnp)
-    if refiner is not None and result.localized:
+    if refiner is not None and result.localized and result.T_map_camera is not None:
         tic = time.perf_counter()
         refined_pose = refiner.refine(result.T_map_camera, query.full, camera, view)
         timings["refine"] = _elapsed_ms(tic)
@@ -316,6 +319,7 @@ class Relocalizer:
 
     def _view(self, query, window_columns) -> MapView:
         upsample = self.config.stage1_upsample
+        assert upsample is not None  # resolved in __init__
         band = None
         if self.config.window_elevation_margin_deg is not None:
             low, high = camera_elevation_band_deg(query.camera_scaled)
@@ -336,7 +340,8 @@ class Relocalizer:
         return features.subset(np.sort(keep))
 
     def check_prior(self, result: RelocalizationResult, prior: PosePrior | None) -> RelocalizationResult:
-        if prior is None or not result.localized or self.config.prior_margin_m is None:
+        if (prior is None or not result.localized or result.T_map_camera is None
+                or self.config.prior_margin_m is None):
             return result
         if pose_within_prior(result.T_map_camera, prior, self.up, self.config.prior_margin_m,
                              self.config.prior_margin_deg):
@@ -358,6 +363,7 @@ class Relocalizer:
         query = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec)
         timings["preprocess"] = _elapsed_ms(start)
         upsample = self.config.stage1_upsample
+        assert upsample is not None  # resolved in __init__
         working = query.gray
         if upsample != 1.0:
             working = MatchImage.at_scale(query.original_gray, query.gray.shape[1] * upsample
