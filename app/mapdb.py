@@ -35,9 +35,13 @@ import numpy as np
 from app.checksums import file_sha256
 from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
+from app.features import get_backend
 from app.features.base import FeatureBackend, Features
+from app.features.runtime import MANIFEST_NAME
+from app.features.runtime import MODELS_DIR as BUNDLED_DIR
 from app.io.types import PointCloud, Trajectory
 from app.localization.lifting import lift_to_3d
+from app.projection import MapProjector, sample_poses_by_distance
 from app.projection.hec import N_FACES
 from app.retrieval.descriptors import build_encoder, normalize_local_descriptors
 from app.retrieval.index import (
@@ -131,27 +135,15 @@ def _check_inputs(cloud: PointCloud, trajectory: Trajectory) -> None:
 
 
 def resolve_backend(name: str) -> FeatureBackend:
-    """A feature backend by name: app.features.get_backend when it knows it, else OpenCV SIFT/ORB."""
+    """A feature backend by name (app.features.get_backend); MapDatabaseError for an unknown name."""
     try:
-        from app.features import get_backend  # the learned backends' registry (may be absent)
-    except ImportError:
-        get_backend = None
-    if get_backend is not None:
-        try:
-            return get_backend(name)
-        except ValueError as error:  # unknown name
-            raise MapDatabaseError(str(error), source="backend") from error
-    if name in ("sift", "orb"):
-        from app.features.classical import OpenCVBackend
-
-        return OpenCVBackend(name)
-    raise MapDatabaseError(f"feature backend {name!r} is not available")
+        return get_backend(name)
+    except ValueError as error:  # unknown name
+        raise MapDatabaseError(str(error), source="backend") from error
 
 
 def projection_poses(trajectory: Trajectory, interval_m: float) -> np.ndarray:
     """(M, 4, 4) panorama poses: trajectory poses sampled every interval_m of travelled distance."""
-    from app.projection import sample_poses_by_distance
-
     sampled = sample_poses_by_distance(trajectory, interval_m)
     return np.asarray(getattr(sampled, "poses", sampled), np.float64).reshape(-1, 4, 4)
 
@@ -278,7 +270,6 @@ def build_map_database(
     if out_dir.exists() and not overwrite:
         raise MapDatabaseError("already exists (pass overwrite=True to replace it)", source=str(out_dir))
     backend = backend or resolve_backend(config.backend)
-    from app.projection import MapProjector
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging_dir = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
@@ -375,9 +366,6 @@ def carry_model_folder(staging_dir: Path, model_dir: Path | None) -> dict | None
     """Copy a model folder other than the package's bundled one into the database being written, under
     ``models/<first 12 hex of its manifest's SHA-256>/``; returns the manifest's ``feature_model`` entry
     (None for the bundled model, which every install has)."""
-    from app.features.runtime import MANIFEST_NAME
-    from app.features.runtime import MODELS_DIR as BUNDLED_DIR
-
     if model_dir is None or Path(model_dir).resolve() == BUNDLED_DIR.resolve():
         return None
     model_dir = Path(model_dir)
@@ -619,8 +607,6 @@ class MapDatabase:
         """MapProjector over the stored cloud (built once, for render-to-query)."""
         with self._lock:
             if self._projector is None:
-                from app.projection import MapProjector
-
                 cloud = PointCloud(
                     np.asarray(self.points_xyz), np.asarray(self.points_intensity), source=str(self.root)
                 )

@@ -19,6 +19,12 @@ import numpy as np
 import typer
 
 from app.config import ConfigOverrideError, MapBuildConfig, ProjectionConfig, resolve_config
+from app.errors import LidarRelocError
+from app.io.kitti import KittiSequence, parse_frames
+from app.io.pointcloud import read_point_cloud, write_pcd
+from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
+from app.projection.panorama import MapProjector
+from app.projection.sampling import sample_poses_by_distance
 
 OutOption = Annotated[Path, typer.Option(help="Output directory (created if missing).")]
 IntervalOption = Annotated[float, typer.Option(help="Distance between projection poses along the trajectory (m).")]
@@ -48,9 +54,6 @@ def write_panoramas(cloud, trajectory, config: ProjectionConfig, out: Path, clou
                     limit: int | None = None) -> int:
     """Project the cloud every ``config.interval_m`` along the trajectory and write the panoramas to ``out``."""
     from tqdm import tqdm
-
-    from app.projection.panorama import MapProjector
-    from app.projection.sampling import sample_poses_by_distance
 
     poses = sample_poses_by_distance(trajectory, config.interval_m)
     if limit is not None:
@@ -94,10 +97,6 @@ def project_kitti(
     limit: LimitOption = None,
 ) -> None:
     """Build the map of a KITTI sequence and write its HEC panoramas (PNG) and index arrays (npz)."""
-    from app.errors import LidarRelocError
-    from app.io.kitti import KittiSequence, parse_frames
-    from app.io.pointcloud import write_pcd
-
     build = dataclasses.replace(
         MapBuildConfig(), static_min_scans=static_min_scans, ring_normalization=ring_normalization
     )
@@ -127,10 +126,6 @@ def project(
     limit: LimitOption = None,
 ) -> None:
     """Write the HEC panoramas (PNG) and index arrays (npz) of a cloud along a trajectory."""
-    from app.errors import LidarRelocError
-    from app.io.pointcloud import read_point_cloud
-    from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
-
     config = _projection_config(interval, radius, face_px, hec, equalize, clahe, soft_zbuffer)
     try:
         cloud = read_point_cloud(cloud_path)
