@@ -344,7 +344,7 @@ class IngestWorker:
         with self._lock:
             future = self._pool.submit(self._run, request)
             self._pending[request.job_id] = future
-        future.add_done_callback(lambda _f, j=request.job_id: self._forget(j))
+        future.add_done_callback(lambda _f: self._forget(request.job_id))
 
     def active_jobs(self) -> int:
         with self._lock:
@@ -362,7 +362,10 @@ class IngestWorker:
             if self._stop.is_set():
                 raise IngestStopped("the service stopped before the job started")
             self.repository.start_job(job_id)
-            self._adapt(request) if adapting else self._ingest(request)
+            if isinstance(request, AdaptationRequest):
+                self._adapt(request)
+            else:
+                self._ingest(request)
         except LidarRelocError as exc:
             fail(job_id, map_id, self._without_paths(f"{exc.code}: {exc}", map_id))
         except (IngestStopped, MapParamsError) as exc:
@@ -451,7 +454,9 @@ class IngestWorker:
             progress("reading upload", (k + 1) / len(request.image_paths))
         trainer = self.adapt_features
         if trainer is None:
-            from app.features.adapt.train import adapt_to_map as trainer
+            from app.features.adapt.train import adapt_to_map
+
+            trainer = adapt_to_map
         model_dir = work / "model"
         # Start from the map's own model where it has trainable weights (the general model of a new map).
         start = database.feature_model_dir

@@ -218,7 +218,7 @@ class Repository:
         carries (its database's feature_model, None for the bundled model): one transaction."""
         with self._sessions.begin() as session:
             job = self._job(session, job_id)
-            map_row = session.get(MapRow, job.map_id)
+            map_row = self._map(session, job.map_id)
             _transition(job, JobState.succeeded)
             job.progress, job.stage, job.finished_at, job.message = 1.0, "done", utcnow(), None
             session.add_all(
@@ -280,13 +280,13 @@ class Repository:
             _transition(job, JobState.succeeded)
             job.progress, job.stage, job.finished_at, job.message = 1.0, "done", utcnow(), None
             self._replace_files(session, job.map_id, files)
-            session.get(MapRow, job.map_id).feature_model = feature_model
+            self._map(session, job.map_id).feature_model = feature_model
 
     def replace_map_files(self, map_id: str, files: Iterable[FileRecord], feature_model: dict | None) -> None:
         """Re-record a map's files and feature model from its database on disk (crash recovery)."""
         with self._sessions.begin() as session:
             self._replace_files(session, map_id, files)
-            session.get(MapRow, map_id).feature_model = feature_model
+            self._map(session, map_id).feature_model = feature_model
 
     @staticmethod
     def _replace_files(session: Session, map_id: str, files: Iterable[FileRecord]) -> None:
@@ -333,3 +333,10 @@ class Repository:
         if job is None:
             raise NotFound(f"job {job_id}")
         return job
+
+    @staticmethod
+    def _map(session: Session, map_id: str) -> MapRow:
+        row = session.get(MapRow, map_id)
+        if row is None:
+            raise NotFound(f"map {map_id}")
+        return row
