@@ -41,6 +41,7 @@ def tum_timestamp(path: Path, index: int) -> float:
 
 def tum_line(timestamp: float, answer: RelocalizeResponse) -> str:
     """``timestamp tx ty tz qx qy qz qw`` of a localized answer (TUM trajectory format)."""
+    assert answer.pose is not None, "tum_line needs a localized answer"
     values = [*answer.pose.position, *answer.pose.orientation_xyzw]
     return f"{timestamp:.6f} " + " ".join(f"{v:.9g}" for v in values)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import numpy as np
 import typer
@@ -25,7 +25,8 @@ def collect_answers(streets: list[Path], model_dir: Path | None, log=print) -> l
     rows = []
     for street in streets:
         n = len(KittiSequence(street).frames)
-        runs = [(name, street, dict(c)) for name, c in CONDITIONS.items()]
+        runs: list[tuple[str, Path, dict[str, Any]]] = [(name, street, dict(c))
+                                                        for name, c in CONDITIONS.items()]
         runs += [("other_street", street, {"prior_radius_m": 10.0, "query_sequence": other}) for other in streets
                  if other != street]
         for name, map_street, extra in runs:
