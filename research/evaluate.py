@@ -12,7 +12,14 @@ from typing import Annotated
 
 import typer
 
-from app.evaluation import EvaluationOptions, default_cache_dir, evaluate_kitti, format_table, write_report
+from app.evaluation import (
+    EvaluationOptions,
+    default_cache_dir,
+    evaluate_kitti,
+    format_table,
+    method_config,
+    write_report,
+)
 from app.features import get_backend
 from research.config import RenderToQueryConfig
 from research.render_to_query import REFINERS, make_relocalizer
@@ -49,12 +56,14 @@ def main(
     query_frames: Annotated[str, typer.Option()] = "1:51:2",
     prior_radius: Annotated[float | None, typer.Option("--prior-radius")] = None,
     model_dir: Annotated[str, typer.Option()] = "general",
+    preset: Annotated[str, typer.Option()] = "default",
     set_: Annotated[list[str] | None, typer.Option("--set")] = None,
     json_out: Annotated[Path | None, typer.Option("--json")] = None,
 ) -> None:
     options = EvaluationOptions(map_frames=map_frames, query_frames=query_frames, prior_radius_m=prior_radius,
-                                model_dir=model_dir, overrides=tuple(set_ or ()), cache_dir=default_cache_dir())
-    factory = research_relocalizer(refine, render_model, heading_sweep, polish, options.backend)
+                                model_dir=model_dir, preset=preset, overrides=tuple(set_ or ()),
+                                cache_dir=default_cache_dir())
+    factory = research_relocalizer(refine, render_model, heading_sweep, polish, method_config(options).map.backend)
     report = evaluate_kitti(directory, options, log=lambda line: typer.echo(line, err=True),
                             make_relocalizer=factory)
     report["research"] = {"refine": refine, "render_model": render_model, "heading_sweep": heading_sweep,

@@ -49,9 +49,11 @@ def test_bool_options_show_as_flags_in_help(command):
 
 def test_evaluate_flags_still_take_no_value(tmp_path):
     click_command = typer.main.get_command(cli).commands["evaluate"]
-    context = click_command.make_context("evaluate", [str(tmp_path), "--no-hec", "--deskew", "--camera", "3"])
-    assert context.params["no_hec"] is True and context.params["deskew"] is True
-    assert context.params["camera"] == 3 and context.params["no_clustering"] is False
+    context = click_command.make_context("evaluate", [str(tmp_path), "--retrieval-only", "--deskew", "--camera", "3",
+                                                      "--set", "projection.hec=false"])
+    assert context.params["retrieval_only"] is True and context.params["deskew"] is True
+    assert context.params["camera"] == 3 and context.params["track"] is False
+    assert context.params["set_"] == ["projection.hec=false"] and context.params["preset"] == "default"
 
 
 def _all_commands(command, path=()):

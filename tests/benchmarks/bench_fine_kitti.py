@@ -32,8 +32,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.config import LocalizationConfig
-from app.evaluation import EvaluationOptions, map_database_config, open_map_database, retrieval_config
+from app.config import LocalizationConfig, resolve_config
+from app.evaluation import map_database_config, open_map_database, retrieval_config
 from app.geometry import pose_error
 from app.io.kitti import KittiSequence, parse_frames
 from app.localization.pipeline import Relocalizer, consistent_with_views, gather
@@ -68,8 +68,8 @@ def draw_pair(query_gray: np.ndarray, view_image: np.ndarray, query_xy, map_xy, 
 def run(args) -> dict:
     sequence = KittiSequence(args.root)
     camera = sequence.camera_intrinsics(2)
-    options = EvaluationOptions(backend=args.backend)
-    db_config = map_database_config(options, camera)
+    method = resolve_config(sections={"map": {"backend": args.backend}})
+    db_config = map_database_config(method, camera)
     backend = resolve_backend(args.backend)
     cache = Path(args.cache_dir) if args.cache_dir else Path.home() / ".cache" / "lidar-reloc" / "evaluate"
     db, info = open_map_database(sequence, list(parse_frames("0:51:2")), db_config, backend, cache,
@@ -77,7 +77,7 @@ def run(args) -> dict:
     overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.set)}
     base = replace(LocalizationConfig(), **overrides)
     config = replace(base, covisibility_filter=False)  # the filter is applied below, to measure it
-    relocalizer = Relocalizer(db, backend, config, retrieval_config(db_config, options))
+    relocalizer = Relocalizer(db, backend, config, retrieval_config(method, db_config))
     rng = np.random.default_rng(0)
     records, draw_dir = [], Path(args.draw) if args.draw else None
     covisibility = np.asarray(db.covisibility)

@@ -79,9 +79,10 @@ def precision_at_true_pose(sequence: KittiSequence, frames: list[int], queries: 
 def evaluate_row(root: Path, sequence: KittiSequence, model_dir, prior: float | None, deskew: bool,
                  frames_per_query: int, min_match_score: float | None) -> dict:
     n = len(sequence.frames)
+    overrides = () if min_match_score is None else (f"localization.min_match_score={min_match_score}",)
     options = EvaluationOptions(map_frames=f"0:{n}:2", query_frames=f"1:{n}:2", camera=2, deskew=deskew,
                                 prior_radius_m=prior, model_dir=model_dir, cache_dir=default_cache_dir(),
-                                frames_per_query=frames_per_query, min_match_score=min_match_score)
+                                frames_per_query=frames_per_query, overrides=overrides)
     report = evaluate_kitti(root, options, log=lambda line: None)
     wrong = sum(1 for q in report["queries"] if q["status"] == "localized"
                 and not (q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]))

@@ -24,9 +24,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
+from app.config import resolve_config
 from app.evaluation import (
     RECALL_KS,
-    EvaluationOptions,
     default_cache_dir,
     first_correct_rank,
     map_database_config,
@@ -70,7 +70,7 @@ def main() -> None:
     sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(2)
     backend = resolve_backend(args.backend)
-    db_config = map_database_config(EvaluationOptions(backend=args.backend), camera)
+    db_config = map_database_config(resolve_config(sections={"map": {"backend": args.backend}}), camera)
     db, _ = open_map_database(
         sequence, list(parse_frames("0:51:2")), db_config, backend, args.cache_dir, print
     )

@@ -45,9 +45,8 @@ def _dir_mb(path: Path) -> float:
 
 def measure_size(length_m: float, args: dict, out: Path) -> dict:
     """Everything for one map length; runs inside its own process."""
-    from app.config import LocalizationConfig, SyntheticTownConfig
+    from app.config import SyntheticTownConfig, resolve_config
     from app.evaluation import (
-        EvaluationOptions,
         first_correct_rank,
         perturbed_prior,
         retrieval_config,
@@ -67,9 +66,9 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
     paths = write_synthetic_dataset(out / "dataset", config, workers=args["workers"])
     generate_s = time.perf_counter() - tic
     queries = read_synthetic_queries(paths.queries_json)
-    options = EvaluationOptions(backend=args["backend"])
+    method = resolve_config(sections={"map": {"backend": args["backend"]}})
     tic = time.perf_counter()
-    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "db", options,
+    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "db", method,
                                              queries[0].camera, args["interval"], lambda line: None)
     ingest_s = time.perf_counter() - tic
     ingest_peak = _rss_mb()
@@ -78,7 +77,7 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
 
     del db
     db = MapDatabase.load(out / "db", verify=False)
-    relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
+    relocalizer = Relocalizer(db, db_config.backend, method.localization, retrieval_config(method, db_config))
     up = up_direction(np.asarray(db.panorama_poses))
     rng = np.random.default_rng(args["seed"])
     ranks, latencies, errors = [], [], []

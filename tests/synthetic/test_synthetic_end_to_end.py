@@ -13,7 +13,7 @@ import pytest
 from conftest import tiny_config
 
 from app.config import LocalizationConfig
-from app.evaluation import EvaluationOptions, perturbed_prior, retrieval_config, up_direction
+from app.evaluation import EvaluationOptions, method_config, perturbed_prior, retrieval_config, up_direction
 from app.geometry import invert_pose, pose_error, transform_points
 from app.synthetic import read_synthetic_queries, write_synthetic_dataset
 from app.synthetic.demo import ingest_dataset
@@ -66,9 +66,9 @@ def test_camera_matches_the_map_render_at_the_true_pose(dataset):
 @pytest.fixture(scope="module")
 def ingested(dataset):
     root, paths, queries = dataset
-    options = EvaluationOptions(backend="xfeat")
-    db, db_config, _ = ingest_dataset(paths.map_pcd, paths.trajectory_tum, root / "db", options, queries[0].camera,
-                                      interval_m=2.0, log=lambda line: None)
+    options = EvaluationOptions(overrides=("map.backend=xfeat",))
+    db, db_config, _ = ingest_dataset(paths.map_pcd, paths.trajectory_tum, root / "db", method_config(options),
+                                      queries[0].camera, interval_m=2.0, log=lambda line: None)
     return db, db_config, options
 
 
@@ -78,7 +78,8 @@ def relocalized(dataset, ingested):
 
     _root, _paths, queries = dataset
     db, db_config, options = ingested
-    relocalizer = Relocalizer(db, options.backend, LocalizationConfig(), retrieval_config(db_config, options))
+    relocalizer = Relocalizer(db, db_config.backend, LocalizationConfig(),
+                              retrieval_config(method_config(options), db_config))
     rng = np.random.default_rng(0)
     up = up_direction(np.asarray(db.panorama_poses))
     results = []
@@ -121,8 +122,8 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
     db, db_config, options = ingested
     records, traces = relocalize_queries(db, db_config, queries, replace(options, prior_radius_m=10.0),
                                          lambda line: None)
-    assert all(r["prior_draws"] >= 1 for r in records)
-    k = next(i for i, r in enumerate(records) if r["status"] == "localized")
+    assert all(r.prior_draws >= 1 for r in records)
+    k = next(i for i, r in enumerate(records) if r.localized)
     trace = traces[k]
     views = [v for v in trace.rounds[-1] if v.kept.any()]
     marked = sum(int(view_inliers(trace.rounds[-1], v, trace.pnp[-1]).sum()) for v in views)
@@ -136,8 +137,9 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
     assert (band.max(axis=2) < 40).mean() > 0.8 and (band > 200).any()  # dark band, white caption text
 
     report = summarize(records, retrieval_only=False)
+    queries = [r.to_dict() for r in records]
     report.update(settings={"sequence": "town"}, map_positions=np.asarray(db.panorama_poses[:, :3, 3]).tolist(),
-                  up=[0.0, 0.0, 1.0], queries=[*records, {**records[0], "frame": 99, "est_position": None,
+                  up=[0.0, 0.0, 1.0], queries=[*queries, {**queries[0], "frame": 99, "est_position": None,
                                                           "status": "not_localized", "t_err_m": None}])
     figure = trajectory_figure(report)
     labels = figure.axes[0].get_legend_handles_labels()[1]

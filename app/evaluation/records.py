@@ -1,0 +1,121 @@
+"""The per-query record of an evaluation run: what one query gave, scored against its true pose.
+
+Typed so that the metrics and the progress lines read named fields; ``QueryRecord.to_dict`` gives the report
+JSON's per-query object (the keys that reports, the table and the plots read).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from app.geometry import pose_error
+
+
+def rounded(value, digits: int = 4):
+    """A number or vector as rounded Python floats (None stays None): what a record stores."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [round(float(v), digits) for v in value]
+    return round(float(value), digits)
+
+
+@dataclass(frozen=True)
+class ScoredAnswer:
+    """A RelocalizationResult scored against the true T_map_camera: the fine stage's part of a record."""
+
+    status: str
+    mode: str = "global"
+    reason: str | None = None
+    inliers: int = 0
+    n_correspondences: int = 0
+    inlier_ratio: float | None = None
+    confidence: float | None = None
+    reprojection_error_px: float | None = None
+    candidates: list[int] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    t_err_m: float | None = None  # None where not localized
+    r_err_deg: float | None = None
+    est_position: list[float] | None = None
+
+
+def score_result(result, truth: np.ndarray) -> ScoredAnswer:
+    """A RelocalizationResult against the true T_map_camera (evaluate and the synthetic demo score alike)."""
+    errors = {}
+    if result.localized and result.T_map_camera is not None:
+        t_err, r_err = pose_error(result.T_map_camera, truth)
+        errors = {"t_err_m": rounded(t_err), "r_err_deg": rounded(r_err),
+                  "est_position": rounded(result.T_map_camera[:3, 3])}
+    return ScoredAnswer(
+        status=result.status.value,
+        mode=result.mode,
+        reason=result.reason.value if result.reason is not None else None,
+        inliers=int(result.inliers),
+        n_correspondences=int(result.n_correspondences),
+        inlier_ratio=rounded(result.inlier_ratio),
+        confidence=rounded(result.confidence),
+        reprojection_error_px=rounded(result.reprojection_error_px),
+        candidates=[int(c.panorama_id) for c in result.candidates],
+        timings_ms={k: round(float(v), 1) for k, v in result.timings_ms.items()},
+        **errors,
+    )
+
+
+@dataclass(frozen=True)
+class TopCandidate:
+    """The retrieval's first candidate and its distance to the true position (all None: nothing retrieved)."""
+
+    panorama: int | None = None
+    position: list[float] | None = None
+    distance_m: float | None = None
+
+    @classmethod
+    def of(cls, ranked, truth_position: np.ndarray) -> TopCandidate:
+        if not ranked:
+            return cls()
+        position = np.asarray(ranked[0].position)
+        return cls(ranked[0].panorama_id, rounded(position), rounded(np.linalg.norm(position - truth_position)))
+
+
+@dataclass(frozen=True)
+class QueryRecord:
+    """One query of a run: the truth and prior, the retrieval's first correct rank, and (unless retrieval
+    only) the fine stage's scored answer and latency."""
+
+    frame: int
+    gt_position: list[float]
+    prior_position: list[float] | None
+    first_correct_rank: int | None  # 1-based, among the top max(RECALL_KS); None: no candidate < 5 m
+    answer: ScoredAnswer | None = None  # None: retrieval only
+    latency_ms: float | None = None  # the fine stage's wall time (with its retrieval)
+    frames: list[int] | None = None  # multi-frame queries: this frame and the earlier ones used
+    top1: TopCandidate | None = None  # None: not recorded (the synthetic demo)
+    prior_draws: int | None = None  # the synthetic demo: draws until the prior held a panorama
+
+    @property
+    def localized(self) -> bool:
+        return self.answer is not None and self.answer.status == "localized"
+
+    @property
+    def tracked(self) -> bool:
+        """Answered in tracking mode (the prior carried a pose guess)."""
+        return self.answer is not None and self.answer.mode == "tracking"
+
+    def to_dict(self) -> dict:
+        """The report JSON's per-query object (keys in the order reports have always had)."""
+        record: dict = {"frame": self.frame, "gt_position": self.gt_position, "prior_position": self.prior_position}
+        if self.prior_draws is not None:
+            record["prior_draws"] = self.prior_draws
+        if self.latency_ms is not None:
+            record["latency_ms"] = self.latency_ms
+        if self.frames is not None:
+            record["frames"] = self.frames
+        if self.answer is not None:
+            record.update(asdict(self.answer))
+        record["first_correct_rank"] = self.first_correct_rank
+        if self.top1 is not None:
+            record.update(top1_panorama=self.top1.panorama, top1_position=self.top1.position,
+                          top1_distance_m=self.top1.distance_m)
+        return record
