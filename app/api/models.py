@@ -129,7 +129,11 @@ class PriorIn(_Strict):
 
     def to_prior(self) -> PosePrior:
         pose = None if self.pose is None else np.asarray(self.pose, dtype=np.float64)
-        position = pose[:3, 3].copy() if self.position is None else np.asarray(self.position, dtype=np.float64)
+        if self.position is not None:
+            position = np.asarray(self.position, dtype=np.float64)
+        else:
+            assert pose is not None  # the validator requires a position without a pose
+            position = pose[:3, 3].copy()
         return PosePrior(position, self.radius_m, self.heading_deg, self.heading_tolerance_deg, pose=pose)
 
 

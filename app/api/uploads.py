@@ -155,7 +155,7 @@ def decode_image(data: bytes) -> np.ndarray:
     """Full decode (after the header checks) to 8-bit gray (H, W) or BGR (H, W, 3)."""
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise ApiError(422, "invalid_image", "image: the file is corrupt (decoding failed)")
     if image.dtype == np.uint16:  # 16-bit PNG: keep the top 8 bits

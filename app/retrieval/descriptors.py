@@ -67,14 +67,14 @@ class GlobalEncoder:
     """Turns groups of local descriptors (given by a sparse membership matrix) into global descriptors.
 
     kind: "vlad" or "mean"; local_dim: D of the local descriptors (after normalization); vocabulary: (K, D)
-    for VLAD; pca: a trained faiss.PCAMatrix or None.
+    for VLAD; pca: a trained faiss.PCAMatrix (read back as a faiss.VectorTransform) or None.
     """
 
     kind: str
     local_dim: int
     vocabulary: np.ndarray | None = None
     power_norm_alpha: float = 0.5
-    pca: faiss.PCAMatrix | None = None
+    pca: faiss.VectorTransform | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in DESCRIPTORS:
@@ -89,7 +89,9 @@ class GlobalEncoder:
     @property
     def raw_dim(self) -> int:
         """Dimension before PCA."""
-        return int(self.vocabulary.size) if self.kind == "vlad" else int(self.local_dim)
+        if self.kind == "vlad" and self.vocabulary is not None:  # VLAD always has one (__post_init__)
+            return int(self.vocabulary.size)
+        return int(self.local_dim)
 
     @property
     def dim(self) -> int:
@@ -118,6 +120,7 @@ class GlobalEncoder:
         return self.encode(normalized, membership)[0]
 
     def _vlad(self, normalized: np.ndarray, membership: sparse.spmatrix) -> np.ndarray:
+        assert self.vocabulary is not None and self._word_index is not None  # VLAD: set in __post_init__
         n_words, dim = self.vocabulary.shape
         n = len(normalized)
         if n == 0:
@@ -134,6 +137,7 @@ class GlobalEncoder:
         return (membership @ scattered).toarray()
 
     def _intra_and_power_normalize(self, raw: np.ndarray) -> np.ndarray:
+        assert self.vocabulary is not None  # VLAD: set in __post_init__
         n_words, dim = self.vocabulary.shape
         blocks = raw.reshape(len(raw), n_words, dim)
         norms = np.linalg.norm(blocks, axis=2, keepdims=True)

@@ -71,7 +71,8 @@ class WindowIndex:
         # Each panorama has at most n_windows entries, so this many hits hold >= n_panoramas panoramas.
         k = int(min(len(allowed_ids), n_panoramas * self.n_windows))
         query = np.ascontiguousarray(query_descriptor.reshape(1, -1), np.float32)
-        params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))
+        # faiss's wrapper takes fields as keywords (and keeps the selector alive); its stub does not know them.
+        params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))  # type: ignore[call-arg]
         scores, ids = self.faiss_index.search(query, k, params=params)
         scores, ids = scores[0], ids[0]
         keep = ids >= 0

@@ -136,7 +136,7 @@ class Retriever:
         """A fresh encoder (PCA untrained) reusing the stored vocabulary when its settings match."""
         keypoints = self.db.map_keypoints()
         reuse = self.config.descriptor == "vlad" and stored is not None and stored.encoder.kind == "vlad"
-        if reuse and self._same_settings(()):
+        if reuse and stored is not None and self._same_settings(()):
             return GlobalEncoder(
                 "vlad", stored.encoder.local_dim, stored.encoder.vocabulary, self.config.power_norm_alpha
             )
@@ -207,7 +207,7 @@ class Retriever:
         descriptors = self.query_descriptors(query, features)
         allowed_panoramas = panoramas_in_prior(self.positions, prior)
         allowed = windows_in_prior(self.window_headings(geometry), prior) & allowed_panoramas[:, None]
-        n_candidates = int(min(top_k, np.count_nonzero(allowed.any(axis=1))))
+        n_candidates = min(top_k, int(np.count_nonzero(allowed.any(axis=1))))
         hits = []
         if len(descriptors) > 0 and n_candidates > 0:
             hits = index.search(index.encoder.encode_one(descriptors), allowed, n_candidates)
