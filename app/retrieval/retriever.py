@@ -67,6 +67,16 @@ class RetrievalResult:
         return self.geometry.columns(window)
 
 
+@dataclass(frozen=True)
+class _QueryKeypoints:
+    """The query keypoints retrieval uses (those within the map's covered elevations): (n, 2) pixels of the
+    preprocessed image, their elevations (deg) and their normalized descriptors (n, D)."""
+
+    keypoints: np.ndarray
+    elevations: np.ndarray
+    descriptors: np.ndarray
+
+
 def query_elevations_deg(keypoints: np.ndarray, camera: PinholeCamera) -> np.ndarray:
     """Viewing elevation (deg above the horizon) of query keypoints, for a level camera (y down)."""
     right = (keypoints[:, 0] - camera.cx) / camera.fx
@@ -165,6 +175,10 @@ class Retriever:
 
     def query_descriptors(self, query: QueryImage, features: Features) -> np.ndarray:
         """Normalized query descriptors of the keypoints within the elevations the map covers."""
+        return self._encode(query, features).descriptors
+
+    def _encode(self, query: QueryImage, features: Features) -> _QueryKeypoints:
+        """The query keypoints within the elevations the map covers, with their normalized descriptors."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
         elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
@@ -176,7 +190,7 @@ class Retriever:
                 f"query descriptors have {descriptors.shape[1]} dimensions, the map's {map_dim}: "
                 f"backend {getattr(self.backend, 'name', '?')!r} is not the one the map was built with"
             )
-        return descriptors
+        return _QueryKeypoints(features.keypoints[keep], elevations[keep], descriptors)
 
     def retrieve(
         self,
@@ -186,7 +200,8 @@ class Retriever:
         top_k_prime: int | None = None,
         features: Features | None = None,
     ) -> RetrievalResult:
-        """Top-K panoramas by best-window similarity, then top-K' of the largest covisibility cluster.
+        """Top-K panoramas by best-window similarity, then top-K' of the largest covisibility cluster, in one
+        pass: encode the query, search the windows the prior allows, vote headings, select.
 
         features: the query's features on ``query.gray`` when the caller has them already.
         """
@@ -204,49 +219,51 @@ class Retriever:
         timings["retrieval_features"] = (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        descriptors = self.query_descriptors(query, features)
-        allowed_panoramas = panoramas_in_prior(self.positions, prior)
-        allowed = windows_in_prior(self.window_headings(geometry), prior) & allowed_panoramas[:, None]
-        n_candidates = min(top_k, int(np.count_nonzero(allowed.any(axis=1))))
-        hits = []
-        if len(descriptors) > 0 and n_candidates > 0:
-            hits = index.search(index.encoder.encode_one(descriptors), allowed, n_candidates)
-        if self.config.rerank and hits:
-            hits = self._rerank(hits, descriptors, geometry)
+        encoded = self._encode(query, features)
+        in_prior = panoramas_in_prior(self.positions, prior)
+        allowed = windows_in_prior(self.window_headings(geometry), prior) & in_prior[:, None]
+        hits = self._search(index, encoded, allowed, top_k, geometry)
         headings: dict[int, float] = {}
         if self.config.heading_vote and hits:
-            hits, headings = self._vote_headings(hits, query, features, geometry, allowed)
+            hits, headings = self._vote_headings(hits, encoded, query.camera_scaled, geometry, allowed)
         ranked = [
             Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w,
                       heading_deg=headings.get(p))
             for p, w, s in hits
         ]
-        if self.config.clustering:
-            selected = select_by_covisibility(
-                ranked, top_k_prime, self.config.cluster_eps_m, self.config.cluster_min_weight
-            )
-        else:
-            selected = ranked[:top_k_prime]
+        selected = self._select(ranked, top_k_prime)
         timings["retrieval_search"] = (time.perf_counter() - tic) * 1e3
         return RetrievalResult(ranked, selected, geometry, features, timings)
 
+    def _search(self, index: WindowIndex, encoded: _QueryKeypoints, allowed: np.ndarray, top_k: int,
+                geometry: WindowGeometry) -> list[tuple[int, int, float]]:
+        """(panorama, window, score) of the top-K panoramas by their best allowed window, best first
+        (re-ranked by mutual-NN matches when ``rerank``)."""
+        n_candidates = min(top_k, int(np.count_nonzero(allowed.any(axis=1))))
+        if len(encoded.descriptors) == 0 or n_candidates == 0:
+            return []
+        hits = index.search(index.encoder.encode_one(encoded.descriptors), allowed, n_candidates)
+        if self.config.rerank and hits:
+            hits = self._rerank(hits, encoded.descriptors, geometry)
+        return hits
+
+    def _select(self, ranked: list[Candidate], top_k_prime: int) -> list[Candidate]:
+        """The top-K' of the largest covisibility cluster (``clustering``), else the first K'."""
+        if self.config.clustering:
+            return select_by_covisibility(ranked, top_k_prime, self.config.cluster_eps_m,
+                                          self.config.cluster_min_weight)
+        return ranked[:top_k_prime]
+
     def _vote_headings(
-        self, hits: list[tuple[int, int, float]], query: QueryImage, features: Features, geometry: WindowGeometry,
-        allowed: np.ndarray,
+        self, hits: list[tuple[int, int, float]], encoded: _QueryKeypoints, camera: PinholeCamera,
+        geometry: WindowGeometry, allowed: np.ndarray,
     ) -> tuple[list[tuple[int, int, float]], dict[int, float]]:
         """The top heading_vote_candidates hits with the window their heading vote faces, re-ranked by vote
         count normalized by the query's voting keypoints (ties: descriptor order); the others follow. Also
         the voted heading (deg, panorama frame) of each voted panorama."""
-        edges, coverage = self.db.elevation_coverage
-        low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
-        elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
-        keep = (elevations >= low) & (elevations <= high)
-        if not keep.any():
-            return hits, {}
-        descriptors = normalize_local_descriptors(features.descriptors[keep])
-        offsets = query_azimuth_offsets_deg(features.keypoints[keep], query.camera_scaled)
+        descriptors, elevations = encoded.descriptors, encoded.elevations
+        offsets = query_azimuth_offsets_deg(encoded.keypoints, camera)
         window_azimuths = column_azimuths_deg(geometry.centre_columns(), geometry.face_px, self.db.hec)
-        elevations = elevations[keep]
         tolerance = self.config.heading_vote_elevation_tol_deg
         band = (elevations.min() - tolerance, elevations.max() + tolerance)
         keypoints = self.db.map_keypoints()
