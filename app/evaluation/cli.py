@@ -17,53 +17,48 @@ from app.evaluation.report import format_table, write_report
 from app.evaluation.runner import EvaluationOptions, default_cache_dir, evaluate_kitti
 
 
-def _opt(kind, *names: str, help_text: str):
-    # A bool option is a flag (--deskew, no value): metavar "" keeps typer's rich help from showing "<bool>".
-    flag = {"metavar": ""} if kind is bool else {}
-    return Annotated[kind, typer.Option(*names, help=help_text, **flag)]
+def _flag(name: str, help_text: str) -> typer.models.OptionInfo:
+    # metavar "" keeps typer's rich help from showing "<bool>" for a flag that takes no value.
+    return typer.Option(name, help=help_text, metavar="")
 
 
 def evaluate_command(
     directory: Annotated[Path, typer.Argument(help="KITTI-odometry-layout sequence directory.")],
-    map_frames: _opt(str, help_text="Frames whose scans build the map (start:stop:step).") = "0:51:2",
-    query_frames: _opt(str, help_text="Frames whose images are the queries.") = "1:51:2",
-    camera: _opt(int, help_text="Camera index k of image_k/ and P_k.") = 2,
-    deskew: _opt(bool, "--deskew", help_text="Motion-compensate the map's scans (KITTI raw drives; never for "
-                                             "odometry releases, which are compensated).") = False,
-    json_out: _opt(Path | None, "--json", help_text="Write the report here (and the plot as .png).") = None,
-    preset: _opt(str, help_text=f"The method's settings: {', '.join(preset_names())} (app.config.PRESETS); "
-                                "--set goes on top.") = "default",
-    set_: _opt(
-        list[str] | None, "--set", help_text="Override a setting: SECTION.FIELD=VALUE, any field of map, "
-                                             "projection, retrieval, localization (repeatable; e.g. "
-                                             "map.backend=sift, projection.hec=false, localization.two_stage=false)."
-    ) = None,
-    prior_radius: _opt(float | None, "--prior-radius", help_text="Prior: truth + offset within R m.") = None,
-    seed: _opt(int, help_text="Seed of the prior offsets.") = 0,
-    retrieval_only: _opt(bool, "--retrieval-only", help_text="Recall@K only, no fine stage.") = False,
-    cache_dir: _opt(
-        Path | None, help_text="Cache of map clouds and databases (default ~/.cache/...)."
-    ) = None,
-    model_dir: _opt(
-        str, help_text="XFeat's model: general (trained on generated towns, the default of new maps), bundled "
-                       "(the package's XFeat), or a model folder (e.g. from train-features)."
-    ) = "general",
-    frames_per_query: _opt(
-        int, help_text="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses "
-                       "from the ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
-    ) = 1,
-    track: _opt(
-        bool, "--track", help_text="Tracking: after a localized answer, the next query's prior is that pose moved by "
-                                   "the wheel odometry (3 m / 15 deg; no global retrieval); else the usual prior."
-    ) = False,
-    track_without_odometry: _opt(
-        bool, "--track-without-odometry", help_text="--track with the last answer's pose itself as the guess."
-    ) = False,
-    track_from_truth: _opt(
-        bool, "--track-from-truth", help_text="--track starting from the first query's true pose (a track "
-                                              "initialised from a right pose) instead of a global query."
-    ) = False,
-    no_cache: _opt(bool, "--no-cache", help_text="Build into a temporary directory.") = False,
+    map_frames: Annotated[str, typer.Option(help="Frames whose scans build the map (start:stop:step).")] = "0:51:2",
+    query_frames: Annotated[str, typer.Option(help="Frames whose images are the queries.")] = "1:51:2",
+    camera: Annotated[int, typer.Option(help="Camera index k of image_k/ and P_k.")] = 2,
+    deskew: Annotated[bool, _flag("--deskew", "Motion-compensate the map's scans (KITTI raw drives; never for "
+                                              "odometry releases, which are compensated).")] = False,
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the report here (and the plot as .png).")]
+    = None,
+    preset: Annotated[str, typer.Option(help=f"The method's settings: {', '.join(preset_names())} "
+                                             "(app.config.PRESETS); --set goes on top.")] = "default",
+    set_: Annotated[list[str] | None, typer.Option(
+        "--set", help="Override a setting: SECTION.FIELD=VALUE, any field of map, mapbuild, projection, "
+                      "retrieval, localization (repeatable; e.g. map.backend=sift, projection.hec=false, "
+                      "localization.two_stage=false).")] = None,
+    prior_radius: Annotated[float | None, typer.Option("--prior-radius", help="Prior: truth + offset within R m.")]
+    = None,
+    seed: Annotated[int, typer.Option(help="Seed of the prior offsets.")] = 0,
+    retrieval_only: Annotated[bool, _flag("--retrieval-only", "Recall@K only, no fine stage.")] = False,
+    cache_dir: Annotated[Path | None, typer.Option(help="Cache of map clouds and databases (default ~/.cache/...).")]
+    = None,
+    model_dir: Annotated[str, typer.Option(
+        help="XFeat's model: general (trained on generated towns, the default of new maps), bundled (the "
+             "package's XFeat), or a model folder (e.g. from train-features).")] = "general",
+    frames_per_query: Annotated[int, typer.Option(
+        help="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses from the "
+             "ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m).")] = 1,
+    track: Annotated[bool, _flag("--track", "Tracking: after a localized answer, the next query's prior is that "
+                                            "pose moved by the wheel odometry (3 m / 15 deg; no global "
+                                            "retrieval); else the usual prior.")] = False,
+    track_without_odometry: Annotated[bool, _flag("--track-without-odometry",
+                                                  "--track with the last answer's pose itself as the guess.")]
+    = False,
+    track_from_truth: Annotated[bool, _flag("--track-from-truth", "--track starting from the first query's true "
+                                                                  "pose (a track initialised from a right pose) "
+                                                                  "instead of a global query.")] = False,
+    no_cache: Annotated[bool, _flag("--no-cache", "Build into a temporary directory.")] = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""
     options = EvaluationOptions(

@@ -39,7 +39,9 @@ def summarize(records: Sequence[QueryRecord], retrieval_only: bool) -> dict:
     }
     if retrieval_only:
         return metrics
-    answers = [r.answer for r in records]
+    answers = [r.answer for r in records if r.answer is not None]
+    if len(answers) != n:
+        raise ValueError("summarize: records without a fine-stage answer need retrieval_only=True")
     t = np.array([a.t_err_m if a.t_err_m is not None else np.inf for a in answers])
     rot = np.array([a.r_err_deg if a.r_err_deg is not None else np.inf for a in answers])
     metrics["n_localized"] = sum(1 for r in records if r.localized)

@@ -95,8 +95,13 @@ class QueryRecord:
     prior_draws: int | None = None  # the synthetic demo: draws until the prior held a panorama
 
     @property
+    def status(self) -> str | None:
+        """The answer's status; None for a retrieval-only record."""
+        return None if self.answer is None else self.answer.status
+
+    @property
     def localized(self) -> bool:
-        return self.answer is not None and self.answer.status == "localized"
+        return self.status == "localized"
 
     @property
     def tracked(self) -> bool:

@@ -129,10 +129,11 @@ def trajectory_figure(report: dict):
         return np.asarray(points, np.float64).reshape(-1, 3) @ basis.T
 
     figure, axes = plt.subplots(figsize=(10, 4.5))
-    axes.scatter(*top(panoramas).T, s=8, c="0.7", label="map panoramas")
+    panorama_xy = top(panoramas)
+    axes.scatter(panorama_xy[:, 0], panorama_xy[:, 1], s=8, c="0.7", label="map panoramas")
     queries = report["queries"]
     truth = top([q["gt_position"] for q in queries])
-    axes.scatter(*truth.T, s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
+    axes.scatter(truth[:, 0], truth[:, 1], s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
     every = max(1, len(queries) // 40)  # at most ~40 frame labels
     for k, (q, (x, y)) in enumerate(zip(queries, truth, strict=True)):
         if k % every == 0:
@@ -148,14 +149,15 @@ def trajectory_figure(report: dict):
         else:
             good = q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]
         axes.plot([gt[0], est[0]], [gt[1], est[1]], color="tab:green" if good else "tab:red", lw=0.8)
-        axes.scatter(*est, marker="x", s=24, color="tab:green" if good else "tab:red")
+        axes.scatter(est[0], est[1], marker="x", s=24, color="tab:green" if good else "tab:red")
     what = "top-1 panorama" if retrieval_only else "estimate"
     limit = "< 5 m" if retrieval_only else "inside 3 m / 5 deg"
     axes.scatter([], [], marker="x", color="tab:green", label=f"{what} {limit}")
     axes.scatter([], [], marker="x", color="tab:red", label=f"{what} outside")
     missing = [q for q in queries if q.get(key) is None]
     if missing:
-        axes.scatter(*top([q["gt_position"] for q in missing]).T, s=28, marker="o", color="tab:orange",
+        missing_xy = top([q["gt_position"] for q in missing])
+        axes.scatter(missing_xy[:, 0], missing_xy[:, 1], s=28, marker="o", color="tab:orange",
                      label="not localized" if not retrieval_only else "no panorama retrieved")
     axes.set_xlabel("along the map's first-to-last panorama direction (m)")
     axes.set_ylabel("left (m)")

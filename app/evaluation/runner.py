@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -158,8 +159,8 @@ def retrieval_config(config: MethodConfig, db_config: MapDatabaseConfig) -> Retr
 def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Path, log: Log) -> tuple:
     sources = sorted(PACKAGE.glob("io/*.py"))
     code = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()[:16]
-    payload = {"root": str(sequence.root.resolve()), "frames": frames, "build": dataclasses.asdict(build),
-               "code": code}
+    payload: dict[str, Any] = {"root": str(sequence.root.resolve()), "frames": frames,
+                               "build": dataclasses.asdict(build), "code": code}
     if sequence.deskew:  # only then: the keys of compensated sequences stay as they were
         payload["deskew"] = True
     key = _key(payload)
@@ -377,7 +378,9 @@ def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptio
                 result = relocalizer.relocalize(image, camera, prior)
             latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
             answer = score_result(result, truth)
-            last_answer = (result.T_map_camera, truth) if result.localized else None
+            last_answer = None
+            if result.localized and result.T_map_camera is not None:
+                last_answer = (result.T_map_camera, truth)
         if ranked is None:  # Recall@K needs the top-50 whatever K the pipeline uses
             query = preprocess_query(image, camera, face_px=db.face_px, hec=db.hec)
             ranked = retriever.retrieve(query, search_prior, top_k=max(RECALL_KS)).ranked

@@ -169,7 +169,7 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord |
 
 
 def matches_file_name(record: QueryRecord) -> str:
-    return f"matches_q{record.frame:03d}_{record.answer.status}.png"
+    return f"matches_q{record.frame:03d}_{record.status}.png"
 
 
 def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
@@ -210,7 +210,7 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
     report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
     report["queries"] = [r.to_dict() for r in records]
-    report["priors_redrawn"] = sum(1 for r in records if r.prior_draws > 1)  # first draw held no panorama
+    report["priors_redrawn"] = sum(1 for r in records if (r.prior_draws or 0) > 1)  # first draw held no panorama
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     plot_positions(report, out / "trajectory.png")
     drawn = [draw_matches(q, t, out / matches_file_name(r), r)
