@@ -18,7 +18,8 @@ from pydantic import (
     model_validator,
 )
 
-from app.geometry import rigid_pose_problem
+from app.config import LocalizationConfig, resolve_config
+from app.geometry import quaternion_xyzw, rigid_pose_problem
 from app.io.types import PinholeCamera
 from app.types import PosePrior, RelocalizationResult
 
@@ -216,8 +217,6 @@ class AdaptationParamsIn(_Strict):
 
     def to_config(self):
         """The AdaptationConfig these settings give (app.config's one override path)."""
-        from app.config import resolve_config
-
         overrides = {
             "iterations": self.iterations,
             "learning_rate": self.learning_rate,
@@ -448,12 +447,10 @@ class RelocalizeResponse(BaseModel):
         """thresholds: those of the relocalizer that gave the result (default: LocalizationConfig's defaults
         without a calibrated gate)."""
         if thresholds is None:
-            from app.config import LocalizationConfig
 
             thresholds = Thresholds.of(LocalizationConfig())
         pose = None
         if result.T_map_camera is not None:
-            from app.geometry import quaternion_xyzw
 
             T = np.asarray(result.T_map_camera, dtype=np.float64)
             pose = Pose(

@@ -32,8 +32,10 @@ from app.api.uploads import (
     remove_tree,
     upload_suffix,
 )
-from app.errors import MapDatabaseError, TrajectoryError
+from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.geometry import horizontal_basis, map_up_direction
+from app.io.pointcloud import point_cloud_extent
+from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
 from app.localization.pipeline import view_inliers
 from app.projection.hec import N_FACES
 from app.storage.db import JobRow, MapRow, MapStatus
@@ -123,10 +125,6 @@ def check_trajectory(path: Path, cloud_path: Path) -> None:
     """Read the trajectory and check it against the cloud's extent now, so that a bad one, or one in another
     frame or unit than the cloud, is a 422 instead of a failed job (point_cloud_extent: LAS headers and
     memory-mapped .bin/.npy are cheap; the other formats are read once more by the job)."""
-    from app.errors import PointCloudError
-    from app.io.pointcloud import point_cloud_extent
-    from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
-
     try:
         trajectory = read_trajectory(path)
         low, high = point_cloud_extent(cloud_path)
@@ -259,8 +257,6 @@ async def _save_adaptation_image(
 
 def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int) -> np.ndarray:
     """(N, 4, 4) T_map_camera, one per image, each within the map's reach of a panorama (422 otherwise)."""
-    from app.io.trajectory import read_trajectory
-
     try:
         poses = np.asarray(read_trajectory(path).poses, np.float64)
     except TrajectoryError as exc:

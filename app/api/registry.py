@@ -15,16 +15,13 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from app.errors import MapDatabaseError
 from app.features import get_backend
+from app.localization.pipeline import Relocalizer
+from app.mapdb import MapDatabase
 from app.storage.jobs import DATABASE_DIR, localization_config_from_params
 from app.storage.repository import Repository
-
-if TYPE_CHECKING:
-    from app.localization.pipeline import Relocalizer
-    from app.mapdb import MapDatabase
 
 log = logging.getLogger(__name__)
 
@@ -100,8 +97,6 @@ class MapRegistry:
             yield
 
     def _load(self, map_id: str) -> LoadedMap:
-        from app.localization.pipeline import Relocalizer
-
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
         database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
@@ -148,8 +143,6 @@ class MapRegistry:
     def _open_database(self, map_id: str, map_dir: Path, verify: bool) -> tuple[MapDatabase, int]:
         """(MapDatabase, bytes on disk) after the ingest's file records and the manifest's sizes (and, with
         verify, checksums) are checked; errors name the map and the file relative to its directory."""
-        from app.mapdb import MapDatabase
-
         disk_bytes = self.verify_files(map_id, map_dir)
         try:
             return MapDatabase.load(map_dir / DATABASE_DIR, verify=verify), disk_bytes

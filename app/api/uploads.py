@@ -17,6 +17,8 @@ from pydantic import BaseModel, ValidationError
 
 from app.api.errors import ApiError
 from app.api.models import CameraIn
+from app.errors import CameraError
+from app.retrieval.query import working_size
 
 ModelT = TypeVar("ModelT", bound=BaseModel)
 
@@ -142,9 +144,6 @@ def check_working_size(camera: CameraIn, face_px: int, hec: bool, max_pixels: in
     app.retrieval.query.preprocess_query does) would hold more than ``max_pixels`` pixels: the image pixel
     limit bounds the upload, this bounds what the relocalization allocates for it (fy = 30 would cost ~2 GB
     for a VGA image). Checked before the image is decoded."""
-    from app.errors import CameraError
-    from app.retrieval.query import working_size
-
     try:
         working_size(camera.to_camera(), face_px, hec, max_pixels, source="camera")
     except CameraError as exc:

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from app.checksums import file_sha256
 from app.config import (
     LocalizationConfig,
     MapBuildConfig,
@@ -34,9 +35,13 @@ from app.config import (
 from app.errors import ImageError, LidarRelocError
 from app.evaluation.metrics import RECALL_KS, first_correct_rank, summarize, track_summary
 from app.evaluation.records import QueryRecord, TopCandidate, rounded, score_result
+from app.features import get_backend, resolve_model_dir
+from app.features.runtime import MANIFEST_NAME
 from app.geometry import invert_pose
 from app.geometry import map_up_direction as up_direction
+from app.io.kitti import KittiSequence, parse_frames
 from app.io.types import PinholeCamera, PointCloud, scale_camera
+from app.localization.multiframe import QueryFrame, relocalize_frames
 from app.localization.pipeline import Relocalizer
 from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
 from app.projection.hec import face_focal_px
@@ -252,9 +257,6 @@ def evaluate_kitti(
     """Run the evaluation; returns the report (metrics, settings, per-query records as dicts).
     ``make_relocalizer`` (db, backend, localization config, retrieval config) replaces the Relocalizer
     (research/ plugs in there)."""
-    from app.features import resolve_model_dir
-    from app.io.kitti import KittiSequence, parse_frames
-
     options = options or EvaluationOptions()
     config = method_config(options)  # a bad preset or override fails here, before any map is built
     if options.frames_per_query < 1:
@@ -273,9 +275,6 @@ def evaluate_kitti(
     queries = sequence if options.query_sequence is None else KittiSequence(options.query_sequence)
     backend, model_key = resolve_backend(backend_name), None
     if options.model_dir is not None:
-        from app.checksums import file_sha256
-        from app.features import get_backend
-        from app.features.runtime import MANIFEST_NAME
 
         backend = get_backend(backend_name, model_dir=options.model_dir)
         model_key = file_sha256(Path(options.model_dir) / MANIFEST_NAME)
@@ -358,7 +357,6 @@ def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptio
         answer = latency_ms = used_frames = ranked = None
         earlier = frames[max(0, number - options.frames_per_query): number - 1][::-1]
         if relocalizer is not None and earlier:
-            from app.localization.multiframe import QueryFrame, relocalize_frames
 
             query_frames = [QueryFrame(image, camera, np.eye(4))] + [
                 QueryFrame(read_query_image(sequence.image_path(f, options.camera)), camera,

@@ -163,7 +163,7 @@ def _solve_opencv(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeC
     )
     if not ok or inliers is None or len(inliers) < MIN_CORRESPONDENCES:
         return None
-    inliers = inliers.ravel()
+    inliers = np.asarray(inliers, np.intp).ravel()
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.refine_iterations, 1e-10)
     rvec, tvec = cv2.solvePnPRefineLM(points_3d[inliers], points_2d[inliers], camera.K, None, rvec, tvec,
                                       criteria)

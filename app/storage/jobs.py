@@ -53,7 +53,13 @@ from app.config import (
     config_from_params,
 )
 from app.errors import ImageError, LidarRelocError
+from app.features.adapt.pairs import CameraView
+from app.features.camera_input import camera_to_gray
+from app.features.learned import XFeatBackend
 from app.geometry import quaternion_xyzw
+from app.io.pointcloud import read_point_cloud
+from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
+from app.mapdb import MapDatabase, build_map_database, publish_directory, refeature_map_database
 from app.storage.db import MapStatus
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
 
@@ -316,8 +322,6 @@ class IngestWorker:
     def _recover_adaptation(self, map_id: str) -> None:
         """After a crash during an adaptation: finish a half-done swap backwards, drop the leftovers, and
         re-record the map's files and model from the database that is on disk."""
-        from app.mapdb import MapDatabase
-
         map_dir = self.map_dir(map_id)
         olds = sorted(map_dir.glob(".db.old-*"), key=lambda p: p.stat().st_mtime)
         if not (map_dir / DATABASE_DIR).exists() and olds:
@@ -381,9 +385,6 @@ class IngestWorker:
         )
 
     def _ingest(self, request: IngestRequest) -> None:
-        from app.io.pointcloud import read_point_cloud
-        from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
-
         job_id, map_id = request.job_id, request.map_id
         progress = _Progress(self.repository, job_id, self._stop)
         config = map_config_from_params(request.params, request.default_backend)
@@ -393,7 +394,6 @@ class IngestWorker:
         check_trajectory_fits_cloud(
             trajectory, cloud
         )  # another frame or unit: fail now, not with empty panoramas
-        from app.mapdb import build_map_database
 
         map_dir = self.map_dir(map_id)
         backend = None if self._backend_for is None else self._backend_for(config.backend)
@@ -434,10 +434,6 @@ class IngestWorker:
     def _adapt(self, request: AdaptationRequest) -> None:
         import cv2
 
-        from app.features.adapt.pairs import CameraView
-        from app.features.camera_input import camera_to_gray
-        from app.features.learned import XFeatBackend
-        from app.mapdb import MapDatabase, publish_directory, refeature_map_database
 
         job_id, map_id = request.job_id, request.map_id
         progress = _Progress(self.repository, job_id, self._stop, ADAPTATION_SPANS)
