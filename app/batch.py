@@ -62,7 +62,9 @@ def local_answerer(map_dir: Path, camera: CameraIn) -> Answerer:
         if image.ndim == 3 and image.shape[2] == 4:
             image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
         result = relocalizer.relocalize(image, pinhole, None if prior is None else prior.to_prior())
-        return RelocalizeResponse.from_result(map_id, result, {}, Thresholds.of(relocalizer.config, relocalizer.gate))
+        return RelocalizeResponse.from_result(
+            map_id, result, {}, Thresholds.of(relocalizer.config, relocalizer.gate)
+        )
 
     return answer
 
@@ -71,7 +73,9 @@ def service_answerer(url: str, api_key: str | None, camera: CameraIn) -> tuple[A
     """Relocalize through a running service's map URL; returns (answer, close)."""
     match = _MAP_URL.match(url)
     if match is None:
-        raise typer.BadParameter(f"{url!r} is not a map URL (http://host:port/v1/maps/<map_id>)", param_hint="MAP")
+        raise typer.BadParameter(
+            f"{url!r} is not a map URL (http://host:port/v1/maps/<map_id>)", param_hint="MAP"
+        )
     client = LidarRelocClient(match["base"], api_key)
 
     def answer(path: Path, prior: PriorIn | None) -> RelocalizeResponse:
@@ -80,9 +84,15 @@ def service_answerer(url: str, api_key: str | None, camera: CameraIn) -> tuple[A
     return answer, client.close
 
 
-def relocalize_images(answer: Answerer, images: list[Path], prior: PriorIn | None, tum_path: Path,
-                      log_path: Path, track: bool = False,
-                      progress: Callable[[Iterator[Path]], Iterator[Path]] = iter) -> BatchSummary:
+def relocalize_images(
+    answer: Answerer,
+    images: list[Path],
+    prior: PriorIn | None,
+    tum_path: Path,
+    log_path: Path,
+    track: bool = False,
+    progress: Callable[[Iterator[Path]], Iterator[Path]] = iter,
+) -> BatchSummary:
     """Localized poses to ``tum_path``, one JSON line per image to ``log_path``; ``track``: each next image
     is tracked from the last localized pose (3 m / 15 deg), back to ``prior`` when lost."""
     localized = errors = 0
@@ -127,21 +137,46 @@ def _read_json_model(value: str, model, what: str):
 
 
 def relocalize_command(
-    map_source: Annotated[str, typer.Argument(metavar="MAP", help="Map database folder, or a service map URL "
-                                              "http://host:port/v1/maps/<map_id>.")],
-    images: Annotated[list[Path], typer.Argument(help="Query images (PNG/JPEG), answered in this order.",
-                                                 exists=True, dir_okay=False)],
-    camera: Annotated[str, typer.Option(help="Camera intrinsics: JSON or a JSON file (width, height, fx, fy, "
-                                             "cx, cy, distortion).")],
+    map_source: Annotated[
+        str,
+        typer.Argument(
+            metavar="MAP", help="Map database folder, or a service map URL http://host:port/v1/maps/<map_id>."
+        ),
+    ],
+    images: Annotated[
+        list[Path],
+        typer.Argument(help="Query images (PNG/JPEG), answered in this order.", exists=True, dir_okay=False),
+    ],
+    camera: Annotated[
+        str,
+        typer.Option(
+            help="Camera intrinsics: JSON or a JSON file (width, height, fx, fy, cx, cy, distortion)."
+        ),
+    ],
     out: Annotated[Path, typer.Option(help="TUM trajectory of the localized images.")] = Path("poses.tum"),
-    log: Annotated[Path | None, typer.Option(help="JSON lines, one answer per image (default: --out with "
-                                                   "suffix .jsonl).")] = None,
-    prior: Annotated[str | None, typer.Option(help="Prior for every image: JSON or a JSON file (position, "
-                                                   "radius_m, heading_deg, heading_tolerance_deg).")] = None,
-    track: Annotated[bool, typer.Option("--track", metavar="", help="Track between consecutive images (the "
-                                        "last answer as a 3 m / 15 deg pose guess; --prior when lost).")] = False,
-    api_key: Annotated[str | None, typer.Option(help="Robot key of the service (default LIDAR_RELOC_API_KEY).")]
-    = None,
+    log: Annotated[
+        Path | None,
+        typer.Option(help="JSON lines, one answer per image (default: --out with suffix .jsonl)."),
+    ] = None,
+    prior: Annotated[
+        str | None,
+        typer.Option(
+            help="Prior for every image: JSON or a JSON file (position, "
+            "radius_m, heading_deg, heading_tolerance_deg)."
+        ),
+    ] = None,
+    track: Annotated[
+        bool,
+        typer.Option(
+            "--track",
+            metavar="",
+            help="Track between consecutive images (the "
+            "last answer as a 3 m / 15 deg pose guess; --prior when lost).",
+        ),
+    ] = False,
+    api_key: Annotated[
+        str | None, typer.Option(help="Robot key of the service (default LIDAR_RELOC_API_KEY).")
+    ] = None,
 ) -> None:
     """Relocalize images against a map, locally or through a service: a TUM trajectory and a JSON lines log."""
     camera_in = _read_json_model(camera, CameraIn, "--camera")
@@ -149,7 +184,9 @@ def relocalize_command(
     log = log or out.with_suffix(".jsonl")
     close: Callable[[], None] = _nothing
     if map_source.startswith(("http://", "https://")):
-        answer, close = service_answerer(map_source, api_key or os.environ.get("LIDAR_RELOC_API_KEY"), camera_in)
+        answer, close = service_answerer(
+            map_source, api_key or os.environ.get("LIDAR_RELOC_API_KEY"), camera_in
+        )
     else:
         try:
             answer = local_answerer(Path(map_source), camera_in)
@@ -158,6 +195,7 @@ def relocalize_command(
             raise typer.Exit(2) from exc
     try:
         with typer.progressbar(length=len(images), label="relocalizing", file=sys.stderr) as bar:
+
             def advance(paths: Iterator[Path]) -> Iterator[Path]:
                 for path in paths:
                     yield path
@@ -166,7 +204,9 @@ def relocalize_command(
             summary = relocalize_images(answer, images, prior_in, out, log, track, advance)
     finally:
         close()
-    typer.echo(f"{summary.n_localized} of {summary.n_images} localized ({summary.n_errors} errors): {out}, {log}")
+    typer.echo(
+        f"{summary.n_localized} of {summary.n_images} localized ({summary.n_errors} errors): {out}, {log}"
+    )
     if summary.n_errors:
         raise typer.Exit(1)
 

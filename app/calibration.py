@@ -16,8 +16,11 @@ from app.localization.gate import GATE_FILE, fit_gate
 
 # Gate off: every pose that passes the other checks is an answer to label.
 GATE_OFF = ("localization.min_inliers=4", "localization.min_inlier_ratio=0", "localization.gate=thresholds")
-CONDITIONS = {"prior_10m": {"prior_radius_m": 10.0}, "no_prior": {},
-              "prior_30m_off": {"prior_radius_m": 10.0, "prior_offset_m": 30.0}}
+CONDITIONS = {
+    "prior_10m": {"prior_radius_m": 10.0},
+    "no_prior": {},
+    "prior_30m_off": {"prior_radius_m": 10.0, "prior_offset_m": 30.0},
+}
 
 
 def collect_answers(streets: list[Path], model_dir: Path | None, log=print) -> list[dict]:
@@ -25,35 +28,63 @@ def collect_answers(streets: list[Path], model_dir: Path | None, log=print) -> l
     rows = []
     for street in streets:
         n = len(KittiSequence(street).frames)
-        runs: list[tuple[str, Path, dict[str, Any]]] = [(name, street, dict(c))
-                                                        for name, c in CONDITIONS.items()]
-        runs += [("other_street", street, {"prior_radius_m": 10.0, "query_sequence": other}) for other in streets
-                 if other != street]
+        runs: list[tuple[str, Path, dict[str, Any]]] = [
+            (name, street, dict(c)) for name, c in CONDITIONS.items()
+        ]
+        runs += [
+            ("other_street", street, {"prior_radius_m": 10.0, "query_sequence": other})
+            for other in streets
+            if other != street
+        ]
         for name, map_street, extra in runs:
             query_n = len(KittiSequence(extra["query_sequence"]).frames) if "query_sequence" in extra else n
-            options = EvaluationOptions(map_frames=f"0:{n}:2", query_frames=f"1:{query_n}:2", model_dir=model_dir,
-                                        cache_dir=default_cache_dir(), overrides=GATE_OFF, **extra)
+            options = EvaluationOptions(
+                map_frames=f"0:{n}:2",
+                query_frames=f"1:{query_n}:2",
+                model_dir=model_dir,
+                cache_dir=default_cache_dir(),
+                overrides=GATE_OFF,
+                **extra,
+            )
             report = evaluate_kitti(map_street, options, log=lambda line: None)
             for q in report["queries"]:
                 if q["status"] != "localized":
                     continue
-                right = (name != "other_street" and q["t_err_m"] < ERROR_GATE[0]
-                         and q["r_err_deg"] < ERROR_GATE[1])
-                rows.append({"street": map_street.name, "condition": name, "frame": q["frame"],
-                             "inliers": q["inliers"], "inlier_ratio": q["inlier_ratio"],
-                             "correspondences": q["n_correspondences"], "right": bool(right),
-                             "t_err_m": q["t_err_m"], "r_err_deg": q["r_err_deg"]})
+                right = (
+                    name != "other_street" and q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]
+                )
+                rows.append(
+                    {
+                        "street": map_street.name,
+                        "condition": name,
+                        "frame": q["frame"],
+                        "inliers": q["inliers"],
+                        "inlier_ratio": q["inlier_ratio"],
+                        "correspondences": q["n_correspondences"],
+                        "right": bool(right),
+                        "t_err_m": q["t_err_m"],
+                        "r_err_deg": q["r_err_deg"],
+                    }
+                )
             log(f"{map_street.name} {name}: {sum(1 for r in rows if r['condition'] == name)} answers so far")
     return rows
 
 
 def calibrate_gate_command(
-    streets: Annotated[list[Path], typer.Argument(help="KITTI-layout sequences (maps from even frames, queries "
-                                                       "from odd ones).")],
-    model_dir: Annotated[Path | None, typer.Option(help="Model folder to calibrate (default: the bundled XFeat; "
-                                                        "then --out is required).")] = None,
-    out: Annotated[Path | None, typer.Option(help="Where to write the gate (default MODEL_DIR/gate.json).")] = None,
-    max_false_accept: Annotated[float, typer.Option(help="Largest share of wrong answers let through.")] = 0.01,
+    streets: Annotated[
+        list[Path],
+        typer.Argument(help="KITTI-layout sequences (maps from even frames, queries from odd ones)."),
+    ],
+    model_dir: Annotated[
+        Path | None,
+        typer.Option(help="Model folder to calibrate (default: the bundled XFeat; then --out is required)."),
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="Where to write the gate (default MODEL_DIR/gate.json).")
+    ] = None,
+    max_false_accept: Annotated[
+        float, typer.Option(help="Largest share of wrong answers let through.")
+    ] = 0.01,
     answers: Annotated[Path | None, typer.Option(help="Also write every labelled answer (JSON).")] = None,
 ) -> None:
     """Fit the acceptance gate of a model on its right and wrong answers; print the ROC summary."""
@@ -63,10 +94,18 @@ def calibrate_gate_command(
         raise typer.Exit(2)
     rows = collect_answers(streets, model_dir, log=lambda line: typer.echo(line, err=True))
     right = np.array([r["right"] for r in rows], bool)
-    gate = fit_gate(np.array([r["inliers"] for r in rows]), np.array([r["inlier_ratio"] for r in rows]),
-                    np.array([r["correspondences"] for r in rows]), right, max_false_accept,
-                    {"streets": [s.name for s in streets], "conditions": [*CONDITIONS, "other_street"],
-                     "model_dir": None if model_dir is None else str(model_dir)})
+    gate = fit_gate(
+        np.array([r["inliers"] for r in rows]),
+        np.array([r["inlier_ratio"] for r in rows]),
+        np.array([r["correspondences"] for r in rows]),
+        right,
+        max_false_accept,
+        {
+            "streets": [s.name for s in streets],
+            "conditions": [*CONDITIONS, "other_street"],
+            "model_dir": None if model_dir is None else str(model_dir),
+        },
+    )
     gate.save(target)
     if answers is not None:
         answers.write_text(json.dumps(rows, indent=1))

@@ -26,11 +26,16 @@ def _root(
     version: Annotated[
         bool,
         typer.Option(
-            "--version", help="Print the version and exit.", is_eager=True, callback=_print_version, metavar=""
+            "--version",
+            help="Print the version and exit.",
+            is_eager=True,
+            callback=_print_version,
+            metavar="",
         ),
     ] = False,
 ) -> None:
     """Camera relocalization in LiDAR maps."""
+
 
 from app.features.export.cli import models_app
 
@@ -72,7 +77,9 @@ def cli_command():
     root = typer.main.get_command(app)
 
     def blank_help_metavar(command, parent) -> None:
-        context = command.make_context(command.name or "lidar-reloc", [], parent=parent, resilient_parsing=True)
+        context = command.make_context(
+            command.name or "lidar-reloc", [], parent=parent, resilient_parsing=True
+        )
         option = command.get_help_option(context)
         if option is not None:
             option.metavar = ""

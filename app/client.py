@@ -234,24 +234,35 @@ class Tracker:
     """Streams images with the last localized pose (moved by odometry) as tracking prior; when the track is
     lost, the same image is resent as a global query with ``fallback_prior``."""
 
-    def __init__(self, client: LidarRelocClient, map_id: str, camera: PinholeCamera | CameraIn | dict,
-                 radius_m: float = 3.0, heading_tolerance_deg: float = 15.0,
-                 fallback_prior: PosePrior | PriorIn | dict | None = None) -> None:
+    def __init__(
+        self,
+        client: LidarRelocClient,
+        map_id: str,
+        camera: PinholeCamera | CameraIn | dict,
+        radius_m: float = 3.0,
+        heading_tolerance_deg: float = 15.0,
+        fallback_prior: PosePrior | PriorIn | dict | None = None,
+    ) -> None:
         self.client, self.map_id, self.camera = client, map_id, camera
         self.radius_m, self.heading_tolerance_deg = float(radius_m), float(heading_tolerance_deg)
         self.fallback_prior = fallback_prior
-        self.pose: np.ndarray | None = None  # T_map_camera of the last localized answer, moved by the odometry
+        self.pose: np.ndarray | None = (
+            None  # T_map_camera of the last localized answer, moved by the odometry
+        )
         self.n_tracked = self.n_lost = self.n_global = 0
 
     def reset(self) -> None:
         self.pose = None
 
-    def localize(self, image: str | Path | bytes | np.ndarray,
-                 motion: np.ndarray | None = None) -> RelocalizeResponse:
+    def localize(
+        self, image: str | Path | bytes | np.ndarray, motion: np.ndarray | None = None
+    ) -> RelocalizeResponse:
         """The answer for one image; ``motion``: 4x4 T_previous_current since the previous image, or None."""
         if self.pose is not None:
             guess = self.pose if motion is None else self.pose @ np.asarray(motion, np.float64)
-            prior = PosePrior(guess[:3, 3].copy(), self.radius_m, None, self.heading_tolerance_deg, pose=guess)
+            prior = PosePrior(
+                guess[:3, 3].copy(), self.radius_m, None, self.heading_tolerance_deg, pose=guess
+            )
             answer = self.client.relocalize(self.map_id, image, self.camera, prior)
             if answer.status == "localized":
                 self.n_tracked += 1

@@ -181,7 +181,9 @@ class SyntheticTownConfig:
     lidar_range_m: float = 80.0
     lidar_range_noise_m: float = 0.02  # Gaussian, 1 sigma
     lidar_angle_noise_deg: float = 0.02  # beam pointing jitter, 1 sigma (points land off the surface)
-    lidar_intensity_noise: float = 0.03  # relative speckle, 1 sigma (a tenth of it is added as absolute noise)
+    lidar_intensity_noise: float = (
+        0.03  # relative speckle, 1 sigma (a tenth of it is added as absolute noise)
+    )
     lidar_ring_gain_spread: float = 0.08  # per-laser gain, 1 sigma: the banding per-ring normalization fixes
     lidar_intensity_levels: int = 256  # quantization of intensity in [0, 1]
     lidar_keep_fraction: float = 1.0  # random thinning of the returns (LiDAR density knob)
@@ -362,11 +364,17 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "early_exit_inliers": (1, None, True, True),
     },
     "map": {"max_keypoints_per_face": (1, None, True, True)},
-    "projection": {"interval_m": (0, None, False, True), "radius_m": (0, None, False, True),
-                   "face_px": (32, 4096, True, True)},
+    "projection": {
+        "interval_m": (0, None, False, True),
+        "radius_m": (0, None, False, True),
+        "face_px": (32, 4096, True, True),
+    },
 }
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
-    "localization": {"solver": ("poselib", "opencv_magsac", "opencv_accurate"), "gate": ("auto", "thresholds")},
+    "localization": {
+        "solver": ("poselib", "opencv_magsac", "opencv_accurate"),
+        "gate": ("auto", "thresholds"),
+    },
     "map": {"backend": BACKENDS},
     "adaptation": {"branch": ("block3", "fusion")},
     "retrieval": {"descriptor": ("vlad", "mean")},
@@ -398,19 +406,24 @@ def check_section(name: str, section: Any, prefix: str = "") -> None:
             above = low is None or (value >= low if low_in else value > low)
             below = high is None or (value <= high if high_in else value < high)
             if not (above and below):
-                raise ConfigOverrideError(f"{where}: {_range_text(low, high, low_in, high_in)}, got {value:g}")
+                raise ConfigOverrideError(
+                    f"{where}: {_range_text(low, high, low_in, high_in)}, got {value:g}"
+                )
 
 
 def section_of(config: MethodConfig, name: str) -> Any:
     return getattr(config.map, name) if name in ("projection", "retrieval") else getattr(config, name)
 
 
-def apply_overrides(config: MethodConfig, sections: dict[str, dict[str, Any]], prefix: str = "") -> MethodConfig:
+def apply_overrides(
+    config: MethodConfig, sections: dict[str, dict[str, Any]], prefix: str = ""
+) -> MethodConfig:
     """``config`` with ``{section: {field: value}}`` applied and every touched section checked."""
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
-        raise ConfigOverrideError(f"{prefix.rstrip('.') or 'settings'}: unknown section(s) {unknown} (known: "
-                                  f"{list(SECTIONS)})")
+        raise ConfigOverrideError(
+            f"{prefix.rstrip('.') or 'settings'}: unknown section(s) {unknown} (known: {list(SECTIONS)})"
+        )
     for name in SECTIONS:  # the map's own fields first: projection / retrieval then replace inside it
         if name not in sections:
             continue
@@ -428,8 +441,9 @@ def apply_overrides(config: MethodConfig, sections: dict[str, dict[str, Any]], p
     return config
 
 
-def resolve_config(preset: str | None = None, sections: dict[str, dict[str, Any]] | None = None,
-                   prefix: str = "") -> MethodConfig:
+def resolve_config(
+    preset: str | None = None, sections: dict[str, dict[str, Any]] | None = None, prefix: str = ""
+) -> MethodConfig:
     """The preset's settings (default: "default") with ``sections`` on top."""
     name = preset or "default"
     if name not in PRESETS:

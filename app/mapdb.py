@@ -195,7 +195,10 @@ class _FeatureArrays:
 def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseConfig) -> WindowIndex:
     """The window index of the nominal camera over the map's stored features."""
     keypoints = map_keypoints_from_arrays(
-        arrays["keypoints"], arrays["descriptors"], arrays["offsets"], config.projection.face_px,
+        arrays["keypoints"],
+        arrays["descriptors"],
+        arrays["offsets"],
+        config.projection.face_px,
         config.projection.hec,
     )
     encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
@@ -399,8 +402,13 @@ def refeature_map_database(
     staging_dir = out_dir.parent / f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
     staging_dir.mkdir()
     try:
-        for name in ("points/xyz.npy", "points/intensity.npy", "points/covisibility.npy", "panoramas/poses.npy",
-                     "panoramas/coverage.npz"):
+        for name in (
+            "points/xyz.npy",
+            "points/intensity.npy",
+            "points/covisibility.npy",
+            "panoramas/poses.npy",
+            "panoramas/coverage.npz",
+        ):
             _link_or_copy(database.root / name, staging_dir / name)
         features = _FeatureArrays()
         for k in range(database.n_panoramas):
@@ -412,7 +420,9 @@ def refeature_map_database(
             report("panoramas", (k + 1) / database.n_panoramas)
         arrays = features.arrays()
         if len(arrays["keypoints"]) == 0:
-            raise MapDatabaseError("no feature of any panorama lifts to a map point", source=str(database.root))
+            raise MapDatabaseError(
+                "no feature of any panorama lifts to a map point", source=str(database.root)
+            )
         report("retrieval_index", 0.0)
         index = _build_retrieval_index(arrays, config)
         report("retrieval_index", 1.0)
@@ -422,9 +432,14 @@ def refeature_map_database(
             np.save(staging_dir / "features" / f"{name}.npy", array)
         save_window_index(index, staging_dir / "retrieval")
         feature_model = carry_model_folder(staging_dir, model_dir)
-        cloud = PointCloud(np.asarray(database.points_xyz), np.asarray(database.points_intensity),
-                           source=str(database.manifest.get("source", database.root)))
-        manifest = _manifest(staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model)
+        cloud = PointCloud(
+            np.asarray(database.points_xyz),
+            np.asarray(database.points_intensity),
+            source=str(database.manifest.get("source", database.root)),
+        )
+        manifest = _manifest(
+            staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model
+        )
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
         publish_directory(staging_dir, out_dir, overwrite=False)
     except BaseException:
@@ -490,7 +505,8 @@ class MapDatabase:
                 raise MapDatabaseError("missing (manifest.json lists it)", source=str(path))
             if path.stat().st_size != entry["bytes"]:
                 raise MapDatabaseError(
-                    f"has {path.stat().st_size} bytes, manifest.json records {entry['bytes']}", source=str(path)
+                    f"has {path.stat().st_size} bytes, manifest.json records {entry['bytes']}",
+                    source=str(path),
                 )
             if verify and file_sha256(path) != entry["sha256"]:
                 raise MapDatabaseError("does not match its checksum in manifest.json", source=str(path))

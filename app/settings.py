@@ -32,8 +32,9 @@ class Settings(BaseSettings):
     )
     backend: str = Field("xfeat", description="Feature backend for new maps: xfeat, aliked, sift or orb.")
     feature_model: str = Field(
-        "general", description="XFeat model of new maps: general (trained on generated towns), bundled (the "
-                               "package's XFeat) or a model folder; a map keeps the model it was built with."
+        "general",
+        description="XFeat model of new maps: general (trained on generated towns), bundled (the "
+        "package's XFeat) or a model folder; a map keeps the model it was built with.",
     )
     threads: int = Field(
         default_factory=lambda: os.cpu_count() or 1, ge=1, description="OpenCV / onnxruntime threads."
@@ -65,19 +66,25 @@ class Settings(BaseSettings):
         4_000_000_000, gt=0, description="Largest adaptation upload, all images and poses together (bytes)."
     )
     failed_map_retention_s: float = Field(
-        7 * 86400.0, ge=0, description="Failed maps (their rows and job) are deleted this long after their ingest "
-        "failed (GET /v1/jobs/{id} says why until then)."
+        7 * 86400.0,
+        ge=0,
+        description="Failed maps (their rows and job) are deleted this long after their ingest "
+        "failed (GET /v1/jobs/{id} says why until then).",
     )
     map_recheck_interval_s: float = Field(
-        30.0, gt=0, description="How often the loaded maps' files are compared with their state at load (size, "
-        "time, inode); a changed one is verified in full and marked damaged when it fails."
+        30.0,
+        gt=0,
+        description="How often the loaded maps' files are compared with their state at load (size, "
+        "time, inode); a changed one is verified in full and marked damaged when it fails.",
     )
     max_concurrent_uploads: int = Field(
         4, ge=1, description="Map and adaptation uploads read at once; one more is answered 503 at once."
     )
     header_timeout_s: float = Field(
-        10.0, gt=0, description="A request's line and headers must arrive within this (else the connection "
-        "is closed: slow or stalled clients)."
+        10.0,
+        gt=0,
+        description="A request's line and headers must arrive within this (else the connection "
+        "is closed: slow or stalled clients).",
     )
     body_idle_timeout_s: float = Field(
         30.0, gt=0, description="Longest pause while a request body is sent (else the connection is closed)."

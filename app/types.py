@@ -20,8 +20,12 @@ class Reason(str, Enum):
     pnp_failed = "pnp_failed"
     too_few_inliers = "too_few_inliers"
     not_converged = "not_converged"  # render-to-query: the last rounds' poses disagree (render_to_query.py)
-    outside_prior = "outside_prior"  # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
-    ambiguous = "ambiguous"  # a view far from the pose explains the query better alone (pipeline.view_rivalry)
+    outside_prior = (
+        "outside_prior"  # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
+    )
+    ambiguous = (
+        "ambiguous"  # a view far from the pose explains the query better alone (pipeline.view_rivalry)
+    )
     low_confidence = "low_confidence"  # below the model's calibrated gate (app/localization/gate.py)
 
 
@@ -70,7 +74,9 @@ class RelocalizationResult:
     inlier_ratio: float = 0.0
     reprojection_error_px: float | None = None  # median over inliers
     covariance: np.ndarray | None = None  # 6x6, ROS order (x, y, z, rot x, rot y, rot z)
-    confidence: float | None = None  # P(within 3 m / 5 deg) from the model's calibrated gate; None without one
+    confidence: float | None = (
+        None  # P(within 3 m / 5 deg) from the model's calibrated gate; None without one
+    )
     candidates: list[Candidate] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
     mode: str = "global"  # "tracking" when the prior carried a pose guess (no global retrieval)

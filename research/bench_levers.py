@@ -92,16 +92,27 @@ LEVERS = {
     "ws07_kp2048": Lever(working_scale=0.7, max_keypoints=2048),
     "ws07_kp2048_thr1": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0),
     "ws07_kp2048_thr1_r2q": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3),
-    "ws07_kp2048_thr1_r2q_dense": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3,
-                                        dense=True),
-    "ws07_kp2048_thr1_r2q_dense6": Lever(working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3,
-                                         dense=True, dense_config=DenseRefineConfig(ground_constrained=False)),
+    "ws07_kp2048_thr1_r2q_dense": Lever(
+        working_scale=0.7, max_keypoints=2048, ransac_threshold_deg=1.0, rounds=3, dense=True
+    ),
+    "ws07_kp2048_thr1_r2q_dense6": Lever(
+        working_scale=0.7,
+        max_keypoints=2048,
+        ransac_threshold_deg=1.0,
+        rounds=3,
+        dense=True,
+        dense_config=DenseRefineConfig(ground_constrained=False),
+    ),
     "ws07_kp2048_1stage": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False),
-    "ws07_kp2048_1stage_thr1": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False, ransac_threshold_deg=1.0),
-    "ws07_kp2048_1stage_thr1_r2q": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False,
-                                         ransac_threshold_deg=1.0, rounds=3),
-    "ws07_kp2048_1stage_thr1_r2q_dense": Lever(working_scale=0.7, max_keypoints=2048, two_stage=False,
-                                               ransac_threshold_deg=1.0, rounds=3, dense=True),
+    "ws07_kp2048_1stage_thr1": Lever(
+        working_scale=0.7, max_keypoints=2048, two_stage=False, ransac_threshold_deg=1.0
+    ),
+    "ws07_kp2048_1stage_thr1_r2q": Lever(
+        working_scale=0.7, max_keypoints=2048, two_stage=False, ransac_threshold_deg=1.0, rounds=3
+    ),
+    "ws07_kp2048_1stage_thr1_r2q_dense": Lever(
+        working_scale=0.7, max_keypoints=2048, two_stage=False, ransac_threshold_deg=1.0, rounds=3, dense=True
+    ),
     "dense": Lever(dense=True),
     "ws07_r2q_dense": Lever(working_scale=0.7, rounds=4, dense=True),
     "ws07_blend_r2q_dense": Lever(camera_input="blend", working_scale=0.7, rounds=4, dense=True),
@@ -135,7 +146,9 @@ def perturbation(frame: int) -> np.ndarray:
 
 def precision_at_truth(backend, projector, camera, truth, gray, lever: Lever, config: LocalizationConfig):
     """(matches, lifted, correct) of two-stage matching against the render at the true pose."""
-    view = QueryRenderView(projector, camera, lever.working_scale, truth, lever.render_scale).for_candidate(None)
+    view = QueryRenderView(projector, camera, lever.working_scale, truth, lever.render_scale).for_candidate(
+        None
+    )
     query = MatchImage.at_scale(gray, lever.working_scale)
     matches = two_stage_match(backend, query, MatchImage.at_scale(view.image, view.working_scale), config)
     ids = lift_to_3d(matches.map_xy, view.point_index, config.lift_radius_px)
@@ -161,84 +174,147 @@ def run(frames: list[int], lever_names: list[str], backend_name: str, model_dir:
     rows = []
     for name in lever_names:
         lever = LEVERS[name]
-        lever_config = replace(config, ransac_threshold_deg=lever.ransac_threshold_deg,
-                               max_keypoints=lever.max_keypoints, crop_max_keypoints=lever.max_keypoints,
-                               two_stage=lever.two_stage)
+        lever_config = replace(
+            config,
+            ransac_threshold_deg=lever.ransac_threshold_deg,
+            max_keypoints=lever.max_keypoints,
+            crop_max_keypoints=lever.max_keypoints,
+            two_stage=lever.two_stage,
+        )
         counts = np.zeros(3, int)
         records = []
         for i in frames:
             truth = sequence.T_world_camera(i, 2)
             gray = camera_to_gray(images[i], InvariantInputConfig(mode=lever.camera_input))
-            key = (i, lever.camera_input, lever.working_scale, lever.render_scale, lever.max_keypoints,
-                   lever.two_stage)
+            key = (
+                i,
+                lever.camera_input,
+                lever.working_scale,
+                lever.render_scale,
+                lever.max_keypoints,
+                lever.two_stage,
+            )
             if key not in precision_cache:
-                precision_cache[key] = precision_at_truth(backend, projector, camera, truth, gray, lever,
-                                                          lever_config)
+                precision_cache[key] = precision_at_truth(
+                    backend, projector, camera, truth, gray, lever, lever_config
+                )
             counts += precision_cache[key]
             start = truth @ perturbation(i)
             refiner = DenseNMIRefiner(projector, lever.dense_config) if lever.dense else None
             trace = FineTrace()
             t0 = time.perf_counter()
-            result = render_to_query(MatchImage.at_scale(gray, lever.working_scale), camera, start, projector, points,
-                                     backend, lever_config, rounds=lever.rounds, render_scale=lever.render_scale,
-                                     trace=trace)
-            if result.localized and lever.rounds >= 2 and not converged(trace, lever_config, RenderToQueryConfig()):
+            result = render_to_query(
+                MatchImage.at_scale(gray, lever.working_scale),
+                camera,
+                start,
+                projector,
+                points,
+                backend,
+                lever_config,
+                rounds=lever.rounds,
+                render_scale=lever.render_scale,
+                trace=trace,
+            )
+            if (
+                result.localized
+                and lever.rounds >= 2
+                and not converged(trace, lever_config, RenderToQueryConfig())
+            ):
                 result = replace(result, status=Status.not_localized, reason=Reason.not_converged)
             if refiner is not None and result.localized:
                 refined = refiner.refine(result.T_map_camera, gray, camera)
                 if refined is not None:
                     result = replace(result, T_map_camera=refined)
             seconds = time.perf_counter() - t0
-            record = {"frame": i, "start_error": [round(v, 3) for v in pose_error(start, truth)],
-                      "precision_at_truth": precision_cache[key], "localized": result.localized,
-                      "reason": result.reason.value if result.reason else None, "seconds": round(seconds, 2),
-                      "rounds": len(trace.rounds), "inliers": result.inliers}
+            record = {
+                "frame": i,
+                "start_error": [round(v, 3) for v in pose_error(start, truth)],
+                "precision_at_truth": precision_cache[key],
+                "localized": result.localized,
+                "reason": result.reason.value if result.reason else None,
+                "seconds": round(seconds, 2),
+                "rounds": len(trace.rounds),
+                "inliers": result.inliers,
+            }
             if result.localized:
                 pnp_poses = [p.T_map_camera for p in trace.pnp if p.success]
                 record["pnp_error"] = [round(v, 3) for v in pose_error(pnp_poses[-1], truth)]
                 record["error"] = [round(v, 3) for v in pose_error(result.T_map_camera, truth)]
                 if refiner is not None and refiner.last_report is not None:
                     rep = refiner.last_report
-                    record["dense"] = {"accepted": rep.T_map_camera is not None, "reason": rep.reason,
-                                       "nmi": [round(rep.nmi_start, 4), round(rep.nmi_refined, 4)],
-                                       "seconds": round(rep.elapsed_s, 2)}
+                    record["dense"] = {
+                        "accepted": rep.T_map_camera is not None,
+                        "reason": rep.reason,
+                        "nmi": [round(rep.nmi_start, 4), round(rep.nmi_refined, 4)],
+                        "seconds": round(rep.elapsed_s, 2),
+                    }
             records.append(record)
-            print(f"{name:22s} frame {i:2d} start {record['start_error']} -> "
-                  f"{record.get('error', record['reason'])} (pnp {record.get('pnp_error')}) "
-                  f"prec {precision_cache[key]} {seconds:.1f}s", file=sys.stderr, flush=True)
+            print(
+                f"{name:22s} frame {i:2d} start {record['start_error']} -> "
+                f"{record.get('error', record['reason'])} (pnp {record.get('pnp_error')}) "
+                f"prec {precision_cache[key]} {seconds:.1f}s",
+                file=sys.stderr,
+                flush=True,
+            )
         errors = [r.get("error", [np.inf, np.inf]) for r in records]
-        row = {"lever": name, **{k: v for k, v in vars(lever).items() if k != "dense_config"},
-               "matches": int(counts[0]), "lifted": int(counts[1]), "correct": int(counts[2]),
-               "precision": round(counts[2] / max(counts[1], 1), 4),
-               "rr": {k: round(float(np.mean([e[0] < t and e[1] < r for e in errors])), 3) for k, (t, r) in RR.items()},
-               "median_error_m": round(float(np.median([e[0] for e in errors])), 3),
-               "median_seconds": round(float(np.median([r["seconds"] for r in records])), 2),
-               "records": records}
+        row = {
+            "lever": name,
+            **{k: v for k, v in vars(lever).items() if k != "dense_config"},
+            "matches": int(counts[0]),
+            "lifted": int(counts[1]),
+            "correct": int(counts[2]),
+            "precision": round(counts[2] / max(counts[1], 1), 4),
+            "rr": {
+                k: round(float(np.mean([e[0] < t and e[1] < r for e in errors])), 3)
+                for k, (t, r) in RR.items()
+            },
+            "median_error_m": round(float(np.median([e[0] for e in errors])), 3),
+            "median_seconds": round(float(np.median([r["seconds"] for r in records])), 2),
+            "records": records,
+        }
         rows.append(row)
-        print(f"== {name:22s} precision {row['precision']:.3f} ({row['correct']}/{row['lifted']})  "
-              f"RR {row['rr']}  median err {row['median_error_m']} m  {row['median_seconds']} s", file=sys.stderr,
-              flush=True)
-    return {"benchmark": "levers", "frames": frames, "backend": backend_name,
-            "model_dir": None if model_dir is None else str(model_dir), "rows": rows}
+        print(
+            f"== {name:22s} precision {row['precision']:.3f} ({row['correct']}/{row['lifted']})  "
+            f"RR {row['rr']}  median err {row['median_error_m']} m  {row['median_seconds']} s",
+            file=sys.stderr,
+            flush=True,
+        )
+    return {
+        "benchmark": "levers",
+        "frames": frames,
+        "backend": backend_name,
+        "model_dir": None if model_dir is None else str(model_dir),
+        "rows": rows,
+    }
 
 
 def format_table(report: dict) -> str:
-    lines = ["| lever | correct / lifted | precision at true pose | RR 0.5m/1° | RR 1m/3° | RR 3m/5° | median s |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| lever | correct / lifted | precision at true pose | RR 0.5m/1° | RR 1m/3° | RR 3m/5° | median s |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for row in report["rows"]:
         rr = row["rr"]
-        lines.append(f"| {row['lever']} | {row['correct']} / {row['lifted']} | {100 * row['precision']:.1f} % | "
-                     f"{rr['0.5m_1deg']:.2f} | {rr['1m_3deg']:.2f} | {rr['3m_5deg']:.2f} | {row['median_seconds']} |")
+        lines.append(
+            f"| {row['lever']} | {row['correct']} / {row['lifted']} | {100 * row['precision']:.1f} % | "
+            f"{rr['0.5m_1deg']:.2f} | {rr['1m_3deg']:.2f} | {rr['3m_5deg']:.2f} | {row['median_seconds']} |"
+        )
     return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", default="1:51:10")
-    parser.add_argument("--levers", default="baseline,ws07,blend,ws07_blend,r2q,ws07_blend_r2q,ws07_blend_r2q_dense")
+    parser.add_argument(
+        "--levers", default="baseline,ws07,blend,ws07_blend,r2q,ws07_blend_r2q,ws07_blend_r2q_dense"
+    )
     parser.add_argument("--backend", default="xfeat")
-    parser.add_argument("--model-dir", type=Path, default=None,
-                        help="the backend's model folder (e.g. from train-features); default: bundled")
+    parser.add_argument(
+        "--model-dir",
+        type=Path,
+        default=None,
+        help="the backend's model folder (e.g. from train-features); default: bundled",
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     if not DATA.is_dir():
@@ -251,8 +327,14 @@ def main() -> None:
     print(format_table(report), file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(report, indent=1))
-    print(json.dumps({k: v if k != "rows" else [{kk: vv for kk, vv in r.items() if kk != "records"} for r in v]
-                      for k, v in report.items()}))
+    print(
+        json.dumps(
+            {
+                k: v if k != "rows" else [{kk: vv for kk, vv in r.items() if kk != "records"} for r in v]
+                for k, v in report.items()
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

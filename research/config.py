@@ -70,7 +70,9 @@ class RenderToQueryConfig:
     # Withdraw a panorama-stage pose when render-to-query from it does not localize (too little to match at
     # that pose, or no convergence): a right pose's render matches the camera image.
     verify_panorama_pose: bool = True
-    max_starts: int = 3  # when the panorama stage fails: NMI-chosen candidate starts, then its sub-threshold PnP pose
+    max_starts: int = (
+        3  # when the panorama stage fails: NMI-chosen candidate starts, then its sub-threshold PnP pose
+    )
     # Start poses from candidates: the camera at the panorama, turned to the best of heading_sweep headings
     # (all around, from the mapping vehicle's heading) by dense NMI against renders, then NMI-aligned for
     # align_budget_s; for the first sweep_candidates candidates. 0: the retrieved window's heading as it is.

@@ -44,7 +44,10 @@ from research.config import DenseRefineConfig
 from research.invariant import camera_to_gray
 
 GROUND_MIN_POINTS = 50
-_SEARCH_DOFS = {True: (0, 1, 5), False: (0, 1, 2, 3, 4, 5)}  # (tx, ty, tz, roll, pitch, yaw) in the ground frame
+_SEARCH_DOFS = {
+    True: (0, 1, 5),
+    False: (0, 1, 2, 3, 4, 5),
+}  # (tx, ty, tz, roll, pitch, yaw) in the ground frame
 
 
 class RenderLike(Protocol):
@@ -127,8 +130,14 @@ def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarr
 
 
 # ------------------------------------------------------------------------------------------ ground plane
-def fit_ground_plane(points_xyz: np.ndarray, up_hint: np.ndarray, inlier_m: float = 0.08, trials: int = 200,
-                     max_tilt_deg: float = 30.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+def fit_ground_plane(
+    points_xyz: np.ndarray,
+    up_hint: np.ndarray,
+    inlier_m: float = 0.08,
+    trials: int = 200,
+    max_tilt_deg: float = 30.0,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """RANSAC plane (normals within ``max_tilt_deg`` of ``up_hint``) refined by least squares on its inliers.
 
     Returns (unit normal pointing along ``up_hint``, a point on the plane), or None when there are too few
@@ -223,19 +232,28 @@ class DenseNMIRefiner:
         self.renderer = renderer
         self.config = config or DenseRefineConfig()
         if not self.config.scales or min(self.config.scales) <= 0:
-            raise CameraError(f"dense refinement scales must be positive, got {self.config.scales}",
-                              source="DenseRefineConfig.scales")
+            raise CameraError(
+                f"dense refinement scales must be positive, got {self.config.scales}",
+                source="DenseRefineConfig.scales",
+            )
         self.last_report: DenseRefineReport | None = None
 
     # -- the Refiner protocol of app.localization.views
-    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
-               view: object | None = None) -> np.ndarray | None:
+    def refine(
+        self,
+        T_map_camera: np.ndarray,
+        query_gray: np.ndarray,
+        camera: PinholeCamera,
+        view: object | None = None,
+    ) -> np.ndarray | None:
         """The refined T_map_camera when it is clearly better than the input, else None (keep the input)."""
         report = self.refine_detailed(T_map_camera, query_gray, camera)
         self.last_report = report
         return report.T_map_camera
 
-    def refine_detailed(self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera) -> DenseRefineReport:
+    def refine_detailed(
+        self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera
+    ) -> DenseRefineReport:
         """refine() with the full report. ``image``: gray u8 (used as is) or BGR u8 (``camera_input`` applies)."""
         start = time.perf_counter()
         cfg = self.config
@@ -258,18 +276,25 @@ class DenseNMIRefiner:
         report.elapsed_s = time.perf_counter() - start
         return report
 
-    def align(self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera,
-              time_budget_s: float | None = None) -> np.ndarray:
+    def align(
+        self,
+        T_map_camera: np.ndarray,
+        image: np.ndarray,
+        camera: PinholeCamera,
+        time_budget_s: float | None = None,
+    ) -> np.ndarray:
         """The NMI search alone (no acceptance test): the best-scoring pose near ``T_map_camera``. For start
         poses of keypoint matching, which validates what it is given."""
         gray = self._camera_gray(image, camera)
         levels = [self._level(gray, camera, s) for s in self.config.scales]
         budget = self.config.time_budget_s if time_budget_s is None else time_budget_s
-        return self._search(np.asarray(T_map_camera, np.float64), levels, time.perf_counter() + budget,
-                            DenseRefineReport())
+        return self._search(
+            np.asarray(T_map_camera, np.float64), levels, time.perf_counter() + budget, DenseRefineReport()
+        )
 
-    def heading_sweep(self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera,
-                      n_headings: int = 24) -> list[tuple[float, np.ndarray]]:
+    def heading_sweep(
+        self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera, n_headings: int = 24
+    ) -> list[tuple[float, np.ndarray]]:
         """(NMI, pose) of the camera turned about the local ground normal in ``n_headings`` steps all around
         from ``T_map_camera``'s heading, each scored over a fresh render at the coarsest level; best first.
 
@@ -289,14 +314,16 @@ class DenseNMIRefiner:
             out.append((self._render_score(pose, level), pose))
         return sorted(out, key=lambda item: -item[0])
 
-    def _search(self, T0: np.ndarray, levels: list[_Level], deadline: float, report: DenseRefineReport) -> np.ndarray:
+    def _search(
+        self, T0: np.ndarray, levels: list[_Level], deadline: float, report: DenseRefineReport
+    ) -> np.ndarray:
         """Coarse-to-fine NMI maximization from T0 (hypotheses at the first level); returns the best pose."""
         cfg = self.config
         T_map_ground, T_ground_camera = self._ground(T0)
         dofs = _SEARCH_DOFS[cfg.ground_constrained]
         best = np.zeros(6)
         for depth_level, level in enumerate(levels):
-            step = np.array([cfg.step_m] * 3 + [cfg.step_deg] * 3) / (2.0 ** depth_level)
+            step = np.array([cfg.step_m] * 3 + [cfg.step_deg] * 3) / (2.0**depth_level)
             if depth_level == 0:
                 starts = [np.array([shift, 0, 0, 0, 0, 0], float) for shift in cfg.along_track_hypotheses_m]
             else:
@@ -306,8 +333,9 @@ class DenseNMIRefiner:
                 template = self._template(perturbed_pose(T_map_ground, T_ground_camera, params), level)
                 if template is None:
                     continue
-                score, params, n = self._pattern_search(template, level, T_map_ground, T_ground_camera, params,
-                                                        step, dofs, deadline)
+                score, params, n = self._pattern_search(
+                    template, level, T_map_ground, T_ground_camera, params, step, dofs, deadline
+                )
                 report.evaluations += n
                 results.append((score, params))
                 if depth_level == 0:
@@ -326,11 +354,16 @@ class DenseNMIRefiner:
         if image.ndim == 3:
             image = camera_to_gray(image, self.config.camera_input, source="query image")
         if image.dtype != np.uint8 or image.ndim != 2:
-            raise ImageError(f"dense refinement needs a gray or BGR 8-bit image, got {image.dtype} {image.shape}",
-                             source="query image")
+            raise ImageError(
+                f"dense refinement needs a gray or BGR 8-bit image, got {image.dtype} {image.shape}",
+                source="query image",
+            )
         if image.shape != (camera.height, camera.width):
-            raise CameraError(f"camera is {camera.width}x{camera.height} but the image is "
-                              f"{image.shape[1]}x{image.shape[0]}", source="query image")
+            raise CameraError(
+                f"camera is {camera.width}x{camera.height} but the image is "
+                f"{image.shape[1]}x{image.shape[0]}",
+                source="query image",
+            )
         return image
 
     def _level(self, gray: np.ndarray, camera: PinholeCamera, scale: float) -> _Level:
@@ -390,11 +423,20 @@ class DenseNMIRefiner:
             return 1.0
         sampled = sample_bilinear(level.query, u[inside], v[inside])
         return normalized_mutual_information(
-            joint_histogram(template.bins[inside], sampled.astype(np.float64), self.config.bins))
+            joint_histogram(template.bins[inside], sampled.astype(np.float64), self.config.bins)
+        )
 
-    def _pattern_search(self, template: _Template, level: _Level, T_map_ground: np.ndarray,
-                        T_ground_camera: np.ndarray, params: np.ndarray, step: np.ndarray,
-                        dofs: tuple[int, ...], deadline: float) -> tuple[float, np.ndarray, int]:
+    def _pattern_search(
+        self,
+        template: _Template,
+        level: _Level,
+        T_map_ground: np.ndarray,
+        T_ground_camera: np.ndarray,
+        params: np.ndarray,
+        step: np.ndarray,
+        dofs: tuple[int, ...],
+        deadline: float,
+    ) -> tuple[float, np.ndarray, int]:
         """Nelder-Mead over the free DOF from a simplex of the level's steps (it follows the coupled valleys
         of lateral shift and yaw better than axis moves), stopped by the step floor or the deadline."""
         cfg = self.config
@@ -419,9 +461,17 @@ class DenseNMIRefiner:
         best_x, best_cost = np.zeros(len(free)), None
         try:
             best_cost = cost(best_x)
-            result = minimize(cost, best_x, method="Nelder-Mead",
-                              options={"initial_simplex": simplex, "xatol": float((minimum / scale).min()),
-                                       "fatol": 1e-5, "maxfev": 400})
+            result = minimize(
+                cost,
+                best_x,
+                method="Nelder-Mead",
+                options={
+                    "initial_simplex": simplex,
+                    "xatol": float((minimum / scale).min()),
+                    "fatol": 1e-5,
+                    "maxfev": 400,
+                },
+            )
             if result.fun < best_cost:
                 best_x, best_cost = result.x, float(result.fun)
         except _OutOfTime:

@@ -39,12 +39,16 @@ def alpha_from_peaks(blue_nm: float, green_nm: float, red_nm: float) -> float:
     E.g. the Point Grey Bumblebee2's 470/540/620 nm give 0.464 (Maddern et al. use ~0.48 for these sensors).
     """
     if not (0 < blue_nm < green_nm < red_nm):
-        raise ImageError(f"peak wavelengths must satisfy 0 < blue < green < red, got {blue_nm}, {green_nm}, {red_nm}",
-                         source="alpha_from_peaks")
+        raise ImageError(
+            f"peak wavelengths must satisfy 0 < blue < green < red, got {blue_nm}, {green_nm}, {red_nm}",
+            source="alpha_from_peaks",
+        )
     return float((1.0 / green_nm - 1.0 / red_nm) / (1.0 / blue_nm - 1.0 / red_nm))
 
 
-def illumination_invariant(image_bgr: np.ndarray, alpha: float = 0.48, *, source: str = "image") -> np.ndarray:
+def illumination_invariant(
+    image_bgr: np.ndarray, alpha: float = 0.48, *, source: str = "image"
+) -> np.ndarray:
     """Raw invariant 0.5 + log G - alpha log B - (1 - alpha) log R of an 8-bit BGR image, float32 (H, W).
 
     Channels are taken as (value + 0.5) / 256 so that log never sees 0. Not stretched: values are roughly
@@ -58,8 +62,12 @@ def illumination_invariant(image_bgr: np.ndarray, alpha: float = 0.48, *, source
     return (0.5 + green - np.float32(alpha) * blue - np.float32(1.0 - alpha) * red).astype(np.float32)
 
 
-def stretch_to_u8(values: np.ndarray, low_percentile: float = 1.0, high_percentile: float = 99.0,
-                  mask: np.ndarray | None = None) -> np.ndarray:
+def stretch_to_u8(
+    values: np.ndarray,
+    low_percentile: float = 1.0,
+    high_percentile: float = 99.0,
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
     """Linear stretch of a float image between two percentiles (of the ``mask`` pixels, default all) to uint8."""
     sample = values[mask] if mask is not None else values.ravel()
     sample = sample[np.isfinite(sample)]
@@ -72,8 +80,12 @@ def stretch_to_u8(values: np.ndarray, low_percentile: float = 1.0, high_percenti
     return np.clip(scaled + 0.5, 0, 255).astype(np.uint8)
 
 
-def camera_to_gray(image: np.ndarray, config: InvariantInputConfig | CameraInputConfig | None = None, *,
-                   source: str = "image") -> np.ndarray:
+def camera_to_gray(
+    image: np.ndarray,
+    config: InvariantInputConfig | CameraInputConfig | None = None,
+    *,
+    source: str = "image",
+) -> np.ndarray:
     """The one-channel uint8 image the camera side is matched with, per ``config.mode``:
 
     - ``gray``: plain luminance; ``gray_clahe``: luminance + CLAHE (the pipeline's default preprocessing);
@@ -86,11 +98,14 @@ def camera_to_gray(image: np.ndarray, config: InvariantInputConfig | CameraInput
     """
     config = config or InvariantInputConfig()
     if config.mode in camera_input.CAMERA_INPUT_MODES:
-        return camera_input.camera_to_gray(image, CameraInputConfig(config.mode, config.clahe_clip, config.clahe_tiles),
-                                           source=source)
+        return camera_input.camera_to_gray(
+            image, CameraInputConfig(config.mode, config.clahe_clip, config.clahe_tiles), source=source
+        )
     if config.mode not in CAMERA_INPUT_MODES:
-        raise ImageError(f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",
-                         source="CameraInputConfig.mode")
+        raise ImageError(
+            f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",
+            source="CameraInputConfig.mode",
+        )
     low, high = config.stretch_percentiles
     gray = stretch_to_u8(illumination_invariant(image, config.alpha, source=source), low, high)
     if config.mode == "blend":

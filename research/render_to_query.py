@@ -44,8 +44,14 @@ class QueryRenderView:
 
     name = "query_render"
 
-    def __init__(self, renderer: Renderer, camera: PinholeCamera, working_scale: float,
-                 start_pose: np.ndarray | None = None, render_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        renderer: Renderer,
+        camera: PinholeCamera,
+        working_scale: float,
+        start_pose: np.ndarray | None = None,
+        render_scale: float = 1.0,
+    ) -> None:
         self.renderer = renderer
         self.working_scale = float(working_scale)
         self.render_scale = float(render_scale)
@@ -62,15 +68,28 @@ class QueryRenderView:
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage:
         render = self.renderer.render_perspective(T_map_camera, self.render_camera)
         # Matching coordinates are render pixels: the working image is the render resized by working/render.
-        return ViewImage(render.image, render.point_index, self.working_scale / self.render_scale,
-                         label=f"render at pose (scale {self.render_scale:g})")
+        return ViewImage(
+            render.image,
+            render.point_index,
+            self.working_scale / self.render_scale,
+            label=f"render at pose (scale {self.render_scale:g})",
+        )
 
 
-def render_to_query(query: MatchImage, camera: PinholeCamera, T_start: np.ndarray, renderer: Renderer,
-                    points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
-                    rounds: int = 4, render_scale: float = 1.0, refiner: Refiner | None = None,
-                    timings: dict[str, float] | None = None,
-                    trace: FineTrace | None = None) -> RelocalizationResult:
+def render_to_query(
+    query: MatchImage,
+    camera: PinholeCamera,
+    T_start: np.ndarray,
+    renderer: Renderer,
+    points: MapPoints,
+    matcher: FeatureBackend,
+    config: LocalizationConfig | None = None,
+    rounds: int = 4,
+    render_scale: float = 1.0,
+    refiner: Refiner | None = None,
+    timings: dict[str, float] | None = None,
+    trace: FineTrace | None = None,
+) -> RelocalizationResult:
     """Localize ``query`` by iterating render -> match -> PnP from ``T_start`` for at most ``rounds`` rounds.
 
     The loop (localize_in_rounds) stops early when the pose moves < 1 cm / 0.05 deg, and keeps the last
@@ -83,8 +102,9 @@ def render_to_query(query: MatchImage, camera: PinholeCamera, T_start: np.ndarra
     working_scale = float(query.scale_xy.mean())
     view = QueryRenderView(renderer, camera, working_scale, T_start, render_scale)
     start = Candidate(panorama_id=-1, score=1.0, position=np.asarray(T_start, np.float64)[:3, 3].copy())
-    return localize_in_rounds(query, camera, [start], view, points, matcher, config, max(1, int(rounds)), refiner,
-                              timings, trace)
+    return localize_in_rounds(
+        query, camera, [start], view, points, matcher, config, max(1, int(rounds)), refiner, timings, trace
+    )
 
 
 class RenderToQueryRefiner:
@@ -100,39 +120,77 @@ class RenderToQueryRefiner:
 
     name = "render_to_query"
 
-    def __init__(self, renderer: Renderer, points: MapPoints, matcher: FeatureBackend,
-                 config: RenderToQueryConfig | None = None,
-                 localization: LocalizationConfig | None = None) -> None:
+    def __init__(
+        self,
+        renderer: Renderer,
+        points: MapPoints,
+        matcher: FeatureBackend,
+        config: RenderToQueryConfig | None = None,
+        localization: LocalizationConfig | None = None,
+    ) -> None:
         self.renderer = renderer
         self.points = points
         self.matcher = matcher
         self.config = config or RenderToQueryConfig()
         c = self.config
         # Its own working_scale replaces the panorama stage's working resolution and any upsampling of it.
-        self.localization = replace(localization or LocalizationConfig(), max_keypoints=c.max_keypoints,
-                                    crop_max_keypoints=c.max_keypoints, two_stage=c.two_stage,
-                                    ransac_threshold_deg=c.ransac_threshold_deg, stage1_upsample=1.0)
-        self.last_result: RelocalizationResult | None = None  # diagnostics (meaningless under concurrent calls)
+        self.localization = replace(
+            localization or LocalizationConfig(),
+            max_keypoints=c.max_keypoints,
+            crop_max_keypoints=c.max_keypoints,
+            two_stage=c.two_stage,
+            ransac_threshold_deg=c.ransac_threshold_deg,
+            stage1_upsample=1.0,
+        )
+        self.last_result: RelocalizationResult | None = (
+            None  # diagnostics (meaningless under concurrent calls)
+        )
 
-    def run(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera) -> RelocalizationResult:
+    def run(
+        self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera
+    ) -> RelocalizationResult:
         """render_to_query from ``T_map_camera`` with this refiner's settings (full result; no state kept).
 
         With two or more rounds, a localized result whose last two successful rounds disagree by more than
         (converged_m, converged_deg) becomes not_localized (Reason.not_converged)."""
         query = MatchImage.at_scale(query_gray, self.config.working_scale)
         trace = FineTrace()
-        result = render_to_query(query, camera, T_map_camera, self.renderer, self.points, self.matcher,
-                                 self.localization, self.config.rounds, self.config.render_scale, trace=trace)
-        if result.localized and self.config.rounds >= 2 and not converged(trace, self.localization, self.config):
-            return RelocalizationResult(status=Status.not_localized, reason=Reason.not_converged,
-                                        inliers=result.inliers, n_correspondences=result.n_correspondences,
-                                        inlier_ratio=result.inlier_ratio,
-                                        reprojection_error_px=result.reprojection_error_px,
-                                        candidates=result.candidates, timings_ms=result.timings_ms)
+        result = render_to_query(
+            query,
+            camera,
+            T_map_camera,
+            self.renderer,
+            self.points,
+            self.matcher,
+            self.localization,
+            self.config.rounds,
+            self.config.render_scale,
+            trace=trace,
+        )
+        if (
+            result.localized
+            and self.config.rounds >= 2
+            and not converged(trace, self.localization, self.config)
+        ):
+            return RelocalizationResult(
+                status=Status.not_localized,
+                reason=Reason.not_converged,
+                inliers=result.inliers,
+                n_correspondences=result.n_correspondences,
+                inlier_ratio=result.inlier_ratio,
+                reprojection_error_px=result.reprojection_error_px,
+                candidates=result.candidates,
+                timings_ms=result.timings_ms,
+            )
         return result
 
-    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
-               view: object | None = None) -> np.ndarray | None:
+    def refine(
+        self,
+        T_map_camera: np.ndarray,
+        query_gray: np.ndarray,
+        camera: PinholeCamera,
+        view: object | None = None,
+    ) -> np.ndarray | None:
         result = self.run(T_map_camera, query_gray, camera)
         self.last_result = result
         return result.T_map_camera if result.localized else None
@@ -147,8 +205,13 @@ class PolishRefiner(RenderToQueryRefiner):
 
     name = "polish"
 
-    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
-               view: object | None = None) -> np.ndarray | None:
+    def refine(
+        self,
+        T_map_camera: np.ndarray,
+        query_gray: np.ndarray,
+        camera: PinholeCamera,
+        view: object | None = None,
+    ) -> np.ndarray | None:
         polished = super().refine(T_map_camera, query_gray, camera, view)
         if polished is None:
             return None
@@ -160,8 +223,13 @@ class PolishRefiner(RenderToQueryRefiner):
 
 def converged(trace: FineTrace, localization: LocalizationConfig, config: RenderToQueryConfig) -> bool:
     """Whether the last two rounds whose PnP passed the localized thresholds agree within the config's bounds."""
-    passing = [p.T_map_camera for p in trace.pnp if p.success and p.n_inliers >= localization.min_inliers
-               and p.inlier_ratio >= localization.min_inlier_ratio]
+    passing = [
+        p.T_map_camera
+        for p in trace.pnp
+        if p.success
+        and p.n_inliers >= localization.min_inliers
+        and p.inlier_ratio >= localization.min_inlier_ratio
+    ]
     if len(passing) < 2:
         return False
     moved_m, moved_deg = pose_error(passing[-1], passing[-2])
@@ -176,8 +244,13 @@ class ChainedRefiner:
         self.refiners = list(refiners)
         self.name = "+".join(r.name for r in self.refiners)
 
-    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
-               view: object | None = None) -> np.ndarray | None:
+    def refine(
+        self,
+        T_map_camera: np.ndarray,
+        query_gray: np.ndarray,
+        camera: PinholeCamera,
+        view: object | None = None,
+    ) -> np.ndarray | None:
         pose, changed = T_map_camera, False
         for refiner in self.refiners:
             refined = refiner.refine(pose, query_gray, camera, view)
@@ -189,15 +262,22 @@ class ChainedRefiner:
 REFINERS = ("none", "render", "dense", "render+dense")
 
 
-def make_refiner(name: str, db, matcher: FeatureBackend, localization: LocalizationConfig | None = None,
-                 render_config: RenderToQueryConfig | None = None,
-                 dense_config: DenseRefineConfig | None = None) -> Refiner | None:
+def make_refiner(
+    name: str,
+    db,
+    matcher: FeatureBackend,
+    localization: LocalizationConfig | None = None,
+    render_config: RenderToQueryConfig | None = None,
+    dense_config: DenseRefineConfig | None = None,
+) -> Refiner | None:
     """The final step by name: "none", "render" (render-to-query), "dense" (NMI) or "render+dense".
 
     db: a MapDatabase (its projector renders; its points and covisibility feed the fine stage).
     """
     if name not in REFINERS:
-        raise LidarRelocError(f"unknown refiner {name!r}, expected one of {', '.join(REFINERS)}", source="refine")
+        raise LidarRelocError(
+            f"unknown refiner {name!r}, expected one of {', '.join(REFINERS)}", source="refine"
+        )
     steps: list[Refiner] = []
     if "render" in name:
         steps.append(RenderToQueryRefiner(db.projector(), db, matcher, render_config, localization))
@@ -228,14 +308,22 @@ class RenderToQueryRelocalizer(Relocalizer):
     stages localized 20 queries, 6 of them wrong; the bundled model in step 2 localized 14, none wrong.
     """
 
-    def __init__(self, db, backend=None, config: LocalizationConfig | None = None, retrieval_config=None,
-                 matcher: FeatureBackend | None = None, refiner: Refiner | None = None,
-                 render_config: RenderToQueryConfig | None = None,
-                 render_matcher: FeatureBackend | None = None) -> None:
+    def __init__(
+        self,
+        db,
+        backend=None,
+        config: LocalizationConfig | None = None,
+        retrieval_config=None,
+        matcher: FeatureBackend | None = None,
+        refiner: Refiner | None = None,
+        render_config: RenderToQueryConfig | None = None,
+        render_matcher: FeatureBackend | None = None,
+    ) -> None:
         super().__init__(db, backend, config, retrieval_config, matcher, refiner=None)
         self.final_refiner = refiner
-        self.render_refiner = RenderToQueryRefiner(db.projector(), db, render_matcher or self.matcher,
-                                                   render_config, self.config)
+        self.render_refiner = RenderToQueryRefiner(
+            db.projector(), db, render_matcher or self.matcher, render_config, self.config
+        )
         self.dense = DenseNMIRefiner(db.projector())  # heading sweeps and alignment of fallback starts
 
     def _fallback_starts(self, gray: np.ndarray, camera: PinholeCamera, retrieval, trace: FineTrace) -> list:
@@ -245,12 +333,15 @@ class RenderToQueryRelocalizer(Relocalizer):
         headings retrieval voted instead, NMI-aligned or not, localized 11 of 25 kitti-odom04 queries with a
         10 m prior against 14 for the sweep.)"""
         config = self.render_refiner.config
-        placer = PerspectiveRenderView(None, camera, 1.0, self.db.panorama_poses, retrieval.window_columns,
-                                       self.db.face_px, self.db.hec)
+        placer = PerspectiveRenderView(
+            None, camera, 1.0, self.db.panorama_poses, retrieval.window_columns, self.db.face_px, self.db.hec
+        )
         scored = []
         for candidate in retrieval.selected[: config.sweep_candidates if config.heading_sweep else 0]:
             # Headings counted from the mapping vehicle's (the panorama's x axis), all around.
-            along_track = level_camera_pose(self.db.panorama_poses[candidate.panorama_id], np.array([1.0, 0, 0]))
+            along_track = level_camera_pose(
+                self.db.panorama_poses[candidate.panorama_id], np.array([1.0, 0, 0])
+            )
             score, pose = self.dense.heading_sweep(along_track, gray, camera, config.heading_sweep)[0]
             scored.append((score, self.dense.align(pose, gray, camera, config.align_budget_s)))
         starts = [pose for _, pose in sorted(scored, key=lambda item: -item[0])]
@@ -260,8 +351,9 @@ class RenderToQueryRelocalizer(Relocalizer):
         starts += [p.T_map_camera for p in trace.pnp[-1:] if p.success]
         return starts[: config.max_starts]
 
-    def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior=None, top_k=None,
-                            top_k_prime=None):
+    def relocalize_detailed(
+        self, image: np.ndarray, camera: PinholeCamera, prior=None, top_k=None, top_k_prime=None
+    ):
         """Relocalizer.relocalize_detailed with steps 2 and 3 of the class docstring; timings gain
         ``render_to_query`` (and ``refine``) in ms."""
         start = time.perf_counter()
@@ -269,7 +361,11 @@ class RenderToQueryRelocalizer(Relocalizer):
         timings = dict(result.timings_ms)
         gray = preprocess_query(image, camera, face_px=self.db.face_px, hec=self.db.hec).original_gray
         tic = time.perf_counter()
-        starts = [result.T_map_camera] if result.localized else self._fallback_starts(gray, camera, retrieval, trace)
+        starts = (
+            [result.T_map_camera]
+            if result.localized
+            else self._fallback_starts(gray, camera, retrieval, trace)
+        )
         for pose in starts:
             refined = self.render_refiner.run(pose, gray, camera)
             if refined.localized or (result.localized and self.render_refiner.config.verify_panorama_pose):
@@ -291,18 +387,25 @@ class RenderToQueryRelocalizer(Relocalizer):
         return result, retrieval, trace
 
 
-def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = None,
-                     config: LocalizationConfig | None = None, retrieval_config=None,
-                     render_config: RenderToQueryConfig | None = None,
-                     dense_config: DenseRefineConfig | None = None,
-                     render_matcher: FeatureBackend | None = None,
-                     polish_matcher: FeatureBackend | None = None) -> Relocalizer:
+def make_relocalizer(
+    refine: str,
+    db,
+    backend: FeatureBackend | str | None = None,
+    config: LocalizationConfig | None = None,
+    retrieval_config=None,
+    render_config: RenderToQueryConfig | None = None,
+    dense_config: DenseRefineConfig | None = None,
+    render_matcher: FeatureBackend | None = None,
+    polish_matcher: FeatureBackend | None = None,
+) -> Relocalizer:
     """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
     query after the panorama stage, and from the candidates when that stage fails; ``render_matcher`` matches
     its renders, default the backend), with "dense" the NMI refiner as the last step; ``polish_matcher``, if
     given, polishes the pose first (PolishRefiner; with any choice)."""
     if refine not in REFINERS:
-        raise LidarRelocError(f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine")
+        raise LidarRelocError(
+            f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine"
+        )
     dense = DenseNMIRefiner(db.projector(), dense_config) if "dense" in refine else None
     polish = None
     if polish_matcher is not None:
@@ -310,6 +413,13 @@ def make_relocalizer(refine: str, db, backend: FeatureBackend | str | None = Non
     steps = [step for step in (polish, dense) if step is not None]
     final = None if not steps else steps[0] if len(steps) == 1 else ChainedRefiner(steps)
     if "render" in refine:
-        return RenderToQueryRelocalizer(db, backend, config, retrieval_config, refiner=final,
-                                        render_config=render_config, render_matcher=render_matcher)
+        return RenderToQueryRelocalizer(
+            db,
+            backend,
+            config,
+            retrieval_config,
+            refiner=final,
+            render_config=render_config,
+            render_matcher=render_matcher,
+        )
     return Relocalizer(db, backend, config, retrieval_config, refiner=final)

@@ -39,9 +39,16 @@ class PerspectiveRenderView:
 
     name = "render"
 
-    def __init__(self, renderer: Renderer, camera: PinholeCamera, working_scale: float,
-                 panorama_poses: np.ndarray, window_columns: Callable[[int], tuple[int, int]],
-                 face_px: int, hec: bool = True) -> None:
+    def __init__(
+        self,
+        renderer: Renderer,
+        camera: PinholeCamera,
+        working_scale: float,
+        panorama_poses: np.ndarray,
+        window_columns: Callable[[int], tuple[int, int]],
+        face_px: int,
+        hec: bool = True,
+    ) -> None:
         self.renderer = renderer
         self.camera = camera
         self.working_scale = working_scale
@@ -66,9 +73,14 @@ class PerspectiveRenderView:
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage:
         render = self.renderer.render_perspective(T_map_camera, self.camera)
-        return ViewImage(render.image, render.point_index, self.working_scale,
-                         project=partial(project_to_camera, T_map_camera, self.camera), label="render at estimate",
-                         viewpoint=np.asarray(T_map_camera, np.float64))
+        return ViewImage(
+            render.image,
+            render.point_index,
+            self.working_scale,
+            project=partial(project_to_camera, T_map_camera, self.camera),
+            label="render at estimate",
+            viewpoint=np.asarray(T_map_camera, np.float64),
+        )
 
 
 class _ViewAtPose:
@@ -83,10 +95,20 @@ class _ViewAtPose:
         return self.view.at_pose(self.T_map_camera)
 
 
-def localize_in_rounds(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view,
-                       points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig, rounds: int,
-                       refiner: Refiner | None = None, timings: dict[str, float] | None = None,
-                       trace: FineTrace | None = None, gate: GateModel | None = None) -> RelocalizationResult:
+def localize_in_rounds(
+    query: MatchImage,
+    camera: PinholeCamera,
+    candidates: list[Candidate],
+    view,
+    points: MapPoints,
+    matcher: FeatureBackend,
+    config: LocalizationConfig,
+    rounds: int,
+    refiner: Refiner | None = None,
+    timings: dict[str, float] | None = None,
+    trace: FineTrace | None = None,
+    gate: GateModel | None = None,
+) -> RelocalizationResult:
     """fine_localize over ``candidates``, then up to ``rounds - 1`` more rounds against ``view.at_pose`` at
     the latest PnP pose (also one below the thresholds, as a better place to render from), stopping once a
     passing pose moves < 1 cm / 0.05 deg, or when a round fails after one passed (that pose stands); then
@@ -94,7 +116,9 @@ def localize_in_rounds(query: MatchImage, camera: PinholeCamera, candidates: lis
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
     n_pnp = len(trace.pnp)
-    result = fine_localize(query, camera, candidates, view, points, matcher, config, None, timings, trace, gate)
+    result = fine_localize(
+        query, camera, candidates, view, points, matcher, config, None, timings, trace, gate
+    )
     if result.reason == Reason.ambiguous:
         return result
     pnp = trace.pnp[-1] if len(trace.pnp) > n_pnp else None
@@ -103,8 +127,19 @@ def localize_in_rounds(query: MatchImage, camera: PinholeCamera, candidates: lis
             break
         n_rounds, n_pnp = len(trace.rounds), len(trace.pnp)
         start = replace(candidates[0], position=np.asarray(pnp.T_map_camera, np.float64)[:3, 3].copy())
-        refined = fine_localize(query, camera, [start], _ViewAtPose(view, pnp.T_map_camera), points, matcher,
-                                config, None, timings, trace, gate)
+        refined = fine_localize(
+            query,
+            camera,
+            [start],
+            _ViewAtPose(view, pnp.T_map_camera),
+            points,
+            matcher,
+            config,
+            None,
+            timings,
+            trace,
+            gate,
+        )
         if not trace.rounds[n_rounds]:
             del trace.rounds[n_rounds:]  # the view could not render there
             break
@@ -115,7 +150,9 @@ def localize_in_rounds(query: MatchImage, camera: PinholeCamera, candidates: lis
                 break  # keep the last pose that passed the thresholds
             result = refined
             continue
-        moved = pose_error(refined.T_map_camera, result.T_map_camera) if result.localized else (np.inf, np.inf)
+        moved = (
+            pose_error(refined.T_map_camera, result.T_map_camera) if result.localized else (np.inf, np.inf)
+        )
         result = refined
         if moved[0] < CONVERGED_M and moved[1] < CONVERGED_DEG:
             break

@@ -49,8 +49,10 @@ def test_bool_options_show_as_flags_in_help(command):
 
 def test_evaluate_flags_still_take_no_value(tmp_path):
     click_command = typer.main.get_command(cli).commands["evaluate"]
-    context = click_command.make_context("evaluate", [str(tmp_path), "--retrieval-only", "--deskew", "--camera", "3",
-                                                      "--set", "projection.hec=false"])
+    context = click_command.make_context(
+        "evaluate",
+        [str(tmp_path), "--retrieval-only", "--deskew", "--camera", "3", "--set", "projection.hec=false"],
+    )
     assert context.params["retrieval_only"] is True and context.params["deskew"] is True
     assert context.params["camera"] == 3 and context.params["track"] is False
     assert context.params["set_"] == ["projection.hec=false"] and context.params["preset"] == "default"
@@ -76,4 +78,7 @@ def test_no_help_shows_a_flag_as_taking_a_value(capsys, monkeypatch):
             root.main([*path, "--help"], prog_name="lidar-reloc")
         assert done.value.code == 0
         shown = capsys.readouterr().out
-        assert "--help" in shown and "<bool>" not in shown, (path, [l for l in shown.splitlines() if "<bool>" in l])
+        assert "--help" in shown and "<bool>" not in shown, (
+            path,
+            [l for l in shown.splitlines() if "<bool>" in l],
+        )

@@ -15,21 +15,36 @@ from app.evaluation import EvaluationOptions, evaluate_kitti
 
 
 def test_overrides_are_validated_against_the_field_types():
-    config = override_config(LocalizationConfig(), {"min_inliers": 30, "rival_distance_m": None}, "localization")
+    config = override_config(
+        LocalizationConfig(), {"min_inliers": 30, "rival_distance_m": None}, "localization"
+    )
     assert config.min_inliers == 30 and config.rival_distance_m is None
     assert config.min_inlier_ratio == LocalizationConfig().min_inlier_ratio
-    assert override_config(RetrievalConfig(), {"window_elevation_deg": [-10, 12]}).window_elevation_deg == (-10, 12)
+    assert override_config(RetrievalConfig(), {"window_elevation_deg": [-10, 12]}).window_elevation_deg == (
+        -10,
+        12,
+    )
     with pytest.raises(ConfigOverrideError, match=r"localization: unknown setting\(s\) \['bogus'\]"):
         override_config(LocalizationConfig(), {"bogus": 1}, "localization")
-    with pytest.raises(ConfigOverrideError, match="localization.min_inliers: Input should be a valid integer"):
+    with pytest.raises(
+        ConfigOverrideError, match="localization.min_inliers: Input should be a valid integer"
+    ):
         override_config(LocalizationConfig(), {"min_inliers": "many"}, "localization")
 
 
 def test_assignments_parse_json_values_per_section():
-    parsed = parse_assignments(["localization.min_inliers=30", "localization.solver=opencv_magsac",
-                                "retrieval.top_k=20", "localization.rival_distance_m=null"])
-    assert parsed == {"localization": {"min_inliers": 30, "solver": "opencv_magsac", "rival_distance_m": None},
-                      "retrieval": {"top_k": 20}}
+    parsed = parse_assignments(
+        [
+            "localization.min_inliers=30",
+            "localization.solver=opencv_magsac",
+            "retrieval.top_k=20",
+            "localization.rival_distance_m=null",
+        ]
+    )
+    assert parsed == {
+        "localization": {"min_inliers": 30, "solver": "opencv_magsac", "rival_distance_m": None},
+        "retrieval": {"top_k": 20},
+    }
     for bad in ("min_inliers=3", "localization.min_inliers", ".x=1", "localization.=1"):
         with pytest.raises(ConfigOverrideError, match="section.field=value"):
             parse_assignments([bad])
@@ -48,8 +63,17 @@ def test_presets_are_overrides_over_the_defaults_and_sets_go_on_top():
     fast = resolve_config("adapted-fast")
     assert fast.localization.min_match_score == 0.3
     assert fast.retrieval == MethodConfig().retrieval  # nothing else moves
-    full = resolve_config("full-matching", parse_assignments(["localization.min_inliers=30", "projection.face_px=320",
-                                                              "retrieval.top_k=20", "map.backend=sift"]))
+    full = resolve_config(
+        "full-matching",
+        parse_assignments(
+            [
+                "localization.min_inliers=30",
+                "projection.face_px=320",
+                "retrieval.top_k=20",
+                "map.backend=sift",
+            ]
+        ),
+    )
     assert full.localization.early_exit_inliers is None and full.localization.min_inliers == 30
     assert (full.projection.face_px, full.map.projection.face_px, full.retrieval.top_k) == (320, 320, 20)
     assert full.map.backend == "sift"
@@ -81,7 +105,9 @@ def test_every_section_is_range_checked_on_the_one_path(assignment, words):
 def test_a_map_params_preset_decides_its_settings_and_keys_name_what_the_caller_sent():
     from app.config import MapParamsError, config_from_params
 
-    config = config_from_params({"preset": "adapted-fast", "face_px": 320, "localization": {"min_inliers": 30}})
+    config = config_from_params(
+        {"preset": "adapted-fast", "face_px": 320, "localization": {"min_inliers": 30}}
+    )
     assert config.localization.min_match_score == 0.3 and config.localization.min_inliers == 30
     assert config.projection.face_px == 320
     with pytest.raises(MapParamsError, match="params.preset: unknown preset 'quick'"):

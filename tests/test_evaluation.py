@@ -27,11 +27,24 @@ KITTI = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti-
 
 
 def record(frame, rank, t, r, status="localized", latency=100.0, mode="global"):
-    answer = ScoredAnswer(status=status, mode=mode, reason=None if status == "localized" else "too_few_inliers",
-                          inliers=30, n_correspondences=60, t_err_m=t, r_err_deg=r,
-                          est_position=None if t is None else [float(frame) + t, 0.0, 0.0])
-    return QueryRecord(frame=frame, gt_position=[float(frame), 0.0, 0.0], prior_position=None,
-                       first_correct_rank=rank, answer=answer, latency_ms=latency)
+    answer = ScoredAnswer(
+        status=status,
+        mode=mode,
+        reason=None if status == "localized" else "too_few_inliers",
+        inliers=30,
+        n_correspondences=60,
+        t_err_m=t,
+        r_err_deg=r,
+        est_position=None if t is None else [float(frame) + t, 0.0, 0.0],
+    )
+    return QueryRecord(
+        frame=frame,
+        gt_position=[float(frame), 0.0, 0.0],
+        prior_position=None,
+        first_correct_rank=rank,
+        answer=answer,
+        latency_ms=latency,
+    )
 
 
 RECORDS = [
@@ -112,21 +125,60 @@ def test_records_keep_the_reports_keys_and_order():
     """QueryRecord.to_dict: the per-query JSON object reports have always had (retrieval-only, full, demo)."""
     top1 = TopCandidate(7, [1.0, 2.0, 3.0], 0.5)
     retrieval_only = QueryRecord(3, [1.0, 2.0, 3.5], None, 1, top1=top1)
-    assert list(retrieval_only.to_dict()) == ["frame", "gt_position", "prior_position", "first_correct_rank",
-                                              "top1_panorama", "top1_position", "top1_distance_m"]
-    answer_keys = ["status", "mode", "reason", "inliers", "n_correspondences", "inlier_ratio", "confidence",
-                   "reprojection_error_px", "candidates", "timings_ms", "t_err_m", "r_err_deg", "est_position"]
+    assert list(retrieval_only.to_dict()) == [
+        "frame",
+        "gt_position",
+        "prior_position",
+        "first_correct_rank",
+        "top1_panorama",
+        "top1_position",
+        "top1_distance_m",
+    ]
+    answer_keys = [
+        "status",
+        "mode",
+        "reason",
+        "inliers",
+        "n_correspondences",
+        "inlier_ratio",
+        "confidence",
+        "reprojection_error_px",
+        "candidates",
+        "timings_ms",
+        "t_err_m",
+        "r_err_deg",
+        "est_position",
+    ]
     full = QueryRecord(3, [1.0, 2.0, 3.5], [0.0, 0.0, 0.0], 1, ScoredAnswer("localized"), 120.0, [3, 1], top1)
-    assert list(full.to_dict()) == ["frame", "gt_position", "prior_position", "latency_ms", "frames", *answer_keys,
-                                    "first_correct_rank", "top1_panorama", "top1_position", "top1_distance_m"]
+    assert list(full.to_dict()) == [
+        "frame",
+        "gt_position",
+        "prior_position",
+        "latency_ms",
+        "frames",
+        *answer_keys,
+        "first_correct_rank",
+        "top1_panorama",
+        "top1_position",
+        "top1_distance_m",
+    ]
     demo = QueryRecord(0, [0.0, 0.0, 0.0], None, None, ScoredAnswer("not_localized"), 90.0, prior_draws=2)
-    assert list(demo.to_dict()) == ["frame", "gt_position", "prior_position", "prior_draws", "latency_ms",
-                                    *answer_keys, "first_correct_rank"]
+    assert list(demo.to_dict()) == [
+        "frame",
+        "gt_position",
+        "prior_position",
+        "prior_draws",
+        "latency_ms",
+        *answer_keys,
+        "first_correct_rank",
+    ]
     assert full.localized and not demo.localized and not retrieval_only.localized
 
 
 def test_a_preset_is_resolved_with_the_overrides_on_top():
-    config = method_config(EvaluationOptions(preset="full-matching", overrides=("localization.min_inliers=30",)))
+    config = method_config(
+        EvaluationOptions(preset="full-matching", overrides=("localization.min_inliers=30",))
+    )
     assert config.localization.early_exit_inliers is None and config.localization.min_inliers == 30
     assert method_config(EvaluationOptions()).localization.early_exit_inliers == 150
     fast = method_config(EvaluationOptions(preset="adapted-fast", overrides=("projection.hec=false",)))
@@ -141,8 +193,16 @@ def test_only_map_settings_change_the_map_database():
 
     camera = PinholeCamera(1226, 370, 707.0912, 707.0912, 601.8873, 183.1104)
     base = map_database_config(method_config(EvaluationOptions()), camera)
-    ablation = method_config(EvaluationOptions(preset="full-matching", overrides=(
-        "retrieval.descriptor=mean", "retrieval.clustering=false", "localization.two_stage=false")))
+    ablation = method_config(
+        EvaluationOptions(
+            preset="full-matching",
+            overrides=(
+                "retrieval.descriptor=mean",
+                "retrieval.clustering=false",
+                "localization.two_stage=false",
+            ),
+        )
+    )
     assert map_database_config(ablation, camera) == base
     assert retrieval_config(ablation, base).descriptor == "mean"
     assert retrieval_config(ablation, base).window_hfov_deg == base.retrieval.window_hfov_deg != 80.0
@@ -162,10 +222,14 @@ def test_an_unknown_preset_is_refused_before_any_work(tmp_path):
         evaluate_kitti(tmp_path / "absent", EvaluationOptions(preset="nope"))
     cache = tmp_path / "cache"
     for args in (["--preset", "nope"], ["--set", "projection.hec=maybe"], ["--backend", "sift"]):
-        result = CliRunner().invoke(cli, ["evaluate", str(tmp_path / "absent"), "--cache-dir", str(cache), *args])
+        result = CliRunner().invoke(
+            cli, ["evaluate", str(tmp_path / "absent"), "--cache-dir", str(cache), *args]
+        )
         assert result.exit_code == 2, (args, result.output)
-    assert "preset: unknown preset 'nope'" in CliRunner().invoke(
-        cli, ["evaluate", str(tmp_path / "absent"), "--preset", "nope"]).output
+    assert (
+        "preset: unknown preset 'nope'"
+        in CliRunner().invoke(cli, ["evaluate", str(tmp_path / "absent"), "--preset", "nope"]).output
+    )
     assert not cache.exists()
 
 
@@ -177,7 +241,10 @@ def kitti_cache(tmp_path_factory):
 @pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")
 def test_kitti_retrieval_only_smoke(kitti_cache):
     options = EvaluationOptions(
-        map_frames="0:5:2", query_frames="1:4:2", retrieval_only=True, cache_dir=kitti_cache,
+        map_frames="0:5:2",
+        query_frames="1:4:2",
+        retrieval_only=True,
+        cache_dir=kitti_cache,
         overrides=("map.backend=sift",),
     )
     report = evaluate_kitti(KITTI, options, log=lambda line: None)
@@ -208,15 +275,27 @@ def test_a_runs_preset_and_overrides_reach_the_fine_stage_and_the_report(kitti_c
             return RelocalizationResult(Status.not_localized, Reason.too_few_inliers)
 
     overrides = ("map.backend=sift", "retrieval.top_k_prime=3", "localization.min_inliers=30")
-    options = EvaluationOptions(map_frames="0:5:2", query_frames="1:4:2", preset="full-matching",
-                                overrides=overrides, cache_dir=kitti_cache, prior_radius_m=10.0)
+    options = EvaluationOptions(
+        map_frames="0:5:2",
+        query_frames="1:4:2",
+        preset="full-matching",
+        overrides=overrides,
+        cache_dir=kitti_cache,
+        prior_radius_m=10.0,
+    )
     report = evaluate_kitti(KITTI, options, log=lambda line: None, make_relocalizer=Unlocalized)
     assert seen["backend"] == "sift" and report["settings"]["backend"] == "sift"
     assert seen["localization"].early_exit_inliers is None and seen["localization"].min_inliers == 30
-    assert seen["retrieval"].top_k_prime == 3 and seen["retrieval"].window_hfov_deg != 80.0  # sized for the camera
+    assert (
+        seen["retrieval"].top_k_prime == 3 and seen["retrieval"].window_hfov_deg != 80.0
+    )  # sized for the camera
     settings = report["settings"]
-    assert settings["options"]["preset"] == "full-matching" and list(settings["options"]["overrides"]) == [*overrides]
-    assert settings["localization"]["early_exit_inliers"] is None and settings["retrieval"]["top_k_prime"] == 3
+    assert settings["options"]["preset"] == "full-matching" and list(settings["options"]["overrides"]) == [
+        *overrides
+    ]
+    assert (
+        settings["localization"]["early_exit_inliers"] is None and settings["retrieval"]["top_k_prime"] == 3
+    )
     assert report["n_localized"] == 0 and [q["status"] for q in report["queries"]] == ["not_localized"] * 2
     assert "preset full-matching" in format_table(report)
 
@@ -259,7 +338,9 @@ def test_tracking_guess_is_the_last_answer_moved_by_the_odometry():
     assert np.linalg.norm(prior.pose[:3, 3] - expected[:3, 3]) == pytest.approx(0.1, abs=1e-6)
     assert np.allclose(prior.position, prior.pose[:3, 3]) and prior.heading_deg is None
     assert (prior.radius_m, prior.heading_tolerance_deg) == (TRACK_RADIUS_M, TRACK_HEADING_TOLERANCE_DEG)
-    still = tracking_guess((answer, answer_truth), truth, EvaluationOptions(track=True, track_odometry=False), rng)
+    still = tracking_guess(
+        (answer, answer_truth), truth, EvaluationOptions(track=True, track_odometry=False), rng
+    )
     assert np.allclose(still.pose, answer)
 
 
@@ -267,15 +348,26 @@ def test_track_summary_counts_tracked_and_lost_queries():
     from app.evaluation import track_summary
 
     modes = ["global", "tracking", "tracking", "global", "tracking"]
-    records = [record(r.frame, r.first_correct_rank, r.answer.t_err_m, r.answer.r_err_deg, r.answer.status,
-                      r.latency_ms, mode) for r, mode in zip(RECORDS, modes, strict=True)]
+    records = [
+        record(
+            r.frame,
+            r.first_correct_rank,
+            r.answer.t_err_m,
+            r.answer.r_err_deg,
+            r.answer.status,
+            r.latency_ms,
+            mode,
+        )
+        for r, mode in zip(RECORDS, modes, strict=True)
+    ]
     summary = track_summary(records)
     tracked = [r for r in records if r.answer.mode == "tracking"]
     localized = sum(r.answer.status == "localized" for r in tracked)
     assert (summary["n_tracked"], summary["n_lost"]) == (localized, len(tracked) - localized)
     assert summary["latency_ms"]["p50"] == float(np.median([r.latency_ms for r in tracked]))
-    inside = sum(1 for r in tracked if r.answer.t_err_m is not None and r.answer.t_err_m < 1
-                 and r.answer.r_err_deg < 3)
+    inside = sum(
+        1 for r in tracked if r.answer.t_err_m is not None and r.answer.t_err_m < 1 and r.answer.r_err_deg < 3
+    )
     assert summary["rr"]["1m_3deg"] == inside / len(tracked)
     assert track_summary(RECORDS)["n_tracked"] == 0 and track_summary(RECORDS)["latency_ms"]["p50"] is None
 

@@ -137,7 +137,9 @@ def test_layers_import_only_downward():
     for module, imports in graph().items():
         for target, line in imports:
             if layer(target) > layer(module) and (module, target) not in EXCEPTIONS:
-                upward.append(f"{module} (layer {layer(module)}, line {line}) imports {target} (layer {layer(target)})")
+                upward.append(
+                    f"{module} (layer {layer(module)}, line {line}) imports {target} (layer {layer(target)})"
+                )
     assert not upward, "imports of a higher layer:\n" + "\n".join(upward)
 
 
@@ -165,7 +167,9 @@ def test_the_check_sees_an_upward_and_a_local_import(tmp_path):
     """The parser counts imports inside functions and relative ones, and the layer table ranks them."""
     source = tmp_path / "app" / "retrieval" / "probe.py"
     source.parent.mkdir(parents=True)
-    source.write_text("from app.io.types import PinholeCamera\n\n\ndef f():\n    from ..localization import pipeline\n")
+    source.write_text(
+        "from app.io.types import PinholeCamera\n\n\ndef f():\n    from ..localization import pipeline\n"
+    )
     imports = app_imports(source, tmp_path / "app")
     assert imports == [("app.io.types", 1), ("app.localization.pipeline", 5)]
     assert layer("app.io.types") < layer("app.retrieval.probe") < layer("app.localization")

@@ -73,7 +73,9 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
             settings.max_adaptation_bytes,
         ),
     )
-    app.add_middleware(UploadSlots, max_uploads=settings.max_concurrent_uploads, retry_after_s=settings.retry_after_s)
+    app.add_middleware(
+        UploadSlots, max_uploads=settings.max_concurrent_uploads, retry_after_s=settings.retry_after_s
+    )
     app.add_middleware(AuthMiddleware, keys=service.keys)
     app.add_middleware(MetricsMiddleware, metrics=service.metrics)
     return app

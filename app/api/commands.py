@@ -99,7 +99,11 @@ def serve(
 
     protocol = DeadlineH11Protocol.with_timeouts(settings.header_timeout_s, settings.body_idle_timeout_s)
     uvicorn.run(
-        create_app(settings, preload_maps=preload), host=host, port=port, log_level=log_level, workers=1,
+        create_app(settings, preload_maps=preload),
+        host=host,
+        port=port,
+        log_level=log_level,
+        workers=1,
         http=protocol,
     )
 

@@ -113,16 +113,32 @@ class UploadSlots:
 
     async def __call__(self, scope, receive, send) -> None:
         path = scope.get("path", "")
-        if scope["type"] != "http" or scope.get("method") != "POST" or not (
-                _MAPS.match(path) or ADAPTATION_PATH.match(path)):
+        if (
+            scope["type"] != "http"
+            or scope.get("method") != "POST"
+            or not (_MAPS.match(path) or ADAPTATION_PATH.match(path))
+        ):
             await self.app(scope, receive, send)
             return
         if self.active >= self.max_uploads:
-            body = json.dumps({"code": "overloaded", "message": f"{self.active} uploads in progress (limit "
-                               f"{self.max_uploads}); retry later"}).encode()
-            await send({"type": "http.response.start", "status": 503, "headers": [
-                (b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                (b"retry-after", str(self.retry_after_s).encode()), (b"connection", b"close")]})
+            body = json.dumps(
+                {
+                    "code": "overloaded",
+                    "message": f"{self.active} uploads in progress (limit {self.max_uploads}); retry later",
+                }
+            ).encode()
+            await send(
+                {
+                    "type": "http.response.start",
+                    "status": 503,
+                    "headers": [
+                        (b"content-type", b"application/json"),
+                        (b"content-length", str(len(body)).encode()),
+                        (b"retry-after", str(self.retry_after_s).encode()),
+                        (b"connection", b"close"),
+                    ],
+                }
+            )
             await send({"type": "http.response.body", "body": body})
             return
         self.active += 1

@@ -35,7 +35,9 @@ class _DatabaseCollector:
     """Ingest jobs by state, maps by status (counted in the database) and readiness, when Prometheus scrapes."""
 
     def __init__(
-        self, job_counts: Callable[[], dict[str, int]], map_counts: Callable[[], dict[str, int]],
+        self,
+        job_counts: Callable[[], dict[str, int]],
+        map_counts: Callable[[], dict[str, int]],
         readiness: Callable[[], dict[str, str]] | None = None,
     ) -> None:
         self._job_counts, self._map_counts, self._readiness = job_counts, map_counts, readiness
@@ -53,8 +55,9 @@ class _DatabaseCollector:
         yield jobs
         yield maps
         if self._readiness is not None:
-            ready = GaugeMetricFamily("lidar_reloc_ready", "1 when /readyz would answer ready, else 0.",
-                                      labels=["check"])
+            ready = GaugeMetricFamily(
+                "lidar_reloc_ready", "1 when /readyz would answer ready, else 0.", labels=["check"]
+            )
             checks = self._readiness()
             for check, value in checks.items():
                 ready.add_metric([check], 1.0 if value == "ok" else 0.0)
@@ -81,7 +84,10 @@ class ServiceMetrics:
             registry=r,
         )
         self.relocalizations = Counter(
-            "lidar_reloc_relocalizations", "Relocalization outcomes.", ["mode", "status", "reason"], registry=r
+            "lidar_reloc_relocalizations",
+            "Relocalization outcomes.",
+            ["mode", "status", "reason"],
+            registry=r,
         )
         self.relocalization_latency = Histogram(
             "lidar_reloc_relocalization_seconds",
@@ -115,8 +121,9 @@ class ServiceMetrics:
         self.maps_loaded.set_function(loaded_count)
         self.registry.register(_DatabaseCollector(job_counts, map_counts, readiness))
 
-    def observe_relocalization(self, status: str, reason: str | None, timings_ms: dict[str, float],
-                               mode: str = "global") -> None:
+    def observe_relocalization(
+        self, status: str, reason: str | None, timings_ms: dict[str, float], mode: str = "global"
+    ) -> None:
         self.relocalizations.labels(mode=mode, status=status, reason=reason or "").inc()
         if "total" in timings_ms:
             self.relocalization_latency.labels(mode=mode).observe(timings_ms["total"] / 1000.0)

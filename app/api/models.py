@@ -86,7 +86,9 @@ class PriorIn(_Strict):
     from +x). With pose (a guess of T_map_camera, e.g. the last answer): tracking, no global retrieval."""
 
     position: list[FiniteFloat] | None = Field(
-        None, min_length=3, max_length=3,
+        None,
+        min_length=3,
+        max_length=3,
         description="Centre [x, y, z] of the prior region in the map frame (m). Required without pose; with "
         "pose it defaults to the pose's translation.",
     )
@@ -123,7 +125,9 @@ class PriorIn(_Strict):
                 raise ValueError(f"pose {problem}")
             translation = np.asarray(self.pose, np.float64)[:3, 3]
             if self.position is not None and np.linalg.norm(np.asarray(self.position) - translation) > 1e-3:
-                raise ValueError("position and pose disagree: give one, or the pose's translation as position")
+                raise ValueError(
+                    "position and pose disagree: give one, or the pose's translation as position"
+                )
         elif self.position is None:
             raise ValueError("position is required without pose")
         return self
@@ -156,8 +160,11 @@ def json_part_description(model: type[BaseModel], example: str) -> str:
 class RelocalizeOptions(_Strict):
     top_k: int | None = Field(None, ge=1, le=1000, description="Panoramas kept by retrieval (default 50).")
     top_k_prime: int | None = Field(None, ge=1, le=100, description="Candidates matched finely (default 5).")
-    return_matches: bool = Field(False, description="Also return the 2D-2D matches that were lifted to 3D, per "
-                                 "matched panorama window, with the PnP inliers marked (for drawing them).")
+    return_matches: bool = Field(
+        False,
+        description="Also return the 2D-2D matches that were lifted to 3D, per "
+        "matched panorama window, with the PnP inliers marked (for drawing them).",
+    )
 
 
 class ViewMatchesOut(BaseModel):
@@ -177,7 +184,9 @@ class ViewMatchesOut(BaseModel):
         window = trace.view.window
         map_xy = np.asarray(trace.matches.map_xy[kept], np.float64)
         if window is not None:
-            map_xy = np.column_stack([np.mod(map_xy[:, 0] + window[0], panorama_width), map_xy[:, 1] + window[1]])
+            map_xy = np.column_stack(
+                [np.mod(map_xy[:, 0] + window[0], panorama_width), map_xy[:, 1] + window[1]]
+            )
         return cls(
             panorama_id=None if trace.candidate is None else int(trace.candidate.panorama_id),
             window=None if window is None else list(window),
@@ -366,7 +375,8 @@ class Thresholds(BaseModel):
     min_inliers: int = Field(
         description="With inlier_thresholds: the pose needs at least this many PnP inliers (too_few_inliers), "
         "and the query at least this many 2D-3D correspondences (too_few_matches). Changed by "
-        + _PATCH % "min_inliers" + "."
+        + _PATCH % "min_inliers"
+        + "."
     )
     min_inlier_ratio: float = Field(
         description="With inlier_thresholds: the pose needs at least this share of its correspondences as "
@@ -400,8 +410,9 @@ class RelocalizeResponse(BaseModel):
     map_id: str
     status: Literal["localized", "not_localized"]
     mode: Literal["global", "tracking"] = Field(
-        "global", description="global: retrieval over the map (within the prior's region); tracking: the prior "
-        "carried a pose guess, matched against the map views nearest it (no retrieval)."
+        "global",
+        description="global: retrieval over the map (within the prior's region); tracking: the prior "
+        "carried a pose guess, matched against the map views nearest it (no retrieval).",
     )
     reason: str | None = Field(
         None,
@@ -422,8 +433,9 @@ class RelocalizeResponse(BaseModel):
     n_correspondences: int
     inlier_ratio: float
     confidence: float | None = Field(
-        None, description="Probability that the pose is within 3 m / 5 deg, from the map model's calibrated "
-                          "acceptance gate (gate.json of its model folder); null when the model has none."
+        None,
+        description="Probability that the pose is within 3 m / 5 deg, from the map model's calibrated "
+        "acceptance gate (gate.json of its model folder); null when the model has none.",
     )
     reprojection_error_px: float | None
     thresholds: Thresholds = Field(
@@ -447,11 +459,9 @@ class RelocalizeResponse(BaseModel):
         """thresholds: those of the relocalizer that gave the result (default: LocalizationConfig's defaults
         without a calibrated gate)."""
         if thresholds is None:
-
             thresholds = Thresholds.of(LocalizationConfig())
         pose = None
         if result.T_map_camera is not None:
-
             T = np.asarray(result.T_map_camera, dtype=np.float64)
             pose = Pose(
                 frame_id=map_id,
@@ -495,8 +505,10 @@ class RelocalizeResponse(BaseModel):
 class PanoramaOut(BaseModel):
     index: int
     position: list[float] = Field(description="Projection centre in the map frame (m).")
-    top_view: list[float] = Field(description="[u, v]: position on the map's horizontal plane (m, the basis of "
-                                              "PanoramaList.top_view_basis).")
+    top_view: list[float] = Field(
+        description="[u, v]: position on the map's horizontal plane (m, the basis of "
+        "PanoramaList.top_view_basis)."
+    )
 
 
 class PanoramaList(BaseModel):

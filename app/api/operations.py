@@ -65,7 +65,9 @@ def map_or_404(service: Service, map_id: str) -> MapRow:
 def ready_map(service: Service, map_id: str) -> MapRow:
     """The map, if it is ready (404 unknown, 503 damaged on disk, 409 ingesting or failed)."""
     row = map_or_404(service, map_id)
-    if row.status == MapStatus.damaged.value:  # a file changed on disk since it was ready (Service.recheck_maps)
+    if (
+        row.status == MapStatus.damaged.value
+    ):  # a file changed on disk since it was ready (Service.recheck_maps)
         raise ApiError(503, "map_unavailable", row.message or f"map {map_id}: damaged on disk")
     if row.status != MapStatus.ready.value:
         detail = f" ({row.message})" if row.message else ""
@@ -117,7 +119,9 @@ async def create_map(
     except BaseException:
         remove_tree(upload_dir.parent)
         raise
-    service.worker.submit(IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend))
+    service.worker.submit(
+        IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend)
+    )
     return map_id, job.id
 
 
@@ -208,13 +212,16 @@ async def adapt_map(
     settings, map_id = service.settings, row.id
     if len(images) > settings.max_adaptation_images:
         raise ApiError(
-            413, "payload_too_large", f"images: {len(images)} exceeds the limit of {settings.max_adaptation_images}"
+            413,
+            "payload_too_large",
+            f"images: {len(images)} exceeds the limit of {settings.max_adaptation_images}",
         )
     staging = service.worker.map_dir(map_id) / ADAPTATION_DIR / f".upload-{new_id()}"
     try:
         (staging / "images").mkdir(parents=True)
-        image_paths = [await _save_adaptation_image(service, camera, k, part, staging) for k, part in
-                       enumerate(images)]
+        image_paths = [
+            await _save_adaptation_image(service, camera, k, part, staging) for k, part in enumerate(images)
+        ]
         poses_path = staging / "poses.txt"
         await run_in_threadpool(copy_limited, poses, poses_path, settings.max_trajectory_bytes, "poses")
         pose_array = await run_in_threadpool(_read_camera_poses, service, row, poses_path, len(image_paths))
@@ -263,7 +270,9 @@ def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int)
         raise TrajectoryError(str(exc).replace(str(path), "poses")) from None
     if len(poses) != n_images:
         raise ApiError(
-            422, "invalid_trajectory", f"poses: {len(poses)} poses for {n_images} images (one per image, in order)"
+            422,
+            "invalid_trajectory",
+            f"poses: {len(poses)} poses for {n_images} images (one per image, in order)",
         )
     panoramas = service.repository.panoramas(row.id)
     centres = np.array([[p.x, p.y, p.z] for p in panoramas], np.float64)

@@ -132,8 +132,11 @@ class MapRegistry:
         """The loaded maps one of whose files changed (size, time or inode) since they were loaded."""
         with self._lock:
             entries = list(self._entries.values())
-        return [e.map_id for e in entries
-                if self.file_stats(e.map_id, self._data_dir / "maps" / e.map_id) != e.file_stats]
+        return [
+            e.map_id
+            for e in entries
+            if self.file_stats(e.map_id, self._data_dir / "maps" / e.map_id) != e.file_stats
+        ]
 
     def verify_now(self, map_id: str) -> None:
         """Every file of the map present with its recorded size and checksum (MapDatabaseError naming the map

@@ -50,6 +50,7 @@ MAP_PARAMS_DESCRIPTION = (
     '"max_keypoints_per_face", "projection": {...}, "retrieval": {...}, "localization": {...}}; stored with the map'
 )
 
+
 @router.post(
     "/maps",
     status_code=202,
@@ -129,13 +130,17 @@ async def adapt_map(
     response: Response,
     map_id: str,
     images: Annotated[list[UploadFile], File(description="The mapping run's camera images, PNG or JPEG.")],
-    poses: Annotated[UploadFile, File(description="One T_map_camera per image, in upload order (TUM or KITTI).")],
+    poses: Annotated[
+        UploadFile, File(description="One T_map_camera per image, in upload order (TUM or KITTI).")
+    ],
     camera: Annotated[
         str, Form(description='JSON intrinsics of every image: {"width", "height", "fx", "fy", "cx", "cy"}')
     ],
     params: Annotated[
         str | None,
-        Form(description='JSON: {"iterations", "learning_rate", "keep_weight", "max_shift", "scales", "seed"}'),
+        Form(
+            description='JSON: {"iterations", "learning_rate", "keep_weight", "max_shift", "scales", "seed"}'
+        ),
     ] = None,
 ) -> AdaptationCreated:
     row = await run_in_threadpool(operations.adaptable_map, service, map_id)
@@ -155,9 +160,13 @@ async def adapt_map(
 def list_panoramas(service: ServiceDep, map_id: str) -> PanoramaList:
     layout = operations.panorama_layout(service, map_id)
     return PanoramaList(
-        map_id=map_id, up=layout.up.tolist(), top_view_basis=layout.basis.tolist(),
-        panoramas=[PanoramaOut(index=index, position=p.tolist(), top_view=top.tolist())
-                   for index, p, top in zip(layout.indices, layout.positions, layout.top_views, strict=True)],
+        map_id=map_id,
+        up=layout.up.tolist(),
+        top_view_basis=layout.basis.tolist(),
+        panoramas=[
+            PanoramaOut(index=index, position=p.tolist(), top_view=top.tolist())
+            for index, p, top in zip(layout.indices, layout.positions, layout.top_views, strict=True)
+        ],
     )
 
 
@@ -201,7 +210,9 @@ async def relocalize(
     options: Annotated[str | None, Form(description='JSON: {"top_k", "top_k_prime"}')] = None,
 ) -> RelocalizeResponse:
     received = time.perf_counter()
-    row = await run_in_threadpool(operations.ready_map, service, map_id)  # a database query: off the event loop
+    row = await run_in_threadpool(
+        operations.ready_map, service, map_id
+    )  # a database query: off the event loop
     query = operations.Query(  # in this order: the image is read only after its JSON parts passed
         camera=parse_camera(camera),
         prior=parse_json_part("prior", prior, PriorIn),
@@ -212,7 +223,9 @@ async def relocalize(
     answer = await operations.relocalize(service, map_id, query, received)
     response = RelocalizeResponse.from_result(map_id, answer.result, answer.timings, answer.thresholds)
     response.matches = answer.matches
-    service.metrics.observe_relocalization(response.status, response.reason, response.timings_ms, response.mode)
+    service.metrics.observe_relocalization(
+        response.status, response.reason, response.timings_ms, response.mode
+    )
     return response
 
 

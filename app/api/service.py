@@ -71,10 +71,13 @@ class Service:
         self.executor = ThreadPoolExecutor(  # its threads start with the first relocalization
             settings.max_concurrent_relocalizations, thread_name_prefix="reloc"
         )
-        self.metrics.watch(self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts,
-                           self.readiness)
+        self.metrics.watch(
+            self.gate, lambda: len(self.registry), self.repository.job_counts, self.map_counts, self.readiness
+        )
         self._maintenance_stop = threading.Event()
-        self._maintenance_thread = threading.Thread(target=self._maintenance_loop, name="maintenance", daemon=True)
+        self._maintenance_thread = threading.Thread(
+            target=self._maintenance_loop, name="maintenance", daemon=True
+        )
 
     @property
     def adapt_features(self) -> AdaptFeatures | None:
@@ -105,7 +108,9 @@ class Service:
 
     def new_map_backend(self, name: str) -> FeatureBackend:
         """The backend new maps of ``name`` are built with (xfeat: the configured feature model)."""
-        return get_backend(name, threads=self.settings.threads, model_dir=self.settings.new_map_model_dir(name))
+        return get_backend(
+            name, threads=self.settings.threads, model_dir=self.settings.new_map_model_dir(name)
+        )
 
     def _load_default_backend(self) -> None:
         try:
@@ -146,8 +151,12 @@ class Service:
             remove_tree(self.worker.map_dir(map_id))
             purged.append(map_id)
         if purged:
-            log.info("purged %d failed map(s) older than %g s: %s", len(purged),
-                     self.settings.failed_map_retention_s, ", ".join(purged))
+            log.info(
+                "purged %d failed map(s) older than %g s: %s",
+                len(purged),
+                self.settings.failed_map_retention_s,
+                ", ".join(purged),
+            )
         return purged
 
     def recheck_maps(self) -> dict[str, str]:
@@ -178,8 +187,10 @@ class Service:
     def _maintenance_loop(self) -> None:
         """Purge failed maps (every quarter of their retention, 1 s to 10 min) and recheck the maps' files
         (every map_recheck_interval_s) until stop()."""
-        tasks = [(self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
-                 (self.recheck_maps, self.settings.map_recheck_interval_s)]
+        tasks = [
+            (self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
+            (self.recheck_maps, self.settings.map_recheck_interval_s),
+        ]
         due = [0.0] * len(tasks)
         while True:
             now = time.monotonic()

@@ -25,8 +25,11 @@ class DeadlineH11Protocol(H11Protocol):
     @classmethod
     def with_timeouts(cls, header_timeout_s: float, body_idle_timeout_s: float) -> type[DeadlineH11Protocol]:
         """A subclass with these deadlines (uvicorn instantiates the protocol class per connection)."""
-        return type("DeadlineH11Protocol", (cls,), {"header_timeout_s": float(header_timeout_s),
-                                                     "body_idle_timeout_s": float(body_idle_timeout_s)})
+        return type(
+            "DeadlineH11Protocol",
+            (cls,),
+            {"header_timeout_s": float(header_timeout_s), "body_idle_timeout_s": float(body_idle_timeout_s)},
+        )
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -75,5 +78,7 @@ class DeadlineH11Protocol(H11Protocol):
             return
         if not self.transport.is_closing():
             client = f"{self.client[0]}:{self.client[1]}" if self.client else "?"
-            self.logger.warning("closing a connection from %s: its request %s did not arrive in time", client, phase)
+            self.logger.warning(
+                "closing a connection from %s: its request %s did not arrive in time", client, phase
+            )
             self.transport.close()

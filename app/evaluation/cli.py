@@ -24,40 +24,81 @@ def _flag(name: str, help_text: str) -> typer.models.OptionInfo:
 
 def evaluate_command(
     directory: Annotated[Path, typer.Argument(help="KITTI-odometry-layout sequence directory.")],
-    map_frames: Annotated[str, typer.Option(help="Frames whose scans build the map (start:stop:step).")] = "0:51:2",
+    map_frames: Annotated[
+        str, typer.Option(help="Frames whose scans build the map (start:stop:step).")
+    ] = "0:51:2",
     query_frames: Annotated[str, typer.Option(help="Frames whose images are the queries.")] = "1:51:2",
     camera: Annotated[int, typer.Option(help="Camera index k of image_k/ and P_k.")] = 2,
-    deskew: Annotated[bool, _flag("--deskew", "Motion-compensate the map's scans (KITTI raw drives; never for "
-                                              "odometry releases, which are compensated).")] = False,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the report here (and the plot as .png).")]
-    = None,
-    preset: Annotated[str, typer.Option(help=f"The method's settings: {', '.join(preset_names())} "
-                                             "(app.config.PRESETS); --set goes on top.")] = "default",
-    set_: Annotated[list[str] | None, typer.Option(
-        "--set", help="Override a setting: SECTION.FIELD=VALUE, any field of map, mapbuild, projection, "
-                      "retrieval, localization (repeatable; e.g. map.backend=sift, projection.hec=false, "
-                      "localization.two_stage=false).")] = None,
-    prior_radius: Annotated[float | None, typer.Option("--prior-radius", help="Prior: truth + offset within R m.")]
-    = None,
+    deskew: Annotated[
+        bool,
+        _flag(
+            "--deskew",
+            "Motion-compensate the map's scans (KITTI raw drives; never for "
+            "odometry releases, which are compensated).",
+        ),
+    ] = False,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="Write the report here (and the plot as .png).")
+    ] = None,
+    preset: Annotated[
+        str,
+        typer.Option(
+            help=f"The method's settings: {', '.join(preset_names())} "
+            "(app.config.PRESETS); --set goes on top."
+        ),
+    ] = "default",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="Override a setting: SECTION.FIELD=VALUE, any field of map, mapbuild, projection, "
+            "retrieval, localization (repeatable; e.g. map.backend=sift, projection.hec=false, "
+            "localization.two_stage=false).",
+        ),
+    ] = None,
+    prior_radius: Annotated[
+        float | None, typer.Option("--prior-radius", help="Prior: truth + offset within R m.")
+    ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the prior offsets.")] = 0,
     retrieval_only: Annotated[bool, _flag("--retrieval-only", "Recall@K only, no fine stage.")] = False,
-    cache_dir: Annotated[Path | None, typer.Option(help="Cache of map clouds and databases (default ~/.cache/...).")]
-    = None,
-    model_dir: Annotated[str, typer.Option(
-        help="XFeat's model: general (trained on generated towns, the default of new maps), bundled (the "
-             "package's XFeat), or a model folder (e.g. from train-features).")] = "general",
-    frames_per_query: Annotated[int, typer.Option(
-        help="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses from the "
-             "ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m).")] = 1,
-    track: Annotated[bool, _flag("--track", "Tracking: after a localized answer, the next query's prior is that "
-                                            "pose moved by the wheel odometry (3 m / 15 deg; no global "
-                                            "retrieval); else the usual prior.")] = False,
-    track_without_odometry: Annotated[bool, _flag("--track-without-odometry",
-                                                  "--track with the last answer's pose itself as the guess.")]
-    = False,
-    track_from_truth: Annotated[bool, _flag("--track-from-truth", "--track starting from the first query's true "
-                                                                  "pose (a track initialised from a right pose) "
-                                                                  "instead of a global query.")] = False,
+    cache_dir: Annotated[
+        Path | None, typer.Option(help="Cache of map clouds and databases (default ~/.cache/...).")
+    ] = None,
+    model_dir: Annotated[
+        str,
+        typer.Option(
+            help="XFeat's model: general (trained on generated towns, the default of new maps), bundled (the "
+            "package's XFeat), or a model folder (e.g. from train-features)."
+        ),
+    ] = "general",
+    frames_per_query: Annotated[
+        int,
+        typer.Option(
+            help="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses from the "
+            "ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
+        ),
+    ] = 1,
+    track: Annotated[
+        bool,
+        _flag(
+            "--track",
+            "Tracking: after a localized answer, the next query's prior is that "
+            "pose moved by the wheel odometry (3 m / 15 deg; no global "
+            "retrieval); else the usual prior.",
+        ),
+    ] = False,
+    track_without_odometry: Annotated[
+        bool, _flag("--track-without-odometry", "--track with the last answer's pose itself as the guess.")
+    ] = False,
+    track_from_truth: Annotated[
+        bool,
+        _flag(
+            "--track-from-truth",
+            "--track starting from the first query's true "
+            "pose (a track initialised from a right pose) "
+            "instead of a global query.",
+        ),
+    ] = False,
     no_cache: Annotated[bool, _flag("--no-cache", "Build into a temporary directory.")] = False,
 ) -> None:
     """Relocalize a KITTI sequence's images in a map of its scans and report Recall@K, RR, errors."""

@@ -13,7 +13,9 @@ import numpy as np
 from app.evaluation.records import QueryRecord
 
 RECALL_KS = (1, 5, 10, 30, 50)
-RECALL_RADIUS_M = 5.0  # a retrieved candidate is correct when its projection position is this close to the truth
+RECALL_RADIUS_M = (
+    5.0  # a retrieved candidate is correct when its projection position is this close to the truth
+)
 RR_THRESHOLDS = {"0.5m_1deg": (0.5, 1.0), "1m_3deg": (1.0, 3.0), "3m_5deg": (3.0, 5.0)}
 ERROR_GATE = (3.0, 5.0)  # position-error statistics over the queries inside 3 m / 5 deg
 

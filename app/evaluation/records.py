@@ -46,8 +46,11 @@ def score_result(result, truth: np.ndarray) -> ScoredAnswer:
     errors = {}
     if result.localized and result.T_map_camera is not None:
         t_err, r_err = pose_error(result.T_map_camera, truth)
-        errors = {"t_err_m": rounded(t_err), "r_err_deg": rounded(r_err),
-                  "est_position": rounded(result.T_map_camera[:3, 3])}
+        errors = {
+            "t_err_m": rounded(t_err),
+            "r_err_deg": rounded(r_err),
+            "est_position": rounded(result.T_map_camera[:3, 3]),
+        }
     return ScoredAnswer(
         status=result.status.value,
         mode=result.mode,
@@ -76,7 +79,9 @@ class TopCandidate:
         if not ranked:
             return cls()
         position = np.asarray(ranked[0].position)
-        return cls(ranked[0].panorama_id, rounded(position), rounded(np.linalg.norm(position - truth_position)))
+        return cls(
+            ranked[0].panorama_id, rounded(position), rounded(np.linalg.norm(position - truth_position))
+        )
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,11 @@ class QueryRecord:
 
     def to_dict(self) -> dict:
         """The report JSON's per-query object (keys in the order reports have always had)."""
-        record: dict = {"frame": self.frame, "gt_position": self.gt_position, "prior_position": self.prior_position}
+        record: dict = {
+            "frame": self.frame,
+            "gt_position": self.gt_position,
+            "prior_position": self.prior_position,
+        }
         if self.prior_draws is not None:
             record["prior_draws"] = self.prior_draws
         if self.latency_ms is not None:
@@ -121,6 +130,9 @@ class QueryRecord:
             record.update(asdict(self.answer))
         record["first_correct_rank"] = self.first_correct_rank
         if self.top1 is not None:
-            record.update(top1_panorama=self.top1.panorama, top1_position=self.top1.position,
-                          top1_distance_m=self.top1.distance_m)
+            record.update(
+                top1_panorama=self.top1.panorama,
+                top1_position=self.top1.position,
+                top1_distance_m=self.top1.distance_m,
+            )
         return record

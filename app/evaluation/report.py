@@ -36,8 +36,11 @@ def _method_line(options: dict) -> str:
         f"descriptor {r.descriptor}{' + rerank' if r.rerank else ''}{' + pca ' + str(r.pca_dim) if r.pca_dim else ''}"
         f", hec {projection.hec}, equalization {projection.equalization}, heading vote {r.heading_vote}, clustering "
         f"{r.clustering}, two-stage {loc.two_stage}, covisibility filter {loc.covisibility_filter}"
-        + "".join(f", {name} {getattr(loc, name)}" for name in TABLE_KNOBS
-                  if getattr(loc, name) != getattr(default, name))
+        + "".join(
+            f", {name} {getattr(loc, name)}"
+            for name in TABLE_KNOBS
+            if getattr(loc, name) != getattr(default, name)
+        )
         + (f", model {options['model_dir']}" if options.get("model_dir") else "")
         + (", stored map features" if loc.stored_map_features else "")
         + (f", preset {preset}" if preset != "default" else "")
@@ -96,6 +99,8 @@ def format_table(report: dict) -> str:
                 + (" tracked" if r.get("mode") == "tracking" else "")
             )
     return "\n".join(lines)
+
+
 def plot_positions(report: dict, path: Path) -> Path:
     """Top view of ground-truth vs estimated camera positions (and the panoramas) as a PNG."""
     import matplotlib.pyplot as plt
@@ -133,12 +138,20 @@ def trajectory_figure(report: dict):
     axes.scatter(panorama_xy[:, 0], panorama_xy[:, 1], s=8, c="0.7", label="map panoramas")
     queries = report["queries"]
     truth = top([q["gt_position"] for q in queries])
-    axes.scatter(truth[:, 0], truth[:, 1], s=28, facecolors="none", edgecolors="tab:blue", label="ground truth")
+    axes.scatter(
+        truth[:, 0], truth[:, 1], s=28, facecolors="none", edgecolors="tab:blue", label="ground truth"
+    )
     every = max(1, len(queries) // 40)  # at most ~40 frame labels
     for k, (q, (x, y)) in enumerate(zip(queries, truth, strict=True)):
         if k % every == 0:
-            axes.annotate(str(q["frame"]), (x, y), xytext=(3, 3), textcoords="offset points", fontsize=6,
-                          color="tab:blue")
+            axes.annotate(
+                str(q["frame"]),
+                (x, y),
+                xytext=(3, 3),
+                textcoords="offset points",
+                fontsize=6,
+                color="tab:blue",
+            )
     retrieval_only = "rr" not in report
     key = "top1_position" if retrieval_only else "est_position"
     estimated = [q for q in queries if q.get(key) is not None]
@@ -157,8 +170,14 @@ def trajectory_figure(report: dict):
     missing = [q for q in queries if q.get(key) is None]
     if missing:
         missing_xy = top([q["gt_position"] for q in missing])
-        axes.scatter(missing_xy[:, 0], missing_xy[:, 1], s=28, marker="o", color="tab:orange",
-                     label="not localized" if not retrieval_only else "no panorama retrieved")
+        axes.scatter(
+            missing_xy[:, 0],
+            missing_xy[:, 1],
+            s=28,
+            marker="o",
+            color="tab:orange",
+            label="not localized" if not retrieval_only else "no panorama retrieved",
+        )
     axes.set_xlabel("along the map's first-to-last panorama direction (m)")
     axes.set_ylabel("left (m)")
     axes.set_aspect("equal", adjustable="datalim")
@@ -191,5 +210,3 @@ def write_report(report: dict, json_path: Path) -> tuple[Path, Path]:
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(_to_json(report), indent=2))
     return json_path, plot_positions(report, json_path.with_suffix(".png"))
-
-

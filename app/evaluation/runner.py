@@ -51,7 +51,10 @@ from app.retrieval.windows import camera_elevation_band_deg
 from app.types import PosePrior
 
 PACKAGE = Path(__file__).resolve().parents[1]  # app/
-ODOMETRY_NOISE = (0.01, 0.05)  # multi-frame queries: translation error per metre, rotation error (deg) per metre
+ODOMETRY_NOISE = (
+    0.01,
+    0.05,
+)  # multi-frame queries: translation error per metre, rotation error (deg) per metre
 TRACK_RADIUS_M, TRACK_HEADING_TOLERANCE_DEG = 3.0, 15.0
 Log = Callable[[str], None]
 RelocalizerFactory = Callable[..., Relocalizer]
@@ -155,8 +158,11 @@ def retrieval_config(config: MethodConfig, db_config: MapDatabaseConfig) -> Retr
     """The run's retrieval settings: the retrieval section, with the map's camera-sized windows where the
     preset and overrides left the windows at their defaults."""
     default = RetrievalConfig()
-    sized = {name: getattr(db_config.retrieval, name) for name in WINDOW_FIELDS
-             if getattr(config.retrieval, name) == getattr(default, name)}
+    sized = {
+        name: getattr(db_config.retrieval, name)
+        for name in WINDOW_FIELDS
+        if getattr(config.retrieval, name) == getattr(default, name)
+    }
     return replace(config.retrieval, **sized)
 
 
@@ -164,8 +170,12 @@ def retrieval_config(config: MethodConfig, db_config: MapDatabaseConfig) -> Retr
 def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Path, log: Log) -> tuple:
     sources = sorted(PACKAGE.glob("io/*.py"))
     code = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()[:16]
-    payload: dict[str, Any] = {"root": str(sequence.root.resolve()), "frames": frames,
-                               "build": dataclasses.asdict(build), "code": code}
+    payload: dict[str, Any] = {
+        "root": str(sequence.root.resolve()),
+        "frames": frames,
+        "build": dataclasses.asdict(build),
+        "code": code,
+    }
     if sequence.deskew:  # only then: the keys of compensated sequences stay as they were
         payload["deskew"] = True
     key = _key(payload)
@@ -185,8 +195,14 @@ def _cached_cloud(sequence, frames: list[int], build: MapBuildConfig, cache: Pat
 
 
 def open_map_database(
-    sequence, frames: list[int], config: MapDatabaseConfig, backend, cache: Path, log: Log,
-    model_key: str | None = None, build: MapBuildConfig | None = None,
+    sequence,
+    frames: list[int],
+    config: MapDatabaseConfig,
+    backend,
+    cache: Path,
+    log: Log,
+    model_key: str | None = None,
+    build: MapBuildConfig | None = None,
 ) -> tuple[MapDatabase, dict]:
     """The map database of these frames and settings, from the cache or built into it (``model_key``: the
     sha256 of a non-bundled model folder's manifest, part of the cache key; ``build``: the map cloud's, default MapBuildConfig())."""
@@ -225,7 +241,10 @@ def open_map_database(
 
 # ---- priors and query images -------------------------------------------------------------------------------
 def perturbed_prior(
-    position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
+    position: np.ndarray,
+    radius_m: float,
+    up: np.ndarray,
+    rng: np.random.Generator,
     offset_m: float | None = None,
 ) -> PosePrior:
     """A prior around the truth: offset uniformly within a horizontal disc of radius_m (radius = radius_m),
@@ -251,7 +270,9 @@ def read_query_image(path: Path) -> np.ndarray:
 
 # ---- the run -------------------------------------------------------------------------------------------------
 def evaluate_kitti(
-    root: str | Path, options: EvaluationOptions | None = None, log: Log | None = None,
+    root: str | Path,
+    options: EvaluationOptions | None = None,
+    log: Log | None = None,
     make_relocalizer: RelocalizerFactory | None = None,
 ) -> dict:
     """Run the evaluation; returns the report (metrics, settings, per-query records as dicts).
@@ -260,8 +281,9 @@ def evaluate_kitti(
     options = options or EvaluationOptions()
     config = method_config(options)  # a bad preset or override fails here, before any map is built
     if options.frames_per_query < 1:
-        raise LidarRelocError(f"frames per query must be at least 1, got {options.frames_per_query}",
-                              source="frames_per_query")
+        raise LidarRelocError(
+            f"frames per query must be at least 1, got {options.frames_per_query}", source="frames_per_query"
+        )
     backend_name = config.map.backend
     model_dir = options.model_dir if backend_name == "xfeat" or options.model_dir != "general" else None
     options = replace(options, model_dir=resolve_model_dir(model_dir))
@@ -275,7 +297,6 @@ def evaluate_kitti(
     queries = sequence if options.query_sequence is None else KittiSequence(options.query_sequence)
     backend, model_key = resolve_backend(backend_name), None
     if options.model_dir is not None:
-
         backend = get_backend(backend_name, model_dir=options.model_dir)
         model_key = file_sha256(Path(options.model_dir) / MANIFEST_NAME)
     db_config = map_database_config(config, camera)
@@ -287,10 +308,21 @@ def evaluate_kitti(
     else:
         cache = Path(options.cache_dir)
     try:
-        db, db_info = open_map_database(sequence, map_frames, db_config, backend, cache, log, model_key,
-                                        config.mapbuild)
-        records = _run_queries(queries, db, backend, queries.camera_intrinsics(options.camera), query_frames,
-                               options, config.localization, retrieval, log, make_relocalizer or Relocalizer)
+        db, db_info = open_map_database(
+            sequence, map_frames, db_config, backend, cache, log, model_key, config.mapbuild
+        )
+        records = _run_queries(
+            queries,
+            db,
+            backend,
+            queries.camera_intrinsics(options.camera),
+            query_frames,
+            options,
+            config.localization,
+            retrieval,
+            log,
+            make_relocalizer or Relocalizer,
+        )
     finally:
         if scratch is not None:
             scratch.cleanup()
@@ -314,8 +346,12 @@ def evaluate_kitti(
     return report
 
 
-def tracking_guess(last: tuple[np.ndarray, np.ndarray] | None, truth: np.ndarray, options: EvaluationOptions,
-                   rng: np.random.Generator) -> PosePrior | None:
+def tracking_guess(
+    last: tuple[np.ndarray, np.ndarray] | None,
+    truth: np.ndarray,
+    options: EvaluationOptions,
+    rng: np.random.Generator,
+) -> PosePrior | None:
     """The tracking prior of a query whose true pose is ``truth``, given the last localized answer (its pose,
     the true pose of its frame) or None (then no tracking prior)."""
     if not options.track or last is None:
@@ -325,7 +361,9 @@ def tracking_guess(last: tuple[np.ndarray, np.ndarray] | None, truth: np.ndarray
     return PosePrior(guess[:3, 3].copy(), TRACK_RADIUS_M, None, TRACK_HEADING_TOLERANCE_DEG, pose=guess)
 
 
-def initial_track(sequence, frames: list[int], options: EvaluationOptions) -> tuple[np.ndarray, np.ndarray] | None:
+def initial_track(
+    sequence, frames: list[int], options: EvaluationOptions
+) -> tuple[np.ndarray, np.ndarray] | None:
     """What --track starts from: the first query's true pose as a localized answer with --track-from-truth
     (so its guess is exact), else nothing (the first query is global)."""
     if not (options.track and options.track_from_truth and frames):
@@ -334,9 +372,18 @@ def initial_track(sequence, frames: list[int], options: EvaluationOptions) -> tu
     return first, first
 
 
-def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptions,
-                 localization: LocalizationConfig, retrieval: RetrievalConfig, log: Log,
-                 make_relocalizer: RelocalizerFactory) -> list[QueryRecord]:
+def _run_queries(
+    sequence,
+    db,
+    backend,
+    camera,
+    frames,
+    options: EvaluationOptions,
+    localization: LocalizationConfig,
+    retrieval: RetrievalConfig,
+    log: Log,
+    make_relocalizer: RelocalizerFactory,
+) -> list[QueryRecord]:
     retriever = Retriever(db, backend, retrieval)
     relocalizer = None
     if not options.retrieval_only:
@@ -352,16 +399,21 @@ def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptio
         image = read_query_image(sequence.image_path(frame, options.camera))
         search_prior = None  # the query's usual prior; Recall@K is always measured with it
         if options.prior_radius_m:
-            search_prior = perturbed_prior(truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m)
+            search_prior = perturbed_prior(
+                truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m
+            )
         prior = tracking_guess(last_answer, truth, options, odometry_rng) or search_prior
         answer = latency_ms = used_frames = ranked = None
-        earlier = frames[max(0, number - options.frames_per_query): number - 1][::-1]
+        earlier = frames[max(0, number - options.frames_per_query) : number - 1][::-1]
         if relocalizer is not None and earlier:
-
             query_frames = [QueryFrame(image, camera, np.eye(4))] + [
-                QueryFrame(read_query_image(sequence.image_path(f, options.camera)), camera,
-                           odometry_with_noise(truth, sequence.T_world_camera(f, options.camera), odometry_rng))
-                for f in earlier]
+                QueryFrame(
+                    read_query_image(sequence.image_path(f, options.camera)),
+                    camera,
+                    odometry_with_noise(truth, sequence.T_world_camera(f, options.camera), odometry_rng),
+                )
+                for f in earlier
+            ]
             tic = time.perf_counter()
             result = relocalize_frames(relocalizer, query_frames, prior)
             latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
@@ -371,7 +423,9 @@ def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptio
             tic = time.perf_counter()
             if hasattr(relocalizer, "relocalize_detailed"):
                 result, found, _ = relocalizer.relocalize_detailed(image, camera, prior)
-                ranked = found.ranked if retrieval.top_k >= max(RECALL_KS) and result.mode != "tracking" else None
+                ranked = (
+                    found.ranked if retrieval.top_k >= max(RECALL_KS) and result.mode != "tracking" else None
+                )
             else:
                 result = relocalizer.relocalize(image, camera, prior)
             latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
@@ -397,8 +451,9 @@ def _run_queries(sequence, db, backend, camera, frames, options: EvaluationOptio
     return records
 
 
-def odometry_with_noise(T_world_ref: np.ndarray, T_world_camera: np.ndarray,
-                        rng: np.random.Generator) -> np.ndarray:
+def odometry_with_noise(
+    T_world_ref: np.ndarray, T_world_camera: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
     """T_ref_camera as a wheel odometry would report it: the true relative pose with a translation error of
     ODOMETRY_NOISE[0] x distance and a rotation error of ODOMETRY_NOISE[1] deg x distance, random directions."""
     from scipy.spatial.transform import Rotation

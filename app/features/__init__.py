@@ -18,12 +18,13 @@ MODEL_NAMES = ("general", "bundled")
 
 
 def resolve_model_dir(model: str | Path | None) -> Path | None:
-    """"general" -> GENERAL_MODEL_DIR, "bundled" or None -> None (the package's XFeat), else a folder."""
+    """ "general" -> GENERAL_MODEL_DIR, "bundled" or None -> None (the package's XFeat), else a folder."""
     if model is None or str(model) == "bundled":
         return None
     if str(model) == "general":
         return GENERAL_MODEL_DIR
     return Path(model)
+
 
 # The process's one backend cache (the service's maps and ingest worker share it too), keyed by
 # (name, threads, adaptive matching, resolved model folder); built under the lock, so once per key.
@@ -31,8 +32,13 @@ _cache: dict[tuple[str, int, bool, str | None], FeatureBackend] = {}
 _lock = threading.Lock()
 
 
-def get_backend(name: str = "xfeat", threads: int | None = None, *, adaptive_matching: bool = True,
-                model_dir: str | Path | None = None) -> FeatureBackend:
+def get_backend(
+    name: str = "xfeat",
+    threads: int | None = None,
+    *,
+    adaptive_matching: bool = True,
+    model_dir: str | Path | None = None,
+) -> FeatureBackend:
     """The process-wide backend ``name`` running on ``threads`` intra-op threads (default: all cores).
 
     ``adaptive_matching`` (learned backends): LightGlue's early stopping / point pruning with the package's
@@ -66,5 +72,13 @@ def _build(name: str, threads: int, adaptive: bool, model_dir: str | None = None
     return OpenCVBackend(name)
 
 
-__all__ = ["BACKEND_NAMES", "GENERAL_MODEL_DIR", "MODEL_NAMES", "FeatureBackend", "Features", "ImageSize", "get_backend",
-           "resolve_model_dir"]
+__all__ = [
+    "BACKEND_NAMES",
+    "GENERAL_MODEL_DIR",
+    "MODEL_NAMES",
+    "FeatureBackend",
+    "Features",
+    "ImageSize",
+    "get_backend",
+    "resolve_model_dir",
+]

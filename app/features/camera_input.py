@@ -28,15 +28,21 @@ def apply_camera_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndar
     height, width = image_u8.shape
     rows = max(1, int(tiles))
     cols = max(1, round(rows * width / max(height, 1)))
-    return cv2.createCLAHE(clipLimit=float(clip), tileGridSize=(cols, rows)).apply(np.ascontiguousarray(image_u8))
+    return cv2.createCLAHE(clipLimit=float(clip), tileGridSize=(cols, rows)).apply(
+        np.ascontiguousarray(image_u8)
+    )
 
 
-def camera_to_gray(image: np.ndarray, config: CameraInputConfig | None = None, *, source: str = "image") -> np.ndarray:
+def camera_to_gray(
+    image: np.ndarray, config: CameraInputConfig | None = None, *, source: str = "image"
+) -> np.ndarray:
     """(H, W) uint8 luminance (+ CLAHE for ``gray_clahe``) of an (H, W) or (H, W, 3|4) BGR uint8 image."""
     config = config or CameraInputConfig()
     if config.mode not in CAMERA_INPUT_MODES:
-        raise ImageError(f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",
-                         source="CameraInputConfig.mode")
+        raise ImageError(
+            f"unknown camera input mode {config.mode!r}, expected one of {CAMERA_INPUT_MODES}",
+            source="CameraInputConfig.mode",
+        )
     image = np.asarray(image)
     if image.ndim == 2:
         if image.dtype != np.uint8:

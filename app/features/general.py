@@ -19,11 +19,15 @@ def package_general_model(source: Path, target: Path) -> dict:
     manifest = read_manifest(source)
     entry = manifest.get("files", {}).get(EXTRACTOR)
     if entry is None or not (source / EXTRACTOR).is_file() or not (source / WEIGHTS).is_file():
-        raise ModelError(f"not a train-features model folder ({EXTRACTOR}, {WEIGHTS}, manifest)", source=str(source))
+        raise ModelError(
+            f"not a train-features model folder ({EXTRACTOR}, {WEIGHTS}, manifest)", source=str(source)
+        )
     data = entry.get("training_data") or {}
     if not data.get("shippable") or data.get("kitti"):
-        raise ModelError("its training data may not ship (only generated towns may: KITTI is CC BY-NC-SA)",
-                         source=str(source))
+        raise ModelError(
+            "its training data may not ship (only generated towns may: KITTI is CC BY-NC-SA)",
+            source=str(source),
+        )
     if file_sha256(source / EXTRACTOR) != entry.get("sha256"):
         raise ModelError(f"{EXTRACTOR} does not match its manifest", source=str(source))
     xfeat = manifest["backends"]["xfeat"]
@@ -32,13 +36,26 @@ def package_general_model(source: Path, target: Path) -> dict:
     target.mkdir(parents=True, exist_ok=True)
     for name in (EXTRACTOR, WEIGHTS):
         shutil.copyfile(source / name, target / name)
-    files = {EXTRACTOR: {**entry, "model": "XFeat, descriptors trained on generated towns (the general model)",
-                         "shipped": True, "bytes": (target / EXTRACTOR).stat().st_size}}
+    files = {
+        EXTRACTOR: {
+            **entry,
+            "model": "XFeat, descriptors trained on generated towns (the general model)",
+            "shipped": True,
+            "bytes": (target / EXTRACTOR).stat().st_size,
+        }
+    }
     packaged = {
-        "format": 1, "exporter": manifest.get("exporter"), "files": files,
-        "backends": {"xfeat": {**{k: v for k, v in xfeat.items() if k not in ("files", "bytes")},
-                               "files": [EXTRACTOR], "bytes": files[EXTRACTOR]["bytes"],
-                               "matcher_files": "the bundled LighterGlue (app/features/models/lighterglue_xfeat)"}},
+        "format": 1,
+        "exporter": manifest.get("exporter"),
+        "files": files,
+        "backends": {
+            "xfeat": {
+                **{k: v for k, v in xfeat.items() if k not in ("files", "bytes")},
+                "files": [EXTRACTOR],
+                "bytes": files[EXTRACTOR]["bytes"],
+                "matcher_files": "the bundled LighterGlue (app/features/models/lighterglue_xfeat)",
+            }
+        },
     }
     (target / MANIFEST_NAME).write_text(json.dumps(packaged, indent=2, default=str) + "\n")
     return packaged

@@ -47,8 +47,16 @@ class LightGlueMatcher:
     (``depth_confidence``) and point pruning (``width_confidence``); <= 0 or ``adaptive=False``: off."""
 
     def __init__(
-        self, model_dir: Path, folder: str, backend: str, n_layers: int, threads: int, descriptor_dim: int,
-        depth_confidence: float, width_confidence: float, adaptive: bool = True,
+        self,
+        model_dir: Path,
+        folder: str,
+        backend: str,
+        n_layers: int,
+        threads: int,
+        descriptor_dim: int,
+        depth_confidence: float,
+        width_confidence: float,
+        adaptive: bool = True,
         threshold: float = MATCH_THRESHOLD,
     ) -> None:
         # A model folder that ships only its extractor (the general model) is matched by the bundled matcher.
@@ -91,14 +99,17 @@ class LightGlueMatcher:
         m, n = len(features_a), len(features_b)
         if m == 0 or n == 0:
             return empty
-        d0, d1, e0, e1 = self._encoder.run(None, {
-            "keypoints0": np.ascontiguousarray(features_a.keypoints[None], np.float32),
-            "keypoints1": np.ascontiguousarray(features_b.keypoints[None], np.float32),
-            "descriptors0": np.ascontiguousarray(features_a.descriptors[None], np.float32),
-            "descriptors1": np.ascontiguousarray(features_b.descriptors[None], np.float32),
-            "image_size0": np.array([[wa, ha]], np.float32),
-            "image_size1": np.array([[wb, hb]], np.float32),
-        })
+        d0, d1, e0, e1 = self._encoder.run(
+            None,
+            {
+                "keypoints0": np.ascontiguousarray(features_a.keypoints[None], np.float32),
+                "keypoints1": np.ascontiguousarray(features_b.keypoints[None], np.float32),
+                "descriptors0": np.ascontiguousarray(features_a.descriptors[None], np.float32),
+                "descriptors1": np.ascontiguousarray(features_b.descriptors[None], np.float32),
+                "image_size0": np.array([[wa, ha]], np.float32),
+                "image_size1": np.array([[wb, hb]], np.float32),
+            },
+        )
         index0, index1 = np.arange(m), np.arange(n)
         last = len(self._layers) - 1
         for i, layer in enumerate(self._layers):
@@ -109,7 +120,8 @@ class LightGlueMatcher:
             token0, token1, match0, match1 = (o[0] for o in outputs[2:])
             if self.depth_confidence > 0:
                 unconfident = np.count_nonzero(token0 < self._thresholds[i]) + np.count_nonzero(
-                    token1 < self._thresholds[i])
+                    token1 < self._thresholds[i]
+                )
                 if np.float32(1.0) - np.float32(unconfident) / np.float32(m + n) > self.depth_confidence:
                     break
             if self.width_confidence > 0:
@@ -141,7 +153,14 @@ class _LearnedBackend:
         self._extractor = create_session(str(model_file(model_dir, extractor, self.name)), threads)
         depth, width = self.matcher_confidence
         self._matcher = LightGlueMatcher(
-            model_dir, folder, self.name, self.matcher_layers, threads, self.descriptor_dim, depth, width,
+            model_dir,
+            folder,
+            self.name,
+            self.matcher_layers,
+            threads,
+            self.descriptor_dim,
+            depth,
+            width,
             adaptive=adaptive_matching,
         )
 
@@ -179,7 +198,9 @@ class XFeatBackend(_LearnedBackend):
         return x[None, None], (width / w32, height / h32)
 
     def extract(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features:
-        _, (sx, sy), (keypoints, scores, descriptors) = self._detect(image_gray_u8, max_keypoints, self.model_input)
+        _, (sx, sy), (keypoints, scores, descriptors) = self._detect(
+            image_gray_u8, max_keypoints, self.model_input
+        )
         keep = scores > 0
         keypoints = keypoints[keep] * np.array([sx, sy], np.float32)
         return Features(keypoints.astype(np.float32), scores[keep], descriptors[keep])
@@ -212,8 +233,10 @@ class AlikedBackend(_LearnedBackend):
         )
         keypoints = keypoints - np.array([left, top], np.float32)
         inside = (
-            (keypoints[:, 0] >= 0) & (keypoints[:, 0] <= width - 1)
-            & (keypoints[:, 1] >= 0) & (keypoints[:, 1] <= height - 1)
+            (keypoints[:, 0] >= 0)
+            & (keypoints[:, 0] <= width - 1)
+            & (keypoints[:, 1] >= 0)
+            & (keypoints[:, 1] <= height - 1)
         )
         keep = (scores >= 0) & inside
         return Features(keypoints[keep].astype(np.float32), scores[keep], descriptors[keep])

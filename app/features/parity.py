@@ -66,7 +66,9 @@ def save_fixture(path: Path, **arrays: np.ndarray) -> None:
 
 def load_fixture(path: Path) -> dict[str, np.ndarray]:
     if not Path(path).is_file():
-        raise ModelError("parity fixture is missing; it is written by `lidar-reloc models export`", source=str(path))
+        raise ModelError(
+            "parity fixture is missing; it is written by `lidar-reloc models export`", source=str(path)
+        )
     with np.load(path) as data:
         return {key: data[key] for key in data.files}
 

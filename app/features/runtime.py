@@ -99,7 +99,9 @@ def check_gray_u8(image: np.ndarray, source: str, min_side: int = 1) -> np.ndarr
             source=source,
         )
     if image.ndim != 2:
-        raise ImageError(f"expected a grayscale image of shape (H, W), got shape {image.shape}", source=source)
+        raise ImageError(
+            f"expected a grayscale image of shape (H, W), got shape {image.shape}", source=source
+        )
     if image.dtype != np.uint8:
         raise ImageError(f"expected dtype uint8 (8-bit grayscale), got {image.dtype}", source=source)
     if min(image.shape) < min_side:
@@ -111,7 +113,11 @@ def check_gray_u8(image: np.ndarray, source: str, min_side: int = 1) -> np.ndarr
 
 
 def check_max_keypoints(max_keypoints: int) -> int:
-    if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)) or max_keypoints < 1:
+    if (
+        isinstance(max_keypoints, bool)
+        or not isinstance(max_keypoints, (int, np.integer))
+        or max_keypoints < 1
+    ):
         raise ValueError(f"max_keypoints must be a positive integer, got {max_keypoints!r}")
     return int(max_keypoints)
 

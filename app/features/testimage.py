@@ -36,8 +36,12 @@ def known_homography(width: int = 640, height: int = 480) -> np.ndarray:
     scale = 0.9
     centre = np.array([[1, 0, -width / 2], [0, 1, -height / 2], [0, 0, 1]], np.float64)
     rotate = np.array(
-        [[scale * np.cos(angle), -scale * np.sin(angle), 0], [scale * np.sin(angle), scale * np.cos(angle), 0],
-         [0, 0, 1]], np.float64,
+        [
+            [scale * np.cos(angle), -scale * np.sin(angle), 0],
+            [scale * np.sin(angle), scale * np.cos(angle), 0],
+            [0, 0, 1],
+        ],
+        np.float64,
     )
     tilt = np.array([[1, 0, 0], [0, 1, 0], [1.5e-4, -1.0e-4, 1]], np.float64)
     back = np.array([[1, 0, width / 2 + 10], [0, 1, height / 2 - 6], [0, 0, 1]], np.float64)

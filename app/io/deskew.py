@@ -42,8 +42,10 @@ def sensor_twist(T_world_sensor: np.ndarray, times_s: np.ndarray, index: int) ->
 def deskew_scan(scan: PointCloud, twist: np.ndarray, sweep_s: float = SWEEP_S) -> PointCloud:
     """The scan in the sensor frame of the forward-facing moment (constant twist); raises if already done."""
     if scan.motion_compensated:
-        raise PointCloudError("the scan is already motion compensated; de-skewing it again would smear it",
-                              source=scan.source or None)
+        raise PointCloudError(
+            "the scan is already motion compensated; de-skewing it again would smear it",
+            source=scan.source or None,
+        )
     twist = np.asarray(twist, np.float64).reshape(6)
     offsets = point_time_offsets_s(scan.xyz, sweep_s)
     rotations = Rotation.from_rotvec(offsets[:, None] * twist[None, :3])

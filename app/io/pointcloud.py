@@ -163,8 +163,9 @@ def point_cloud_extent(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         elif suffix in (".bin", ".npy"):
             if suffix == ".bin":
                 if path.stat().st_size % 16:
-                    raise PointCloudError(f"size {path.stat().st_size} bytes is not a whole number of float32 "
-                                          "x,y,z,i rows")
+                    raise PointCloudError(
+                        f"size {path.stat().st_size} bytes is not a whole number of float32 x,y,z,i rows"
+                    )
                 xyz = np.memmap(path, dtype=np.float32, mode="r").reshape(-1, 4)[:, :3]
             else:
                 array = np.load(path, mmap_mode="r", allow_pickle=False)
@@ -180,8 +181,9 @@ def point_cloud_extent(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     except PointCloudError as error:
         raise PointCloudError(str(error), source=str(path)) from error
     except Exception as error:
-        raise PointCloudError(f"unreadable {path.suffix} file ({type(error).__name__}: {error})",
-                              source=str(path)) from error
+        raise PointCloudError(
+            f"unreadable {path.suffix} file ({type(error).__name__}: {error})", source=str(path)
+        ) from error
     if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
         raise PointCloudError("the point cloud has non-finite coordinates", source=str(path))
     return low, high

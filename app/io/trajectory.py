@@ -140,12 +140,18 @@ def check_trajectory_fits_cloud(
     trajectory: Trajectory, cloud: PointCloud, margin_m: float = DEFAULT_FIT_MARGIN_M
 ) -> None:
     """TrajectoryError when a position lies outside the cloud's bounding box grown by ``margin_m``."""
-    check_trajectory_fits_extent(trajectory, cloud.xyz.min(axis=0), cloud.xyz.max(axis=0), margin_m,
-                                 cloud.source)
+    check_trajectory_fits_extent(
+        trajectory, cloud.xyz.min(axis=0), cloud.xyz.max(axis=0), margin_m, cloud.source
+    )
 
 
-def check_trajectory_fits_extent(trajectory: Trajectory, low: np.ndarray, high: np.ndarray,
-                                 margin_m: float = DEFAULT_FIT_MARGIN_M, cloud_source: str | None = None) -> None:
+def check_trajectory_fits_extent(
+    trajectory: Trajectory,
+    low: np.ndarray,
+    high: np.ndarray,
+    margin_m: float = DEFAULT_FIT_MARGIN_M,
+    cloud_source: str | None = None,
+) -> None:
     """check_trajectory_fits_cloud against a cloud's (min, max) corners (point_cloud_extent)."""
     if len(trajectory) == 0:
         raise TrajectoryError("the trajectory is empty", source=trajectory.source or None)

@@ -19,8 +19,13 @@ FEATURES = ("log1p_inliers", "inlier_ratio", "log1p_correspondences")
 
 def gate_features(inliers: ArrayLike, inlier_ratio: ArrayLike, correspondences: ArrayLike) -> np.ndarray:
     """(N, 3) evidence of N PnP results, in FEATURES order."""
-    return np.column_stack([np.log1p(np.asarray(inliers, np.float64)), np.asarray(inlier_ratio, np.float64),
-                            np.log1p(np.asarray(correspondences, np.float64))])
+    return np.column_stack(
+        [
+            np.log1p(np.asarray(inliers, np.float64)),
+            np.asarray(inlier_ratio, np.float64),
+            np.log1p(np.asarray(correspondences, np.float64)),
+        ]
+    )
 
 
 @dataclass(frozen=True)
@@ -48,13 +53,18 @@ def load_gate(model_dir: str | Path | None) -> GateModel | None:
     path = Path(model_dir) / GATE_FILE
     try:
         data = json.loads(path.read_text())
-        gate = GateModel(tuple(float(c) for c in data["coefficients"]), float(data["intercept"]),
-                         float(data["threshold"]), dict(data.get("calibration", {})))
+        gate = GateModel(
+            tuple(float(c) for c in data["coefficients"]),
+            float(data["intercept"]),
+            float(data["threshold"]),
+            dict(data.get("calibration", {})),
+        )
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise ModelError(f"unreadable gate calibration: {exc}", source=str(path)) from None
     if len(gate.coefficients) != len(FEATURES) or not 0.0 <= gate.threshold <= 1.0:
-        raise ModelError(f"gate calibration needs {len(FEATURES)} coefficients and a threshold in [0, 1]",
-                         source=str(path))
+        raise ModelError(
+            f"gate calibration needs {len(FEATURES)} coefficients and a threshold in [0, 1]", source=str(path)
+        )
     return gate
 
 
@@ -65,13 +75,24 @@ def roc_points(confidence: np.ndarray, right: np.ndarray) -> list[dict]:
     points = []
     for t in np.unique(confidence)[::-1]:
         accepted = confidence >= t
-        points.append({"threshold": round(float(t), 6), "tar": round(float((accepted & right).sum() / n_right), 4),
-                       "far": round(float((accepted & ~right).sum() / n_wrong), 4)})
+        points.append(
+            {
+                "threshold": round(float(t), 6),
+                "tar": round(float((accepted & right).sum() / n_right), 4),
+                "far": round(float((accepted & ~right).sum() / n_wrong), 4),
+            }
+        )
     return points
 
 
-def fit_gate(inliers: np.ndarray, inlier_ratio: np.ndarray, correspondences: np.ndarray, right: np.ndarray,
-             max_false_accept: float = 0.01, calibration: dict | None = None) -> GateModel:
+def fit_gate(
+    inliers: np.ndarray,
+    inlier_ratio: np.ndarray,
+    correspondences: np.ndarray,
+    right: np.ndarray,
+    max_false_accept: float = 0.01,
+    calibration: dict | None = None,
+) -> GateModel:
     """Balanced logistic regression of right vs wrong, then the lowest threshold within max_false_accept."""
     from sklearn.linear_model import LogisticRegression
 
@@ -86,7 +107,14 @@ def fit_gate(inliers: np.ndarray, inlier_ratio: np.ndarray, correspondences: np.
     allowed = [p for p in roc if p["far"] <= max_false_accept]
     threshold = min(p["threshold"] for p in allowed) if allowed else 1.0
     chosen = next((p for p in roc if p["threshold"] == threshold), {"tar": 0.0, "far": 0.0})
-    summary = {**(calibration or {}), "n_right": int(right.sum()), "n_wrong": int((~right).sum()),
-               "max_false_accept": max_false_accept, "true_accept_rate": chosen["tar"],
-               "false_accept_rate": chosen["far"], "features": list(FEATURES), "roc": roc}
+    summary = {
+        **(calibration or {}),
+        "n_right": int(right.sum()),
+        "n_wrong": int((~right).sum()),
+        "max_false_accept": max_false_accept,
+        "true_accept_rate": chosen["tar"],
+        "false_accept_rate": chosen["far"],
+        "features": list(FEATURES),
+        "roc": roc,
+    }
     return GateModel(coefficients, intercept, float(threshold), summary)

@@ -19,12 +19,15 @@ def _disc_offsets(radius_px: float) -> np.ndarray:
     return offsets[keep][order]
 
 
-def lift_to_3d(keypoints_xy: np.ndarray, point_index: np.ndarray, radius_px: float = 2.0, *,
-               wrap_x: bool = False) -> np.ndarray:
+def lift_to_3d(
+    keypoints_xy: np.ndarray, point_index: np.ndarray, radius_px: float = 2.0, *, wrap_x: bool = False
+) -> np.ndarray:
     """Map-point id (N,) int64 per keypoint (N, 2) via ``point_index`` (H, W) (-1 empty), from the nearest
     drawn pixel within ``radius_px`` (-1: none); ``wrap_x``: columns wrap (full panorama)."""
     if point_index.ndim != 2:
-        raise LidarRelocError(f"point index must be (H, W), got shape {point_index.shape}", source="lift_to_3d")
+        raise LidarRelocError(
+            f"point index must be (H, W), got shape {point_index.shape}", source="lift_to_3d"
+        )
     keypoints = np.asarray(keypoints_xy, np.float64).reshape(-1, 2)
     if len(keypoints) == 0:
         return np.zeros((0,), np.int64)
@@ -58,9 +61,17 @@ def covisibility_mask(point_ids: np.ndarray, covisibility: np.ndarray, min_covis
 Projection = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
-def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index: np.ndarray,
-                    project: Projection, points_xyz: np.ndarray, radius_px: float = 4.0, neighbours: int = 3,
-                    band_m: float = 0.25, band_rel: float = 0.05) -> np.ndarray:
+def subpixel_points(
+    keypoints_xy: np.ndarray,
+    point_ids: np.ndarray,
+    point_index: np.ndarray,
+    project: Projection,
+    points_xyz: np.ndarray,
+    radius_px: float = 4.0,
+    neighbours: int = 3,
+    band_m: float = 0.25,
+    band_rel: float = 0.05,
+) -> np.ndarray:
     """(N, 3) points under each keypoint (NaN where ``point_ids`` is -1): the inverse-distance mean of the
     ``neighbours`` nearest projections (``project``: points -> (pixels (M, 2), range (M,))) among points
     drawn within ``radius_px`` on the lifted point's surface (why: docs/decisions.md)."""
@@ -86,7 +97,9 @@ def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index
     valid = slot >= 0
     safe = np.maximum(slot, 0)
     distance = np.linalg.norm(xy[safe] - keypoints[:, None, :], axis=2)
-    same_surface = np.abs(depth[safe] - anchor_depth[:, None]) <= np.maximum(band_m, band_rel * anchor_depth)[:, None]
+    same_surface = (
+        np.abs(depth[safe] - anchor_depth[:, None]) <= np.maximum(band_m, band_rel * anchor_depth)[:, None]
+    )
     distance = np.where(valid & same_surface & np.isfinite(distance), distance, np.inf)
     # A point drawn as a splat fills several pixels of the neighbourhood: count each point once.
     order = np.argsort(distance, axis=1, kind="stable")
@@ -101,7 +114,8 @@ def subpixel_points(keypoints_xy: np.ndarray, point_ids: np.ndarray, point_index
     weights = np.where(np.isfinite(nearest_distance), 1.0 / np.maximum(nearest_distance, 0.05), 0.0)
     total = weights.sum(axis=1)
     positions = (points_xyz[np.maximum(nearest_ids, 0)] * weights[:, :, None]).sum(axis=1) / np.maximum(
-        total, 1e-12)[:, None]
+        total, 1e-12
+    )[:, None]
     # No usable neighbour (e.g. the anchor does not project): keep the lifted point itself.
     positions[total == 0] = points_xyz[anchors[total == 0]]
     out[lifted] = positions

@@ -28,7 +28,9 @@ class MatchImage:
     @property
     def scale_xy(self) -> np.ndarray:
         """(sx, sy) working / full size ratios."""
-        return np.array([self.working.shape[1] / self.full.shape[1], self.working.shape[0] / self.full.shape[0]])
+        return np.array(
+            [self.working.shape[1] / self.full.shape[1], self.working.shape[0] / self.full.shape[0]]
+        )
 
     @staticmethod
     def at_scale(full: np.ndarray, scale: float, features: Features | None = None) -> MatchImage:
@@ -55,14 +57,20 @@ class Matches:
 
     @staticmethod
     def empty() -> Matches:
-        return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,), np.float32), np.zeros((0,), np.int8))
+        return Matches(
+            np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,), np.float32), np.zeros((0,), np.int8)
+        )
 
     @staticmethod
     def concatenate(parts: list[Matches]) -> Matches:
         if not parts:
             return Matches.empty()
-        return Matches(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                         ("query_xy", "map_xy", "scores", "stage")))
+        return Matches(
+            *(
+                np.concatenate([getattr(p, f) for p in parts])
+                for f in ("query_xy", "map_xy", "scores", "stage")
+            )
+        )
 
 
 @dataclass(frozen=True)
@@ -135,36 +143,50 @@ def largest_cluster(positions: np.ndarray, eps: float, min_samples: int) -> np.n
     return labels == np.bincount(clustered).argmax()
 
 
-def match_features(backend: FeatureBackend, features_a: Features, image_a: np.ndarray, features_b: Features,
-                   image_b: np.ndarray, min_score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def match_features(
+    backend: FeatureBackend,
+    features_a: Features,
+    image_a: np.ndarray,
+    features_b: Features,
+    image_b: np.ndarray,
+    min_score: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(xy_a (M, 2), xy_b (M, 2), scores (M,)) of the backend's matches scored >= ``min_score``."""
-    pairs, scores = backend.match(features_a, (image_a.shape[1], image_a.shape[0]), features_b,
-                                  (image_b.shape[1], image_b.shape[0]))
+    pairs, scores = backend.match(
+        features_a, (image_a.shape[1], image_a.shape[0]), features_b, (image_b.shape[1], image_b.shape[0])
+    )
     if min_score is not None and len(pairs):
         keep = np.asarray(scores) >= min_score
         pairs, scores = pairs[keep], np.asarray(scores)[keep]
     if len(pairs) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,), np.float32)
-    return (features_a.keypoints[pairs[:, 0]].astype(np.float64), features_b.keypoints[pairs[:, 1]].astype(np.float64),
-            np.asarray(scores, np.float32))
+    return (
+        features_a.keypoints[pairs[:, 0]].astype(np.float64),
+        features_b.keypoints[pairs[:, 1]].astype(np.float64),
+        np.asarray(scores, np.float32),
+    )
 
 
-def deduplicate(matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.ndarray, radius_px: float) -> Matches:
+def deduplicate(
+    matches: Matches, query_scale_xy: np.ndarray, map_scale_xy: np.ndarray, radius_px: float
+) -> Matches:
     """Drop matches within radius_px (working px, both sides jointly) of a better one; stage 1 wins ties."""
     if len(matches) < 2:
         return matches
     order = np.lexsort((matches.stage, -matches.scores))
     ordered = matches.subset(order)
-    joint = np.hstack([full_to_working(ordered.query_xy, query_scale_xy),
-                       full_to_working(ordered.map_xy, map_scale_xy)])
+    joint = np.hstack(
+        [full_to_working(ordered.query_xy, query_scale_xy), full_to_working(ordered.map_xy, map_scale_xy)]
+    )
     pairs = cKDTree(joint, balanced_tree=False).query_pairs(radius_px * np.sqrt(2.0), output_type="ndarray")
     drop = np.zeros(len(ordered), bool)
     drop[np.maximum(pairs[:, 0], pairs[:, 1])] = True  # the later (worse) of each close pair
     return ordered.subset(~drop)
 
 
-def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage,
-                    config: LocalizationConfig) -> Matches:
+def two_stage_match(
+    backend: FeatureBackend, query: MatchImage, view: MatchImage, config: LocalizationConfig
+) -> Matches:
     """Stage-1 matches, then the largest cluster's crops matched again; empty when that cluster is small."""
     query_features = query.features
     if query_features is None:
@@ -172,32 +194,60 @@ def two_stage_match(backend: FeatureBackend, query: MatchImage, view: MatchImage
     view_features = view.features
     if view_features is None:
         view_features = backend.extract(view.working, config.max_keypoints)
-    q_work, m_work, scores = match_features(backend, query_features, query.working, view_features, view.working,
-                                        config.min_match_score)
+    q_work, m_work, scores = match_features(
+        backend, query_features, query.working, view_features, view.working, config.min_match_score
+    )
     q_scale, m_scale = query.scale_xy, view.scale_xy
-    stage1 = Matches(working_to_full(q_work, q_scale), working_to_full(m_work, m_scale), scores,
-                     np.ones(len(scores), np.int8))
+    stage1 = Matches(
+        working_to_full(q_work, q_scale),
+        working_to_full(m_work, m_scale),
+        scores,
+        np.ones(len(scores), np.int8),
+    )
     upsample = config.stage1_upsample or 1.0  # None (the backend's default) is resolved by the Relocalizer
     if not config.two_stage:
         return deduplicate(stage1, q_scale, m_scale, config.dedup_px * upsample)
-    cluster = largest_cluster(np.hstack([q_work, m_work]), config.cluster_eps_px * upsample,
-                              config.cluster_min_samples)
+    cluster = largest_cluster(
+        np.hstack([q_work, m_work]), config.cluster_eps_px * upsample, config.cluster_min_samples
+    )
     if cluster.sum() < config.min_cluster_matches:
         return Matches.empty()
-    query_box = bounding_box(stage1.query_xy[cluster], query.full.shape[1], query.full.shape[0],
-                             config.crop_margin_frac, config.crop_margin_px / q_scale.mean())
-    view_box = bounding_box(stage1.map_xy[cluster], view.full.shape[1], view.full.shape[0],
-                            config.crop_margin_frac, config.crop_margin_px / m_scale.mean())
+    query_box = bounding_box(
+        stage1.query_xy[cluster],
+        query.full.shape[1],
+        query.full.shape[0],
+        config.crop_margin_frac,
+        config.crop_margin_px / q_scale.mean(),
+    )
+    view_box = bounding_box(
+        stage1.map_xy[cluster],
+        view.full.shape[1],
+        view.full.shape[0],
+        config.crop_margin_frac,
+        config.crop_margin_px / m_scale.mean(),
+    )
     # One zoom for both crops (the query back at full resolution), capped by crop_max_side_px.
-    largest_side_working = max(query_box.width * q_scale[0], query_box.height * q_scale[1],
-                               view_box.width * m_scale[0], view_box.height * m_scale[1])
+    largest_side_working = max(
+        query_box.width * q_scale[0],
+        query_box.height * q_scale[1],
+        view_box.width * m_scale[0],
+        view_box.height * m_scale[1],
+    )
     zoom = min(1.0 / q_scale.mean(), config.crop_max_side_px / max(largest_side_working, 1.0))
     query_crop = make_crop(query.full, query_box, zoom * q_scale.mean())
     view_crop = make_crop(view.full, view_box, zoom * m_scale.mean())
     q_crop, m_crop, crop_scores = match_features(
-        backend, backend.extract(query_crop.image, config.crop_max_keypoints), query_crop.image,
-        backend.extract(view_crop.image, config.crop_max_keypoints), view_crop.image, config.min_match_score,
+        backend,
+        backend.extract(query_crop.image, config.crop_max_keypoints),
+        query_crop.image,
+        backend.extract(view_crop.image, config.crop_max_keypoints),
+        view_crop.image,
+        config.min_match_score,
     )
-    stage2 = Matches(query_crop.to_full(q_crop), view_crop.to_full(m_crop), crop_scores,
-                     np.full(len(crop_scores), 2, np.int8))
+    stage2 = Matches(
+        query_crop.to_full(q_crop),
+        view_crop.to_full(m_crop),
+        crop_scores,
+        np.full(len(crop_scores), 2, np.int8),
+    )
     return deduplicate(Matches.concatenate([stage1, stage2]), q_scale, m_scale, config.dedup_px * upsample)

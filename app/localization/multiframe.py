@@ -53,8 +53,11 @@ class RigPnPResult:
 
     @property
     def median_inlier_error_px(self) -> float | None:
-        errors = np.concatenate([e[m] for e, m in zip(self.errors_px, self.inlier_masks, strict=True)]) \
-            if self.inlier_masks else np.zeros(0)
+        errors = (
+            np.concatenate([e[m] for e, m in zip(self.errors_px, self.inlier_masks, strict=True)])
+            if self.inlier_masks
+            else np.zeros(0)
+        )
         return float(np.median(errors)) if errors.size else None
 
 
@@ -64,12 +67,19 @@ def frame_prior(prior: PosePrior | None, T_ref_camera: np.ndarray) -> PosePrior 
         return None
     distance = float(np.linalg.norm(T_ref_camera[:3, 3]))
     turned = rotation_angle_deg(np.eye(3), T_ref_camera[:3, :3])
-    return replace(prior, radius_m=prior.radius_m + distance,
-                   heading_tolerance_deg=min(180.0, prior.heading_tolerance_deg + turned))
+    return replace(
+        prior,
+        radius_m=prior.radius_m + distance,
+        heading_tolerance_deg=min(180.0, prior.heading_tolerance_deg + turned),
+    )
 
 
-def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[PinholeCamera],
-                      T_ref_cameras: list[np.ndarray], config: LocalizationConfig) -> RigPnPResult:
+def estimate_rig_pose(
+    correspondences: list[Correspondences],
+    cameras: list[PinholeCamera],
+    T_ref_cameras: list[np.ndarray],
+    config: LocalizationConfig,
+) -> RigPnPResult:
     """The rig's (first frame's camera) pose from all frames' correspondences: generalized LO-RANSAC + LM."""
     ideal = [undistort_points(c.query_xy, cam) for c, cam in zip(correspondences, cameras, strict=True)]
     points = [np.asarray(c.positions, np.float64) for c in correspondences]
@@ -81,34 +91,60 @@ def estimate_rig_pose(correspondences: list[Correspondences], cameras: list[Pinh
         pose = poselib.CameraPose()
         pose.R, pose.t = T_camera_ref[:3, :3], T_camera_ref[:3, 3]
         extrinsics.append(pose)
-    camera_dicts = [{"model": "PINHOLE", "width": int(c.width), "height": int(c.height),
-                     "params": [c.fx, c.fy, c.cx, c.cy]} for c in cameras]
-    ransac = {"max_reproj_error": threshold, "max_iterations": config.ransac_max_iterations,
-              "min_iterations": min(100, config.ransac_max_iterations), "success_prob": config.ransac_confidence,
-              "seed": 0}
-    bundle = {"max_iterations": config.refine_iterations, "loss_type": "CAUCHY", "loss_scale": 0.5 * threshold}
-    failed = RigPnPResult(False, None, [np.zeros(len(p), bool) for p in points],
-                          [np.full(len(p), np.inf) for p in points])
+    camera_dicts = [
+        {
+            "model": "PINHOLE",
+            "width": int(c.width),
+            "height": int(c.height),
+            "params": [c.fx, c.fy, c.cx, c.cy],
+        }
+        for c in cameras
+    ]
+    ransac = {
+        "max_reproj_error": threshold,
+        "max_iterations": config.ransac_max_iterations,
+        "min_iterations": min(100, config.ransac_max_iterations),
+        "success_prob": config.ransac_confidence,
+        "seed": 0,
+    }
+    bundle = {
+        "max_iterations": config.refine_iterations,
+        "loss_type": "CAUCHY",
+        "loss_scale": 0.5 * threshold,
+    }
+    failed = RigPnPResult(
+        False, None, [np.zeros(len(p), bool) for p in points], [np.full(len(p), np.inf) for p in points]
+    )
     if sum(len(p) for p in points) < MIN_CORRESPONDENCES:
         return failed
-    pose, info = poselib.estimate_generalized_absolute_pose(ideal, points, extrinsics, camera_dicts, ransac, bundle)
+    pose, info = poselib.estimate_generalized_absolute_pose(
+        ideal, points, extrinsics, camera_dicts, ransac, bundle
+    )
     T_map_ref = invert_pose(make_pose(pose.R, pose.t))
     if info["num_inliers"] < MIN_CORRESPONDENCES or not np.all(np.isfinite(T_map_ref)):
         return failed
-    errors = [reprojection_errors(T_map_ref @ T, x, X, cam.K)
-              for T, x, X, cam in zip(T_ref_cameras, ideal, points, cameras, strict=True)]
+    errors = [
+        reprojection_errors(T_map_ref @ T, x, X, cam.K)
+        for T, x, X, cam in zip(T_ref_cameras, ideal, points, cameras, strict=True)
+    ]
     masks = [e < threshold for e in errors]
     return RigPnPResult(sum(int(m.sum()) for m in masks) >= MIN_CORRESPONDENCES, T_map_ref, masks, errors)
 
 
-def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | None = None,
-                      top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
+def relocalize_frames(
+    relocalizer,
+    frames: list[QueryFrame],
+    prior: PosePrior | None = None,
+    top_k: int | None = None,
+    top_k_prime: int | None = None,
+) -> RelocalizationResult:
     """The first frame's pose from all frames' correspondences (relocalizer: a pipeline.Relocalizer)."""
     if not frames:
         raise LidarRelocError("a multi-frame query needs at least one frame", source="frames")
     if not np.allclose(frames[0].T_ref_camera, np.eye(4), atol=1e-9):
-        raise LidarRelocError("the first frame is the reference: its T_ref_camera must be the identity",
-                              source="frames")
+        raise LidarRelocError(
+            "the first frame is the reference: its T_ref_camera must be the identity", source="frames"
+        )
     for frame in frames:
         validate_camera(frame.camera)
         if not (frame.T_ref_camera.shape == (4, 4) and np.all(np.isfinite(frame.T_ref_camera))):
@@ -117,8 +153,9 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
     config: LocalizationConfig = relocalizer.config
     singles, traces, candidates = [], [], []
     for frame in frames:
-        result, _, trace = relocalizer.relocalize_detailed(frame.image, frame.camera,
-                                                           frame_prior(prior, frame.T_ref_camera), top_k, top_k_prime)
+        result, _, trace = relocalizer.relocalize_detailed(
+            frame.image, frame.camera, frame_prior(prior, frame.T_ref_camera), top_k, top_k_prime
+        )
         singles.append(result)
         traces.append(trace.rounds[0] if trace.rounds else [])
         candidates.extend(result.candidates)
@@ -134,12 +171,18 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
     if n < max(MIN_CORRESPONDENCES, floor):
         return _finish(replace(base, reason=Reason.too_few_matches), timings, start)
     tic = time.perf_counter()
-    rig = estimate_rig_pose(correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config)
+    rig = estimate_rig_pose(
+        correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config
+    )
     timings["pnp"] = round((time.perf_counter() - tic) * 1e3, 2)
     if not rig.success or rig.T_map_ref is None:
         return _finish(replace(base, reason=Reason.pnp_failed), timings, start)
-    scored = replace(base, inliers=rig.n_inliers, inlier_ratio=rig.n_inliers / max(n, 1),
-                     reprojection_error_px=rig.median_inlier_error_px)
+    scored = replace(
+        base,
+        inliers=rig.n_inliers,
+        inlier_ratio=rig.n_inliers / max(n, 1),
+        reprojection_error_px=rig.median_inlier_error_px,
+    )
     refused, confidence = gate_decision(rig.n_inliers, scored.inlier_ratio, n, config, gate)
     scored = replace(scored, confidence=confidence)
     if refused is not None:
@@ -150,14 +193,24 @@ def relocalize_frames(relocalizer, frames: list[QueryFrame], prior: PosePrior | 
             return _finish(replace(scored, reason=Reason.pnp_failed), timings, start)
     covariance = None
     if config.covariance:
-        covariance = pose_covariance_rig(rig.T_map_ref, correspondences, rig.inlier_masks,
-                                         [f.camera for f in frames], [f.T_ref_camera for f in frames])
+        covariance = pose_covariance_rig(
+            rig.T_map_ref,
+            correspondences,
+            rig.inlier_masks,
+            [f.camera for f in frames],
+            [f.T_ref_camera for f in frames],
+        )
     result = replace(scored, status=Status.localized, T_map_camera=rig.T_map_ref, covariance=covariance)
     return _finish(relocalizer.check_prior(result, prior), timings, start)
 
 
-def pose_covariance_rig(T_map_ref: np.ndarray, correspondences: list[Correspondences], masks: list[np.ndarray],
-                        cameras: list[PinholeCamera], T_ref_cameras: list[np.ndarray]) -> np.ndarray | None:
+def pose_covariance_rig(
+    T_map_ref: np.ndarray,
+    correspondences: list[Correspondences],
+    masks: list[np.ndarray],
+    cameras: list[PinholeCamera],
+    T_ref_cameras: list[np.ndarray],
+) -> np.ndarray | None:
     """First-order 6x6 covariance of T_map_ref (ROS order, as pnp.pose_covariance) from every frame's inliers:
     a perturbation (dt, dθ) of the reference moves frame k's camera by dt + dθ x (R t_ref_k) and turns it by dθ."""
     blocks, residuals = [], []

@@ -72,11 +72,18 @@ def _elapsed_ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
-def correspondences_from_view(matcher: FeatureBackend, query: MatchImage, view: ViewImage, points: MapPoints,
-                              config: LocalizationConfig, timings: dict[str, float]) -> ViewTrace:
+def correspondences_from_view(
+    matcher: FeatureBackend,
+    query: MatchImage,
+    view: ViewImage,
+    points: MapPoints,
+    config: LocalizationConfig,
+    timings: dict[str, float],
+) -> ViewTrace:
     tic = time.perf_counter()
-    matches = two_stage_match(matcher, query, MatchImage.at_scale(view.image, view.working_scale, view.features),
-                              config)
+    matches = two_stage_match(
+        matcher, query, MatchImage.at_scale(view.image, view.working_scale, view.features), config
+    )
     timings["matching"] = timings.get("matching", 0.0) + _elapsed_ms(tic)
     tic = time.perf_counter()
     point_ids = lift_to_3d(matches.map_xy, view.point_index, config.lift_radius_px)
@@ -85,9 +92,17 @@ def correspondences_from_view(matcher: FeatureBackend, query: MatchImage, view: 
         threshold = min(config.min_covisibility, int(points.n_panoramas))
         kept[kept] = covisibility_mask(point_ids[kept], points.covisibility, threshold)
     if config.subpixel_lift and view.project is not None:
-        positions = subpixel_points(matches.map_xy, np.where(kept, point_ids, -1), view.point_index, view.project,
-                                    points.points_xyz, config.subpixel_radius_px, config.subpixel_neighbours,
-                                    config.subpixel_band_m, config.subpixel_band_rel)
+        positions = subpixel_points(
+            matches.map_xy,
+            np.where(kept, point_ids, -1),
+            view.point_index,
+            view.project,
+            points.points_xyz,
+            config.subpixel_radius_px,
+            config.subpixel_neighbours,
+            config.subpixel_band_m,
+            config.subpixel_band_rel,
+        )
     else:
         positions = np.full((len(point_ids), 3), np.nan)
         positions[kept] = points.points_xyz[point_ids[kept]]
@@ -117,11 +132,17 @@ def view_inliers(round_traces: list[ViewTrace], trace: ViewTrace, pnp: PnPResult
     if len(solved) != len(pnp.inlier_mask):
         return inliers
     mask = pnp.inlier_mask
-    used = {(int(x), int(y), int(k)) for (x, y), k in
-            zip(np.rint(solved.query_xy[mask]).astype(np.int64), solved.point_ids[mask], strict=True)}
+    used = {
+        (int(x), int(y), int(k))
+        for (x, y), k in zip(
+            np.rint(solved.query_xy[mask]).astype(np.int64), solved.point_ids[mask], strict=True
+        )
+    }
     kept = np.flatnonzero(trace.kept)
     pixels = np.rint(trace.matches.query_xy[kept]).astype(np.int64)
-    inliers[kept] = [(int(x), int(y), int(k)) in used for (x, y), k in zip(pixels, trace.point_ids[kept], strict=True)]
+    inliers[kept] = [
+        (int(x), int(y), int(k)) in used for (x, y), k in zip(pixels, trace.point_ids[kept], strict=True)
+    ]
     return inliers
 
 
@@ -131,17 +152,23 @@ def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
     return [t.view.viewpoint for t in traces if t.kept.any() and t.view.viewpoint is not None]
 
 
-def _not_localized(reason: Reason, candidates: list[Candidate], n_correspondences: int = 0,
-                   pnp: PnPResult | None = None) -> RelocalizationResult:
+def _not_localized(
+    reason: Reason, candidates: list[Candidate], n_correspondences: int = 0, pnp: PnPResult | None = None
+) -> RelocalizationResult:
     return RelocalizationResult(
-        status=Status.not_localized, reason=reason, n_correspondences=n_correspondences,
-        inliers=pnp.n_inliers if pnp else 0, inlier_ratio=pnp.inlier_ratio if pnp else 0.0,
-        reprojection_error_px=pnp.median_inlier_error_px if pnp else None, candidates=list(candidates),
+        status=Status.not_localized,
+        reason=reason,
+        n_correspondences=n_correspondences,
+        inliers=pnp.n_inliers if pnp else 0,
+        inlier_ratio=pnp.inlier_ratio if pnp else 0.0,
+        reprojection_error_px=pnp.median_inlier_error_px if pnp else None,
+        candidates=list(candidates),
     )
 
 
-def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray],
-                          config: LocalizationConfig) -> bool:
+def consistent_with_views(
+    T_map_camera: np.ndarray, viewpoints: list[np.ndarray], config: LocalizationConfig
+) -> bool:
     """True when the pose could have seen one of the views (distance, heading, tilt bounds; none: True)."""
     if not viewpoints:
         return True
@@ -153,11 +180,15 @@ def consistent_with_views(T_map_camera: np.ndarray, viewpoints: list[np.ndarray]
     return False
 
 
-def pose_within_prior(T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray, margin_m: float = 0.0,
-                      margin_deg: float = 0.0) -> bool:
+def pose_within_prior(
+    T_map_camera: np.ndarray, prior: PosePrior, up: np.ndarray, margin_m: float = 0.0, margin_deg: float = 0.0
+) -> bool:
     """Whether the pose lies within the prior's radius and heading tolerance (plus margins) about ``up``."""
     T = np.asarray(T_map_camera, np.float64)
-    if np.linalg.norm(T[:3, 3] - np.asarray(prior.position, np.float64).reshape(3)) > prior.radius_m + margin_m:
+    if (
+        np.linalg.norm(T[:3, 3] - np.asarray(prior.position, np.float64).reshape(3))
+        > prior.radius_m + margin_m
+    ):
         return False
     if prior.heading_deg is None:
         return True
@@ -176,8 +207,9 @@ class Rivalry:
         return self.rival_inliers >= config.rival_min_inliers and self.rival_inliers > self.supporting_inliers
 
 
-def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: PinholeCamera,
-                 config: LocalizationConfig) -> Rivalry:
+def view_rivalry(
+    traces: list[ViewTrace], T_map_camera: np.ndarray, camera: PinholeCamera, config: LocalizationConfig
+) -> Rivalry:
     """Best single-view inliers near the pose and away from it (look-alike places, docs/decisions.md)."""
     supporting, rival, rival_at = 0, 0, None
     rival_distance_m = config.rival_distance_m
@@ -197,8 +229,13 @@ def view_rivalry(traces: list[ViewTrace], T_map_camera: np.ndarray, camera: Pinh
     return Rivalry(supporting, rival, rival_at)
 
 
-def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, config: LocalizationConfig,
-                  gate: GateModel | None) -> tuple[Reason | None, float | None]:
+def gate_decision(
+    inliers: int,
+    inlier_ratio: float,
+    n_correspondences: int,
+    config: LocalizationConfig,
+    gate: GateModel | None,
+) -> tuple[Reason | None, float | None]:
     """(refusal reason or None, confidence or None): the calibrated gate if any, else the thresholds."""
     confidence = None if gate is None else gate.confidence(inliers, inlier_ratio, n_correspondences)
     if gate is not None and confidence is not None and config.gate == "auto":
@@ -209,10 +246,17 @@ def gate_decision(inliers: int, inlier_ratio: float, n_correspondences: int, con
     return None, confidence
 
 
-def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeCamera,
-           config: LocalizationConfig, candidates: list[Candidate], timings: dict[str, float],
-           trace: FineTrace, viewpoints: list[np.ndarray],
-           gate: GateModel | None = None) -> tuple[RelocalizationResult, PnPResult | None]:
+def _solve(
+    correspondences: Correspondences,
+    points: MapPoints,
+    camera: PinholeCamera,
+    config: LocalizationConfig,
+    candidates: list[Candidate],
+    timings: dict[str, float],
+    trace: FineTrace,
+    viewpoints: list[np.ndarray],
+    gate: GateModel | None = None,
+) -> tuple[RelocalizationResult, PnPResult | None]:
     """PnP and the decision; runs from 4 correspondences so that a refiner gets a start pose."""
     n = len(correspondences)
     if n < MIN_CORRESPONDENCES:
@@ -231,15 +275,22 @@ def _solve(correspondences: Correspondences, points: MapPoints, camera: PinholeC
     if not consistent_with_views(pnp.T_map_camera, viewpoints, config):
         return replace(_not_localized(Reason.pnp_failed, candidates, n, pnp), confidence=confidence), pnp
     result = RelocalizationResult(
-        status=Status.localized, T_map_camera=pnp.T_map_camera, inliers=pnp.n_inliers, n_correspondences=n,
-        inlier_ratio=pnp.inlier_ratio, reprojection_error_px=pnp.median_inlier_error_px,
-        covariance=pnp.covariance, confidence=confidence, candidates=list(candidates),
+        status=Status.localized,
+        T_map_camera=pnp.T_map_camera,
+        inliers=pnp.n_inliers,
+        n_correspondences=n,
+        inlier_ratio=pnp.inlier_ratio,
+        reprojection_error_px=pnp.median_inlier_error_px,
+        covariance=pnp.covariance,
+        confidence=confidence,
+        candidates=list(candidates),
     )
     return result, pnp
 
 
-def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: LocalizationConfig,
-                   timings: dict[str, float]) -> bool:
+def enough_to_stop(
+    traces: list[ViewTrace], camera: PinholeCamera, config: LocalizationConfig, timings: dict[str, float]
+) -> bool:
     if config.early_exit_inliers is None:
         return False
     correspondences = gather(traces)
@@ -248,14 +299,27 @@ def enough_to_stop(traces: list[ViewTrace], camera: PinholeCamera, config: Local
     tic = time.perf_counter()
     pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
     timings["early_exit"] = timings.get("early_exit", 0.0) + _elapsed_ms(tic)
-    return (pnp.success and pnp.T_map_camera is not None and pnp.n_inliers >= config.early_exit_inliers
-            and consistent_with_views(pnp.T_map_camera, _viewpoints(traces), config))
+    return (
+        pnp.success
+        and pnp.T_map_camera is not None
+        and pnp.n_inliers >= config.early_exit_inliers
+        and consistent_with_views(pnp.T_map_camera, _viewpoints(traces), config)
+    )
 
 
-def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Candidate], view: MapView,
-                  points: MapPoints, matcher: FeatureBackend, config: LocalizationConfig | None = None,
-                  refiner: Refiner | None = None, timings: dict[str, float] | None = None,
-                  trace: FineTrace | None = None, gate: GateModel | None = None) -> RelocalizationResult:
+def fine_localize(
+    query: MatchImage,
+    camera: PinholeCamera,
+    candidates: list[Candidate],
+    view: MapView,
+    points: MapPoints,
+    matcher: FeatureBackend,
+    config: LocalizationConfig | None = None,
+    refiner: Refiner | None = None,
+    timings: dict[str, float] | None = None,
+    trace: FineTrace | None = None,
+    gate: GateModel | None = None,
+) -> RelocalizationResult:
     """One PnP over all candidates' correspondences, then the refiner; ``query`` in ``camera``'s pixels."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
@@ -275,10 +339,15 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
         if len(traces) < len(candidates) and enough_to_stop(traces, camera, config, timings):
             break
     trace.rounds.append(traces)
-    result, pnp = _solve(gather(traces), points, camera, config, candidates, timings, trace,
-                         _viewpoints(traces), gate)
-    if (result.localized and result.T_map_camera is not None and config.rival_distance_m is not None
-            and len(traces) > 1):
+    result, pnp = _solve(
+        gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces), gate
+    )
+    if (
+        result.localized
+        and result.T_map_camera is not None
+        and config.rival_distance_m is not None
+        and len(traces) > 1
+    ):
         tic = time.perf_counter()
         rivalry = view_rivalry(traces, result.T_map_camera, camera, config)
         timings["rivals"] = _elapsed_ms(tic)
@@ -296,15 +365,24 @@ def fine_localize(query: MatchImage, camera: PinholeCamera, candidates: list[Can
 class Relocalizer:
     """Relocalizes camera images in one map database (thread-safe); backend None: the database's own."""
 
-    def __init__(self, db, backend: FeatureBackend | str | None = None, config: LocalizationConfig | None = None,
-                 retrieval_config: RetrievalConfig | None = None, matcher: FeatureBackend | None = None,
-                 refiner: Refiner | None = None) -> None:
+    def __init__(
+        self,
+        db,
+        backend: FeatureBackend | str | None = None,
+        config: LocalizationConfig | None = None,
+        retrieval_config: RetrievalConfig | None = None,
+        matcher: FeatureBackend | None = None,
+        refiner: Refiner | None = None,
+    ) -> None:
         built_with = str(db.manifest["backend"])
         if backend is None or isinstance(backend, str):  # by name: with the model folder the map carries
             backend = get_backend(backend or built_with, model_dir=getattr(db, "feature_model_dir", None))
         if backend.name != built_with:
-            raise MapDatabaseError(f"the map was built with the {built_with!r} backend; retrieval with "
-                                   f"{backend.name!r} would compare unrelated descriptors", source=str(db.root))
+            raise MapDatabaseError(
+                f"the map was built with the {built_with!r} backend; retrieval with "
+                f"{backend.name!r} would compare unrelated descriptors",
+                source=str(db.root),
+            )
         self.db = db
         self.backend = backend
         self.matcher = matcher or backend
@@ -314,7 +392,9 @@ class Relocalizer:
             self.config = replace(self.config, stage1_upsample=upsample)
         self.retriever = Retriever(db, backend, retrieval_config)
         self.refiner = refiner
-        self.gate = load_gate(getattr(self.matcher, "model_dir", None))  # the matcher's calibrated gate, if any
+        self.gate = load_gate(
+            getattr(self.matcher, "model_dir", None)
+        )  # the matcher's calibrated gate, if any
         self.up = map_up_direction(db.panorama_poses)  # headings of poses against a prior's heading
 
     def _view(self, query, window_columns) -> MapView:
@@ -334,28 +414,52 @@ class Relocalizer:
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.retriever.config.min_row_coverage)
         elevation = query_elevations_deg((features.keypoints + 0.5) / upsample - 0.5, camera_scaled)
-        keep = np.flatnonzero((elevation >= low - self.config.query_elevation_margin_deg)
-                              & (elevation <= high + self.config.query_elevation_margin_deg))
+        keep = np.flatnonzero(
+            (elevation >= low - self.config.query_elevation_margin_deg)
+            & (elevation <= high + self.config.query_elevation_margin_deg)
+        )
         keep = keep[np.argsort(-features.scores[keep], kind="stable")[: self.config.max_keypoints]]
         return features.subset(np.sort(keep))
 
     def check_prior(self, result: RelocalizationResult, prior: PosePrior | None) -> RelocalizationResult:
-        if (prior is None or not result.localized or result.T_map_camera is None
-                or self.config.prior_margin_m is None):
+        if (
+            prior is None
+            or not result.localized
+            or result.T_map_camera is None
+            or self.config.prior_margin_m is None
+        ):
             return result
-        if pose_within_prior(result.T_map_camera, prior, self.up, self.config.prior_margin_m,
-                             self.config.prior_margin_deg):
+        if pose_within_prior(
+            result.T_map_camera, prior, self.up, self.config.prior_margin_m, self.config.prior_margin_deg
+        ):
             return result
-        return replace(result, status=Status.not_localized, reason=Reason.outside_prior, T_map_camera=None,
-                       covariance=None)
+        return replace(
+            result,
+            status=Status.not_localized,
+            reason=Reason.outside_prior,
+            T_map_camera=None,
+            covariance=None,
+        )
 
-    def relocalize(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
-                   top_k: int | None = None, top_k_prime: int | None = None) -> RelocalizationResult:
+    def relocalize(
+        self,
+        image: np.ndarray,
+        camera: PinholeCamera,
+        prior: PosePrior | None = None,
+        top_k: int | None = None,
+        top_k_prime: int | None = None,
+    ) -> RelocalizationResult:
         """T_map_camera for ``image`` (H, W, 3 BGR or H, W gray, uint8), or not_localized with a reason."""
         return self.relocalize_detailed(image, camera, prior, top_k, top_k_prime)[0]
 
-    def relocalize_detailed(self, image: np.ndarray, camera: PinholeCamera, prior: PosePrior | None = None,
-                            top_k: int | None = None, top_k_prime: int | None = None):
+    def relocalize_detailed(
+        self,
+        image: np.ndarray,
+        camera: PinholeCamera,
+        prior: PosePrior | None = None,
+        top_k: int | None = None,
+        top_k_prime: int | None = None,
+    ):
         """relocalize() plus retrieval and trace; a prior with a pose guess tracks (no retrieval)."""
         start = time.perf_counter()
         timings: dict[str, float] = {}
@@ -366,11 +470,14 @@ class Relocalizer:
         assert upsample is not None  # resolved in __init__
         working = query.gray
         if upsample != 1.0:
-            working = MatchImage.at_scale(query.original_gray, query.gray.shape[1] * upsample
-                                          / query.original_gray.shape[1]).working
+            working = MatchImage.at_scale(
+                query.original_gray, query.gray.shape[1] * upsample / query.original_gray.shape[1]
+            ).working
         tic = time.perf_counter()
         if prior is not None and prior.tracking:
-            retrieval = self._tracking_retrieval(query, prior, self.matcher.extract(working, self.config.max_keypoints))
+            retrieval = self._tracking_retrieval(
+                query, prior, self.matcher.extract(working, self.config.max_keypoints)
+            )
             timings["tracking_views"] = _elapsed_ms(tic)
             features = retrieval.query_features
         else:
@@ -380,11 +487,23 @@ class Relocalizer:
             features = retrieval.query_features if self.matcher is self.backend and upsample == 1.0 else None
             if features is None:
                 features = self.matcher.extract(working, self.config.max_keypoints)
-        match_image = MatchImage(query.original_gray, working,
-                                 self._matchable(features, query.camera_scaled, upsample))
+        match_image = MatchImage(
+            query.original_gray, working, self._matchable(features, query.camera_scaled, upsample)
+        )
         trace = FineTrace()
-        result = fine_localize(match_image, camera, retrieval.selected, self._view(query, retrieval.window_columns),
-                               self.db, self.matcher, self.config, self.refiner, timings, trace, self.gate)
+        result = fine_localize(
+            match_image,
+            camera,
+            retrieval.selected,
+            self._view(query, retrieval.window_columns),
+            self.db,
+            self.matcher,
+            self.config,
+            self.refiner,
+            timings,
+            trace,
+            self.gate,
+        )
         result = self.check_prior(result, prior)
         timings["total"] = _elapsed_ms(start)
         result.timings_ms = {k: round(v, 2) for k, v in timings.items()}
@@ -405,7 +524,13 @@ class Relocalizer:
         return replace(prior, heading_deg=float(headings_about_up_deg(pose[:3, 2], self.up)))
 
     def _tracking_retrieval(self, query, prior: PosePrior, features: Features):
-        geometry = geometry_for_camera(query.camera_scaled, self.db.face_px, self.db.hec, self.retriever.config)
-        candidates = tracking_candidates(self.retriever.positions, self.retriever.window_headings(geometry), prior,
-                                         self.config.tracking_views)
+        geometry = geometry_for_camera(
+            query.camera_scaled, self.db.face_px, self.db.hec, self.retriever.config
+        )
+        candidates = tracking_candidates(
+            self.retriever.positions,
+            self.retriever.window_headings(geometry),
+            prior,
+            self.config.tracking_views,
+        )
         return RetrievalResult(candidates, candidates, geometry, features)

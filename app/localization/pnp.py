@@ -52,15 +52,18 @@ class PnPResult:
 def validate_camera(camera: PinholeCamera) -> None:
     values = np.array([camera.fx, camera.fy, camera.cx, camera.cy], np.float64)
     if not np.all(np.isfinite(values)) or camera.fx <= 0 or camera.fy <= 0:
-        raise CameraError(f"focal lengths must be finite and positive, got fx={camera.fx}, fy={camera.fy}",
-                          source="camera")
+        raise CameraError(
+            f"focal lengths must be finite and positive, got fx={camera.fx}, fy={camera.fy}", source="camera"
+        )
     if camera.width <= 0 or camera.height <= 0:
         raise CameraError(f"image size must be positive, got {camera.width}x{camera.height}", source="camera")
     if camera.distortion and not np.all(np.isfinite(np.asarray(camera.distortion, np.float64))):
         raise CameraError(f"distortion coefficients must be finite, got {camera.distortion}", source="camera")
     if len(camera.distortion) not in (0, 4, 5, 8, 12, 14):
-        raise CameraError(f"OpenCV takes 4, 5, 8, 12 or 14 distortion coefficients, got "
-                          f"{len(camera.distortion)}", source="camera")
+        raise CameraError(
+            f"OpenCV takes 4, 5, 8, 12 or 14 distortion coefficients, got {len(camera.distortion)}",
+            source="camera",
+        )
 
 
 def undistort_points(points_2d: np.ndarray, camera: PinholeCamera) -> np.ndarray:
@@ -69,12 +72,20 @@ def undistort_points(points_2d: np.ndarray, camera: PinholeCamera) -> np.ndarray
     if not camera.distortion or not np.any(camera.distortion) or len(points) == 0:
         return points.copy()
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
-    ideal = cv2.undistortPoints(points.reshape(-1, 1, 2), camera.K, np.asarray(camera.distortion, np.float64),
-                                R=None, P=camera.K, criteria=criteria)
+    ideal = cv2.undistortPoints(
+        points.reshape(-1, 1, 2),
+        camera.K,
+        np.asarray(camera.distortion, np.float64),
+        R=None,
+        P=camera.K,
+        criteria=criteria,
+    )
     return ideal.reshape(-1, 2)
 
 
-def project_points(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_points(
+    T_map_camera: np.ndarray, points_3d: np.ndarray, K: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pinhole projection of map points: (pixels (N, 2), depth along the optical axis (N,))."""
     T_camera_map = invert_pose(T_map_camera)
     in_camera = points_3d @ T_camera_map[:3, :3].T + T_camera_map[:3, 3]
@@ -84,8 +95,9 @@ def project_points(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np.ndarra
     return normalized @ K[:2, :2].T + K[:2, 2], depth
 
 
-def reprojection_errors(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
-                        K: np.ndarray) -> np.ndarray:
+def reprojection_errors(
+    T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray, K: np.ndarray
+) -> np.ndarray:
     """Euclidean reprojection error per correspondence in pixels; inf for points at or behind the camera."""
     pixels, depth = project_points(T_map_camera, points_3d, K)
     errors = np.linalg.norm(pixels - points_2d, axis=1)
@@ -117,8 +129,9 @@ def reprojection_jacobian(T_map_camera: np.ndarray, points_3d: np.ndarray, K: np
     return d_pixel_d_camera @ d_camera_d_pose
 
 
-def pose_covariance(T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray,
-                    K: np.ndarray) -> np.ndarray | None:
+def pose_covariance(
+    T_map_camera: np.ndarray, points_2d: np.ndarray, points_3d: np.ndarray, K: np.ndarray
+) -> np.ndarray | None:
     """6x6 sigma^2 (J^T J)^-1 of T_map_camera (ROS order, rotations about map axes); None if degenerate."""
     n = len(points_3d)
     if n < MIN_CORRESPONDENCES:
@@ -140,33 +153,62 @@ def threshold_px(camera: PinholeCamera, config: LocalizationConfig) -> float:
     return float(np.sqrt(camera.fx * camera.fy) * np.tan(np.radians(config.ransac_threshold_deg)))
 
 
-def _solve_poselib(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
-                   config: LocalizationConfig, threshold: float) -> np.ndarray | None:
-    camera_dict = {"model": "PINHOLE", "width": int(camera.width), "height": int(camera.height),
-                   "params": [camera.fx, camera.fy, camera.cx, camera.cy]}
-    ransac = {"max_reproj_error": threshold, "max_iterations": config.ransac_max_iterations,
-              "min_iterations": min(100, config.ransac_max_iterations), "success_prob": config.ransac_confidence,
-              "seed": 0}
+def _solve_poselib(
+    points_2d: np.ndarray,
+    points_3d: np.ndarray,
+    camera: PinholeCamera,
+    config: LocalizationConfig,
+    threshold: float,
+) -> np.ndarray | None:
+    camera_dict = {
+        "model": "PINHOLE",
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "params": [camera.fx, camera.fy, camera.cx, camera.cy],
+    }
+    ransac = {
+        "max_reproj_error": threshold,
+        "max_iterations": config.ransac_max_iterations,
+        "min_iterations": min(100, config.ransac_max_iterations),
+        "success_prob": config.ransac_confidence,
+        "seed": 0,
+    }
     # PoseLib's own default: Cauchy loss at half the threshold for the final LM on the inliers.
-    bundle = {"max_iterations": config.refine_iterations, "loss_type": "CAUCHY", "loss_scale": 0.5 * threshold}
+    bundle = {
+        "max_iterations": config.refine_iterations,
+        "loss_type": "CAUCHY",
+        "loss_scale": 0.5 * threshold,
+    }
     pose, info = poselib.estimate_absolute_pose(points_2d, points_3d, camera_dict, ransac, bundle)
     if info["num_inliers"] < MIN_CORRESPONDENCES:
         return None
     return invert_pose(make_pose(pose.R, pose.t))
 
 
-def _solve_opencv(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
-                  config: LocalizationConfig, threshold: float) -> np.ndarray | None:
+def _solve_opencv(
+    points_2d: np.ndarray,
+    points_3d: np.ndarray,
+    camera: PinholeCamera,
+    config: LocalizationConfig,
+    threshold: float,
+) -> np.ndarray | None:
     ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        points_3d, points_2d, camera.K, None, iterationsCount=config.ransac_max_iterations,
-        reprojectionError=threshold, confidence=config.ransac_confidence, flags=_OPENCV_FLAGS[config.solver],
+        points_3d,
+        points_2d,
+        camera.K,
+        None,
+        iterationsCount=config.ransac_max_iterations,
+        reprojectionError=threshold,
+        confidence=config.ransac_confidence,
+        flags=_OPENCV_FLAGS[config.solver],
     )
     if not ok or inliers is None or len(inliers) < MIN_CORRESPONDENCES:
         return None
     inliers = np.asarray(inliers, np.intp).ravel()
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, config.refine_iterations, 1e-10)
-    rvec, tvec = cv2.solvePnPRefineLM(points_3d[inliers], points_2d[inliers], camera.K, None, rvec, tvec,
-                                      criteria)
+    rvec, tvec = cv2.solvePnPRefineLM(
+        points_3d[inliers], points_2d[inliers], camera.K, None, rvec, tvec, criteria
+    )
     return invert_pose(make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel()))
 
 
@@ -174,20 +216,33 @@ def _failed(n: int, solver: str) -> PnPResult:
     return PnPResult(False, None, np.zeros(n, bool), np.full(n, np.inf), None, solver)
 
 
-def estimate_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeCamera,
-                  config: LocalizationConfig | None = None) -> PnPResult:
+def estimate_pose(
+    points_2d: np.ndarray,
+    points_3d: np.ndarray,
+    camera: PinholeCamera,
+    config: LocalizationConfig | None = None,
+) -> PnPResult:
     """T_map_camera from (N, 2) pixels and (N, 3) map points; success=False when there is no pose."""
     config = config or LocalizationConfig()
     if config.solver not in SOLVERS:
-        raise LidarRelocError(f"unknown PnP solver {config.solver!r}, expected one of {SOLVERS}",
-                              source="LocalizationConfig.solver")
+        raise LidarRelocError(
+            f"unknown PnP solver {config.solver!r}, expected one of {SOLVERS}",
+            source="LocalizationConfig.solver",
+        )
     validate_camera(camera)
     points_2d = np.asarray(points_2d, np.float64)
     points_3d = np.asarray(points_3d, np.float64)
-    if points_2d.ndim != 2 or points_2d.shape[1] != 2 or points_3d.ndim != 2 or points_3d.shape[1] != 3 \
-            or len(points_2d) != len(points_3d):
-        raise LidarRelocError(f"expected (N, 2) pixels and (N, 3) points, got {points_2d.shape} and "
-                              f"{points_3d.shape}", source="estimate_pose")
+    if (
+        points_2d.ndim != 2
+        or points_2d.shape[1] != 2
+        or points_3d.ndim != 2
+        or points_3d.shape[1] != 3
+        or len(points_2d) != len(points_3d)
+    ):
+        raise LidarRelocError(
+            f"expected (N, 2) pixels and (N, 3) points, got {points_2d.shape} and {points_3d.shape}",
+            source="estimate_pose",
+        )
     if not (np.all(np.isfinite(points_2d)) and np.all(np.isfinite(points_3d))):
         raise LidarRelocError("correspondences contain NaN or inf", source="estimate_pose")
     n = len(points_2d)
@@ -204,5 +259,6 @@ def estimate_pose(points_2d: np.ndarray, points_3d: np.ndarray, camera: PinholeC
     covariance = None
     if config.covariance:
         covariance = pose_covariance(T_map_camera, ideal[inliers], points_3d[inliers], camera.K)
-    return PnPResult(bool(inliers.sum() >= MIN_CORRESPONDENCES), T_map_camera, inliers, errors, covariance,
-                     config.solver)
+    return PnPResult(
+        bool(inliers.sum() >= MIN_CORRESPONDENCES), T_map_camera, inliers, errors, covariance, config.solver
+    )

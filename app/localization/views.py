@@ -49,8 +49,9 @@ class Refiner(Protocol):
 
     name: str
 
-    def refine(self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera,
-               view: MapView) -> np.ndarray | None: ...
+    def refine(
+        self, T_map_camera: np.ndarray, query_gray: np.ndarray, camera: PinholeCamera, view: MapView
+    ) -> np.ndarray | None: ...
 
 
 class PanoramaSource(Protocol):
@@ -65,8 +66,9 @@ class PanoramaSource(Protocol):
     def panorama_features(self, k: int) -> tuple[Features, np.ndarray]: ...
 
 
-def features_in_window(features: Features, x0: int, y0: int, width: int, height: int,
-                       panorama_width: int) -> Features:
+def features_in_window(
+    features: Features, x0: int, y0: int, width: int, height: int, panorama_width: int
+) -> Features:
     x = np.mod(features.keypoints[:, 0].astype(np.float64) - x0 + 0.5, panorama_width) - 0.5
     y = features.keypoints[:, 1].astype(np.float64) - y0
     inside = (x < width - 0.5) & (y >= -0.5) & (y < height - 0.5)
@@ -74,18 +76,29 @@ def features_in_window(features: Features, x0: int, y0: int, width: int, height:
     return Features(keypoints, features.scores[inside], features.descriptors[inside])
 
 
-def window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
+def window_rows(
+    x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]
+) -> tuple[int, int]:
     """(y0, height) of the rows of window [x0, x0 + width) with any elevation in the band (HEC rows vary)."""
     # The geometry repeats every face: cache by the window's offset within its face.
-    return _window_rows(int(x0) % face_px, int(width), int(face_px), bool(hec),
-                        (float(elevation_deg[0]), float(elevation_deg[1])))
+    return _window_rows(
+        int(x0) % face_px,
+        int(width),
+        int(face_px),
+        bool(hec),
+        (float(elevation_deg[0]), float(elevation_deg[1])),
+    )
 
 
 @lru_cache(maxsize=256)
-def _window_rows(x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]) -> tuple[int, int]:
+def _window_rows(
+    x0: int, width: int, face_px: int, hec: bool, elevation_deg: tuple[float, float]
+) -> tuple[int, int]:
     rows, columns = np.mgrid[0:face_px, x0 : x0 + width]
     elevation = pixel_elevations_deg(np.mod(columns, N_FACES * face_px).ravel(), rows.ravel(), face_px, hec)
-    inside = ((elevation >= elevation_deg[0]) & (elevation <= elevation_deg[1])).reshape(rows.shape).any(axis=1)
+    inside = (
+        ((elevation >= elevation_deg[0]) & (elevation <= elevation_deg[1])).reshape(rows.shape).any(axis=1)
+    )
     if not inside.any():
         return 0, face_px
     first, last = np.flatnonzero(inside)[[0, -1]]
@@ -97,9 +110,14 @@ class PanoramaWindowView:
 
     name = "panorama"
 
-    def __init__(self, db: PanoramaSource, window_columns: Callable[[int], tuple[int, int]],
-                 elevation_deg: tuple[float, float] | None = None, stored_features: bool = False,
-                 working_scale: float = 1.0) -> None:
+    def __init__(
+        self,
+        db: PanoramaSource,
+        window_columns: Callable[[int], tuple[int, int]],
+        elevation_deg: tuple[float, float] | None = None,
+        stored_features: bool = False,
+        working_scale: float = 1.0,
+    ) -> None:
         self.db = db
         self.window_columns = window_columns
         self.elevation_deg = elevation_deg
@@ -115,14 +133,17 @@ class PanoramaWindowView:
         rows = slice(y0, y0 + height)
         features = None
         if self.stored_features:  # the map database's per-face features: no extraction per query
-            features = features_in_window(self.db.panorama_features(k)[0], x0, y0, width, height,
-                                          N_FACES * self.db.face_px)
+            features = features_in_window(
+                self.db.panorama_features(k)[0], x0, y0, width, height, N_FACES * self.db.face_px
+            )
         return ViewImage(
             image=np.ascontiguousarray(crop_window(self.db.panorama_image(k), x0, width)[rows]),
             point_index=np.ascontiguousarray(crop_window(self.db.panorama_point_index(k), x0, width)[rows]),
             working_scale=self.working_scale,
             features=features,
-            project=partial(project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec),
+            project=partial(
+                project_to_window, self.db.panorama_poses[k], x0, y0, self.db.face_px, self.db.hec
+            ),
             label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",
             viewpoint=window_viewpoint(self.db.panorama_poses[k], x0, width, self.db.face_px, self.db.hec),
             window=(int(x0), int(y0), int(width), int(height)),
@@ -132,8 +153,9 @@ class PanoramaWindowView:
         return None
 
 
-def project_to_window(T_map_pano: np.ndarray, x0: int, y0: int, face_px: int, hec: bool,
-                      points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_to_window(
+    T_map_pano: np.ndarray, x0: int, y0: int, face_px: int, hec: bool, points_xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (M, 2) of map points in the window crop at panorama pixel (x0, y0), and their range (M,)."""
     local = transform_points(invert_pose(T_map_pano), points_xyz)
     x, y, valid = directions_to_panorama_pixels(local, face_px, hec)
@@ -142,14 +164,16 @@ def project_to_window(T_map_pano: np.ndarray, x0: int, y0: int, face_px: int, he
     return xy, np.linalg.norm(local, axis=1)
 
 
-def project_to_camera(T_map_camera: np.ndarray, camera: PinholeCamera,
-                      points_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def project_to_camera(
+    T_map_camera: np.ndarray, camera: PinholeCamera, points_xyz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (M, 2) of map points in a (possibly distorted) camera image, and their depth (NaN behind)."""
     in_camera = transform_points(invert_pose(T_map_camera), points_xyz)
     depth = in_camera[:, 2]
     if camera.distortion and any(camera.distortion):
-        xy = cv2.projectPoints(in_camera, np.zeros(3), np.zeros(3), camera.K,
-                               np.asarray(camera.distortion, np.float64))[0].reshape(-1, 2)
+        xy = cv2.projectPoints(
+            in_camera, np.zeros(3), np.zeros(3), camera.K, np.asarray(camera.distortion, np.float64)
+        )[0].reshape(-1, 2)
     else:
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = in_camera[:, :2] / depth[:, None] * [camera.fx, camera.fy] + [camera.cx, camera.cy]
@@ -186,7 +210,10 @@ def view_consistency(T_map_camera: np.ndarray, viewpoint: np.ndarray) -> tuple[f
         flat = axis - (axis @ up) * up
         return flat / max(np.linalg.norm(flat), 1e-12)
 
-    heading = float(np.degrees(np.arccos(np.clip(horizontal(T_map_camera[:3, 2]) @ horizontal(viewpoint[:3, 2]),
-                                                 -1.0, 1.0))))
+    heading = float(
+        np.degrees(
+            np.arccos(np.clip(horizontal(T_map_camera[:3, 2]) @ horizontal(viewpoint[:3, 2]), -1.0, 1.0))
+        )
+    )
     tilt = float(np.degrees(np.arccos(np.clip(-T_map_camera[:3, 1] @ up, -1.0, 1.0))))
     return distance, heading, tilt

@@ -27,22 +27,37 @@ from app.projection.panorama import MapProjector
 from app.projection.sampling import sample_poses_by_distance
 
 OutOption = Annotated[Path, typer.Option(help="Output directory (created if missing).")]
-IntervalOption = Annotated[float, typer.Option(help="Distance between projection poses along the trajectory (m).")]
-RadiusOption = Annotated[float, typer.Option(help="Map points within this range of a pose are projected (m).")]
+IntervalOption = Annotated[
+    float, typer.Option(help="Distance between projection poses along the trajectory (m).")
+]
+RadiusOption = Annotated[
+    float, typer.Option(help="Map points within this range of a pose are projected (m).")
+]
 FaceOption = Annotated[int, typer.Option(help="Face size in px (a panorama is 4*face x face).")]
 # Bool options are flags (metavar "": typer's rich help would show "<bool>" as if they took a value).
-HecOption = Annotated[bool, typer.Option("--hec/--cube", help="HEC faces, or the plain perspective cube.", metavar="")]
+HecOption = Annotated[
+    bool, typer.Option("--hec/--cube", help="HEC faces, or the plain perspective cube.", metavar="")
+]
 EqualizeOption = Annotated[bool, typer.Option(help="Rank-equalize the map's intensities.", metavar="")]
 ClaheOption = Annotated[bool, typer.Option(help="CLAHE on each panorama.", metavar="")]
-SoftOption = Annotated[bool, typer.Option(help="Soft z-buffer (depth-band mean) instead of the nearest point.",
-                                          metavar="")]
+SoftOption = Annotated[
+    bool, typer.Option(help="Soft z-buffer (depth-band mean) instead of the nearest point.", metavar="")
+]
 LimitOption = Annotated[int | None, typer.Option(help="Write only the first N panoramas.")]
 
 
-def _projection_config(interval: float, radius: float, face_px: int, hec: bool, equalize: bool, clahe: bool,
-                       soft_zbuffer: bool) -> ProjectionConfig:
-    fields = {"interval_m": interval, "radius_m": radius, "face_px": face_px, "hec": hec, "equalization": equalize,
-              "clahe": clahe, "soft_zbuffer": soft_zbuffer}
+def _projection_config(
+    interval: float, radius: float, face_px: int, hec: bool, equalize: bool, clahe: bool, soft_zbuffer: bool
+) -> ProjectionConfig:
+    fields = {
+        "interval_m": interval,
+        "radius_m": radius,
+        "face_px": face_px,
+        "hec": hec,
+        "equalization": equalize,
+        "clahe": clahe,
+        "soft_zbuffer": soft_zbuffer,
+    }
     try:
         return resolve_config(sections={"projection": fields}).projection
     except ConfigOverrideError as exc:  # e.g. --face-px 8
@@ -50,8 +65,9 @@ def _projection_config(interval: float, radius: float, face_px: int, hec: bool, 
         raise typer.Exit(2) from None
 
 
-def write_panoramas(cloud, trajectory, config: ProjectionConfig, out: Path, cloud_file: str,
-                    limit: int | None = None) -> int:
+def write_panoramas(
+    cloud, trajectory, config: ProjectionConfig, out: Path, cloud_file: str, limit: int | None = None
+) -> int:
     """Project the cloud every ``config.interval_m`` along the trajectory and write the panoramas to ``out``."""
     from tqdm import tqdm
 
@@ -65,7 +81,10 @@ def write_panoramas(cloud, trajectory, config: ProjectionConfig, out: Path, clou
         panorama = projector.project_panorama(pose)
         cv2.imwrite(str(out / f"pano_{k:04d}.png"), panorama.image)
         np.savez_compressed(
-            out / f"pano_{k:04d}.npz", point_index=panorama.point_index, depth=panorama.depth, pose=panorama.pose
+            out / f"pano_{k:04d}.npz",
+            point_index=panorama.point_index,
+            depth=panorama.depth,
+            pose=panorama.pose,
         )
     manifest = {
         "cloud": cloud_file,
@@ -80,9 +99,13 @@ def write_panoramas(cloud, trajectory, config: ProjectionConfig, out: Path, clou
 
 
 def project_kitti(
-    directory: Annotated[Path, typer.Argument(help="KITTI odometry sequence (velodyne/, poses.txt, calib.txt).")],
+    directory: Annotated[
+        Path, typer.Argument(help="KITTI odometry sequence (velodyne/, poses.txt, calib.txt).")
+    ],
     out: OutOption,
-    frames: Annotated[str, typer.Option(help="Scans to build the map from: start:stop[:step] or a,b,c.")] = "0:51:2",
+    frames: Annotated[
+        str, typer.Option(help="Scans to build the map from: start:stop[:step] or a,b,c.")
+    ] = "0:51:2",
     interval: IntervalOption = 1.0,
     radius: RadiusOption = 50.0,
     face_px: FaceOption = 480,
@@ -93,7 +116,9 @@ def project_kitti(
     static_min_scans: Annotated[
         int, typer.Option(help="Static-map filter: drop cells seen by fewer scans (0: off).")
     ] = MapBuildConfig().static_min_scans,
-    ring_normalization: Annotated[bool, typer.Option(help="Per-laser intensity normalization.", metavar="")] = True,
+    ring_normalization: Annotated[
+        bool, typer.Option(help="Per-laser intensity normalization.", metavar="")
+    ] = True,
     limit: LimitOption = None,
 ) -> None:
     """Build the map of a KITTI sequence and write its HEC panoramas (PNG) and index arrays (npz)."""
@@ -113,7 +138,9 @@ def project_kitti(
 
 
 def project(
-    cloud_path: Annotated[Path, typer.Argument(help="Map point cloud with intensity (PCD, PLY, LAS/LAZ, bin, npy).")],
+    cloud_path: Annotated[
+        Path, typer.Argument(help="Map point cloud with intensity (PCD, PLY, LAS/LAZ, bin, npy).")
+    ],
     trajectory_path: Annotated[Path, typer.Argument(help="Trajectory of the mapping sensor (TUM or KITTI).")],
     out: OutOption,
     interval: IntervalOption = 1.0,

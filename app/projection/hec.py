@@ -155,7 +155,12 @@ def components_to_panorama_pixels(
 
 
 def side_face_pixels(
-    x: np.ndarray, y: np.ndarray, z: np.ndarray, face_px: int, hec: bool = True, forward: np.ndarray | None = None
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    face_px: int,
+    hec: bool = True,
+    forward: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Panorama (col, row) of points known to lie on a side face (the fast path run on every map point).
 
@@ -189,9 +194,7 @@ def side_face_pixels(
     return col, w
 
 
-def panorama_pixels_to_directions(
-    x: np.ndarray, y: np.ndarray, face_px: int, hec: bool = True
-) -> np.ndarray:
+def panorama_pixels_to_directions(x: np.ndarray, y: np.ndarray, face_px: int, hec: bool = True) -> np.ndarray:
     """Unit local directions (N, 3) of continuous panorama pixel coordinates (inverse of the above).
 
     x is taken modulo the panorama width; a pixel belongs to face ``floor((x + 0.5) / face_px)``.

@@ -50,7 +50,11 @@ def apply_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
 def _checked_intensity(intensity: np.ndarray, source: str) -> np.ndarray:
     values = np.asarray(intensity)
     if values.ndim != 1 or values.size == 0:
-        raise PointCloudError(f"intensity must be a non-empty 1-D array, got shape {values.shape}", source=source)
+        raise PointCloudError(
+            f"intensity must be a non-empty 1-D array, got shape {values.shape}", source=source
+        )
     if not np.all(np.isfinite(values)):
-        raise PointCloudError(f"{int(np.sum(~np.isfinite(values)))} intensities are NaN or Inf", source=source)
+        raise PointCloudError(
+            f"{int(np.sum(~np.isfinite(values)))} intensities are NaN or Inf", source=source
+        )
     return values

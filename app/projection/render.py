@@ -147,8 +147,12 @@ class Splats:
     @staticmethod
     def empty(n: int) -> Splats:
         return Splats(
-            np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.uint64), np.empty(n, np.float32),
-            np.empty(n, np.complex64), np.empty(n, np.int8),
+            np.empty(n, np.int32),
+            np.empty(n, np.int32),
+            np.empty(n, np.uint64),
+            np.empty(n, np.float32),
+            np.empty(n, np.complex64),
+            np.empty(n, np.int8),
         )
 
 
@@ -176,7 +180,9 @@ def prepare_splats(
     return out
 
 
-def _prepare_block(out: Splats, a: int, b: int, col, row, depth, intensity, radius, valid, canvas: Canvas) -> None:
+def _prepare_block(
+    out: Splats, a: int, b: int, col, row, depth, intensity, radius, valid, canvas: Canvas
+) -> None:
     with np.errstate(invalid="ignore"):  # NaN coordinates of invalid points: overridden below
         xi = np.rint(col).astype(np.int32)
         yi = np.rint(row).astype(np.int32)
@@ -273,7 +279,9 @@ def rasterize(
     return rasterize_splats(prepare_splats(valid.size, block, canvas), canvas, config, wrap_x=wrap_x)
 
 
-def rasterize_splats(splats: Splats, canvas: Canvas, config: ProjectionConfig, *, wrap_x: bool = False) -> Raster:
+def rasterize_splats(
+    splats: Splats, canvas: Canvas, config: ProjectionConfig, *, wrap_x: bool = False
+) -> Raster:
     """The z-buffer over prepared :class:`Splats` (see the module docstring for the rules).
 
     ``np.minimum.at`` of the keys of all splat entries gives, per pixel, the nearest depth and its point in one
@@ -294,7 +302,13 @@ def rasterize_splats(splats: Splats, canvas: Canvas, config: ProjectionConfig, *
             if sel.size:
                 base = splats.base[sel] + np.int32(shift)
                 groups += _groups(
-                    base, radius[sel], splats.keys[sel], splats.depth[sel], splats.weighted[sel], canvas, False
+                    base,
+                    radius[sel],
+                    splats.keys[sel],
+                    splats.depth[sel],
+                    splats.weighted[sel],
+                    canvas,
+                    False,
                 )
 
     empty = np.iinfo(np.uint64).max

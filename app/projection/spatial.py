@@ -72,7 +72,8 @@ class CellIndex:
         bounding sphere lies fully outside any plane are skipped.
         """
         cells = np.asarray(
-            self.tree.query_ball_point(np.asarray(centre, np.float64), radius_m + self.half_diagonal), np.int64
+            self.tree.query_ball_point(np.asarray(centre, np.float64), radius_m + self.half_diagonal),
+            np.int64,
         )
         if frustum_planes is not None and cells.size:
             signed = self.centres[cells] @ frustum_planes[:, :3].T + frustum_planes[:, 3]

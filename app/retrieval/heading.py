@@ -58,9 +58,16 @@ def mutual_nearest_neighbours(query: np.ndarray, reference: np.ndarray) -> tuple
     return rows, forward[rows]
 
 
-def vote_heading(query_descriptors: np.ndarray, query_offsets_deg: np.ndarray, query_elevations_deg: np.ndarray,
-                 map_descriptors: np.ndarray, map_azimuths_deg: np.ndarray, map_elevations_deg: np.ndarray,
-                 bin_deg: float, elevation_tolerance_deg: float) -> HeadingVote:
+def vote_heading(
+    query_descriptors: np.ndarray,
+    query_offsets_deg: np.ndarray,
+    query_elevations_deg: np.ndarray,
+    map_descriptors: np.ndarray,
+    map_azimuths_deg: np.ndarray,
+    map_elevations_deg: np.ndarray,
+    bin_deg: float,
+    elevation_tolerance_deg: float,
+) -> HeadingVote:
     """The heading most mutual nearest-neighbour matches agree on (see the module docstring).
 
     Query arrays are per query keypoint (unit descriptors, offsets from query_azimuth_offsets_deg,
@@ -84,7 +91,9 @@ def vote_heading(query_descriptors: np.ndarray, query_offsets_deg: np.ndarray, q
     return HeadingVote(int(peaks[peak]), heading, len(rows))
 
 
-def nearest_window(window_azimuths_deg: np.ndarray, heading_deg: float, allowed: np.ndarray | None = None) -> int:
+def nearest_window(
+    window_azimuths_deg: np.ndarray, heading_deg: float, allowed: np.ndarray | None = None
+) -> int:
     """The window whose centre azimuth is closest to heading_deg (among the allowed ones, when given)."""
     difference = np.abs(np.mod(np.asarray(window_azimuths_deg) - heading_deg + 180.0, 360.0) - 180.0)
     if allowed is not None and np.any(allowed):

@@ -227,16 +227,27 @@ class Retriever:
         if self.config.heading_vote and hits:
             hits, headings = self._vote_headings(hits, encoded, query.camera_scaled, geometry, allowed)
         ranked = [
-            Candidate(panorama_id=p, score=s, position=self.positions[p].copy(), window=w,
-                      heading_deg=headings.get(p))
+            Candidate(
+                panorama_id=p,
+                score=s,
+                position=self.positions[p].copy(),
+                window=w,
+                heading_deg=headings.get(p),
+            )
             for p, w, s in hits
         ]
         selected = self._select(ranked, top_k_prime)
         timings["retrieval_search"] = (time.perf_counter() - tic) * 1e3
         return RetrievalResult(ranked, selected, geometry, features, timings)
 
-    def _search(self, index: WindowIndex, encoded: _QueryKeypoints, allowed: np.ndarray, top_k: int,
-                geometry: WindowGeometry) -> list[tuple[int, int, float]]:
+    def _search(
+        self,
+        index: WindowIndex,
+        encoded: _QueryKeypoints,
+        allowed: np.ndarray,
+        top_k: int,
+        geometry: WindowGeometry,
+    ) -> list[tuple[int, int, float]]:
         """(panorama, window, score) of the top-K panoramas by their best allowed window, best first
         (re-ranked by mutual-NN matches when ``rerank``)."""
         n_candidates = min(top_k, int(np.count_nonzero(allowed.any(axis=1))))
@@ -250,13 +261,18 @@ class Retriever:
     def _select(self, ranked: list[Candidate], top_k_prime: int) -> list[Candidate]:
         """The top-K' of the largest covisibility cluster (``clustering``), else the first K'."""
         if self.config.clustering:
-            return select_by_covisibility(ranked, top_k_prime, self.config.cluster_eps_m,
-                                          self.config.cluster_min_weight)
+            return select_by_covisibility(
+                ranked, top_k_prime, self.config.cluster_eps_m, self.config.cluster_min_weight
+            )
         return ranked[:top_k_prime]
 
     def _vote_headings(
-        self, hits: list[tuple[int, int, float]], encoded: _QueryKeypoints, camera: PinholeCamera,
-        geometry: WindowGeometry, allowed: np.ndarray,
+        self,
+        hits: list[tuple[int, int, float]],
+        encoded: _QueryKeypoints,
+        camera: PinholeCamera,
+        geometry: WindowGeometry,
+        allowed: np.ndarray,
     ) -> tuple[list[tuple[int, int, float]], dict[int, float]]:
         """The top heading_vote_candidates hits with the window their heading vote faces, re-ranked by vote
         count normalized by the query's voting keypoints (ties: descriptor order); the others follow. Also
@@ -272,14 +288,21 @@ class Retriever:
         for rank, (panorama, _, _) in enumerate(head):  # loop over <= heading_vote_candidates panoramas
             columns, map_elevations, map_descriptors = keypoints.of_panorama(panorama)
             inside = (map_elevations >= band[0]) & (map_elevations <= band[1])  # others cannot vote
-            vote = vote_heading(descriptors, offsets, elevations, map_descriptors[inside],
-                                column_azimuths_deg(columns[inside], geometry.face_px, self.db.hec),
-                                map_elevations[inside], self.config.heading_vote_bin_deg, tolerance)
+            vote = vote_heading(
+                descriptors,
+                offsets,
+                elevations,
+                map_descriptors[inside],
+                column_azimuths_deg(columns[inside], geometry.face_px, self.db.hec),
+                map_elevations[inside],
+                self.config.heading_vote_bin_deg,
+                tolerance,
+            )
             window = nearest_window(window_azimuths, vote.heading_deg, allowed[panorama])
             headings[panorama] = vote.heading_deg
             voted.append((vote.votes / len(descriptors), -rank, panorama, window))
         voted.sort(reverse=True)
-        tail = hits[len(head):]
+        tail = hits[len(head) :]
         if tail:  # keep the unvoted tail's order, below every voted hit (scores stay comparable weights)
             lowest = max(min(v[0] for v in voted), 1e-6)
             top = max(max(t[2] for t in tail), 1e-9)

@@ -75,8 +75,9 @@ def select_by_covisibility(
     return [ranked[i] for i in members[:top_k_prime]]
 
 
-def tracking_candidates(positions: np.ndarray, headings_deg: np.ndarray, prior: PosePrior,
-                        n_views: int) -> list[Candidate]:
+def tracking_candidates(
+    positions: np.ndarray, headings_deg: np.ndarray, prior: PosePrior, n_views: int
+) -> list[Candidate]:
     """The candidates of a tracked query (a prior with a pose guess): the n_views panoramas nearest the
     prior's position within its radius, nearest first, each at the window whose centre heading (map frame,
     ``headings_deg`` as window_headings_deg gives it) is nearest the prior's heading. Score: 1 / (1 + the
@@ -87,6 +88,12 @@ def tracking_candidates(positions: np.ndarray, headings_deg: np.ndarray, prior: 
     distance = np.linalg.norm(positions - np.asarray(prior.position, np.float64).reshape(1, 3), axis=1)
     nearest = [int(k) for k in np.argsort(distance, kind="stable")[:n_views] if distance[k] <= prior.radius_m]
     difference = np.abs(np.mod(headings_deg - float(prior.heading_deg) + 180.0, 360.0) - 180.0)
-    return [Candidate(panorama_id=k, score=1.0 / (1.0 + float(distance[k])), position=positions[k].copy(),
-                      window=int(np.argmin(difference[k])))
-            for k in nearest]
+    return [
+        Candidate(
+            panorama_id=k,
+            score=1.0 / (1.0 + float(distance[k])),
+            position=positions[k].copy(),
+            window=int(np.argmin(difference[k])),
+        )
+        for k in nearest
+    ]

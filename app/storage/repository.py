@@ -149,7 +149,9 @@ class Repository:
 
     def set_map_damaged(self, map_id: str, damaged: bool, message: str | None = None) -> None:
         """ready -> damaged (with the reason) or damaged -> ready; any other status is left alone."""
-        source, target = (MapStatus.ready, MapStatus.damaged) if damaged else (MapStatus.damaged, MapStatus.ready)
+        source, target = (
+            (MapStatus.ready, MapStatus.damaged) if damaged else (MapStatus.damaged, MapStatus.ready)
+        )
         with self._sessions.begin() as session:
             row = session.get(MapRow, map_id)
             if row is not None and row.status == source.value:

@@ -54,8 +54,14 @@ class SyntheticQuery:
 
 
 def camera_from_config(config: SyntheticTownConfig) -> PinholeCamera:
-    return PinholeCamera(config.camera_width, config.camera_height, config.camera_fx, config.camera_fy,
-                         config.camera_cx, config.camera_cy)
+    return PinholeCamera(
+        config.camera_width,
+        config.camera_height,
+        config.camera_fx,
+        config.camera_fy,
+        config.camera_cx,
+        config.camera_cy,
+    )
 
 
 def query_lighting(config: SyntheticTownConfig) -> Lighting:
@@ -64,13 +70,24 @@ def query_lighting(config: SyntheticTownConfig) -> Lighting:
     rng = np.random.default_rng([config.seed, 7])
     azimuth = np.radians(rng.uniform(0, 360) if config.sun_azimuth_deg is None else config.sun_azimuth_deg)
     elevation = np.radians(np.clip(config.sun_elevation_deg - 25.0 * a, 5.0, 89.0))
-    sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)])
+    sun = np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+    )
     warm = a * rng.uniform(0.3, 1.0)
     sun_rgb = np.array([1.0 + 0.15 * warm, 0.97, 0.9 - 0.2 * warm]) * 1.0
     ambient_rgb = np.array([0.75, 0.85, 1.05]) * (0.5 - 0.3 * a)  # weaker fill light: darker shadows
     exposure_error = 2.0 ** (a * rng.uniform(-0.6, 0.6))
-    return Lighting(sun, sun_rgb, ambient_rgb, config.exposure * exposure_error, config.gamma, config.camera_noise,
-                    config.camera_blur_px, 0.6 * a, int(rng.integers(0, 2**31)))
+    return Lighting(
+        sun,
+        sun_rgb,
+        ambient_rgb,
+        config.exposure * exposure_error,
+        config.gamma,
+        config.camera_noise,
+        config.camera_blur_px,
+        0.6 * a,
+        int(rng.integers(0, 2**31)),
+    )
 
 
 def pixel_rays(camera: PinholeCamera, T_world_camera: np.ndarray) -> np.ndarray:
@@ -80,7 +97,9 @@ def pixel_rays(camera: PinholeCamera, T_world_camera: np.ndarray) -> np.ndarray:
     inv_norm = 1.0 / np.sqrt(x * x + y * y + 1.0)
     r = T_world_camera[:3, :3]
     # world direction = R (x, y, 1) / |(x, y, 1)|, one world axis at a time (skinny matmuls are slow)
-    return np.stack([((r[i, 0] * x + r[i, 1] * y) + r[i, 2]) * inv_norm for i in range(3)], axis=-1).reshape(-1, 3)
+    return np.stack([((r[i, 0] * x + r[i, 1] * y) + r[i, 2]) * inv_norm for i in range(3)], axis=-1).reshape(
+        -1, 3
+    )
 
 
 def _sky(dirs: np.ndarray, lighting: Lighting) -> np.ndarray:
@@ -93,8 +112,14 @@ def _sky(dirs: np.ndarray, lighting: Lighting) -> np.ndarray:
     return (sky * (1 - cloud) + 0.95 * cloud + glow) * 0.6
 
 
-def render_camera(town: Town, camera: PinholeCamera, T_world_camera: np.ndarray, lighting: Lighting,
-                  rng: np.random.Generator, scene: Scene | None = None) -> CameraRender:
+def render_camera(
+    town: Town,
+    camera: PinholeCamera,
+    T_world_camera: np.ndarray,
+    lighting: Lighting,
+    rng: np.random.Generator,
+    scene: Scene | None = None,
+) -> CameraRender:
     """Ray-cast an image of the town (default: the query day's scene) from T_world_camera."""
     scene = town.query_scene if scene is None else scene
     origin = T_world_camera[:3, 3]
@@ -117,7 +142,10 @@ def render_camera(town: Town, camera: PinholeCamera, T_world_camera: np.ndarray,
     albedo_rgb = surface.albedo[:, None] * surface.tint
     albedo_rgb *= np.clip(1.0 + lighting.weathering * surface.weathering, 0.3, 1.7)[:, None]
     sky_fill = 0.75 + 0.25 * np.clip(sub.normal[:, 2], 0, 1)  # upward faces see more of the sky
-    light = lighting.ambient_rgb * sky_fill[:, None] + lighting.sun_rgb * (np.maximum(sun_cos, 0) * visible)[:, None]
+    light = (
+        lighting.ambient_rgb * sky_fill[:, None]
+        + lighting.sun_rgb * (np.maximum(sun_cos, 0) * visible)[:, None]
+    )
     radiance = np.empty((dirs.shape[0], 3))
     radiance[idx] = albedo_rgb * light
     sky = np.flatnonzero(~hits.hit)
@@ -177,7 +205,9 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def simulate_queries(town: Town, config: SyntheticTownConfig | None = None, n: int | None = None) -> list[SyntheticQuery]:
+def simulate_queries(
+    town: Town, config: SyntheticTownConfig | None = None, n: int | None = None
+) -> list[SyntheticQuery]:
     config = town.config if config is None else config
     n = config.query_count if n is None else n
     camera = camera_from_config(config)

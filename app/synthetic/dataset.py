@@ -40,8 +40,9 @@ class SyntheticDatasetPaths:
     query_images: list[Path]
 
 
-def write_synthetic_dataset(out_dir: str | Path, config: SyntheticTownConfig, workers: int = 1,
-                            pcd_encoding: str = "binary") -> SyntheticDatasetPaths:
+def write_synthetic_dataset(
+    out_dir: str | Path, config: SyntheticTownConfig, workers: int = 1, pcd_encoding: str = "binary"
+) -> SyntheticDatasetPaths:
     """Generate the town of `config`, drive it, render its queries, and write everything under out_dir."""
     root = Path(out_dir)
     (root / "queries").mkdir(parents=True, exist_ok=True)
@@ -56,20 +57,27 @@ def write_synthetic_dataset(out_dir: str | Path, config: SyntheticTownConfig, wo
         path = root / "queries" / f"{k:04d}.png"
         cv2.imwrite(str(path), query.image_bgr)
         images.append(path)
-        records.append({
-            "image": str(path.relative_to(root)),
-            "T_world_camera": query.T_world_camera.tolist(),
-            "position": query.T_world_camera[:3, 3].tolist(),
-            "quaternion_xyzw": quaternion_xyzw(query.T_world_camera).tolist(),
-            "route_s_m": query.route_s_m,
-        })
+        records.append(
+            {
+                "image": str(path.relative_to(root)),
+                "T_world_camera": query.T_world_camera.tolist(),
+                "position": query.T_world_camera[:3, 3].tolist(),
+                "quaternion_xyzw": quaternion_xyzw(query.T_world_camera).tolist(),
+                "route_s_m": query.route_s_m,
+            }
+        )
     camera = queries[0].camera if queries else None
     document = {
         "format_version": FORMAT_VERSION,
         "camera": None if camera is None else camera_to_dict(camera),
         "queries": records,
-        "map": {"cloud": map_pcd.name, "trajectory": trajectory_tum.name, "points": len(cloud),
-                "scans": len(trajectory), "route_length_m": town.route_length_m},
+        "map": {
+            "cloud": map_pcd.name,
+            "trajectory": trajectory_tum.name,
+            "points": len(cloud),
+            "scans": len(trajectory),
+            "route_length_m": town.route_length_m,
+        },
         "config": dataclasses.asdict(config),
     }
     queries_json = root / "queries.json"
@@ -78,8 +86,15 @@ def write_synthetic_dataset(out_dir: str | Path, config: SyntheticTownConfig, wo
 
 
 def camera_to_dict(camera: PinholeCamera) -> dict:
-    return {"width": camera.width, "height": camera.height, "fx": camera.fx, "fy": camera.fy, "cx": camera.cx,
-            "cy": camera.cy, "distortion": list(camera.distortion)}
+    return {
+        "width": camera.width,
+        "height": camera.height,
+        "fx": camera.fx,
+        "fy": camera.fy,
+        "cx": camera.cx,
+        "cy": camera.cy,
+        "distortion": list(camera.distortion),
+    }
 
 
 def read_synthetic_queries(queries_json: str | Path) -> list[SyntheticQuery]:
@@ -88,9 +103,19 @@ def read_synthetic_queries(queries_json: str | Path) -> list[SyntheticQuery]:
         document = json.loads(path.read_text())
         cam = document["camera"]
         records = document["queries"]
-        camera = None if cam is None else PinholeCamera(
-            int(cam["width"]), int(cam["height"]), float(cam["fx"]), float(cam["fy"]), float(cam["cx"]),
-            float(cam["cy"]), tuple(cam.get("distortion", ())))
+        camera = (
+            None
+            if cam is None
+            else PinholeCamera(
+                int(cam["width"]),
+                int(cam["height"]),
+                float(cam["fx"]),
+                float(cam["fy"]),
+                float(cam["cx"]),
+                float(cam["cy"]),
+                tuple(cam.get("distortion", ())),
+            )
+        )
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise SyntheticDatasetError(f"cannot read queries: {exc}", source=str(path)) from None
     queries = []
@@ -101,7 +126,9 @@ def read_synthetic_queries(queries_json: str | Path) -> list[SyntheticQuery]:
             raise ImageError("cannot decode query image", source=str(image_path))
         pose = np.asarray(record["T_world_camera"], dtype=np.float64)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
-            raise SyntheticDatasetError(f"queries[{k}].T_world_camera is not a finite 4x4 matrix", source=str(path))
+            raise SyntheticDatasetError(
+                f"queries[{k}].T_world_camera is not a finite 4x4 matrix", source=str(path)
+            )
         if camera is None:
             raise SyntheticDatasetError(f"queries[{k}] but no camera", source=str(path))
         queries.append(SyntheticQuery(image, camera, pose, float(record.get("route_s_m", 0.0))))

@@ -54,20 +54,35 @@ class DemoOptions:
     appearance_change: float = 0.3
     backend: str = "xfeat"
     interval_m: float = 1.5  # panorama spacing along the trajectory
-    prior_radius_m: float | None = 10.0  # GPS-like prior: the truth offset within this radius (None: no prior)
+    prior_radius_m: float | None = (
+        10.0  # GPS-like prior: the truth offset within this radius (None: no prior)
+    )
     workers: int = 2  # processes for the LiDAR simulation
     drawings: int = 3  # match visualizations written
 
 
 def demo_town_config(options: DemoOptions) -> SyntheticTownConfig:
     """The demo's town: 2 x 2 blocks (loops), a KITTI-like camera, a 32-beam LiDAR at 10 m/s."""
-    return SyntheticTownConfig(seed=options.seed, blocks_x=2, blocks_y=2, map_length_m=options.map_length_m,
-                               drive_speed_mps=10.0, query_count=options.queries,
-                               appearance_change=options.appearance_change)
+    return SyntheticTownConfig(
+        seed=options.seed,
+        blocks_x=2,
+        blocks_y=2,
+        map_length_m=options.map_length_m,
+        drive_speed_mps=10.0,
+        query_count=options.queries,
+        appearance_change=options.appearance_change,
+    )
 
 
-def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, method: MethodConfig, camera,
-                   interval_m: float, log: Log):
+def ingest_dataset(
+    map_pcd: Path,
+    trajectory_tum: Path,
+    db_dir: Path,
+    method: MethodConfig,
+    camera,
+    interval_m: float,
+    log: Log,
+):
     cloud = read_point_cloud(map_pcd)
     trajectory = read_trajectory(trajectory_tum)
     check_trajectory_fits_cloud(trajectory, cloud)
@@ -87,8 +102,13 @@ def ingest_dataset(map_pcd: Path, trajectory_tum: Path, db_dir: Path, method: Me
 MAX_PRIOR_DRAWS = 100
 
 
-def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarray, rng: np.random.Generator,
-                            panorama_positions: np.ndarray) -> tuple[PosePrior, int]:
+def prior_holding_panoramas(
+    position: np.ndarray,
+    radius_m: float,
+    up: np.ndarray,
+    rng: np.random.Generator,
+    panorama_positions: np.ndarray,
+) -> tuple[PosePrior, int]:
     """(prior around ``position`` holding a panorama, draws): a prior off the map cannot be answered."""
     for draws in range(1, MAX_PRIOR_DRAWS + 1):
         prior = perturbed_prior(position, radius_m, up, rng)
@@ -97,8 +117,9 @@ def prior_holding_panoramas(position: np.ndarray, radius_m: float, up: np.ndarra
     return prior, draws
 
 
-def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions,
-                       log: Log) -> tuple[list[QueryRecord], list]:
+def relocalize_queries(
+    db, db_config, queries: list[SyntheticQuery], options: EvaluationOptions, log: Log
+) -> tuple[list[QueryRecord], list]:
     """The evaluation's per-query records (with ``prior_draws``) and the traces for drawing."""
     method = method_config(options)
     relocalizer = Relocalizer(db, db_config.backend, method.localization, retrieval_config(method, db_config))
@@ -115,14 +136,22 @@ def relocalize_queries(db, db_config, queries: list[SyntheticQuery], options: Ev
         result, retrieval, trace = relocalizer.relocalize_detailed(query.image_bgr, query.camera, prior)
         latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
         answer = score_result(result, truth)
-        record = QueryRecord(frame=number, gt_position=truth[:3, 3].round(4).tolist(),
-                             prior_position=None if prior is None else prior.position.round(4).tolist(),
-                             first_correct_rank=first_correct_rank(retrieval.ranked, truth[:3, 3]),
-                             answer=answer, latency_ms=latency_ms, prior_draws=draws)
+        record = QueryRecord(
+            frame=number,
+            gt_position=truth[:3, 3].round(4).tolist(),
+            prior_position=None if prior is None else prior.position.round(4).tolist(),
+            first_correct_rank=first_correct_rank(retrieval.ranked, truth[:3, 3]),
+            answer=answer,
+            latency_ms=latency_ms,
+            prior_draws=draws,
+        )
         records.append(record)
         traces.append(trace)
-        status = answer.status + (f" {answer.t_err_m:.2f} m {answer.r_err_deg:.2f} deg"
-                                  if answer.t_err_m is not None else f" ({answer.reason})")
+        status = answer.status + (
+            f" {answer.t_err_m:.2f} m {answer.r_err_deg:.2f} deg"
+            if answer.t_err_m is not None
+            else f" ({answer.reason})"
+        )
         log(f"[{number + 1}/{len(queries)}] rank {record.first_correct_rank}, {status}, {latency_ms:.0f} ms")
     return records, traces
 
@@ -158,11 +187,16 @@ def draw_matches(query: SyntheticQuery, trace, path: Path, record: QueryRecord |
     if record is not None and record.answer is not None:
         scored = record.answer
         answer = f"query {record.frame}: {scored.status}"
-        answer += (f" {scored.t_err_m:.2f} m / {scored.r_err_deg:.2f} deg" if scored.t_err_m is not None
-                   else f" ({scored.reason})")
+        answer += (
+            f" {scored.t_err_m:.2f} m / {scored.r_err_deg:.2f} deg"
+            if scored.t_err_m is not None
+            else f" ({scored.reason})"
+        )
         answer += "; "
-    label = (f"{answer}{int(correct.sum())}/{len(correct)} matches agree with the truth, {int(inlier.sum())} PnP "
-             f"inliers (thick); {best.view.label or 'map'}")
+    label = (
+        f"{answer}{int(correct.sum())}/{len(correct)} matches agree with the truth, {int(inlier.sum())} PnP "
+        f"inliers (thick); {best.view.label or 'map'}"
+    )
     cv2.putText(canvas, label, (8, 23), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.imwrite(str(path), canvas)
     return path
@@ -185,15 +219,25 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     queries = read_synthetic_queries(paths.queries_json)
     if not queries:
         raise typer.BadParameter("the demo needs at least one query", param_hint="--queries")
-    eval_options = EvaluationOptions(map_frames="synthetic mapping drive",
-                                     query_frames=f"{len(queries)} synthetic queries", camera=0,
-                                     prior_radius_m=options.prior_radius_m, seed=options.seed,
-                                     overrides=(f"map.backend={options.backend}",))
+    eval_options = EvaluationOptions(
+        map_frames="synthetic mapping drive",
+        query_frames=f"{len(queries)} synthetic queries",
+        camera=0,
+        prior_radius_m=options.prior_radius_m,
+        seed=options.seed,
+        overrides=(f"map.backend={options.backend}",),
+    )
     log("ingesting the map (panoramas, features, retrieval index) ...")
     tic = time.perf_counter()
-    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "map_db",
-                                             method_config(eval_options),
-                                             queries[0].camera, options.interval_m, log)
+    db, db_config, n_points = ingest_dataset(
+        paths.map_pcd,
+        paths.trajectory_tum,
+        out / "map_db",
+        method_config(eval_options),
+        queries[0].camera,
+        options.interval_m,
+        log,
+    )
     ingest_s = time.perf_counter() - tic
     log(f"  {db.n_panoramas} panoramas from {n_points} points in {ingest_s:.1f} s")
     log("relocalizing the queries ...")
@@ -201,7 +245,9 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     report = summarize(records, retrieval_only=False)
     report["settings"] = {
         "sequence": str(paths.root),
-        "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(eval_options).items()},
+        "options": {
+            k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(eval_options).items()
+        },
         "backend": options.backend,
         "map_database": {"n_panoramas": db.n_panoramas, "n_points": n_points},
         "town": dataclasses.asdict(town_config),
@@ -210,11 +256,16 @@ def run_demo(options: DemoOptions, log: Log | None = None) -> dict:
     report["map_positions"] = np.asarray(db.panorama_poses[:, :3, 3]).round(3).tolist()
     report["up"] = up_direction(np.asarray(db.panorama_poses)).tolist()
     report["queries"] = [r.to_dict() for r in records]
-    report["priors_redrawn"] = sum(1 for r in records if (r.prior_draws or 0) > 1)  # first draw held no panorama
+    report["priors_redrawn"] = sum(
+        1 for r in records if (r.prior_draws or 0) > 1
+    )  # first draw held no panorama
     (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default))
     plot_positions(report, out / "trajectory.png")
-    drawn = [draw_matches(q, t, out / matches_file_name(r), r)
-             for k, (q, t, r) in enumerate(zip(queries, traces, records, strict=True)) if k < options.drawings]
+    drawn = [
+        draw_matches(q, t, out / matches_file_name(r), r)
+        for k, (q, t, r) in enumerate(zip(queries, traces, records, strict=True))
+        if k < options.drawings
+    ]
     report["outputs"] = [str(out / "report.json"), str(out / "trajectory.png")] + [str(p) for p in drawn if p]
     return report
 
@@ -228,14 +279,20 @@ def _json_default(value):
 def demo_command(
     out: Annotated[Path, typer.Option("--out", help="output folder")] = DemoOptions.out_dir,
     seed: Annotated[int, typer.Option(help="town seed")] = DemoOptions.seed,
-    length: Annotated[float, typer.Option("--length", help="mapping drive length (m)")] = DemoOptions.map_length_m,
+    length: Annotated[
+        float, typer.Option("--length", help="mapping drive length (m)")
+    ] = DemoOptions.map_length_m,
     queries: Annotated[int, typer.Option(help="number of query images")] = DemoOptions.queries,
-    appearance: Annotated[float, typer.Option(help="appearance change 0..1 between map and query day")]
-    = DemoOptions.appearance_change,
-    backend: Annotated[str, typer.Option(help="feature backend: xfeat, aliked, sift, orb")] = DemoOptions.backend,
+    appearance: Annotated[
+        float, typer.Option(help="appearance change 0..1 between map and query day")
+    ] = DemoOptions.appearance_change,
+    backend: Annotated[
+        str, typer.Option(help="feature backend: xfeat, aliked, sift, orb")
+    ] = DemoOptions.backend,
     interval: Annotated[float, typer.Option(help="panorama spacing (m)")] = DemoOptions.interval_m,
-    prior: Annotated[float, typer.Option("--prior-radius", help="pose prior radius in m (0: search the whole map)")]
-    = 10.0,
+    prior: Annotated[
+        float, typer.Option("--prior-radius", help="pose prior radius in m (0: search the whole map)")
+    ] = 10.0,
     workers: Annotated[int, typer.Option(help="processes for the LiDAR simulation")] = DemoOptions.workers,
 ) -> None:
     """Generate a synthetic town, ingest it as a real map, relocalize its queries, print the metrics."""

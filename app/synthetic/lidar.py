@@ -58,8 +58,14 @@ def mapping_trajectory(town: Town, config: SyntheticTownConfig) -> Trajectory:
     return Trajectory(poses=poses, timestamps=np.arange(s.size) / config.scan_rate_hz, source="synthetic")
 
 
-def scan_lidar(town: Town, T_world_lidar: np.ndarray, config: SyntheticTownConfig, rng: np.random.Generator,
-               scene: Scene | None = None, gains: np.ndarray | None = None) -> LidarScan:
+def scan_lidar(
+    town: Town,
+    T_world_lidar: np.ndarray,
+    config: SyntheticTownConfig,
+    rng: np.random.Generator,
+    scene: Scene | None = None,
+    gains: np.ndarray | None = None,
+) -> LidarScan:
     """One revolution from pose T_world_lidar against `scene` (default: the mapping day's)."""
     scene = town.map_scene if scene is None else scene
     gains = ring_gains(config) if gains is None else gains
@@ -93,7 +99,9 @@ def scan_lidar(town: Town, T_world_lidar: np.ndarray, config: SyntheticTownConfi
     incidence = INCIDENCE_FLOOR + (1.0 - INCIDENCE_FLOOR) * cos_inc
     intensity = surface.reflectivity * incidence / (1.0 + (r / RANGE_FALLOFF_M) ** 2) * gains[ring[idx]]
     sigma = config.lidar_intensity_noise
-    intensity = intensity * (1 + sigma * rng.standard_normal(idx.size)) + sigma * 0.1 * rng.standard_normal(idx.size)
+    intensity = intensity * (1 + sigma * rng.standard_normal(idx.size)) + sigma * 0.1 * rng.standard_normal(
+        idx.size
+    )
     levels = config.lidar_intensity_levels - 1
     intensity = np.round(np.clip(intensity, 0.0, 1.0) * levels) / levels
     points = origin + unit(el_nom[idx], az_nom[idx]) @ rot.T * r[:, None]
@@ -109,8 +117,14 @@ def _reduce_voxels(key, xyz_sum, i_sum, count, ring, scan):
     order = np.lexsort((scan, key))
     key, xyz_sum, i_sum, count, ring, scan = (a[order] for a in (key, xyz_sum, i_sum, count, ring, scan))
     first = np.flatnonzero(np.concatenate([[True], key[1:] != key[:-1]]))
-    return (key[first], np.add.reduceat(xyz_sum, first, axis=0), np.add.reduceat(i_sum, first),
-            np.add.reduceat(count, first), ring[first], scan[first])
+    return (
+        key[first],
+        np.add.reduceat(xyz_sum, first, axis=0),
+        np.add.reduceat(i_sum, first),
+        np.add.reduceat(count, first),
+        ring[first],
+        scan[first],
+    )
 
 
 def _scan_chunk(town: Town, config: SyntheticTownConfig, poses: np.ndarray, first: int) -> tuple:
@@ -119,7 +133,9 @@ def _scan_chunk(town: Town, config: SyntheticTownConfig, poses: np.ndarray, firs
     for i, pose in enumerate(poses):
         k = first + i
         scan = scan_lidar(town, pose, config, np.random.default_rng([config.seed, 5, k]), gains=gains)
-        parts.append((scan.points, scan.intensity.astype(np.float64), scan.ring, np.full(scan.ring.size, k, np.int32)))
+        parts.append(
+            (scan.points, scan.intensity.astype(np.float64), scan.ring, np.full(scan.ring.size, k, np.int32))
+        )
     xyz, inten, ring, scan_id = (np.concatenate([p[j] for p in parts]) for j in range(4))
     key = _voxel_keys(xyz, config.map_voxel_m) if config.map_voxel_m > 0 else np.zeros(0, np.int64)
     entries = (key, xyz, inten, np.ones(inten.size), ring, scan_id)
@@ -135,8 +151,9 @@ def _worker_chunk(args: tuple[int, int]) -> tuple:
     return _scan_chunk(town, config, poses[start:stop], start)
 
 
-def simulate_mapping_drive(town: Town, config: SyntheticTownConfig | None = None,
-                           workers: int = 1) -> tuple[PointCloud, Trajectory]:
+def simulate_mapping_drive(
+    town: Town, config: SyntheticTownConfig | None = None, workers: int = 1
+) -> tuple[PointCloud, Trajectory]:
     """(world map cloud, T_world_lidar) along the route; per-scan seeds: independent of ``workers``."""
     config = town.config if config is None else config
     trajectory = mapping_trajectory(town, config)

@@ -63,7 +63,9 @@ def _expanders(pairwise: bool):
     return (lambda a: a), (lambda a: a)
 
 
-def _boxes_t(o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, pairwise: bool = True) -> np.ndarray:
+def _boxes_t(
+    o: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, pairwise: bool = True
+) -> np.ndarray:
     """Slab test: distance at which each ray enters each box, inf on a miss (one axis at a time: faster)."""
     ray, prim = _expanders(pairwise)
     inv = _safe_inverse(d)
@@ -103,8 +105,9 @@ def _cylinders_t(o: np.ndarray, d: np.ndarray, cyl: np.ndarray, pairwise: bool =
     return np.minimum(t_side, np.where(cap_ok, t_cap, np.inf))
 
 
-def _ellipsoids_t(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radii: np.ndarray,
-                  pairwise: bool = True) -> np.ndarray:
+def _ellipsoids_t(
+    o: np.ndarray, d: np.ndarray, centre: np.ndarray, radii: np.ndarray, pairwise: bool = True
+) -> np.ndarray:
     """Distance to axis-aligned ellipsoids, by a unit-sphere test in coordinates scaled by their radii."""
     ray, prim = _expanders(pairwise)
     a = b = c = 0.0
@@ -118,17 +121,27 @@ def _ellipsoids_t(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radii: np.nd
     return np.where((disc >= 0) & (t > _EPS), t, np.inf)
 
 
-def _refine(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray) -> np.ndarray:
+def _refine(
+    scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray
+) -> np.ndarray:
     """Each hit's distance recomputed in float64 (the float32 search is off by mm at grazing incidence)."""
     t = t.astype(np.float64)
     p = scene.prims
     n_b, n_c = p.n_boxes, p.n_cylinders
     for lo_id, hi_id, kernel in (
         (0, n_b, lambda o, d, i: _boxes_t(o, d, p.box_lo[i], p.box_hi[i], pairwise=False)),
-        (n_b, n_b + n_c, lambda o, d, i: _cylinders_t(o, d, np.concatenate(
-            [p.cyl_xy[i], p.cyl_radius[i, None], p.cyl_z[i]], axis=1), pairwise=False)),
-        (n_b + n_c, p.n_primitives, lambda o, d, i: _ellipsoids_t(o, d, p.ell_center[i], p.ell_radii[i],
-                                                                   pairwise=False)),
+        (
+            n_b,
+            n_b + n_c,
+            lambda o, d, i: _cylinders_t(
+                o, d, np.concatenate([p.cyl_xy[i], p.cyl_radius[i, None], p.cyl_z[i]], axis=1), pairwise=False
+            ),
+        ),
+        (
+            n_b + n_c,
+            p.n_primitives,
+            lambda o, d, i: _ellipsoids_t(o, d, p.ell_center[i], p.ell_radii[i], pairwise=False),
+        ),
     ):
         sel = np.flatnonzero((local >= lo_id) & (local < hi_id))
         if sel.size:
@@ -180,8 +193,9 @@ def _ray_limits(origins: np.ndarray, dirs: np.ndarray, t_max: float, z_top: floa
     return np.minimum(np.minimum(t_ground, t_ceiling), t_max)
 
 
-def _finish(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray,
-            t_max: float) -> RayHits:
+def _finish(
+    scene: Scene, origins: np.ndarray, dirs: np.ndarray, t: np.ndarray, local: np.ndarray, t_max: float
+) -> RayHits:
     t = _refine(scene, origins, dirs, t, local)
     oz, dz = origins[:, 2], dirs[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -243,8 +257,18 @@ def _angular_spans(scene: Scene, origin: np.ndarray):
     near = np.linalg.norm(gap, axis=1)
     centre = (lo + hi) / 2 - o
     centre_az = np.arctan2(centre[:, 1], centre[:, 0])
-    corners = np.stack([np.stack([lo[:, 0], lo[:, 1]], 1), np.stack([hi[:, 0], lo[:, 1]], 1),
-                        np.stack([lo[:, 0], hi[:, 1]], 1), np.stack([hi[:, 0], hi[:, 1]], 1)], axis=1) - o
+    corners = (
+        np.stack(
+            [
+                np.stack([lo[:, 0], lo[:, 1]], 1),
+                np.stack([hi[:, 0], lo[:, 1]], 1),
+                np.stack([lo[:, 0], hi[:, 1]], 1),
+                np.stack([hi[:, 0], hi[:, 1]], 1),
+            ],
+            axis=1,
+        )
+        - o
+    )
     corner_az = np.arctan2(corners[..., 1], corners[..., 0])
     rel = (corner_az - centre_az[:, None] + np.pi) % (2 * np.pi) - np.pi
     span_lo, span_hi = rel.min(axis=1), rel.max(axis=1)
@@ -254,13 +278,16 @@ def _angular_spans(scene: Scene, origin: np.ndarray):
 
 
 def _sector_width_deg(ray_az: np.ndarray) -> float:
-    occupied = np.count_nonzero(np.bincount(((np.degrees(ray_az) + 180.0) % 360.0).astype(np.int64), minlength=360))
+    occupied = np.count_nonzero(
+        np.bincount(((np.degrees(ray_az) + 180.0) % 360.0).astype(np.int64), minlength=360)
+    )
     density = ray_az.size / max(int(occupied), 1)  # rays per degree of azimuth actually covered
     return float(np.clip(_RAYS_PER_SECTOR / density, 0.25, 45.0))
 
 
-def cast_from_point(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: float = 200.0,
-                    sector_deg: float | None = None) -> RayHits:
+def cast_from_point(
+    scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: float = 200.0, sector_deg: float | None = None
+) -> RayHits:
     """Nearest hit of rays from one origin (3,) along unit dirs (N, 3); sector_deg None: from ray density."""
     origin = np.asarray(origin, dtype=np.float64).reshape(3)
     dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
@@ -299,8 +326,9 @@ def cast_from_point(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t_max: f
     return _finish(scene, origins, dirs, best_t, best_i, t_max)
 
 
-def cast_rays(scene: Scene, origins: np.ndarray, dirs: np.ndarray, t_max: float = 200.0,
-              tile_m: float = 8.0) -> RayHits:
+def cast_rays(
+    scene: Scene, origins: np.ndarray, dirs: np.ndarray, t_max: float = 200.0, tile_m: float = 8.0
+) -> RayHits:
     """Nearest hit of rays with their own origins (N, 3) and unit directions (N, 3) (e.g. shadow rays)."""
     origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
     dirs = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)

@@ -25,8 +25,6 @@ class SurfaceSample:
     weathering: np.ndarray
 
 
-
-
 def hash_u32(*keys, seed=0) -> np.ndarray:
     """Integer hash (FNV-1a on 32-bit words, then an avalanche) of integer arrays, broadcast together."""
     arrays = np.broadcast_arrays(*[np.atleast_1d(k) for k in keys], np.atleast_1d(seed))
@@ -102,7 +100,9 @@ def stripes(x, period, half_width, footprint) -> np.ndarray:
 
 
 def rect(u, v, u0, u1, v0, v1, footprint) -> np.ndarray:
-    return pulse(u - (u0 + u1) / 2, (u1 - u0) / 2, footprint) * pulse(v - (v0 + v1) / 2, (v1 - v0) / 2, footprint)
+    return pulse(u - (u0 + u1) / 2, (u1 - u0) / 2, footprint) * pulse(
+        v - (v0 + v1) / 2, (v1 - v0) / 2, footprint
+    )
 
 
 def glyphs(u, v, char_w, char_h, seed, footprint, density: float = 0.45) -> np.ndarray:
@@ -112,11 +112,15 @@ def glyphs(u, v, char_w, char_h, seed, footprint, density: float = 0.45) -> np.n
     gx, gy = np.floor((fu - 0.1) / 0.8 * 5), np.floor((fv - 0.12) / 0.76 * 7)
     inside = (gx >= 0) & (gx < 5) & (gy >= 0) & (gy < 7)
     # Letters are mostly strokes: bits along a few random rows and columns of the cell.
-    bit = hash01(cu.astype(np.int64), cv.astype(np.int64), gx.astype(np.int64), gy.astype(np.int64), seed=seed)
+    bit = hash01(
+        cu.astype(np.int64), cv.astype(np.int64), gx.astype(np.int64), gy.astype(np.int64), seed=seed
+    )
     row = hash01(cu.astype(np.int64), gy.astype(np.int64), 11, seed=seed) < 0.35
     col = hash01(cu.astype(np.int64), gx.astype(np.int64), 13, seed=seed) < 0.3
     ink = inside & ((bit < density * 0.5) | row | col)
-    mix = np.clip(np.asarray(footprint) / (0.8 * char_w / 5) - 1.0, 0.0, 1.0)  # bits smaller than the footprint
+    mix = np.clip(
+        np.asarray(footprint) / (0.8 * char_w / 5) - 1.0, 0.0, 1.0
+    )  # bits smaller than the footprint
     return (1 - mix) * ink + mix * 0.4
 
 
@@ -126,12 +130,27 @@ def _luma_normalized(rgb) -> np.ndarray:
 
 
 _FACADE_TINTS = _luma_normalized(
-    [[1.1, 1.0, 0.8], [1.35, 0.85, 0.7], [1.0, 1.0, 1.0], [1.08, 1.02, 0.85], [0.9, 1.0, 1.15], [1.25, 1.0, 0.6]]
+    [
+        [1.1, 1.0, 0.8],
+        [1.35, 0.85, 0.7],
+        [1.0, 1.0, 1.0],
+        [1.08, 1.02, 0.85],
+        [0.9, 1.0, 1.15],
+        [1.25, 1.0, 0.6],
+    ]
 )
 _CAR_COLOURS = np.array([0.05, 0.8, 0.55, 0.25, 0.2, 0.35, 0.6, 0.12])
 _CAR_TINTS = _luma_normalized(
-    [[1, 1, 1], [1, 1, 1.02], [1, 1, 1.05], [1.9, 0.6, 0.5], [0.6, 0.8, 1.8], [0.8, 1.2, 0.8], [1.2, 1.1, 0.7],
-     [1, 1, 1]]
+    [
+        [1, 1, 1],
+        [1, 1, 1.02],
+        [1, 1, 1.05],
+        [1.9, 0.6, 0.5],
+        [0.6, 0.8, 1.8],
+        [0.8, 1.2, 0.8],
+        [1.2, 1.1, 0.7],
+        [1, 1, 1],
+    ]
 )
 _SIGN_STYLES = np.array([[0.85, 0.1], [0.2, 0.85], [0.25, 0.85], [0.7, 0.1]])  # background, ink albedo
 _SIGN_TINTS = _luma_normalized([[1, 1, 1], [0.5, 0.8, 1.9], [1.9, 0.55, 0.5], [1.3, 1.1, 0.3]])
@@ -172,10 +191,9 @@ class _Pattern:
 
 
 def _plain(albedo, tint, n) -> _Pattern:
-    return _Pattern(np.asarray(albedo, dtype=np.float64), np.broadcast_to(tint, (n, 3)).copy(), np.zeros(n),
-                    np.zeros(n))
-
-
+    return _Pattern(
+        np.asarray(albedo, dtype=np.float64), np.broadcast_to(tint, (n, 3)).copy(), np.zeros(n), np.zeros(n)
+    )
 
 
 def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
@@ -215,7 +233,9 @@ def _ground(layout: TownLayout, x, y, fp) -> tuple[_Pattern, np.ndarray]:
     slots = hash01(ix * 31 + iy, axis, seed=seed + 3) < 0.5
     ink += streets * slots * (np.abs(across) > w / 2 - PARKING_STRIP_M) * stripes(along, 6.0, 0.06, fp)
     has_crosswalk = hash01(*key, seed=seed + 4) < 0.65
-    zebra = pulse(dist - 2.5, 1.5, fp) * stripes(across + 0.25, 1.0, 0.25, fp) * (np.abs(across) < w / 2 - 0.4)
+    zebra = (
+        pulse(dist - 2.5, 1.5, fp) * stripes(across + 0.25, 1.0, 0.25, fp) * (np.abs(across) < w / 2 - 0.4)
+    )
     ink += streets * has_crosswalk * zebra
     stop_at = np.where(has_crosswalk, 4.8, 1.0)
     ink += streets * lane * (np.abs(across) < w / 2 - PARKING_STRIP_M) * pulse(dist - stop_at, 0.2, fp)
@@ -265,7 +285,9 @@ def _facade(u, v, width, top, seed, fp) -> _Pattern:
     n = u.size
     style = hash01(seed, 1)
     is_brick, is_panel = (style >= 0.5) & (style < 0.8), style >= 0.8
-    base = np.where(is_brick, 0.3 + 0.15 * hash01(seed, 2), np.where(is_panel, 0.4, 0.45) + 0.3 * hash01(seed, 3))
+    base = np.where(
+        is_brick, 0.3 + 0.15 * hash01(seed, 2), np.where(is_panel, 0.4, 0.45) + 0.3 * hash01(seed, 3)
+    )
     floor_h = 2.9 + 0.7 * hash01(seed, 4)
     cell = 2.4 + 1.4 * hash01(seed, 5)
     shop = hash01(seed, 6) < 0.55
@@ -277,7 +299,9 @@ def _facade(u, v, width, top, seed, fp) -> _Pattern:
     row = np.floor(v / 0.075)
     brick_u = u + 0.12 * (row % 2)
     mortar = np.maximum(stripes(v, 0.075, 0.006, fp), stripes(brick_u, 0.24, 0.006, fp))
-    brick_tone = 1 + 0.25 * (hash01(np.floor(brick_u / 0.24).astype(np.int64), row.astype(np.int64), seed=seed) - 0.5)
+    brick_tone = 1 + 0.25 * (
+        hash01(np.floor(brick_u / 0.24).astype(np.int64), row.astype(np.int64), seed=seed) - 0.5
+    )
     albedo = np.where(is_brick, (albedo * brick_tone) * (1 - mortar) + 0.55 * mortar, albedo)
     panel_joint = np.maximum(stripes(u, 1.5, 0.01, fp), stripes(v, floor_h, 0.01, fp))
     albedo = np.where(is_panel, albedo * (1 - 0.5 * panel_joint), albedo)
@@ -342,7 +366,9 @@ def _car(u, v, n_hat, seed, fp, cabin: np.ndarray, u_len: np.ndarray) -> _Patter
     plate = end * rect(u, v, u_len / 2 - 0.26, u_len / 2 + 0.26, 0.36, 0.48, fp)
     lights = end * (pulse(np.abs(u - u_len / 2) - (u_len / 2 - 0.3), 0.15, fp) * pulse(v - 0.72, 0.07, fp))
     albedo = albedo * (1 - plate - lights) + 0.85 * plate + 0.7 * lights
-    window = cabin * side * pulse(v - 1.2, 0.2, fp) * (1 - pulse(np.abs(u - u_len / 2) - (u_len / 2), 0.08, fp))
+    window = (
+        cabin * side * pulse(v - 1.2, 0.2, fp) * (1 - pulse(np.abs(u - u_len / 2) - (u_len / 2), 0.08, fp))
+    )
     albedo = albedo * (1 - window) + 0.06 * window
     return _Pattern(albedo, tint, plate, window)
 
@@ -353,13 +379,13 @@ def _sign(u, v, n_hat, seed, fp, u_len, v0, v1) -> _Pattern:
     bg, ink_tone = _SIGN_STYLES[style, 0], _SIGN_STYLES[style, 1]
     face = np.abs(n_hat[:, 2]) < 0.5
     border = 1 - rect(u, v, 0.05, u_len - 0.05, v0 + 0.05, v1 - 0.05, fp)
-    ink = glyphs(u - 0.1, v - v0 - 0.1, 0.14, 0.2, seed, fp) * rect(u, v, 0.1, u_len - 0.1, v0 + 0.1, v1 - 0.1, fp)
+    ink = glyphs(u - 0.1, v - v0 - 0.1, 0.14, 0.2, seed, fp) * rect(
+        u, v, 0.1, u_len - 0.1, v0 + 0.1, v1 - 0.1, fp
+    )
     albedo = bg * (1 - ink) + ink_tone * ink
     albedo = albedo * (1 - border) + 0.85 * border
     albedo = np.where(face, albedo, 0.4)
     return _Pattern(albedo, _SIGN_TINTS[style], face * 1.0, np.zeros(n))
-
-
 
 
 def _face_coordinates(p, n_hat, lo, hi):
@@ -386,7 +412,13 @@ def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceS
     mat_of_hit = np.where(kind >= 0, prims.material[np.minimum(prim, prims.n_primitives - 1)], -1)
 
     def put(sel, pat: _Pattern, mat) -> None:
-        albedo[sel], tint[sel], retro[sel], glass[sel], material[sel] = pat.albedo, pat.tint, pat.retro, pat.glass, mat
+        albedo[sel], tint[sel], retro[sel], glass[sel], material[sel] = (
+            pat.albedo,
+            pat.tint,
+            pat.retro,
+            pat.glass,
+            mat,
+        )
 
     sel = np.flatnonzero(kind == 3)
     if sel.size:
@@ -415,7 +447,9 @@ def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceS
         elif m == Material.HEDGE:
             pat = _plain(0.1 + 0.1 * fbm(u, v + p[:, 0] + p[:, 1], 0.25, seed, fp[sel]), _TINT[m], sel.size)
         else:
-            pat = _plain(0.45 + 0.1 * fbm(u, v, 0.5, seed, fp[sel]), _TINT.get(m, _TINT[Material.POLE]), sel.size)
+            pat = _plain(
+                0.45 + 0.1 * fbm(u, v, 0.5, seed, fp[sel]), _TINT.get(m, _TINT[Material.POLE]), sel.size
+            )
         put(sel, pat, int(mat))
         weathering[sel] = fbm(u, v, 3.0, seed + 99, fp[sel], 2)
 
@@ -431,9 +465,12 @@ def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceS
         bark = 0.18 + 0.12 * fbm(u * 3.0, v * 0.5, 0.3, seed, fp[sel])
         metal = 0.5 + 0.05 * fbm(u, v, 0.5, seed, fp[sel]) - 0.3 * pulse(v - 2.2, 0.05, fp[sel])
         is_bark = mats == int(Material.BARK)
-        pat = _Pattern(np.where(is_bark, bark, metal),
-                       np.where(is_bark[:, None], _TINT[Material.BARK], _TINT[Material.POLE]),
-                       np.zeros(sel.size), np.zeros(sel.size))
+        pat = _Pattern(
+            np.where(is_bark, bark, metal),
+            np.where(is_bark[:, None], _TINT[Material.BARK], _TINT[Material.POLE]),
+            np.zeros(sel.size),
+            np.zeros(sel.size),
+        )
         put(sel, pat, mats)
         weathering[sel] = fbm(u, v, 2.0, seed + 99, fp[sel], 2)
 

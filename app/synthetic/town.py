@@ -70,8 +70,12 @@ class Town:
         y = np.interp(s, self.route_s, self.route_xy[:, 1])
         ahead = np.clip(s + 0.5, 0, self.route_length_m)
         behind = np.clip(s - 0.5, 0, self.route_length_m)
-        dx = np.interp(ahead, self.route_s, self.route_xy[:, 0]) - np.interp(behind, self.route_s, self.route_xy[:, 0])
-        dy = np.interp(ahead, self.route_s, self.route_xy[:, 1]) - np.interp(behind, self.route_s, self.route_xy[:, 1])
+        dx = np.interp(ahead, self.route_s, self.route_xy[:, 0]) - np.interp(
+            behind, self.route_s, self.route_xy[:, 0]
+        )
+        dy = np.interp(ahead, self.route_s, self.route_xy[:, 1]) - np.interp(
+            behind, self.route_s, self.route_xy[:, 1]
+        )
         return np.stack([x, y], axis=1), np.arctan2(dy, dx)
 
 
@@ -108,7 +112,9 @@ def _seed_of(rng: np.random.Generator) -> int:
     return int(rng.integers(0, 2**32))
 
 
-def _add_buildings(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo: np.ndarray, hi: np.ndarray) -> None:
+def _add_buildings(
+    b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo: np.ndarray, hi: np.ndarray
+) -> None:
     s = cfg.sidewalk_width_m
     ilo, ihi = lo + s, hi - s
     h_lo, h_hi = cfg.building_height_m
@@ -158,7 +164,9 @@ def _add_tree(b: PrimitiveBuilder, rng, x: float, y: float, scale: float = 1.0) 
     trunk_h = rng.uniform(2.4, 3.2) * scale
     b.cylinder(x, y, 0.12 * scale + 0.04, 0.0, trunk_h + 0.5, Material.BARK, _seed_of(rng))
     r = rng.uniform(1.5, 2.3) * scale
-    b.ellipsoid((x, y, trunk_h + 0.8 * r), (r, r * rng.uniform(0.85, 1.15), 0.9 * r), Material.FOLIAGE, _seed_of(rng))
+    b.ellipsoid(
+        (x, y, trunk_h + 0.8 * r), (r, r * rng.uniform(0.85, 1.15), 0.9 * r), Material.FOLIAGE, _seed_of(rng)
+    )
 
 
 def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
@@ -201,8 +209,12 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
             p[along] = rng.uniform(a0 + 5, a1 - 5)
             p[other] = kerb + inward * (cfg.sidewalk_width_m - 0.6)
             size = rng.uniform(0.5, 1.0)
-            b.box((p[0] - size / 2, p[1] - size / 2, 0.0), (p[0] + size / 2, p[1] + size / 2, rng.uniform(0.8, 1.3)),
-                  Material.POLE, _seed_of(rng))
+            b.box(
+                (p[0] - size / 2, p[1] - size / 2, 0.0),
+                (p[0] + size / 2, p[1] + size / 2, rng.uniform(0.8, 1.3)),
+                Material.POLE,
+                _seed_of(rng),
+            )
 
 
 def _add_parked_cars(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, layout: TownLayout) -> None:
@@ -229,8 +241,17 @@ def _add_parked_cars(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, layout:
                 _add_car(b, axis, centre_s, across, length, width, rng.uniform(1.35, 1.6), seed, days)
 
 
-def _add_car(b: PrimitiveBuilder, axis: int, s: float, across: float, length: float, width: float,
-             height: float, seed: int, days: int) -> None:
+def _add_car(
+    b: PrimitiveBuilder,
+    axis: int,
+    s: float,
+    across: float,
+    length: float,
+    width: float,
+    height: float,
+    seed: int,
+    days: int,
+) -> None:
     body_lo, body_hi = np.zeros(3), np.zeros(3)
     body_lo[axis], body_hi[axis] = s - length / 2, s + length / 2
     body_lo[1 - axis], body_hi[1 - axis] = across - width / 2, across + width / 2
@@ -292,8 +313,11 @@ def _lane_polyline(layout: TownLayout, nodes, dirs) -> np.ndarray:
         if np.allclose(u1, u2):
             continue
         if np.allclose(u1, -u2):  # U-turn (only on a one-street grid): loop around the node
-            pts += [centre + right(u1) * LANE_OFFSET_M, centre + u1 * 3 * LANE_OFFSET_M,
-                    centre - right(u1) * LANE_OFFSET_M]
+            pts += [
+                centre + right(u1) * LANE_OFFSET_M,
+                centre + u1 * 3 * LANE_OFFSET_M,
+                centre - right(u1) * LANE_OFFSET_M,
+            ]
             continue
         corner = centre + right(u1) * LANE_OFFSET_M + right(u2) * LANE_OFFSET_M
         p0, p2 = corner - u1 * TURN_RADIUS_M, corner + u2 * TURN_RADIUS_M

@@ -82,16 +82,28 @@ class Primitives:
     def xy_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """(P, 2) lower and upper xy corners of every primitive's footprint."""
         lo = np.concatenate(
-            [self.box_lo[:, :2], self.cyl_xy - self.cyl_radius[:, None], self.ell_center[:, :2] - self.ell_radii[:, :2]]
+            [
+                self.box_lo[:, :2],
+                self.cyl_xy - self.cyl_radius[:, None],
+                self.ell_center[:, :2] - self.ell_radii[:, :2],
+            ]
         )
         hi = np.concatenate(
-            [self.box_hi[:, :2], self.cyl_xy + self.cyl_radius[:, None], self.ell_center[:, :2] + self.ell_radii[:, :2]]
+            [
+                self.box_hi[:, :2],
+                self.cyl_xy + self.cyl_radius[:, None],
+                self.ell_center[:, :2] + self.ell_radii[:, :2],
+            ]
         )
         return lo, hi
 
     def z_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        lo = np.concatenate([self.box_lo[:, 2], self.cyl_z[:, 0], self.ell_center[:, 2] - self.ell_radii[:, 2]])
-        hi = np.concatenate([self.box_hi[:, 2], self.cyl_z[:, 1], self.ell_center[:, 2] + self.ell_radii[:, 2]])
+        lo = np.concatenate(
+            [self.box_lo[:, 2], self.cyl_z[:, 0], self.ell_center[:, 2] - self.ell_radii[:, 2]]
+        )
+        hi = np.concatenate(
+            [self.box_hi[:, 2], self.cyl_z[:, 1], self.ell_center[:, 2] + self.ell_radii[:, 2]]
+        )
         return lo, hi
 
     def for_day(self, day: int) -> tuple[Primitives, np.ndarray]:
@@ -125,7 +137,9 @@ class PrimitiveBuilder:
     def cylinder(self, x, y, radius, z0, z1, material: Material, seed: int, days: int = DAY_MAP | DAY_QUERY):
         self._cylinders.append((x, y, radius, z0, z1, int(material), int(seed), days))
 
-    def ellipsoid(self, center, radii, material: Material, seed: int, days: int = DAY_MAP | DAY_QUERY) -> None:
+    def ellipsoid(
+        self, center, radii, material: Material, seed: int, days: int = DAY_MAP | DAY_QUERY
+    ) -> None:
         self._ellipsoids.append((tuple(center), tuple(radii), int(material), int(seed), days))
 
     def build(self) -> Primitives:

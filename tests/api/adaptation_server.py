@@ -35,13 +35,18 @@ def standin_trainer(projector, views, out_dir, config, log, progress, start_mode
     pairs = view_pairs(views, projector, config.scales[:1])
     blank = [pair.frame for pair in pairs if pair.valid_fraction < 0.05]
     if blank:
-        raise ModelError(f"views {blank}: the map rendered at their poses is blank", source="stand-in trainer")
+        raise ModelError(
+            f"views {blank}: the map rendered at their poses is blank", source="stand-in trainer"
+        )
     seconds = float(os.environ.get("STANDIN_TRAIN_S", "0"))
     for step in range(10):
         progress(step / 10)
         time.sleep(seconds / 10)
     out_dir = Path(out_dir)
-    names = [learned.XFEAT_FILE, *learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers)]
+    names = [
+        learned.XFEAT_FILE,
+        *learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers),
+    ]
     for name in names:
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(MODELS_DIR / name, out_dir / name)

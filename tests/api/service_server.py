@@ -55,7 +55,11 @@ class ServerProcess:
         log = self.log_path.open("ab")
         command = [
             sys.executable,
-            *(["-m", "app.cli", "serve", "--host", "127.0.0.1"] if self.script is None else [str(self.script)]),
+            *(
+                ["-m", "app.cli", "serve", "--host", "127.0.0.1"]
+                if self.script is None
+                else [str(self.script)]
+            ),
             "--port",
             str(self.port),
             "--data-dir",

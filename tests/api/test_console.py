@@ -16,21 +16,35 @@ import pytest
 from service_server import OPERATOR_KEY
 
 CHROMIUM = Path("/usr/bin/chromium")
-SCREENSHOTS = Path(os.environ.get("LIDAR_RELOC_CONSOLE_SCREENSHOTS", "")) if os.environ.get(
-    "LIDAR_RELOC_CONSOLE_SCREENSHOTS") else None
+SCREENSHOTS = (
+    Path(os.environ.get("LIDAR_RELOC_CONSOLE_SCREENSHOTS", ""))
+    if os.environ.get("LIDAR_RELOC_CONSOLE_SCREENSHOTS")
+    else None
+)
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.is_file(), reason=f"{CHROMIUM} is absent (apt-get install -y chromium)")
+pytestmark = pytest.mark.skipif(
+    not CHROMIUM.is_file(), reason=f"{CHROMIUM} is absent (apt-get install -y chromium)"
+)
 
 # The flags a sandboxed machine needs: no background connections to the (closed) network, no GPU.
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 @pytest.fixture(scope="module")
 def browser():
     sync_api = pytest.importorskip("playwright.sync_api")
     with sync_api.sync_playwright() as playwright:
-        instance = playwright.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        instance = playwright.chromium.launch(
+            executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS
+        )
         yield instance
         instance.close()
 
@@ -39,8 +53,9 @@ def canvas_pixels(page, selector: str) -> np.ndarray:
     """The canvas's RGBA pixels as the page drew them."""
     data = page.evaluate(f"""() => {{ const c = document.querySelector('{selector}');
         return Array.from(c.getContext('2d').getImageData(0, 0, c.width, c.height).data); }}""")
-    width, height = page.evaluate(f"() => [document.querySelector('{selector}').width, "
-                                  f"document.querySelector('{selector}').height]")
+    width, height = page.evaluate(
+        f"() => [document.querySelector('{selector}').width, document.querySelector('{selector}').height]"
+    )
     return np.asarray(data, np.uint8).reshape(height, width, 4)
 
 
@@ -64,8 +79,12 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     query_path.write_bytes(png)
     requests_outside = []
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
-    page.on("request", lambda r: None if r.url.startswith((server.url, "blob:", "data:"))
-            else requests_outside.append(r.url))  # blob: the panorama and the query shown from memory
+    page.on(
+        "request",
+        lambda r: (
+            None if r.url.startswith((server.url, "blob:", "data:")) else requests_outside.append(r.url)
+        ),
+    )  # blob: the panorama and the query shown from memory
     page.goto(f"{server.url}/ui")
     assert page.title() == "lidar-reloc console"
     page.fill("#key", OPERATOR_KEY)
@@ -83,17 +102,21 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     trajectory = screenshot(page, tmp_path, "console_map.png")
 
     # Thumbnails of the panoramas (every one of 15: at most 12 shown, so every 2nd), fetched with the key.
-    page.wait_for_function("document.querySelectorAll('#thumbnails img').length === 8 && "
-                           "[...document.querySelectorAll('#thumbnails img')].every((i) => i.naturalWidth > 0)",
-                           timeout=15000)
+    page.wait_for_function(
+        "document.querySelectorAll('#thumbnails img').length === 8 && "
+        "[...document.querySelectorAll('#thumbnails img')].every((i) => i.naturalWidth > 0)",
+        timeout=15000,
+    )
     # The covered area is shaded: pixels tinted blue-grey beyond the trajectory line.
     tinted = (pixels[..., 2] > pixels[..., 0] + 5) & (pixels[..., 3] > 0)
     assert tinted.mean() > 0.2, "coverage not shaded"
     # A dropped image becomes the query (drag and drop onto the drop zone).
-    page.evaluate("""(data) => { const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));
+    page.evaluate(
+        """(data) => { const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));
         const transfer = new DataTransfer(); transfer.items.add(new File([bytes], 'dropped.png', {type: 'image/png'}));
         document.getElementById('drop-zone').dispatchEvent(new DragEvent('drop', {dataTransfer: transfer})); }""",
-                  base64.b64encode(png).decode())
+        base64.b64encode(png).decode(),
+    )
     assert page.evaluate("document.getElementById('query-file').files[0].name") == "dropped.png"
     page.wait_for_function("document.getElementById('query-preview').naturalWidth > 0", timeout=15000)
 
@@ -114,13 +137,20 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     page.select_option("#camera-preset", "custom")
     from service_street import QUERY_CAMERA
 
-    camera = {"width": QUERY_CAMERA.width, "height": QUERY_CAMERA.height, "fx": QUERY_CAMERA.fx,
-              "fy": QUERY_CAMERA.fy, "cx": QUERY_CAMERA.cx, "cy": QUERY_CAMERA.cy}
+    camera = {
+        "width": QUERY_CAMERA.width,
+        "height": QUERY_CAMERA.height,
+        "fx": QUERY_CAMERA.fx,
+        "fy": QUERY_CAMERA.fy,
+        "cx": QUERY_CAMERA.cx,
+        "cy": QUERY_CAMERA.cy,
+    }
     page.fill("#camera-json", json.dumps(camera))
     page.set_input_files("#query-file", str(query_path))
     page.click("#relocalize")
-    page.wait_for_function("document.getElementById('result-status').textContent.startsWith('localized')",
-                           timeout=60000)
+    page.wait_for_function(
+        "document.getElementById('result-status').textContent.startsWith('localized')", timeout=60000
+    )
     answer = json.loads(page.inner_text("#result-json"))
     assert answer["mode"] == "global" and answer["inliers"] >= 50
     assert np.linalg.norm(np.asarray(answer["position"]) - truth[:3, 3]) < 0.1
@@ -130,7 +160,9 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     blue = (after[..., 2] > 150) & (after[..., 0] < 60)
     assert red.sum() > 20 and blue.sum() > 20, "estimate (red) or prior (blue) not drawn"
     # The matches: the query over the panorama window, the PnP inliers in green.
-    page.wait_for_function("Number(document.getElementById('matches-canvas').dataset.inliers) > 0", timeout=15000)
+    page.wait_for_function(
+        "Number(document.getElementById('matches-canvas').dataset.inliers) > 0", timeout=15000
+    )
     inliers = int(page.evaluate("document.getElementById('matches-canvas').dataset.inliers"))
     assert 0 < inliers <= answer["inliers"] * 2
     matches = canvas_pixels(page, "#matches-canvas")

@@ -59,8 +59,13 @@ def selectors(expressions: list[str]) -> list[tuple[str, dict[str, tuple[str, st
 
 def test_alert_rules_are_well_formed_and_cover_what_operators_page_on():
     rules = alert_rules()
-    assert {r["alert"] for r in rules} >= {"LidarRelocDown", "LidarRelocNotReady", "LidarReloc5xxRate",
-                                          "LidarRelocLatencyOverBudget", "LidarRelocJobFailed"}
+    assert {r["alert"] for r in rules} >= {
+        "LidarRelocDown",
+        "LidarRelocNotReady",
+        "LidarReloc5xxRate",
+        "LidarRelocLatencyOverBudget",
+        "LidarRelocJobFailed",
+    }
     for rule in rules:
         assert rule["expr"].strip() and rule["labels"]["severity"] in ("critical", "warning")
         assert rule["annotations"]["summary"]
@@ -86,8 +91,11 @@ def test_every_queried_metric_and_label_value_exists_in_metrics(samples, source)
 
 def test_compose_mounts_the_kit():
     compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
-    mounted = [volume.split(":")[0] for service in ("prometheus", "grafana")
-               for volume in compose["services"][service]["volumes"]]
+    mounted = [
+        volume.split(":")[0]
+        for service in ("prometheus", "grafana")
+        for volume in compose["services"][service]["volumes"]
+    ]
     assert all((DOCKER / path).resolve().is_file() for path in mounted), mounted
     assert {"./prometheus/alerts.yml", "./grafana/lidar-reloc.json"} <= set(mounted)
     scrape = yaml.safe_load((DOCKER / "prometheus" / "prometheus.yml").read_text())

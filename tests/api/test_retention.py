@@ -18,7 +18,9 @@ def test_a_failed_map_is_purged_after_its_retention_and_a_ready_one_is_not(seed_
     server = ServerProcess(data_dir, service_env(failed_map_retention_s=1)).start()
     try:
         cloud = tmp_path / "nan-intensity.npy"  # passes the upload's extent check, fails the job's full read
-        points = np.random.default_rng(0).uniform([-5, -10, 0, 0], [35, 10, 5, 1], (500, 4)).astype(np.float32)
+        points = (
+            np.random.default_rng(0).uniform([-5, -10, 0, 0], [35, 10, 5, 1], (500, 4)).astype(np.float32)
+        )
         points[:, 3] = np.nan
         np.save(cloud, points)
         with LidarRelocClient(server.url, OPERATOR_KEY) as client:

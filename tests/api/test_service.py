@@ -110,8 +110,12 @@ def test_a_pose_guess_tracks_and_the_tracker_falls_back_to_global(served, robot,
     png, truth = queries[1]
     guess = truth.copy()
     guess[:3, 3] += [0.6, -0.3, 0.0]
-    tracked = robot.relocalize(seed.map_id, png, QUERY_CAMERA,
-                               prior={"pose": guess.tolist(), "radius_m": 3.0, "heading_tolerance_deg": 15.0})
+    tracked = robot.relocalize(
+        seed.map_id,
+        png,
+        QUERY_CAMERA,
+        prior={"pose": guess.tolist(), "radius_m": 3.0, "heading_tolerance_deg": 15.0},
+    )
     assert (tracked.status, tracked.mode) == ("localized", "tracking"), tracked.reason
     dt, dr = pose_error(tracked.T_map_camera(), truth)
     assert dt < MAX_TRANSLATION_ERROR_M and dr < MAX_ROTATION_ERROR_DEG, (dt, dr)
@@ -203,7 +207,10 @@ def test_metrics_count_requests_outcomes_and_maps(served, robot, queries):
         in text
     )
     assert 'lidar_reloc_relocalizations_total{mode="global",reason="",status="localized"}' in text
-    assert 'lidar_reloc_relocalizations_total{mode="global",reason="no_candidate",status="not_localized"}' in text
+    assert (
+        'lidar_reloc_relocalizations_total{mode="global",reason="no_candidate",status="not_localized"}'
+        in text
+    )
     assert 'lidar_reloc_relocalization_stage_seconds_bucket{le="+Inf",stage="decode"}' in text
     assert 'lidar_reloc_relocalization_seconds_bucket{le="+Inf",mode="global"}' in text
     assert 'lidar_reloc_ready{check="all"} 1.0' in text and 'lidar_reloc_ready{check="database"} 1.0' in text
@@ -236,10 +243,16 @@ def test_fine_stage_settings_change_the_next_answers(served, operator, robot, qu
         assert info.params["localization"] == {"min_inliers": 100_000}
         refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
         assert (refused.status, refused.reason) == ("not_localized", "too_few_matches")  # fewer than 100000
-        for bad, word in (({"no_such_setting": 1}, "no_such_setting"), ({"min_inliers": "many"}, "min_inliers")):
+        for bad, word in (
+            ({"no_such_setting": 1}, "no_such_setting"),
+            ({"min_inliers": "many"}, "min_inliers"),
+        ):
             with pytest.raises(ServiceError) as caught:
                 operator.update_map(seed.map_id, bad)
-            assert (caught.value.status, caught.value.code) == (422, "invalid_params") and word in caught.value.message
+            assert (caught.value.status, caught.value.code) == (
+                422,
+                "invalid_params",
+            ) and word in caught.value.message
         with pytest.raises(ServiceError) as caught:
             robot.update_map(seed.map_id, {})
         assert caught.value.status == 403
@@ -275,13 +288,17 @@ def test_answers_carry_the_thresholds_that_applied_and_patch_changes_them(served
         refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
         assert (refused.status, refused.reason) == ("not_localized", "too_few_inliers")
         assert refused.thresholds.min_inliers == needed and refused.inliers < needed
-        assert refused.thresholds.gate == "thresholds" and refused.thresholds.decided_by == "inlier_thresholds"
+        assert (
+            refused.thresholds.gate == "thresholds" and refused.thresholds.decided_by == "inlier_thresholds"
+        )
         assert refused.thresholds.min_confidence is None  # set, but not applied without a calibrated gate
         operator.update_map(seed.map_id, {"min_inlier_ratio": 1.0})
         refused = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
         assert (refused.status, refused.reason) == ("not_localized", "too_few_inliers")
         assert refused.thresholds.min_inlier_ratio == 1.0 and refused.inlier_ratio < 1.0
-        assert refused.thresholds.min_inliers == defaults.min_inliers  # a PATCH replaces the previous settings
+        assert (
+            refused.thresholds.min_inliers == defaults.min_inliers
+        )  # a PATCH replaces the previous settings
         # The raw body carries them too (what a non-Python client reads).
         body = httpx.post(
             f"{_server.url}/v1/maps/{seed.map_id}/relocalize",
@@ -293,7 +310,10 @@ def test_answers_carry_the_thresholds_that_applied_and_patch_changes_them(served
         assert body["thresholds"]["min_inlier_ratio"] == 1.0 and body["reason"] == "too_few_inliers"
     finally:
         assert operator.update_map(seed.map_id, {}).params["localization"] == {}
-    assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).thresholds.min_inlier_ratio == defaults.min_inlier_ratio
+    assert (
+        robot.relocalize(seed.map_id, png, QUERY_CAMERA).thresholds.min_inlier_ratio
+        == defaults.min_inlier_ratio
+    )
 
 
 def test_thresholds_of_a_calibrated_gate_are_those_gate_decision_applies():
@@ -334,8 +354,21 @@ def test_batch_relocalize_through_the_service(served, queries, tmp_path):
         paths[-1].write_bytes(png)
     camera = CameraIn.from_camera(QUERY_CAMERA).model_dump_json()
     out = tmp_path / "poses.tum"
-    result = CliRunner().invoke(app, ["relocalize", f"{server.url}/v1/maps/{seed.map_id}", *map(str, paths),
-                                      "--camera", camera, "--out", str(out), "--track", "--api-key", ROBOT_KEY])
+    result = CliRunner().invoke(
+        app,
+        [
+            "relocalize",
+            f"{server.url}/v1/maps/{seed.map_id}",
+            *map(str, paths),
+            "--camera",
+            camera,
+            "--out",
+            str(out),
+            "--track",
+            "--api-key",
+            ROBOT_KEY,
+        ],
+    )
     assert result.exit_code == 0, result.output
     rows = [np.array(line.split(), np.float64) for line in out.read_text().splitlines()]
     assert [row[0] for row in rows] == [0.0, 1.0, 2.0]
@@ -350,17 +383,22 @@ def test_panorama_list_gives_positions_and_the_top_view(served, robot):
     """GET /v1/maps/{id}/panoramas (the console's trajectory): every panorama in index order, the street's
     1.7 m-high trajectory along +x every 2 m, z up, and top_view = the basis applied to the position."""
     server, seed = served
-    listed = httpx.get(f"{server.url}/v1/maps/{seed.map_id}/panoramas",
-                       headers={"Authorization": f"Bearer {ROBOT_KEY}"}).json()
+    listed = httpx.get(
+        f"{server.url}/v1/maps/{seed.map_id}/panoramas", headers={"Authorization": f"Bearer {ROBOT_KEY}"}
+    ).json()
     panoramas = listed["panoramas"]
     assert [p["index"] for p in panoramas] == list(range(15))
     positions = np.array([p["position"] for p in panoramas])
-    assert np.allclose(np.diff(positions[:, 0]), 2.0, atol=0.05) and np.allclose(positions[:, 2], 1.7, atol=0.3)
+    assert np.allclose(np.diff(positions[:, 0]), 2.0, atol=0.05) and np.allclose(
+        positions[:, 2], 1.7, atol=0.3
+    )
     assert np.allclose(listed["up"], [0.0, 0.0, 1.0], atol=1e-6)
     basis = np.array(listed["top_view_basis"])
     assert np.allclose(basis @ basis.T, np.eye(2)) and np.allclose(basis @ np.array(listed["up"]), 0.0)
     assert np.allclose([p["top_view"] for p in panoramas], positions @ basis.T)
-    missing = httpx.get(f"{server.url}/v1/maps/nope/panoramas", headers={"Authorization": f"Bearer {ROBOT_KEY}"})
+    missing = httpx.get(
+        f"{server.url}/v1/maps/nope/panoramas", headers={"Authorization": f"Bearer {ROBOT_KEY}"}
+    )
     assert missing.status_code == 404
 
 
@@ -385,7 +423,10 @@ def test_return_matches_gives_the_lifted_matches_with_the_pnp_inliers(served, ro
     pixels = np.rint(np.asarray(view.panorama_xy)[inliers]).astype(int)
     ids = index[pixels[:, 1], pixels[:, 0] % index.shape[1]]
     local = transform_points(invert_pose(truth), database.points_xyz[ids[ids >= 0]])
-    projected = local[:, :2] / local[:, 2:3] * [QUERY_CAMERA.fx, QUERY_CAMERA.fy] + [QUERY_CAMERA.cx, QUERY_CAMERA.cy]
+    projected = local[:, :2] / local[:, 2:3] * [QUERY_CAMERA.fx, QUERY_CAMERA.fy] + [
+        QUERY_CAMERA.cx,
+        QUERY_CAMERA.cy,
+    ]
     errors = np.linalg.norm(projected - np.asarray(view.query_xy)[inliers][ids >= 0], axis=1)
     assert np.median(errors) < 3.0, np.median(errors)
     assert robot.relocalize(seed.map_id, png, QUERY_CAMERA).matches is None

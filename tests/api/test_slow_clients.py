@@ -49,8 +49,10 @@ def closed_by_server(sock: socket.socket, drip: bytes = b"", every_s: float = 0.
 
 
 def upload_head(length: int) -> bytes:
-    return (f"POST /v1/maps HTTP/1.1\r\nHost: test\r\nAuthorization: Bearer {OPERATOR_KEY}\r\n"
-            f"Content-Type: multipart/form-data; boundary=xyz\r\nContent-Length: {length}\r\n\r\n").encode()
+    return (
+        f"POST /v1/maps HTTP/1.1\r\nHost: test\r\nAuthorization: Bearer {OPERATOR_KEY}\r\n"
+        f"Content-Type: multipart/form-data; boundary=xyz\r\nContent-Length: {length}\r\n\r\n"
+    ).encode()
 
 
 def test_a_connection_that_sends_nothing_is_closed(server):
@@ -79,8 +81,12 @@ def test_a_body_that_stops_is_closed_and_one_that_keeps_coming_is_not(server):
             except TimeoutError:
                 pass
         # While it is still uploading, a second upload is refused at once (max_concurrent_uploads = 1).
-        second = httpx.post(f"{server.url}/v1/maps", headers={"Authorization": f"Bearer {OPERATOR_KEY}"},
-                            files={"cloud": ("c.pcd", b"x")}, timeout=5)
+        second = httpx.post(
+            f"{server.url}/v1/maps",
+            headers={"Authorization": f"Bearer {OPERATOR_KEY}"},
+            files={"cloud": ("c.pcd", b"x")},
+            timeout=5,
+        )
         assert second.status_code == 503 and second.json()["code"] == "overloaded"
         assert second.headers["retry-after"]
     assert httpx.get(f"{server.url}/healthz", timeout=5).status_code == 200

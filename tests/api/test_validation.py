@@ -227,14 +227,31 @@ def test_degenerate_images_get_an_answer_not_a_500(served, before, width, height
         ("prior", {"position": [1.0, 2.0, 0.0], "radius_m": -5.0}, ["prior.radius_m"]),
         ("prior", {"position": [1.0, 2.0, 0.0], "radius_m": 5.0, "heading_tolerance_deg": 500}, ["heading"]),
         ("prior", {"radius_m": 5.0}, ["position is required without pose"]),
-        ("prior", {"pose": [[2.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "radius_m": 3.0},
-         ["pose", "rotation"]),
+        (
+            "prior",
+            {"pose": [[2.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "radius_m": 3.0},
+            ["pose", "rotation"],
+        ),
         ("prior", {"pose": [[1.0, 0, 0], [0, 1, 0], [0, 0, 1]], "radius_m": 3.0}, ["pose", "4x4"]),
-        ("prior", {"pose": [[1.0, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "radius_m": 3.0}, ["pose"]),
-        ("prior", {"pose": [[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]], "radius_m": 3.0},
-         ["last row"]),
-        ("prior", {"pose": [[1.0, 0, 0, 5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "position": [0, 0, 0],
-                   "radius_m": 3.0}, ["disagree"]),
+        (
+            "prior",
+            {"pose": [[1.0, 0, 0, 0], [0, 1, 0], [0, 0, 1, 0], [0, 0, 0, 1]], "radius_m": 3.0},
+            ["pose"],
+        ),
+        (
+            "prior",
+            {"pose": [[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 1, 1]], "radius_m": 3.0},
+            ["last row"],
+        ),
+        (
+            "prior",
+            {
+                "pose": [[1.0, 0, 0, 5], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+                "position": [0, 0, 0],
+                "radius_m": 3.0,
+            },
+            ["disagree"],
+        ),
         ("options", {"top_k": 0}, ["options.top_k"]),
         ("options", {"top_k_prime": "many"}, ["options.top_k_prime"]),
         ("options", {"speed": "fast"}, ["speed"]),
@@ -416,7 +433,12 @@ def test_patch_with_an_empty_body_restores_the_defaults(served, before):
         ({"params": "[1, 2]"}, 422, "invalid_request", ["params", "object"]),
         ({"params": json.dumps({"interval": 1.0})}, 422, "invalid_params", ["interval"]),
         ({"params": json.dumps({"face_px": 8})}, 422, "invalid_params", ["face_px"]),
-        ({"params": json.dumps({"preset": "quick"})}, 422, "invalid_params", ["params.preset", "adapted-fast"]),
+        (
+            {"params": json.dumps({"preset": "quick"})},
+            422,
+            "invalid_params",
+            ["params.preset", "adapted-fast"],
+        ),
         (
             {"params": json.dumps({"projection": {"splat_max_px": "big"}})},
             422,
@@ -485,7 +507,9 @@ def test_a_trajectory_outside_the_cloud_or_a_cloud_without_extent_is_a_422_befor
     whose extent cannot be had is refused there too: a 422 naming the part, no map row, no files."""
     server, seed = served
     trajectory_path = street_files[1]
-    cloud_path = tmp_path / "small.npy"  # covers the street's trajectory, small enough for this server's limit
+    cloud_path = (
+        tmp_path / "small.npy"
+    )  # covers the street's trajectory, small enough for this server's limit
     np.save(cloud_path, np.random.default_rng(0).uniform([-5, -10, 0, 0], [35, 10, 5, 1], (500, 4)))
     if what == "NaN coordinates":
         cloud_path = tmp_path / "nan.npy"
@@ -497,7 +521,10 @@ def test_a_trajectory_outside_the_cloud_or_a_cloud_without_extent_is_a_422_befor
         trajectory_path = tmp_path / "moved.tum"
         np.savetxt(trajectory_path, rows)
         expected = ("invalid_trajectory", ["trajectory", "outside the cloud's extent", "beyond it"])
-    files = {"cloud": (cloud_path.name, cloud_path.read_bytes()), "trajectory": ("t.tum", trajectory_path.read_bytes())}
+    files = {
+        "cloud": (cloud_path.name, cloud_path.read_bytes()),
+        "trajectory": ("t.tum", trajectory_path.read_bytes()),
+    }
     response = _post(server, "/v1/maps", OPERATOR_KEY, files=files, data={"name": what})
     _assert_error(response, 422, expected[0], *expected[1])
     assert str(server.data_dir) not in response.text and str(tmp_path) not in response.text

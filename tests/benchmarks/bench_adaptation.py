@@ -49,17 +49,29 @@ def relocalize_all(url: str, map_id: str, queries: list, camera) -> dict:
             result = client.relocalize(map_id, data, camera, prior=prior)
             latency = (time.perf_counter() - started) * 1000.0
             t_err, r_err = pose_error(result.T_map_camera(), truth) if result.pose else (None, None)
-            rows.append({"frame": frame, "status": result.status, "reason": result.reason, "inliers": result.inliers,
-                         "t_err_m": None if t_err is None else round(float(t_err), 3),
-                         "r_err_deg": None if r_err is None else round(float(r_err), 2), "latency_ms": round(latency)})
+            rows.append(
+                {
+                    "frame": frame,
+                    "status": result.status,
+                    "reason": result.reason,
+                    "inliers": result.inliers,
+                    "t_err_m": None if t_err is None else round(float(t_err), 3),
+                    "r_err_deg": None if r_err is None else round(float(r_err), 2),
+                    "latency_ms": round(latency),
+                }
+            )
     n = len(rows)
     located = [r for r in rows if r["t_err_m"] is not None]
-    rr = {f"{t}m_{d:g}deg": round(sum(r["t_err_m"] < t and r["r_err_deg"] < d for r in located) / n, 3)
-          for t, d in THRESHOLDS}
+    rr = {
+        f"{t}m_{d:g}deg": round(sum(r["t_err_m"] < t and r["r_err_deg"] < d for r in located) / n, 3)
+        for t, d in THRESHOLDS
+    }
     return {
         "n_queries": n,
         "localized": len(located),
-        "wrong": [(r["frame"], r["t_err_m"]) for r in located if not (r["t_err_m"] < 3 and r["r_err_deg"] < 5)],
+        "wrong": [
+            (r["frame"], r["t_err_m"]) for r in located if not (r["t_err_m"] < 3 and r["r_err_deg"] < 5)
+        ],
         "rr": rr,
         "p50_ms": float(np.median([r["latency_ms"] for r in rows])),
         "queries": rows,
@@ -74,18 +86,33 @@ def main() -> None:
     parser.add_argument("--camera", type=int, default=2)
     parser.add_argument("--prior-radius", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--params", default="{}", help="adaptation params JSON, e.g. {\"iterations\": 300}")
+    parser.add_argument("--params", default="{}", help='adaptation params JSON, e.g. {"iterations": 300}')
     args = parser.parse_args()
     if not (args.data / "poses.txt").is_file():
         print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
         return
     map_frames, query_frames = list(parse_frames(args.map_frames)), list(parse_frames(args.query_frames))
     if set(map_frames) & set(query_frames):
-        raise SystemExit("the query frames must not be among the mapping frames (their images are trained on)")
+        raise SystemExit(
+            "the query frames must not be among the mapping frames (their images are trained on)"
+        )
     cores = os.cpu_count() or 1
     work = Path(tempfile.mkdtemp(prefix="bench-adaptation-"))
-    subprocess.run([sys.executable, "-m", "app.cli", "ingest-kitti", str(args.data), "--frames", args.map_frames,
-                    "--out", str(work / "map")], cwd=REPO_ROOT, check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "ingest-kitti",
+            str(args.data),
+            "--frames",
+            args.map_frames,
+            "--out",
+            str(work / "map"),
+        ],
+        cwd=REPO_ROOT,
+        check=True,
+    )
     sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(args.camera)
     up = up_direction(np.asarray(read_trajectory(work / "map" / "trajectory.tum").poses))
@@ -100,13 +127,20 @@ def main() -> None:
     try:
         with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
             started = time.perf_counter()
-            created = client.create_map(work / "map" / "cloud.pcd", work / "map" / "trajectory.tum",
-                                        "kitti-odom04", {"backend": "xfeat"})
+            created = client.create_map(
+                work / "map" / "cloud.pcd",
+                work / "map" / "trajectory.tum",
+                "kitti-odom04",
+                {"backend": "xfeat"},
+            )
             client.wait_for_job(created.job_id, timeout_s=3600)
             ingest_s = time.perf_counter() - started
         before = relocalize_all(server.url, created.map_id, queries, camera)
-        print(f"before: RR {before['rr']}, localized {before['localized']}, wrong {before['wrong']}, "
-              f"p50 {before['p50_ms']:.0f} ms", file=sys.stderr)
+        print(
+            f"before: RR {before['rr']}, localized {before['localized']}, wrong {before['wrong']}, "
+            f"p50 {before['p50_ms']:.0f} ms",
+            file=sys.stderr,
+        )
         images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
         poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
         with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
@@ -128,16 +162,30 @@ def main() -> None:
                 raise SystemExit(f"adaptation failed: {info.message}\n{server.log()}")
             model = client.get_map(created.map_id).feature_model
         after = relocalize_all(server.url, created.map_id, queries, camera)
-        print(f"after: RR {after['rr']}, localized {after['localized']}, wrong {after['wrong']}, "
-              f"p50 {after['p50_ms']:.0f} ms", file=sys.stderr)
+        print(
+            f"after: RR {after['rr']}, localized {after['localized']}, wrong {after['wrong']}, "
+            f"p50 {after['p50_ms']:.0f} ms",
+            file=sys.stderr,
+        )
     finally:
         server.stop()
-    print(json.dumps({
-        "benchmark": "adaptation", "cores": cores, "map_frames": args.map_frames, "query_frames": args.query_frames,
-        "prior_radius_m": args.prior_radius, "ingest_s": round(ingest_s, 1), "adaptation_s": round(adaptation_s, 1),
-        "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()}, "feature_model": model,
-        "before": before, "after": after,
-    }))
+    print(
+        json.dumps(
+            {
+                "benchmark": "adaptation",
+                "cores": cores,
+                "map_frames": args.map_frames,
+                "query_frames": args.query_frames,
+                "prior_radius_m": args.prior_radius,
+                "ingest_s": round(ingest_s, 1),
+                "adaptation_s": round(adaptation_s, 1),
+                "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()},
+                "feature_model": model,
+                "before": before,
+                "after": after,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -87,8 +87,12 @@ def main() -> None:
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--model-dir", type=Path, default=None, help="also run XFeat from this model folder")
     parser.add_argument("--queries", default=",".join(map(str, QUERIES)), help="comma-separated query frames")
-    parser.add_argument("--min-match-score", type=float, default=None,
-                        help="drop matches scored below this (default: all the matcher returns)")
+    parser.add_argument(
+        "--min-match-score",
+        type=float,
+        default=None,
+        help="drop matches scored below this (default: all the matcher returns)",
+    )
     args = parser.parse_args()
     queries = [int(q) for q in args.queries.split(",")]
     if not DATA.is_dir():
@@ -106,17 +110,25 @@ def main() -> None:
         pose = sequence.T_world_camera(i, 2)
         query = camera_to_gray(cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR))
         views.append((i, pose, query, projector.render_perspective(pose, camera)))
-    out: dict = {"benchmark": "crossmodal", "queries": queries, "max_keypoints": args.max_keypoints,
-                 "min_match_score": args.min_match_score,
-                 "map_points": len(cloud), "map_and_render_s": round(t_map, 1)}
+    out: dict = {
+        "benchmark": "crossmodal",
+        "queries": queries,
+        "max_keypoints": args.max_keypoints,
+        "min_match_score": args.min_match_score,
+        "map_points": len(cloud),
+        "map_and_render_s": round(t_map, 1),
+    }
     names = args.backends.split(",")
     if args.model_dir is not None:
         names.append("xfeat_adapted")
         out["model_dir"] = str(args.model_dir)
     for name in names:
         try:
-            backend = (get_backend("xfeat", model_dir=args.model_dir) if name == "xfeat_adapted"
-                       else get_backend(name))
+            backend = (
+                get_backend("xfeat", model_dir=args.model_dir)
+                if name == "xfeat_adapted"
+                else get_backend(name)
+            )
         except ModelError as exc:
             out[name] = {"skipped": str(exc)}
             continue
@@ -131,21 +143,32 @@ def main() -> None:
             if args.min_match_score is not None:
                 pairs, scores = pairs[scores >= args.min_match_score], scores[scores >= args.min_match_score]
             all_scores.append(scores)
-            all_correct.append(correct_mask(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera))
+            all_correct.append(
+                correct_mask(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera)
+            )
             counts = score_matches(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera, rng)
             totals += counts
-            per_query.append({"frame": i, "keypoints": [len(fq), len(fr)], "matches": counts[0],
-                              "correct": counts[1]})
+            per_query.append(
+                {"frame": i, "keypoints": [len(fq), len(fr)], "matches": counts[0], "correct": counts[1]}
+            )
         matches, correct, chance = (int(v) for v in totals)
-        out[name] = {"matches": matches, "correct": correct,
-                     "precision": round(correct / matches, 4) if matches else 0.0,
-                     "chance_precision": round(chance / matches, 4) if matches else 0.0,
-                     "seconds": round(time.perf_counter() - t1, 1), "per_query": per_query}
+        out[name] = {
+            "matches": matches,
+            "correct": correct,
+            "precision": round(correct / matches, 4) if matches else 0.0,
+            "chance_precision": round(chance / matches, 4) if matches else 0.0,
+            "seconds": round(time.perf_counter() - t1, 1),
+            "per_query": per_query,
+        }
         scores, correct_all = np.concatenate(all_scores), np.concatenate(all_correct)
         out[name]["by_score"] = {
-            str(level): {"matches": int((scores >= level).sum()), "correct": int(correct_all[scores >= level].sum()),
-                         "precision": round(float(correct_all[scores >= level].mean()), 4)
-                         if (scores >= level).any() else 0.0}
+            str(level): {
+                "matches": int((scores >= level).sum()),
+                "correct": int(correct_all[scores >= level].sum()),
+                "precision": round(float(correct_all[scores >= level].mean()), 4)
+                if (scores >= level).any()
+                else 0.0,
+            }
             for level in SCORE_LEVELS
         }
         print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)

@@ -42,7 +42,9 @@ KEYPOINTS = (1024, 2048)
 def source_images() -> tuple[list[np.ndarray], str]:
     paths = [DATA / "image_2" / f"{i:06d}.png" for i in (0, 2)]
     if all(p.is_file() for p in paths):
-        return [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2GRAY) for p in paths], "kitti-odom04 image_2 0,2"
+        return [
+            cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2GRAY) for p in paths
+        ], "kitti-odom04 image_2 0,2"
     image = textured_image(1920, 480)
     return [image, warp(image, known_homography(1920, 480))], "synthetic"
 
@@ -79,8 +81,11 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
         for k in KEYPOINTS:
             slow = name == "aliked" and width > 1000
             key = f"{width}x{height}@{k}"
-            ms = median_ms(lambda image=image, k=k: backend.extract(image, k), max(3, runs // 2) if slow else runs,
-                           key=key)
+            ms = median_ms(
+                lambda image=image, k=k: backend.extract(image, k),
+                max(3, runs // 2) if slow else runs,
+                key=key,
+            )
             result["extract_ms"][key] = ms
             result.setdefault("extract_cpu_ms", {})[key] = CPU_MS[key]
     wide = [cv2.resize(im, (1920, 480), interpolation=cv2.INTER_AREA) for im in images]
@@ -94,8 +99,9 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
         result.setdefault("matches", {})[f"{k}x{k}"] = len(backend.match(fa, (1920, 480), fb, (1920, 480))[0])
         if name in ("xfeat", "aliked"):  # the same pairs through every layer, every point (no early exit)
             full = get_backend(name, threads=threads, adaptive_matching=False)
-            ms = median_ms(lambda fa=fa, fb=fb, full=full: full.match(fa, (1920, 480), fb, (1920, 480)), runs,
-                           key="f")
+            ms = median_ms(
+                lambda fa=fa, fb=fb, full=full: full.match(fa, (1920, 480), fb, (1920, 480)), runs, key="f"
+            )
             result.setdefault("match_full_depth_ms", {})[f"{k}x{k}"] = ms
             result.setdefault("match_full_depth_cpu_ms", {})[f"{k}x{k}"] = CPU_MS["f"]
     return result
@@ -115,7 +121,9 @@ def main() -> None:
         except ModelError as exc:
             out[name] = {"skipped": str(exc)}
         else:  # the process peak so far: run one backend (--backends NAME) for its own peak
-            out[name]["peak_rss_mb_so_far"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+            out[name]["peak_rss_mb_so_far"] = round(
+                resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1
+            )
         print(f"{name}: {json.dumps(out[name])}", file=sys.stderr)
     out["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     print(json.dumps(out))

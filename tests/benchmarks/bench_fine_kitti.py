@@ -72,8 +72,14 @@ def run(args) -> dict:
     db_config = map_database_config(method, camera)
     backend = resolve_backend(args.backend)
     cache = Path(args.cache_dir) if args.cache_dir else Path.home() / ".cache" / "lidar-reloc" / "evaluate"
-    db, info = open_map_database(sequence, list(parse_frames("0:51:2")), db_config, backend, cache,
-                                 lambda line: print(line, file=sys.stderr))
+    db, info = open_map_database(
+        sequence,
+        list(parse_frames("0:51:2")),
+        db_config,
+        backend,
+        cache,
+        lambda line: print(line, file=sys.stderr),
+    )
     overrides = {k: ast.literal_eval(v) for k, v in (item.split("=", 1) for item in args.set)}
     base = replace(LocalizationConfig(), **overrides)
     config = replace(base, covisibility_filter=False)  # the filter is applied below, to measure it
@@ -108,71 +114,118 @@ def run(args) -> dict:
         correspondences = gather(traces)
         viewpoints = [t.view.viewpoint for t in traces if t.kept.any() and t.view.viewpoint is not None]
         error = reprojection_at_truth(T_true, camera, correspondences.query_xy, correspondences.positions)
-        record = {"frame": frame, "latency_ms": round(latency, 1), "cpu_ms": round(cpu_ms, 1),
-                  "timings_ms": result.timings_ms,
-                  "status": result.status.value, "reason": result.reason and result.reason.value,
-                  "candidate_distance_m": [round(float(np.linalg.norm(c.position - T_true[:3, 3])), 1)
-                                           for c in retrieval.selected],
-                  "matches": int(sum(len(t.matches) for t in traces)),
-                  "stage2_matches": int(sum((t.matches.stage == 2).sum() for t in traces)),
-                  "correspondences": len(correspondences),
-                  "correct_4px": int((error < 4).sum()), "correct_8px": int((error < 8).sum()),
-                  "covisibility_correct": covisibility[correspondences.point_ids[error < 4]].tolist(),
-                  "covisibility_wrong": covisibility[correspondences.point_ids[error >= 8]].tolist()}
+        record = {
+            "frame": frame,
+            "latency_ms": round(latency, 1),
+            "cpu_ms": round(cpu_ms, 1),
+            "timings_ms": result.timings_ms,
+            "status": result.status.value,
+            "reason": result.reason and result.reason.value,
+            "candidate_distance_m": [
+                round(float(np.linalg.norm(c.position - T_true[:3, 3])), 1) for c in retrieval.selected
+            ],
+            "matches": int(sum(len(t.matches) for t in traces)),
+            "stage2_matches": int(sum((t.matches.stage == 2).sum() for t in traces)),
+            "correspondences": len(correspondences),
+            "correct_4px": int((error < 4).sum()),
+            "correct_8px": int((error < 8).sum()),
+            "covisibility_correct": covisibility[correspondences.point_ids[error < 4]].tolist(),
+            "covisibility_wrong": covisibility[correspondences.point_ids[error >= 8]].tolist(),
+        }
         for min_covisibility in (0, 3, 5):
             keep = covisibility[correspondences.point_ids] >= min_covisibility
             for solver in SOLVERS:
-                pnp = estimate_pose(correspondences.query_xy[keep], correspondences.positions[keep], camera,
-                                    replace(base, solver=solver))
-                localized = pnp.success and pnp.n_inliers >= config.min_inliers and \
-                    pnp.inlier_ratio >= config.min_inlier_ratio
+                pnp = estimate_pose(
+                    correspondences.query_xy[keep],
+                    correspondences.positions[keep],
+                    camera,
+                    replace(base, solver=solver),
+                )
+                localized = (
+                    pnp.success
+                    and pnp.n_inliers >= config.min_inliers
+                    and pnp.inlier_ratio >= config.min_inlier_ratio
+                )
                 dt, dr = pose_error(pnp.T_map_camera, T_true) if pnp.success else (None, None)
-                entry = {"localized": bool(localized), "dt_m": dt and round(dt, 3), "dr_deg": dr and round(dr, 3),
-                         "inliers": pnp.n_inliers, "n": int(keep.sum())}
+                entry = {
+                    "localized": bool(localized),
+                    "dt_m": dt and round(dt, 3),
+                    "dr_deg": dr and round(dr, 3),
+                    "inliers": pnp.n_inliers,
+                    "n": int(keep.sum()),
+                }
                 if pnp.success and viewpoints:
                     gaps = np.array([view_consistency(pnp.T_map_camera, v) for v in viewpoints])
                     nearest = int(np.argmin(gaps[:, 0]))
-                    entry["view_gap"] = [round(float(g), 1) for g in gaps[nearest]]  # m, heading deg, tilt deg
+                    entry["view_gap"] = [
+                        round(float(g), 1) for g in gaps[nearest]
+                    ]  # m, heading deg, tilt deg
                     entry["consistent"] = consistent_with_views(pnp.T_map_camera, viewpoints, base)
                     entry["localized"] = bool(localized and entry["consistent"])
                 record[f"{solver}_cov{min_covisibility}"] = entry
         records.append(record)
-        print(f"frame {frame}: {record['correspondences']} corr, {record['correct_4px']} correct@4px, "
-              f"cands at {record['candidate_distance_m']} m, poselib {record['poselib_cov3']}, "
-              f"{latency:.0f} ms", file=sys.stderr)
+        print(
+            f"frame {frame}: {record['correspondences']} corr, {record['correct_4px']} correct@4px, "
+            f"cands at {record['candidate_distance_m']} m, poselib {record['poselib_cov3']}, "
+            f"{latency:.0f} ms",
+            file=sys.stderr,
+        )
         if draw_dir is not None and frame in args.draw_frames:
             for k, view_trace in enumerate(traces[:2]):
                 ok = view_trace.kept
-                err = reprojection_at_truth(T_true, camera, view_trace.matches.query_xy[ok],
-                                            view_trace.positions[ok])
+                err = reprojection_at_truth(
+                    T_true, camera, view_trace.matches.query_xy[ok], view_trace.positions[ok]
+                )
                 gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-                draw_pair(gray, view_trace.view.image,
-                          view_trace.matches.query_xy[ok], view_trace.matches.map_xy[ok], err < 4,
-                          draw_dir / f"matches_f{frame:02d}_c{k}.png")
+                draw_pair(
+                    gray,
+                    view_trace.view.image,
+                    view_trace.matches.query_xy[ok],
+                    view_trace.matches.map_xy[ok],
+                    err < 4,
+                    draw_dir / f"matches_f{frame:02d}_c{k}.png",
+                )
     summary = {}
     for key in [k for k in records[0] if k.startswith(SOLVERS)]:
         rows = [r[key] for r in records]
         good = [r for r in rows if r["localized"] and r["dt_m"] is not None]
-        summary[key] = {"localized": len(good),
-                        "within_1m_3deg": sum(r["dt_m"] < 1 and r["dr_deg"] < 3 for r in good),
-                        "within_3m_5deg": sum(r["dt_m"] < 3 and r["dr_deg"] < 5 for r in good),
-                        "median_dt_m_localized": float(np.median([r["dt_m"] for r in good])) if good else None}
+        summary[key] = {
+            "localized": len(good),
+            "within_1m_3deg": sum(r["dt_m"] < 1 and r["dr_deg"] < 3 for r in good),
+            "within_3m_5deg": sum(r["dt_m"] < 3 and r["dr_deg"] < 5 for r in good),
+            "median_dt_m_localized": float(np.median([r["dt_m"] for r in good])) if good else None,
+        }
     correct = np.concatenate([r["covisibility_correct"] for r in records]).astype(float)
     wrong = np.concatenate([r["covisibility_wrong"] for r in records]).astype(float)
-    covis = {str(t): {"correct_kept": float((correct >= t).mean()) if len(correct) else None,
-                      "wrong_kept": float((wrong >= t).mean()) if len(wrong) else None} for t in (1, 2, 3, 5, 8, 12)}
+    covis = {
+        str(t): {
+            "correct_kept": float((correct >= t).mean()) if len(correct) else None,
+            "wrong_kept": float((wrong >= t).mean()) if len(wrong) else None,
+        }
+        for t in (1, 2, 3, 5, 8, 12)
+    }
     for r in records:
         del r["covisibility_correct"], r["covisibility_wrong"]
-    return {"backend": args.backend, "prior_radius": args.prior_radius, "prior_offset": args.prior_offset,
-            "map_database": info,
-            "n_queries": len(records),
-            "precision_4px": sum(r["correct_4px"] for r in records) / max(1, sum(r["correspondences"] for r in records)),
-            "precision_8px": sum(r["correct_8px"] for r in records) / max(1, sum(r["correspondences"] for r in records)),
-            "query_source": args.query_source, "overrides": args.set,
-            "latency_ms_p50": float(np.median([r["latency_ms"] for r in records])),
-            "cpu_ms_p50": float(np.median([r["cpu_ms"] for r in records])),
-            "solvers": summary, "covisibility_filter": covis, "n_correct_4px": len(correct),
-            "n_wrong_8px": len(wrong), "queries": records}
+    return {
+        "backend": args.backend,
+        "prior_radius": args.prior_radius,
+        "prior_offset": args.prior_offset,
+        "map_database": info,
+        "n_queries": len(records),
+        "precision_4px": sum(r["correct_4px"] for r in records)
+        / max(1, sum(r["correspondences"] for r in records)),
+        "precision_8px": sum(r["correct_8px"] for r in records)
+        / max(1, sum(r["correspondences"] for r in records)),
+        "query_source": args.query_source,
+        "overrides": args.set,
+        "latency_ms_p50": float(np.median([r["latency_ms"] for r in records])),
+        "cpu_ms_p50": float(np.median([r["cpu_ms"] for r in records])),
+        "solvers": summary,
+        "covisibility_filter": covis,
+        "n_correct_4px": len(correct),
+        "n_wrong_8px": len(wrong),
+        "queries": records,
+    }
 
 
 if __name__ == "__main__":
@@ -181,8 +234,12 @@ if __name__ == "__main__":
     parser.add_argument("--backend", default="xfeat")
     parser.add_argument("--frames", default="1:51:2")
     parser.add_argument("--prior-radius", type=float, default=None)
-    parser.add_argument("--prior-offset", type=float, default=None,
-                        help="negatives: centre the prior this far along the road from the truth")
+    parser.add_argument(
+        "--prior-offset",
+        type=float,
+        default=None,
+        help="negatives: centre the prior this far along the road from the truth",
+    )
     parser.add_argument("--draw", default=None)
     parser.add_argument("--draw-frames", type=int, nargs="*", default=[1, 21, 41])
     parser.add_argument("--cache-dir", default=None)

@@ -50,12 +50,16 @@ def parse_model(spec: str) -> dict:
         return {"label": spec, "model_dir": None, "trained_on": []}
     label, rest = spec.split("=", 1)
     directory, _, streets = rest.partition(":")
-    return {"label": label, "model_dir": resolve_model_dir(directory),
-            "trained_on": [s for s in streets.split("+") if s]}
+    return {
+        "label": label,
+        "model_dir": resolve_model_dir(directory),
+        "trained_on": [s for s in streets.split("+") if s],
+    }
 
 
-def precision_at_true_pose(sequence: KittiSequence, frames: list[int], queries: list[int], model_dir,
-                           min_match_score: float | None) -> dict:
+def precision_at_true_pose(
+    sequence: KittiSequence, frames: list[int], queries: list[int], model_dir, min_match_score: float | None
+) -> dict:
     """Matches of each query image against the map rendered at its true pose: correct within 4 px."""
     cloud, _ = sequence.build_map(frames, MapBuildConfig())
     projector = MapProjector(cloud, ProjectionConfig())
@@ -73,22 +77,52 @@ def precision_at_true_pose(sequence: KittiSequence, frames: list[int], queries: 
             pairs = pairs[np.asarray(scores) >= min_match_score]
         matches += len(pairs)
         correct += int(correct_mask(fq.keypoints, fr.keypoints, pairs, render, projector, pose, camera).sum())
-    return {"matches": matches, "correct": correct, "precision": round(correct / matches, 4) if matches else 0.0}
+    return {
+        "matches": matches,
+        "correct": correct,
+        "precision": round(correct / matches, 4) if matches else 0.0,
+    }
 
 
-def evaluate_row(root: Path, sequence: KittiSequence, model_dir, prior: float | None, deskew: bool,
-                 frames_per_query: int, min_match_score: float | None) -> dict:
+def evaluate_row(
+    root: Path,
+    sequence: KittiSequence,
+    model_dir,
+    prior: float | None,
+    deskew: bool,
+    frames_per_query: int,
+    min_match_score: float | None,
+) -> dict:
     n = len(sequence.frames)
     overrides = () if min_match_score is None else (f"localization.min_match_score={min_match_score}",)
-    options = EvaluationOptions(map_frames=f"0:{n}:2", query_frames=f"1:{n}:2", camera=2, deskew=deskew,
-                                prior_radius_m=prior, model_dir=model_dir, cache_dir=default_cache_dir(),
-                                frames_per_query=frames_per_query, overrides=overrides)
+    options = EvaluationOptions(
+        map_frames=f"0:{n}:2",
+        query_frames=f"1:{n}:2",
+        camera=2,
+        deskew=deskew,
+        prior_radius_m=prior,
+        model_dir=model_dir,
+        cache_dir=default_cache_dir(),
+        frames_per_query=frames_per_query,
+        overrides=overrides,
+    )
     report = evaluate_kitti(root, options, log=lambda line: None)
-    wrong = sum(1 for q in report["queries"] if q["status"] == "localized"
-                and not (q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1]))
-    return {"prior_m": prior, "n_queries": report["n_queries"], "r_at_1": round(report["recall_at_k"]["1"], 3),
-            "rr": {k: round(v, 3) for k, v in report["rr"].items()}, "rmse_m": report["rmse_m"],
-            "n_localized": report["n_localized"], "n_wrong": wrong, "p50_ms": report["latency_ms"]["p50"]}
+    wrong = sum(
+        1
+        for q in report["queries"]
+        if q["status"] == "localized"
+        and not (q["t_err_m"] < ERROR_GATE[0] and q["r_err_deg"] < ERROR_GATE[1])
+    )
+    return {
+        "prior_m": prior,
+        "n_queries": report["n_queries"],
+        "r_at_1": round(report["recall_at_k"]["1"], 3),
+        "rr": {k: round(v, 3) for k, v in report["rr"].items()},
+        "rmse_m": report["rmse_m"],
+        "n_localized": report["n_localized"],
+        "n_wrong": wrong,
+        "p50_ms": report["latency_ms"]["p50"],
+    }
 
 
 def main() -> None:
@@ -117,17 +151,38 @@ def main() -> None:
         probes = query_frames[::step][:PRECISION_QUERIES]
         for model in models:
             tic = time.perf_counter()
-            row = {"model": model["label"], "trained_on": model["trained_on"] or ["bundled XFeat (none of ours)"],
-                   "street": street, "seen": street in model["trained_on"], "deskew": street in deskewed,
-                   "frames_per_query": args.frames_per_query, "min_match_score": args.min_match_score,
-                   "precision_at_true_pose": precision_at_true_pose(sequence, map_frames, probes,
-                                                                    model["model_dir"], args.min_match_score),
-                   "runs": [evaluate_row(root, sequence, model["model_dir"], prior, street in deskewed,
-                                         args.frames_per_query, args.min_match_score) for prior in priors]}
+            row = {
+                "model": model["label"],
+                "trained_on": model["trained_on"] or ["bundled XFeat (none of ours)"],
+                "street": street,
+                "seen": street in model["trained_on"],
+                "deskew": street in deskewed,
+                "frames_per_query": args.frames_per_query,
+                "min_match_score": args.min_match_score,
+                "precision_at_true_pose": precision_at_true_pose(
+                    sequence, map_frames, probes, model["model_dir"], args.min_match_score
+                ),
+                "runs": [
+                    evaluate_row(
+                        root,
+                        sequence,
+                        model["model_dir"],
+                        prior,
+                        street in deskewed,
+                        args.frames_per_query,
+                        args.min_match_score,
+                    )
+                    for prior in priors
+                ],
+            }
             row["seconds"] = round(time.perf_counter() - tic, 1)
             rows.append(row)
             print(json.dumps(row), flush=True)
-    print(json.dumps({"benchmark": "generalization", "rows": rows, "total_s": round(time.perf_counter() - t0, 1)}))
+    print(
+        json.dumps(
+            {"benchmark": "generalization", "rows": rows, "total_s": round(time.perf_counter() - t0, 1)}
+        )
+    )
 
 
 if __name__ == "__main__":

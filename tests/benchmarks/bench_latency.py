@@ -41,7 +41,9 @@ DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data" / "kitti-odom04"
 MODES = ("global_prior", "global_none", "tracking")
 
 
-def client_run(url: str, map_id: str, camera, queries: list, mode: str, seed: int, up: np.ndarray) -> list[dict]:
+def client_run(
+    url: str, map_id: str, camera, queries: list, mode: str, seed: int, up: np.ndarray
+) -> list[dict]:
     """One client's requests of one mode over the queries in order: [{mode, ms, status, code}]."""
     rng = np.random.default_rng(seed)
     records = []
@@ -54,17 +56,31 @@ def client_run(url: str, map_id: str, camera, queries: list, mode: str, seed: in
             try:
                 if mode == "tracking":
                     tracker.fallback_prior = prior
-                    motion = None if previous_truth is None else odometry_with_noise(previous_truth, truth, rng)
+                    motion = (
+                        None if previous_truth is None else odometry_with_noise(previous_truth, truth, rng)
+                    )
                     answer = tracker.localize(png, motion)
                     kind = "tracking" if answer.mode == "tracking" else "global_prior"
                 else:
                     answer = client.relocalize(map_id, png, camera, prior if mode == "global_prior" else None)
                     kind = mode
-                records.append({"mode": kind, "ms": (time.perf_counter() - started) * 1e3, "status": 200,
-                                "localized": answer.status == "localized"})
+                records.append(
+                    {
+                        "mode": kind,
+                        "ms": (time.perf_counter() - started) * 1e3,
+                        "status": 200,
+                        "localized": answer.status == "localized",
+                    }
+                )
             except ServiceError as error:
-                records.append({"mode": mode, "ms": (time.perf_counter() - started) * 1e3, "status": error.status,
-                                "localized": False})
+                records.append(
+                    {
+                        "mode": mode,
+                        "ms": (time.perf_counter() - started) * 1e3,
+                        "status": error.status,
+                        "localized": False,
+                    }
+                )
             previous_truth = truth
     return records
 
@@ -81,7 +97,10 @@ def measure(url: str, map_id: str, camera, queries: list, mode: str, n_clients: 
     timed = [r for r in records if r["status"] == 200 and r["mode"] == mode]
     ms = np.array([r["ms"] for r in timed])
     return {
-        "mode": mode, "clients": n_clients, "requests": len(records), "timed": len(timed),
+        "mode": mode,
+        "clients": n_clients,
+        "requests": len(records),
+        "timed": len(timed),
         "p50_ms": round(float(np.percentile(ms, 50)), 1) if len(ms) else None,
         "p95_ms": round(float(np.percentile(ms, 95)), 1) if len(ms) else None,
         "throughput_per_s": round(sum(r["status"] == 200 for r in records) / wall, 3),
@@ -96,27 +115,48 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
     parser.add_argument("--query-frames", default="1:51:4")
     parser.add_argument("--clients", default="1,4")
-    parser.add_argument("--baseline", default='{"early_exit_inliers": null}',
-                        help="localization settings of the previous code path (PATCH body's localization)")
+    parser.add_argument(
+        "--baseline",
+        default='{"early_exit_inliers": null}',
+        help="localization settings of the previous code path (PATCH body's localization)",
+    )
     args = parser.parse_args()
     if not (args.data / "poses.txt").is_file():
         print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
         return
     work = Path(tempfile.mkdtemp(prefix="bench-latency-"))
-    subprocess.run([sys.executable, "-m", "app.cli", "ingest-kitti", str(args.data), "--frames", "0:51:2",
-                    "--out", str(work / "map")], cwd=REPO_ROOT, check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "app.cli",
+            "ingest-kitti",
+            str(args.data),
+            "--frames",
+            "0:51:2",
+            "--out",
+            str(work / "map"),
+        ],
+        cwd=REPO_ROOT,
+        check=True,
+    )
     sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(2)
-    queries = [(sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
-               for i in parse_frames(args.query_frames)]
+    queries = [
+        (sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
+        for i in parse_frames(args.query_frames)
+    ]
     cores = os.cpu_count() or 1
-    env = service_env(backend="xfeat", threads=cores, max_concurrent_relocalizations=cores,
-                      max_queued_relocalizations=8)
+    env = service_env(
+        backend="xfeat", threads=cores, max_concurrent_relocalizations=cores, max_queued_relocalizations=8
+    )
     server = ServerProcess(work / "data", env).start()
     rows = []
     try:
         with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=3600) as operator:
-            created = operator.create_map(work / "map" / "cloud.pcd", work / "map" / "trajectory.tum", "odom04")
+            created = operator.create_map(
+                work / "map" / "cloud.pcd", work / "map" / "trajectory.tum", "odom04"
+            )
             operator.wait_for_job(created.job_id, timeout_s=3600)
             poses = np.stack([sequence.T_world_lidar(i) for i in parse_frames("0:51:2")])
             up = up_direction(poses)
@@ -125,8 +165,10 @@ def main() -> None:
                 operator.relocalize(created.map_id, queries[0][0], camera)  # warm-up: load the map
                 for n_clients in (int(c) for c in args.clients.split(",")):
                     for mode in MODES:
-                        row = {"path": path, **measure(server.url, created.map_id, camera, queries, mode,
-                                                       n_clients, up)}
+                        row = {
+                            "path": path,
+                            **measure(server.url, created.map_id, camera, queries, mode, n_clients, up),
+                        }
                         print(json.dumps(row), file=sys.stderr)
                         rows.append(row)
     finally:
@@ -135,17 +177,33 @@ def main() -> None:
     for row in rows:
         if row["path"] != "current":
             continue
-        base = next(r for r in rows if r["path"] == "baseline" and r["mode"] == row["mode"]
-                    and r["clients"] == row["clients"])
+        base = next(
+            r
+            for r in rows
+            if r["path"] == "baseline" and r["mode"] == row["mode"] and r["clients"] == row["clients"]
+        )
         if row["p50_ms"] and base["p50_ms"]:
             ratios[f"{row['mode']}@{row['clients']}"] = round(base["p50_ms"] / row["p50_ms"], 3)
-    print(f"{'path':<9} {'clients':>7} {'mode':<13} {'p50 ms':>8} {'p95 ms':>8} {'ans/s':>6} {'loc':>5} {'5xx':>4}")
+    print(
+        f"{'path':<9} {'clients':>7} {'mode':<13} {'p50 ms':>8} {'p95 ms':>8} {'ans/s':>6} {'loc':>5} {'5xx':>4}"
+    )
     for r in rows:
-        print(f"{r['path']:<9} {r['clients']:>7} {r['mode']:<13} {r['p50_ms']!s:>8} {r['p95_ms']!s:>8} "
-              f"{r['throughput_per_s']:>6} {r['localized_share']!s:>5} {r['errors_5xx']:>4}")
+        print(
+            f"{r['path']:<9} {r['clients']:>7} {r['mode']:<13} {r['p50_ms']!s:>8} {r['p95_ms']!s:>8} "
+            f"{r['throughput_per_s']:>6} {r['localized_share']!s:>5} {r['errors_5xx']:>4}"
+        )
     print("speedup (baseline p50 / current p50): " + ", ".join(f"{k} {v}" for k, v in ratios.items()))
-    print(json.dumps({"cores": cores, "query_frames": args.query_frames, "baseline": json.loads(args.baseline),
-                      "rows": rows, "speedup_p50": ratios}))
+    print(
+        json.dumps(
+            {
+                "cores": cores,
+                "query_frames": args.query_frames,
+                "baseline": json.loads(args.baseline),
+                "rows": rows,
+                "speedup_p50": ratios,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -31,7 +31,9 @@ def run(trials: int) -> dict:
                     config = LocalizationConfig(solver=solver)
                     dts, drs, ms, found = [], [], [], 0
                     for seed in range(trials):
-                        scene = make_scene(n=n, noise_px=noise_px, outlier_frac=outlier_frac, seed=1000 + seed)
+                        scene = make_scene(
+                            n=n, noise_px=noise_px, outlier_frac=outlier_frac, seed=1000 + seed
+                        )
                         start = time.perf_counter()
                         result = estimate_pose(scene.points_2d, scene.points_3d, scene.camera, config)
                         ms.append((time.perf_counter() - start) * 1e3)
@@ -42,13 +44,22 @@ def run(trials: int) -> dict:
                         found += bool(dt < 1.0 and dr < 3.0)
                         dts.append(dt)
                         drs.append(dr)
-                    row = {"solver": solver, "n": n, "noise_px": noise_px, "outlier_frac": outlier_frac,
-                           "median_dt_m": float(np.median(dts)), "median_dr_deg": float(np.median(drs)),
-                           "success_1m_3deg": found / trials, "median_ms": float(np.median(ms))}
+                    row = {
+                        "solver": solver,
+                        "n": n,
+                        "noise_px": noise_px,
+                        "outlier_frac": outlier_frac,
+                        "median_dt_m": float(np.median(dts)),
+                        "median_dr_deg": float(np.median(drs)),
+                        "success_1m_3deg": found / trials,
+                        "median_ms": float(np.median(ms)),
+                    }
                     rows.append(row)
-                    print(f"{solver:16s} n={n:4d} noise={noise_px:.1f}px outliers={outlier_frac:.0%}  "
-                          f"median {row['median_dt_m']*100:7.2f} cm {row['median_dr_deg']:6.3f} deg  "
-                          f"ok(1m/3deg) {row['success_1m_3deg']:.2f}  {row['median_ms']:6.1f} ms")
+                    print(
+                        f"{solver:16s} n={n:4d} noise={noise_px:.1f}px outliers={outlier_frac:.0%}  "
+                        f"median {row['median_dt_m'] * 100:7.2f} cm {row['median_dr_deg']:6.3f} deg  "
+                        f"ok(1m/3deg) {row['success_1m_3deg']:.2f}  {row['median_ms']:6.1f} ms"
+                    )
     return {"trials": trials, "rows": rows}
 
 

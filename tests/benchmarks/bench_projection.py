@@ -51,7 +51,10 @@ def main() -> None:
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     assert panorama.image.shape == (config.face_px, 4 * config.face_px)
-    print(f"{len(poses)} panoramas: median {np.median(wall):.3f} s wall, {np.median(cpu):.3f} s CPU", file=sys.stderr)
+    print(
+        f"{len(poses)} panoramas: median {np.median(wall):.3f} s wall, {np.median(cpu):.3f} s CPU",
+        file=sys.stderr,
+    )
 
     camera = sequence.camera_intrinsics(2)
     render_wall, render_cpu = [], []

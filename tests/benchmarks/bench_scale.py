@@ -59,17 +59,31 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
 
     # Enough street for the drive: an n x n grid has 2 n (n + 1) segments of ~72 m.
     blocks = int(np.clip(math.ceil(math.sqrt(length_m / 144.0)), 2, 10))
-    config = SyntheticTownConfig(seed=args["seed"], blocks_x=blocks, blocks_y=blocks, map_length_m=length_m,
-                                 drive_speed_mps=10.0, query_count=args["queries"], map_voxel_m=args["voxel"],
-                                 appearance_change=args["appearance"])
+    config = SyntheticTownConfig(
+        seed=args["seed"],
+        blocks_x=blocks,
+        blocks_y=blocks,
+        map_length_m=length_m,
+        drive_speed_mps=10.0,
+        query_count=args["queries"],
+        map_voxel_m=args["voxel"],
+        appearance_change=args["appearance"],
+    )
     tic = time.perf_counter()
     paths = write_synthetic_dataset(out / "dataset", config, workers=args["workers"])
     generate_s = time.perf_counter() - tic
     queries = read_synthetic_queries(paths.queries_json)
     method = resolve_config(sections={"map": {"backend": args["backend"]}})
     tic = time.perf_counter()
-    db, db_config, n_points = ingest_dataset(paths.map_pcd, paths.trajectory_tum, out / "db", method,
-                                             queries[0].camera, args["interval"], lambda line: None)
+    db, db_config, n_points = ingest_dataset(
+        paths.map_pcd,
+        paths.trajectory_tum,
+        out / "db",
+        method,
+        queries[0].camera,
+        args["interval"],
+        lambda line: None,
+    )
     ingest_s = time.perf_counter() - tic
     ingest_peak = _rss_mb()
     from app.localization.pipeline import Relocalizer
@@ -137,7 +151,9 @@ def main() -> None:
     parser.add_argument("--sizes", default="0.25,0.5,1,2", help="map lengths in km, comma-separated")
     parser.add_argument("--queries", type=int, default=20)
     parser.add_argument("--backend", default="xfeat")
-    parser.add_argument("--prior-radius", type=float, default=10.0, help="pose prior for latency/RR (0: none)")
+    parser.add_argument(
+        "--prior-radius", type=float, default=10.0, help="pose prior for latency/RR (0: none)"
+    )
     parser.add_argument("--interval", type=float, default=1.0, help="panorama spacing (m)")
     parser.add_argument("--voxel", type=float, default=0.1, help="map voxel size of the generated cloud (m)")
     parser.add_argument("--appearance", type=float, default=0.3)
@@ -145,8 +161,16 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="keep the datasets and databases here (default: temp)")
     a = parser.parse_args()
-    args = {"queries": a.queries, "backend": a.backend, "prior_radius": a.prior_radius, "interval": a.interval,
-            "voxel": a.voxel, "appearance": a.appearance, "workers": a.workers, "seed": a.seed}
+    args = {
+        "queries": a.queries,
+        "backend": a.backend,
+        "prior_radius": a.prior_radius,
+        "interval": a.interval,
+        "voxel": a.voxel,
+        "appearance": a.appearance,
+        "workers": a.workers,
+        "seed": a.seed,
+    }
     rows = []
     context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as scratch:

@@ -27,7 +27,9 @@ print(json.dumps({"report": report, "lines": lines}, default=str))
 
 
 def test_shipped_xfeat_files_pass_the_export_check():
-    done = subprocess.run([sys.executable, "-c", _CHECK], check=False, capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [sys.executable, "-c", _CHECK], check=False, capture_output=True, text=True, timeout=900
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     payload = json.loads(done.stdout.strip().splitlines()[-1])
     report, lines = payload["report"], payload["lines"]

@@ -51,7 +51,9 @@ def test_matches_the_torchvision_definition():
     bias = rng.normal(size=4)
     offset = rng.uniform(-2.5, 2.5, size=(1, 18, 7, 9))  # fractional, some taps land outside the image
     expected = _naive_deform_conv(x, offset, weight, bias, padding=1)
-    got = deform_conv2d(torch.tensor(x), torch.tensor(offset), torch.tensor(weight), torch.tensor(bias), padding=(1, 1))
+    got = deform_conv2d(
+        torch.tensor(x), torch.tensor(offset), torch.tensor(weight), torch.tensor(bias), padding=(1, 1)
+    )
     np.testing.assert_allclose(got[0].numpy(), expected, atol=1e-9)
 
 

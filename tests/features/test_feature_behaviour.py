@@ -29,7 +29,9 @@ BACKENDS = [
     "xfeat",
     "sift",
     "orb",
-    pytest.param("aliked", marks=pytest.mark.skipif(not _aliked_built(), reason="aliked ONNX not built here")),
+    pytest.param(
+        "aliked", marks=pytest.mark.skipif(not _aliked_built(), reason="aliked ONNX not built here")
+    ),
 ]
 
 
@@ -91,7 +93,9 @@ def test_unrelated_images_give_few_consistent_matches(pair):
     fa, fb = backend.extract(image, 1024), backend.extract(other, 1024)
     pairs, _ = backend.match(fa, (WIDTH, HEIGHT), fb, (WIDTH, HEIGHT))
     if len(pairs):
-        error = np.linalg.norm(apply_homography(homography, fa.keypoints[pairs[:, 0]]) - fb.keypoints[pairs[:, 1]], axis=1)
+        error = np.linalg.norm(
+            apply_homography(homography, fa.keypoints[pairs[:, 0]]) - fb.keypoints[pairs[:, 1]], axis=1
+        )
         assert (error < 3.0).sum() <= 5
 
 

@@ -29,11 +29,17 @@ def _available(name: str) -> bool:
 def backend_and_fixture(request):
     name = request.param
     if name == "xfeat":
-        assert _available("xfeat"), "the default backend's model files and fixture are shipped in app/features/models"
+        assert _available("xfeat"), (
+            "the default backend's model files and fixture are shipped in app/features/models"
+        )
     elif not _available(name):
         pytest.skip(f"{name} ONNX files not built here (run `lidar-reloc models export {name}`)")
     cls, tol = BACKENDS[name]
-    return {True: cls(), False: cls(adaptive_matching=False)}, load_fixture(fixture_path(MODELS_DIR, name)), tol
+    return (
+        {True: cls(), False: cls(adaptive_matching=False)},
+        load_fixture(fixture_path(MODELS_DIR, name)),
+        tol,
+    )
 
 
 @pytest.mark.parametrize("which", [0, 1])
@@ -42,7 +48,9 @@ def test_extraction_reproduces_pytorch(backend_and_fixture, which):
     reference = fixture_features(fixture, which)
     got = backends[True].extract(fixture[f"image{which}"], int(fixture["max_keypoints"]))
     parity = compare_features(reference, got, tol_px)
-    assert parity.same_keypoints, f"{len(got)} keypoints vs {len(reference)} in the fixture, or positions differ"
+    assert parity.same_keypoints, (
+        f"{len(got)} keypoints vs {len(reference)} in the fixture, or positions differ"
+    )
     assert parity.max_keypoint_diff_px <= tol_px
     assert parity.max_descriptor_diff <= 1e-4
     assert parity.max_score_diff <= 1e-3
@@ -53,7 +61,9 @@ def test_matching_reproduces_pytorch(backend_and_fixture, adaptive):
     backends, fixture, _ = backend_and_fixture
     suffix = "" if adaptive else "_full"
     size = fixture["image0"].shape[::-1]
-    pairs, scores = backends[adaptive].match(fixture_features(fixture, 0), size, fixture_features(fixture, 1), size)
+    pairs, scores = backends[adaptive].match(
+        fixture_features(fixture, 0), size, fixture_features(fixture, 1), size
+    )
     expected = fixture[f"pairs{suffix}"]
     assert len(expected) > 100  # the fixture pair is an easy one: a broken fixture would show here
     assert same_matches(expected, pairs)

@@ -25,7 +25,10 @@ def test_a_folder_without_its_own_matcher_is_matched_by_the_bundled_lighterglue(
     manifest, and matches with the bundled LighterGlue: same features and matches as the bundled model when
     the extractor is the bundled one."""
     shutil.copyfile(MODELS_DIR / "xfeat.onnx", tmp_path / "xfeat.onnx")
-    manifest = {"format": 1, "files": {"xfeat.onnx": {"backend": "xfeat", "sha256": file_sha256(tmp_path / "xfeat.onnx")}}}
+    manifest = {
+        "format": 1,
+        "files": {"xfeat.onnx": {"backend": "xfeat", "sha256": file_sha256(tmp_path / "xfeat.onnx")}},
+    }
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     folder, bundled = get_backend("xfeat", model_dir=tmp_path), get_backend("xfeat")
     assert folder is not bundled
@@ -67,7 +70,11 @@ def test_packaging_refuses_models_that_may_not_ship(tmp_path):
         shutil.copyfile(GENERAL_MODEL_DIR / name, source / name)
     manifest = json.loads((GENERAL_MODEL_DIR / "manifest.json").read_text())
     entry = manifest["files"]["xfeat.onnx"]
-    entry["training_data"] = {**entry["training_data"], "kitti": [{"sequence": "kitti-odom04"}], "shippable": False}
+    entry["training_data"] = {
+        **entry["training_data"],
+        "kitti": [{"sequence": "kitti-odom04"}],
+        "shippable": False,
+    }
     (source / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ModelError, match="may not ship"):
         package_general_model(source, tmp_path / "out")

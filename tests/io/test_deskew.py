@@ -37,8 +37,9 @@ def _moving_sweep(n: int = 4000) -> tuple[PointCloud, np.ndarray]:
     azimuth = -2 * np.pi * times / SWEEP_S
     elevation = rng.uniform(-0.4, 0.03, n)
     ranges = rng.uniform(5.0, 40.0, n)
-    local = ranges[:, None] * np.stack([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
-                                        np.sin(elevation)], axis=1)
+    local = ranges[:, None] * np.stack(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)], axis=1
+    )
     truth = np.stack([transform_points(_motion(t), p[None])[0] for t, p in zip(times, local, strict=True)])
     return PointCloud(local, np.ones(n, np.float32), source="constructed sweep"), truth
 
@@ -89,8 +90,9 @@ def test_deskewed_raw_scan_agrees_better_with_its_neighbours_at_the_sides():
     assert 0.03 < np.median(moved[side]) < 0.3
     assert np.median(moved[~side]) < np.median(moved[side])
     neighbours = [frame - 1, frame + 1]
-    reference = np.concatenate([transform_points(deskewed.T_world_lidar(i), deskewed.read_scan(i).xyz)
-                                for i in neighbours])
+    reference = np.concatenate(
+        [transform_points(deskewed.T_world_lidar(i), deskewed.read_scan(i).xyz) for i in neighbours]
+    )
     tree = cKDTree(reference, balanced_tree=False)
     near = np.linalg.norm(raw.xyz, axis=1) < 25
     plain_d = tree.query(transform_points(plain.T_world_lidar(frame), raw.xyz[near & side]))[0]

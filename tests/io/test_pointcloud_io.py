@@ -210,7 +210,12 @@ def test_point_cloud_extent_is_the_clouds_bounding_box_in_every_format(tmp_path,
     np.save(tmp_path / "wide.npy", np.zeros((5, 5), np.float32))
     np.arange(10, dtype=np.float32).tofile(tmp_path / "short.bin")
     (tmp_path / "junk.npy").write_bytes(b"not an array")
-    for name, words in (("nan.npy", "non-finite"), ("empty.npy", "empty"), ("wide.npy", "N×4"),
-                        ("short.bin", "whole number"), ("junk.npy", "unreadable")):
+    for name, words in (
+        ("nan.npy", "non-finite"),
+        ("empty.npy", "empty"),
+        ("wide.npy", "N×4"),
+        ("short.bin", "whole number"),
+        ("junk.npy", "unreadable"),
+    ):
         with pytest.raises(PointCloudError, match=words):
             point_cloud_extent(tmp_path / name)

@@ -23,26 +23,38 @@ class Scene:
     is_outlier: np.ndarray
 
 
-def make_scene(n: int = 300, noise_px: float = 0.0, outlier_frac: float = 0.0, seed: int = 0,
-               camera: PinholeCamera = KITTI_LIKE) -> Scene:
+def make_scene(
+    n: int = 300,
+    noise_px: float = 0.0,
+    outlier_frac: float = 0.0,
+    seed: int = 0,
+    camera: PinholeCamera = KITTI_LIKE,
+) -> Scene:
     """Map points 4-40 m in front of a camera at a random pose; pixels projected with cv2 (distortion
     included), Gaussian noise, and a fraction replaced by uniformly random pixels (outliers)."""
     rng = np.random.default_rng(seed)
     T_map_camera = make_pose(Rotation.from_rotvec(rng.normal(0, 0.6, 3)).as_matrix(), rng.uniform(-20, 20, 3))
     depth = rng.uniform(4.0, 40.0, n)
     pixels = np.column_stack([rng.uniform(0, camera.width, n), rng.uniform(0, camera.height, n)])
-    rays = np.column_stack([(pixels[:, 0] - camera.cx) / camera.fx, (pixels[:, 1] - camera.cy) / camera.fy,
-                            np.ones(n)])
+    rays = np.column_stack(
+        [(pixels[:, 0] - camera.cx) / camera.fx, (pixels[:, 1] - camera.cy) / camera.fy, np.ones(n)]
+    )
     in_camera = rays * depth[:, None]
     points_3d = in_camera @ T_map_camera[:3, :3].T + T_map_camera[:3, 3]
     T_camera_map = invert_pose(T_map_camera)
     rvec = cv2.Rodrigues(T_camera_map[:3, :3])[0]
-    observed, _ = cv2.projectPoints(points_3d, rvec, T_camera_map[:3, 3], camera.K,
-                                    np.asarray(camera.distortion, np.float64) if camera.distortion else None)
+    observed, _ = cv2.projectPoints(
+        points_3d,
+        rvec,
+        T_camera_map[:3, 3],
+        camera.K,
+        np.asarray(camera.distortion, np.float64) if camera.distortion else None,
+    )
     observed = observed.reshape(-1, 2) + rng.normal(0, noise_px, (n, 2))
     is_outlier = rng.random(n) < outlier_frac
-    observed[is_outlier] = np.column_stack([rng.uniform(0, camera.width, is_outlier.sum()),
-                                            rng.uniform(0, camera.height, is_outlier.sum())])
+    observed[is_outlier] = np.column_stack(
+        [rng.uniform(0, camera.width, is_outlier.sum()), rng.uniform(0, camera.height, is_outlier.sum())]
+    )
     return Scene(camera, T_map_camera, observed, points_3d, is_outlier)
 
 
@@ -54,8 +66,13 @@ def blob_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarra
     return (image - image.min()) / (image.max() - image.min())
 
 
-def street_cloud(spacing_m: float = 0.05, length_m: float = 40.0, half_width_m: float = 6.0,
-                 wall_height_m: float = 5.0, seed: int = 0) -> PointCloud:
+def street_cloud(
+    spacing_m: float = 0.05,
+    length_m: float = 40.0,
+    half_width_m: float = 6.0,
+    wall_height_m: float = 5.0,
+    seed: int = 0,
+) -> PointCloud:
     """A straight street along x: textured ground (z = 0) between two textured walls (y = +-half_width),
     points on a grid of ``spacing_m`` (like a voxelized map), intensity = the texture."""
     rng = np.random.default_rng(seed)
@@ -82,5 +99,6 @@ def street_database(out_dir):
 
     poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
     config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
-    return build_map_database(street_cloud(), Trajectory(poses, source="street"), out_dir, config,
-                              backend=OpenCVBackend("sift"))
+    return build_map_database(
+        street_cloud(), Trajectory(poses, source="street"), out_dir, config, backend=OpenCVBackend("sift")
+    )

@@ -41,8 +41,18 @@ def street(tmp_path_factory):
 def test_batch_writes_a_tum_trajectory_and_one_log_line_per_image(street, tmp_path):
     root, images, truths, corrupt = street
     out = tmp_path / "out" / "poses.tum"
-    result = CliRunner().invoke(app, ["relocalize", str(root / "db"), *map(str, [*images, corrupt]),
-                                      "--camera", CAMERA_JSON, "--out", str(out)])
+    result = CliRunner().invoke(
+        app,
+        [
+            "relocalize",
+            str(root / "db"),
+            *map(str, [*images, corrupt]),
+            "--camera",
+            CAMERA_JSON,
+            "--out",
+            str(out),
+        ],
+    )
     assert result.exit_code == 1, result.output  # the corrupt image is an error, the others are answered
     assert "2 of 3 localized (1 errors)" in result.output
     rows = [line.split() for line in out.read_text().splitlines()]
@@ -60,8 +70,19 @@ def test_batch_writes_a_tum_trajectory_and_one_log_line_per_image(street, tmp_pa
 def test_batch_tracks_between_consecutive_images(street, tmp_path):
     root, images, truths, _ = street
     out = tmp_path / "tracked.tum"
-    result = CliRunner().invoke(app, ["relocalize", str(root / "db"), *map(str, images), "--camera",
-                                      CAMERA_JSON, "--out", str(out), "--track"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "relocalize",
+            str(root / "db"),
+            *map(str, images),
+            "--camera",
+            CAMERA_JSON,
+            "--out",
+            str(out),
+            "--track",
+        ],
+    )
     assert result.exit_code == 0, result.output
     log = [json.loads(line) for line in out.with_suffix(".jsonl").read_text().splitlines()]
     assert [entry["mode"] for entry in log] == ["global", "tracking"]
@@ -72,11 +93,15 @@ def test_batch_tracks_between_consecutive_images(street, tmp_path):
 
 def test_batch_refuses_what_is_not_a_map_or_a_camera(street, tmp_path):
     root, images, _, _ = street
-    not_a_map = CliRunner().invoke(app, ["relocalize", str(tmp_path), str(images[0]), "--camera", CAMERA_JSON])
+    not_a_map = CliRunner().invoke(
+        app, ["relocalize", str(tmp_path), str(images[0]), "--camera", CAMERA_JSON]
+    )
     assert not_a_map.exit_code == 2 and "not a map database" in not_a_map.output
-    bad_camera = CliRunner().invoke(app, ["relocalize", str(root / "db"), str(images[0]), "--camera",
-                                          '{"width": 800}'])
+    bad_camera = CliRunner().invoke(
+        app, ["relocalize", str(root / "db"), str(images[0]), "--camera", '{"width": 800}']
+    )
     assert bad_camera.exit_code == 2 and "--camera" in bad_camera.output
-    bad_url = CliRunner().invoke(app, ["relocalize", "http://127.0.0.1:9/maps", str(images[0]), "--camera",
-                                       CAMERA_JSON])
+    bad_url = CliRunner().invoke(
+        app, ["relocalize", "http://127.0.0.1:9/maps", str(images[0]), "--camera", CAMERA_JSON]
+    )
     assert bad_url.exit_code == 2 and "map URL" in bad_url.output

@@ -72,8 +72,9 @@ def street() -> StreetMap:
     projector = MapProjector(cloud)
     pose = make_pose(np.eye(3), [0.0, 0.0, 1.7])
     panorama = projector.project_panorama(pose)
-    return StreetMap(projector, pose, panorama.image, panorama.point_index, cloud.xyz,
-                     np.full(len(cloud), 10, np.int32))
+    return StreetMap(
+        projector, pose, panorama.image, panorama.point_index, cloud.xyz, np.full(len(cloud), 10, np.int32)
+    )
 
 
 def query_at(street: StreetMap, position, heading):
@@ -90,8 +91,16 @@ def query_at(street: StreetMap, position, heading):
 
 
 def run(street, query, view, candidates, config=None, trace=None):
-    return fine_localize(MatchImage(query.original_gray, query.gray), CAMERA, candidates, view, street,
-                         OpenCVBackend("sift"), config or LocalizationConfig(), trace=trace)
+    return fine_localize(
+        MatchImage(query.original_gray, query.gray),
+        CAMERA,
+        candidates,
+        view,
+        street,
+        OpenCVBackend("sift"),
+        config or LocalizationConfig(),
+        trace=trace,
+    )
 
 
 @pytest.mark.parametrize("heading", [(1.0, 0.2, 0.0), (1.0, 1.0, 0.0)], ids=["front", "across-the-seam"])
@@ -101,9 +110,16 @@ def test_panorama_window_recovers_the_render_pose(street, heading):
     if heading[1] == heading[0]:  # 45 deg left of the front face's centre: the window wraps around
         assert x0 + width > 4 * FACE_PX
     timings = {}
-    result = fine_localize(MatchImage(query.original_gray, query.gray), CAMERA, [candidate],
-                           PanoramaWindowView(street, geometry.columns), street, OpenCVBackend("sift"),
-                           LocalizationConfig(), timings=timings)
+    result = fine_localize(
+        MatchImage(query.original_gray, query.gray),
+        CAMERA,
+        [candidate],
+        PanoramaWindowView(street, geometry.columns),
+        street,
+        OpenCVBackend("sift"),
+        LocalizationConfig(),
+        timings=timings,
+    )
     assert result.localized, result.reason
     dt, dr = pose_error(result.T_map_camera, T_true)
     assert dt < 0.1 and dr < 0.5, (dt, dr)
@@ -123,8 +139,13 @@ def test_covisibility_filter_drops_points_seen_from_few_panoramas(street):
     assert on_walls[view_trace.point_ids[lifted]].mean() > 0.2  # the walls were matched...
     assert not on_walls[view_trace.point_ids[view_trace.kept]].any()  # ...and filtered out
     assert result.n_correspondences == len(np.unique(view_trace.point_ids[view_trace.kept]))
-    unfiltered = run(low_walls, query, PanoramaWindowView(low_walls, geometry.columns), [candidate],
-                     LocalizationConfig(covisibility_filter=False))
+    unfiltered = run(
+        low_walls,
+        query,
+        PanoramaWindowView(low_walls, geometry.columns),
+        [candidate],
+        LocalizationConfig(covisibility_filter=False),
+    )
     assert unfiltered.n_correspondences > result.n_correspondences
 
 
@@ -154,7 +175,9 @@ def test_thresholds_reject_a_weak_solution(street):
 
 
 def test_stored_features_are_cut_to_the_window_and_its_rows():
-    keypoints = np.array([[5.0, 10.0], [1915.0, 200.0], [100.0, 300.0], [700.0, 200.0], [30.0, 479.0]], np.float32)
+    keypoints = np.array(
+        [[5.0, 10.0], [1915.0, 200.0], [100.0, 300.0], [700.0, 200.0], [30.0, 479.0]], np.float32
+    )
     features = Features(keypoints, np.arange(5, dtype=np.float32), np.eye(5, dtype=np.float32))
     window = features_in_window(features, x0=1900, y0=150, width=440, height=200, panorama_width=1920)
     # Window columns 1900..1919 then 0..419 (wraps), rows 150..349.
@@ -165,11 +188,15 @@ def test_stored_features_are_cut_to_the_window_and_its_rows():
 def test_window_view_with_stored_features_localizes(street):
     T_true, query, geometry, candidate = query_at(street, [1.0, 0.5, 1.6], (1.0, 0.2, 0.0))
     backend = OpenCVBackend("sift")
-    face_features = [backend.extract(np.ascontiguousarray(street.image[:, f * FACE_PX:(f + 1) * FACE_PX]), 1024)
-                     for f in range(4)]
-    stored = Features(np.vstack([f.keypoints + [k * FACE_PX, 0] for k, f in enumerate(face_features)]),
-                      np.concatenate([f.scores for f in face_features]),
-                      np.vstack([f.descriptors for f in face_features]))
+    face_features = [
+        backend.extract(np.ascontiguousarray(street.image[:, f * FACE_PX : (f + 1) * FACE_PX]), 1024)
+        for f in range(4)
+    ]
+    stored = Features(
+        np.vstack([f.keypoints + [k * FACE_PX, 0] for k, f in enumerate(face_features)]),
+        np.concatenate([f.scores for f in face_features]),
+        np.vstack([f.descriptors for f in face_features]),
+    )
     street_with_features = replace(street, stored=stored)
     view = PanoramaWindowView(street_with_features, geometry.columns, (-30.0, 30.0), stored_features=True)
     image = view.for_candidate(candidate)
@@ -187,7 +214,9 @@ def test_pose_consistency_with_the_matched_views():
     near = level_camera_pose(make_pose(np.eye(3), [6.0, 2.0, 1.5]), np.array([1.0, 0.5, 0.0]))
     assert consistent_with_views(near, [viewpoint], config)
     distance, heading, tilt = view_consistency(near, viewpoint)
-    assert distance == pytest.approx(np.sqrt(36 + 4 + 0.04)) and heading == pytest.approx(np.degrees(np.arctan(0.5)))
+    assert distance == pytest.approx(np.sqrt(36 + 4 + 0.04)) and heading == pytest.approx(
+        np.degrees(np.arctan(0.5))
+    )
     assert tilt == pytest.approx(0.0, abs=1e-9)
     far = level_camera_pose(make_pose(np.eye(3), [30.0, 0.0, 1.7]), np.array([1.0, 0.0, 0.0]))
     backwards = level_camera_pose(make_pose(np.eye(3), [1.0, 0.0, 1.7]), np.array([-1.0, 0.1, 0.0]))
@@ -221,11 +250,15 @@ def test_a_look_alike_place_seen_by_more_views_is_flagged_by_the_one_right_view(
     config = LocalizationConfig()
     shift = np.array([15.0, 0.0, 0.0])
     right = _trace(scene.points_2d[:120], scene.points_3d[:120], 0)
-    copies = [_trace(scene.points_2d[k:k + 80], scene.points_3d[k:k + 80] + shift, 1000 * k) for k in (120, 200)]
+    copies = [
+        _trace(scene.points_2d[k : k + 80], scene.points_3d[k : k + 80] + shift, 1000 * k) for k in (120, 200)
+    ]
     everything = gather([right, *copies])
     joint = estimate_pose(everything.query_xy, everything.positions, scene.camera, config)
     assert joint.success
-    assert np.linalg.norm(joint.T_map_camera[:3, 3] - (scene.T_map_camera[:3, 3] + shift)) < 0.05  # the copy won
+    assert (
+        np.linalg.norm(joint.T_map_camera[:3, 3] - (scene.T_map_camera[:3, 3] + shift)) < 0.05
+    )  # the copy won
     rivalry = view_rivalry([right, *copies], joint.T_map_camera, scene.camera, config)
     assert rivalry.supporting_inliers >= 75 and rivalry.rival_inliers >= 115
     assert abs(rivalry.rival_distance_m - 15.0) < 0.05
@@ -234,7 +267,9 @@ def test_a_look_alike_place_seen_by_more_views_is_flagged_by_the_one_right_view(
     weak = _trace(scene.points_2d[:60], scene.points_3d[:60], 0)
     assert not view_rivalry([weak, *copies], joint.T_map_camera, scene.camera, config).ambiguous(config)
     # All views agreeing: no rival at all.
-    agreeing = [_trace(scene.points_2d[k:k + 80], scene.points_3d[k:k + 80], 1000 * k) for k in (0, 100, 200)]
+    agreeing = [
+        _trace(scene.points_2d[k : k + 80], scene.points_3d[k : k + 80], 1000 * k) for k in (0, 100, 200)
+    ]
     truth = scene.T_map_camera
     rivalry = view_rivalry(agreeing, truth, scene.camera, config)
     assert rivalry.rival_inliers == 0 and rivalry.supporting_inliers >= 75

@@ -32,12 +32,15 @@ def _answers(seed: int = 0):
 
 def test_fitted_gate_lets_through_at_most_the_allowed_share_of_wrong_answers():
     inliers, ratio, correspondences, right = _answers()
-    gate = fit_gate(inliers, ratio, correspondences, right, max_false_accept=0.01, calibration={"streets": ["x"]})
+    gate = fit_gate(
+        inliers, ratio, correspondences, right, max_false_accept=0.01, calibration={"streets": ["x"]}
+    )
     confidence = np.array([gate.confidence(i, r, c) for i, r, c in zip(inliers, ratio, correspondences)])
     accepted = confidence >= gate.threshold
     assert (accepted & ~right).sum() <= 0.01 * (~right).sum()
     assert (accepted & right).mean() > 0 and gate.calibration["true_accept_rate"] == pytest.approx(
-        (accepted & right).sum() / right.sum(), abs=1e-4)
+        (accepted & right).sum() / right.sum(), abs=1e-4
+    )
     assert gate.confidence(200, 0.3, 600) > gate.confidence(10, 0.02, 500)
     assert gate.calibration["streets"] == ["x"] and gate.calibration["n_wrong"] == 300
     with pytest.raises(ModelError, match="both right and wrong"):
@@ -94,8 +97,18 @@ def test_the_answer_carries_the_confidence_and_the_reason():
     from app.api.models import RelocalizeResponse
     from app.types import RelocalizationResult, Status
 
-    refused = RelocalizationResult(Status.not_localized, Reason.low_confidence, inliers=40, n_correspondences=400,
-                                   inlier_ratio=0.1, confidence=0.31)
+    refused = RelocalizationResult(
+        Status.not_localized,
+        Reason.low_confidence,
+        inliers=40,
+        n_correspondences=400,
+        inlier_ratio=0.1,
+        confidence=0.31,
+    )
     answer = RelocalizeResponse.from_result("m", refused, {})
-    assert answer.reason == "low_confidence" and answer.confidence == pytest.approx(0.31) and answer.pose is None
-    assert RelocalizeResponse.from_result("m", RelocalizationResult(Status.not_localized), {}).confidence is None
+    assert (
+        answer.reason == "low_confidence" and answer.confidence == pytest.approx(0.31) and answer.pose is None
+    )
+    assert (
+        RelocalizeResponse.from_result("m", RelocalizationResult(Status.not_localized), {}).confidence is None
+    )

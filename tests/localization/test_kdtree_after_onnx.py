@@ -29,7 +29,9 @@ print(f"{distance:.6f} {index}")
 
 def test_kdtree_builds_after_an_onnxruntime_session():
     script = _SCRIPT.replace("HERE", repr(str(Path(__file__).parent)))
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=False)
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, check=False
+    )
     assert done.returncode == 0, f"child exited {done.returncode}: {done.stderr[-1500:]}"
     distance, _ = done.stdout.split()
     assert float(distance) < 1e-9  # the query is a point of the cloud

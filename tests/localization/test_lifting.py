@@ -81,11 +81,17 @@ def test_subpixel_points_lie_on_the_keypoint_rays():
     keypoints = np.column_stack([rng.uniform(20, 300, 400), rng.uniform(150, 235, 400)])
     ids = lift_to_3d(keypoints, render.point_index, radius_px=2)
     lifted = ids >= 0
-    rays = np.column_stack([(keypoints[:, 0] - camera.cx) / camera.fx, (keypoints[:, 1] - camera.cy) / camera.fy,
-                            np.ones(len(keypoints))])
+    rays = np.column_stack(
+        [
+            (keypoints[:, 0] - camera.cx) / camera.fx,
+            (keypoints[:, 1] - camera.cy) / camera.fy,
+            np.ones(len(keypoints)),
+        ]
+    )
     truth = rays * (1.5 / rays[:, 1])[:, None]  # ray meets y = 1.5
-    positions = subpixel_points(keypoints, ids, render.point_index, partial(project_to_camera, np.eye(4), camera),
-                                xyz, radius_px=4)
+    positions = subpixel_points(
+        keypoints, ids, render.point_index, partial(project_to_camera, np.eye(4), camera), xyz, radius_px=4
+    )
     index_error = np.linalg.norm(xyz[ids[lifted]] - truth[lifted], axis=1)
     subpixel_error = np.linalg.norm(positions[lifted] - truth[lifted], axis=1)
     assert lifted.mean() > 0.9 and np.isnan(positions[~lifted]).all()

@@ -29,7 +29,9 @@ def _frame_correspondences(T_map_camera: np.ndarray, n: int, outliers: float, rn
     points = transform_points(T_map_camera, rays * rng.uniform(4, 40, n)[:, None])
     observed = pixels + rng.normal(0, 0.5, pixels.shape)
     bad = rng.uniform(size=n) < outliers
-    observed[bad] = np.column_stack([rng.uniform(0, camera.width, bad.sum()), rng.uniform(0, camera.height, bad.sum())])
+    observed[bad] = np.column_stack(
+        [rng.uniform(0, camera.width, bad.sum()), rng.uniform(0, camera.height, bad.sum())]
+    )
     return Correspondences(observed, np.arange(n), points)
 
 
@@ -37,8 +39,9 @@ def test_rig_pose_from_three_frames_with_outliers():
     rng = np.random.default_rng(4)
     T_map_ref = make_pose(Rotation.from_rotvec([0.1, -0.4, 0.05]).as_matrix(), [12.0, -3.0, 1.5])
     # The later frames 2 and 4 m behind along the optical axis, turned by a few degrees.
-    T_ref = [np.eye(4)] + [make_pose(Rotation.from_rotvec([0, 0.05 * k, 0]).as_matrix(), [0.1 * k, 0, -2.0 * k])
-                           for k in (1, 2)]
+    T_ref = [np.eye(4)] + [
+        make_pose(Rotation.from_rotvec([0, 0.05 * k, 0]).as_matrix(), [0.1 * k, 0, -2.0 * k]) for k in (1, 2)
+    ]
     frames = [_frame_correspondences(T_map_ref @ T, 60, 0.6, rng) for T in T_ref]
     rig = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, LocalizationConfig())
     assert rig.success
@@ -46,7 +49,11 @@ def test_rig_pose_from_three_frames_with_outliers():
     assert dt < 0.05 and dr < 0.1, (dt, dr)
     assert all(mask.sum() >= 15 for mask in rig.inlier_masks)  # every frame contributes (~24 true each)
     # Wrong relative poses (the later frames claimed 5 m to either side): no pose explains them all.
-    wrong = [T_ref[0], T_ref[1] @ make_pose(np.eye(3), [5.0, 0, 0]), T_ref[2] @ make_pose(np.eye(3), [-5.0, 0, 0])]
+    wrong = [
+        T_ref[0],
+        T_ref[1] @ make_pose(np.eye(3), [5.0, 0, 0]),
+        T_ref[2] @ make_pose(np.eye(3), [-5.0, 0, 0]),
+    ]
     misled = estimate_rig_pose(frames, [KITTI_LIKE] * 3, wrong, LocalizationConfig())
     assert misled.n_inliers < 0.5 * rig.n_inliers
 
@@ -67,8 +74,9 @@ def street_db(tmp_path_factory):
 def _drive(db, positions) -> tuple[list[QueryFrame], list[np.ndarray]]:
     truths = [level_camera_pose(make_pose(np.eye(3), p), np.array([1.0, 0.05, 0.0])) for p in positions]
     images = [db.projector().render_perspective(T, CAMERA).image for T in truths]
-    return [QueryFrame(image, CAMERA, invert_pose(truths[0]) @ T) for image, T in zip(images, truths, strict=True)], \
-        truths
+    return [
+        QueryFrame(image, CAMERA, invert_pose(truths[0]) @ T) for image, T in zip(images, truths, strict=True)
+    ], truths
 
 
 def test_frames_too_weak_alone_pass_the_gate_together(street_db):
@@ -79,8 +87,9 @@ def test_frames_too_weak_alone_pass_the_gate_together(street_db):
     singles = [plain.relocalize(f.image, CAMERA) for f in frames]
     assert all(s.localized for s in singles)
     gate = int(1.3 * max(s.inliers for s in singles))
-    strict = Relocalizer(street_db, OpenCVBackend("sift"), replace(plain.config, min_inliers=gate,
-                                                                     min_inlier_ratio=0.05))
+    strict = Relocalizer(
+        street_db, OpenCVBackend("sift"), replace(plain.config, min_inliers=gate, min_inlier_ratio=0.05)
+    )
     for frame in frames:
         alone = strict.relocalize(frame.image, CAMERA)
         assert alone.reason in (Reason.too_few_matches, Reason.too_few_inliers), alone.reason
@@ -90,7 +99,9 @@ def test_frames_too_weak_alone_pass_the_gate_together(street_db):
     dt, dr = pose_error(joint.T_map_camera, truths[0])
     assert dt < 0.1 and dr < 0.5, (dt, dr)
     assert joint.covariance is not None and np.all(np.linalg.eigvalsh(joint.covariance) > 0)
-    assert "total" in joint.timings_ms and len({c.panorama_id for c in joint.candidates}) == len(joint.candidates)
+    assert "total" in joint.timings_ms and len({c.panorama_id for c in joint.candidates}) == len(
+        joint.candidates
+    )
     # One frame is the single-image answer.
     assert relocalize_frames(plain, frames[:1]).inliers == singles[0].inliers
 

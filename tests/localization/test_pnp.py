@@ -97,7 +97,9 @@ def test_covariance_predicts_the_spread_of_repeated_estimates():
     for _ in range(60):
         observed = base.points_2d + rng.normal(0, noise_px, base.points_2d.shape)
         result = estimate_pose(observed, base.points_3d, KITTI_LIKE, config)
-        delta_rot = Rotation.from_matrix(result.T_map_camera[:3, :3] @ base.T_map_camera[:3, :3].T).as_rotvec()
+        delta_rot = Rotation.from_matrix(
+            result.T_map_camera[:3, :3] @ base.T_map_camera[:3, :3].T
+        ).as_rotvec()
         estimates.append(np.concatenate([result.T_map_camera[:3, 3] - base.T_map_camera[:3, 3], delta_rot]))
         predicted.append(np.sqrt(np.diag(result.covariance)))
     empirical = np.std(np.array(estimates), axis=0)

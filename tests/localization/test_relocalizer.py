@@ -44,8 +44,11 @@ def render_query(db, position, heading) -> tuple[np.ndarray, np.ndarray]:
     return db.projector().render_perspective(T_true, CAMERA).image, T_true
 
 
-QUERIES = [([1.0, 0.5, 1.6], (1.0, 0.1, 0.0)), ([-2.7, -1.0, 1.5], (-1.0, 0.3, 0.0)),
-           ([3.2, 1.2, 1.7], (1.0, -0.6, 0.0))]
+QUERIES = [
+    ([1.0, 0.5, 1.6], (1.0, 0.1, 0.0)),
+    ([-2.7, -1.0, 1.5], (-1.0, 0.3, 0.0)),
+    ([3.2, 1.2, 1.7], (1.0, -0.6, 0.0)),
+]
 
 
 @pytest.mark.parametrize("position, heading", QUERIES, ids=["forward", "backward", "oblique"])
@@ -67,7 +70,9 @@ def test_upsampled_stage_one_keeps_the_coordinates_right(street_db):
     image, T_true = render_query(street_db, *QUERIES[2])
     trace_counts = []
     for upsample in (1.0, 2.0):
-        relocalizer = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(stage1_upsample=upsample))
+        relocalizer = Relocalizer(
+            street_db, OpenCVBackend("sift"), LocalizationConfig(stage1_upsample=upsample)
+        )
         result, _, trace = relocalizer.relocalize_detailed(image, CAMERA)
         assert result.localized, (upsample, result.reason)
         dt, dr = pose_error(result.T_map_camera, T_true)
@@ -157,8 +162,13 @@ def test_kitti_two_frames_smoke(tmp_path):
     sequence = KittiSequence(KITTI)
     # Static filtering needs >= 3 scans per cell; with two scans it would remove everything.
     cloud, trajectory = sequence.build_map([0, 2], MapBuildConfig(static_min_scans=0))
-    db = build_map_database(cloud, trajectory, tmp_path / "kitti", MapDatabaseConfig(backend="sift"),
-                            backend=OpenCVBackend("sift"))
+    db = build_map_database(
+        cloud,
+        trajectory,
+        tmp_path / "kitti",
+        MapDatabaseConfig(backend="sift"),
+        backend=OpenCVBackend("sift"),
+    )
     camera = sequence.camera_intrinsics(2)
     image = cv2.imread(str(sequence.image_path(1, 2)), cv2.IMREAD_COLOR)
     result = Relocalizer(db, OpenCVBackend("sift")).relocalize(image, camera)
@@ -220,10 +230,16 @@ def test_a_lost_track_is_not_localized_with_its_reason(street_db, relocalizer):
     (never a pose from the wrong view); a guess where the map has no panorama: no_candidate."""
     image, T_true = render_query(street_db, *QUERIES[0])
     backwards = perturbed_guess(T_true, [0.0, 0.0, 0.0], 180.0)
-    result = relocalizer.relocalize(image, CAMERA, PosePrior(backwards[:3, 3], 3.0, None, 15.0, pose=backwards))
+    result = relocalizer.relocalize(
+        image, CAMERA, PosePrior(backwards[:3, 3], 3.0, None, 15.0, pose=backwards)
+    )
     assert result.mode == "tracking" and not result.localized and result.T_map_camera is None
-    assert result.reason in (Reason.too_few_matches, Reason.too_few_inliers, Reason.pnp_failed,
-                             Reason.outside_prior)
+    assert result.reason in (
+        Reason.too_few_matches,
+        Reason.too_few_inliers,
+        Reason.pnp_failed,
+        Reason.outside_prior,
+    )
     away = perturbed_guess(T_true, [60.0, 0.0, 0.0], 0.0)
     result = relocalizer.relocalize(image, CAMERA, PosePrior(away[:3, 3], 3.0, None, 15.0, pose=away))
     assert result.reason is Reason.no_candidate and result.candidates == []
@@ -244,7 +260,9 @@ def test_early_exit_stops_matching_once_the_pose_is_certain(street_db):
     image, T_true = render_query(street_db, *QUERIES[0])
     views = {}
     for threshold in (None, 60):
-        relocalizer = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(early_exit_inliers=threshold))
+        relocalizer = Relocalizer(
+            street_db, OpenCVBackend("sift"), LocalizationConfig(early_exit_inliers=threshold)
+        )
         result, retrieval, trace = relocalizer.relocalize_detailed(image, CAMERA)
         assert result.localized, (threshold, result.reason)
         assert pose_error(result.T_map_camera, T_true)[0] < 0.1

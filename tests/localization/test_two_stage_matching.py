@@ -70,8 +70,9 @@ def test_unrelated_images_are_discarded(pair):
     config = LocalizationConfig()
     assert len(two_stage_match(OpenCVBackend("sift"), query, other, config)) == 0
     # The same images with a tiny minimum cluster are kept: the discard is what made it empty.
-    kept = two_stage_match(OpenCVBackend("sift"), query, other, replace(config, min_cluster_matches=1,
-                                                                          cluster_min_samples=1))
+    kept = two_stage_match(
+        OpenCVBackend("sift"), query, other, replace(config, min_cluster_matches=1, cluster_min_samples=1)
+    )
     assert len(kept) > 0
 
 
@@ -94,8 +95,9 @@ def test_largest_cluster_of_noise_is_empty():
 
 
 def test_bounding_box_margin_and_clipping():
-    box = bounding_box(np.array([[10.0, 20.0], [50.0, 60.0]]), width=55, height=100, margin_frac=0.25,
-                       margin_px=2.0)
+    box = bounding_box(
+        np.array([[10.0, 20.0], [50.0, 60.0]]), width=55, height=100, margin_frac=0.25, margin_px=2.0
+    )
     assert box == Box(0, 8, 55, 73)  # x: 10-12 -> clipped to 0, 50+12 -> clipped to 55; y: 20-12, 60+12+1
 
 
@@ -136,5 +138,7 @@ def test_min_match_score_drops_the_low_scored_matches_of_both_stages(pair):
     assert len(kept) < len(every)
     for stage in (1, 2):  # the filter applies to both stages, and what it keeps is still right
         assert (kept.stage == stage).any()
-        errors = np.linalg.norm(query_to_map(kept.query_xy[kept.stage == stage]) - kept.map_xy[kept.stage == stage], axis=1)
+        errors = np.linalg.norm(
+            query_to_map(kept.query_xy[kept.stage == stage]) - kept.map_xy[kept.stage == stage], axis=1
+        )
         assert np.median(errors) < 0.5

@@ -63,7 +63,9 @@ def test_known_directions_land_on_expected_face_and_pixel(hec):
     )
     x, y, valid = directions_to_panorama_pixels(dirs, W, hec=hec)
     assert valid.all()
-    np.testing.assert_allclose(x, [centre, W + centre, 2 * W + centre, 3 * W + centre, W - 0.5, centre], atol=1e-9)
+    np.testing.assert_allclose(
+        x, [centre, W + centre, 2 * W + centre, 3 * W + centre, W - 0.5, centre], atol=1e-9
+    )
     np.testing.assert_allclose(y, [centre] * 5 + [W - 0.5], atol=1e-9)
 
 

@@ -30,8 +30,18 @@ def test_project_writes_panoramas_and_index_arrays(tmp_path, street_cloud):
     cloud_file, trajectory_file = street_files(tmp_path, street_cloud, [[-3, 0, 0], [3, 0, 0]])
     out = tmp_path / "out"
     result = runner.invoke(
-        app, ["project", str(cloud_file), str(trajectory_file), "--out", str(out), "--face-px", "64",
-              "--interval", "2.5"]
+        app,
+        [
+            "project",
+            str(cloud_file),
+            str(trajectory_file),
+            "--out",
+            str(out),
+            "--face-px",
+            "64",
+            "--interval",
+            "2.5",
+        ],
     )
     assert result.exit_code == 0, result.output
     manifest = json.loads((out / "panoramas.json").read_text())
@@ -53,7 +63,9 @@ def test_project_writes_panoramas_and_index_arrays(tmp_path, street_cloud):
 
 def test_project_rejects_a_trajectory_outside_the_cloud(tmp_path, street_cloud):
     cloud_file, trajectory_file = street_files(tmp_path, street_cloud, [[500, 0, 0], [501, 0, 0]])
-    result = runner.invoke(app, ["project", str(cloud_file), str(trajectory_file), "--out", str(tmp_path / "o")])
+    result = runner.invoke(
+        app, ["project", str(cloud_file), str(trajectory_file), "--out", str(tmp_path / "o")]
+    )
     assert result.exit_code == 2
     assert "outside the cloud's extent" in result.output
 
@@ -70,7 +82,19 @@ def test_project_names_an_unreadable_cloud(tmp_path):
 def test_project_kitti_on_three_scans(tmp_path):
     out = tmp_path / "kitti"
     result = runner.invoke(
-        app, ["project-kitti", str(KITTI), "--frames", "0:3", "--out", str(out), "--face-px", "96", "--limit", "1"]
+        app,
+        [
+            "project-kitti",
+            str(KITTI),
+            "--frames",
+            "0:3",
+            "--out",
+            str(out),
+            "--face-px",
+            "96",
+            "--limit",
+            "1",
+        ],
     )
     assert result.exit_code == 0, result.output
     assert (out / "cloud.pcd").is_file() and (out / "pano_0000.png").is_file()

@@ -33,8 +33,14 @@ def street():
     return projector, truth, query
 
 
-def _offset(truth: np.ndarray, along_m: float, lateral_m: float, yaw_deg: float, up_m: float = 0.0,
-            pitch_deg: float = 0.0) -> np.ndarray:
+def _offset(
+    truth: np.ndarray,
+    along_m: float,
+    lateral_m: float,
+    yaw_deg: float,
+    up_m: float = 0.0,
+    pitch_deg: float = 0.0,
+) -> np.ndarray:
     """The true pose moved in the map frame (x along the street, z up) and turned about its own centre."""
     rotation = Rotation.from_euler("zy", [yaw_deg, pitch_deg], degrees=True).as_matrix()
     moved = truth.copy()

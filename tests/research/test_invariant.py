@@ -26,7 +26,12 @@ def _planck_wien(peak_nm: float, temperature_k: float) -> float:
 
 def _channel(reflectance: float, peak_nm: float, temperature_k: float, intensity: float) -> float:
     """Sensor reading; ``intensity`` is the illuminant's power at the green peak (relative)."""
-    return intensity * reflectance * _planck_wien(peak_nm, temperature_k) / _planck_wien(PEAKS_NM["g"], temperature_k)
+    return (
+        intensity
+        * reflectance
+        * _planck_wien(peak_nm, temperature_k)
+        / _planck_wien(PEAKS_NM["g"], temperature_k)
+    )
 
 
 def shadowed_patch(size: int = 64) -> np.ndarray:
@@ -38,7 +43,7 @@ def shadowed_patch(size: int = 64) -> np.ndarray:
     for row, (temperature, intensity) in enumerate(lights):
         for col, rho in enumerate(materials):
             pixel = [_channel(rho[k], PEAKS_NM[k], temperature, intensity) for k in ("b", "g", "r")]
-            raw[row * half:(row + 1) * half, col * half:(col + 1) * half] = pixel
+            raw[row * half : (row + 1) * half, col * half : (col + 1) * half] = pixel
     raw *= 230.0 / raw.max()  # exposure: the brightest channel just below saturation
     return np.clip(np.rint(raw), 0, 255).astype(np.uint8)
 
@@ -46,8 +51,12 @@ def shadowed_patch(size: int = 64) -> np.ndarray:
 def _quadrant_means(image: np.ndarray) -> np.ndarray:
     """Means of the 4 quadrants (inset by 4 px), as [[shadow A, shadow B], [sun A, sun B]]."""
     h = image.shape[0] // 2
-    return np.array([[image[r * h + 4:(r + 1) * h - 4, c * h + 4:(c + 1) * h - 4].mean() for c in (0, 1)]
-                     for r in (0, 1)])
+    return np.array(
+        [
+            [image[r * h + 4 : (r + 1) * h - 4, c * h + 4 : (c + 1) * h - 4].mean() for c in (0, 1)]
+            for r in (0, 1)
+        ]
+    )
 
 
 @pytest.fixture(scope="module")

@@ -64,8 +64,17 @@ def test_render_to_query_converges_from_a_perturbed_start(street):
     projector, points, truth, query = street
     start = _start(truth, (1.0, -0.4, 0.1), 5.0)
     trace = FineTrace()
-    result = render_to_query(MatchImage.at_scale(query, 1.0), CAMERA, start, projector, points,
-                             OpenCVBackend("sift"), LocalizationConfig(), rounds=4, trace=trace)
+    result = render_to_query(
+        MatchImage.at_scale(query, 1.0),
+        CAMERA,
+        start,
+        projector,
+        points,
+        OpenCVBackend("sift"),
+        LocalizationConfig(),
+        rounds=4,
+        trace=trace,
+    )
     assert result.localized, result.reason
     error_m, error_deg = pose_error(result.T_map_camera, truth)
     assert error_m < 0.05 and error_deg < 0.2, (error_m, error_deg)
@@ -133,13 +142,18 @@ def test_polish_keeps_only_a_pose_that_stays_close(street):
     assert polished is not None
     error_m, error_deg = pose_error(polished, truth)
     assert error_m < 0.05 and error_deg < 0.2 and error_m < start_m, (error_m, error_deg)
-    tight = PolishRefiner(projector, points, OpenCVBackend("sift"),
-                          RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024,
-                                              polish_max_move_m=0.5 * start_m))
+    tight = PolishRefiner(
+        projector,
+        points,
+        OpenCVBackend("sift"),
+        RenderToQueryConfig(rounds=3, working_scale=1.0, max_keypoints=1024, polish_max_move_m=0.5 * start_m),
+    )
     assert tight.refine(rough, query, CAMERA) is None
     assert tight.last_result.localized  # it did localize; the bound refused the move
     blank = np.full_like(query, 128)
-    assert PolishRefiner(projector, points, OpenCVBackend("sift"), config).refine(rough, blank, CAMERA) is None
+    assert (
+        PolishRefiner(projector, points, OpenCVBackend("sift"), config).refine(rough, blank, CAMERA) is None
+    )
 
 
 def test_make_refiner_names():
@@ -158,8 +172,13 @@ def street_db(tmp_path_factory):
     cloud = street_cloud(length_m=40.0, half_width_m=6.0)
     poses = np.stack([make_pose(np.eye(3), [x, 0.0, 1.7]) for x in (-3.0, 0.0, 3.0)])
     config = MapDatabaseConfig(projection=ProjectionConfig(interval_m=3.0), backend="sift")
-    return build_map_database(cloud, Trajectory(poses, source="street"), tmp_path_factory.mktemp("db") / "street",
-                              config, backend=OpenCVBackend("sift"))
+    return build_map_database(
+        cloud,
+        Trajectory(poses, source="street"),
+        tmp_path_factory.mktemp("db") / "street",
+        config,
+        backend=OpenCVBackend("sift"),
+    )
 
 
 def test_relocalizer_falls_back_to_render_to_query_from_the_candidates(street_db):
@@ -200,9 +219,13 @@ def test_render_to_query_can_match_with_its_own_backend(street_db):
     truth = make_pose(R_MAP_CAMERA, np.array([1.0, 0.6, 1.6]))
     image = street_db.projector().render_perspective(truth, CAMERA).image
     render = RenderToQueryConfig(rounds=2, working_scale=1.0, max_keypoints=1024, two_stage=False)
-    panorama_matcher, render_matcher = _CountingBackend(OpenCVBackend("sift")), _CountingBackend(OpenCVBackend("sift"))
-    relocalizer = make_relocalizer("render", street_db, OpenCVBackend("sift"), render_config=render,
-                                   render_matcher=render_matcher)
+    panorama_matcher, render_matcher = (
+        _CountingBackend(OpenCVBackend("sift")),
+        _CountingBackend(OpenCVBackend("sift")),
+    )
+    relocalizer = make_relocalizer(
+        "render", street_db, OpenCVBackend("sift"), render_config=render, render_matcher=render_matcher
+    )
     relocalizer.matcher = panorama_matcher
     result = relocalizer.relocalize(image, CAMERA)
     assert result.localized, result.reason
@@ -218,8 +241,9 @@ def test_polish_follows_the_panorama_stage_too(street_db):
     truth = make_pose(R_MAP_CAMERA, np.array([1.0, 0.6, 1.6]))
     image = street_db.projector().render_perspective(truth, CAMERA).image
     render = RenderToQueryConfig(rounds=2, working_scale=1.0, max_keypoints=1024, two_stage=False)
-    relocalizer = make_relocalizer("none", street_db, OpenCVBackend("sift"), render_config=render,
-                                   polish_matcher=OpenCVBackend("sift"))
+    relocalizer = make_relocalizer(
+        "none", street_db, OpenCVBackend("sift"), render_config=render, polish_matcher=OpenCVBackend("sift")
+    )
     assert isinstance(relocalizer.refiner, PolishRefiner)
     result = relocalizer.relocalize(image, CAMERA)
     assert result.localized and "refine" in result.timings_ms
@@ -238,5 +262,6 @@ def test_convergence_needs_two_passing_rounds_that_agree():
     assert not converged(FineTrace(pnp=[round_at(0.0), round_at(0.8)]), localization, config)
     assert not converged(FineTrace(pnp=[round_at(0.0)]), localization, config)
     # A round below the inlier threshold does not count: the two passing ones are 0.8 m apart.
-    assert not converged(FineTrace(pnp=[round_at(0.0), round_at(0.8), round_at(0.75, inliers=5)]), localization,
-                         config)
+    assert not converged(
+        FineTrace(pnp=[round_at(0.0), round_at(0.8), round_at(0.75, inliers=5)]), localization, config
+    )

@@ -19,11 +19,21 @@ from research.render_view import PerspectiveRenderView, localize_in_rounds
 
 def test_render_rounds_recover_the_pose(street):  # noqa: F811
     T_true, query, geometry, candidate = query_at(street, [1.5, -0.8, 1.6], (1.0, -0.15, 0.0))
-    view = PerspectiveRenderView(street.projector, CAMERA, query.scale, street.panorama_pose[None],
-                                 geometry.columns, FACE_PX)
+    view = PerspectiveRenderView(
+        street.projector, CAMERA, query.scale, street.panorama_pose[None], geometry.columns, FACE_PX
+    )
     trace = FineTrace()
-    result = localize_in_rounds(MatchImage(query.original_gray, query.gray), CAMERA, [candidate], view, street,
-                                OpenCVBackend("sift"), LocalizationConfig(), 3, trace=trace)
+    result = localize_in_rounds(
+        MatchImage(query.original_gray, query.gray),
+        CAMERA,
+        [candidate],
+        view,
+        street,
+        OpenCVBackend("sift"),
+        LocalizationConfig(),
+        3,
+        trace=trace,
+    )
     assert result.localized, result.reason
     dt, dr = pose_error(result.T_map_camera, T_true)
     assert dt < 0.1 and dr < 0.5, (dt, dr)
@@ -44,11 +54,27 @@ def test_render_rounds_from_retrieved_candidates_of_a_map_database(street_db):
     relocalizer = Relocalizer(street_db, OpenCVBackend("sift"))
     query = preprocess_query(image, CAMERA, face_px=street_db.face_px, hec=street_db.hec)
     retrieval = relocalizer.retriever.retrieve(query)
-    view = PerspectiveRenderView(street_db.projector(), CAMERA, query.scale, street_db.panorama_poses,
-                                 retrieval.window_columns, street_db.face_px, street_db.hec)
+    view = PerspectiveRenderView(
+        street_db.projector(),
+        CAMERA,
+        query.scale,
+        street_db.panorama_poses,
+        retrieval.window_columns,
+        street_db.face_px,
+        street_db.hec,
+    )
     trace = FineTrace()
-    result = localize_in_rounds(MatchImage(query.original_gray, query.gray), CAMERA, retrieval.selected, view,
-                                street_db, relocalizer.matcher, relocalizer.config, 2, trace=trace)
+    result = localize_in_rounds(
+        MatchImage(query.original_gray, query.gray),
+        CAMERA,
+        retrieval.selected,
+        view,
+        street_db,
+        relocalizer.matcher,
+        relocalizer.config,
+        2,
+        trace=trace,
+    )
     assert result.localized, result.reason
     dt, dr = pose_error(result.T_map_camera, T_true)
     assert dt < 0.1 and dr < 0.5, (dt, dr)

@@ -93,10 +93,13 @@ def test_headings_are_measured_about_the_maps_up_axis_on_a_y_down_map():
     headings = window_headings_deg(poses, local)
     np.testing.assert_allclose(headings[0], headings[1])
     steps = np.mod(np.diff(np.r_[headings[0], headings[0][0]]), 360.0)
-    np.testing.assert_allclose(steps, 90.0, atol=1e-9)  # left is +90 from forward: counter-clockwise from above
+    np.testing.assert_allclose(
+        steps, 90.0, atol=1e-9
+    )  # left is +90 from forward: counter-clockwise from above
     forward = headings[0][0]
-    keep = windows_in_prior(headings, PosePrior(np.zeros(3), 100.0, heading_deg=forward + 10.0,
-                                                heading_tolerance_deg=30.0))
+    keep = windows_in_prior(
+        headings, PosePrior(np.zeros(3), 100.0, heading_deg=forward + 10.0, heading_tolerance_deg=30.0)
+    )
     np.testing.assert_array_equal(keep[0], [True, False, False, False])
 
 
@@ -114,8 +117,18 @@ def test_tracking_candidates_are_the_nearest_panoramas_facing_the_guess():
     assert abs(chosen[0].score - 1.0 / 1.3) < 1e-9 and chosen[0].score > chosen[1].score
     wrapped = tracking_candidates(positions, headings, PosePrior(prior.position, 3.0, heading_deg=-170.0), 1)
     assert wrapped[0].window == 2  # -170 is 10 deg from 180
-    assert [c.panorama_id for c in tracking_candidates(positions, headings, PosePrior(
-        np.array([2.3, 0.0, 0.0]), radius_m=0.5, heading_deg=80.0), n_views=3)] == [2]
-    assert tracking_candidates(positions, headings, PosePrior(np.array([50.0, 0, 0]), 3.0, heading_deg=0.0), 2) == []
+    assert [
+        c.panorama_id
+        for c in tracking_candidates(
+            positions,
+            headings,
+            PosePrior(np.array([2.3, 0.0, 0.0]), radius_m=0.5, heading_deg=80.0),
+            n_views=3,
+        )
+    ] == [2]
+    assert (
+        tracking_candidates(positions, headings, PosePrior(np.array([50.0, 0, 0]), 3.0, heading_deg=0.0), 2)
+        == []
+    )
     with pytest.raises(ValueError, match="heading"):
         tracking_candidates(positions, headings, PosePrior(prior.position, 3.0), 2)

@@ -39,8 +39,11 @@ def test_face_centres_have_the_faces_azimuths(hec):
     # Any row of a column has the column's azimuth.
     columns = np.full(FACE, 37.0)
     directions = panorama_pixels_to_directions(columns, np.arange(FACE, dtype=float), FACE, hec)
-    np.testing.assert_allclose(np.degrees(np.arctan2(directions[:, 1], directions[:, 0])),
-                               column_azimuths_deg(columns, FACE, hec), atol=1e-6)
+    np.testing.assert_allclose(
+        np.degrees(np.arctan2(directions[:, 1], directions[:, 0])),
+        column_azimuths_deg(columns, FACE, hec),
+        atol=1e-6,
+    )
 
 
 def test_mutual_nearest_neighbours_are_mutual():
@@ -65,10 +68,19 @@ def constructed_matches(rng, heading_deg, n_inliers, n_outliers, camera):
     query_x = np.r_[x, rng.uniform(0, camera.width - 1, n_outliers)]
     query_descriptors = np.concatenate([seen, unit_rows(rng, n_outliers)])
     query_descriptors /= np.linalg.norm(query_descriptors, axis=1, keepdims=True)
-    query_elevations = np.r_[elevations[visible] + rng.normal(0, 1, len(visible)), rng.uniform(-10, 10, n_outliers)]
+    query_elevations = np.r_[
+        elevations[visible] + rng.normal(0, 1, len(visible)), rng.uniform(-10, 10, n_outliers)
+    ]
     keypoints = np.column_stack([query_x, np.zeros(len(query_x))])
-    return (query_descriptors, query_azimuth_offsets_deg(keypoints, camera), query_elevations, map_descriptors,
-            azimuths, elevations, len(visible))
+    return (
+        query_descriptors,
+        query_azimuth_offsets_deg(keypoints, camera),
+        query_elevations,
+        map_descriptors,
+        azimuths,
+        elevations,
+        len(visible),
+    )
 
 
 @pytest.mark.parametrize("heading", [-179.0, -90.0, 0.0, 41.0, 179.5])
@@ -146,7 +158,9 @@ def test_retriever_faces_the_window_the_query_sees():
     best = voted.ranked[0]
     assert best.panorama_id == 2
     centre = column_azimuths_deg(np.array([geometry.centre_columns()[best.window]]), FACE, True)[0]
-    assert abs(np.mod(centre - heading + 180, 360) - 180) <= 360 * geometry.stride_px / geometry.panorama_width
+    assert (
+        abs(np.mod(centre - heading + 180, 360) - 180) <= 360 * geometry.stride_px / geometry.panorama_width
+    )
     assert best.score == pytest.approx(np.count_nonzero(visible) / len(x), abs=0.1)  # the vote fraction
     off = Retriever(Source(), Fixed(), replace(config, heading_vote=False)).retrieve(query)
     assert [c.score for c in off.ranked] != [c.score for c in voted.ranked]  # the switch switches

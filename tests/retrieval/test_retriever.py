@@ -22,8 +22,9 @@ TRUE_PANORAMA = 5
 TRUE_COLUMNS = (100.0, 160.0)
 # The constructed query's keypoint positions are random, not a projection of the map: heading voting (tested
 # in test_heading_vote.py) has no geometry to vote on here, so these tests check the descriptor ranking alone.
-CONFIG = RetrievalConfig(vocabulary_size=16, kmeans_iterations=10, top_k=50, top_k_prime=3, cluster_eps_m=2.5,
-                         heading_vote=False)
+CONFIG = RetrievalConfig(
+    vocabulary_size=16, kmeans_iterations=10, top_k=50, top_k_prime=3, cluster_eps_m=2.5, heading_vote=False
+)
 CAMERA = PinholeCamera(64, 48, 32.0, 32.0, 31.5, 23.5)  # 90 deg wide -> a 64-column window
 
 

@@ -26,16 +26,18 @@ from app.synthetic.raycast import cast_rays
 @pytest.fixture(scope="module")
 def same_pose_pair():
     """A LiDAR scan and a camera image taken from the same pose on the mapping day, without noise."""
-    config = tiny_config(lidar_angle_noise_deg=0.0, lidar_range_noise_m=0.0, lidar_azimuth_steps=512,
-                         camera_noise=0.0)
+    config = tiny_config(
+        lidar_angle_noise_deg=0.0, lidar_range_noise_m=0.0, lidar_azimuth_steps=512, camera_noise=0.0
+    )
     town = generate_town(config)
     T_world_lidar = mapping_trajectory(town, config).poses[30]
     scan = scan_lidar(town, T_world_lidar, config, np.random.default_rng(0))
     T_world_camera = T_world_lidar.copy()
     T_world_camera[:3, :3] = T_world_lidar[:3, :3] @ R_VEHICLE_CAMERA
     camera = camera_from_config(config)
-    render = render_camera(town, camera, T_world_camera, query_lighting(config), np.random.default_rng(0),
-                           scene=town.map_scene)
+    render = render_camera(
+        town, camera, T_world_camera, query_lighting(config), np.random.default_rng(0), scene=town.map_scene
+    )
     return config, town, scan, camera, T_world_camera, render
 
 
@@ -93,7 +95,9 @@ def test_sun_shadows_darken_the_ground(tiny_town):
     ground = (render.prim == tiny_town.prims.ground_id).ravel()
     dirs = pixel_rays(camera, pose)[ground]
     points = pose[:3, 3] + dirs * render.depth.ravel()[ground][:, None]
-    shadow = cast_rays(tiny_town.query_scene, points + [0, 0, 0.02], np.tile(lighting.sun_direction, (len(points), 1)))
+    shadow = cast_rays(
+        tiny_town.query_scene, points + [0, 0, 0.02], np.tile(lighting.sun_direction, (len(points), 1))
+    )
     gray = render.image_bgr.reshape(-1, 3)[ground].mean(axis=1)
     in_shadow = shadow.hit
     assert 0.02 < in_shadow.mean() < 0.98, "pick a pose with both shadowed and sunlit road"

@@ -25,9 +25,20 @@ N_QUERIES = 6
 def dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("e2e")
     config = tiny_config(
-        map_length_m=70.0, drive_speed_mps=10.0, lidar_beams=32, lidar_azimuth_steps=1024,
-        camera_width=613, camera_height=185, camera_fx=353.5, camera_fy=353.5, camera_cx=306.0, camera_cy=91.5,
-        query_count=N_QUERIES, query_lateral_offset_m=1.0, query_heading_change_deg=5.0, appearance_change=0.2,
+        map_length_m=70.0,
+        drive_speed_mps=10.0,
+        lidar_beams=32,
+        lidar_azimuth_steps=1024,
+        camera_width=613,
+        camera_height=185,
+        camera_fx=353.5,
+        camera_fy=353.5,
+        camera_cx=306.0,
+        camera_cy=91.5,
+        query_count=N_QUERIES,
+        query_lateral_offset_m=1.0,
+        query_heading_change_deg=5.0,
+        appearance_change=0.2,
     )
     paths = write_synthetic_dataset(root / "dataset", config)
     return root, paths, read_synthetic_queries(paths.queries_json)
@@ -67,8 +78,15 @@ def test_camera_matches_the_map_render_at_the_true_pose(dataset):
 def ingested(dataset):
     root, paths, queries = dataset
     options = EvaluationOptions(overrides=("map.backend=xfeat",))
-    db, db_config, _ = ingest_dataset(paths.map_pcd, paths.trajectory_tum, root / "db", method_config(options),
-                                      queries[0].camera, interval_m=2.0, log=lambda line: None)
+    db, db_config, _ = ingest_dataset(
+        paths.map_pcd,
+        paths.trajectory_tum,
+        root / "db",
+        method_config(options),
+        queries[0].camera,
+        interval_m=2.0,
+        log=lambda line: None,
+    )
     return db, db_config, options
 
 
@@ -78,8 +96,9 @@ def relocalized(dataset, ingested):
 
     _root, _paths, queries = dataset
     db, db_config, options = ingested
-    relocalizer = Relocalizer(db, db_config.backend, LocalizationConfig(),
-                              retrieval_config(method_config(options), db_config))
+    relocalizer = Relocalizer(
+        db, db_config.backend, LocalizationConfig(), retrieval_config(method_config(options), db_config)
+    )
     rng = np.random.default_rng(0)
     up = up_direction(np.asarray(db.panorama_poses))
     results = []
@@ -93,8 +112,10 @@ def test_most_queries_are_recovered_within_1m_3deg(relocalized):
     """Measured 5 of 6 within 0.14 m / 0.94 deg (2 of 6 before heading voting chose the windows: the best
     window by descriptor alone faced away from the query for most queries)."""
     queries, results = relocalized
-    errors = [pose_error(r.T_map_camera, q.T_world_camera) if r.localized else (np.inf, np.inf)
-              for q, r in zip(queries, results, strict=True)]
+    errors = [
+        pose_error(r.T_map_camera, q.T_world_camera) if r.localized else (np.inf, np.inf)
+        for q, r in zip(queries, results, strict=True)
+    ]
     good = [t < 1.0 and r < 3.0 for t, r in errors]
     assert sum(good) > len(queries) / 2, f"errors (m, deg): {errors}"
 
@@ -120,8 +141,9 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
 
     _root, _paths, queries = dataset
     db, db_config, options = ingested
-    records, traces = relocalize_queries(db, db_config, queries, replace(options, prior_radius_m=10.0),
-                                         lambda line: None)
+    records, traces = relocalize_queries(
+        db, db_config, queries, replace(options, prior_radius_m=10.0), lambda line: None
+    )
     assert all(r.prior_draws >= 1 for r in records)
     k = next(i for i, r in enumerate(records) if r.localized)
     trace = traces[k]
@@ -138,9 +160,15 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
 
     report = summarize(records, retrieval_only=False)
     queries = [r.to_dict() for r in records]
-    report.update(settings={"sequence": "town"}, map_positions=np.asarray(db.panorama_poses[:, :3, 3]).tolist(),
-                  up=[0.0, 0.0, 1.0], queries=[*queries, {**queries[0], "frame": 99, "est_position": None,
-                                                          "status": "not_localized", "t_err_m": None}])
+    report.update(
+        settings={"sequence": "town"},
+        map_positions=np.asarray(db.panorama_poses[:, :3, 3]).tolist(),
+        up=[0.0, 0.0, 1.0],
+        queries=[
+            *queries,
+            {**queries[0], "frame": 99, "est_position": None, "status": "not_localized", "t_err_m": None},
+        ],
+    )
     figure = trajectory_figure(report)
     labels = figure.axes[0].get_legend_handles_labels()[1]
     assert "not localized" in labels and "ground truth" in labels

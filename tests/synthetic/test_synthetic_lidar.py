@@ -57,8 +57,9 @@ def test_intensity_is_quantized_and_follows_reflectivity_not_albedo(noiseless):
     levels = config.lidar_intensity_levels - 1
     assert scan.intensity.min() >= 0 and scan.intensity.max() <= 1
     np.testing.assert_allclose(scan.intensity * levels, np.round(scan.intensity * levels), atol=1e-4)
-    hits = RayHits(np.linalg.norm(scan.points - pose[:3, 3], axis=1), scan.prim, scan.points,
-                   np.zeros_like(scan.points))
+    hits = RayHits(
+        np.linalg.norm(scan.points - pose[:3, 3], axis=1), scan.prim, scan.points, np.zeros_like(scan.points)
+    )
     surface = shade_surfaces(town, hits, np.full(len(scan.prim), 0.02))
     # Reflectivity is a different response of the albedo: correlated, but not the same ordering.
     rank = lambda a: np.argsort(np.argsort(a))
@@ -111,5 +112,7 @@ def test_mapping_drive_is_deterministic_and_independent_of_workers(drive):
     again, _ = simulate_mapping_drive(generate_town(config), config, workers=2)
     np.testing.assert_array_equal(again.xyz, cloud.xyz)
     np.testing.assert_array_equal(again.intensity, cloud.intensity)
-    other, _ = simulate_mapping_drive(generate_town(tiny_config(seed=2, map_length_m=30.0, drive_speed_mps=10.0)))
+    other, _ = simulate_mapping_drive(
+        generate_town(tiny_config(seed=2, map_length_m=30.0, drive_speed_mps=10.0))
+    )
     assert len(other) != len(cloud) or not np.array_equal(other.xyz, cloud.xyz)

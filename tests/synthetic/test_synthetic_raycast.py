@@ -61,7 +61,9 @@ def test_ellipsoid_hits_satisfy_its_equation(one_of_each):
     scene, prims = one_of_each
     rng = np.random.default_rng(1)
     origin = np.array([0.0, 0.0, 4.0])
-    dirs = _unit(np.stack([rng.uniform(-0.08, 0.08, 300), -np.ones(300), rng.uniform(-0.05, 0.05, 300)], axis=1))
+    dirs = _unit(
+        np.stack([rng.uniform(-0.08, 0.08, 300), -np.ones(300), rng.uniform(-0.05, 0.05, 300)], axis=1)
+    )
     hits = cast_from_point(scene, origin, dirs)
     on = hits.prim == 2
     assert on.mean() > 0.5
@@ -77,8 +79,9 @@ def test_ground_plane_and_sky(one_of_each):
     dirs = _unit([[-1.0, -1.0, -0.5], [0.3, 1.0, 0.2]])  # away from every primitive
     hits = cast_from_point(scene, origin, dirs)
     assert hits.prim[0] == prims.ground_id
-    np.testing.assert_allclose(hits.point[0], origin + dirs[0] * (2.0 / 0.5 * np.linalg.norm([-1, -1, -0.5])),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        hits.point[0], origin + dirs[0] * (2.0 / 0.5 * np.linalg.norm([-1, -1, -0.5])), atol=1e-6
+    )
     assert hits.prim[1] == MISS and np.isinf(hits.t[1])
 
 
@@ -97,7 +100,9 @@ def test_culled_casting_equals_brute_force_on_a_town(tiny_town):
     scene = tiny_town.map_scene
     rng = np.random.default_rng(2)
     origin = np.array([tiny_town.route_xy[40, 0], tiny_town.route_xy[40, 1], 1.7])
-    dirs = _unit(np.stack([rng.normal(size=4000), rng.normal(size=4000), rng.normal(size=4000) * 0.3], axis=1))
+    dirs = _unit(
+        np.stack([rng.normal(size=4000), rng.normal(size=4000), rng.normal(size=4000) * 0.3], axis=1)
+    )
     culled = cast_from_point(scene, origin, dirs, t_max=120.0)
     # One tile covering the whole town: every primitive is tested against every ray.
     brute = cast_rays(scene, np.tile(origin, (4000, 1)), dirs, t_max=120.0, tile_m=1e6)

@@ -24,8 +24,10 @@ def test_route_follows_the_right_hand_lane_and_has_the_requested_length():
     town = generate_town(tiny_config(blocks_x=2, blocks_y=2, map_length_m=500.0))
     assert town.route_length_m == pytest.approx(500.0)
     xy = town.route_xy
-    to_axis = np.minimum(np.abs(xy[:, 0:1] - town.layout.street_x).min(axis=1),
-                         np.abs(xy[:, 1:2] - town.layout.street_y).min(axis=1))
+    to_axis = np.minimum(
+        np.abs(xy[:, 0:1] - town.layout.street_x).min(axis=1),
+        np.abs(xy[:, 1:2] - town.layout.street_y).min(axis=1),
+    )
     driving_half = town.layout.street_width / 2 - PARKING_STRIP_M
     assert np.all(to_axis <= driving_half)  # on the road, never in the parking strip or on a sidewalk
     assert np.mean(np.abs(to_axis - LANE_OFFSET_M) < 1e-6) > 0.8  # the lane centre, except in the turns
@@ -63,8 +65,10 @@ def test_some_parked_cars_change_between_the_days():
     assert np.all(still.prims.days[still.prims.material == int(Material.CAR)] == DAY_MAP | DAY_QUERY)
 
 
-@pytest.mark.parametrize(("field", "value"), [("blocks_x", 0), ("street_width_m", 5.0), ("appearance_change", 2.0),
-                                              ("lidar_keep_fraction", 0.0)])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("blocks_x", 0), ("street_width_m", 5.0), ("appearance_change", 2.0), ("lidar_keep_fraction", 0.0)],
+)
 def test_bad_config_values_are_named(field, value):
     with pytest.raises(SyntheticConfigError, match=field):
         generate_town(tiny_config(**{field: value}))

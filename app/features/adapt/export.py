@@ -27,11 +27,18 @@ BRANCH_WEIGHTS = "adapted_branch.pt"
 
 
 def _export_extractor(model: AdaptedXFeat, path: Path) -> None:
-    image = torch.from_numpy(textured_image(*tool.CHECK_SIZE).astype(np.float32) / np.float32(255.0))[None, None]
+    image = torch.from_numpy(textured_image(*tool.CHECK_SIZE).astype(np.float32) / np.float32(255.0))[
+        None, None
+    ]
     height, width = 32 * torch.export.Dim("h32", min=1), 32 * torch.export.Dim("w32", min=1)
     with torch.no_grad():
-        tool._export_one(AdaptedXFeatGraph(model).eval(), (image, torch.tensor(tool.CHECK_MAX_KEYPOINTS)),
-                         ({2: height, 3: width}, None), tool.EXTRACTOR_IO, path)
+        tool._export_one(
+            AdaptedXFeatGraph(model).eval(),
+            (image, torch.tensor(tool.CHECK_MAX_KEYPOINTS)),
+            ({2: height, 3: width}, None),
+            tool.EXTRACTOR_IO,
+            path,
+        )
 
 
 def _torch_features(model: AdaptedXFeat, image: np.ndarray, max_keypoints: int) -> Features:
@@ -50,17 +57,25 @@ def check_adapted(model: AdaptedXFeat, out_dir: Path) -> dict:
     same = compare_features(bundled, adapted, 0.0)
     vs_torch = compare_features(_torch_features(model, image, tool.CHECK_MAX_KEYPOINTS), adapted, 1e-3)
     index = pair_keypoints(bundled.keypoints, adapted.keypoints, 0.0)
-    changed = (1.0 - np.sum(bundled.descriptors[index] * adapted.descriptors, axis=1) if index is not None
-               else np.array([np.nan]))
+    changed = (
+        1.0 - np.sum(bundled.descriptors[index] * adapted.descriptors, axis=1)
+        if index is not None
+        else np.array([np.nan])
+    )
     report = {
-        "image_size": list(tool.CHECK_SIZE), "keypoints": len(adapted),
-        "same_keypoints_as_bundled": same.same_keypoints, "max_score_diff_vs_bundled": same.max_score_diff,
+        "image_size": list(tool.CHECK_SIZE),
+        "keypoints": len(adapted),
+        "same_keypoints_as_bundled": same.same_keypoints,
+        "max_score_diff_vs_bundled": same.max_score_diff,
         "mean_cosine_distance_to_bundled": round(float(np.mean(changed)), 5),
         "same_keypoints_as_torch": vs_torch.same_keypoints,
         "max_descriptor_diff_vs_torch": vs_torch.max_descriptor_diff,
     }
-    report["passed"] = bool(same.same_keypoints and vs_torch.same_keypoints
-                            and vs_torch.max_descriptor_diff <= tool.DESCRIPTOR_TOL)
+    report["passed"] = bool(
+        same.same_keypoints
+        and vs_torch.same_keypoints
+        and vs_torch.max_descriptor_diff <= tool.DESCRIPTOR_TOL
+    )
     return report
 
 
@@ -75,21 +90,33 @@ def _manifest(out_dir: Path, config: AdaptationConfig, training: dict, check: di
     path = out_dir / learned.XFEAT_FILE
     data = training.get("training_data") or {}
     files[learned.XFEAT_FILE] = {
-        "backend": "xfeat", "model": "XFeat, descriptors adapted by lidar-reloc train-features",
-        "training_data": data, "licence": data.get("licence", "trained on the operator's map"),
-        "bytes": path.stat().st_size, "sha256": file_sha256(path), "shipped": False,
-        "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE), "inputs": tool.EXTRACTOR_IO[0],
-        "outputs": tool.EXTRACTOR_IO[1], "weights": BRANCH_WEIGHTS, "weights_sha256": file_sha256(out_dir / BRANCH_WEIGHTS),
+        "backend": "xfeat",
+        "model": "XFeat, descriptors adapted by lidar-reloc train-features",
+        "training_data": data,
+        "licence": data.get("licence", "trained on the operator's map"),
+        "bytes": path.stat().st_size,
+        "sha256": file_sha256(path),
+        "shipped": False,
+        "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE),
+        "inputs": tool.EXTRACTOR_IO[0],
+        "outputs": tool.EXTRACTOR_IO[1],
+        "weights": BRANCH_WEIGHTS,
+        "weights_sha256": file_sha256(out_dir / BRANCH_WEIGHTS),
     }
     xfeat = dict(bundled.get("backends", {}).get("xfeat", {}))
-    xfeat.update(files=sorted(files), bytes=sum(e["bytes"] for e in files.values()), parity=check,
-                 adaptation={"config": dataclasses.asdict(config), "training": training})
+    xfeat.update(
+        files=sorted(files),
+        bytes=sum(e["bytes"] for e in files.values()),
+        parity=check,
+        adaptation={"config": dataclasses.asdict(config), "training": training},
+    )
     xfeat.pop("fixture", None)
     return {"format": 1, "exporter": bundled.get("exporter"), "files": files, "backends": {"xfeat": xfeat}}
 
 
-def export_adapted(model: AdaptedXFeat, out_dir: Path, config: AdaptationConfig, training: dict,
-                   log: Log = print) -> dict:
+def export_adapted(
+    model: AdaptedXFeat, out_dir: Path, config: AdaptationConfig, training: dict, log: Log = print
+) -> dict:
     """Write the adapted model folder and check it; raises ModelError when the check fails."""
     out_dir.mkdir(parents=True, exist_ok=True)
     if out_dir.resolve() == MODELS_DIR.resolve():
@@ -99,13 +126,19 @@ def export_adapted(model: AdaptedXFeat, out_dir: Path, config: AdaptationConfig,
     for name in learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers):
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(MODELS_DIR / name, out_dir / name)
-    (out_dir / MANIFEST_NAME).write_text(json.dumps(_manifest(out_dir, config, training, None), indent=2) + "\n")
+    (out_dir / MANIFEST_NAME).write_text(
+        json.dumps(_manifest(out_dir, config, training, None), indent=2) + "\n"
+    )
     check = check_adapted(model, out_dir)
-    (out_dir / MANIFEST_NAME).write_text(json.dumps(_manifest(out_dir, config, training, check), indent=2,
-                                                    default=str) + "\n")
+    (out_dir / MANIFEST_NAME).write_text(
+        json.dumps(_manifest(out_dir, config, training, check), indent=2, default=str) + "\n"
+    )
     log("  check " + json.dumps(check))
     if not check["passed"]:
-        raise ModelError("the exported extractor does not reproduce the bundled keypoints or the PyTorch "
-                         "descriptors (see the check line above)", source=str(out_dir))
+        raise ModelError(
+            "the exported extractor does not reproduce the bundled keypoints or the PyTorch "
+            "descriptors (see the check line above)",
+            source=str(out_dir),
+        )
     log(f"  wrote {out_dir}")
     return check

@@ -23,8 +23,11 @@ def bundled_xfeat_net() -> PackageModel:
 
             net = XFeat().net
     except ModuleNotFoundError as exc:
-        raise ModelError(f"train-features needs {exc.name!r}: install the export extra as described in "
-                         "app/features/export/__init__.py", source="train-features") from exc
+        raise ModelError(
+            f"train-features needs {exc.name!r}: install the export extra as described in "
+            "app/features/export/__init__.py",
+            source="train-features",
+        ) from exc
     return net.cpu().eval()
 
 
@@ -34,8 +37,10 @@ class AdaptedXFeat(nn.Module):
     def __init__(self, net: PackageModel, branch: str = "block3") -> None:
         super().__init__()
         if branch not in BRANCHES:
-            raise ModelError(f"unknown descriptor branch {branch!r}, expected one of {', '.join(BRANCHES)}",
-                             source="AdaptationConfig.branch")
+            raise ModelError(
+                f"unknown descriptor branch {branch!r}, expected one of {', '.join(BRANCHES)}",
+                source="AdaptationConfig.branch",
+            )
         self.branch_name = branch
         self.net = net.eval()
         for p in self.net.parameters():
@@ -52,7 +57,9 @@ class AdaptedXFeat(nn.Module):
 
     def _fuse(self, fusion: nn.Module, x3, x4, x5) -> torch.Tensor:
         size = (x3.shape[-2], x3.shape[-1])
-        return fusion(x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear"))
+        return fusion(
+            x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear")
+        )
 
     def maps(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """image (B, 1, H, W) in [0, 1] -> (adapted, bundled descriptor maps, keypoint logits, reliability)
@@ -95,7 +102,9 @@ class AdaptedXFeatGraph(XFeatGraph):
         size = (x3.shape[-2], x3.shape[-1])
 
         def fuse(fusion, a, b, c):
-            return fusion(a + F.interpolate(b, size, mode="bilinear") + F.interpolate(c, size, mode="bilinear"))
+            return fusion(
+                a + F.interpolate(b, size, mode="bilinear") + F.interpolate(c, size, mode="bilinear")
+            )
 
         original = fuse(net.block_fusion, x3, x4, x5)
         if self.branch_name == "fusion":
@@ -125,8 +134,13 @@ def sample_descriptors(feature_map: torch.Tensor, xy: torch.Tensor, size: tuple[
     return F.normalize(out[0, :, :, 0].t(), dim=-1)
 
 
-def info_nce(desc_a: torch.Tensor, desc_b: torch.Tensor, xy: torch.Tensor, temperature: float,
-             negative_radius_px: float) -> torch.Tensor:
+def info_nce(
+    desc_a: torch.Tensor,
+    desc_b: torch.Tensor,
+    xy: torch.Tensor,
+    temperature: float,
+    negative_radius_px: float,
+) -> torch.Tensor:
     """Symmetric InfoNCE: desc_a[i], desc_b[i] positives; points within negative_radius_px no negatives."""
     logits = desc_a @ desc_b.t() / temperature
     near = torch.cdist(xy, xy) < negative_radius_px
@@ -136,9 +150,16 @@ def info_nce(desc_a: torch.Tensor, desc_b: torch.Tensor, xy: torch.Tensor, tempe
     return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.t(), target))
 
 
-def losses_from_maps(adapted: torch.Tensor, original: torch.Tensor, xy: torch.Tensor, size: tuple[int, int],
-                     temperature: float, negative_radius_px: float, keep_weight: float,
-                     xy_render: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+def losses_from_maps(
+    adapted: torch.Tensor,
+    original: torch.Tensor,
+    xy: torch.Tensor,
+    size: tuple[int, int],
+    temperature: float,
+    negative_radius_px: float,
+    keep_weight: float,
+    xy_render: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
     """InfoNCE(camera, render) + keep_weight * mean(1 - cos(adapted, bundled)) of one crop pair's maps at
     xy (N, 2) camera-crop px and xy_render (default: the same)."""
     xy_render = xy if xy_render is None else xy_render
@@ -151,8 +172,15 @@ def losses_from_maps(adapted: torch.Tensor, original: torch.Tensor, xy: torch.Te
     return {"loss": contrastive + keep_weight * keep, "contrastive": contrastive, "keep": keep}
 
 
-def adaptation_loss(model: AdaptedXFeat, camera: torch.Tensor, render: torch.Tensor, xy: torch.Tensor,
-                    temperature: float, negative_radius_px: float, keep_weight: float) -> dict[str, torch.Tensor]:
+def adaptation_loss(
+    model: AdaptedXFeat,
+    camera: torch.Tensor,
+    render: torch.Tensor,
+    xy: torch.Tensor,
+    temperature: float,
+    negative_radius_px: float,
+    keep_weight: float,
+) -> dict[str, torch.Tensor]:
     """losses_from_maps for one crop pair, each image (1, 1, H, W) in [0, 1]."""
     adapted, original, _, _ = model.maps(torch.cat([camera, render]))
     size = (camera.shape[-2], camera.shape[-1])

@@ -36,19 +36,33 @@ def scaled_camera(camera: PinholeCamera, scale: float) -> PinholeCamera:
     return scale_camera(camera, width / camera.width, width, height)
 
 
-def render_pair(camera_gray: np.ndarray, projector, T_map_camera: np.ndarray, camera: PinholeCamera,
-                frame: int = -1, scale: float = 1.0) -> tuple[TrainingPair, object]:
+def render_pair(
+    camera_gray: np.ndarray,
+    projector,
+    T_map_camera: np.ndarray,
+    camera: PinholeCamera,
+    frame: int = -1,
+    scale: float = 1.0,
+) -> tuple[TrainingPair, object]:
     """(pair, Render): a preprocessed camera image and the map's render at its pose, both at ``scale``."""
     if camera_gray.shape != (camera.height, camera.width):
-        raise ImageError(f"camera image is {camera_gray.shape[1]}x{camera_gray.shape[0]} but the camera is "
-                         f"{camera.width}x{camera.height}", source=f"frame {frame}")
+        raise ImageError(
+            f"camera image is {camera_gray.shape[1]}x{camera_gray.shape[0]} but the camera is "
+            f"{camera.width}x{camera.height}",
+            source=f"frame {frame}",
+        )
     small = scaled_camera(camera, scale)
     gray = camera_gray
     if (small.width, small.height) != (camera.width, camera.height):
         gray = cv2.resize(camera_gray, (small.width, small.height), interpolation=cv2.INTER_AREA)
     render = projector.render_perspective(T_map_camera, small)
-    pair = TrainingPair(np.ascontiguousarray(gray), np.ascontiguousarray(render.image), render.point_index >= 0,
-                        frame, float(scale))
+    pair = TrainingPair(
+        np.ascontiguousarray(gray),
+        np.ascontiguousarray(render.image),
+        render.point_index >= 0,
+        frame,
+        float(scale),
+    )
     return pair, render
 
 
@@ -62,19 +76,26 @@ class CameraView:
     frame: int = -1
 
 
-def view_pairs(views: Sequence[CameraView], projector, scales: Sequence[float],
-               log: Log | None = None) -> list[TrainingPair]:
-    pairs = [render_pair(view.gray, projector, view.T_map_camera, view.camera, view.frame, scale)[0]
-             for view in views for scale in scales]
+def view_pairs(
+    views: Sequence[CameraView], projector, scales: Sequence[float], log: Log | None = None
+) -> list[TrainingPair]:
+    pairs = [
+        render_pair(view.gray, projector, view.T_map_camera, view.camera, view.frame, scale)[0]
+        for view in views
+        for scale in scales
+    ]
     if log is not None and pairs:
         fractions = [p.valid_fraction for p in pairs]
-        log(f"pairs: {len(pairs)} ({len(views)} views x {len(scales)} scales), render coverage "
-            f"{np.median(fractions):.2f} (median)")
+        log(
+            f"pairs: {len(pairs)} ({len(views)} views x {len(scales)} scales), render coverage "
+            f"{np.median(fractions):.2f} (median)"
+        )
     return pairs
 
 
-def kitti_views(sequence, frames: Sequence[int], camera_index: int,
-                camera_input: CameraInputConfig | None = None) -> list[CameraView]:
+def kitti_views(
+    sequence, frames: Sequence[int], camera_index: int, camera_input: CameraInputConfig | None = None
+) -> list[CameraView]:
     camera = sequence.camera_intrinsics(camera_index)
     views = []
     for frame in frames:
@@ -87,8 +108,15 @@ def kitti_views(sequence, frames: Sequence[int], camera_index: int,
     return views
 
 
-def kitti_pairs(sequence, frames: Sequence[int], camera_index: int, projector, scales: Sequence[float],
-                camera_input: CameraInputConfig | None = None, log: Log | None = None) -> list[TrainingPair]:
+def kitti_pairs(
+    sequence,
+    frames: Sequence[int],
+    camera_index: int,
+    projector,
+    scales: Sequence[float],
+    camera_input: CameraInputConfig | None = None,
+    log: Log | None = None,
+) -> list[TrainingPair]:
     """One pair per (mapping frame, scale): its preprocessed camera image and the render at its true pose."""
     return view_pairs(kitti_views(sequence, frames, camera_index, camera_input), projector, scales, log)
 
@@ -104,16 +132,23 @@ def reprojection_error_px(render, projector, T_map_camera: np.ndarray, camera: P
     return np.hypot(u - cols, v - rows)
 
 
-def random_crop(pair: TrainingPair, crop_px: tuple[int, int], min_valid: float, rng: np.random.Generator,
-                tries: int = 8, max_shift_frac: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def random_crop(
+    pair: TrainingPair,
+    crop_px: tuple[int, int],
+    min_valid: float,
+    rng: np.random.Generator,
+    tries: int = 8,
+    max_shift_frac: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(camera, render, valid, offset) crops: the best-covered of ``tries`` render crops, the camera crop
     shifted by up to max_shift_frac (why: docs/decisions.md); camera px = render px + offset (x, y)."""
     height, width = pair.valid.shape
     ch = min(crop_px[0], (height // 32) * 32)
     cw = min(crop_px[1], (width // 32) * 32)
     if ch < 32 or cw < 32:
-        raise ModelError(f"pair of frame {pair.frame} is {width}x{height} px, too small to crop",
-                         source="train-features")
+        raise ModelError(
+            f"pair of frame {pair.frame} is {width}x{height} px, too small to crop", source="train-features"
+        )
     best, best_fraction = (0, 0), -1.0
     for _ in range(tries):
         top, left = int(rng.integers(0, height - ch + 1)), int(rng.integers(0, width - cw + 1))

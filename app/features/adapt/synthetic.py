@@ -23,39 +23,62 @@ GENERATOR_VERSIONS = (1, 2)
 GENERATOR_VERSION = 1
 
 
-def town_config(seed: int, views: int, base: SyntheticTownConfig | None = None,
-                version: int = GENERATOR_VERSION) -> SyntheticTownConfig:
+def town_config(
+    seed: int, views: int, base: SyntheticTownConfig | None = None, version: int = GENERATOR_VERSION
+) -> SyntheticTownConfig:
     """A town per seed: KITTI-like LiDAR and scan spacing, a query day varied from town to town."""
     if version not in GENERATOR_VERSIONS:
         raise ValueError(f"unknown town generator version {version} (known: {GENERATOR_VERSIONS})")
     rng = np.random.default_rng([seed, 2026])
     base = base or SyntheticTownConfig()
     config = replace(
-        base, seed=seed, map_length_m=float(rng.uniform(120, 180)), scan_rate_hz=3.0, lidar_beams=64,
-        lidar_azimuth_steps=2048, lidar_ring_gain_spread=float(rng.uniform(0.04, 0.15)),
-        lidar_keep_fraction=float(rng.uniform(0.6, 1.0)), parked_car_density=float(rng.uniform(0.2, 0.8)),
-        query_count=views, query_lateral_offset_m=2.0, query_heading_change_deg=15.0,
-        query_reverse_fraction=0.3, appearance_change=float(rng.uniform(0.2, 0.9)),
-        exposure=float(rng.uniform(0.7, 1.4)), camera_noise=float(rng.uniform(0.005, 0.03)),
-        camera_blur_px=float(rng.uniform(0.0, 1.2)), sun_elevation_deg=float(rng.uniform(20, 65)),
+        base,
+        seed=seed,
+        map_length_m=float(rng.uniform(120, 180)),
+        scan_rate_hz=3.0,
+        lidar_beams=64,
+        lidar_azimuth_steps=2048,
+        lidar_ring_gain_spread=float(rng.uniform(0.04, 0.15)),
+        lidar_keep_fraction=float(rng.uniform(0.6, 1.0)),
+        parked_car_density=float(rng.uniform(0.2, 0.8)),
+        query_count=views,
+        query_lateral_offset_m=2.0,
+        query_heading_change_deg=15.0,
+        query_reverse_fraction=0.3,
+        appearance_change=float(rng.uniform(0.2, 0.9)),
+        exposure=float(rng.uniform(0.7, 1.4)),
+        camera_noise=float(rng.uniform(0.005, 0.03)),
+        camera_blur_px=float(rng.uniform(0.0, 1.2)),
+        sun_elevation_deg=float(rng.uniform(20, 65)),
     )
     if version == 2:  # HDL-64E returns are noisy: renders of a real map show speckle, not clean paint
-        config = replace(config, lidar_keep_fraction=float(rng.uniform(0.5, 1.0)),
-                         lidar_intensity_noise=float(rng.uniform(0.15, 0.4)),
-                         lidar_range_noise_m=float(rng.uniform(0.02, 0.05)),
-                         lidar_angle_noise_deg=float(rng.uniform(0.02, 0.06)))
+        config = replace(
+            config,
+            lidar_keep_fraction=float(rng.uniform(0.5, 1.0)),
+            lidar_intensity_noise=float(rng.uniform(0.15, 0.4)),
+            lidar_range_noise_m=float(rng.uniform(0.02, 0.05)),
+            lidar_angle_noise_deg=float(rng.uniform(0.02, 0.06)),
+        )
     return config
 
 
-def synthetic_views(config: SyntheticTownConfig, projection: ProjectionConfig | None = None,
-                    workers: int = 1) -> tuple[object, list[CameraView]]:
+def synthetic_views(
+    config: SyntheticTownConfig, projection: ProjectionConfig | None = None, workers: int = 1
+) -> tuple[object, list[CameraView]]:
     """(MapProjector, camera views at true poses) of a town: what a real map gives adapt_to_map."""
     town = generate_town(config)
     cloud, _ = simulate_mapping_drive(town, config, workers=workers)
     if cloud.ring is not None:  # the per-ring normalization a KITTI map build applies
-        cloud = PointCloud(cloud.xyz, normalize_ring_intensity(cloud.intensity, cloud.ring), cloud.ring,
-                           cloud.scan_id, cloud.source)
+        cloud = PointCloud(
+            cloud.xyz,
+            normalize_ring_intensity(cloud.intensity, cloud.ring),
+            cloud.ring,
+            cloud.scan_id,
+            cloud.source,
+        )
     projector = MapProjector(cloud, projection or ProjectionConfig())
-    views = [CameraView(camera_to_gray(q.image_bgr), q.T_world_camera, q.camera, k)
-             for k, q in enumerate(simulate_queries(town, config))]
+    views = [
+        CameraView(camera_to_gray(q.image_bgr), q.T_world_camera, q.camera, k)
+        for k, q in enumerate(simulate_queries(town, config))
+    ]
     return projector, views

@@ -34,15 +34,21 @@ Progress = Callable[[float], None]  # fraction 0..1 of the training done; may ra
 def _check_config(config: AdaptationConfig) -> None:
     height, width = config.crop_px
     if height % 32 or width % 32 or height < 64 or width < 64:
-        raise ModelError(f"crop_px must be multiples of 32 of at least 64, got {config.crop_px}",
-                         source="AdaptationConfig.crop_px")
+        raise ModelError(
+            f"crop_px must be multiples of 32 of at least 64, got {config.crop_px}",
+            source="AdaptationConfig.crop_px",
+        )
     if config.iterations < 0 or config.points_per_crop < 8:
         raise ModelError("iterations must be >= 0 and points_per_crop >= 8", source="AdaptationConfig")
     if not config.scales or any(not 0.1 <= s <= 2.0 for s in config.scales):
-        raise ModelError(f"scales must lie in [0.1, 2], got {config.scales}", source="AdaptationConfig.scales")
+        raise ModelError(
+            f"scales must lie in [0.1, 2], got {config.scales}", source="AdaptationConfig.scales"
+        )
 
 
-def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def sample_correspondences(
+    scores: np.ndarray, valid: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
     """(M <= n, 2) float32 x, y on map pixels: up to n/2 strongest detections of either image (scores
     (2, H, W)), then uniform map pixels, so the rest of the map stays in the loss."""
     detected = (scores.max(axis=0) > 0) & valid
@@ -57,9 +63,15 @@ def sample_correspondences(scores: np.ndarray, valid: np.ndarray, n: int, rng: n
     return np.stack([cols, rows], axis=1).astype(np.float32)
 
 
-def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, valid: np.ndarray,
-               offset: np.ndarray | None, config: AdaptationConfig,
-               rng: np.random.Generator) -> dict[str, torch.Tensor] | None:
+def train_step(
+    model: AdaptedXFeat,
+    camera: np.ndarray,
+    render: np.ndarray,
+    valid: np.ndarray,
+    offset: np.ndarray | None,
+    config: AdaptationConfig,
+    rng: np.random.Generator,
+) -> dict[str, torch.Tensor] | None:
     """One crop pair's loss (None: too few shared map pixels); camera px = render px + offset."""
     offset = np.zeros(2, int) if offset is None else np.asarray(offset, int)
     # Render pixels on the map whose camera counterpart lies inside the camera crop.
@@ -73,12 +85,25 @@ def train_step(model: AdaptedXFeat, camera: np.ndarray, render: np.ndarray, vali
     scores = np.stack([shifted_into(scores[0], offset), scores[1]])  # both on the render crop's pixels
     xy_render = sample_correspondences(scores, shared, config.points_per_crop, rng)
     xy_camera = xy_render + offset.astype(np.float32)
-    return losses_from_maps(adapted, original, torch.from_numpy(xy_camera), camera.shape, config.temperature,
-                            config.negative_radius_px, config.keep_weight, torch.from_numpy(xy_render))
+    return losses_from_maps(
+        adapted,
+        original,
+        torch.from_numpy(xy_camera),
+        camera.shape,
+        config.temperature,
+        config.negative_radius_px,
+        config.keep_weight,
+        torch.from_numpy(xy_render),
+    )
 
 
-def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: AdaptationConfig,
-          log: Log = print, progress: Progress | None = None) -> dict:
+def train(
+    model: AdaptedXFeat,
+    pairs: Sequence[TrainingPair],
+    config: AdaptationConfig,
+    log: Log = print,
+    progress: Progress | None = None,
+) -> dict:
     """(loss history per ``log_every`` iterations, seconds) of fine-tuning on random crops of the pairs."""
     if not pairs:
         raise ModelError("no training pairs", source="train-features")
@@ -93,7 +118,9 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
         if progress is not None:
             progress((iteration - 1) / max(config.iterations, 1))
         pair = pairs[int(rng.integers(len(pairs)))]
-        crops = random_crop(pair, config.crop_px, config.min_valid_fraction, rng, max_shift_frac=config.max_shift_frac)
+        crops = random_crop(
+            pair, config.crop_px, config.min_valid_fraction, rng, max_shift_frac=config.max_shift_frac
+        )
         losses = train_step(model, *crops, config, rng)
         if losses is None:
             continue
@@ -103,16 +130,25 @@ def train(model: AdaptedXFeat, pairs: Sequence[TrainingPair], config: Adaptation
         window.append([losses[k].item() for k in ("loss", "contrastive", "keep")])
         if iteration % log_every == 0 or iteration == config.iterations:
             mean = np.mean(window, axis=0)
-            history.append({"iteration": iteration, "loss": round(float(mean[0]), 4),
-                            "contrastive": round(float(mean[1]), 4), "keep": round(float(mean[2]), 4)})
+            history.append(
+                {
+                    "iteration": iteration,
+                    "loss": round(float(mean[0]), 4),
+                    "contrastive": round(float(mean[1]), 4),
+                    "keep": round(float(mean[2]), 4),
+                }
+            )
             window = []
-            log(f"  iteration {iteration}/{config.iterations}: loss {mean[0]:.3f} (contrastive {mean[1]:.3f}, "
-                f"keep {mean[2]:.4f}), {time.perf_counter() - t0:.0f} s")
+            log(
+                f"  iteration {iteration}/{config.iterations}: loss {mean[0]:.3f} (contrastive {mean[1]:.3f}, "
+                f"keep {mean[2]:.4f}), {time.perf_counter() - t0:.0f} s"
+            )
     return {"history": history, "train_s": round(time.perf_counter() - t0, 1)}
 
 
-def training_pairs(sets: Iterable[tuple[object, Sequence[CameraView]]], scales: Sequence[float],
-                   log: Log = print) -> tuple[list[TrainingPair], int]:
+def training_pairs(
+    sets: Iterable[tuple[object, Sequence[CameraView]]], scales: Sequence[float], log: Log = print
+) -> tuple[list[TrainingPair], int]:
     pairs: list[TrainingPair] = []
     n_views = 0
     for projector, views in sets:
@@ -128,13 +164,20 @@ def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
     try:
         model.branch.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
     except (RuntimeError, KeyError) as exc:
-        raise ModelError(f"the start model's branch does not fit the {model.branch_name!r} branch: {exc}",
-                         source=str(path)) from exc
+        raise ModelError(
+            f"the start model's branch does not fit the {model.branch_name!r} branch: {exc}", source=str(path)
+        ) from exc
 
 
-def adapt_to_maps(sets: Iterable[tuple[object, Sequence[CameraView]]], out_dir: str | Path,
-                  config: AdaptationConfig | None = None, log: Log = print, progress: Progress | None = None,
-                  start_model: str | Path | None = None, training_data: dict | None = None) -> dict:
+def adapt_to_maps(
+    sets: Iterable[tuple[object, Sequence[CameraView]]],
+    out_dir: str | Path,
+    config: AdaptationConfig | None = None,
+    log: Log = print,
+    progress: Progress | None = None,
+    start_model: str | Path | None = None,
+    training_data: dict | None = None,
+) -> dict:
     """Pairs, fine-tuning, export to ``out_dir``; ``training_data`` (manifest) decides whether it may ship."""
     config = config or AdaptationConfig()
     _check_config(config)
@@ -145,20 +188,33 @@ def adapt_to_maps(sets: Iterable[tuple[object, Sequence[CameraView]]], out_dir: 
     model = AdaptedXFeat(bundled_xfeat_net(), config.branch)
     if start_model is not None:
         load_start_model(model, start_model)
-    log(f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
+    log(
+        f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
         f"parameters) for {config.iterations} iterations on {len(pairs)} pairs"
-        + (f", starting from {start_model}" if start_model is not None else ""))
+        + (f", starting from {start_model}" if start_model is not None else "")
+    )
     result = train(model, pairs, config, log, progress)
-    report = {"views": n_views, "pairs": len(pairs), "pairs_s": round(pairs_s, 1), **result,
-              "start_model": None if start_model is None else str(start_model),
-              "training_data": training_data or {"kind": "map", "shippable": False}}
+    report = {
+        "views": n_views,
+        "pairs": len(pairs),
+        "pairs_s": round(pairs_s, 1),
+        **result,
+        "start_model": None if start_model is None else str(start_model),
+        "training_data": training_data or {"kind": "map", "shippable": False},
+    }
     export_adapted(model, Path(out_dir), config, report, log)
     return report
 
 
-def adapt_to_map(projector, views: Sequence[CameraView], out_dir: str | Path,
-                 config: AdaptationConfig | None = None, log: Log = print,
-                 progress: Progress | None = None, start_model: str | Path | None = None) -> dict:
+def adapt_to_map(
+    projector,
+    views: Sequence[CameraView],
+    out_dir: str | Path,
+    config: AdaptationConfig | None = None,
+    log: Log = print,
+    progress: Progress | None = None,
+    start_model: str | Path | None = None,
+) -> dict:
     """adapt_to_maps on one map's views: what the service's adaptation job runs."""
     return adapt_to_maps([(projector, views)], out_dir, config, log, progress, start_model)
 
@@ -179,7 +235,9 @@ def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: Adapt
         frames = list(source.frames) if source.frames is not None else sequence.frames[::2]
         cloud, _ = sequence.build_map(frames, MapBuildConfig())
         projector = MapProjector(cloud, ProjectionConfig())
-        log(f"map {source.root}: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)")
+        log(
+            f"map {source.root}: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)"
+        )
         yield projector, kitti_views(sequence, frames, camera_index, config.camera_input)
 
 
@@ -191,28 +249,52 @@ def _synthetic_sets(seeds: Sequence[int], views_per_town: int, version: int, log
         yield projector, views
 
 
-def train_features(sources: Sequence[KittiSource], camera_index: int, out_dir: str | Path,
-                   config: AdaptationConfig | None = None, log: Log = print, synthetic_seeds: Sequence[int] = (),
-                   views_per_town: int = 24, start_model: str | Path | None = None,
-                   generator_version: int | None = None) -> dict:
+def train_features(
+    sources: Sequence[KittiSource],
+    camera_index: int,
+    out_dir: str | Path,
+    config: AdaptationConfig | None = None,
+    log: Log = print,
+    synthetic_seeds: Sequence[int] = (),
+    views_per_town: int = 24,
+    start_model: str | Path | None = None,
+    generator_version: int | None = None,
+) -> dict:
     """``lidar-reloc train-features``: KITTI sources and ``synthetic_seeds`` towns, then adapt_to_maps."""
     config = config or AdaptationConfig()
     _check_config(config)
     if not sources and not synthetic_seeds:
-        raise ModelError("nothing to train on: give KITTI sequences or synthetic towns", source="train-features")
+        raise ModelError(
+            "nothing to train on: give KITTI sequences or synthetic towns", source="train-features"
+        )
 
     version = GENERATOR_VERSION if generator_version is None else generator_version
     if version not in GENERATOR_VERSIONS:
-        raise ModelError(f"unknown town generator version {version} (known: {GENERATOR_VERSIONS})",
-                         source="train-features")
+        raise ModelError(
+            f"unknown town generator version {version} (known: {GENERATOR_VERSIONS})", source="train-features"
+        )
     t0 = time.perf_counter()
-    sets = itertools.chain(_kitti_sets(sources, camera_index, config, log),
-                           _synthetic_sets(synthetic_seeds, views_per_town, version, log))
+    sets = itertools.chain(
+        _kitti_sets(sources, camera_index, config, log),
+        _synthetic_sets(synthetic_seeds, views_per_town, version, log),
+    )
     training_data = {
-        "kitti": [{"sequence": str(s.root), "frames": None if s.frames is None else list(s.frames),
-                   "deskew": s.deskew, "camera": camera_index} for s in sources],
-        "synthetic_towns": {"seeds": list(synthetic_seeds), "views_per_town": views_per_town,
-                            "generator_version": version} if synthetic_seeds else None,
+        "kitti": [
+            {
+                "sequence": str(s.root),
+                "frames": None if s.frames is None else list(s.frames),
+                "deskew": s.deskew,
+                "camera": camera_index,
+            }
+            for s in sources
+        ],
+        "synthetic_towns": {
+            "seeds": list(synthetic_seeds),
+            "views_per_town": views_per_town,
+            "generator_version": version,
+        }
+        if synthetic_seeds
+        else None,
         # KITTI is CC BY-NC-SA 3.0: a model trained on any of it must never be committed or shipped.
         "licence": "CC BY-NC-SA 3.0 (KITTI)" if sources else "Apache-2.0 (generated by lidar-reloc)",
         "shippable": not sources,

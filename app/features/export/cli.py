@@ -23,7 +23,9 @@ def export_command(
     out: Annotated[
         Path | None, typer.Option("--out", help="Output folder (default: the package's app/features/models)")
     ] = None,
-    check: Annotated[bool, typer.Option("--check", help="Only check the existing files against PyTorch", metavar="")] = False,
+    check: Annotated[
+        bool, typer.Option("--check", help="Only check the existing files against PyTorch", metavar="")
+    ] = False,
 ) -> None:
     """Export the backend's ONNX files from the weights in the scm-* wheels and check them against PyTorch."""
     try:
@@ -40,8 +42,9 @@ def export_command(
 @models_app.command("package-general")
 def package_general_command(
     source: Annotated[Path, typer.Argument(help="A train-features folder trained on generated towns only.")],
-    out: Annotated[Path | None, typer.Option("--out", help="Default: the package's app/features/models/general")
-                   ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Default: the package's app/features/models/general")
+    ] = None,
 ) -> None:
     """Make a synthetic-only train-features folder the package's general model (refuses KITTI-trained ones)."""
     try:
@@ -49,4 +52,6 @@ def package_general_command(
     except LidarRelocError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from exc
-    typer.echo(f"packaged {source} -> {out or GENERAL_MODEL_DIR} ({manifest['files']['xfeat.onnx']['sha256'][:12]})")
+    typer.echo(
+        f"packaged {source} -> {out or GENERAL_MODEL_DIR} ({manifest['files']['xfeat.onnx']['sha256'][:12]})"
+    )

@@ -166,7 +166,9 @@ class AlikedGraph(nn.Module):
         wh = torch.stack((torch.tensor(w - 1), torch.tensor(h - 1)))
         keypoints = torch.stack((x, y), 1) + xy_residual
         keypoints = keypoints / wh * 2 - 1
-        kpt_scores = F.grid_sample(score_map, keypoints.view(1, 1, -1, 2), mode="bilinear", align_corners=True)
+        kpt_scores = F.grid_sample(
+            score_map, keypoints.view(1, 1, -1, 2), mode="bilinear", align_corners=True
+        )
         return keypoints, kpt_scores[0, 0, 0, :], values
 
     def _describe(self, feature_map: torch.Tensor, keypoints: torch.Tensor) -> torch.Tensor:
@@ -289,9 +291,12 @@ class GlueLayer(nn.Module):
         if self.last:
             return d0, d1
         return (
-            d0, d1,
-            self.token(d0).squeeze(-1), self.token(d1).squeeze(-1),
-            torch.sigmoid(self.matchability(d0)).squeeze(-1), torch.sigmoid(self.matchability(d1)).squeeze(-1),
+            d0,
+            d1,
+            self.token(d0).squeeze(-1),
+            self.token(d1).squeeze(-1),
+            torch.sigmoid(self.matchability(d0)).squeeze(-1),
+            torch.sigmoid(self.matchability(d1)).squeeze(-1),
         )
 
 

@@ -63,9 +63,17 @@ def conv1x1(in_planes: int, out_planes: int, stride: int = 1) -> nn.Conv2d:
     return nn.Conv2d(in_planes, out_planes, kernel_size=1, stride=stride, bias=False)
 
 
-def conv3x3(in_planes: int, out_planes: int, stride: int = 1, groups: int = 1, dilation: int = 1) -> nn.Conv2d:
+def conv3x3(
+    in_planes: int, out_planes: int, stride: int = 1, groups: int = 1, dilation: int = 1
+) -> nn.Conv2d:
     return nn.Conv2d(
-        in_planes, out_planes, kernel_size=3, stride=stride, padding=dilation, groups=groups, bias=False,
+        in_planes,
+        out_planes,
+        kernel_size=3,
+        stride=stride,
+        padding=dilation,
+        groups=groups,
+        bias=False,
         dilation=dilation,
     )
 
@@ -79,9 +87,14 @@ def torchvision_standin() -> Iterator[None]:
     ops = types.ModuleType("torchvision.ops")
     models = types.ModuleType("torchvision.models")
     resnet = types.ModuleType("torchvision.models.resnet")
-    for target, attribute, value in ((ops, "deform_conv2d", deform_conv2d), (resnet, "conv1x1", conv1x1),
-                                     (resnet, "conv3x3", conv3x3), (models, "resnet", resnet),
-                                     (root, "ops", ops), (root, "models", models)):
+    for target, attribute, value in (
+        (ops, "deform_conv2d", deform_conv2d),
+        (resnet, "conv1x1", conv1x1),
+        (resnet, "conv3x3", conv3x3),
+        (models, "resnet", resnet),
+        (root, "ops", ops),
+        (root, "models", models),
+    ):
         setattr(target, attribute, value)  # ModuleType has no declared attributes for mypy
     sys.modules.update(zip(names, (root, ops, models, resnet)))
     try:
