@@ -1,12 +1,4 @@
-"""Map projection: HEC panoramas of the map along its trajectory, and perspective renders for any camera.
-
-- :mod:`app.projection.hec`: HEC / cube face geometry (forward, inverse, pixels <-> directions).
-- :mod:`app.projection.intensity`: whole-map rank equalization, CLAHE.
-- :mod:`app.projection.sampling`: projection poses every ``interval_m`` along a trajectory.
-- :mod:`app.projection.render`: the splat z-buffer (soft z-buffer, hole filling) and perspective renders.
-- :mod:`app.projection.panorama`: :class:`MapProjector` (one prepared map), :class:`Panorama` and
-  :func:`render_perspective`.
-"""
+"""Map projection: HEC panoramas along the trajectory and perspective renders for any camera."""
 
 from app.projection.hec import (
     FACE_NAMES,

@@ -1,10 +1,6 @@
-"""Projection commands of the ``lidar-reloc`` CLI: ``project-kitti`` and ``project``.
-
-Both write, per projection pose k: ``pano_KKKK.png`` (the 8-bit panorama) and ``pano_KKKK.npz``
-(``point_index`` int32, -1 empty; ``depth`` float32 range in m, 0 empty; ``pose`` T_map_pano 4x4), plus
-``panoramas.json`` (poses, config, the cloud the indices refer to). ``project-kitti`` also writes the map it
-built as ``cloud.pcd`` (the indices index its points, in file order).
-"""
+"""``project-kitti`` and ``project``: per pose k ``pano_KKKK.png`` and ``pano_KKKK.npz`` (``point_index``
+int32, -1 empty; ``depth`` float32 m, 0 empty; ``pose`` T_map_pano), ``panoramas.json``, and for
+project-kitti the map as ``cloud.pcd`` (the indices index its points)."""
 
 from __future__ import annotations
 
@@ -68,7 +64,7 @@ def _projection_config(
 def write_panoramas(
     cloud, trajectory, config: ProjectionConfig, out: Path, cloud_file: str, limit: int | None = None
 ) -> int:
-    """Project the cloud every ``config.interval_m`` along the trajectory and write the panoramas to ``out``."""
+    """Write the panoramas of the cloud every ``config.interval_m`` along the trajectory to ``out``."""
     from tqdm import tqdm
 
     poses = sample_poses_by_distance(trajectory, config.interval_m)
@@ -166,6 +162,5 @@ def project(
 
 
 def register(app: typer.Typer) -> None:
-    """Add the projection commands to the project CLI."""
     app.command("project-kitti")(project_kitti)
     app.command("project")(project)

@@ -1,38 +1,9 @@
-"""Hybrid Equi-angular Cubemap (HEC) geometry for the four side faces of a panorama.
+"""Hybrid Equi-angular Cubemap (HEC, 360Lib ``THybridEquiAngularCubeMap``) geometry of the side faces.
 
-The panorama is the four side faces of a cube around the projection pose, laid out left to right as
-``[front(+x), right(-y), back(-x), left(+y)]`` in the pose's local frame (x forward, y left, z up). Each face
-is a 90-degree camera with axes right ``r``, down ``d`` and forward ``f``:
-
-=======  ======  ======  ======
-face     r       d       f
-=======  ======  ======  ======
-front    -y      -z      +x
-right    -x      -z      -y
-back     +y      -z      -x
-left     +x      -z      +y
-=======  ======  ======  ======
-
-With this order the right edge of each face is the left edge of the next (and the left face's right edge
-is the front face's left edge), so panorama columns are continuous and wrap around. Top and bottom faces
-are dropped: a direction more than 45 degrees (at a face's centre column) above or below the horizon is
-invalid.
-
-Cube-face coordinates: ``u = p.r / p.f`` (horizontal), ``v = p.d / p.f`` (vertical), both in [-1, 1].
-HEC (360Lib ``THybridEquiAngularCubeMap``) warps them to ``(u', v')`` so that columns are equi-angular and
-rows nearly so::
-
-    u' = (4/pi) atan(u)
-    t  = 0.4 v (u'^2 - 1)
-    v' = v                                      if |t| < eps
-         (1 - sqrt(1 - 4 t (v - t))) / (2 t)    otherwise
-
-    inverse: u = tan(pi u' / 4),  v = v' / (1 + 0.4 (1 - u'^2)(1 - v'^2))
-
-The plain perspective cube (``hec=False``, the ablation) uses ``u' = u``, ``v' = v``. Pixel centres sit at
-``x = (u' + 1) W/2 - 0.5``, ``y = (v' + 1) H/2 - 0.5`` within a face (W = H = ``face_px``); panorama column
-``= face * face_px + x``.
-"""
+Faces left to right ``[front(+x), right(-y), back(-x), left(+y)]`` in the pose frame (x forward, y left,
+z up), each a 90-degree camera (r right, d down, f forward), so columns wrap; directions > 45 deg off the
+horizon are invalid. Cube coordinates ``u = p.r / p.f``, ``v = p.d / p.f``; HEC ``u' = (4/pi) atan(u)``,
+``v'``: :func:`hec_vertical`; ``hec=False``: the plain cube. Column (u' + 1) W/2 - 0.5 + face * W."""
 
 from __future__ import annotations
 
@@ -54,10 +25,7 @@ _FACE_AXES = np.array(
 
 
 def face_rotation(face: int | str) -> np.ndarray:
-    """R_local_face (3x3): maps a face-camera vector (x right, y down, z forward) to the local frame.
-
-    Its columns are the face's r, d and f axes expressed in the local frame.
-    """
+    """R_local_face (3x3): face-camera (x right, y down, z forward) to the local frame."""
     index = FACE_NAMES.index(face) if isinstance(face, str) else int(face)
     if not 0 <= index < N_FACES:
         raise ValueError(f"face must be one of {FACE_NAMES} or 0..{N_FACES - 1}, got {face!r}")
@@ -71,13 +39,8 @@ def hec_forward(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def hec_vertical(u_: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """HEC v' from the already-warped u' and the cube v.
-
-    360Lib: t = 0.4 v (u'^2 - 1), v' = (1 - sqrt(1 - 4t(v - t))) / (2t), and v' = v where |t| < eps. We
-    evaluate the same root in its rationalized form v' = 2 (v - t) / (1 + sqrt(1 - 4t(v - t))) (multiply
-    numerator and denominator by 1 + sqrt(...)): identical values, no division by t, so no eps branch is
-    needed (it tends to v as t -> 0). The map is odd in v. In-place steps: this runs on every map point.
-    """
+    """HEC v' of warped u' and cube v: 360Lib's root, rationalized (no eps branch for t -> 0); in place."""
+    # 360Lib: t = 0.4 v (u'^2 - 1), v' = (1 - sqrt(1 - 4t(v - t))) / 2t = 2(v - t) / (1 + sqrt(1 - 4t(v - t)))
     t = u_ * u_
     t *= 0.4
     t -= 0.4
@@ -109,12 +72,7 @@ def face_focal_px(face_px: int, hec: bool = True) -> float:
 
 
 def directions_to_face_uv(dirs_local: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Side-face index and cube coordinates of (N, 3) local directions: the face-by-face definition.
-
-    (The reference that :func:`components_to_panorama_pixels` is tested against.) Returns ``(face, u, v, forward)`` where ``forward = p.f`` is the depth along the face's axis and
-    ``valid`` directions are those with ``forward > 0`` and ``|v| <= 1`` (checked by the callers).
-    Only the components are used (no 3x3 products), since every face axis is a signed unit axis.
-    """
+    """``(face, u, v, forward = p.f)`` of (N, 3) local directions, face by face (the tested reference)."""
     x = dirs_local[:, 0]
     y = dirs_local[:, 1]
     z = dirs_local[:, 2]
@@ -131,12 +89,8 @@ def directions_to_face_uv(dirs_local: np.ndarray) -> tuple[np.ndarray, np.ndarra
 def directions_to_panorama_pixels(
     dirs_local: np.ndarray, face_px: int, hec: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Continuous panorama pixel coordinates of (N, 3) local directions (any length, not normalized).
-
-    Returns ``(x, y, valid)``: x in [-0.5, 4*face_px - 0.5) (pixel centres at integers, so the integer
-    pixel is ``round(x)`` modulo the width: x wraps around), y in [-0.5, face_px - 0.5]; ``valid`` is False for
-    directions on the dropped top/bottom faces and for the zero vector.
-    """
+    """``(x, y, valid)`` panorama pixels of (N, 3) local directions: x in [-0.5, 4W - 0.5) (wraps), y in
+    [-0.5, W - 0.5], pixel centres at integers; invalid: top/bottom faces and the zero vector."""
     dirs_local = np.asarray(dirs_local)
     if dirs_local.ndim != 2 or dirs_local.shape[1] != 3:
         raise ValueError(f"dirs_local must be (N, 3), got {dirs_local.shape}")
@@ -146,7 +100,6 @@ def directions_to_panorama_pixels(
 def components_to_panorama_pixels(
     x: np.ndarray, y: np.ndarray, z: np.ndarray, face_px: int, hec: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`directions_to_panorama_pixels` on separate x, y, z arrays."""
     forward = np.maximum(np.abs(x), np.abs(y))
     valid = (forward > 0) & (np.abs(z) <= forward)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -162,13 +115,8 @@ def side_face_pixels(
     hec: bool = True,
     forward: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Panorama (col, row) of points known to lie on a side face (the fast path run on every map point).
-
-    HEC's horizontal warp u' = (4/pi) atan(p.r / p.f) is the azimuth within the face, so the panorama column
-    is linear in the clockwise azimuth ``atan2(-y, x)`` (one arctan2 instead of a face switch per point);
-    the face axis component ``p.f`` is ``max(|x|, |y|)`` (pass it as ``forward`` when already known).
-    Equal to the face-by-face definition (tested). Pure arithmetic, no np.where: 5-10x cheaper here.
-    """
+    """Panorama (col, row) of points on a side face; ``forward`` = max(|x|, |y|) when already known."""
+    # HEC's u' is the azimuth within the face: the column is linear in atan2(-y, x), no face switch per point.
     width = N_FACES * face_px
     if forward is None:
         forward = np.maximum(np.abs(x), np.abs(y))
@@ -195,10 +143,7 @@ def side_face_pixels(
 
 
 def panorama_pixels_to_directions(x: np.ndarray, y: np.ndarray, face_px: int, hec: bool = True) -> np.ndarray:
-    """Unit local directions (N, 3) of continuous panorama pixel coordinates (inverse of the above).
-
-    x is taken modulo the panorama width; a pixel belongs to face ``floor((x + 0.5) / face_px)``.
-    """
+    """Unit (N, 3) local directions of panorama pixels (x modulo the width); the inverse of the above."""
     x = np.mod(np.asarray(x, dtype=np.float64) + 0.5, N_FACES * face_px)  # now in [0, 4W)
     y = np.asarray(y, dtype=np.float64)
     face = np.minimum(np.floor(x / face_px).astype(np.int64), N_FACES - 1)

@@ -10,12 +10,7 @@ from app.errors import PointCloudError
 
 
 def equalize_map_intensity(intensity: np.ndarray, *, source: str = "") -> np.ndarray:
-    """Histogram (rank) equalization of a whole map's intensities -> float32 in [0, 1].
-
-    Each point gets its rank among all points, ties averaged, scaled to [0, 1], so the map's intensity
-    histogram becomes uniform whatever the sensor's scale (KITTI reflectance in [0, 1), LAS 16-bit, ...).
-    Done once per map, before any projection, so every panorama and render shares the same mapping.
-    """
+    """Rank equalization of a whole map's intensities to float32 [0, 1]: uniform whatever the sensor scale."""
     values = _checked_intensity(intensity, source)
     if values.size == 1:
         return np.zeros(1, dtype=np.float32)
@@ -33,11 +28,7 @@ def rescale_map_intensity(intensity: np.ndarray, *, source: str = "") -> np.ndar
 
 
 def apply_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
-    """OpenCV CLAHE on an 8-bit single-channel image.
-
-    ``tiles`` is the number of tile rows; columns follow the aspect ratio so tiles stay about square
-    (a 1920x480 panorama with tiles=8 gets 32x8 tiles).
-    """
+    """OpenCV CLAHE on an 8-bit gray image, ``tiles`` tile rows of about square tiles."""
     if image_u8.dtype != np.uint8 or image_u8.ndim != 2:
         raise ValueError(f"apply_clahe expects a 2-D uint8 image, got {image_u8.dtype} {image_u8.shape}")
     height, width = image_u8.shape

@@ -1,12 +1,5 @@
-"""Keep freed large buffers in the process instead of returning them to the OS (glibc only).
-
-A panorama allocates and frees a few hundred MB of numpy temporaries of 5-30 MB each. With glibc's default
-policy many of those come from fresh ``mmap`` pages or a trimmed heap, so every panorama pays page faults
-and kernel page zeroing again: on the 2-core dev machine that was ~0.11 s of system time per 1920x480
-panorama on top of ~0.25 s of user time (kitti-odom04, 3 M points). Serving allocations up to 32 MB (glibc's
-maximum mmap threshold) from the heap and never trimming it brings the system time to ~0.01 s; the process
-keeps its peak heap (a few hundred MB for one map) instead of handing it back between panoramas.
-"""
+"""Keep freed large buffers in the process (glibc mallopt), so that every panorama's few hundred MB of
+temporaries do not pay fresh page faults and zeroing again; the process keeps its peak heap instead."""
 
 from __future__ import annotations
 

@@ -34,16 +34,12 @@ CELL_M = 2.0  # crop cells: small against the 50 m radius and a frustum, few eno
 
 @dataclass(frozen=True)
 class Panorama:
-    """One HEC (or cube) panorama: the four side faces [front, right, back, left], left to right.
+    """One HEC (or cube) panorama, faces [front, right, back, left] left to right."""
 
-    image: uint8 (H, 4H); point_index: int32 (H, 4H) index into the map cloud of the nearest point seen at
-    each pixel (-1 empty); depth: float32 (H, 4H) range in metres of that point (0 empty); pose: T_map_pano.
-    """
-
-    image: np.ndarray
-    point_index: np.ndarray
-    depth: np.ndarray
-    pose: np.ndarray
+    image: np.ndarray  # uint8 (H, 4H)
+    point_index: np.ndarray  # int32 (H, 4H) map-cloud index of the nearest point, -1 empty
+    depth: np.ndarray  # float32 (H, 4H) range of that point (m), 0 empty
+    pose: np.ndarray  # T_map_pano
 
     @property
     def face_px(self) -> int:
@@ -55,13 +51,7 @@ class Panorama:
 
 
 def project_hec(points_local: np.ndarray, intensity: np.ndarray, config: ProjectionConfig) -> Raster:
-    """The core panorama projection of (N, 3) points given in the pano's local frame (x forward, y left, z up).
-
-    Draws the points with ``near_m < range <= radius_m`` on the four side faces, projected with HEC
-    (``config.hec``) or the plain cube, rasterized with depth = range (see app.projection.render). The
-    raster's ``index`` indexes the input points. MapProjector.project_panorama runs the same projection on
-    its crops (block by block, see :func:`project_hec_blocks`).
-    """
+    """Raster of (N, 3) local points (x forward, y left, z up), near_m < range <= radius_m; depth = range."""
     points = np.ascontiguousarray(np.asarray(points_local).T, dtype=np.float32)
     return project_hec_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, config)
 
@@ -69,11 +59,7 @@ def project_hec(points_local: np.ndarray, intensity: np.ndarray, config: Project
 def project_hec_blocks(
     n: int, points_block: Callable[[int, int], np.ndarray], intensity: np.ndarray, config: ProjectionConfig
 ) -> Raster:
-    """:func:`project_hec` with the local points given block by block as (3, b - a) (see render.BLOCK).
-
-    Every per-point quantity is computed for all points and the rasterizer skips the invalid ones: most
-    points of a crop are drawn, so this is cheaper than compressing half a dozen arrays.
-    """
+    """:func:`project_hec` with the local points given block by block as (3, b - a)."""
     face_px = config.face_px
     canvas = Canvas(N_FACES * face_px, face_px, config.splat_max_px)
     focal = face_focal_px(face_px, config.hec)
@@ -98,13 +84,7 @@ def project_hec_blocks(
 
 
 class MapProjector:
-    """One map prepared for projection: intensities equalized once, points bucketed once for local crops.
-
-    ``project_panorama(T_map_pano)`` renders the HEC panorama at a pose (the LiDAR trajectory pose: x forward,
-    y left, z up; a tilted pose is kept as it is). ``render_perspective(T_map_camera, camera)`` renders a pinhole
-    view (camera x right, y down, z forward). Both return map-cloud indices per pixel; ``points_xyz`` looks
-    them up. Points are kept in float32 relative to the map's centroid (precise to < 1 mm within km).
-    """
+    """One map prepared for projection: intensities equalized and points bucketed into cells once."""
 
     def __init__(self, cloud: PointCloud, config: ProjectionConfig | None = None) -> None:
         self.config = config or ProjectionConfig()
@@ -115,7 +95,7 @@ class MapProjector:
             self.intensity = equalize_map_intensity(cloud.intensity, source=cloud.source)
         else:
             self.intensity = rescale_map_intensity(cloud.intensity, source=cloud.source)
-        self.origin = cloud.xyz.mean(axis=0)
+        self.origin = cloud.xyz.mean(axis=0)  # float32 points relative to it: < 1 mm within km
         self._cells = CellIndex(cloud.xyz, CELL_M)
         order = self._cells.order
         # Stored in cell order so that a crop gathers a few contiguous runs.
@@ -128,7 +108,7 @@ class MapProjector:
         return len(self.cloud)
 
     def with_config(self, config: ProjectionConfig) -> MapProjector:
-        """The same map under another config; reuses the prepared arrays unless the equalization changes."""
+        """The same map under another config, reusing the prepared arrays unless equalization changes."""
         if config.equalization != self.config.equalization:
             return MapProjector(self.cloud, config)
         other = copy.copy(self)
@@ -137,7 +117,6 @@ class MapProjector:
 
     @cached_property
     def point_tree(self) -> cKDTree:
-        """cKDTree over all map points (map frame), built on first use, for nearest-point look-ups."""
         return cKDTree(self.cloud.xyz, balanced_tree=False)  # see app/geometry.py KD-TREE NOTE
 
     def points_xyz(self, index: np.ndarray) -> np.ndarray:
@@ -148,11 +127,10 @@ class MapProjector:
         return out
 
     def crop(self, centre_map: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None) -> Crop:
-        """The points of the cells near ``centre_map`` (map frame), optionally only those in a frustum."""
         return self._cells.query(np.asarray(centre_map, np.float64), radius_m, frustum_planes)
 
     def project_panorama(self, T_map_pano: np.ndarray) -> Panorama:
-        """The HEC panorama of the map points within ``radius_m`` of the pose, in the pose's local frame."""
+        """The panorama at a LiDAR pose (x forward, y left, z up; tilt kept) of the points within radius_m."""
         pose = _checked_pose(T_map_pano)
         crop = self.crop(pose[:3, 3], self.config.radius_m)
         raster = project_hec_blocks(
@@ -166,10 +144,7 @@ class MapProjector:
         )
 
     def render_perspective(self, T_map_camera: np.ndarray, camera: PinholeCamera) -> Render:
-        """Intensity, depth (camera z) and map-point index of the map seen by a pinhole camera at a pose.
-
-        The crop keeps the cells within ``radius_m`` of the camera that intersect its view frustum.
-        """
+        """The map seen by a pinhole camera (x right, y down, z forward) at a pose; depth is camera z."""
         pose = _checked_pose(T_map_camera)
         check_camera(camera)
         planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m)
@@ -185,10 +160,7 @@ class MapProjector:
         )
 
     def _local_blocks(self, crop: Crop, pose: np.ndarray) -> Callable[[int, int], np.ndarray]:
-        """Block a..b of the crop's points in the frame of ``pose`` (T_map_frame): (3, b - a) float32 R^T p - R^T t.
-
-        Moved block by block, so each block's coordinates are still in the cache when they are projected.
-        """
+        """Block a..b of the crop's points in the frame of ``pose`` (T_map_frame), (3, b - a) float32."""
         points = crop.gather(self._xyz)
         rotation_t = pose[:3, :3].T.astype(np.float32)
         shift = (pose[:3, :3].T @ (pose[:3, 3] - self.origin)).astype(np.float32)[:, None]
@@ -201,7 +173,6 @@ class MapProjector:
         return block
 
     def _map_index(self, raster_index: np.ndarray, crop: Crop) -> np.ndarray:
-        """Raster indices (into the crop's points) -> map-cloud indices, -1 kept."""
         out = np.full(raster_index.shape, -1, dtype=np.int32)
         hit = raster_index >= 0
         out[hit] = crop.gather(self._ids)[raster_index[hit]]
@@ -214,10 +185,7 @@ def render_perspective(
     camera: PinholeCamera,
     config: ProjectionConfig | None = None,
 ) -> Render:
-    """Render the map as a pinhole camera at ``T_map_camera`` would see it (see MapProjector.render_perspective).
-
-    Pass a MapProjector when rendering more than once: a PointCloud builds one (equalization + index) per call.
-    """
+    """:meth:`MapProjector.render_perspective`; a PointCloud builds a MapProjector per call."""
     if isinstance(projector_or_cloud, MapProjector):
         projector = projector_or_cloud
         if config is not None and config != projector.config:

@@ -1,38 +1,6 @@
-"""The z-buffer rasterizer shared by the HEC panoramas and the perspective renderer.
+"""The splat z-buffer shared by the HEC panoramas and the perspective renders (docs/decisions.md).
 
-Choices (and why):
-
-- **Splats that grow as depth shrinks.** Map points are ~5 cm voxels; near the sensor their projections are
-  several pixels apart, so a one-pixel z-buffer leaves near surfaces (the road around the car) full of
-  holes through which farther points show. Each point therefore covers the digital disc (dx^2 + dy^2 <= r^2)
-  of radius ``r = clip(floor(splat_radius_m * focal_px / depth), 0, splat_max_px)`` pixels around its pixel:
-  ``splat_radius_m`` is the physical footprint of a point on the surface (0.03 m, a bit more than half the
-  voxel size, so neighbouring footprints overlap), so the disc scales with depth and with resolution (at
-  KITTI's fx = 707 px it is ~21/depth px, close to the clip(20/z, 0, 4) px of the measured renders), and the
-  point a pixel stores is at most ``r + 0.71`` px from it in the image. Splats are depth-tested: a near point
-  covers far ones, never the reverse.
-- **Soft z-buffer** (``soft_zbuffer``): a pixel takes the mean intensity of every splat entry within
-  ``max(depth_band_m, depth_band_rel * depth)`` of the nearest depth at that pixel instead of the single
-  nearest point. This averages the speckle of single returns over the front surface (a camera pixel also
-  integrates a patch) without mixing in what lies behind it. Measured on kitti-odom04 (with static filtering
-  and ring normalization in the map build) this is part of what took cross-modal precision from ~3 % to
-  17-24 % (/work/shared/notes/crossmodal-evidence.md).
-- **Hole filling that invents no texture**: an empty pixel is filled with the mean of its filled 8-neighbours
-  only when at least ``fill_min_neighbours`` of them are filled (one pass), so single-pixel gaps inside a
-  surface close while edges and the empty sky stay empty. Filled pixels carry intensity only: their
-  ``point_index`` stays -1 and their depth 0, as no map point was seen there.
-- **Vectorized z-buffer, no sort**: every point gets a uint64 key ``float32 bits of depth << 32 | point id``
-  (positive floats order like their bits), and ``np.minimum.at`` of the keys of all splat entries gives each
-  pixel its nearest depth and point in one pass. The soft z-buffer's second pass tests each entry against
-  its pixel's band and sums ``in_band * (intensity + 1j)`` with one ``np.add.at`` (complex64: sum and count
-  together). Entries are built one splat ring at a time by broadcasting pixel offsets on a padded canvas (no
-  bounds checks, never concatenated). Exact depth ties keep the lower point id.
-
-Outputs: intensity (float32 in [0, 1], NaN where empty), depth (float32, 0 where empty; range for
-panoramas, camera z for perspective views) and the index of the nearest point (int32, -1 where empty).
-On kitti-odom04 (3 M map points) a 1920x480 panorama costs ~0.2-0.3 s of CPU, a 1226x370 KITTI view
-~0.06-0.13 s (tests/benchmarks/bench_projection.py; numbers vary with the machine's load).
-"""
+Hole-filled pixels carry intensity only (index -1, depth 0): no map point was seen there."""
 
 from __future__ import annotations
 
@@ -51,24 +19,19 @@ from app.projection.intensity import apply_clahe
 
 @dataclass(frozen=True)
 class Raster:
-    """Result of :func:`rasterize`: per-pixel float intensity, depth and the nearest point's input index."""
-
     intensity: np.ndarray  # float32 (H, W) in [0, 1], NaN where empty
-    depth: np.ndarray  # float32 (H, W), 0 where empty (hole-filled pixels included)
+    depth: np.ndarray  # float32 (H, W) range or camera z, 0 where empty (hole-filled pixels included)
     index: np.ndarray  # int32 (H, W) index into the rasterized points, -1 where empty or hole-filled
 
 
 @dataclass(frozen=True)
 class Render:
-    """A perspective render of the map: 8-bit image, depth (camera z, 0 empty), map-point index (-1 empty).
-
-    ``intensity`` is the float render before CLAHE (NaN where empty), for dense scores such as NMI.
-    """
+    """A perspective render of the map; ``intensity`` is before CLAHE, for dense scores such as NMI."""
 
     image: np.ndarray  # uint8 (H, W)
-    depth: np.ndarray  # float32 (H, W)
-    point_index: np.ndarray  # int32 (H, W) index into the map cloud
-    intensity: np.ndarray  # float32 (H, W)
+    depth: np.ndarray  # float32 (H, W) camera z, 0 empty
+    point_index: np.ndarray  # int32 (H, W) index into the map cloud, -1 empty
+    intensity: np.ndarray  # float32 (H, W), NaN empty
 
     @property
     def image_u8(self) -> np.ndarray:
@@ -80,10 +43,7 @@ class Render:
 
 
 def splat_radius_px(depth: np.ndarray, focal_px: float, config: ProjectionConfig) -> np.ndarray:
-    """Integer splat radius per point: clip(floor(splat_radius_m * focal_px / depth), 0, splat_max_px).
-
-    floor: the disc covers the pixels whose centres lie within the footprint's radius of the point's pixel.
-    """
+    """Integer splat radius per point: clip(floor(splat_radius_m * focal_px / depth), 0, splat_max_px)."""
     with np.errstate(divide="ignore", invalid="ignore"):  # NaN depths (invalid points) give garbage radii
         radius = np.floor(np.float32(config.splat_radius_m * focal_px) / depth)
         return np.clip(radius, 0, config.splat_max_px).astype(np.int8)
@@ -91,15 +51,12 @@ def splat_radius_px(depth: np.ndarray, focal_px: float, config: ProjectionConfig
 
 @lru_cache(maxsize=16)
 def _disc_ring(radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pixel offsets (dx, dy) that belong to the digital disc of ``radius`` but not to that of ``radius - 1``.
-
-    Disc membership is ``dx^2 + dy^2 <= r^2``: radius 1 is the 4-neighbour cross, 2 the 13-pixel disc.
-    """
+    """Offsets (dx, dy) in the disc dx^2 + dy^2 <= r^2 of ``radius`` but not in that of ``radius - 1``."""
 
     def disc(r: int) -> set[tuple[int, int]]:
         dy, dx = np.mgrid[-r : r + 1, -r : r + 1]
         inside = dx * dx + dy * dy <= r * r
-        return set(zip(dx[inside].tolist(), dy[inside].tolist()))
+        return set(zip(dx[inside].tolist(), dy[inside].tolist(), strict=True))
 
     ring = sorted(disc(radius) - (disc(radius - 1) if radius > 0 else set()))
     offsets = np.array(ring, dtype=np.int32).reshape(-1, 2)
@@ -111,9 +68,7 @@ _ID_MASK = np.uint64(0xFFFFFFFF)
 
 
 class Canvas:
-    """A z-buffer canvas padded by twice the largest splat radius, so splat entries need no bounds checks
-    (wrap-around copies of panorama points sit up to one radius outside the image and splat one more), and by
-    at least one pixel, where invalid points are parked (flat index 0)."""
+    """Padded by 2x the largest splat radius (no bounds checks) and >= 1 px, where invalid points park."""
 
     def __init__(self, width: int, height: int, max_radius: int) -> None:
         self.width, self.height, self.max_radius = width, height, max_radius
@@ -135,8 +90,6 @@ class Canvas:
 
 @dataclass(frozen=True)
 class Splats:
-    """Per-point z-buffer inputs (N points): canvas pixel, column, key, depth, weight and splat radius."""
-
     base: np.ndarray  # int32 flat canvas pixel of the point's own pixel; 0 (padding) for invalid points
     xi: np.ndarray  # int32 image column (for the wrap-around copies)
     keys: np.ndarray  # uint64, see depth_keys
@@ -156,8 +109,7 @@ class Splats:
         )
 
 
-# Points are prepared in blocks of this many so that the ~40 elementwise steps per point run in the CPU cache
-# (measured 1.6x faster than whole-array numpy on 3 M points); a loop over blocks, not over points.
+# Points are prepared in blocks of this many so that the ~40 elementwise steps per point run in the CPU cache.
 BLOCK = 65536
 
 
@@ -166,12 +118,8 @@ def prepare_splats(
     block: Callable[[int, int], tuple[np.ndarray, ...]],
     canvas: Canvas,
 ) -> Splats:
-    """Fill :class:`Splats` for n points, ``BLOCK`` at a time.
-
-    ``block(a, b)`` returns, for points a..b-1: continuous pixel coordinates (col, row) within
-    [-0.5, size - 0.5] where valid, depth (float32 > 0), intensity (float32), integer splat radius and the
-    valid mask (other entries may hold anything, NaN included).
-    """
+    """:class:`Splats` of n points; ``block(a, b)`` gives (col, row, depth, intensity, radius, valid) of
+    points a..b-1, pixel centres at integers (invalid entries may hold anything, NaN included)."""
     out = Splats.empty(n)
     for a in range(0, n, BLOCK):
         b = min(a + BLOCK, n)
@@ -203,8 +151,6 @@ def _prepare_block(
 
 @dataclass(frozen=True)
 class _Group:
-    """Splat entries of one ring for n points: canvas pixels (n, K) and the points' key, depth and weight."""
-
     pix: np.ndarray
     keys: np.ndarray
     depth: np.ndarray
@@ -224,11 +170,7 @@ def _groups(
     canvas: Canvas,
     with_centre: bool = True,
 ) -> list[_Group]:
-    """One group per splat ring: ring 0 (the points' own pixels), then ring r for the points of radius >= r.
-
-    Each ring's points are selected among the previous ring's (nested subsets), so the full arrays are scanned
-    once.
-    """
+    """One group per splat ring r (0: the points' own pixels) of the points of radius >= r (nested)."""
     groups = [_Group(base[:, None], keys, depth, weighted)] if with_centre else []
     ring = 1
     while base.size:
@@ -241,8 +183,7 @@ def _groups(
 
 
 def depth_keys(depth: np.ndarray, first_id: int = 0) -> np.ndarray:
-    """uint64 z-buffer keys ``bits(depth) << 32 | point id``: the IEEE bit pattern of a positive float32 orders
-    like its value, so the smallest key of a pixel is its nearest point (depth exact, ties by lower id)."""
+    """uint64 keys ``bits(depth) << 32 | id``: positive float32 bits order like values (ties: lower id)."""
     keys = np.ascontiguousarray(depth, dtype=np.float32).view(np.uint32).astype(np.uint64)
     keys <<= _ID_BITS
     keys |= np.arange(first_id, first_id + keys.size, dtype=np.uint64)
@@ -262,14 +203,8 @@ def rasterize(
     wrap_x: bool = False,
     valid: np.ndarray | None = None,
 ) -> Raster:
-    """Depth-tested splat rasterization of points already projected to pixel coordinates.
-
-    x, y: continuous pixel coordinates (pixel centres at integers) within [-0.5, size - 0.5]; depth: float32
-    > 0; intensity: float32 in [0, 1]; radius_px: integer splat radius per point (see
-    :func:`splat_radius_px`; capped at ``config.splat_max_px``). ``wrap_x`` makes splats wrap around the
-    left/right edges (panoramas). ``valid`` (bool, optional): points to draw; the others may hold any values
-    (NaN too) and are ignored. Raster indices index the input points. See the module docstring.
-    """
+    """Depth-tested splats of points at pixels x, y (centres at integers); ``wrap_x``: panoramas' left and
+    right edges meet; points not ``valid`` are ignored. Raster indices index the input points."""
     valid = np.ones(np.shape(depth), bool) if valid is None else np.asarray(valid, bool)
     canvas = Canvas(width, height, config.splat_max_px)
 
@@ -282,13 +217,7 @@ def rasterize(
 def rasterize_splats(
     splats: Splats, canvas: Canvas, config: ProjectionConfig, *, wrap_x: bool = False
 ) -> Raster:
-    """The z-buffer over prepared :class:`Splats` (see the module docstring for the rules).
-
-    ``np.minimum.at`` of the keys of all splat entries gives, per pixel, the nearest depth and its point in one
-    pass (no sort). The soft z-buffer's second pass sums ``in_band * (intensity + 1j)`` (complex64: intensity
-    sum and count in one ``np.add.at``). Hot paths use arithmetic with boolean masks rather than
-    ``np.where``/boolean compression, which cost 5-10x more here.
-    """
+    """The z-buffer over prepared :class:`Splats`: nearest key per pixel, then the soft band's mean."""
     width = canvas.width
     radius = splats.radius
     groups = _groups(splats.base, radius, splats.keys, splats.depth, splats.weighted, canvas)
@@ -361,10 +290,7 @@ def fill_holes(value: np.ndarray, min_neighbours: int, *, wrap_x: bool = False) 
 
 
 def to_uint8(intensity: np.ndarray, config: ProjectionConfig) -> np.ndarray:
-    """Float intensity in [0, 1] (NaN empty) -> uint8 (0 empty), with CLAHE when enabled.
-
-    CLAHE sees empty pixels as 0 and they are reset to 0 afterwards, so empty areas stay black.
-    """
+    """Float intensity in [0, 1] (NaN empty) -> uint8 (0 empty, kept 0 through CLAHE)."""
     empty = ~np.isfinite(intensity)
     image = np.clip(np.nan_to_num(intensity, nan=0.0) * 255.0 + 0.5, 0, 255).astype(np.uint8)
     if config.clahe:
@@ -378,11 +304,7 @@ def to_uint8(intensity: np.ndarray, config: ProjectionConfig) -> np.ndarray:
 def render_points_perspective(
     points_camera: np.ndarray, intensity: np.ndarray, camera: PinholeCamera, config: ProjectionConfig
 ) -> Raster:
-    """Rasterize (N, 3) points given in the camera frame (x right, y down, z forward) with a pinhole camera.
-
-    Points nearer than ``near_m`` (camera z), beyond ``radius_m`` (Euclidean) or outside the image are not
-    drawn; the raster's ``index`` indexes the input points.
-    """
+    """Raster of (N, 3) camera-frame points (x right, y down, z forward), z > near_m, range <= radius_m."""
     points = np.ascontiguousarray(np.asarray(points_camera).T, dtype=np.float32)
     return render_perspective_blocks(points.shape[1], lambda a, b: points[:, a:b], intensity, camera, config)
 
@@ -394,10 +316,7 @@ def render_perspective_blocks(
     camera: PinholeCamera,
     config: ProjectionConfig,
 ) -> Raster:
-    """:func:`render_points_perspective` with the camera-frame points given block by block as (3, b - a).
-
-    Distortion, when given, is applied with OpenCV's model (cv2.projectPoints) to the points in front.
-    """
+    """:func:`render_points_perspective` with points given block by block as (3, b - a); OpenCV distortion."""
     check_camera(camera)
     canvas = Canvas(camera.width, camera.height, config.splat_max_px)
     focal = 0.5 * (camera.fx + camera.fy)
@@ -438,7 +357,6 @@ def render_perspective_blocks(
 
 
 def check_camera(camera: PinholeCamera) -> None:
-    """Raise CameraError for non-finite or non-positive intrinsics."""
     values = (camera.fx, camera.fy, camera.cx, camera.cy)
     if camera.width <= 0 or camera.height <= 0:
         raise CameraError(f"image size must be positive, got {camera.width}x{camera.height}")

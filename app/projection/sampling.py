@@ -10,13 +10,7 @@ from app.io.types import Trajectory
 
 
 def sample_poses_by_distance(trajectory: Trajectory, interval_m: float = 1.0) -> np.ndarray:
-    """(M, 4, 4) poses every ``interval_m`` of travelled distance, starting at the first pose.
-
-    Arc length is the cumulative distance between consecutive positions. At each sample the position is
-    interpolated linearly and the rotation by slerp between the two trajectory poses that bracket it.
-    Stationary stretches (zero-length steps) are skipped; a trajectory that never moves gives its first
-    pose only. The last sample is the last multiple of ``interval_m`` not beyond the end.
-    """
+    """(M, 4, 4) poses every ``interval_m`` of arc length from the first pose (linear position, slerp)."""
     poses = np.asarray(trajectory.poses, dtype=np.float64)
     source = trajectory.source
     if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] == 0:

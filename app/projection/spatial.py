@@ -1,12 +1,4 @@
-"""Spatial index of a map cloud for fast local crops (the points near a projection pose).
-
-A ``cKDTree.query_ball_point`` over millions of points returns a Python list per call and costs 0.1-0.3 s for a
-50 m crop of kitti-odom04 (3 M points), more than the whole panorama budget. So the points are bucketed once
-into cubic cells and stored in cell order, and a cKDTree is built over the occupied cell centres: a crop asks
-the tree for the cells that may intersect the sphere (optionally only those that intersect a view frustum),
-merges consecutive cells into runs, and gathers each per-point array as a few hundred contiguous slices.
-Callers apply the exact radius themselves (they compute the range anyway).
-"""
+"""Cubic cells of a map cloud, stored in cell order, so that a local crop is a few contiguous runs."""
 
 from __future__ import annotations
 
@@ -18,7 +10,7 @@ from scipy.spatial import cKDTree
 
 @dataclass(frozen=True)
 class Crop:
-    """Points of a set of cells as runs ``[start, stop)`` of slots (positions in cell order)."""
+    """Points of a set of cells as runs ``[start, stop)`` of slots in cell order."""
 
     starts: np.ndarray  # int64 (R,)
     stops: np.ndarray  # int64 (R,)
@@ -28,10 +20,10 @@ class Crop:
         return int((self.stops - self.starts).sum())
 
     def gather(self, array: np.ndarray) -> np.ndarray:
-        """The crop's entries of an array stored in cell order along its last axis (contiguous slices)."""
+        """The crop's entries of an array stored in cell order along its last axis."""
         if self.starts.size == 0:
             return array[..., :0].copy()
-        runs = zip(self.starts.tolist(), self.stops.tolist())
+        runs = zip(self.starts.tolist(), self.stops.tolist(), strict=True)
         return np.concatenate([array[..., a:b] for a, b in runs], axis=-1)
 
     def slots(self, positions: np.ndarray) -> np.ndarray:
@@ -66,11 +58,8 @@ class CellIndex:
         return int(self.starts.size)
 
     def query(self, centre: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None) -> Crop:
-        """The cells that may hold points within ``radius_m`` of ``centre`` (a superset of the sphere).
-
-        ``frustum_planes``: optional (K, 4) planes ``n.x + d >= 0`` inside (unit n, map frame); cells whose
-        bounding sphere lies fully outside any plane are skipped.
-        """
+        """Cells that may hold points within ``radius_m`` of ``centre``; ``frustum_planes``: (K, 4) planes
+        n.x + d >= 0 inside (unit n, map frame) that a cell must not lie fully outside."""
         cells = np.asarray(
             self.tree.query_ball_point(np.asarray(centre, np.float64), radius_m + self.half_diagonal),
             np.int64,

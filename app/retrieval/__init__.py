@@ -1,5 +1,4 @@
-"""Coarse retrieval: query preprocessing, sliding-window global descriptors, prior filtering, covisibility
-clustering (see retriever.Retriever)."""
+"""Coarse retrieval: panoramas by sliding-window global descriptors, prior and covisibility (Retriever)."""
 
 from app.retrieval.query import QueryImage, preprocess_query
 from app.retrieval.retriever import RetrievalResult, Retriever

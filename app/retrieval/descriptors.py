@@ -1,12 +1,4 @@
-"""Global descriptors of a set of local descriptors: VLAD (AnyLoc-style, unsupervised) and mean pooling.
-
-Local descriptors are L2-normalized first (float; binary descriptors are unpacked to +-1 bits), so every
-backend's descriptors live on the unit sphere and cosine similarity is the inner product.
-
-VLAD: hard-assign each descriptor to its nearest visual word (k-means over the map's own descriptors),
-sum the residuals per word, intra-normalize each word's block (L2), apply signed power normalization,
-then L2-normalize the whole vector. Optional PCA-whitening (faiss.PCAMatrix) followed by L2 again.
-"""
+"""Global descriptors of unit local descriptors: VLAD (AnyLoc-style, words from the map) and mean pooling."""
 
 from __future__ import annotations
 
@@ -38,10 +30,7 @@ def l2_normalize_rows(matrix: np.ndarray) -> np.ndarray:
 
 
 def train_vocabulary(descriptors: np.ndarray, config: RetrievalConfig) -> np.ndarray:
-    """(K, D) float32 visual words: faiss k-means over (a sample of) normalized local descriptors.
-
-    K is capped by the number of descriptors so that tiny maps still get a vocabulary.
-    """
+    """(K, D) float32 visual words: faiss k-means over a sample; K capped by the number of descriptors."""
     data = normalize_local_descriptors(descriptors)
     if len(data) == 0:
         raise MapDatabaseError("no local descriptors to train the VLAD vocabulary on")
@@ -64,17 +53,13 @@ def train_vocabulary(descriptors: np.ndarray, config: RetrievalConfig) -> np.nda
 
 @dataclass
 class GlobalEncoder:
-    """Turns groups of local descriptors (given by a sparse membership matrix) into global descriptors.
+    """Global descriptors of groups of local descriptors, given by a sparse membership matrix."""
 
-    kind: "vlad" or "mean"; local_dim: D of the local descriptors (after normalization); vocabulary: (K, D)
-    for VLAD; pca: a trained faiss.PCAMatrix (read back as a faiss.VectorTransform) or None.
-    """
-
-    kind: str
+    kind: str  # "vlad" or "mean"
     local_dim: int
-    vocabulary: np.ndarray | None = None
+    vocabulary: np.ndarray | None = None  # (K, D), VLAD only
     power_norm_alpha: float = 0.5
-    pca: faiss.VectorTransform | None = None
+    pca: faiss.VectorTransform | None = None  # a trained faiss.PCAMatrix
 
     def __post_init__(self) -> None:
         if self.kind not in DESCRIPTORS:
@@ -95,14 +80,10 @@ class GlobalEncoder:
 
     @property
     def dim(self) -> int:
-        """Dimension of the encoded descriptors."""
         return int(self.pca.d_out) if self.pca is not None else self.raw_dim
 
     def encode(self, normalized: np.ndarray, membership: sparse.spmatrix) -> np.ndarray:
-        """(G, dim) float32 unit global descriptors of G groups over N normalized local descriptors.
-
-        membership: (G, N) 0/1 sparse matrix; a group without descriptors gets the zero vector.
-        """
+        """(G, dim) float32 unit descriptors of (G, N) 0/1 ``membership``; an empty group gets zeros."""
         raw = self._vlad(normalized, membership) if self.kind == "vlad" else membership @ normalized
         raw = np.asarray(raw, np.float32)
         if self.kind == "vlad":
@@ -115,7 +96,6 @@ class GlobalEncoder:
         return encoded
 
     def encode_one(self, normalized: np.ndarray) -> np.ndarray:
-        """(dim,) global descriptor of one set of normalized local descriptors (e.g. a query image)."""
         membership = sparse.csr_matrix(np.ones((1, len(normalized)), np.float32))
         return self.encode(normalized, membership)[0]
 

@@ -1,15 +1,4 @@
-"""Window choice by heading voting: which way the query looks from a candidate panorama.
-
-A window's global descriptor says little about direction: a street looks alike forwards and backwards, and
-on kitti-odom04 the best-scoring VLAD window of a nearby panorama faced the wrong way for most queries.
-Local matches say more. Every mutual nearest-neighbour descriptor match between a query keypoint and a
-keypoint of the panorama implies a camera heading in the panorama's frame: the map keypoint's azimuth plus
-the query keypoint's horizontal angle from the optical axis (camera level, as retrieval assumes). Correct
-matches agree on one heading; wrong ones scatter over the circle. The peak of a circular histogram of
-these headings gives the heading and, as its vote count, a score of the panorama that is geometric, not
-only an appearance similarity. Matches whose elevations differ by more than a tolerance cannot be the same
-point seen from nearby and do not vote.
-"""
+"""Heading voting: which way the query looks from a candidate panorama (docs/decisions.md)."""
 
 from __future__ import annotations
 
@@ -23,19 +12,13 @@ from app.projection.hec import panorama_pixels_to_directions
 
 @dataclass(frozen=True)
 class HeadingVote:
-    """votes: matches in the histogram's peak (three adjacent bins); heading_deg: the camera's heading in
-    the panorama frame (deg from +x towards +y, i.e. azimuth of the optical axis); n_matches: mutual
-    nearest-neighbour matches that were allowed to vote."""
-
-    votes: int
-    heading_deg: float
-    n_matches: int
+    votes: int  # matches in the histogram's peak (three adjacent bins)
+    heading_deg: float  # the optical axis' azimuth in the panorama frame (from +x towards +y)
+    n_matches: int  # mutual nearest-neighbour matches allowed to vote
 
 
 def column_azimuths_deg(columns: np.ndarray, face_px: int, hec: bool) -> np.ndarray:
-    """Azimuth (deg, panorama frame: 0 = +x forward, 90 = +y left) of panorama columns. A side-face column
-    is one azimuth on every row (cube and HEC faces warp u and v separately), so the horizon row stands
-    for all."""
+    """Azimuth (deg, 0 = +x forward, 90 = +y left) of panorama columns (the same on every row)."""
     columns = np.asarray(columns, np.float64)
     rows = np.full(columns.shape, 0.5 * face_px - 0.5)
     directions = panorama_pixels_to_directions(columns, rows, face_px, hec)
@@ -68,11 +51,8 @@ def vote_heading(
     bin_deg: float,
     elevation_tolerance_deg: float,
 ) -> HeadingVote:
-    """The heading most mutual nearest-neighbour matches agree on (see the module docstring).
-
-    Query arrays are per query keypoint (unit descriptors, offsets from query_azimuth_offsets_deg,
-    elevations), map arrays per panorama keypoint. Headings are binned in bin_deg bins around the circle;
-    the peak is the best sum of three adjacent bins, so a heading on a bin edge is not split."""
+    """The heading most mutual-NN matches of similar elevation agree on: map azimuth + query offset, peak
+    of three adjacent ``bin_deg`` bins (a heading on a bin edge is not split)."""
     rows, cols = mutual_nearest_neighbours(query_descriptors, map_descriptors)
     same_height = np.abs(query_elevations_deg[rows] - map_elevations_deg[cols]) <= elevation_tolerance_deg
     rows, cols = rows[same_height], cols[same_height]
@@ -94,7 +74,7 @@ def vote_heading(
 def nearest_window(
     window_azimuths_deg: np.ndarray, heading_deg: float, allowed: np.ndarray | None = None
 ) -> int:
-    """The window whose centre azimuth is closest to heading_deg (among the allowed ones, when given)."""
+    """The window whose centre azimuth is closest to heading_deg (among the allowed ones)."""
     difference = np.abs(np.mod(np.asarray(window_azimuths_deg) - heading_deg + 180.0, 360.0) - 180.0)
     if allowed is not None and np.any(allowed):
         difference = np.where(allowed, difference, np.inf)

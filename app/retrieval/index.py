@@ -1,8 +1,5 @@
-"""Window descriptors of every panorama in a FAISS inner-product index, and their storage on disk.
-
-Entry ``i`` of a :class:`WindowIndex` is window ``i % n_windows`` of panorama ``i // n_windows``; an empty
-window (no keypoint in it) is the zero vector, so it scores 0 against any query.
-"""
+"""Window descriptors in a FAISS inner-product index (entry i: window ``i % n_windows`` of panorama
+``i // n_windows``; an empty window is zero, scoring 0), and their files."""
 
 from __future__ import annotations
 
@@ -21,15 +18,11 @@ from app.retrieval.windows import WindowGeometry, window_membership
 
 @dataclass(frozen=True)
 class MapKeypoints:
-    """Every panorama's keypoints in panorama coordinates, concatenated (panorama k owns offsets[k]:offsets[k+1]).
+    """Every panorama's keypoints, concatenated: panorama k owns offsets[k]:offsets[k+1]."""
 
-    columns: (N,) float panorama x; elevations_deg: (N,) viewing elevation; descriptors: (N, D) float32 unit
-    vectors (see normalize_local_descriptors).
-    """
-
-    columns: np.ndarray
-    elevations_deg: np.ndarray
-    descriptors: np.ndarray
+    columns: np.ndarray  # (N,) float panorama x
+    elevations_deg: np.ndarray  # (N,) viewing elevation
+    descriptors: np.ndarray  # (N, D) float32 unit vectors
     offsets: np.ndarray
 
     @property
@@ -61,17 +54,14 @@ class WindowIndex:
     def search(
         self, query_descriptor: np.ndarray, allowed: np.ndarray, n_panoramas: int
     ) -> list[tuple[int, int, float]]:
-        """The best ``n_panoramas`` panoramas as (panorama_id, best window, similarity), best first.
-
-        allowed: (M, n_windows) bool mask of windows that may be returned (prior filtering).
-        """
+        """Best first (panorama_id, best window, similarity) over the (M, n_windows) ``allowed`` windows."""
         allowed_ids = np.flatnonzero(allowed.ravel()).astype(np.int64)
         if len(allowed_ids) == 0 or n_panoramas <= 0:
             return []
         # Each panorama has at most n_windows entries, so this many hits hold >= n_panoramas panoramas.
         k = int(min(len(allowed_ids), n_panoramas * self.n_windows))
         query = np.ascontiguousarray(query_descriptor.reshape(1, -1), np.float32)
-        # faiss's wrapper takes fields as keywords (and keeps the selector alive); its stub does not know them.
+        # faiss's wrapper takes fields as keywords (and keeps the selector alive); its stub lacks them.
         params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))  # type: ignore[call-arg]
         scores, ids = self.faiss_index.search(query, k, params=params)
         scores, ids = scores[0], ids[0]
@@ -85,7 +75,6 @@ class WindowIndex:
 
 
 def panorama_memberships(keypoints: MapKeypoints, geometry: WindowGeometry, k: int) -> sparse.csr_matrix:
-    """(n_windows, n_k) membership of panorama k's keypoints in its windows."""
     columns, elevations, _ = keypoints.of_panorama(k)
     return window_membership(columns, elevations, geometry)
 
@@ -134,7 +123,6 @@ def save_window_index(index: WindowIndex, directory: Path) -> list[Path]:
 
 
 def load_window_index(directory: Path) -> WindowIndex:
-    """Read an index written by :func:`save_window_index`; MapDatabaseError when files are missing or bad."""
     try:
         meta = json.loads((directory / "index.json").read_text())
         geometry = WindowGeometry(

@@ -20,22 +20,16 @@ MAX_WORKING_PIXELS = 40_000_000
 
 @dataclass(frozen=True)
 class QueryImage:
-    """A query ready for retrieval and matching.
+    """A query ready for retrieval and matching."""
 
-    gray: (h, w) uint8 resized image; camera_scaled: intrinsics of ``gray``; scale: gray pixels per input
-    pixel; camera: the input camera; original_gray: the full-resolution grayscale (CLAHE applied) for
-    matching at full input resolution.
-    """
-
-    gray: np.ndarray
-    camera_scaled: PinholeCamera
-    scale: float
+    gray: np.ndarray  # (h, w) uint8 working image
+    camera_scaled: PinholeCamera  # intrinsics of gray
+    scale: float  # gray pixels per input pixel
     camera: PinholeCamera
-    original_gray: np.ndarray
+    original_gray: np.ndarray  # full resolution, CLAHE applied
 
 
 def validate_camera(camera: PinholeCamera, image_shape: tuple[int, ...] | None = None) -> None:
-    """CameraError when intrinsics are non-finite, non-positive or disagree with the image size."""
     values = np.array([camera.fx, camera.fy, camera.cx, camera.cy], np.float64)
     if not np.all(np.isfinite(values)) or camera.fx <= 0 or camera.fy <= 0:
         raise CameraError(f"focal lengths must be finite and positive, got fx={camera.fx} fy={camera.fy}")
@@ -76,20 +70,17 @@ def working_size(
     max_pixels: int = MAX_WORKING_PIXELS,
     source: str | None = None,
 ) -> tuple[float, int, int]:
-    """(scale, width, height) of the working image preprocess_query resizes the query to: scale = the face's
-    focal length / fy, aspect kept, at least 8 px a side. CameraError naming the focal length and the
-    working size when that image would hold more than ``max_pixels`` pixels (checked in floats, before any
-    allocation)."""
+    """(scale = face focal / fy, width, height) of the working image; CameraError beyond ``max_pixels``."""
     focal = face_focal_px(face_px, hec)
     scale = focal / camera.fy
     width, height = camera.width * scale, camera.height * scale
     pixels = max(8.0, width) * max(8.0, height)
     if not np.isfinite(pixels) or pixels > max_pixels:
         raise CameraError(
-            f"fy={camera.fy:g} resizes the {camera.width}x{camera.height} image by {scale:.3g} (the map faces' "
-            f"focal length {focal:.1f} px / fy) to a {_size(width)}x{_size(height)} working image "
-            f"({_size(pixels)} pixels), more than the limit of {max_pixels} pixels: is the focal length in "
-            "pixels?",
+            f"fy={camera.fy:g} resizes the {camera.width}x{camera.height} image by {scale:.3g} "
+            f"(the map faces' focal length {focal:.1f} px / fy) to a {_size(width)}x{_size(height)} "
+            f"working image ({_size(pixels)} pixels), more than the limit of {max_pixels} pixels: "
+            "is the focal length in pixels?",
             source=source,
         )
     return scale, max(8, round(width)), max(8, round(height))
@@ -104,14 +95,7 @@ def preprocess_query(
     clahe_clip: float = 2.5,
     clahe_tiles: int = 8,
 ) -> QueryImage:
-    """Grayscale, CLAHE, then resize so that one query pixel subtends the same angle as one face pixel.
-
-    The scale is ``face_focal / fy`` with the face's focal length in pixels per radian at its centre
-    (2 * face_px / pi for HEC, face_px / 2 for the plain cube): the query's vertical field of view then covers
-    exactly as many rows as the same elevation range does in a face (not a stretch to 480 rows, which
-    would make the same object appear at a different size in the query and in the map). Aspect is kept.
-    CameraError when that working image would exceed MAX_WORKING_PIXELS (see working_size).
-    """
+    """Grayscale, CLAHE, resize so a query pixel subtends a face pixel's angle (objects keep their size)."""
     gray = to_gray_u8(image)
     validate_camera(camera, gray.shape)
     scale, width, height = working_size(camera, face_px, hec)

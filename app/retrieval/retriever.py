@@ -1,10 +1,4 @@
-"""Coarse retrieval: query -> top-K panoramas by their best sliding window -> top-K' by covisibility.
-
-The retriever reads from a map database (duck-typed, see :class:`RetrievalSource`): the map's keypoints in
-panorama coordinates, the stored window index and the panorama poses. Window indices for other cameras
-(fields of view) or other descriptor settings are computed from the stored keypoints on first use and
-cached, so ablations and heterogeneous cameras need no rebuild of the map database.
-"""
+"""Coarse retrieval: top-K panoramas by their best sliding window, then top-K' by covisibility."""
 
 from __future__ import annotations
 
@@ -54,27 +48,21 @@ class RetrievalSource(Protocol):
 
 @dataclass
 class RetrievalResult:
-    """ranked: top-K by similarity (for Recall@K); selected: top-K' of the largest covisibility cluster."""
-
-    ranked: list[Candidate]
-    selected: list[Candidate]
+    ranked: list[Candidate]  # top-K by similarity (for Recall@K)
+    selected: list[Candidate]  # top-K' of the largest covisibility cluster
     geometry: WindowGeometry
     query_features: Features
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     def window_columns(self, window: int) -> tuple[int, int]:
-        """(x0, width) in panorama pixels of a candidate's window; [x0, x0 + width) wraps around."""
         return self.geometry.columns(window)
 
 
 @dataclass(frozen=True)
 class _QueryKeypoints:
-    """The query keypoints retrieval uses (those within the map's covered elevations): (n, 2) pixels of the
-    preprocessed image, their elevations (deg) and their normalized descriptors (n, D)."""
-
-    keypoints: np.ndarray
-    elevations: np.ndarray
-    descriptors: np.ndarray
+    keypoints: np.ndarray  # (n, 2) working-image pixels within the map's covered elevations
+    elevations: np.ndarray  # (n,) deg
+    descriptors: np.ndarray  # (n, D) unit
 
 
 def query_elevations_deg(keypoints: np.ndarray, camera: PinholeCamera) -> np.ndarray:
@@ -87,7 +75,7 @@ def query_elevations_deg(keypoints: np.ndarray, camera: PinholeCamera) -> np.nda
 def covered_elevation_band(
     edges: np.ndarray, coverage: np.ndarray, min_coverage: float
 ) -> tuple[float, float]:
-    """(low, high) elevations of the bins where the map's panoramas have at least min_coverage valid pixels."""
+    """(low, high) elevations of the bins where the map's panoramas have >= min_coverage valid pixels."""
     covered = np.flatnonzero(coverage >= min_coverage)
     if min_coverage <= 0 or len(covered) == 0:
         return -90.0, 90.0
@@ -107,7 +95,7 @@ def mutual_nn_count(query: np.ndarray, reference: np.ndarray, min_similarity: fl
 
 
 class Retriever:
-    """Retrieves candidate panoramas for a query image (thread-safe: the caches are guarded by a lock)."""
+    """Candidate panoramas for a query image; thread-safe (a lock guards the caches)."""
 
     def __init__(
         self, db: RetrievalSource, backend: FeatureBackend, config: RetrievalConfig | None = None
@@ -123,7 +111,7 @@ class Retriever:
 
     # ---- indices -------------------------------------------------------------------------------------
     def window_index(self, geometry: WindowGeometry) -> WindowIndex:
-        """The window index for this geometry and the retriever's descriptor settings (cached)."""
+        """The window index of this geometry and descriptor settings (cached; built unless stored)."""
         key = (geometry.key, *(getattr(self.config, f) for f in _INDEX_FIELDS + _VOCABULARY_FIELDS))
         with self._lock:
             if key in self._indices:
@@ -170,7 +158,6 @@ class Retriever:
 
     # ---- query ---------------------------------------------------------------------------------------
     def extract(self, query: QueryImage) -> Features:
-        """Local features of the preprocessed query image (what retrieval aggregates)."""
         return self.backend.extract(query.gray, self.config.query_max_keypoints)
 
     def query_descriptors(self, query: QueryImage, features: Features) -> np.ndarray:
@@ -178,7 +165,6 @@ class Retriever:
         return self._encode(query, features).descriptors
 
     def _encode(self, query: QueryImage, features: Features) -> _QueryKeypoints:
-        """The query keypoints within the elevations the map covers, with their normalized descriptors."""
         edges, coverage = self.db.elevation_coverage
         low, high = covered_elevation_band(edges, coverage, self.config.min_row_coverage)
         elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
@@ -200,11 +186,8 @@ class Retriever:
         top_k_prime: int | None = None,
         features: Features | None = None,
     ) -> RetrievalResult:
-        """Top-K panoramas by best-window similarity, then top-K' of the largest covisibility cluster, in one
-        pass: encode the query, search the windows the prior allows, vote headings, select.
-
-        features: the query's features on ``query.gray`` when the caller has them already.
-        """
+        """Encode the query, search the windows the prior allows, vote headings, select by covisibility;
+        ``features``: the query's on ``query.gray`` when the caller has them."""
         timings: dict[str, float] = {}
         start = time.perf_counter()
         top_k = self.config.top_k if top_k is None else int(top_k)
@@ -248,8 +231,6 @@ class Retriever:
         top_k: int,
         geometry: WindowGeometry,
     ) -> list[tuple[int, int, float]]:
-        """(panorama, window, score) of the top-K panoramas by their best allowed window, best first
-        (re-ranked by mutual-NN matches when ``rerank``)."""
         n_candidates = min(top_k, int(np.count_nonzero(allowed.any(axis=1))))
         if len(encoded.descriptors) == 0 or n_candidates == 0:
             return []
@@ -259,7 +240,6 @@ class Retriever:
         return hits
 
     def _select(self, ranked: list[Candidate], top_k_prime: int) -> list[Candidate]:
-        """The top-K' of the largest covisibility cluster (``clustering``), else the first K'."""
         if self.config.clustering:
             return select_by_covisibility(
                 ranked, top_k_prime, self.config.cluster_eps_m, self.config.cluster_min_weight
@@ -274,9 +254,7 @@ class Retriever:
         geometry: WindowGeometry,
         allowed: np.ndarray,
     ) -> tuple[list[tuple[int, int, float]], dict[int, float]]:
-        """The top heading_vote_candidates hits with the window their heading vote faces, re-ranked by vote
-        count normalized by the query's voting keypoints (ties: descriptor order); the others follow. Also
-        the voted heading (deg, panorama frame) of each voted panorama."""
+        """The first hits re-ranked by heading votes at their voted window, the rest below; voted headings."""
         descriptors, elevations = encoded.descriptors, encoded.elevations
         offsets = query_azimuth_offsets_deg(encoded.keypoints, camera)
         window_azimuths = column_azimuths_deg(geometry.centre_columns(), geometry.face_px, self.db.hec)

@@ -18,12 +18,7 @@ def panoramas_in_prior(positions: np.ndarray, prior: PosePrior | None) -> np.nda
 
 
 def window_headings_deg(panorama_poses: np.ndarray, window_directions_local: np.ndarray) -> np.ndarray:
-    """(M, n_windows) heading of every window's centre direction about the map's up axis (deg, counter-
-    clockwise seen from above, from the map's +x: app.geometry.headings_about_up_deg; for a z-up map the
-    xy-plane heading from +x).
-
-    window_directions_local: (n_windows, 3) unit directions of the window centres in the panorama frame.
-    """
+    """(M, n_windows) headings_about_up_deg of the (n_windows, 3) window centre directions (pano frame)."""
     directions_map = np.einsum("mij,wj->mwi", panorama_poses[:, :3, :3], window_directions_local)
     return headings_about_up_deg(directions_map, map_up_direction(panorama_poses))
 
@@ -39,10 +34,7 @@ def windows_in_prior(headings_deg: np.ndarray, prior: PosePrior | None) -> np.nd
 def covisibility_clusters(
     positions: np.ndarray, similarities: np.ndarray, eps_m: float, min_weight: float
 ) -> np.ndarray:
-    """DBSCAN labels (N,) over candidate positions weighted by similarity / max similarity (-1 = noise).
-
-    With normalized weights the best candidate alone reaches min_weight 1.0, so it is never noise.
-    """
+    """DBSCAN labels (N,), -1 noise, weighted by similarity / max: the best candidate is never noise."""
     if len(positions) == 0:
         return np.zeros((0,), np.int64)
     top = float(np.max(similarities))
@@ -55,10 +47,7 @@ def covisibility_clusters(
 def select_by_covisibility(
     ranked: list[Candidate], top_k_prime: int, eps_m: float, min_weight: float
 ) -> list[Candidate]:
-    """Reorder the ranked candidates by cluster size, then similarity; keep the top-K' of the largest cluster.
-
-    Noise points count as clusters of one. Ties in size go to the cluster with the larger total similarity.
-    """
+    """The top-K' of the largest cluster (noise: clusters of one; ties: larger total similarity)."""
     if not ranked:
         return []
     positions = np.stack([np.asarray(c.position, np.float64) for c in ranked])
@@ -78,11 +67,8 @@ def select_by_covisibility(
 def tracking_candidates(
     positions: np.ndarray, headings_deg: np.ndarray, prior: PosePrior, n_views: int
 ) -> list[Candidate]:
-    """The candidates of a tracked query (a prior with a pose guess): the n_views panoramas nearest the
-    prior's position within its radius, nearest first, each at the window whose centre heading (map frame,
-    ``headings_deg`` as window_headings_deg gives it) is nearest the prior's heading. Score: 1 / (1 + the
-    panorama's distance in m). The prior must carry a heading (ValueError): without one no window is the
-    guess's."""
+    """The n_views panoramas nearest a tracking prior (with heading) at the window facing it, nearest first;
+    score 1 / (1 + distance m)."""
     if prior.heading_deg is None:
         raise ValueError("a tracking prior needs a heading (the guess's optical axis)")
     distance = np.linalg.norm(positions - np.asarray(prior.position, np.float64).reshape(1, 3), axis=1)

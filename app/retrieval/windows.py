@@ -1,9 +1,5 @@
-"""Sliding windows over a panorama's four faces (columns wrap around) sized to a query camera.
-
-A window is a column range ``[x0, x0 + width)`` of the panorama taken modulo its width (4 * face_px), and an
-elevation band: only keypoints whose viewing direction lies within the query's vertical field of view count
-(the camera is assumed level, as on a car or a ground robot). Window ``j`` starts at column ``j * stride``.
-"""
+"""Sliding windows sized to a query camera: columns ``[j * stride, + width)`` modulo the panorama width,
+and the elevation band of a level camera's vertical field of view."""
 
 from __future__ import annotations
 
@@ -20,16 +16,12 @@ from app.projection.hec import N_FACES, panorama_pixels_to_directions
 
 @dataclass(frozen=True)
 class WindowGeometry:
-    """Where the sliding windows of every panorama lie (the same for all panoramas of one map).
+    """Where the sliding windows of every panorama of one map lie."""
 
-    face_px: panorama height (width 4 * face_px); width_px: window width in columns (<= panorama width);
-    stride_px: column step between window starts; elevation_deg: (low, high) band of viewing elevations.
-    """
-
-    face_px: int
+    face_px: int  # panorama height (width 4 * face_px)
     width_px: int
     stride_px: int
-    elevation_deg: tuple[float, float]
+    elevation_deg: tuple[float, float]  # (low, high)
 
     def __post_init__(self) -> None:
         if not 0 < self.width_px <= self.panorama_width:
@@ -45,12 +37,10 @@ class WindowGeometry:
 
     @property
     def n_windows(self) -> int:
-        """Windows per panorama: starts every stride_px columns around the full circle."""
         return int(np.ceil(self.panorama_width / self.stride_px))
 
     @property
     def key(self) -> tuple[int, int, int, float, float]:
-        """Hashable identity (used to cache window indices per query camera)."""
         return (self.face_px, self.width_px, self.stride_px, *self.elevation_deg)
 
     def columns(self, window: int) -> tuple[int, int]:
@@ -60,13 +50,11 @@ class WindowGeometry:
         return int(window * self.stride_px), int(self.width_px)
 
     def centre_columns(self) -> np.ndarray:
-        """(n_windows,) centre column of every window, modulo the panorama width."""
         starts = np.arange(self.n_windows) * self.stride_px
         return np.mod(starts + 0.5 * self.width_px - 0.5, self.panorama_width)
 
 
 def window_columns(geometry: WindowGeometry, window: int) -> tuple[int, int]:
-    """(x0, width) of a window in panorama pixels, wrap-around aware (see :func:`crop_window`)."""
     return geometry.columns(window)
 
 
@@ -77,13 +65,7 @@ def crop_window(panorama: np.ndarray, x0: int, width: int) -> np.ndarray:
 
 
 def horizontal_width_px(hfov_rad: float, face_px: int, hec: bool = True) -> int:
-    """Panorama columns spanned by a horizontal field of view centred on a face's centre column.
-
-    An azimuth ``a`` from the face centre lies ``k * face_px + face_px / 2 * u'`` columns away, with
-    ``k = round(a / 90 deg)`` faces crossed and ``u' = 4/pi atan(u)`` (HEC; ``u' = u`` for the cube) of the
-    in-face ``u = tan(a - k * 90 deg)``. HEC columns are therefore equi-angular (exact anywhere); for the
-    plain cube (ablation) the width is that of a window centred on a face.
-    """
+    """Panorama columns spanned by a horizontal field of view centred on a face (HEC: anywhere)."""
     panorama_width = N_FACES * face_px
     half = 0.5 * float(hfov_rad)
     if half >= np.pi - 1e-9:
@@ -96,7 +78,7 @@ def horizontal_width_px(hfov_rad: float, face_px: int, hec: bool = True) -> int:
 
 
 def camera_elevation_band_deg(camera: PinholeCamera) -> tuple[float, float]:
-    """(low, high) viewing elevations of a level camera's top and bottom image rows at its principal column."""
+    """(low, high) viewing elevations of a level camera's bottom and top rows at its principal column."""
     top = np.degrees(np.arctan2(camera.cy, camera.fy))
     bottom = -np.degrees(np.arctan2(camera.height - camera.cy, camera.fy))
     return float(bottom), float(top)
@@ -137,11 +119,7 @@ def pixel_elevations_deg(x: np.ndarray, y: np.ndarray, face_px: int, hec: bool) 
 def window_membership(
     columns: np.ndarray, elevations_deg: np.ndarray, geometry: WindowGeometry
 ) -> sparse.csr_matrix:
-    """Sparse (n_windows, n_keypoints) 0/1 matrix: which keypoints fall inside which window.
-
-    columns: (N,) panorama x of each keypoint; elevations_deg: (N,) their viewing elevations. A keypoint is
-    in window j when ``(x - j * stride) mod panorama_width < width`` and its elevation lies in the band.
-    """
+    """Sparse (n_windows, N) 0/1 matrix of the keypoints (panorama x, elevation) inside each window."""
     n = len(columns)
     in_band = (elevations_deg >= geometry.elevation_deg[0]) & (elevations_deg <= geometry.elevation_deg[1])
     pano_w = geometry.panorama_width
