@@ -39,15 +39,8 @@ def get_backend(
     adaptive_matching: bool = True,
     model_dir: str | Path | None = None,
 ) -> FeatureBackend:
-    """The process-wide backend ``name`` running on ``threads`` intra-op threads (default: all cores).
-
-    ``adaptive_matching`` (learned backends): LightGlue's early stopping / point pruning with the package's
-    settings (False: every layer on every point). ``model_dir`` (learned backends): a model folder other
-    than the bundled app/features/models, e.g. one written by ``lidar-reloc train-features``.
-
-    Raises ModelError (with the export command to run) when a learned backend's model file is missing, and
-    ValueError for an unknown name.
-    """
+    """The process-wide backend ``name``; learned ones: ``adaptive_matching`` (LightGlue's early stopping and
+    pruning), ``model_dir`` (default: the bundled models); ModelError names the export command to run."""
     if name not in BACKEND_NAMES:
         raise ValueError(f"unknown feature backend {name!r}; expected one of {', '.join(BACKEND_NAMES)}")
     if threads is not None and (not isinstance(threads, int) or threads < 1):

@@ -106,7 +106,8 @@ def check_gray_u8(image: np.ndarray, source: str, min_side: int = 1) -> np.ndarr
         raise ImageError(f"expected dtype uint8 (8-bit grayscale), got {image.dtype}", source=source)
     if min(image.shape) < min_side:
         raise ImageError(
-            f"image of {image.shape[1]}x{image.shape[0]} px is too small (needs at least {min_side} px a side)",
+            f"image of {image.shape[1]}x{image.shape[0]} px is too small "
+            f"(needs at least {min_side} px a side)",
             source=source,
         )
     return np.ascontiguousarray(image)

@@ -7,7 +7,7 @@ import numpy as np
 
 
 def textured_image(width: int = 640, height: int = 480, seed: int = 0) -> np.ndarray:
-    """8-bit grayscale scene of random filled polygons, ellipses and lines over smooth shading and fine noise."""
+    """8-bit gray scene of random polygons, ellipses and lines over smooth shading and fine noise."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     image = 90 + 50 * np.sin(xx / 37.0 + rng.uniform(0, 6)) * np.cos(yy / 53.0 + rng.uniform(0, 6))
@@ -31,7 +31,7 @@ def textured_image(width: int = 640, height: int = 480, seed: int = 0) -> np.nda
 
 
 def known_homography(width: int = 640, height: int = 480) -> np.ndarray:
-    """A moderate perspective change (rotation ~8°, scale ~0.9, small tilt) centred on the image, 3x3 float64."""
+    """3x3 float64 moderate perspective change (rotation ~8°, scale ~0.9, small tilt) about the centre."""
     angle = np.deg2rad(8.0)
     scale = 0.9
     centre = np.array([[1, 0, -width / 2], [0, 1, -height / 2], [0, 0, 1]], np.float64)

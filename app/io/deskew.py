@@ -1,8 +1,5 @@
-"""De-skewing of spinning-LiDAR sweeps: each point moved to the forward-facing moment along the twist.
-
-KITTI raw sweeps: 0.1 s, clockwise, starting behind the car, posed when the laser faces forward. KITTI
-odometry scans are already compensated: never de-skew them (``PointCloud.motion_compensated``).
-"""
+"""De-skewing of spinning-LiDAR sweeps to the forward-facing moment along the twist (KITTI raw: 0.1 s,
+clockwise from behind the car); KITTI odometry scans are compensated already (``motion_compensated``)."""
 
 from __future__ import annotations
 

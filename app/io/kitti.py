@@ -22,7 +22,7 @@ CALIB_KEYS = ("P0", "P1", "P2", "P3")
 
 
 def parse_frames(spec: str) -> range | list[int]:
-    """Frame selection from a CLI string: ``"0:51:2"`` (Python slice, end excluded), ``"3,7,9"`` or ``"12"``."""
+    """Frames of a CLI string: ``"0:51:2"`` (Python slice, end excluded), ``"3,7,9"`` or ``"12"``."""
     text = spec.strip()
     try:
         if ":" in text:
@@ -118,7 +118,8 @@ class KittiSequence:
     def _check_frame(self, i: int) -> int:
         if i not in self.frames:
             raise SequenceError(
-                f"frame {i} is not available (frames {self.frames[0]}..{self.frames[-1]}, {len(self.frames)} in all)",
+                f"frame {i} is not available "
+                f"(frames {self.frames[0]}..{self.frames[-1]}, {len(self.frames)} in all)",
                 source=str(self.root),
             )
         return int(i)
@@ -142,7 +143,6 @@ class KittiSequence:
 
     @cached_property
     def image_size(self) -> tuple[int, int]:
-        """(width, height) of the rectified images (all cameras share it)."""
         import cv2
 
         for camera in range(4):

@@ -41,7 +41,10 @@ def voxel_downsample(cloud: PointCloud, voxel_m: float) -> PointCloud:
     )
     xyz /= counts[:, None]
     intensity = np.bincount(inverse, weights=cloud.intensity, minlength=n_voxels) / counts
-    pick = lambda a: None if a is None else a[first]
+
+    def pick(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[first]
+
     return PointCloud(xyz, intensity.astype(np.float32), pick(cloud.ring), pick(cloud.scan_id), cloud.source)
 
 
@@ -55,8 +58,8 @@ def _rings_from_elevation(scan_xyz: np.ndarray, n_rings: int) -> np.ndarray:
 
 
 def _refine_ring_starts(elevation: np.ndarray, starts: np.ndarray, half_window: int = 100) -> np.ndarray:
-    """Move each ring start to the sharpest elevation drop within ``half_window`` points: lasers fire at
-    azimuth offsets, so the seam places a boundary only to within ~0.1 rad."""
+    """Each ring start moved to the sharpest elevation drop within ``half_window`` points (lasers fire at
+    azimuth offsets, so the seam places a boundary only to within ~0.1 rad)."""
     if starts.size == 0:
         return starts
     ring_lengths = np.diff(np.concatenate([[0], starts, [elevation.size]]))
@@ -95,8 +98,7 @@ def estimate_rings(scan_xyz: np.ndarray, n_rings: int = 64, seam_margin_rad: flo
 
 
 def normalize_ring_intensity(intensity: np.ndarray, ring: np.ndarray) -> np.ndarray:
-    """(N,) float32: each ring's intensities quantile-mapped onto all points' (per-laser gains band renders);
-    ring < 0 and rings under MIN_POINTS_PER_RING points keep theirs."""
+    """(N,) float32: each ring's intensities quantile-mapped onto all points' (laser gains band renders)."""
     intensity = np.asarray(intensity, dtype=np.float32)
     ring = np.asarray(ring)
     if ring.shape != intensity.shape:
@@ -144,14 +146,13 @@ def static_filter(cloud: PointCloud, cell_m: float, min_scans: int) -> PointClou
 def build_map_from_scans(
     scans: Sequence[PointCloud], poses: np.ndarray, config: MapBuildConfig, source: str = "map"
 ) -> PointCloud:
-    """Scans in their sensor frames at T_world_sensor (N, 4, 4) -> one map cloud: rings and scan_id, then
-    per-ring normalization, static filter and voxels per ``config``."""
+    """One map cloud of scans (sensor frames) at T_world_sensor (N, 4, 4): rings, scan_id, then ``config``."""
     poses = np.asarray(poses, dtype=np.float64)
     if len(scans) == 0:
         raise PointCloudError("no scans to build a map from", source=source)
     if poses.shape != (len(scans), 4, 4):
         raise PointCloudError(f"{len(scans)} scans need ({len(scans)}, 4, 4) poses, got {poses.shape}")
-    xyz = np.concatenate([transform_points(pose, scan.xyz) for scan, pose in zip(scans, poses)])
+    xyz = np.concatenate([transform_points(pose, scan.xyz) for scan, pose in zip(scans, poses, strict=True)])
     intensity = np.concatenate([scan.intensity for scan in scans]).astype(np.float32)
     scan_id = np.concatenate([np.full(len(scan), i, dtype=np.int32) for i, scan in enumerate(scans)])
     ring = np.concatenate(

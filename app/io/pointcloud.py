@@ -31,7 +31,7 @@ def _missing_intensity(names: list[str]) -> PointCloudError:
 
 def _from_columns(columns: Callable[[str], np.ndarray], names: list[str], source: str) -> PointCloud:
     axes = [_pick_field(names, (axis,)) for axis in ("x", "y", "z")]
-    missing = [axis for axis, name in zip(("x", "y", "z"), axes) if name is None]
+    missing = [axis for axis, name in zip(("x", "y", "z"), axes, strict=True) if name is None]
     if missing:
         raise PointCloudError(f"no {'/'.join(missing)} field (the file has {', '.join(names)})")
     intensity_name = _pick_field(names, INTENSITY_FIELDS)
@@ -124,9 +124,8 @@ _READERS: dict[str, Callable[[Path], PointCloud]] = {
 
 
 def read_point_cloud(path: str | Path) -> PointCloud:
-    """A cloud with per-point intensity, by file extension: .pcd, .ply, .las/.laz, KITTI .bin (float32 x, y,
-    z, reflectance), .npy (N×4), .npz (one N×4 array, or 'xyz' + 'intensity' [+ 'ring']); keeps ring/scan_id.
-    """
+    """A cloud with intensity by extension: .pcd, .ply, .las/.laz, KITTI .bin (float32 x y z reflectance),
+    .npy (N×4), .npz (one N×4 array, or 'xyz' + 'intensity' [+ 'ring']); keeps ring/scan_id."""
     path = Path(path)
     reader = _READERS.get(path.suffix.lower())
     if reader is None:
@@ -233,6 +232,6 @@ def write_pcd(path: str | Path, cloud: PointCloud, encoding: str = "binary") -> 
             fields.append(name)
             types.append(dtype)
     pcd = pypcd4.PointCloud.from_points(
-        [np.asarray(c, dtype=t) for c, t in zip(columns, types)], fields, types
+        [np.asarray(c, dtype=t) for c, t in zip(columns, types, strict=True)], fields, types
     )
     pcd.save(Path(path), encoding=pcd_encoding)

@@ -49,7 +49,6 @@ def _numeric_rows(path: Path, n_columns: tuple[int, ...]) -> tuple[np.ndarray, l
 
 
 def read_tum(path: str | Path) -> Trajectory:
-    """Read a TUM trajectory: one ``timestamp x y z qx qy qz qw`` line per pose (T_world_sensor)."""
     path = Path(path)
     rows, line_numbers = _numeric_rows(path, (8,))
     times = rows[:, 0]
@@ -58,7 +57,8 @@ def read_tum(path: str | Path) -> Trajectory:
         i = backwards[0] + 1
         raise TrajectoryError(
             f"line {line_numbers[i]}: timestamp {times[i]:.9g} does not increase on the previous pose's "
-            f"{times[i - 1]:.9g} (line {line_numbers[i - 1]}); TUM poses must be in time order, each time once",
+            f"{times[i - 1]:.9g} (line {line_numbers[i - 1]}); "
+            "TUM poses must be in time order, each time once",
             source=str(path),
         )
     quaternions = rows[:, 4:8]
@@ -69,7 +69,7 @@ def read_tum(path: str | Path) -> Trajectory:
             f"line {line_numbers[bad[0]]}: quaternion norm {norms[bad[0]]:.6f} is not 1", source=str(path)
         )
     quaternions = quaternions / norms[:, None]
-    poses = np.stack([pose_from_quaternion(t, q) for t, q in zip(rows[:, 1:4], quaternions)])
+    poses = np.stack([pose_from_quaternion(t, q) for t, q in zip(rows[:, 1:4], quaternions, strict=True)])
     return Trajectory(poses, rows[:, 0].copy(), str(path))
 
 
@@ -131,7 +131,8 @@ def write_tum(path: str | Path, trajectory: Trajectory) -> None:
     if times is None:
         times = np.arange(len(trajectory), dtype=np.float64)
     rows = [
-        np.concatenate([[t], pose[:3, 3], quaternion_xyzw(pose)]) for t, pose in zip(times, trajectory.poses)
+        np.concatenate([[t], pose[:3, 3], quaternion_xyzw(pose)])
+        for t, pose in zip(times, trajectory.poses, strict=True)
     ]
     np.savetxt(path, np.asarray(rows).reshape(-1, 8), fmt="%.9f", header="timestamp x y z qx qy qz qw")
 
@@ -165,6 +166,7 @@ def check_trajectory_fits_extent(
         raise TrajectoryError(
             f"{outside.size} of {len(trajectory)} poses lie outside the cloud's extent "
             f"(bounding box {np.round(low + margin_m, 2).tolist()}..{np.round(high - margin_m, 2).tolist()} "
-            f"+ {margin_m} m); pose {i} at {np.round(positions[i], 2).tolist()} is {distance:.1f} m beyond it",
+            f"+ {margin_m} m); pose {i} at {np.round(positions[i], 2).tolist()} "
+            f"is {distance:.1f} m beyond it",
             source=trajectory.source or cloud_source or None,
         )

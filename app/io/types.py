@@ -9,21 +9,20 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PointCloud:
-    """xyz (N, 3) float64 m; intensity (N,) float32 (sensor scale until the map build); optional ring (N,)
-    int16 laser (-1 unknown) and scan_id (N,) int32; motion_compensated: already de-skewed."""
-
-    xyz: np.ndarray
-    intensity: np.ndarray
-    ring: np.ndarray | None = None
-    scan_id: np.ndarray | None = None
+    xyz: np.ndarray  # (N, 3) float64 m
+    intensity: np.ndarray  # (N,) float32, sensor scale until the map build
+    ring: np.ndarray | None = None  # (N,) int16 laser, -1 unknown
+    scan_id: np.ndarray | None = None  # (N,) int32
     source: str = ""
-    motion_compensated: bool = False
+    motion_compensated: bool = False  # already de-skewed
 
     def __len__(self) -> int:
         return int(self.xyz.shape[0])
 
     def subset(self, mask_or_index: np.ndarray) -> PointCloud:
-        pick = lambda a: None if a is None else a[mask_or_index]
+        def pick(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a[mask_or_index]
+
         return PointCloud(
             self.xyz[mask_or_index],
             self.intensity[mask_or_index],

@@ -1,4 +1,4 @@
-"""``lidar-reloc train-features``: XFeat's descriptors trained on camera/render pairs (registered on app.cli.app)."""
+"""``lidar-reloc train-features``: XFeat's descriptors trained on camera/render pairs (on app.cli.app)."""
 
 from __future__ import annotations
 
@@ -26,16 +26,17 @@ def train_features_command(
     frames: Annotated[
         list[str] | None,
         typer.Option(
-            help="Mapping frames (start:stop:step), once for all sequences or once per sequence (default: the even "
-            "frames): their scans build the map, their camera images are the training images. Never the "
-            "query images."
+            help="Mapping frames (start:stop:step), once for all sequences or once per sequence "
+            "(default: the even frames): their scans build the map, their camera images are the training "
+            "images. Never the query images."
         ),
     ] = None,
     camera: Annotated[int, typer.Option(help="Camera index k of image_k/ and P_k.")] = 2,
     deskew: Annotated[
         list[str] | None,
         typer.Option(
-            help="Motion-compensate the scans of this sequence (its directory name; KITTI raw drives), repeatable."
+            help="Motion-compensate the scans of this sequence (its directory name; KITTI raw drives), "
+            "repeatable."
         ),
     ] = None,
     synthetic_towns: Annotated[

@@ -49,7 +49,7 @@ class AdaptedXFeat(nn.Module):
         for p in self.branch.parameters():
             p.requires_grad_(True)
 
-    def train(self, mode: bool = True):  # BatchNorm running statistics are never updated
+    def train(self, mode: bool = True):  # noqa: ARG002  nn.Module's signature; BatchNorm stays in eval
         return super().train(False)
 
     def trainable_parameters(self) -> list[nn.Parameter]:

@@ -140,8 +140,8 @@ def train(
             )
             window = []
             log(
-                f"  iteration {iteration}/{config.iterations}: loss {mean[0]:.3f} (contrastive {mean[1]:.3f}, "
-                f"keep {mean[2]:.4f}), {time.perf_counter() - t0:.0f} s"
+                f"  iteration {iteration}/{config.iterations}: loss {mean[0]:.3f} "
+                f"(contrastive {mean[1]:.3f}, keep {mean[2]:.4f}), {time.perf_counter() - t0:.0f} s"
             )
     return {"history": history, "train_s": round(time.perf_counter() - t0, 1)}
 
@@ -236,7 +236,8 @@ def _kitti_sets(sources: Sequence[KittiSource], camera_index: int, config: Adapt
         cloud, _ = sequence.build_map(frames, MapBuildConfig())
         projector = MapProjector(cloud, ProjectionConfig())
         log(
-            f"map {source.root}: {len(cloud)} points from {len(frames)} scans ({time.perf_counter() - t0:.0f} s)"
+            f"map {source.root}: {len(cloud)} points from {len(frames)} scans "
+            f"({time.perf_counter() - t0:.0f} s)"
         )
         yield projector, kitti_views(sequence, frames, camera_index, config.camera_input)
 

@@ -46,7 +46,7 @@ def package_general_command(
         Path | None, typer.Option("--out", help="Default: the package's app/features/models/general")
     ] = None,
 ) -> None:
-    """Make a synthetic-only train-features folder the package's general model (refuses KITTI-trained ones)."""
+    """Make a synthetic-only train-features folder the package's general model (refusing KITTI-trained)."""
     try:
         manifest = package_general_model(source, out or GENERAL_MODEL_DIR)
     except LidarRelocError as exc:

@@ -96,7 +96,7 @@ def torchvision_standin() -> Iterator[None]:
         (root, "models", models),
     ):
         setattr(target, attribute, value)  # ModuleType has no declared attributes for mypy
-    sys.modules.update(zip(names, (root, ops, models, resnet)))
+    sys.modules.update(zip(names, (root, ops, models, resnet), strict=True))
     try:
         yield
     finally:

@@ -299,16 +299,16 @@ def _match_parity(reference: Reference, backends: dict, feats: list[Features]) -
             "same_matches": same_matches(ref_pairs, got_pairs),
         }
         if entry["same_matches"] and len(ref_pairs):
-            by_pair = {tuple(p): s for p, s in zip(ref_pairs.tolist(), ref_scores)}
+            by_pair = {tuple(p): s for p, s in zip(ref_pairs.tolist(), ref_scores, strict=True)}
             entry["max_match_score_diff"] = float(
-                max(abs(by_pair[tuple(p)] - s) for p, s in zip(got_pairs.tolist(), got_scores))
+                max(abs(by_pair[tuple(p)] - s) for p, s in zip(got_pairs.tolist(), got_scores, strict=True))
             )
         out[key] = entry | {"pairs": ref_pairs, "scores": ref_scores}
     return out
 
 
 def check_parity(reference: Reference, out_dir: Path, log: Log, write_fixture: bool) -> dict:
-    """ONNX (through the runtime backend) vs PyTorch on the synthetic pair; the report says whether it passed."""
+    """ONNX (through the runtime backend) vs PyTorch on the synthetic pair; the report says if it passed."""
     backends = {adaptive: _runtime_backend(reference.name, out_dir, adaptive) for adaptive in (False, True)}
     tol_px = 0.0 if reference.name == "xfeat" else 1e-3
     image0 = textured_image(*CHECK_SIZE)
