@@ -211,8 +211,9 @@ def pose_covariance_rig(
     cameras: list[PinholeCamera],
     T_ref_cameras: list[np.ndarray],
 ) -> np.ndarray | None:
-    """First-order 6x6 covariance of T_map_ref (ROS order, as pnp.pose_covariance) from every frame's inliers:
-    a perturbation (dt, dθ) of the reference moves frame k's camera by dt + dθ x (R t_ref_k) and turns it by dθ."""
+    """First-order 6x6 covariance of T_map_ref (ROS order, as pnp.pose_covariance) from every frame's
+    inliers: a perturbation (dt, dθ) of the reference moves frame k's camera by dt + dθ x (R t_ref_k)
+    and turns it by dθ."""
     blocks, residuals = [], []
     for c, mask, camera, T_ref_camera in zip(correspondences, masks, cameras, T_ref_cameras, strict=True):
         if not mask.any():

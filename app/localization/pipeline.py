@@ -248,7 +248,6 @@ def gate_decision(
 
 def _solve(
     correspondences: Correspondences,
-    points: MapPoints,
     camera: PinholeCamera,
     config: LocalizationConfig,
     candidates: list[Candidate],
@@ -340,7 +339,7 @@ def fine_localize(
             break
     trace.rounds.append(traces)
     result, pnp = _solve(
-        gather(traces), points, camera, config, candidates, timings, trace, _viewpoints(traces), gate
+        gather(traces), camera, config, candidates, timings, trace, _viewpoints(traces), gate
     )
     if (
         result.localized

@@ -149,7 +149,7 @@ class PanoramaWindowView:
             window=(int(x0), int(y0), int(width), int(height)),
         )
 
-    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:
+    def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:  # noqa: ARG002  map views' common interface
         return None
 
 

@@ -110,7 +110,7 @@ def prior_holding_panoramas(
     panorama_positions: np.ndarray,
 ) -> tuple[PosePrior, int]:
     """(prior around ``position`` holding a panorama, draws): a prior off the map cannot be answered."""
-    for draws in range(1, MAX_PRIOR_DRAWS + 1):
+    for draws in range(1, MAX_PRIOR_DRAWS + 1):  # noqa: B007  the count is returned
         prior = perturbed_prior(position, radius_m, up, rng)
         if np.any(np.linalg.norm(panorama_positions - prior.position, axis=1) <= prior.radius_m):
             break

@@ -311,7 +311,7 @@ def cast_from_point(
         ends = np.append(starts[1:], n)
         o32 = origin.astype(np.float32)[None]
         d32 = dirs.astype(np.float32)
-        for k, s, e in zip(keys, starts, ends):
+        for k, s, e in zip(keys, starts, ends, strict=True):
             sec, bnd = divmod(int(k), len(_BANDS_M) + 1)
             reach = _BANDS_M[bnd] if bnd < len(_BANDS_M) else t_max
             centre = -np.pi + (sec + 0.5) * width
@@ -345,7 +345,7 @@ def cast_rays(
         ends = np.append(starts[1:], order.size)
         ends_xyz = origins + dirs * np.minimum(limit, t_max)[:, None]
         o32, d32 = origins.astype(np.float32), dirs.astype(np.float32)
-        for s, e in zip(starts, ends):
+        for s, e in zip(starts, ends, strict=True):
             rays = order[s:e]
             pts = np.concatenate([origins[rays], ends_xyz[rays]])
             lo, hi = pts.min(axis=0), pts.max(axis=0)

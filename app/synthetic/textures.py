@@ -93,7 +93,7 @@ def pulse(d, half_width, footprint) -> np.ndarray:
 
 
 def stripes(x, period, half_width, footprint) -> np.ndarray:
-    """Coverage of stripes |x - k period| < half_width; tends to their mean once the footprint nears the period."""
+    """Coverage of stripes |x - k period| < half_width; their mean once the footprint nears the period."""
     d = x - period * np.round(x / period)
     mix = np.clip(2 * np.asarray(footprint) / period - 1.0, 0.0, 1.0)
     return (1 - mix) * pulse(d, half_width, footprint) + mix * (2 * half_width / period)
@@ -399,7 +399,7 @@ def _face_coordinates(p, n_hat, lo, hi):
 
 
 def shade_surfaces(town: Town, hits: RayHits, footprint: np.ndarray) -> SurfaceSample:
-    """Appearance of every hit (misses get albedo 0); footprint (N,) is the sample's size on the surface (m)."""
+    """Appearance of every hit (misses: albedo 0); footprint (N,): the sample's size on the surface (m)."""
     prims = town.prims
     n = hits.t.shape[0]
     fp = np.maximum(np.broadcast_to(np.asarray(footprint, dtype=np.float64), (n,)), _MIN_FOOTPRINT)

@@ -272,7 +272,10 @@ def _route(rng, layout: TownLayout, length_m: float) -> tuple[np.ndarray, np.nda
     moves = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])
     pitch_x = np.diff(layout.street_x).mean() if nx else 1.0
     visited: set[tuple[tuple[int, int], ...]] = set()
-    edge_of = lambda a, c: tuple(sorted([(int(a[0]), int(a[1])), (int(c[0]), int(c[1]))]))
+
+    def edge_of(a: np.ndarray, c: np.ndarray) -> tuple[tuple[int, int], ...]:
+        return tuple(sorted([(int(a[0]), int(a[1])), (int(c[0]), int(c[1]))]))
+
     heading: np.ndarray | None = None
     nodes, dirs = [node.copy()], []
     travelled = 0.0
@@ -304,8 +307,12 @@ def _route(rng, layout: TownLayout, length_m: float) -> tuple[np.ndarray, np.nda
 
 
 def _lane_polyline(layout: TownLayout, nodes, dirs) -> np.ndarray:
-    xy = lambda n: np.array([layout.street_x[n[0]], layout.street_y[n[1]]])
-    right = lambda u: np.array([u[1], -u[0]])
+    def xy(n) -> np.ndarray:
+        return np.array([layout.street_x[n[0]], layout.street_y[n[1]]])
+
+    def right(u) -> np.ndarray:
+        return np.array([u[1], -u[0]])
+
     pts = [xy(nodes[0]) + right(dirs[0]) * LANE_OFFSET_M]
     for k in range(1, len(dirs)):
         u1, u2 = dirs[k - 1], dirs[k]
