@@ -8,9 +8,10 @@ rendered by MapProjector (ProjectionConfig defaults: soft z-buffer, CLAHE). Quer
 odd frames. For every lever (a camera input, a working scale, a render scale, render-to-query rounds, dense
 refinement) and query:
 
-- **precision at the true pose**: the fine stage's two-stage matching (app.localization.matching) of the camera
-  image against the render at the ground-truth pose; a match is correct when its lifted 3D point, projected
-  with the true pose, lands within 4 px of the camera keypoint (as in tests/benchmarks/bench_crossmodal.py);
+- **precision at the true pose**: the fine stage's two-stage matching (app.localization.matching) of the
+  camera image against the render at the ground-truth pose; a match is correct when its lifted 3D point,
+  projected with the true pose, lands within 4 px of the camera keypoint (as in
+  tests/benchmarks/bench_crossmodal.py);
 - **RR after PnP from a perturbed start**: the true pose moved by 0.5-2 m (horizontal, random direction,
   plus 5 cm vertical noise) and turned by 3-10 deg about a random axis (seeded per frame, the same for every
   lever); then render at the start -> match -> PnP (render_to_query, ``rounds`` rounds; with 2 or more rounds

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class InvariantInputConfig:
-    """The camera image as the dense refiner sees it, with the illumination-invariant modes. See research/invariant.py."""
+    """The camera image as the dense refiner sees it, with the illumination-invariant modes.
+
+    See research/invariant.py."""
 
     # "gray", "gray_clahe" (the pipeline's default), "invariant", "invariant_clahe" or "blend".
     mode: str = "gray_clahe"
@@ -79,10 +81,10 @@ class RenderToQueryConfig:
     heading_sweep: int = 24
     sweep_candidates: int = 2
     align_budget_s: float = 0.5
-    # Polish (make_relocalizer's polish_matcher): render-to-query once more from the accepted pose with another
-    # backend; its pose replaces the accepted one only when it localizes, converges and moves it less than this
-    # (a refinement, not a relocalization). kitti-odom04, adapted XFeat: its right poses were within 1.8 m /
-    # 3.2 deg of the truth; the bundled polish moved one by 1.2 m onto the truth and turned another by 4.5 deg
-    # away from it.
+    # Polish (make_relocalizer's polish_matcher): render-to-query once more from the accepted pose with
+    # another backend; its pose replaces the accepted one only when it localizes, converges and moves it less
+    # than this (a refinement, not a relocalization). kitti-odom04, adapted XFeat: its right poses were within
+    # 1.8 m / 3.2 deg of the truth; the bundled polish moved one by 1.2 m onto the truth and turned another by
+    # 4.5 deg away from it.
     polish_max_move_m: float = 2.0
     polish_max_move_deg: float = 3.0

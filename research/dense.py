@@ -71,7 +71,8 @@ class _OutOfTime(Exception):
 
 # ---------------------------------------------------------------------------------------------- the score
 def joint_histogram(template_bins: np.ndarray, values: np.ndarray, bins: int) -> np.ndarray:
-    """(bins, bins) joint histogram: template bin (int, hard) x sampled value in [0, bins - 1] (linear weights)."""
+    """(bins, bins) joint histogram: template bin (int, hard) x sampled value in [0, bins - 1] (linear
+    weights)."""
     low = np.floor(values).astype(np.int64)
     np.clip(low, 0, bins - 2, out=low)
     frac = np.clip(values - low, 0.0, 1.0)
@@ -244,7 +245,7 @@ class DenseNMIRefiner:
         T_map_camera: np.ndarray,
         query_gray: np.ndarray,
         camera: PinholeCamera,
-        view: object | None = None,
+        view: object | None = None,  # noqa: ARG002 (the Refiner protocol's signature)
     ) -> np.ndarray | None:
         """The refined T_map_camera when it is clearly better than the input, else None (keep the input)."""
         report = self.refine_detailed(T_map_camera, query_gray, camera)
@@ -254,7 +255,8 @@ class DenseNMIRefiner:
     def refine_detailed(
         self, T_map_camera: np.ndarray, image: np.ndarray, camera: PinholeCamera
     ) -> DenseRefineReport:
-        """refine() with the full report. ``image``: gray u8 (used as is) or BGR u8 (``camera_input`` applies)."""
+        """refine() with the full report. ``image``: gray u8 (used as is) or BGR u8 (``camera_input``
+        applies)."""
         start = time.perf_counter()
         cfg = self.config
         T0 = np.asarray(T_map_camera, np.float64)
@@ -481,7 +483,8 @@ class DenseNMIRefiner:
         return (-best_cost if best_cost is not None else 1.0), out, n
 
     def _render_score(self, T_map_camera: np.ndarray, level: _Level) -> float:
-        """Image-to-image NMI between a fresh render at the pose and the camera image, over the render's pixels."""
+        """Image-to-image NMI between a fresh render at the pose and the camera image, over the render's
+        pixels."""
         template = self._template(T_map_camera, level)
         if template is None:
             return 1.0

@@ -34,7 +34,8 @@ CAMERA_INPUT_MODES = (*camera_input.CAMERA_INPUT_MODES, "invariant", "invariant_
 
 
 def alpha_from_peaks(blue_nm: float, green_nm: float, red_nm: float) -> float:
-    """The invariant's alpha for sensor peak wavelengths: solves 1/lambda_G = alpha/lambda_B + (1-alpha)/lambda_R.
+    """The invariant's alpha for sensor peak wavelengths: solves
+    1/lambda_G = alpha/lambda_B + (1-alpha)/lambda_R.
 
     E.g. the Point Grey Bumblebee2's 470/540/620 nm give 0.464 (Maddern et al. use ~0.48 for these sensors).
     """
@@ -68,7 +69,8 @@ def stretch_to_u8(
     high_percentile: float = 99.0,
     mask: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Linear stretch of a float image between two percentiles (of the ``mask`` pixels, default all) to uint8."""
+    """Linear stretch of a float image between two percentiles (of the ``mask`` pixels, default all) to
+    uint8."""
     sample = values[mask] if mask is not None else values.ravel()
     sample = sample[np.isfinite(sample)]
     if sample.size == 0:

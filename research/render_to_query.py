@@ -60,7 +60,7 @@ class QueryRenderView:
         self.render_camera = scale_camera(camera, width / camera.width, width, height)
         self.start_pose = None if start_pose is None else np.asarray(start_pose, np.float64)
 
-    def for_candidate(self, candidate: Candidate) -> ViewImage | None:
+    def for_candidate(self, candidate: Candidate) -> ViewImage | None:  # noqa: ARG002 (MapView protocol)
         if self.start_pose is None:
             return None
         return self.at_pose(self.start_pose)
@@ -189,7 +189,7 @@ class RenderToQueryRefiner:
         T_map_camera: np.ndarray,
         query_gray: np.ndarray,
         camera: PinholeCamera,
-        view: object | None = None,
+        view: object | None = None,  # noqa: ARG002 (the Refiner protocol's signature)
     ) -> np.ndarray | None:
         result = self.run(T_map_camera, query_gray, camera)
         self.last_result = result
@@ -197,11 +197,12 @@ class RenderToQueryRefiner:
 
 
 class PolishRefiner(RenderToQueryRefiner):
-    """Render-to-query from an accepted pose with a second backend, as a final step: returns its pose only when
-    it localizes, converges and lies within (polish_max_move_m, polish_max_move_deg) of the input, else None
-    (keep the input). With a per-map adapted XFeat in the pipeline, the bundled XFeat's poses from near the
-    truth are the more precise (kitti-odom04: rotation errors 0.2-0.8 deg against 0.5-1.5 deg), but it finds
-    too few matches to localize vegetation-lined stretches on its own; a polish that fails changes nothing."""
+    """Render-to-query from an accepted pose with a second backend, as a final step: returns its pose only
+    when it localizes, converges and lies within (polish_max_move_m, polish_max_move_deg) of the input, else
+    None (keep the input). With a per-map adapted XFeat in the pipeline, the bundled XFeat's poses from near
+    the truth are the more precise (kitti-odom04: rotation errors 0.2-0.8 deg against 0.5-1.5 deg), but it
+    finds too few matches to localize vegetation-lined stretches on its own; a polish that fails changes
+    nothing."""
 
     name = "polish"
 
@@ -222,7 +223,8 @@ class PolishRefiner(RenderToQueryRefiner):
 
 
 def converged(trace: FineTrace, localization: LocalizationConfig, config: RenderToQueryConfig) -> bool:
-    """Whether the last two rounds whose PnP passed the localized thresholds agree within the config's bounds."""
+    """Whether the last two rounds whose PnP passed the localized thresholds agree within the config's
+    bounds."""
     passing = [
         p.T_map_camera
         for p in trace.pnp
@@ -398,10 +400,10 @@ def make_relocalizer(
     render_matcher: FeatureBackend | None = None,
     polish_matcher: FeatureBackend | None = None,
 ) -> Relocalizer:
-    """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer (render-to-
-    query after the panorama stage, and from the candidates when that stage fails; ``render_matcher`` matches
-    its renders, default the backend), with "dense" the NMI refiner as the last step; ``polish_matcher``, if
-    given, polishes the pose first (PolishRefiner; with any choice)."""
+    """The Relocalizer for a ``refine`` choice (REFINERS): with "render" a RenderToQueryRelocalizer
+    (render-to-query after the panorama stage, and from the candidates when that stage fails;
+    ``render_matcher`` matches its renders, default the backend), with "dense" the NMI refiner as the last
+    step; ``polish_matcher``, if given, polishes the pose first (PolishRefiner; with any choice)."""
     if refine not in REFINERS:
         raise LidarRelocError(
             f"unknown refiner {refine!r}, expected one of {', '.join(REFINERS)}", source="refine"

@@ -91,7 +91,7 @@ class _ViewAtPose:
     def __init__(self, view, T_map_camera: np.ndarray) -> None:
         self.view, self.T_map_camera = view, T_map_camera
 
-    def for_candidate(self, candidate: Candidate) -> ViewImage | None:
+    def for_candidate(self, candidate: Candidate) -> ViewImage | None:  # noqa: ARG002 (MapView protocol)
         return self.view.at_pose(self.T_map_camera)
 
 
