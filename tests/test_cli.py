@@ -80,5 +80,5 @@ def test_no_help_shows_a_flag_as_taking_a_value(capsys, monkeypatch):
         shown = capsys.readouterr().out
         assert "--help" in shown and "<bool>" not in shown, (
             path,
-            [l for l in shown.splitlines() if "<bool>" in l],
+            [line for line in shown.splitlines() if "<bool>" in line],
         )

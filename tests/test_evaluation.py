@@ -247,12 +247,12 @@ def test_kitti_retrieval_only_smoke(kitti_cache):
         cache_dir=kitti_cache,
         overrides=("map.backend=sift",),
     )
-    report = evaluate_kitti(KITTI, options, log=lambda line: None)
+    report = evaluate_kitti(KITTI, options, log=lambda _line: None)
     assert report["n_queries"] == 2 and len(report["queries"]) == 2
     assert all(0.0 <= v <= 1.0 for v in report["recall_at_k"].values())
     assert report["settings"]["map_database"]["n_panoramas"] >= 2
     # A second run reuses the cached map database.
-    again = evaluate_kitti(KITTI, options, log=lambda line: None)
+    again = evaluate_kitti(KITTI, options, log=lambda _line: None)
     assert again["settings"]["map_database"]["cached"] is True
     assert again["recall_at_k"] == report["recall_at_k"]
 
@@ -271,7 +271,7 @@ def test_a_runs_preset_and_overrides_reach_the_fine_stage_and_the_report(kitti_c
             seen.update(backend=backend.name, localization=localization, retrieval=retrieval)
             self.retriever = Retriever(db, backend, retrieval)
 
-        def relocalize(self, image, camera, prior):
+        def relocalize(self, image, camera, prior):  # noqa: ARG002 (the Relocalizer interface)
             return RelocalizationResult(Status.not_localized, Reason.too_few_inliers)
 
     overrides = ("map.backend=sift", "retrieval.top_k_prime=3", "localization.min_inliers=30")
@@ -283,7 +283,7 @@ def test_a_runs_preset_and_overrides_reach_the_fine_stage_and_the_report(kitti_c
         cache_dir=kitti_cache,
         prior_radius_m=10.0,
     )
-    report = evaluate_kitti(KITTI, options, log=lambda line: None, make_relocalizer=Unlocalized)
+    report = evaluate_kitti(KITTI, options, log=lambda _line: None, make_relocalizer=Unlocalized)
     assert seen["backend"] == "sift" and report["settings"]["backend"] == "sift"
     assert seen["localization"].early_exit_inliers is None and seen["localization"].min_inliers == 30
     assert (
@@ -390,7 +390,7 @@ def test_a_track_from_truth_starts_at_the_first_querys_true_pose():
     from app.geometry import make_pose
 
     poses = {5: make_pose(np.eye(3), [1.0, 2.0, 3.0]), 7: make_pose(np.eye(3), [3.0, 2.0, 3.0])}
-    sequence = SimpleNamespace(T_world_camera=lambda frame, camera: poses[frame])
+    sequence = SimpleNamespace(T_world_camera=lambda frame, _camera: poses[frame])
     assert initial_track(sequence, [5, 7], EvaluationOptions(track=True)) is None
     assert initial_track(sequence, [5, 7], EvaluationOptions(track_from_truth=True)) is None  # needs --track
     start = initial_track(sequence, [5, 7], EvaluationOptions(track=True, track_from_truth=True))

@@ -23,7 +23,8 @@ LAYERS = {
     "app.io": 1,  # readers, point-cloud and trajectory types, map build
     "app.synthetic": 2,  # generated towns: LiDAR, camera and ground truth over app.io types (a data source)
     "app.projection": 3,
-    "app.features": 4,  # adapt/ (per-map descriptor training) included: it renders and generates, not retrieves
+    # adapt/ (per-map descriptor training) included: it renders and generates, not retrieves
+    "app.features": 4,
     "app.retrieval": 5,
     "app.localization": 6,
     "app.mapdb": 7,  # the method's map artifact (built from projection, features, retrieval, lifting)

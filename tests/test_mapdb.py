@@ -227,7 +227,7 @@ def test_refeature_keeps_points_and_panoramas_and_recomputes_features_with_the_n
     (model_dir / "weights.bin").write_bytes(b"\x01" * 100)
     stages = []
     new = refeature_map_database(
-        db, tmp_path / "db", OpenCVBackend("orb"), model_dir, progress=lambda s, f: stages.append(s)
+        db, tmp_path / "db", OpenCVBackend("orb"), model_dir, progress=lambda s, _f: stages.append(s)
     )
     assert new.backend_name == "orb" and db.backend_name == "sift"
     assert new.n_panoramas == db.n_panoramas

@@ -31,7 +31,8 @@ from app.features.runtime import MANIFEST_NAME, MODELS_DIR, read_manifest
 from app.settings import load_settings
 
 
-def standin_trainer(projector, views, out_dir, config, log, progress, start_model=None) -> dict:
+# start_model is unused: it is part of the trainer signature that the worker calls.
+def standin_trainer(projector, views, out_dir, config, log, progress, start_model=None) -> dict:  # noqa: ARG001
     pairs = view_pairs(views, projector, config.scales[:1])
     blank = [pair.frame for pair in pairs if pair.valid_fraction < 0.05]
     if blank:

@@ -34,7 +34,7 @@ def _texture(
     sizes = rng.uniform(0.15, 0.7, size=(n_shapes, 2))
     levels = rng.choice([0.05, 0.95, 0.75, 0.15], size=n_shapes)
     kinds = rng.integers(0, 2, size=n_shapes)
-    for (cu, cv), (su, sv), level, kind in zip(centres, sizes, levels, kinds):
+    for (cu, cv), (su, sv), level, kind in zip(centres, sizes, levels, kinds, strict=True):
         if kind == 0:
             inside = (np.abs(u - cu) < su / 2) & (np.abs(v - cv) < sv / 2)
         else:

@@ -271,7 +271,7 @@ def test_adaptation_is_refused_where_the_trainer_is_missing(tmp_path, monkeypatc
     monkeypatch.setattr(jobs, "ADAPTATION_MODULES", ("torch", "no_such_module_for_tests"))
     message = worker.adaptation_unavailable()
     assert message is not None and "no_such_module_for_tests" in message
-    worker.adapt_features = lambda *args: {}
+    worker.adapt_features = lambda *_args: {}
     assert worker.adaptation_unavailable() is None
     worker.shutdown()
 

@@ -19,7 +19,8 @@ from app.settings import Settings
 def test_keys_from_environment_and_file_are_kept_hashed(tmp_path):
     keys_file = tmp_path / "keys.txt"
     keys_file.write_text(
-        f"# operators\noperator:sha256:{hash_key('file-operator-key')}  # hashed on disk\nrobot:file-robot-key\n\n"
+        f"# operators\noperator:sha256:{hash_key('file-operator-key')}  # hashed on disk\n"
+        "robot:file-robot-key\n\n"
     )
     store = KeyStore.from_config("operator:env-operator-key, robot:env-robot-key", keys_file)
     assert store.enabled

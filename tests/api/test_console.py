@@ -112,9 +112,11 @@ def test_console_lists_draws_and_relocalizes(served, queries, browser, tmp_path)
     assert tinted.mean() > 0.2, "coverage not shaded"
     # A dropped image becomes the query (drag and drop onto the drop zone).
     page.evaluate(
-        """(data) => { const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));
-        const transfer = new DataTransfer(); transfer.items.add(new File([bytes], 'dropped.png', {type: 'image/png'}));
-        document.getElementById('drop-zone').dispatchEvent(new DragEvent('drop', {dataTransfer: transfer})); }""",
+        "(data) => { const bytes = Uint8Array.from(atob(data), (c) => c.charCodeAt(0));\n"
+        "        const transfer = new DataTransfer(); "
+        "transfer.items.add(new File([bytes], 'dropped.png', {type: 'image/png'}));\n"
+        "        document.getElementById('drop-zone').dispatchEvent("
+        "new DragEvent('drop', {dataTransfer: transfer})); }",
         base64.b64encode(png).decode(),
     )
     assert page.evaluate("document.getElementById('query-file').files[0].name") == "dropped.png"

@@ -379,7 +379,7 @@ def test_batch_relocalize_through_the_service(served, queries, tmp_path):
     assert modes[0] == "global" and len(modes) == 3
 
 
-def test_panorama_list_gives_positions_and_the_top_view(served, robot):
+def test_panorama_list_gives_positions_and_the_top_view(served):
     """GET /v1/maps/{id}/panoramas (the console's trajectory): every panorama in index order, the street's
     1.7 m-high trajectory along +x every 2 m, z up, and top_view = the basis applied to the position."""
     server, seed = served

@@ -5,6 +5,7 @@ answers normally throughout."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import time
 
@@ -76,10 +77,8 @@ def test_a_body_that_stops_is_closed_and_one_that_keeps_coming_is_not(server):
         steady.settimeout(0.3)
         while time.monotonic() - started < 2.5:  # 2.5 x the idle deadline, a chunk every 0.3 s
             steady.sendall(b"x" * 64)
-            try:
+            with contextlib.suppress(TimeoutError):
                 assert steady.recv(1) != b"", "the server closed a body that kept coming"
-            except TimeoutError:
-                pass
         # While it is still uploading, a second upload is refused at once (max_concurrent_uploads = 1).
         second = httpx.post(
             f"{server.url}/v1/maps",

@@ -51,6 +51,10 @@ def before(served, query_png):
     return maps, result
 
 
+# Every test here runs after `before` recorded what the service answers (the last test compares).
+pytestmark = pytest.mark.usefixtures("before")
+
+
 def _post(server, path: str, key: str | None = ROBOT_KEY, **kwargs) -> httpx.Response:
     headers = {"Authorization": f"Bearer {key}"} if key else {}
     return httpx.post(f"{server.url}{path}", headers=headers, timeout=60, **kwargs)
@@ -66,7 +70,8 @@ def _assert_error(response: httpx.Response, status: int, code: str, *words: str)
 
 
 def _png_header_only(width: int, height: int) -> bytes:
-    """A PNG whose header claims width x height but that holds almost no data (a decompression bomb's shape)."""
+    """A PNG whose header claims width x height but that holds almost no data (a decompression bomb's
+    shape)."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
 
     def chunk(kind: bytes, data: bytes) -> bytes:
@@ -81,7 +86,7 @@ def _png_header_only(width: int, height: int) -> bytes:
 
 
 # --- auth --------------------------------------------------------------------------------------------------
-def test_auth_missing_wrong_and_insufficient_keys(served, before, street_files):
+def test_auth_missing_wrong_and_insufficient_keys(served, street_files):
     server, seed = served
     no_key = httpx.get(f"{server.url}/v1/maps")
     _assert_error(no_key, 401, "unauthorized", "Bearer")
@@ -118,14 +123,14 @@ def test_auth_missing_wrong_and_insufficient_keys(served, before, street_files):
         assert httpx.get(f"{server.url}{path}").status_code == 200
 
 
-def test_operator_key_may_relocalize(served, before, query_png):
+def test_operator_key_may_relocalize(served, query_png):
     server, seed = served
     with LidarRelocClient(server.url, OPERATOR_KEY) as client:
         assert client.relocalize(seed.map_id, query_png, CAMERA).status == "localized"
 
 
 # --- relocalize inputs -------------------------------------------------------------------------------------
-def test_image_limits_answer_413(served, before):
+def test_image_limits_answer_413(served):
     server, seed = served
     path = f"/v1/maps/{seed.map_id}/relocalize"
     big = np.random.default_rng(0).integers(0, 256, size=(900, 900), dtype=np.uint8)  # noise: PNG ~ 0.8 MB+
@@ -185,7 +190,7 @@ def test_image_limits_answer_413(served, before):
         ),
     ],
 )
-def test_bad_image_or_camera_answers_422(served, before, query_png, image, camera, code, words):
+def test_bad_image_or_camera_answers_422(served, query_png, image, camera, code, words):
     server, seed = served
     payload = {"query": query_png, "truncated": query_png[: len(query_png) // 3]}.get(image, image)
     data = {} if camera is None else {"camera": camera if isinstance(camera, str) else json.dumps(camera)}
@@ -198,7 +203,7 @@ def test_bad_image_or_camera_answers_422(served, before, query_png, image, camer
 @pytest.mark.parametrize(
     ("width", "height", "fill"), [(16, 16, "noise"), (1600, 6, "noise"), (640, 360, "black")]
 )
-def test_degenerate_images_get_an_answer_not_a_500(served, before, width, height, fill):
+def test_degenerate_images_get_an_answer_not_a_500(served, width, height, fill):
     server, seed = served
     rng = np.random.default_rng(1)
     pixels = (
@@ -257,7 +262,7 @@ def test_degenerate_images_get_an_answer_not_a_500(served, before, width, height
         ("options", {"speed": "fast"}, ["speed"]),
     ],
 )
-def test_bad_prior_or_options_answer_422(served, before, query_png, field, value, words):
+def test_bad_prior_or_options_answer_422(served, query_png, field, value, words):
     server, seed = served
     data = {"camera": json.dumps(CAMERA), field: json.dumps(value)}
     response = _post(
@@ -266,7 +271,7 @@ def test_bad_prior_or_options_answer_422(served, before, query_png, field, value
     _assert_error(response, 422, "invalid_request", *words)
 
 
-def test_largest_working_image_within_the_pixel_limit_is_served(served, before, query_png):
+def test_largest_working_image_within_the_pixel_limit_is_served(served, query_png):
     """The working-size bound refuses no more than it must: a focal length whose working image is just
     under max_image_pixels gets an answer (a 200, localized or not)."""
     server, seed = served
@@ -280,7 +285,7 @@ def test_largest_working_image_within_the_pixel_limit_is_served(served, before, 
 
 
 @pytest.mark.parametrize("part", ["camera", "prior", "options"])
-def test_deeply_nested_json_parts_answer_422(served, before, query_png, part):
+def test_deeply_nested_json_parts_answer_422(served, query_png, part):
     server, seed = served
     path, files = f"/v1/maps/{seed.map_id}/relocalize", {"image": ("q.png", query_png)}
     for value, words in (
@@ -291,7 +296,7 @@ def test_deeply_nested_json_parts_answer_422(served, before, query_png, part):
         _assert_error(_post(server, path, files=files, data=data), 422, "invalid_request", words)
 
 
-def test_unknown_ids_answer_404(served, before, query_png):
+def test_unknown_ids_answer_404(served, query_png):
     server, seed = served
     headers = {"Authorization": f"Bearer {OPERATOR_KEY}"}
     files, data = {"image": ("q.png", query_png)}, {"camera": json.dumps(CAMERA)}
@@ -316,7 +321,7 @@ def test_unknown_ids_answer_404(served, before, query_png):
 @pytest.mark.parametrize(
     "index", ["-1", "1180591620717411303424", "-1180591620717411303424", "9223372036854775807"]
 )
-def test_panorama_indices_out_of_any_range_answer_404(served, before, index):
+def test_panorama_indices_out_of_any_range_answer_404(served, index):
     server, seed = served
     response = httpx.get(
         f"{server.url}/v1/maps/{seed.map_id}/panoramas/{index}.png",
@@ -327,7 +332,7 @@ def test_panorama_indices_out_of_any_range_answer_404(served, before, index):
     )
 
 
-def test_missing_preview_png_answers_503_naming_the_map_and_the_file(served, before):
+def test_missing_preview_png_answers_503_naming_the_map_and_the_file(served):
     server, seed = served
     url = f"{server.url}/v1/maps/{seed.map_id}/panoramas/1.png"
     headers = {"Authorization": f"Bearer {ROBOT_KEY}"}
@@ -343,7 +348,7 @@ def test_missing_preview_png_answers_503_naming_the_map_and_the_file(served, bef
     assert httpx.get(url, headers=headers).status_code == 200
 
 
-def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(served, before, query_png):
+def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(served, query_png):
     server, seed = served
     path = server.data_dir / "maps" / seed.map_id / "db" / "panoramas" / "poses.npy"
     original = path.read_bytes()
@@ -391,7 +396,7 @@ def test_damaged_map_file_answers_503_naming_the_file_without_server_paths(serve
         ({"min_inliers": -5}, ["localization.min_inliers", ">= 0"]),
     ],
 )
-def test_out_of_range_fine_stage_settings_answer_422_and_change_nothing(served, before, localization, words):
+def test_out_of_range_fine_stage_settings_answer_422_and_change_nothing(served, localization, words):
     server, seed = served
     operator = {"Authorization": f"Bearer {OPERATOR_KEY}"}
     url = f"{server.url}/v1/maps/{seed.map_id}"
@@ -402,7 +407,7 @@ def test_out_of_range_fine_stage_settings_answer_422_and_change_nothing(served, 
     assert httpx.get(url, headers=operator).json()["params"] == params_before
 
 
-def test_patch_with_an_empty_body_restores_the_defaults(served, before):
+def test_patch_with_an_empty_body_restores_the_defaults(served):
     server, seed = served
     operator = {"Authorization": f"Bearer {OPERATOR_KEY}"}
     url = f"{server.url}/v1/maps/{seed.map_id}"
@@ -486,9 +491,7 @@ def test_patch_with_an_empty_body_restores_the_defaults(served, before):
         ({"cloud": b"\0" * (MAX_CLOUD_BYTES + (60 << 20))}, 413, "payload_too_large", []),
     ],
 )
-def test_bad_map_uploads_answer_4xx_and_leave_nothing(
-    served, before, street_files, parts, status, code, words
-):
+def test_bad_map_uploads_answer_4xx_and_leave_nothing(served, street_files, parts, status, code, words):
     server, _seed = served
     cloud = parts.get("cloud", b"\0" * 1000)
     trajectory = parts.get("trajectory", street_files[1].read_bytes())
@@ -501,7 +504,7 @@ def test_bad_map_uploads_answer_4xx_and_leave_nothing(
 
 @pytest.mark.parametrize("what", ["trajectory 1 km away", "NaN coordinates"])
 def test_a_trajectory_outside_the_cloud_or_a_cloud_without_extent_is_a_422_before_any_job(
-    served, before, street_files, tmp_path, what
+    served, street_files, tmp_path, what
 ):
     """The trajectory is checked against the cloud's extent at upload (another frame or unit), and a cloud
     whose extent cannot be had is refused there too: a 422 naming the part, no map row, no files."""
@@ -533,7 +536,7 @@ def test_a_trajectory_outside_the_cloud_or_a_cloud_without_extent_is_a_422_befor
         assert [m.id for m in client.list_maps()] == [seed.map_id]
 
 
-def test_map_whose_ingest_fails_is_never_served(served, before, street_files, query_png, tmp_path):
+def test_map_whose_ingest_fails_is_never_served(served, street_files, query_png, tmp_path):
     server, _seed = served
     bad_cloud = tmp_path / "broken.npy"
     # Coordinates that cover the trajectory (the upload's extent check passes), intensities that are NaN:

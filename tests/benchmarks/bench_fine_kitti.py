@@ -1,7 +1,8 @@
 """The fine stage on kitti-odom04, measured against ground truth: where correspondences go wrong.
 
-python3 tests/benchmarks/bench_fine_kitti.py [--backend xfeat] [--prior-radius 10 [--prior-offset 30]] [--frames 1:51:2]
-    [--query-source camera|render] [--set max_keypoints=512 ...] [--draw /tmp/loc] [--cache-dir DIR]
+python3 tests/benchmarks/bench_fine_kitti.py [--backend xfeat] [--prior-radius 10 [--prior-offset 30]]
+    [--frames 1:51:2] [--query-source camera|render] [--set max_keypoints=512 ...] [--draw /tmp/loc]
+    [--cache-dir DIR]
 
 --query-source render replaces each camera image by a render of the map at the true camera pose (the
 method's assumption holding exactly, on real LiDAR geometry): the control for the cross-modal gap.

@@ -2,7 +2,8 @@
 
     python3 tests/benchmarks/bench_generalization.py \
         --model bundled \
-        --model odom04=DIR_A:kitti-odom04 --model raw0005=DIR_B:kitti-raw0005 --model synthetic=DIR_C:synthetic \
+        --model odom04=DIR_A:kitti-odom04 --model raw0005=DIR_B:kitti-raw0005 \
+        --model synthetic=DIR_C:synthetic \
         [--streets kitti-odom04,kitti-raw0005] [--data-root ../shared/data] [--priors 10,none]
         [--deskew kitti-raw0005] [--frames-per-query 1] [--min-match-score S]
 
@@ -106,7 +107,7 @@ def evaluate_row(
         frames_per_query=frames_per_query,
         overrides=overrides,
     )
-    report = evaluate_kitti(root, options, log=lambda line: None)
+    report = evaluate_kitti(root, options, log=lambda _line: None)
     wrong = sum(
         1
         for q in report["queries"]

@@ -185,7 +185,8 @@ def main() -> None:
         if row["p50_ms"] and base["p50_ms"]:
             ratios[f"{row['mode']}@{row['clients']}"] = round(base["p50_ms"] / row["p50_ms"], 3)
     print(
-        f"{'path':<9} {'clients':>7} {'mode':<13} {'p50 ms':>8} {'p95 ms':>8} {'ans/s':>6} {'loc':>5} {'5xx':>4}"
+        f"{'path':<9} {'clients':>7} {'mode':<13} {'p50 ms':>8} {'p95 ms':>8} "
+        f"{'ans/s':>6} {'loc':>5} {'5xx':>4}"
     )
     for r in rows:
         print(

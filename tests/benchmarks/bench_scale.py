@@ -82,7 +82,7 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
         method,
         queries[0].camera,
         args["interval"],
-        lambda line: None,
+        lambda _line: None,
     )
     ingest_s = time.perf_counter() - tic
     ingest_peak = _rss_mb()

@@ -87,7 +87,7 @@ def run_clients(
     latencies = np.array([r[0] for r in records if r[1] == 200]) * 1000.0
     t_errors = [r[2] for r in records if r[2] is not None]
     r_errors = [r[3] for r in records if r[3] is not None]
-    pct = (lambda q: round(float(np.percentile(latencies, q)), 1)) if latencies.size else (lambda q: None)
+    pct = (lambda q: round(float(np.percentile(latencies, q)), 1)) if latencies.size else (lambda _q: None)
     return {
         "clients": n_clients,
         "requests": len(records),
@@ -187,13 +187,16 @@ def main() -> None:
     finally:
         server.stop()
     print(
-        f"{'clients':>7} {'req':>5} {'rps':>6} {'p50 ms':>8} {'p95 ms':>8} {'p99 ms':>8} {'4xx':>4} {'5xx':>4} "
+        f"{'clients':>7} {'req':>5} {'rps':>6} {'p50 ms':>8} {'p95 ms':>8} "
+        f"{'p99 ms':>8} {'4xx':>4} {'5xx':>4} "
         f"{'loc %':>6} {'t err m':>8} {'peak MB':>8}"
     )
     for r in runs:
         print(
-            f"{r['clients']:>7} {r['requests']:>5} {r['throughput_rps']:>6} {r['p50_ms']!s:>8} {r['p95_ms']!s:>8} "
-            f"{r['p99_ms']!s:>8} {r['errors_4xx']:>4} {r['errors_5xx']:>4} {100 * r['localized_share']:>6.1f} "
+            f"{r['clients']:>7} {r['requests']:>5} {r['throughput_rps']:>6} "
+            f"{r['p50_ms']!s:>8} {r['p95_ms']!s:>8} "
+            f"{r['p99_ms']!s:>8} {r['errors_4xx']:>4} {r['errors_5xx']:>4} "
+            f"{100 * r['localized_share']:>6.1f} "
             f"{r['median_t_err_m']!s:>8} {r['server_peak_rss_mb']:>8}"
         )
     print(

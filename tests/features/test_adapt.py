@@ -32,7 +32,8 @@ CAMERA = PinholeCamera(width=256, height=160, fx=200.0, fy=200.0, cx=127.5, cy=7
 
 
 def _street_cloud(seed: int = 0) -> PointCloud:
-    """A wall 6 m ahead and a ground plane 1.6 m below a camera at the origin looking along +z (camera axes)."""
+    """A wall 6 m ahead and a ground plane 1.6 m below a camera at the origin looking along +z (camera
+    axes)."""
     rng = np.random.default_rng(seed)
     wall = np.stack([rng.uniform(-6, 6, 60000), rng.uniform(-3, 1.6, 60000), np.full(60000, 6.0)], 1)
     ground = np.stack([rng.uniform(-6, 6, 60000), np.full(60000, 1.6), rng.uniform(1, 6, 60000)], 1)
@@ -145,7 +146,7 @@ def test_training_lowers_the_loss_on_a_constructed_pair():
 
     before = loss()
     assert before > 1.0  # the bundled descriptors do not match across the appearance gap
-    report = train(model, [pair], config, log=lambda line: None)
+    report = train(model, [pair], config, log=lambda _line: None)
     after = loss()
     assert after < 0.7 * before, (before, after)
     assert len(report["history"]) >= 2

@@ -1,4 +1,5 @@
-"""`lidar-reloc models export xfeat --check` against the shipped files (runs where the export extra is installed).
+"""`lidar-reloc models export xfeat --check` against the shipped files (runs where the export extra is
+installed).
 
 The check runs in a child process: the torch.export / dynamo machinery it loads leaves the pytest process in
 a state where a later scipy cKDTree build segfaulted (seen when this test ran before tests/localization), and

@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from app.features.export.standin import deform_conv2d
+from app.features.export.standin import deform_conv2d  # noqa: E402 (imports torch: after the importorskip)
 
 
 def _bilinear_zero(image: np.ndarray, y: float, x: float) -> np.ndarray:

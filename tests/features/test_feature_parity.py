@@ -67,6 +67,8 @@ def test_matching_reproduces_pytorch(backend_and_fixture, adaptive):
     expected = fixture[f"pairs{suffix}"]
     assert len(expected) > 100  # the fixture pair is an easy one: a broken fixture would show here
     assert same_matches(expected, pairs)
-    reference = {tuple(p): s for p, s in zip(expected.tolist(), fixture[f"match_scores{suffix}"])}
+    reference = {
+        tuple(p): s for p, s in zip(expected.tolist(), fixture[f"match_scores{suffix}"], strict=True)
+    }
     got = np.array([reference[tuple(p)] for p in pairs.tolist()])
     np.testing.assert_allclose(scores, got, atol=1e-3)

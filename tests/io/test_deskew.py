@@ -30,8 +30,9 @@ def _motion(t: float) -> np.ndarray:
 
 
 def _moving_sweep(n: int = 4000) -> tuple[PointCloud, np.ndarray]:
-    """A clockwise sweep (azimuth +180 -> -180 deg over 0.1 s, ahead at t = 0) of a moving sensor; returns the
-    raw scan (each point in the sensor frame of its own capture time) and the true points in the frame at t=0."""
+    """A clockwise sweep (azimuth +180 -> -180 deg over 0.1 s, ahead at t = 0) of a moving sensor; returns
+    the raw scan (each point in the sensor frame of its own capture time) and the true points in the frame
+    at t=0."""
     rng = np.random.default_rng(3)
     times = np.linspace(-SWEEP_S / 2, SWEEP_S / 2, n, endpoint=False)
     azimuth = -2 * np.pi * times / SWEEP_S

@@ -50,7 +50,10 @@ def test_voxel_downsample_of_a_dense_grid_keeps_one_point_per_voxel():
     xyz = np.repeat(centres, 7, axis=0) + rng.uniform(-0.02, 0.02, size=(len(centres) * 7, 3))
     down = voxel_downsample(PointCloud(xyz, np.ones(len(xyz), np.float32)), 0.05)
     assert len(down) == len(centres)
-    voxel_of = lambda points: np.floor(points / 0.05).astype(int)
+
+    def voxel_of(points):
+        return np.floor(points / 0.05).astype(int)
+
     got_xyz, want_xyz = _sort_rows(voxel_of(down.xyz), down.xyz)[1], _sort_rows(voxel_of(centres), centres)[1]
     np.testing.assert_allclose(got_xyz, want_xyz, atol=0.02)  # each centroid near its voxel's centre
 

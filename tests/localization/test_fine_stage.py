@@ -56,13 +56,13 @@ class StreetMap:
     def panorama_poses(self) -> np.ndarray:
         return self.panorama_pose[None]
 
-    def panorama_image(self, k: int) -> np.ndarray:
+    def panorama_image(self, k: int) -> np.ndarray:  # noqa: ARG002 (MapView protocol)
         return self.image
 
-    def panorama_point_index(self, k: int) -> np.ndarray:
+    def panorama_point_index(self, k: int) -> np.ndarray:  # noqa: ARG002 (MapView protocol)
         return self.index
 
-    def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:
+    def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:  # noqa: ARG002 (MapView protocol)
         return self.stored, np.zeros(len(self.stored), np.int64)
 
 

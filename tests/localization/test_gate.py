@@ -35,7 +35,9 @@ def test_fitted_gate_lets_through_at_most_the_allowed_share_of_wrong_answers():
     gate = fit_gate(
         inliers, ratio, correspondences, right, max_false_accept=0.01, calibration={"streets": ["x"]}
     )
-    confidence = np.array([gate.confidence(i, r, c) for i, r, c in zip(inliers, ratio, correspondences)])
+    confidence = np.array(
+        [gate.confidence(i, r, c) for i, r, c in zip(inliers, ratio, correspondences, strict=True)]
+    )
     accepted = confidence >= gate.threshold
     assert (accepted & ~right).sum() <= 0.01 * (~right).sum()
     assert (accepted & right).mean() > 0 and gate.calibration["true_accept_rate"] == pytest.approx(

@@ -101,7 +101,8 @@ def test_ground_depth_matches_the_analytic_range(projector):
 
 
 def test_tilted_pose_is_kept(projector):
-    # A pano rolled 10 deg sees the horizon tilted: the wall foot rows differ between the left and right faces.
+    # A pano rolled 10 deg sees the horizon tilted: the wall foot rows differ between the left and right
+    # faces.
     level = projector.project_panorama(pano_pose(roll_deg=0, position=(0, 0, 0)))
     rolled = projector.project_panorama(pano_pose(roll_deg=10, position=(0, 0, 0)))
     assert not np.array_equal(level.point_index, rolled.point_index)
@@ -126,7 +127,8 @@ def test_project_hec_on_local_points_matches_the_projector(projector, street_clo
     raster = project_hec(local, projector.intensity, CONFIG)
     index = raster.index  # indexes the input points, here the whole cloud
     np.testing.assert_array_equal(index >= 0, panorama.point_index >= 0)
-    # Same nearest points, up to float32 rounding (pixel centres at .5 boundaries, exact depth ties of the grid).
+    # Same nearest points, up to float32 rounding (pixel centres at .5 boundaries, exact depth ties of the
+    # grid).
     assert np.mean(np.abs(raster.depth - panorama.depth) < 1e-4) > 0.995
     assert np.mean(index == panorama.point_index) > 0.99
 

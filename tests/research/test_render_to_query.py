@@ -122,7 +122,7 @@ def test_render_to_query_refiner_improves_a_rough_pose_and_chains_with_others(st
     class Keep:  # a refiner that never finds anything better
         name = "keep"
 
-        def refine(self, T_map_camera, query_gray, camera, view=None):
+        def refine(self, T_map_camera, query_gray, camera, view=None):  # noqa: ARG002 (Refiner protocol)
             return None
 
     assert ChainedRefiner([Keep(), Keep()]).refine(rough, query, CAMERA) is None

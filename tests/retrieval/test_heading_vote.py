@@ -148,7 +148,7 @@ def test_retriever_faces_the_window_the_query_sees():
     class Fixed:
         name = "fixed"
 
-        def extract(self, image, max_keypoints=2048):
+        def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
             return features
 
     query = QueryImage(np.zeros((48, 64), np.uint8), camera, 1.0, camera, np.zeros((48, 64), np.uint8))

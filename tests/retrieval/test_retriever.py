@@ -58,7 +58,7 @@ class FixedFeatures:
     def __init__(self, features):
         self.features = features
 
-    def extract(self, image, max_keypoints=2048):
+    def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
         return self.features
 
 

@@ -85,7 +85,7 @@ def ingested(dataset):
         method_config(options),
         queries[0].camera,
         interval_m=2.0,
-        log=lambda line: None,
+        log=lambda _line: None,
     )
     return db, db_config, options
 
@@ -142,7 +142,7 @@ def test_demo_outputs_say_which_query_and_show_the_pnp_inliers(dataset, ingested
     _root, _paths, queries = dataset
     db, db_config, options = ingested
     records, traces = relocalize_queries(
-        db, db_config, queries, replace(options, prior_radius_m=10.0), lambda line: None
+        db, db_config, queries, replace(options, prior_radius_m=10.0), lambda _line: None
     )
     assert all(r.prior_draws >= 1 for r in records)
     k = next(i for i, r in enumerate(records) if r.localized)

@@ -62,7 +62,10 @@ def test_intensity_is_quantized_and_follows_reflectivity_not_albedo(noiseless):
     )
     surface = shade_surfaces(town, hits, np.full(len(scan.prim), 0.02))
     # Reflectivity is a different response of the albedo: correlated, but not the same ordering.
-    rank = lambda a: np.argsort(np.argsort(a))
+
+    def rank(a):
+        return np.argsort(np.argsort(a))
+
     rho = np.corrcoef(rank(surface.albedo), rank(surface.reflectivity))[0, 1]
     assert 0.3 < rho < 0.99
     # Foliage is dark to the eye and bright in the near infrared.
