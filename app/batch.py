@@ -178,7 +178,7 @@ def relocalize_command(
         str | None, typer.Option(help="Robot key of the service (default LIDAR_RELOC_API_KEY).")
     ] = None,
 ) -> None:
-    """Relocalize images against a map, locally or through a service: a TUM trajectory and a JSON lines log."""
+    """Relocalize images against a map, locally or through a service: a TUM trajectory and a JSON log."""
     camera_in = _read_json_model(camera, CameraIn, "--camera")
     prior_in = None if prior is None else _read_json_model(prior, PriorIn, "--prior")
     log = log or out.with_suffix(".jsonl")

@@ -46,7 +46,7 @@ def collect_answers(streets: list[Path], model_dir: Path | None, log=print) -> l
                 overrides=GATE_OFF,
                 **extra,
             )
-            report = evaluate_kitti(map_street, options, log=lambda line: None)
+            report = evaluate_kitti(map_street, options, log=lambda _line: None)
             for q in report["queries"]:
                 if q["status"] != "localized":
                     continue

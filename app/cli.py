@@ -6,6 +6,15 @@ from typing import Annotated
 
 import typer
 
+from app.api.commands import register as _register_service
+from app.batch import register as _register_batch
+from app.calibration import register as _register_calibration
+from app.evaluation import register as _register_evaluation
+from app.features.adapt.cli import register as _register_train_features
+from app.features.export.cli import models_app
+from app.projection.cli import register as _register_projection
+from app.synthetic.demo import register as _register_demo
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Camera relocalization in LiDAR maps.")
 
 
@@ -37,36 +46,14 @@ def _root(
     """Camera relocalization in LiDAR maps."""
 
 
-from app.features.export.cli import models_app
-
+# Registration order is the order of the commands in --help.
 app.add_typer(models_app, name="models")
-
-from app.api.commands import register as _register_service
-
 _register_service(app)
-
-from app.evaluation import register as _register_evaluation
-
 _register_evaluation(app)
-
-from app.synthetic.demo import register as _register_demo
-
 _register_demo(app)
-
-from app.projection.cli import register as _register_projection
-
 _register_projection(app)
-
-from app.features.adapt.cli import register as _register_train_features
-
 _register_train_features(app)
-
-from app.calibration import register as _register_calibration
-
 _register_calibration(app)
-
-from app.batch import register as _register_batch
-
 _register_batch(app)
 
 

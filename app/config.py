@@ -94,7 +94,7 @@ STAGE1_UPSAMPLE_BY_BACKEND = {"aliked": 2.0}
 
 @dataclass(frozen=True)
 class LocalizationConfig:
-    """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP. See app/localization."""
+    """Fine relocalization: two-stage matching, lifting to 3D, covisibility filter, PnP (app/localization)."""
 
     max_keypoints: int = 1024  # stage 1, per image (the query reuses retrieval's features when it can)
     # Stage 1 runs at working resolution x this (None: STAGE1_UPSAMPLE_BY_BACKEND, else 1; 1 reuses
@@ -213,7 +213,7 @@ class SyntheticTownConfig:
 
 @dataclass(frozen=True)
 class RetrievalConfig:
-    """Coarse retrieval: global window descriptors, prior filtering, covisibility clustering. See app/retrieval."""
+    """Coarse retrieval: window descriptors, prior filtering, covisibility clustering (app/retrieval)."""
 
     # Window descriptor: "vlad" (vocabulary k-means-trained on the map's panoramas) or "mean" (normed sum).
     descriptor: str = "vlad"
@@ -388,7 +388,7 @@ def _range_text(low: float | None, high: float | None, low_in: bool, high_in: bo
 
 
 def check_section(name: str, section: Any, prefix: str = "") -> None:
-    """ConfigOverrideError naming ``prefix + name.field`` for a value outside CHOICES / RANGES or not finite."""
+    """ConfigOverrideError naming ``prefix + name.field``: a value outside CHOICES / RANGES or not finite."""
     import math
 
     for field in dataclasses.fields(section):

@@ -1,10 +1,10 @@
-"""Typed input errors: each names its input and problem; the service maps it to a 4xx with a ``code``."""
+"""Typed input errors naming their input; the service answers them with a 4xx and their ``code``."""
 
 from __future__ import annotations
 
 
 class LidarRelocError(Exception):
-    """Base class: something about the input or the request is wrong (never a bug in the service)."""
+    """Something about the input or the request is wrong (never a bug in the service)."""
 
     code: str = "invalid_input"
 
@@ -14,8 +14,6 @@ class LidarRelocError(Exception):
 
 
 class PointCloudError(LidarRelocError):
-    """A point cloud cannot be read or is unusable (no intensity, NaN coordinates, empty, ...)."""
-
     code = "invalid_point_cloud"
 
 
@@ -24,8 +22,6 @@ class TrajectoryError(LidarRelocError):
 
 
 class SequenceError(LidarRelocError):
-    """A KITTI-layout sequence directory is incomplete or inconsistent."""
-
     code = "invalid_sequence"
 
 
@@ -34,18 +30,12 @@ class ImageError(LidarRelocError):
 
 
 class CameraError(LidarRelocError):
-    """Camera intrinsics are non-finite, non-positive or inconsistent with the image."""
-
     code = "invalid_camera"
 
 
 class ModelError(LidarRelocError):
-    """A feature model file is missing or does not match its manifest."""
-
     code = "model_unavailable"
 
 
 class MapDatabaseError(LidarRelocError):
-    """A map database on disk is missing, of an unknown version or corrupt."""
-
     code = "invalid_map_database"

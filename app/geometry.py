@@ -1,9 +1,8 @@
-"""Rigid-transform helpers. Conventions used throughout the project:
+"""Rigid-transform helpers. Project conventions:
 
-- A pose ``T_a_b`` is a 4x4 float64 matrix mapping points in frame ``b`` to frame ``a``.
-- Camera frames: x right, y down, z forward (OpenCV). LiDAR / panorama local frames: x forward, y left, z up.
-- Quaternions are ordered (x, y, z, w), as in scipy and ROS.
-- Every scipy cKDTree is built with ``balanced_tree=False`` (why: docs/decisions.md).
+- ``T_a_b``: 4x4 float64 mapping points in frame ``b`` to frame ``a``; quaternions (x, y, z, w) as in scipy.
+- Camera frames: x right, y down, z forward (OpenCV). LiDAR / panorama frames: x forward, y left, z up.
+- Every scipy cKDTree is built with ``balanced_tree=False`` (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -36,7 +35,6 @@ def rigid_pose_problem(pose) -> str | None:
 
 
 def invert_pose(pose: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform (R^T, -R^T t), exact for orthonormal R."""
     rotation = pose[:3, :3]
     return make_pose(rotation.T, -rotation.T @ pose[:3, 3])
 
@@ -59,7 +57,7 @@ def rotation_angle_deg(rotation_a: np.ndarray, rotation_b: np.ndarray) -> float:
 
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(translation error in metres, rotation error in degrees) between two poses."""
+    """(translation error m, rotation error deg) between two poses."""
     return (
         float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3])),
         rotation_angle_deg(estimate[:3, :3], truth[:3, :3]),
@@ -73,8 +71,7 @@ def map_up_direction(lidar_poses: np.ndarray) -> np.ndarray:
 
 
 def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit axes (e1, e2) of the plane normal to ``up``: e1 = +x projected (+y if x is near vertical),
-    e2 = up x e1, so headings count counter-clockwise from +x seen from above."""
+    """Unit axes (e1, e2) normal to ``up``: e1 = +x projected (+y if x is near vertical), e2 = up x e1."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
     reference = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     first = reference - (reference @ up) * up
@@ -83,7 +80,7 @@ def horizontal_basis(up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def headings_about_up_deg(directions: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Heading (deg, counter-clockwise about ``up`` from horizontal_basis's first axis) of directions (..., 3)."""
+    """Headings (deg, counter-clockwise about ``up`` from horizontal_basis's e1) of directions (..., 3)."""
     first, second = horizontal_basis(up)
     directions = np.asarray(directions, np.float64)
     return np.degrees(np.arctan2(directions @ second, directions @ first))

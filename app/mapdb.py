@@ -1,20 +1,17 @@
-"""The map database on disk: one directory per map, versioned, written atomically.
+"""The map database on disk: one versioned directory per map, staged in a hidden sibling, renamed into place.
 
 Layout (format_version 1)::
 
-    manifest.json                 format_version, configs, backend, counts, extent, created, files (bytes, sha256)
-    points/xyz.npy                (N, 3) float64 map points
-    points/intensity.npy          (N,) float32 raw map intensity (the projector equalizes it again)
-    points/covisibility.npy       (N,) int32 number of panoramas each point is visible in
-    panoramas/poses.npy           (M, 4, 4) T_map_pano
-    panoramas/NNNNNN.npz          image u8 (H, 4H), point_index int32 (H, 4H) (compressed)
-    panoramas/coverage.npz        valid-pixel fraction per 1-degree elevation bin over all panoramas
-    features/*.npy                per (panorama, face): keypoints (face px), scores, descriptors, point_ids;
-                                  offsets (M * 4 + 1,) into them
-    retrieval/                    window index of the nominal camera (FAISS), vocabulary, optional PCA
-
-A build writes everything into a hidden temporary sibling directory, fsyncs every file and directory, and
-only then renames it into place, so a reader never sees half a map and a failed build leaves nothing.
+    manifest.json            format_version, configs, backend, counts, extent, created, files (bytes, sha256)
+    points/xyz.npy           (N, 3) float64 map points
+    points/intensity.npy     (N,) float32 raw intensity (the projector equalizes it again)
+    points/covisibility.npy  (N,) int32 number of panoramas each point is visible in
+    panoramas/poses.npy      (M, 4, 4) T_map_pano
+    panoramas/NNNNNN.npz     image u8 (H, 4H), point_index int32 (H, 4H) (compressed)
+    panoramas/coverage.npz   valid-pixel fraction per 1-degree elevation bin
+    features/*.npy           per (panorama, face): keypoints (face px), scores, descriptors, point_ids;
+                             offsets (M * 4 + 1,) into them
+    retrieval/               window index of the nominal camera (FAISS), vocabulary, optional PCA
 """
 
 from __future__ import annotations
@@ -55,6 +52,12 @@ from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
 
 FORMAT_VERSION = 1
 Progress = Callable[[str, float], None]
+
+
+def _no_progress(_stage: str, _fraction: float) -> None:
+    return None
+
+
 ELEVATION_BIN_DEG = 1.0
 PANORAMA_CACHE_ARRAYS = 32  # images and point indices of the 16 most recent panoramas (~150 MB at 480 px)
 
@@ -93,9 +96,8 @@ def _fsync_path(path: Path) -> None:
 
 
 def publish_directory(staging: Path, out_dir: Path, overwrite: bool, fsync_staged: bool = True) -> None:
-    """fsync the staged tree (unless it already was) and rename it to out_dir, replacing an old one only when
-    overwrite: the old one is renamed to ``.<name>.old-<hex>`` first and removed after (a crash in between
-    leaves it there, with out_dir missing or complete)."""
+    """fsync the staged tree and rename it to out_dir; with overwrite an old one is first renamed to
+    ``.<name>.old-<hex>`` and removed after (out_dir is always missing or complete)."""
     if fsync_staged:
         for path in sorted(staging.rglob("*"), key=lambda p: len(p.parts), reverse=True):
             _fsync_path(path)
@@ -172,8 +174,6 @@ def _face_features(
 
 
 class _FeatureArrays:
-    """Per-face features appended panorama by panorama, then concatenated with their offsets."""
-
     def __init__(self) -> None:
         self.parts: dict[str, list[np.ndarray]] = {name: [] for name in _FEATURE_ARRAYS}
         self.counts: list[int] = []
@@ -193,7 +193,6 @@ class _FeatureArrays:
 
 
 def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseConfig) -> WindowIndex:
-    """The window index of the nominal camera over the map's stored features."""
     keypoints = map_keypoints_from_arrays(
         arrays["keypoints"],
         arrays["descriptors"],
@@ -207,8 +206,6 @@ def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseCon
 
 
 class _Staging:
-    """Accumulates the per-panorama results while the panoramas are written one by one."""
-
     def __init__(self, root: Path, n_points: int, face_px: int, hec: bool) -> None:
         self.root = root
         self.covisibility = np.zeros(n_points, np.int64)
@@ -264,11 +261,11 @@ def build_map_database(
     backend: FeatureBackend | None = None,
     overwrite: bool = False,
 ) -> MapDatabase:
-    """Project the map into panoramas along the trajectory, extract and lift features, build the retrieval
-    index, and write it all atomically to out_dir. progress(stage, fraction) is called as it goes."""
+    """Project the map into panoramas along the trajectory, extract and lift features, index them, and
+    write it all atomically to out_dir, calling progress(stage, fraction) as it goes."""
     config = config or MapDatabaseConfig()
     out_dir = Path(out_dir)
-    report = progress or (lambda stage, fraction: None)
+    report = progress or _no_progress
     _check_inputs(cloud, trajectory)
     if out_dir.exists() and not overwrite:
         raise MapDatabaseError("already exists (pass overwrite=True to replace it)", source=str(out_dir))
@@ -366,9 +363,8 @@ def _link_or_copy(source: Path, target: Path) -> None:
 
 
 def carry_model_folder(staging_dir: Path, model_dir: Path | None) -> dict | None:
-    """Copy a model folder other than the package's bundled one into the database being written, under
-    ``models/<first 12 hex of its manifest's SHA-256>/``; returns the manifest's ``feature_model`` entry
-    (None for the bundled model, which every install has)."""
+    """Copy a non-bundled model folder to ``models/<manifest SHA-256[:12]>/`` of the staged database; its
+    ``feature_model`` entry (None: bundled). Content-named, so a cached session's path is never reused."""
     if model_dir is None or Path(model_dir).resolve() == BUNDLED_DIR.resolve():
         return None
     model_dir = Path(model_dir)
@@ -385,16 +381,10 @@ def refeature_map_database(
     model_dir: Path | None = None,
     progress: Progress | None = None,
 ) -> MapDatabase:
-    """A new map database at ``out_dir`` (must not exist) with the same points and panoramas as ``database``
-    and every feature and the retrieval index recomputed with ``backend``.
-
-    ``model_dir``: the backend's model folder (e.g. from train-features), copied into the new database under
-    ``models/<first 12 hex of its manifest's SHA-256>/`` and named by the manifest's ``feature_model``, so the
-    database carries the model it was built with (a content-named folder: a later model never reuses the
-    path of an earlier one, whose sessions a process may still cache). Written atomically like
-    build_map_database."""
+    """A new database at ``out_dir``: ``database``'s points and panoramas, features and index from
+    ``backend``, carrying ``model_dir`` (carry_model_folder)."""
     out_dir = Path(out_dir)
-    report = progress or (lambda stage, fraction: None)
+    report = progress or _no_progress
     if out_dir.exists():
         raise MapDatabaseError("already exists", source=str(out_dir))
     config = database.config
@@ -481,10 +471,7 @@ class MapDatabase:
 
     @classmethod
     def load(cls, root: Path, verify: bool = True) -> MapDatabase:
-        """Open a map database; MapDatabaseError when it is missing, of an unknown version or corrupt.
-
-        verify: also compare every file's SHA-256 with the manifest (sizes are always checked).
-        """
+        """Open a map database (MapDatabaseError: missing, unknown version, corrupt); verify: SHA-256s too."""
         root = Path(root)
         manifest_path = root / "manifest.json"
         if not manifest_path.is_file():
@@ -651,5 +638,5 @@ class MapDatabase:
 
     @property
     def retrieval_index(self) -> WindowIndex:
-        """The stored window index (nominal camera); app.retrieval.Retriever derives others from the features."""
+        """The stored window index (nominal camera); Retriever derives others from the features."""
         return self.stored_window_index()

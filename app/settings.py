@@ -60,7 +60,8 @@ class Settings(BaseSettings):
         1000,
         ge=1,
         le=1000,
-        description="Most camera images one adaptation upload may hold (the multipart parser takes 1000 files).",
+        description="Most camera images one adaptation upload may hold "
+        "(the multipart parser takes 1000 files).",
     )
     max_adaptation_bytes: int = Field(
         4_000_000_000, gt=0, description="Largest adaptation upload, all images and poses together (bytes)."

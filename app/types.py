@@ -1,5 +1,4 @@
-"""Types shared across the layers: the pose prior and the retrieved candidates (retrieval works with
-both), and what the relocalization pipeline returns (the service serializes exactly this)."""
+"""Types shared across the layers: the pose prior, retrieved candidates and the relocalization result."""
 
 from __future__ import annotations
 
@@ -19,25 +18,24 @@ class Reason(str, Enum):
     too_few_matches = "too_few_matches"
     pnp_failed = "pnp_failed"
     too_few_inliers = "too_few_inliers"
-    not_converged = "not_converged"  # render-to-query: the last rounds' poses disagree (render_to_query.py)
-    outside_prior = (
-        "outside_prior"  # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
-    )
-    ambiguous = (
-        "ambiguous"  # a view far from the pose explains the query better alone (pipeline.view_rivalry)
-    )
-    low_confidence = "low_confidence"  # below the model's calibrated gate (app/localization/gate.py)
+    # render-to-query: the last rounds' poses disagree (render_to_query.py)
+    not_converged = "not_converged"
+    # the pose contradicts the request's pose prior (pipeline.pose_within_prior)
+    outside_prior = "outside_prior"
+    # a view far from the pose explains the query better alone (pipeline.view_rivalry)
+    ambiguous = "ambiguous"
+    # below the model's calibrated gate (app/localization/gate.py)
+    low_confidence = "low_confidence"
 
 
 @dataclass(frozen=True)
 class PosePrior:
-    """Restricts retrieval to panoramas within radius_m of position (map frame); optional heading of the
-    camera's optical axis ± tolerance, in degrees counter-clockwise about the map's up axis (the mean z
-    axis of the mapping trajectory's LiDAR poses) from the map's +x axis projected onto the horizontal
-    plane: for a z-up map, the xy-plane heading from +x (app.geometry.headings_about_up_deg)."""
+    """Restricts retrieval to panoramas within radius_m of position (map frame), optionally to a heading."""
 
     position: np.ndarray
     radius_m: float
+    # The optical axis' heading ± tolerance: degrees counter-clockwise about the map's up axis (mean z axis
+    # of the mapping LiDAR poses) from its projected +x axis (app.geometry.headings_about_up_deg).
     heading_deg: float | None = None
     heading_tolerance_deg: float = 45.0
     # A guess of T_map_camera (4x4), e.g. the last answer of a robot that streams: the query is tracked
@@ -51,14 +49,13 @@ class PosePrior:
 
 @dataclass(frozen=True)
 class Candidate:
-    """A retrieved panorama: its id, similarity score, projection position, and the best window/face;
-    heading_deg: the camera heading that retrieval's heading vote found, in the panorama frame (deg from its
-    +x towards +y), None when not voted."""
+    """A retrieved panorama: id, similarity score, projection position and best window/face."""
 
     panorama_id: int
     score: float
     position: np.ndarray
     window: int = 0
+    # The heading vote's camera heading in the panorama frame (deg from +x towards +y); None: not voted.
     heading_deg: float | None = None
 
 
@@ -74,9 +71,8 @@ class RelocalizationResult:
     inlier_ratio: float = 0.0
     reprojection_error_px: float | None = None  # median over inliers
     covariance: np.ndarray | None = None  # 6x6, ROS order (x, y, z, rot x, rot y, rot z)
-    confidence: float | None = (
-        None  # P(within 3 m / 5 deg) from the model's calibrated gate; None without one
-    )
+    # P(within 3 m / 5 deg) from the model's calibrated gate; None without one
+    confidence: float | None = None
     candidates: list[Candidate] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
     mode: str = "global"  # "tracking" when the prior carried a pose guess (no global retrieval)
