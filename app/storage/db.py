@@ -1,13 +1,4 @@
-"""SQLAlchemy 2.x schema of the service database and the engine factory.
-
-Tables: ``maps`` (one row per uploaded map, with its status and, once adapted, its feature model), ``jobs``
-(background ingest and adaptation jobs and their progress), ``panoramas`` (pose and preview image path of every panorama of a ready map) and ``map_files``
-(every file of a map's on-disk database: the numpy arrays, feature files and FAISS index the map database
-writes, with size and SHA-256 so a damaged map is detected at load). The schema is created and upgraded
-only by Alembic (``migrations/``); ``Base.metadata`` is what the migrations are checked against.
-
-Any SQLAlchemy URL works; for SQLite the engine switches on WAL, a busy timeout and foreign keys.
-"""
+"""SQLAlchemy schema of the service database and the engine; the schema changes only through Alembic."""
 
 from __future__ import annotations
 
@@ -128,7 +119,7 @@ class MapFileRow(Base):
 
 
 def _configure_sqlite(dbapi_connection, _record) -> None:
-    """WAL lets readers run while the ingest worker writes; the busy timeout waits out short locks."""
+    """WAL (readers run while the worker writes), a busy timeout and foreign keys."""
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
@@ -165,7 +156,7 @@ def _alembic_config(url: str):
 
 
 def upgrade_database(engine: Engine, revision: str = "head") -> None:
-    """Create or upgrade the schema to ``revision`` with Alembic (the only way the schema changes)."""
+    """Create or upgrade the schema to ``revision`` with Alembic."""
     from alembic import command
 
     config = _alembic_config(engine.url.render_as_string(hide_password=False))

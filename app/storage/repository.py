@@ -1,16 +1,6 @@
-"""Queries and state changes of the service database (maps, ingest jobs, panoramas, map files).
+"""Service database access; each method is one transaction returning detached rows (no relationships loaded).
 
-Every public method runs in its own short transaction and returns detached rows (``expire_on_commit`` is
-off), so callers in any thread can read their columns freely. Relationships are not loaded on returned
-rows: ask for panoramas and files with their own methods.
-
-Job state machine: queued -> running -> succeeded | failed, and queued -> failed (interrupted before it
-started). Map status follows its ingest job: ingesting -> ready (job succeeded) | failed (job failed).
-A map turns ready in the same transaction that stores its panoramas and files, so /relocalize never sees a
-ready map whose rows are incomplete. An adaptation job (kind ``adapt``) runs on a ready map, which stays
-ready throughout: its success replaces the map's file rows and sets ``feature_model`` in one transaction,
-its failure leaves the map as it was. At most one unfinished job per map.
-"""
+Jobs: queued -> running -> succeeded | failed (or queued -> failed), at most one unfinished per map."""
 
 from __future__ import annotations
 
@@ -47,7 +37,7 @@ class MapBusy(RuntimeError):
 
 @dataclass(frozen=True)
 class PanoramaRecord:
-    """Pose of one panorama (position + quaternion x, y, z, w) and its preview image path."""
+    """A panorama's position, quaternion (x, y, z, w) and preview image path."""
 
     index: int
     position: tuple[float, float, float]
@@ -87,8 +77,6 @@ def _transition(job: JobRow, new_state: JobState) -> None:
 
 
 class Repository:
-    """All database access of the service."""
-
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self._sessions = sessionmaker(engine, expire_on_commit=False)
@@ -114,7 +102,7 @@ class Repository:
         return map_row, job
 
     def set_map_params(self, map_id: str, params: dict) -> MapRow:
-        """Replace a map's params (NotFound when it does not exist)."""
+        """Replace a map's params (NotFound without it)."""
         with self._sessions.begin() as session:
             row = session.get(MapRow, map_id)
             if row is None:
@@ -172,7 +160,7 @@ class Repository:
         return ids
 
     def delete_map(self, map_id: str) -> None:
-        """Remove a map and (by cascade) its jobs, panoramas and file rows."""
+        """Remove a map and, by cascade, its jobs, panoramas and file rows."""
         with self._sessions.begin() as session:
             row = session.get(MapRow, map_id)
             if row is None:
@@ -216,8 +204,7 @@ class Repository:
         files: Iterable[FileRecord],
         feature_model: dict | None = None,
     ) -> None:
-        """running -> succeeded, map ingesting -> ready, panorama and file rows stored, the model the map
-        carries (its database's feature_model, None for the bundled model): one transaction."""
+        """running -> succeeded, map -> ready with its panoramas, files and feature_model: one transaction."""
         with self._sessions.begin() as session:
             job = self._job(session, job_id)
             map_row = self._map(session, job.map_id)
@@ -248,8 +235,7 @@ class Repository:
             map_row.feature_model = feature_model
 
     def create_adaptation_job(self, map_id: str) -> JobRow:
-        """A queued adaptation job of a ready map with no unfinished job (MapBusy otherwise, NotFound when the
-        map does not exist). The check and the insert share one transaction."""
+        """A queued adaptation job of a ready, idle map (else MapBusy / NotFound), in one transaction."""
         with self._sessions.begin() as session:
             map_row = session.get(MapRow, map_id)
             if map_row is None:
@@ -276,7 +262,7 @@ class Repository:
             return session.scalars(query).first()
 
     def complete_adaptation(self, job_id: str, files: Iterable[FileRecord], feature_model: dict) -> None:
-        """running -> succeeded, the map's file rows replaced and its feature_model set: one transaction."""
+        """running -> succeeded, the map's files and feature_model replaced, in one transaction."""
         with self._sessions.begin() as session:
             job = self._job(session, job_id)
             _transition(job, JobState.succeeded)
@@ -308,7 +294,7 @@ class Repository:
                 map_row.status, map_row.message = MapStatus.failed.value, message
 
     def unfinished_jobs(self) -> list[JobRow]:
-        """Jobs queued or running (at start-up: those of a process that died)."""
+        """Jobs queued or running (at start-up: a dead process's)."""
         query = (
             select(JobRow)
             .where(JobRow.state.in_([JobState.queued.value, JobState.running.value]))
@@ -325,7 +311,7 @@ class Repository:
             return counts
 
     def ping(self) -> None:
-        """Raises when the database cannot be reached."""
+        """Raise when the database cannot be reached."""
         with self._sessions() as session:
             session.execute(select(1))
 
