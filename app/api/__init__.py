@@ -1,1 +1,1 @@
-"""api stage."""
+"""The REST service (FastAPI)."""

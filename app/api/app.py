@@ -1,8 +1,4 @@
-"""FastAPI application factory: ``create_app(settings)``; ``uvicorn --factory app.api.app:create_app`` works too.
-
-Middleware order (outermost first): metrics -> auth (401/403 before the body is read) -> body size cap
-(413 before the multipart parser spools the upload) -> FastAPI (routes, error handlers).
-"""
+"""The FastAPI application factory (``uvicorn --factory app.api.app:create_app`` works too)."""
 
 from __future__ import annotations
 
@@ -29,18 +25,18 @@ API_VERSION = "1.0.0"
 DESCRIPTION = (
     "Camera relocalization in prior LiDAR maps. Operators upload maps (cloud + trajectory) which are built "
     "into map databases by background jobs; robots POST a query image with its intrinsics and get the camera "
-    "pose in the map frame. Errors are JSON {code, message}. Auth: Authorization: Bearer <key> (roles operator, "
-    "robot); /healthz, /readyz and /metrics are open."
+    "pose in the map frame. Errors are JSON {code, message}. Auth: Authorization: Bearer <key> (roles "
+    "operator, robot); /healthz, /readyz and /metrics are open."
 )
 
 
 def create_app(settings: Settings | None = None, preload_maps: bool = False) -> FastAPI:
-    """The service app. Nothing touches the disk until the lifespan starts (so building it is cheap)."""
+    """The service app; nothing touches the disk until the lifespan starts."""
     settings = settings or load_settings()
     service = Service(settings)
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:  # noqa: ARG001  FastAPI's lifespan signature
         await run_in_threadpool(service.start)
         if preload_maps:
             await run_in_threadpool(service.preload)
@@ -63,7 +59,8 @@ def create_app(settings: Settings | None = None, preload_maps: bool = False) -> 
     install_error_handlers(app)
     app.include_router(router)
     app.include_router(probes)
-    # add_middleware wraps: the last added is the outermost.
+    # add_middleware wraps: the last added is the outermost, so the order is
+    # metrics -> auth (before the body is read) -> upload slots -> body size cap -> FastAPI.
     app.add_middleware(
         BodySizeLimit,
         limit_for=route_body_limits(

@@ -1,8 +1,4 @@
-"""API keys with two roles, stored only as SHA-256 digests and compared in constant time.
-
-``operator`` may do everything (upload and delete maps, plus everything a robot can); ``robot`` may
-relocalize and read. Keys are sent as ``Authorization: Bearer <key>``.
-"""
+"""API keys (``Authorization: Bearer <key>``) with roles operator ⊇ robot, stored as SHA-256 digests."""
 
 from __future__ import annotations
 
@@ -20,12 +16,11 @@ class Role(str, Enum):
     operator = "operator"
 
     def allows(self, needed: Role) -> bool:
-        """operator ⊇ robot."""
         return self is Role.operator or needed is Role.robot
 
 
 class KeyConfigError(ValueError):
-    """An API key entry in the environment or the keys file is malformed (names the entry, never the key)."""
+    """A malformed API key entry (names the entry, never the key)."""
 
 
 @dataclass(frozen=True)
@@ -35,7 +30,7 @@ class StoredKey:
 
 
 def hash_key(key: str) -> str:
-    """Hex SHA-256 of a key (what a keys file may hold instead of the key itself)."""
+    """Hex SHA-256 of a key (a keys file may hold it instead of the key)."""
     return hashlib.sha256(key.encode("utf-8")).hexdigest()
 
 
@@ -62,7 +57,7 @@ def _parse_entry(entry: str, where: str) -> StoredKey:
 
 
 class KeyStore:
-    """The configured keys (digests only). Empty means authentication is off (loopback only)."""
+    """The configured key digests; empty means authentication is off (loopback only)."""
 
     def __init__(self, keys: list[StoredKey]) -> None:
         self._keys = list(keys)
@@ -91,7 +86,7 @@ class KeyStore:
         return bool(self._keys)
 
     def role_of(self, presented: str) -> Role | None:
-        """Role of a presented key, or None. Compares against every stored digest (no early exit)."""
+        """Role of a presented key, or None; compares every stored digest (no early exit)."""
         digest = hashlib.sha256(presented.encode("utf-8")).digest()
         found: Role | None = None
         for stored in self._keys:
@@ -106,8 +101,7 @@ OPEN_PATHS = frozenset(
 
 
 def required_role(method: str, path: str) -> Role | None:
-    """The one access policy: writes to maps (upload, adaptation, settings, delete) need operator, everything
-    else under /v1 needs robot; health, readiness, metrics and the API docs are open."""
+    """The access policy: map writes need operator, the rest of /v1 robot; everything else is open."""
     if path in OPEN_PATHS or not path.startswith("/v1/"):
         return None
     if method in ("DELETE", "PATCH") or (
@@ -126,9 +120,7 @@ def _bearer_token(headers: list[tuple[bytes, bytes]]) -> str | None:
 
 
 class AuthMiddleware:
-    """ASGI middleware: 401 (no or unknown key) / 403 (role too low) before the request body is read, so an
-    unauthenticated client cannot make the service receive a 20 MB upload. With no keys configured every
-    request passes (the CLI then binds to loopback only)."""
+    """401/403 before the request body is read, so an unauthenticated client cannot push a large upload."""
 
     def __init__(self, app, keys: KeyStore) -> None:
         self.app, self.keys = app, keys

@@ -31,10 +31,9 @@ def is_loopback(host: str) -> bool:
 
 
 def listen_error(host: str, port: int) -> str | None:
-    """Why uvicorn could not listen on host:port (e.g. "address already in use"), None where it can: every
-    address host resolves to is bound and closed again, as asyncio's create_server binds them (SO_REUSEADDR,
-    IPv6 sockets v6-only). Checked before any start-up work, so that a busy port is not found only after
-    the migrations ran and "Application startup complete" was logged."""
+    """Why uvicorn could not listen on host:port (e.g. "address already in use"), or None.
+
+    Binds every address as asyncio's create_server would, so a busy port is found before start-up work."""
     import socket
 
     try:
@@ -171,7 +170,7 @@ def ingest_kitti(
 
 
 def openapi_document() -> dict:
-    """The service's OpenAPI document (what openapi/openapi.json must hold)."""
+    """The service's OpenAPI document (what openapi/openapi.json holds)."""
     from app.api.app import create_app
     from app.settings import Settings
 
@@ -205,7 +204,6 @@ def openapi(
 
 
 def register(app: typer.Typer) -> None:
-    """Add the service commands to the project CLI."""
     app.command("serve")(serve)
     app.command("ingest-kitti")(ingest_kitti)
     app.command("openapi")(openapi)

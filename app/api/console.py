@@ -1,5 +1,4 @@
-"""The operator console at /ui: one HTML page from the package (inline script and style; no CDN, no build
-step), using the same REST API with a key typed in once (kept in the browser's localStorage)."""
+"""The operator console at /ui: one self-contained HTML page of the package over the public REST API."""
 
 from __future__ import annotations
 
@@ -16,8 +15,7 @@ def console_html() -> str:
 
 
 def install_console(app: FastAPI) -> None:
-    """GET /ui: the console page (open: app.api.auth.required_role leaves everything outside /v1
-    unauthenticated; the page's own API calls carry the key)."""
+    """GET /ui, open like everything outside /v1 (the page's API calls carry the key)."""
 
     @app.get(CONSOLE_URL, include_in_schema=False)
     async def console() -> HTMLResponse:

@@ -1,8 +1,4 @@
-"""FastAPI dependencies of the routes: the running Service and the bearer scheme.
-
-Why: a route declares what it needs in its signature (``service: ServiceDep``) instead of digging it out of
-the request.
-"""
+"""FastAPI dependencies of the routes: the running Service (``service: ServiceDep``) and the bearer scheme."""
 
 from __future__ import annotations
 
@@ -18,7 +14,7 @@ bearer = HTTPBearer(auto_error=False, description="API key: Authorization: Beare
 
 
 async def get_service(request: Request) -> Service:
-    """The app's Service (async: FastAPI calls it on the event loop, not through a worker thread)."""
+    """The app's Service (async, so FastAPI calls it on the event loop, not a worker thread)."""
     return request.app.state.service
 
 

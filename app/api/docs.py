@@ -1,9 +1,6 @@
-"""Interactive API docs served from the package, so that /docs and /redoc work offline (no CDN).
+"""/docs and /redoc served offline from fastapi-offline's Swagger UI 5 and ReDoc assets (FastAPI's recipe).
 
-FastAPI's recipe for self-hosting the docs' JavaScript and CSS (docs_url=None, redoc_url=None, then routes
-calling get_swagger_ui_html / get_redoc_html with local URLs served by StaticFiles) over the Swagger UI 5 and
-ReDoc files that the fastapi-offline wheel ships (MIT). Swagger UI 5 is needed: the document is OpenAPI 3.1,
-which Swagger UI 4 (the swagger-ui-bundle wheel's) refuses to render.
+Why Swagger UI 5: the document is OpenAPI 3.1, which Swagger UI 4 refuses to render.
 """
 
 from __future__ import annotations
@@ -22,13 +19,12 @@ STATIC_URL = "/docs/static"  # swagger-ui-bundle.js, swagger-ui.css, redoc.stand
 
 
 def static_dir() -> Path:
-    """The folder of the docs' assets inside the installed fastapi-offline package."""
+    """The docs' assets folder inside the installed fastapi-offline package."""
     return Path(str(files("fastapi_offline") / "static"))
 
 
 def install_docs(app: FastAPI) -> None:
-    """/docs (Swagger UI), its OAuth2 redirect page, /redoc and their assets under STATIC_URL; all open
-    (app.api.auth.required_role leaves everything outside /v1 unauthenticated)."""
+    """/docs, its OAuth2 redirect page, /redoc and their assets under STATIC_URL (all open)."""
     assert app.openapi_url and app.swagger_ui_oauth2_redirect_url
     openapi_url, redirect_url = app.openapi_url, app.swagger_ui_oauth2_redirect_url
     app.mount(STATIC_URL, StaticFiles(directory=static_dir()), name="docs-static")

@@ -1,9 +1,5 @@
-"""Every error answer is JSON ``{"code": <machine-readable>, "message": <human>}``.
-
-Typed pipeline errors (app.errors) become 422 with their own code; request validation errors become 422
-``invalid_request`` naming the field; HTTP errors keep their status with a code derived from it; anything
-unexpected is a 500 ``internal_error`` whose details go to the log, not to the client.
-"""
+"""Error answers as JSON ``{"code", "message"}``: app.errors and validation -> 422, HTTP errors keep their
+status, anything else -> 500 ``internal_error`` (details to the log only)."""
 
 from __future__ import annotations
 
@@ -75,6 +71,6 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(exc.status_code, code, str(exc.detail), getattr(exc, "headers", None))
 
     @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+    async def _unexpected(request: Request, _exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
         return error_response(500, "internal_error", "internal server error (see the service log)")

@@ -19,8 +19,7 @@ ADAPTATION_PATH = re.compile(r"^/v1/maps/[^/]+/adaptation/?$")
 
 
 class BodySizeLimit:
-    """ASGI middleware: 413 when a body exceeds its route's cap, from Content-Length up front or while
-    streaming (chunked uploads). ``limit_for(path)`` gives the cap in bytes."""
+    """413 when a body exceeds ``limit_for(path)`` bytes, from Content-Length or while streaming."""
 
     def __init__(self, app, limit_for: Callable[[str], int]) -> None:
         self.app, self.limit_for = app, limit_for
@@ -103,9 +102,8 @@ def route_body_limits(
 
 
 class UploadSlots:
-    """ASGI middleware: at most ``max_uploads`` map and adaptation uploads (POST /v1/maps, POST
-    /v1/maps/{id}/adaptation) read at once; one more is refused at once with 503 overloaded + Retry-After,
-    before its body is read (slow uploads must not hold every connection and disk)."""
+    """At most ``max_uploads`` map and adaptation uploads read at once; one more gets 503 + Retry-After
+    before its body is read (slow uploads must not hold every connection)."""
 
     def __init__(self, app, max_uploads: int, retry_after_s: int) -> None:
         self.app, self.max_uploads, self.retry_after_s = app, max_uploads, retry_after_s
@@ -154,11 +152,9 @@ class Overloaded(ApiError):
 
 
 class RelocalizationGate:
-    """At most ``max_running`` relocalizations at once, at most ``max_queued`` waiting for a slot (each for
-    at most ``queue_timeout_s``); anything beyond is refused at once with 503 + Retry-After.
+    """``max_running`` relocalizations at once, ``max_queued`` waiting up to ``queue_timeout_s``; beyond: 503.
 
-    Lives on the event loop (one thread), so the counters need no lock.
-    """
+    Lives on the event loop (one thread), so the counters need no lock."""
 
     def __init__(self, max_running: int, max_queued: int, queue_timeout_s: float, retry_after_s: int) -> None:
         self.max_running, self.max_queued = max_running, max_queued

@@ -1,7 +1,6 @@
-"""Prometheus metrics of one service instance (its own registry, so several apps can live in one process).
+"""Prometheus metrics of one service instance, in its own registry (several apps can share a process).
 
-Routes are labelled by their template (``/v1/maps/{map_id}/relocalize``), never by the raw path, so that
-map ids do not blow up the label space. Job and map counts are read from the database at scrape time.
+Routes are labelled by their template, never the raw path, so map ids do not blow up the label space.
 """
 
 from __future__ import annotations
@@ -32,7 +31,7 @@ NESTED_STAGES = frozenset({"total", "retrieval_index", "retrieval_features", "re
 
 
 class _DatabaseCollector:
-    """Ingest jobs by state, maps by status (counted in the database) and readiness, when Prometheus scrapes."""
+    """Jobs by state, maps by status and readiness, read from the database at scrape time."""
 
     def __init__(
         self,
@@ -136,11 +135,10 @@ class ServiceMetrics:
 
 
 def route_label(scope) -> str:
-    """The template of the route that answered, "unmatched" where none did (404s of unknown paths).
+    """The template of the route that answered, "unmatched" where none did.
 
-    FastAPI's own routes leave themselves in ``scope["route"]``; routes added with ``add_route`` (FastAPI's
-    /openapi.json) and mounts (the docs' assets, /docs/static) leave only their ``endpoint``: the app's route
-    holding that endpoint names them."""
+    Routes added with ``add_route`` (/openapi.json) and mounts leave no ``scope["route"]``, only their
+    ``endpoint``: the app's route holding that endpoint names them."""
     path = getattr(scope.get("route"), "path", None)
     if path:
         return path
@@ -155,7 +153,7 @@ def route_label(scope) -> str:
 
 
 class MetricsMiddleware:
-    """ASGI middleware counting every HTTP request by method, route template and status."""
+    """Counts every HTTP request by method, route template and status."""
 
     def __init__(self, app, metrics: ServiceMetrics) -> None:
         self.app, self.metrics = app, metrics

@@ -81,9 +81,8 @@ class CameraIn(_Strict):
 
 
 class PriorIn(_Strict):
-    """Restrict retrieval to panoramas within radius_m of position (map frame); optional camera heading:
-    degrees counter-clockwise about the map's up axis from its +x axis (for a z-up map, the xy-plane heading
-    from +x). With pose (a guess of T_map_camera, e.g. the last answer): tracking, no global retrieval."""
+    """Restrict retrieval to panoramas within radius_m of position (map frame), optionally to a heading;
+    with pose (a guess of T_map_camera): tracking, no global retrieval."""
 
     position: list[FiniteFloat] | None = Field(
         None,
@@ -95,8 +94,8 @@ class PriorIn(_Strict):
     radius_m: FiniteFloat = Field(gt=0, description="Radius of the prior region around position (m).")
     heading_deg: FiniteFloat | None = Field(
         None,
-        description="Heading of the camera's optical axis in the map frame: degrees counter-clockwise about the "
-        "map's up axis (the mean z axis of the mapping trajectory's LiDAR poses) from the map's +x axis "
+        description="Heading of the camera's optical axis in the map frame: degrees counter-clockwise about "
+        "the map's up axis (the mean z axis of the mapping trajectory's LiDAR poses) from the map's +x axis "
         "projected on the horizontal plane (for a z-up map, the xy-plane heading from +x; on a KITTI map, up "
         "is about -y and forward (+z) is +90). Not the panorama-frame heading of "
         "candidates[].heading_deg in answers. null: no heading constraint (with pose: the pose's heading).",
@@ -147,8 +146,9 @@ def _rectangular(rows: list[list[float]]) -> bool:
 
 
 def json_part_description(model: type[BaseModel], example: str) -> str:
-    """Description of a multipart form part holding ``model`` as JSON: the example, then each field with its
-    description (multipart parts are strings in OpenAPI, so the model's own schema would not show)."""
+    """Description of a multipart JSON part: the example, then each field of ``model`` with its description.
+
+    Why: multipart parts are strings in OpenAPI, so the model's own schema would not show."""
     fields = "; ".join(
         f"{name}: {field.description.rstrip('.')}"
         for name, field in model.model_fields.items()
@@ -168,7 +168,7 @@ class RelocalizeOptions(_Strict):
 
 
 class ViewMatchesOut(BaseModel):
-    """The matches of the query with one panorama window that survived lifting and the covisibility filter."""
+    """Query matches with one panorama window that survived lifting and the covisibility filter."""
 
     panorama_id: int | None
     window: list[int] | None = Field(
@@ -202,13 +202,14 @@ class MapSettingsIn(_Strict):
     localization: dict = Field(
         default_factory=dict,
         description="Fine-stage settings (any field of app.config.LocalizationConfig, e.g. min_match_score, "
-        "min_inliers, rival_distance_m), each checked against its range or choices (422 invalid_params naming "
-        "the field); replaces the map's previous ones ({}, or leaving localization out, restores the defaults).",
+        "min_inliers, rival_distance_m), each checked against its range or choices (422 invalid_params "
+        "naming the field); replaces the map's previous ones ({}, or leaving localization out, restores the "
+        "defaults).",
     )
 
 
 class AdaptationParamsIn(_Strict):
-    """Training settings of an adaptation (app.config.AdaptationConfig; omitted fields keep its defaults)."""
+    """Training settings of an adaptation (app.config.AdaptationConfig; omitted fields keep defaults)."""
 
     iterations: int | None = Field(None, ge=1, le=50_000, description="Training iterations (default 5000).")
     learning_rate: FiniteFloat | None = Field(None, gt=0, le=0.01)
@@ -225,7 +226,6 @@ class AdaptationParamsIn(_Strict):
         return value
 
     def to_config(self):
-        """The AdaptationConfig these settings give (app.config's one override path)."""
         overrides = {
             "iterations": self.iterations,
             "learning_rate": self.learning_rate,
@@ -350,9 +350,9 @@ class CandidateOut(BaseModel):
     window: int
     heading_deg: float | None = Field(
         None,
-        description="Camera heading retrieval voted for, in the panorama's own frame (x forward, y left, z up): "
-        "degrees from the panorama's +x towards its +y. Not the map-frame convention of prior.heading_deg. "
-        "null: no heading voting.",
+        description="Camera heading retrieval voted for, in the panorama's own frame (x forward, y left, z "
+        "up): degrees from the panorama's +x towards its +y. Not the map-frame convention of "
+        "prior.heading_deg. null: no heading voting.",
     )
 
 
@@ -360,23 +360,21 @@ _PATCH = 'PATCH /v1/maps/{map_id} {"localization": {"%s": ...}}'
 
 
 class Thresholds(BaseModel):
-    """The acceptance gate that applied to this answer: the map's LocalizationConfig (its defaults, or what
-    PATCH /v1/maps/{map_id} set) and whether its model's calibrated gate decided."""
+    """The acceptance gate that applied to this answer (the map's LocalizationConfig and calibrated gate)."""
 
     decided_by: Literal["inlier_thresholds", "calibrated_gate"] = Field(
-        description="What accepted or refused the pose: calibrated_gate where gate is auto and the map's model "
-        "carries a calibrated gate (gate.json; refusal: low_confidence), else inlier_thresholds (min_inliers "
-        "and min_inlier_ratio; refusal: too_few_matches or too_few_inliers)."
+        description="What accepted or refused the pose: calibrated_gate where gate is auto and the map's "
+        "model carries a calibrated gate (gate.json; refusal: low_confidence), else inlier_thresholds "
+        "(min_inliers and min_inlier_ratio; refusal: too_few_matches or too_few_inliers)."
     )
     gate: Literal["auto", "thresholds"] = Field(
-        description="The map's gate setting: auto (the calibrated gate where the model has one, else the inlier "
-        "thresholds) or thresholds (always the inlier thresholds). Changed by " + _PATCH % "gate" + "."
+        description="The map's gate setting: auto (the calibrated gate where the model has one, else the "
+        "inlier thresholds) or thresholds (always the inlier thresholds). Changed by " + _PATCH % "gate" + "."
     )
     min_inliers: int = Field(
-        description="With inlier_thresholds: the pose needs at least this many PnP inliers (too_few_inliers), "
-        "and the query at least this many 2D-3D correspondences (too_few_matches). Changed by "
-        + _PATCH % "min_inliers"
-        + "."
+        description="With inlier_thresholds: the pose needs at least this many PnP inliers "
+        "(too_few_inliers), and the query at least this many 2D-3D correspondences (too_few_matches). "
+        "Changed by " + _PATCH % "min_inliers" + "."
     )
     min_inlier_ratio: float = Field(
         description="With inlier_thresholds: the pose needs at least this share of its correspondences as "
@@ -384,15 +382,14 @@ class Thresholds(BaseModel):
     )
     min_confidence: float | None = Field(
         None,
-        description="With calibrated_gate: the confidence the pose needs (low_confidence below it): the map's "
-        "min_confidence setting, or the gate's calibrated threshold when that is unset; null with "
+        description="With calibrated_gate: the confidence the pose needs (low_confidence below it): the "
+        "map's min_confidence setting, or the gate's calibrated threshold when that is unset; null with "
         "inlier_thresholds (not applied). Changed by " + _PATCH % "min_confidence" + ".",
     )
 
     @classmethod
     def of(cls, config, gate=None) -> Thresholds:
-        """The thresholds a relocalizer with this LocalizationConfig and calibrated gate (GateModel or None)
-        applies (app.localization.pipeline.gate_decision)."""
+        """What a relocalizer with this config and gate (GateModel or None) applies (see gate_decision)."""
         calibrated = gate is not None and config.gate == "auto"
         threshold = None
         if calibrated:
@@ -416,14 +413,14 @@ class RelocalizeResponse(BaseModel):
     )
     reason: str | None = Field(
         None,
-        description="Why not localized: no_candidate (retrieval kept no panorama; tracking: no panorama within "
-        "radius_m of the guess), too_few_matches (fewer "
-        "than 4 2D-3D correspondences or, with inlier_thresholds, than thresholds.min_inliers), pnp_failed (no pose, or one no matched "
+        description="Why not localized: no_candidate (retrieval kept no panorama; tracking: no panorama "
+        "within radius_m of the guess), too_few_matches (fewer than 4 2D-3D correspondences or, with "
+        "inlier_thresholds, than thresholds.min_inliers), pnp_failed (no pose, or one no matched "
         "view could have seen), too_few_inliers (below thresholds.min_inliers or min_inlier_ratio), "
-        "not_converged (render-to-query did not settle; evaluate only), outside_prior (the pose lies outside the "
-        "request's prior region or heading), ambiguous (a candidate far from the pose fits the image better "
-        "on its own: a look-alike place), low_confidence (below thresholds.min_confidence, the map model's "
-        "calibrated gate).",
+        "not_converged (render-to-query did not settle; evaluate only), outside_prior (the pose lies outside "
+        "the request's prior region or heading), ambiguous (a candidate far from the pose fits the image "
+        "better on its own: a look-alike place), low_confidence (below thresholds.min_confidence, the map "
+        "model's calibrated gate).",
     )
     pose: Pose | None
     covariance: list[list[float]] | None = Field(
@@ -456,8 +453,7 @@ class RelocalizeResponse(BaseModel):
         extra_timings: dict[str, float],
         thresholds: Thresholds | None = None,
     ) -> RelocalizeResponse:
-        """thresholds: those of the relocalizer that gave the result (default: LocalizationConfig's defaults
-        without a calibrated gate)."""
+        # thresholds: the relocalizer's; default: LocalizationConfig's, without a calibrated gate.
         if thresholds is None:
             thresholds = Thresholds.of(LocalizationConfig())
         pose = None
@@ -512,7 +508,7 @@ class PanoramaOut(BaseModel):
 
 
 class PanoramaList(BaseModel):
-    """Where a map's panoramas are: what a console needs to draw the mapping trajectory from above."""
+    """Where a map's panoramas are, for drawing the mapping trajectory from above."""
 
     map_id: str
     up: list[float] = Field(description="The map's up axis (mean z axis of the trajectory's LiDAR poses).")

@@ -1,8 +1,4 @@
-"""What the service does for each route, as plain functions over the Service and already parsed inputs.
-
-Why: the routes only turn HTTP into these calls and their results into response models; the work (map
-checks, upload staging, relocalization) reads and tests without FastAPI.
-"""
+"""What the service does for each route: plain functions over the Service and parsed inputs (no FastAPI)."""
 
 from __future__ import annotations
 
@@ -81,7 +77,6 @@ def latest_job_id(service: Service, map_id: str) -> str | None:
 
 
 def list_maps(service: Service) -> list[tuple[MapRow, str | None]]:
-    """Every map with its latest job's id."""
     return [(row, latest_job_id(service, row.id)) for row in service.repository.list_maps()]
 
 
@@ -96,9 +91,9 @@ def _map_config(params: dict, default_backend: str) -> MapDatabaseConfig:
 async def create_map(
     service: Service, name: str, params: dict, cloud: UploadFile, trajectory: UploadFile
 ) -> tuple[str, str]:
-    """Check the params and file formats, stage the uploaded cloud and trajectory, check the trajectory
-    against the cloud, record the map and queue its ingest job: (map id, job id). A failed step leaves
-    nothing on disk."""
+    """Check and stage the upload, record the map and queue its ingest: (map id, job id).
+
+    A failed step leaves nothing on disk."""
     settings = service.settings
     config = _map_config(params, settings.backend)
     cloud_suffix = upload_suffix(cloud.filename, CLOUD_SUFFIXES, "cloud", "invalid_point_cloud")
@@ -126,9 +121,7 @@ async def create_map(
 
 
 def check_trajectory(path: Path, cloud_path: Path) -> None:
-    """Read the trajectory and check it against the cloud's extent now, so that a bad one, or one in another
-    frame or unit than the cloud, is a 422 instead of a failed job (point_cloud_extent: LAS headers and
-    memory-mapped .bin/.npy are cheap; the other formats are read once more by the job)."""
+    """Check the trajectory against the cloud's extent: a wrong frame or unit is a 422, not a failed job."""
     try:
         trajectory = read_trajectory(path)
         low, high = point_cloud_extent(cloud_path)
@@ -140,7 +133,7 @@ def check_trajectory(path: Path, cloud_path: Path) -> None:
 
 
 def update_map_settings(service: Service, map_id: str, localization: dict) -> MapRow:
-    """Replace a map's fine-stage settings (409 while it ingests, 422 invalid); its next request reloads it."""
+    """Replace a map's fine-stage settings (409 ingesting, 422 invalid); its next request reloads it."""
     row = map_or_404(service, map_id)
     if row.status == MapStatus.ingesting.value:
         raise ApiError(409, "map_not_ready", f"map {map_id}: status is {row.status}")
@@ -183,8 +176,7 @@ def _map_not_found(map_id: str) -> ApiError:
 
 # --- adaptation --------------------------------------------------------------------------------------------
 def adaptable_map(service: Service, map_id: str) -> MapRow:
-    """The map, if it can be adapted now: ready, adaptation installed (501), built with xfeat (422), no job
-    running on it (409)."""
+    """The map, if it can be adapted now (501 not installed, 422 not xfeat, 409 busy)."""
     row = ready_map(service, map_id)
     unavailable = service.worker.adaptation_unavailable()
     if unavailable is not None:
@@ -193,7 +185,8 @@ def adaptable_map(service: Service, map_id: str) -> MapRow:
         raise ApiError(
             422,
             "invalid_request",
-            f"map {map_id} uses the {row.backend} backend; adaptation fine-tunes XFeat (maps built with xfeat)",
+            f"map {map_id} uses the {row.backend} backend; "
+            "adaptation fine-tunes XFeat (maps built with xfeat)",
         )
     _refuse_if_busy(service, map_id)
     return row
@@ -207,8 +200,9 @@ async def adapt_map(
     camera: CameraIn,
     config: AdaptationConfig,
 ) -> str:
-    """Stage the images (each checked against the camera) and their poses (checked against the map), record
-    the adaptation job and queue it: its id. Nothing is left on disk when a step fails."""
+    """Stage the checked images and poses, record the adaptation job and queue it: its id.
+
+    A failed step leaves nothing on disk."""
     settings, map_id = service.settings, row.id
     if len(images) > settings.max_adaptation_images:
         raise ApiError(
@@ -246,7 +240,7 @@ async def adapt_map(
 async def _save_adaptation_image(
     service: Service, camera: CameraIn, k: int, part: UploadFile, staging: Path
 ) -> Path:
-    """Header and intrinsics checks of one uploaded image (422/413 naming it), then written to staging."""
+    """Check one uploaded image's header against the camera (422/413 naming it), then stage it."""
     settings = service.settings
     name = f"images[{k}] ({part.filename or 'unnamed'})"
     data = await part.read(settings.max_image_bytes + 1)
@@ -284,7 +278,8 @@ def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int)
         raise ApiError(
             422,
             "invalid_trajectory",
-            f"poses: pose {k} lies {distance[k]:.1f} m from the nearest panorama, beyond the map's {reach:g} m "
+            f"poses: pose {k} lies {distance[k]:.1f} m from the nearest panorama, "
+            f"beyond the map's {reach:g} m "
             f"reach ({len(far)} of {len(poses)} poses are): poses must be T_map_camera in this map's frame",
         )
     return poses
@@ -317,7 +312,7 @@ def panorama_layout(service: Service, map_id: str) -> PanoramaLayout:
 
 
 def panorama_file(service: Service, map_id: str, index: int) -> Path:
-    """The PNG of a ready map's panorama ``index`` (404 no such panorama, 503 file missing)."""
+    """The PNG of a ready map's panorama ``index`` (404 no such panorama, 503 missing file)."""
     map_row = ready_map(service, map_id)
     n_panoramas = map_row.n_panoramas or 0
     # Checked before the query: SQLite cannot bind an index beyond int64 (OverflowError).
@@ -342,8 +337,6 @@ def get_job(service: Service, job_id: str) -> JobRow:
 # --- relocalization ----------------------------------------------------------------------------------------
 @dataclass
 class Query:
-    """One relocalization request, parsed."""
-
     camera: CameraIn
     prior: PriorIn | None
     options: RelocalizeOptions
@@ -359,8 +352,7 @@ class Relocalization:
 
 
 def check_query(service: Service, row: MapRow, query: Query) -> None:
-    """The query image's header against the limits and the camera, and the camera's working size against
-    the map's projection (422/413; 503 when the map's stored settings no longer pass the checks)."""
+    """Check the image header and the camera's working size (422/413; 503 for stale stored settings)."""
     settings, camera = service.settings, query.camera
     width, height = check_image_header(query.data, settings.max_image_bytes, settings.max_image_pixels)
     check_camera_fits_image(camera, width, height)
@@ -372,7 +364,8 @@ def check_query(service: Service, row: MapRow, query: Query) -> None:
 
 
 async def relocalize(service: Service, map_id: str, query: Query, received: float) -> Relocalization:
-    """One relocalization through the gate (503 overloaded) on the service's relocalization threads;
+    """One relocalization through the gate (503 overloaded) on the relocalization threads.
+
     ``received``: the request's perf_counter, for the validation, queue and request_total timings."""
     validated = time.perf_counter()
     try:
@@ -427,7 +420,7 @@ def _relocalize_blocking(service: Service, map_id: str, query: Query) -> Relocal
 
 
 def _invalid_stored_settings(map_id: str, exc: MapParamsError) -> ApiError:
-    """A map whose stored settings no longer pass the checks (stored before a check existed)."""
+    """503 for a map whose stored settings predate a check they fail."""
     return ApiError(
         503,
         "map_unavailable",

@@ -1,7 +1,6 @@
-"""Maps held in memory between requests: an LRU of (MapDatabase, Relocalizer) per map id, loaded once.
+"""Maps held in memory between requests: an LRU of (MapDatabase, Relocalizer) per map id.
 
-Why: loading a map costs seconds; a lock per map id loads it once however many requests arrive together,
-and its files are checked against the ingest's records first, so a damaged map is refused, not half-served.
+Why a lock per map id: loading costs seconds, so concurrent requests load a map once.
 """
 
 from __future__ import annotations
@@ -61,7 +60,7 @@ class MapRegistry:
             return list(self._entries)
 
     def get(self, map_id: str) -> LoadedMap:
-        """The loaded map (loading it now if needed). Call from a worker thread, never the event loop."""
+        """The loaded map, loading it if needed (from a worker thread, never the event loop)."""
         with self._lock:
             entry = self._entries.get(map_id)
             if entry is not None:
@@ -87,8 +86,7 @@ class MapRegistry:
 
     @contextmanager
     def exclusive(self, map_id: str) -> Iterator[None]:
-        """The map evicted and its load lock held: no request loads it until the block ends (an adaptation
-        swaps its database meanwhile). Requests already holding the loaded map finish on it."""
+        """Evict the map and hold its load lock for the block (e.g. an adaptation's database swap)."""
         with self._lock:
             load_lock = self._load_locks.setdefault(map_id, threading.Lock())
         with load_lock:
@@ -118,7 +116,7 @@ class MapRegistry:
         return LoadedMap(map_id, database, relocalizer, seconds, disk_bytes, self.file_stats(map_id, map_dir))
 
     def file_stats(self, map_id: str, map_dir: Path) -> dict[str, tuple[int, int, int]]:
-        """(size, mtime_ns, inode) of every file recorded at ingest (missing: -1s): a cheap change signal."""
+        """(size, mtime_ns, inode) of every recorded file (missing: -1s): a cheap change signal."""
         stats = {}
         for row in self._repository.map_files(map_id):
             try:
@@ -129,7 +127,7 @@ class MapRegistry:
         return stats
 
     def changed_on_disk(self) -> list[str]:
-        """The loaded maps one of whose files changed (size, time or inode) since they were loaded."""
+        """Loaded maps with a file changed (size, time or inode) since their load."""
         with self._lock:
             entries = list(self._entries.values())
         return [
@@ -139,13 +137,11 @@ class MapRegistry:
         ]
 
     def verify_now(self, map_id: str) -> None:
-        """Every file of the map present with its recorded size and checksum (MapDatabaseError naming the map
-        and the file relative to its directory)."""
+        """Check every file's size and checksum (MapDatabaseError naming the map and the file)."""
         self._open_database(map_id, self._data_dir / "maps" / map_id, verify=True)
 
     def _open_database(self, map_id: str, map_dir: Path, verify: bool) -> tuple[MapDatabase, int]:
-        """(MapDatabase, bytes on disk) after the ingest's file records and the manifest's sizes (and, with
-        verify, checksums) are checked; errors name the map and the file relative to its directory."""
+        """(MapDatabase, bytes on disk) after the file and manifest checks (checksums with verify)."""
         disk_bytes = self.verify_files(map_id, map_dir)
         try:
             return MapDatabase.load(map_dir / DATABASE_DIR, verify=verify), disk_bytes
@@ -153,8 +149,7 @@ class MapRegistry:
             raise self._relative_error(map_id, map_dir, exc) from exc
 
     def _relative_error(self, map_id: str, map_dir: Path, exc: MapDatabaseError) -> MapDatabaseError:
-        """The same error naming the map and the file (or folder) relative to the map's directory: the
-        message reaches robot clients (503 map_unavailable), the server's directories must not."""
+        """The error with paths relative to the map's directory: clients see it, not the server's paths."""
         message, source = str(exc), exc.source
         if source == f"map {map_id}":  # already in these terms (verify_files)
             return exc
@@ -174,7 +169,7 @@ class MapRegistry:
         return MapDatabaseError(message, source=f"map {map_id}")
 
     def verify_files(self, map_id: str, map_dir: Path) -> int:
-        """Every file recorded at ingest is present with its recorded size; returns the total bytes."""
+        """Check every recorded file is present with its size; the total bytes."""
         total = 0
         for row in self._repository.map_files(map_id):
             path = map_dir / row.path

@@ -1,7 +1,4 @@
-"""HTTP routes: maps and jobs (operator writes), relocalization (robot), health, readiness, metrics.
-
-Why: each route only parses its request, calls one function of app.api.operations and builds the response.
-"""
+"""HTTP routes; each parses its request, calls one function of app.api.operations and builds the response."""
 
 from __future__ import annotations
 
@@ -47,7 +44,8 @@ probes = APIRouter()
 # --- maps ------------------------------------------------------------------------------------------------
 MAP_PARAMS_DESCRIPTION = (
     f'JSON: {{"preset" (one of {", ".join(PRESETS)}), "interval_m", "radius_m", "face_px", "backend", '
-    '"max_keypoints_per_face", "projection": {...}, "retrieval": {...}, "localization": {...}}; stored with the map'
+    '"max_keypoints_per_face", "projection": {...}, "retrieval": {...}, "localization": {...}}; '
+    "stored with the map"
 )
 
 

@@ -1,8 +1,4 @@
-"""The running service: every part a request needs, built by ``Service(settings)``, run by start()/stop().
-
-Why: construction only wires objects (cheap, no disk), so the lifespan's start() and stop() are the whole
-story of what runs: data dir lock -> migrations -> job recovery -> default backend -> maintenance thread.
-"""
+"""The running service: ``Service(settings)`` wires the parts (no disk); start()/stop() run them."""
 
 from __future__ import annotations
 
@@ -32,11 +28,11 @@ log = logging.getLogger(__name__)
 
 
 class DataDirLocked(RuntimeError):
-    """Another service process already uses this data directory."""
+    """Another service process uses this data directory."""
 
 
 class Service:
-    """Everything a request handler needs; built by create_app, started and stopped by the lifespan."""
+    """Everything a request handler needs; started and stopped by the app's lifespan."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
@@ -81,7 +77,7 @@ class Service:
 
     @property
     def adapt_features(self) -> AdaptFeatures | None:
-        """The adaptation trainer (None: app.features.adapt.train.adapt_to_map); the worker runs it."""
+        """The adaptation trainer the worker runs (None: app.features.adapt.train.adapt_to_map)."""
         return self.worker.adapt_features
 
     @adapt_features.setter
@@ -89,8 +85,7 @@ class Service:
         self.worker.adapt_features = trainer
 
     def start(self) -> None:
-        """Lock the data dir (one service per data dir), migrate, fail interrupted jobs, load the default
-        backend (for /readyz), start the maintenance thread."""
+        """Lock the data dir, migrate, fail interrupted jobs, load the default backend, start maintenance."""
         settings = self.settings
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         settings.maps_dir.mkdir(parents=True, exist_ok=True)
@@ -121,8 +116,7 @@ class Service:
             log.error("feature backend %s unavailable: %s", self.settings.backend, self.backend_error)
 
     def _load_new_map(self, map_id: str) -> None:
-        """Load a map that just became ready while the registry has room (max_loaded_maps), so that its
-        first relocalization does not pay the loading; never evicts a loaded map for it."""
+        """Preload a newly ready map if the registry has room (never evicts for it)."""
         if len(self.registry) >= self.settings.max_loaded_maps:
             return
         try:
@@ -138,8 +132,7 @@ class Service:
                 log.error("map %s could not be loaded: %s", row.id, exc)
 
     def purge_failed_maps(self) -> list[str]:
-        """Delete the failed maps whose ingest finished more than failed_map_retention_s ago (rows, then any
-        files left); their ids."""
+        """Delete failed maps older than failed_map_retention_s (rows, then files); their ids."""
         cutoff = utcnow() - timedelta(seconds=self.settings.failed_map_retention_s)
         purged = []
         for map_id in self.repository.failed_maps_finished_before(cutoff):
@@ -160,9 +153,9 @@ class Service:
         return purged
 
     def recheck_maps(self) -> dict[str, str]:
-        """Loaded maps whose files changed on disk since their load are verified in full (sizes and
-        checksums): a damaged one is dropped from memory and marked damaged (503 map_unavailable naming the
-        file); damaged maps whose files verify again are ready again. {map_id: new status}."""
+        """Verify changed loaded maps and damaged ones in full: mark them damaged or ready again.
+
+        Returns {map_id: new status}."""
         changed = {}
         for map_id in self.registry.changed_on_disk():
             try:
@@ -185,8 +178,7 @@ class Service:
         return changed
 
     def _maintenance_loop(self) -> None:
-        """Purge failed maps (every quarter of their retention, 1 s to 10 min) and recheck the maps' files
-        (every map_recheck_interval_s) until stop()."""
+        """Purge failed maps and recheck map files periodically until stop()."""
         tasks = [
             (self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
             (self.recheck_maps, self.settings.map_recheck_interval_s),
@@ -223,8 +215,7 @@ class Service:
         return checks
 
     def stop(self) -> None:
-        """Maintenance thread, ingest worker (the running job fails and cleans up), relocalization threads,
-        database, data dir lock."""
+        """Stop maintenance, the ingest worker, the relocalization threads, the database and the lock."""
         if not self.started:
             return
         self._maintenance_stop.set()
@@ -238,7 +229,7 @@ class Service:
             self._lock_file = None
 
     def _lock_data_dir(self, data_dir: Path) -> None:
-        """An exclusive flock held for the process's life (released by the kernel even on SIGKILL)."""
+        """An exclusive flock for the process's life (the kernel releases it even on SIGKILL)."""
         handle = open(data_dir / ".lock", "a+")  # noqa: SIM115 - held open until stop()
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -255,8 +246,7 @@ class Service:
 
 
 def _set_threads(threads: int) -> None:
-    """OpenCV and FAISS (OpenMP) thread pools: FAISS's default of one OpenMP thread per core in every call
-    oversubscribes the cores when requests and an ingest run at once."""
+    """Size OpenCV's and FAISS's thread pools (FAISS's one per core oversubscribes concurrent requests)."""
     import cv2
     import faiss
 

@@ -1,10 +1,6 @@
-"""Read deadlines for slow or stalled clients (slowloris): uvicorn bounds only the idle time between
-requests, so a connection that never completes its headers, or stops sending its body, is held forever.
+"""Read deadlines against slowloris clients: uvicorn's h11 protocol plus a header and a body-idle deadline.
 
-:class:`DeadlineH11Protocol` is uvicorn's h11 protocol plus two deadlines, after which the connection is
-closed: the request line and headers must arrive within ``header_timeout_s`` of the connection (or of
-their first byte on a kept-alive connection), and a body may pause at most ``body_idle_timeout_s`` between
-two reads. Large uploads stay possible (the body deadline restarts whenever data arrives).
+Why: uvicorn bounds only the idle time between requests, so stalled headers or bodies are held forever.
 """
 
 from __future__ import annotations
@@ -24,7 +20,7 @@ class DeadlineH11Protocol(H11Protocol):
 
     @classmethod
     def with_timeouts(cls, header_timeout_s: float, body_idle_timeout_s: float) -> type[DeadlineH11Protocol]:
-        """A subclass with these deadlines (uvicorn instantiates the protocol class per connection)."""
+        """A subclass with these deadlines (uvicorn instantiates it per connection)."""
         return type(
             "DeadlineH11Protocol",
             (cls,),
@@ -48,8 +44,7 @@ class DeadlineH11Protocol(H11Protocol):
         self._follow_read_state(received=False)
 
     def _follow_read_state(self, received: bool) -> None:
-        """Arm the deadline of what the client is sending now: headers (partial header bytes buffered: a
-        deadline from their first byte, not moved by later bytes), a body (moved by every read), nothing."""
+        """Arm the deadline of what the client sends now: headers (from their first byte), body (per read)."""
         state = self.conn.their_state
         if state is h11.IDLE and self.conn.trailing_data[0]:
             if self._deadline_phase != "headers":

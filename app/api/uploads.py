@@ -1,7 +1,6 @@
 """Checks on uploaded parts before any heavy work: sizes, image header, JSON parts, file formats.
 
-The image's pixel count is read from its header (PIL opens lazily: no pixel data is decoded) so that a
-small file that would decode to gigapixels is refused with 413 before the decoder allocates anything.
+Why header first: a small file that decodes to gigapixels is refused with 413 before anything is allocated.
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ def too_large(what: str, size: int, limit: int, unit: str = "bytes") -> ApiError
 
 
 def _nesting_depth(value: object) -> int:
-    """How deeply arrays and objects nest in a decoded JSON value (0 for a scalar); iterative."""
+    """Nesting depth of arrays and objects in a decoded JSON value (0 for a scalar)."""
     deepest, stack = 0, [(value, 1)]
     while stack:
         item, depth = stack.pop()
@@ -47,9 +46,9 @@ def _nesting_depth(value: object) -> int:
 
 
 def _load_json(name: str, raw: str | None) -> object | None:
-    """The decoded JSON of a form field (None when absent or blank); 422 naming the field when malformed or
-    nested deeper than MAX_JSON_DEPTH (json.loads itself raises RecursionError from ~1000 levels on: a 2 KB
-    part would otherwise be a 500)."""
+    """A form field's decoded JSON (None when blank); 422 when malformed or deeper than MAX_JSON_DEPTH.
+
+    Why the depth cap: json.loads raises RecursionError from ~1000 levels, which would be a 500."""
     if raw is None or raw.strip() == "":
         return None
     too_deep = ApiError(
@@ -129,7 +128,8 @@ def check_camera_fits_image(camera: CameraIn, width: int, height: int) -> None:
         raise ApiError(
             422,
             "invalid_camera",
-            f"camera: width x height {camera.width}x{camera.height} differs from the image's {width}x{height}",
+            f"camera: width x height {camera.width}x{camera.height} "
+            f"differs from the image's {width}x{height}",
         )
     if not (0 < camera.cx < width and 0 < camera.cy < height):
         raise ApiError(
@@ -140,10 +140,8 @@ def check_camera_fits_image(camera: CameraIn, width: int, height: int) -> None:
 
 
 def check_working_size(camera: CameraIn, face_px: int, hec: bool, max_pixels: int) -> None:
-    """422 invalid_camera when the working image (the query resized by the map faces' focal length / fy, as
-    app.retrieval.query.preprocess_query does) would hold more than ``max_pixels`` pixels: the image pixel
-    limit bounds the upload, this bounds what the relocalization allocates for it (fy = 30 would cost ~2 GB
-    for a VGA image). Checked before the image is decoded."""
+    """422 invalid_camera when the working image (resized to the map faces' focal length) exceeds
+    ``max_pixels``: the upload limit does not bound it (fy = 30 would cost ~2 GB for a VGA image)."""
     try:
         working_size(camera.to_camera(), face_px, hec, max_pixels, source="camera")
     except CameraError as exc:
@@ -151,7 +149,7 @@ def check_working_size(camera: CameraIn, face_px: int, hec: bool, max_pixels: in
 
 
 def decode_image(data: bytes) -> np.ndarray:
-    """Full decode (after the header checks) to 8-bit gray (H, W) or BGR (H, W, 3)."""
+    """Decode to 8-bit gray (H, W) or BGR (H, W, 3)."""
     import cv2
 
     image: np.ndarray | None = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
