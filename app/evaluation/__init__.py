@@ -1,14 +1,7 @@
 """``lidar-reloc evaluate``: relocalize a KITTI-layout sequence's camera images in a map of its scans.
 
-Builds (or reuses from the cache) the map database of the map frames, relocalizes every query frame's image
-with the Relocalizer, and reports the method paper's metrics: Recall@K of the retrieval (a candidate is
-correct when its projection position is < 5 m from the ground-truth camera position), the relocalization
-recall RR at (0.5 m, 1 deg), (1 m, 3 deg), (3 m, 5 deg), position errors over the queries inside 3 m / 5 deg,
-and the latency per query. ``--retrieval-only`` skips the fine stage (Recall@K only, cheap ablations).
-
-Modules: ``records`` (the typed per-query record), ``metrics`` (the figures), ``runner`` (map cache, priors,
-the query loop), ``report`` (table, plot, JSON), ``cli`` (the typer command). The names below are the ones
-the demo, calibration, research/ and the benchmarks use.
+Reports Recall@K (candidate < 5 m from the true position), RR at (0.5 m, 1 deg), (1 m, 3 deg), (3 m, 5 deg),
+errors inside 3 m / 5 deg and latency. Modules: records, metrics, runner, report, cli.
 """
 
 from app.evaluation.cli import cache_line, evaluate_command, register

@@ -1,7 +1,6 @@
-"""``lidar-reloc evaluate``: the typer command over evaluate_kitti, and its cache line.
+"""``lidar-reloc evaluate``: the typer command over evaluate_kitti.
 
-Only the protocol has flags; the method's settings come as ``--preset NAME`` and ``--set section.field=value``
-(app.config's one override path), so a new setting needs no new flag.
+Only the protocol has flags; method settings come as ``--preset`` and ``--set section.field=value``.
 """
 
 from __future__ import annotations
@@ -74,8 +73,8 @@ def evaluate_command(
     frames_per_query: Annotated[
         int,
         typer.Option(
-            help="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses from the "
-            "ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
+            help="Multi-frame queries: each query also uses up to N-1 earlier query frames, relative poses "
+            "from the ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
         ),
     ] = 1,
     track: Annotated[
@@ -133,13 +132,11 @@ def evaluate_command(
 
 
 def cache_line(cache: Path) -> str:
-    """Where evaluate's cache of map clouds and databases is and how large it is (it grows with every new
-    setting: delete the folder, or run with --no-cache, to reclaim it)."""
+    """Where evaluate's cache is and its size (delete it, or run with --no-cache, to reclaim it)."""
     size = sum(f.stat().st_size for f in cache.rglob("*") if f.is_file()) if cache.is_dir() else 0
     shown = f"{size / 2**30:.1f} GiB" if size >= 2**30 else f"{size / 2**20:.0f} MiB"
     return f"cache: {cache} holds {shown} of map clouds and databases (delete it to reclaim; --no-cache)"
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``evaluate`` to the typer app."""
     app.command("evaluate")(evaluate_command)

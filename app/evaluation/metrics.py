@@ -1,8 +1,4 @@
-"""The method paper's metrics over typed per-query records: Recall@K, RR, error statistics, latency.
-
-One definition of each figure, shared by ``lidar-reloc evaluate``, the synthetic demo and the benchmarks so
-that their numbers compare.
-"""
+"""The paper's metrics over per-query records (Recall@K, RR, errors, latency), shared so numbers compare."""
 
 from __future__ import annotations
 
@@ -29,8 +25,7 @@ def first_correct_rank(ranked, truth: np.ndarray) -> int | None:
 
 
 def summarize(records: Sequence[QueryRecord], retrieval_only: bool) -> dict:
-    """Recall@K over the records; unless ``retrieval_only`` also RR, the errors inside ERROR_GATE and the
-    latency percentiles (every record then has an answer)."""
+    """Recall@K; unless ``retrieval_only`` also RR, errors inside ERROR_GATE and latency percentiles."""
     n = len(records)
     ranks = [r.first_correct_rank for r in records]
     metrics: dict = {
@@ -66,8 +61,7 @@ def summarize(records: Sequence[QueryRecord], retrieval_only: bool) -> dict:
 
 
 def track_summary(records: Sequence[QueryRecord]) -> dict:
-    """evaluate --track's figures: queries answered in tracking mode (localized: n_tracked; not: n_lost),
-    their latency and their RR (summarize's, over those queries)."""
+    """evaluate --track's figures over the tracking-mode queries: n_tracked, n_lost, latency, RR."""
     tracked = [r for r in records if r.tracked]
     metrics = summarize(tracked, retrieval_only=False) if tracked else None
     return {

@@ -1,8 +1,4 @@
-"""The per-query record of an evaluation run: what one query gave, scored against its true pose.
-
-Typed so that the metrics and the progress lines read named fields; ``QueryRecord.to_dict`` gives the report
-JSON's per-query object (the keys that reports, the table and the plots read).
-"""
+"""The per-query record of an evaluation run: what one query gave, scored against its true pose."""
 
 from __future__ import annotations
 
@@ -14,7 +10,7 @@ from app.geometry import pose_error
 
 
 def rounded(value, digits: int = 4):
-    """A number or vector as rounded Python floats (None stays None): what a record stores."""
+    """A number or vector as rounded Python floats (None stays None)."""
     if value is None:
         return None
     if isinstance(value, (list, tuple, np.ndarray)):
@@ -24,7 +20,7 @@ def rounded(value, digits: int = 4):
 
 @dataclass(frozen=True)
 class ScoredAnswer:
-    """A RelocalizationResult scored against the true T_map_camera: the fine stage's part of a record."""
+    """A RelocalizationResult scored against the true T_map_camera."""
 
     status: str
     mode: str = "global"
@@ -42,7 +38,7 @@ class ScoredAnswer:
 
 
 def score_result(result, truth: np.ndarray) -> ScoredAnswer:
-    """A RelocalizationResult against the true T_map_camera (evaluate and the synthetic demo score alike)."""
+    """Score a RelocalizationResult against the true T_map_camera."""
     errors = {}
     if result.localized and result.T_map_camera is not None:
         t_err, r_err = pose_error(result.T_map_camera, truth)
@@ -68,7 +64,7 @@ def score_result(result, truth: np.ndarray) -> ScoredAnswer:
 
 @dataclass(frozen=True)
 class TopCandidate:
-    """The retrieval's first candidate and its distance to the true position (all None: nothing retrieved)."""
+    """Retrieval's first candidate and its distance to the true position (all None: nothing retrieved)."""
 
     panorama: int | None = None
     position: list[float] | None = None
@@ -86,8 +82,7 @@ class TopCandidate:
 
 @dataclass(frozen=True)
 class QueryRecord:
-    """One query of a run: the truth and prior, the retrieval's first correct rank, and (unless retrieval
-    only) the fine stage's scored answer and latency."""
+    """One query: truth, prior, first correct rank and (unless retrieval only) the scored answer."""
 
     frame: int
     gt_position: list[float]
@@ -101,7 +96,6 @@ class QueryRecord:
 
     @property
     def status(self) -> str | None:
-        """The answer's status; None for a retrieval-only record."""
         return None if self.answer is None else self.answer.status
 
     @property
@@ -110,11 +104,10 @@ class QueryRecord:
 
     @property
     def tracked(self) -> bool:
-        """Answered in tracking mode (the prior carried a pose guess)."""
         return self.answer is not None and self.answer.mode == "tracking"
 
     def to_dict(self) -> dict:
-        """The report JSON's per-query object (keys in the order reports have always had)."""
+        """The report JSON's per-query object (keys in their historical order)."""
         record: dict = {
             "frame": self.frame,
             "gt_position": self.gt_position,

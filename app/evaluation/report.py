@@ -1,8 +1,4 @@
-"""The evaluation report's outputs: the text table, the top-view plot, the JSON file.
-
-They read the report dict that evaluate_kitti returns (or the synthetic demo builds), so a report written
-to JSON is everything they need.
-"""
+"""The evaluation report's outputs (text table, top-view plot, JSON), all from the report dict alone."""
 
 from __future__ import annotations
 
@@ -23,7 +19,7 @@ def _fmt(value, spec: str = ".3f") -> str:
 
 
 def _method(options: dict) -> MethodConfig:
-    """The method settings a report's options name (its preset and overrides, resolved as the run did)."""
+    """The method settings of a report's options (preset and overrides, resolved as the run did)."""
     return resolve_config(options.get("preset"), parse_assignments(list(options.get("overrides") or ())))
 
 
@@ -33,9 +29,10 @@ def _method_line(options: dict) -> str:
     default = LocalizationConfig()
     preset = options.get("preset") or "default"
     return (
-        f"descriptor {r.descriptor}{' + rerank' if r.rerank else ''}{' + pca ' + str(r.pca_dim) if r.pca_dim else ''}"
-        f", hec {projection.hec}, equalization {projection.equalization}, heading vote {r.heading_vote}, clustering "
-        f"{r.clustering}, two-stage {loc.two_stage}, covisibility filter {loc.covisibility_filter}"
+        f"descriptor {r.descriptor}{' + rerank' if r.rerank else ''}"
+        f"{' + pca ' + str(r.pca_dim) if r.pca_dim else ''}"
+        f", hec {projection.hec}, equalization {projection.equalization}, heading vote {r.heading_vote}, "
+        f"clustering {r.clustering}, two-stage {loc.two_stage}, covisibility filter {loc.covisibility_filter}"
         + "".join(
             f", {name} {getattr(loc, name)}"
             for name in TABLE_KNOBS
@@ -48,14 +45,15 @@ def _method_line(options: dict) -> str:
 
 
 def format_table(report: dict) -> str:
-    """The report as a readable text table (summary first, then one row per query)."""
+    """The report as a text table: summary, then one row per query."""
     s = report["settings"]
     o = s["options"]
     prior = f"{o['prior_radius_m']:g} m" if o["prior_radius_m"] else "none"
     lines = [
         (
             f"sequence {s['sequence']}: map frames {o['map_frames']} ({s['map_database']['n_panoramas']} "
-            f"panoramas), queries {o['query_frames']} camera {o['camera']}, backend {s['backend']}, prior {prior}"
+            f"panoramas), queries {o['query_frames']} camera {o['camera']}, backend {s['backend']}, "
+            f"prior {prior}"
         ),
         _method_line(o),
         "",
@@ -66,11 +64,13 @@ def format_table(report: dict) -> str:
         rr = report["rr"]
         lines += [
             "",
-            f"queries {report['n_queries']}, localized {report['n_localized']}, inside 3 m/5 deg {report['n_inside_3m_5deg']}",
+            f"queries {report['n_queries']}, localized {report['n_localized']}, "
+            f"inside 3 m/5 deg {report['n_inside_3m_5deg']}",
             "RR  " + "  ".join(f"{name}: {value:.3f}" for name, value in rr.items()),
             (
-                f"errors inside 3 m/5 deg: rmse {_fmt(report['rmse_m'])} m, mse {_fmt(report['mse_m2'])} m^2, "
-                f"mae {_fmt(report['mae_m'])} m, max {_fmt(report['max_m'])} m"
+                f"errors inside 3 m/5 deg: rmse {_fmt(report['rmse_m'])} m, "
+                f"mse {_fmt(report['mse_m2'])} m^2, mae {_fmt(report['mae_m'])} m, "
+                f"max {_fmt(report['max_m'])} m"
             ),
             (
                 f"latency per query: p50 {_fmt(report['latency_ms']['p50'], '.0f')} ms, "
@@ -81,7 +81,8 @@ def format_table(report: dict) -> str:
             track = report["track"]
             lines.append(
                 f"tracking: {track['n_tracked']} tracked, {track['n_lost']} lost, latency p50 "
-                f"{_fmt(track['latency_ms']['p50'], '.0f')} ms, p95 {_fmt(track['latency_ms']['p95'], '.0f')} ms, RR "
+                f"{_fmt(track['latency_ms']['p50'], '.0f')} ms, "
+                f"p95 {_fmt(track['latency_ms']['p95'], '.0f')} ms, RR "
                 + "  ".join(f"{name}: {_fmt(value)}" for name, value in track["rr"].items())
             )
         lines += [
@@ -93,7 +94,8 @@ def format_table(report: dict) -> str:
         ]
         for r in report["queries"]:
             lines.append(
-                f"{r['frame']:>5} {_fmt(r['first_correct_rank'], 'd'):>4} {r['status']:<14} {r['reason'] or '':<16} "
+                f"{r['frame']:>5} {_fmt(r['first_correct_rank'], 'd'):>4} {r['status']:<14} "
+                f"{r['reason'] or '':<16} "
                 f"{_fmt(r['t_err_m'], '.2f'):>8} {_fmt(r['r_err_deg'], '.2f'):>9} {r['inliers']:>7} "
                 f"{r['n_correspondences']:>5} {r['latency_ms']:>6.0f}"
                 + (" tracked" if r.get("mode") == "tracking" else "")
@@ -112,8 +114,7 @@ def plot_positions(report: dict, path: Path) -> Path:
 
 
 def trajectory_figure(report: dict):
-    """The top-view figure of plot_positions: panoramas, ground truth labelled with the query frame, estimates
-    (green inside the gate, red outside) and the queries that were not localized."""
+    """plot_positions' figure: panoramas, ground truth, estimates (green inside the gate) and misses."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -185,7 +186,10 @@ def trajectory_figure(report: dict):
     if retrieval_only:
         title = f"{name}: retrieval only, Recall@1 {report['recall_at_k']['1']:.2f} (top-1 panorama < 5 m)"
     else:
-        title = f"{name}: {len(estimated)}/{report['n_queries']} localized, RR 1m/3deg {report['rr']['1m_3deg']:.2f}"
+        title = (
+            f"{name}: {len(estimated)}/{report['n_queries']} localized, "
+            f"RR 1m/3deg {report['rr']['1m_3deg']:.2f}"
+        )
     axes.set_title(title)
     axes.legend(loc="best", fontsize=8)
     figure.tight_layout()

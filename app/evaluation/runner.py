@@ -1,9 +1,4 @@
-"""The evaluation run: the cached map database, the priors, the query loop, tracking guesses, odometry noise.
-
-``evaluate_kitti`` relocalizes a KITTI-layout sequence's query images in a map of its scans under one
-protocol (``EvaluationOptions``) and one method configuration (a preset of ``app.config`` plus ``--set``
-overrides, resolved once), and returns the report as a dict.
-"""
+"""The evaluation run (``evaluate_kitti``): cached map database, priors, query loop, tracking, odometry."""
 
 from __future__ import annotations
 
@@ -62,8 +57,7 @@ RelocalizerFactory = Callable[..., Relocalizer]
 
 @dataclass(frozen=True)
 class EvaluationOptions:
-    """The protocol of a run (which frames, camera, priors, tracking, cache) and the method's settings as a
-    preset name plus ``section.field=value`` overrides (app.config.resolve_config: one override path)."""
+    """A run's protocol (frames, camera, priors, tracking, cache) and method (preset plus overrides)."""
 
     map_frames: str = "0:51:2"
     query_frames: str = "1:51:2"
@@ -73,15 +67,15 @@ class EvaluationOptions:
     seed: int = 0
     retrieval_only: bool = False
     cache_dir: Path | None = None
-    # XFeat's model: "general" (trained on generated towns; new maps' default), "bundled" / None (the package's
-    # XFeat) or a model folder (resolve_model_dir). The map is built and queried with it; a folder's manifest
-    # sha256 is part of the map cache key. The other backends have no model folder.
+    # XFeat's model: "general" (trained on generated towns; new maps' default), "bundled" / None (the
+    # package's XFeat) or a model folder (resolve_model_dir). The map is built and queried with it; a
+    # folder's manifest sha256 is part of the map cache key. The other backends have no model folder.
     model_dir: Path | str | None = "general"
     # Multi-frame queries (app/localization/multiframe.py): each query also uses the images of up to N-1
     # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
     # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
     frames_per_query: int = 1
-    # Tracking (issue 15): queries in order; after a localized answer the next query's prior is a pose guess
+    # Tracking: queries in order; after a localized answer the next query's prior is a pose guess
     # (PosePrior.pose, TRACK_RADIUS_M / TRACK_HEADING_TOLERANCE_DEG): that answer's pose, moved by the
     # wheel odometry since its frame (ODOMETRY_NOISE) when track_odometry; else the usual prior.
     track: bool = False
@@ -100,8 +94,7 @@ class EvaluationOptions:
 
 
 def method_config(options: EvaluationOptions) -> MethodConfig:
-    """The run's method settings: the preset with the overrides on top (ConfigOverrideError naming a bad
-    preset, section or field)."""
+    """The preset with the overrides on top (ConfigOverrideError naming a bad preset, section or field)."""
     return resolve_config(options.preset, parse_assignments(list(options.overrides)))
 
 
@@ -141,10 +134,9 @@ WINDOW_FIELDS = ("window_hfov_deg", "window_elevation_deg")
 
 
 def map_database_config(config: MethodConfig, camera: PinholeCamera) -> MapDatabaseConfig:
-    """The run's map database settings: the map section, with retrieval windows sized for this camera.
+    """The map section, with retrieval windows sized for this camera.
 
-    The retrieval section's other fields stay out of the map (retrieval_config applies them per query, the
-    Retriever deriving its index from the stored features), so a retrieval ablation reuses the cached map."""
+    Other retrieval fields apply per query (retrieval_config): a retrieval ablation reuses the cached map."""
     projection = config.map.projection
     scaled = query_camera_for_retrieval(camera, projection.face_px, projection.hec)
     retrieval = RetrievalConfig(
@@ -155,8 +147,7 @@ def map_database_config(config: MethodConfig, camera: PinholeCamera) -> MapDatab
 
 
 def retrieval_config(config: MethodConfig, db_config: MapDatabaseConfig) -> RetrievalConfig:
-    """The run's retrieval settings: the retrieval section, with the map's camera-sized windows where the
-    preset and overrides left the windows at their defaults."""
+    """The retrieval section, with the map's camera-sized windows where the windows were left at defaults."""
     default = RetrievalConfig()
     sized = {
         name: getattr(db_config.retrieval, name)
@@ -204,8 +195,9 @@ def open_map_database(
     model_key: str | None = None,
     build: MapBuildConfig | None = None,
 ) -> tuple[MapDatabase, dict]:
-    """The map database of these frames and settings, from the cache or built into it (``model_key``: the
-    sha256 of a non-bundled model folder's manifest, part of the cache key; ``build``: the map cloud's, default MapBuildConfig())."""
+    """The map database of these frames and settings, from the cache or built into it.
+
+    ``model_key``: a non-bundled model's manifest sha256 (part of the cache key)."""
     build = build or MapBuildConfig()
     payload = {
         "root": str(sequence.root.resolve()),
@@ -247,8 +239,7 @@ def perturbed_prior(
     rng: np.random.Generator,
     offset_m: float | None = None,
 ) -> PosePrior:
-    """A prior around the truth: offset uniformly within a horizontal disc of radius_m (radius = radius_m),
-    or by exactly offset_m in a random horizontal direction."""
+    """A prior around the truth, offset uniformly in a horizontal disc of radius_m, or by exactly offset_m."""
     helper = np.array([1.0, 0, 0]) if abs(up[0]) < 0.9 else np.array([0, 1.0, 0])
     e1 = np.cross(up, helper)
     e1 /= np.linalg.norm(e1)
@@ -268,16 +259,16 @@ def read_query_image(path: Path) -> np.ndarray:
     return image
 
 
-# ---- the run -------------------------------------------------------------------------------------------------
+# ---- the run ---------------------------------------------------------------------------------------------
 def evaluate_kitti(
     root: str | Path,
     options: EvaluationOptions | None = None,
     log: Log | None = None,
     make_relocalizer: RelocalizerFactory | None = None,
 ) -> dict:
-    """Run the evaluation; returns the report (metrics, settings, per-query records as dicts).
-    ``make_relocalizer`` (db, backend, localization config, retrieval config) replaces the Relocalizer
-    (research/ plugs in there)."""
+    """Run the evaluation; the report (metrics, settings, per-query records as dicts).
+
+    ``make_relocalizer(db, backend, localization, retrieval)`` replaces the Relocalizer (research/)."""
     options = options or EvaluationOptions()
     config = method_config(options)  # a bad preset or override fails here, before any map is built
     if options.frames_per_query < 1:
@@ -352,8 +343,7 @@ def tracking_guess(
     options: EvaluationOptions,
     rng: np.random.Generator,
 ) -> PosePrior | None:
-    """The tracking prior of a query whose true pose is ``truth``, given the last localized answer (its pose,
-    the true pose of its frame) or None (then no tracking prior)."""
+    """The tracking prior from the last localized answer (its pose, its frame's true pose), or None."""
     if not options.track or last is None:
         return None
     answer, answer_truth = last
@@ -364,8 +354,7 @@ def tracking_guess(
 def initial_track(
     sequence, frames: list[int], options: EvaluationOptions
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """What --track starts from: the first query's true pose as a localized answer with --track-from-truth
-    (so its guess is exact), else nothing (the first query is global)."""
+    """--track's start: with --track-from-truth the first query's true pose, else None (a global query)."""
     if not (options.track and options.track_from_truth and frames):
         return None
     first = sequence.T_world_camera(frames[0], options.camera)
@@ -454,8 +443,7 @@ def _run_queries(
 def odometry_with_noise(
     T_world_ref: np.ndarray, T_world_camera: np.ndarray, rng: np.random.Generator
 ) -> np.ndarray:
-    """T_ref_camera as a wheel odometry would report it: the true relative pose with a translation error of
-    ODOMETRY_NOISE[0] x distance and a rotation error of ODOMETRY_NOISE[1] deg x distance, random directions."""
+    """T_ref_camera as wheel odometry reports it: errors of ODOMETRY_NOISE (fraction, deg) x distance."""
     from scipy.spatial.transform import Rotation
 
     relative = invert_pose(T_world_ref) @ T_world_camera
