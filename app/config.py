@@ -285,6 +285,7 @@ class AdaptationConfig:
     temperature: float = 0.05  # InfoNCE temperature on cosine similarities
     negative_radius_px: float = 8.0  # sampled points closer than this are not used as each other's negatives
     keep_weight: float = 0.5  # weight of mean(1 - cos(adapted, original)): stay where LighterGlue was trained
+    augment: float = 0.0  # photometric augmentation strength of each crop pair (0: none; pairs.augment_crops)
     # torch intra-op threads; more were much slower on a shared machine (docs/results.md).
     threads: int = 1
     seed: int = 0
@@ -364,6 +365,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "early_exit_inliers": (1, None, True, True),
     },
     "map": {"max_keypoints_per_face": (1, None, True, True)},
+    "adaptation": {"augment": (0, 1, True, True)},
     "projection": {
         "interval_m": (0, None, False, True),
         "radius_m": (0, None, False, True),

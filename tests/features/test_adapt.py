@@ -16,8 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.config import AdaptationConfig
+from app.errors import ModelError
 from app.features.adapt.pairs import (
     TrainingPair,
+    augment_crops,
     random_crop,
     render_pair,
     reprojection_error_px,
@@ -105,6 +108,40 @@ def test_shifted_crops_keep_their_correspondence():
         camera, render, _, offset = random_crop(pair, (128, 256), 0.3, rng, max_shift_frac=0.0)
         assert tuple(offset) == (0, 0)
         np.testing.assert_array_equal(camera, render)
+
+
+def test_augmented_crops_change_appearance_not_geometry():
+    """Strength 0 returns the crops as given; strength 1 changes camera and render pixel values
+    (reproducibly from the seed), keeps shape, dtype and structure, and leaves off-map render pixels."""
+    camera = textured_image(256, 128, seed=1)
+    render = textured_image(256, 128, seed=2)
+    valid = np.zeros(render.shape, bool)
+    valid[:, :200] = True
+    same_camera, same_render = augment_crops(camera, render, valid, 0.0, np.random.default_rng(0))
+    assert same_camera is camera and same_render is render
+
+    changed = [augment_crops(camera, render, valid, 1.0, np.random.default_rng(seed)) for seed in range(6)]
+    for aug_camera, aug_render in changed:
+        assert aug_camera.shape == camera.shape and aug_camera.dtype == np.uint8
+        assert aug_render.shape == render.shape and aug_render.dtype == np.uint8
+        np.testing.assert_array_equal(aug_render[~valid], render[~valid])
+        # Appearance changes, the image's structure stays: still strongly correlated with the input.
+        assert np.corrcoef(aug_camera.ravel(), camera.ravel())[0, 1] > 0.6
+        assert np.corrcoef(aug_render[valid], render[valid])[0, 1] > 0.6
+    assert sum(not np.array_equal(c, camera) for c, _ in changed) == len(changed)
+    assert sum(not np.array_equal(r, render) for _, r in changed) == len(changed)
+    again = augment_crops(camera, render, valid, 1.0, np.random.default_rng(3))
+    np.testing.assert_array_equal(again[0], changed[3][0])
+    np.testing.assert_array_equal(again[1], changed[3][1])
+
+
+def test_augment_strength_outside_zero_to_one_is_refused():
+    pytest.importorskip("torch")
+    from app.features.adapt.train import train
+
+    pair = TrainingPair(*(textured_image(256, 160, seed=3),) * 2, np.ones((160, 256), bool), 0, 1.0)
+    with pytest.raises(ModelError, match="augment"):
+        train(None, [pair], AdaptationConfig(augment=1.5))  # type: ignore[arg-type]
 
 
 # ------------------------------------------------------------------------------------------------ torch

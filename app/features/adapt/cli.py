@@ -68,6 +68,10 @@ def train_features_command(
             "fraction of the crop size (0: aligned crops)."
         ),
     ] = None,
+    augment: Annotated[
+        float | None,
+        typer.Option(help="Photometric augmentation strength of the crop pairs, 0-1 (default 0: none)."),
+    ] = None,
     threads: Annotated[int | None, typer.Option(help="torch threads (default 1).")] = None,
     seed: Annotated[int | None, typer.Option(help="Seed of crops and samples.")] = None,
 ) -> None:
@@ -81,6 +85,7 @@ def train_features_command(
         "threads": threads,
         "seed": seed,
         "max_shift_frac": max_shift,
+        "augment": augment,
     }
     config = replace(AdaptationConfig(), **{k: v for k, v in overrides.items() if v is not None})
     directories, frames, deskewed = directories or [], frames or [], set(deskew or [])

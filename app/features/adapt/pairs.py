@@ -176,3 +176,30 @@ def shifted_into(image: np.ndarray, offset: np.ndarray, fill: float = 0.0) -> np
     ys_in, xs_in = slice(ys.start + oy, ys.stop + oy), slice(xs.start + ox, xs.stop + ox)
     out[..., ys, xs] = image[..., ys_in, xs_in]
     return out
+
+
+def augment_crops(
+    camera: np.ndarray, render: np.ndarray, valid: np.ndarray, strength: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """(camera, render) uint8 crops with photometric changes scaled by ``strength`` (0: unchanged): camera
+    gamma, contrast, brightness, blur and sensor noise; render gamma and multiplicative speckle on ``valid``
+    pixels. Why: real cameras and HDL-64E returns vary more than one synthetic day and clean reflectance."""
+    if strength <= 0:
+        return camera, render
+    s = float(strength)
+    image = camera.astype(np.float32) / 255.0
+    image = image ** np.exp(rng.uniform(-0.4 * s, 0.4 * s))
+    image = (image - 0.5) * (1.0 + rng.uniform(-0.3 * s, 0.3 * s)) + 0.5 + rng.uniform(-0.08 * s, 0.08 * s)
+    sigma = rng.uniform(0.0, 1.5 * s)
+    if sigma > 0.2:
+        image = cv2.GaussianBlur(image, (0, 0), sigma)
+    image = image + rng.normal(0.0, rng.uniform(0.0, 0.025 * s), image.shape).astype(np.float32)
+    camera_out = np.clip(np.rint(image * 255.0), 0, 255).astype(np.uint8)
+
+    lidar = render.astype(np.float32) / 255.0
+    lidar = lidar ** np.exp(rng.uniform(-0.3 * s, 0.3 * s))
+    speckle = 1.0 + rng.normal(0.0, rng.uniform(0.0, 0.25 * s), lidar.shape).astype(np.float32)
+    lidar = np.where(valid, lidar * speckle, lidar)
+    render_out = np.clip(np.rint(lidar * 255.0), 0, 255).astype(np.uint8)
+    render_out[~valid] = render[~valid]
+    return camera_out, render_out

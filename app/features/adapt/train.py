@@ -18,6 +18,7 @@ from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net, detection_
 from app.features.adapt.pairs import (
     CameraView,
     TrainingPair,
+    augment_crops,
     kitti_views,
     random_crop,
     shifted_into,
@@ -40,6 +41,10 @@ def _check_config(config: AdaptationConfig) -> None:
         )
     if config.iterations < 0 or config.points_per_crop < 8:
         raise ModelError("iterations must be >= 0 and points_per_crop >= 8", source="AdaptationConfig")
+    if not 0.0 <= config.augment <= 1.0:
+        raise ModelError(
+            f"augment must lie in [0, 1], got {config.augment}", source="AdaptationConfig.augment"
+        )
     if not config.scales or any(not 0.1 <= s <= 2.0 for s in config.scales):
         raise ModelError(
             f"scales must lie in [0.1, 2], got {config.scales}", source="AdaptationConfig.scales"
@@ -121,7 +126,9 @@ def train(
         crops = random_crop(
             pair, config.crop_px, config.min_valid_fraction, rng, max_shift_frac=config.max_shift_frac
         )
-        losses = train_step(model, *crops, config, rng)
+        camera, render, valid, offset = crops
+        camera, render = augment_crops(camera, render, valid, config.augment, rng)
+        losses = train_step(model, camera, render, valid, offset, config, rng)
         if losses is None:
             continue
         optimizer.zero_grad()
