@@ -48,7 +48,8 @@ def test_project_writes_panoramas_and_index_arrays(tmp_path, street_cloud):
     assert manifest["panoramas"] == 3  # 0, 2.5, 5 m along a 6 m trajectory
     assert manifest["projection"]["face_px"] == 64
     image = cv2.imread(str(out / "pano_0001.png"), cv2.IMREAD_UNCHANGED)
-    arrays = np.load(out / "pano_0001.npz")
+    with np.load(out / "pano_0001.npz") as npz:
+        arrays = dict(npz)
     assert image.shape == (64, 256) and image.dtype == np.uint8
     assert arrays["point_index"].shape == (64, 256) and arrays["point_index"].dtype == np.int32
     np.testing.assert_allclose(arrays["pose"][:3, 3], [-0.5, 0, 0])
@@ -98,7 +99,8 @@ def test_project_kitti_on_three_scans(tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert (out / "cloud.pcd").is_file() and (out / "pano_0000.png").is_file()
-    arrays = np.load(out / "pano_0000.npz")
+    with np.load(out / "pano_0000.npz") as npz:
+        arrays = dict(npz)
     valid = arrays["point_index"] >= 0
     # Elevation of each row (at the face centres): the HDL-64E sees from -24.8 to +2 deg, so the band from
     # -15 to -5 deg (the road 6-20 m around the car) is mostly covered and rows above +10 deg are empty.
