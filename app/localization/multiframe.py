@@ -15,6 +15,7 @@ from app.io.types import PinholeCamera
 from app.localization.pipeline import Correspondences, consistent_with_views, gate_decision, gather
 from app.localization.pnp import (
     MIN_CORRESPONDENCES,
+    poselib_options,
     project_points,
     reprojection_errors,
     reprojection_jacobian,
@@ -100,18 +101,7 @@ def estimate_rig_pose(
         }
         for c in cameras
     ]
-    ransac = {
-        "max_reproj_error": threshold,
-        "max_iterations": config.ransac_max_iterations,
-        "min_iterations": min(100, config.ransac_max_iterations),
-        "success_prob": config.ransac_confidence,
-        "seed": 0,
-    }
-    bundle = {
-        "max_iterations": config.refine_iterations,
-        "loss_type": "CAUCHY",
-        "loss_scale": 0.5 * threshold,
-    }
+    ransac, bundle = poselib_options(config, threshold)
     failed = RigPnPResult(
         False, None, [np.zeros(len(p), bool) for p in points], [np.full(len(p), np.inf) for p in points]
     )

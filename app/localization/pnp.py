@@ -153,19 +153,8 @@ def threshold_px(camera: PinholeCamera, config: LocalizationConfig) -> float:
     return float(np.sqrt(camera.fx * camera.fy) * np.tan(np.radians(config.ransac_threshold_deg)))
 
 
-def _solve_poselib(
-    points_2d: np.ndarray,
-    points_3d: np.ndarray,
-    camera: PinholeCamera,
-    config: LocalizationConfig,
-    threshold: float,
-) -> np.ndarray | None:
-    camera_dict = {
-        "model": "PINHOLE",
-        "width": int(camera.width),
-        "height": int(camera.height),
-        "params": [camera.fx, camera.fy, camera.cx, camera.cy],
-    }
+def poselib_options(config: LocalizationConfig, threshold: float) -> tuple[dict, dict]:
+    """(RANSAC, bundle) options of PoseLib's absolute-pose solvers; one camera's and a rig's share them."""
     ransac = {
         "max_reproj_error": threshold,
         "max_iterations": config.ransac_max_iterations,
@@ -179,6 +168,23 @@ def _solve_poselib(
         "loss_type": "CAUCHY",
         "loss_scale": 0.5 * threshold,
     }
+    return ransac, bundle
+
+
+def _solve_poselib(
+    points_2d: np.ndarray,
+    points_3d: np.ndarray,
+    camera: PinholeCamera,
+    config: LocalizationConfig,
+    threshold: float,
+) -> np.ndarray | None:
+    camera_dict = {
+        "model": "PINHOLE",
+        "width": int(camera.width),
+        "height": int(camera.height),
+        "params": [camera.fx, camera.fy, camera.cx, camera.cy],
+    }
+    ransac, bundle = poselib_options(config, threshold)
     pose, info = poselib.estimate_absolute_pose(points_2d, points_3d, camera_dict, ransac, bundle)
     if info["num_inliers"] < MIN_CORRESPONDENCES:
         return None
