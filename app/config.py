@@ -222,6 +222,8 @@ class RetrievalConfig:
     kmeans_max_training_points: int = 100_000
     power_norm_alpha: float = 0.5  # signed power normalization after intra-normalization; 1.0 = off
     pca_dim: int = 0  # 0 = no PCA; otherwise PCA-whitening (faiss.PCAMatrix) to this many dimensions
+    # Storage of the window descriptors: "float32" (flat index) or "float16" (half the memory and disk).
+    index_precision: str = "float32"
     # Re-rank the top-K by mutual-NN local matches (cosine >= rerank_min_similarity) with the best window.
     rerank: bool = False
     rerank_min_similarity: float = 0.5
@@ -379,7 +381,7 @@ CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
     },
     "map": {"backend": BACKENDS},
     "adaptation": {"branch": ("block3", "fusion")},
-    "retrieval": {"descriptor": ("vlad", "mean")},
+    "retrieval": {"descriptor": ("vlad", "mean"), "index_precision": ("float32", "float16")},
 }
 
 

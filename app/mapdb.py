@@ -36,6 +36,7 @@ from app.features import get_backend
 from app.features.base import FeatureBackend, Features
 from app.features.runtime import MANIFEST_NAME
 from app.features.runtime import MODELS_DIR as BUNDLED_DIR
+from app.io.npyrows import NpyRows
 from app.io.types import PointCloud, Trajectory
 from app.localization.lifting import lift_to_3d
 from app.projection import MapProjector, sample_poses_by_distance
@@ -46,6 +47,7 @@ from app.retrieval.index import (
     WindowIndex,
     build_window_index,
     load_window_index,
+    sample_rows,
     save_window_index,
 )
 from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
@@ -60,6 +62,7 @@ def _no_progress(_stage: str, _fraction: float) -> None:
 
 ELEVATION_BIN_DEG = 1.0
 PANORAMA_CACHE_ARRAYS = 32  # images and point indices of the 16 most recent panoramas (~150 MB at 480 px)
+KEYPOINT_CACHE_PANORAMAS = 64  # retrieval keypoints of the 64 most recent candidates (~1 MB each at 4x1024)
 
 _FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")
 
@@ -202,7 +205,9 @@ def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseCon
     )
     encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
     geometry = nominal_geometry(config.projection.face_px, config.projection.hec, config.retrieval)
-    return build_window_index(keypoints, geometry, encoder, config.retrieval.pca_dim)
+    return build_window_index(
+        keypoints, geometry, encoder, config.retrieval.pca_dim, config.retrieval.index_precision
+    )
 
 
 class _Staging:
@@ -440,8 +445,31 @@ def refeature_map_database(
 
 
 # ---- load -------------------------------------------------------------------------------------------------
+class _RecentCache:
+    """A thread-safe LRU of read-only values: reads repeat for the few candidates queries keep asking for."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self._lock = threading.Lock()
+        self._values: dict[Any, Any] = {}
+
+    def get(self, key: Any, read: Callable[[], Any]) -> Any:
+        """The cached value of key, else read() (outside the lock: slow reads do not serialize callers)."""
+        with self._lock:
+            if key in self._values:
+                self._values[key] = self._values.pop(key)  # most recent last
+                return self._values[key]
+        value = read()
+        with self._lock:
+            self._values[key] = value
+            while len(self._values) > self.capacity:
+                self._values.pop(next(iter(self._values)))
+        return value
+
+
 class MapDatabase:
-    """A map database opened from disk (arrays memory-mapped; panoramas read on demand)."""
+    """A map database opened from disk: poses, offsets and the window index resident; points, features and
+    panoramas read per request (NpyRows, npz) into small bounded caches."""
 
     def __init__(self, root: Path, manifest: dict) -> None:
         self.root = Path(root)
@@ -450,21 +478,22 @@ class MapDatabase:
             MapDatabaseConfig, manifest["configs"]["map_database"]
         )
         self._lock = threading.Lock()
-        self._map_keypoints: MapKeypoints | None = None
+        self._map_keypoints: StoredMapKeypoints | None = None
         self._stored_index: WindowIndex | None = None
         self._projector = None
-        self._panorama_cache: dict[tuple[int, str], np.ndarray] = {}
+        self._panorama_cache = _RecentCache(PANORAMA_CACHE_ARRAYS)
         try:
-            self.points_xyz = np.load(self.root / "points" / "xyz.npy", mmap_mode="r")
-            self.points_intensity = np.load(self.root / "points" / "intensity.npy", mmap_mode="r")
-            self.covisibility = np.load(self.root / "points" / "covisibility.npy", mmap_mode="r")
+            # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
+            self.points_xyz = NpyRows(self.root / "points" / "xyz.npy")
+            self.points_intensity = NpyRows(self.root / "points" / "intensity.npy")
+            self.covisibility = NpyRows(self.root / "points" / "covisibility.npy")
             self.panorama_poses = np.load(self.root / "panoramas" / "poses.npy")
             with np.load(self.root / "panoramas" / "coverage.npz") as coverage:
                 self.elevation_coverage = (coverage["edges"], coverage["coverage"])
             self._features = {
-                name: np.load(self.root / "features" / f"{name}.npy", mmap_mode="r")
-                for name in (*_FEATURE_ARRAYS, "offsets")
+                name: NpyRows(self.root / "features" / f"{name}.npy") for name in _FEATURE_ARRAYS
             }
+            self._offsets = np.load(self.root / "features" / "offsets.npy")
         except (OSError, ValueError, KeyError) as error:
             raise MapDatabaseError(f"corrupt map database: {error}", source=str(root)) from error
         self._check_consistency()
@@ -506,9 +535,12 @@ class MapDatabase:
             problems.append(f"points arrays do not hold {n_points} points")
         if self.panorama_poses.shape != (n_panoramas, 4, 4):
             problems.append(f"poses are {self.panorama_poses.shape}, expected ({n_panoramas}, 4, 4)")
-        offsets = self._features["offsets"]
-        if len(offsets) != n_panoramas * N_FACES + 1 or offsets[-1] != len(self._features["keypoints"]):
+        offsets = self._offsets
+        n_keypoints = len(self._features["keypoints"])
+        if len(offsets) != n_panoramas * N_FACES + 1 or offsets[-1] != n_keypoints:
             problems.append("feature offsets do not match the feature arrays")
+        if any(len(array) != n_keypoints for array in self._features.values()):
+            problems.append("feature arrays differ in length")
         if problems:
             raise MapDatabaseError("corrupt map database: " + "; ".join(problems), source=str(self.root))
 
@@ -551,21 +583,16 @@ class MapDatabase:
     def _panorama_file(self, k: int, name: str) -> np.ndarray:
         """One array of panorama k, from a small LRU cache (queries keep coming back to the same few)."""
         key = (self._check_panorama(k), name)
-        with self._lock:
-            if key in self._panorama_cache:
-                self._panorama_cache[key] = self._panorama_cache.pop(key)  # most recent last
-                return self._panorama_cache[key]
-        path = self.root / "panoramas" / f"{key[0]:06d}.npz"
+        return self._panorama_cache.get(key, lambda: self._read_panorama_array(*key))
+
+    def _read_panorama_array(self, k: int, name: str) -> np.ndarray:
+        path = self.root / "panoramas" / f"{k:06d}.npz"
         try:
             with np.load(path) as data:
                 array = data[name]
         except (OSError, ValueError, KeyError, EOFError) as error:
             raise MapDatabaseError(f"panorama {k} is unreadable: {error}", source=str(path)) from error
         array.setflags(write=False)  # shared between callers
-        with self._lock:
-            self._panorama_cache[key] = array
-            while len(self._panorama_cache) > PANORAMA_CACHE_ARRAYS:
-                self._panorama_cache.pop(next(iter(self._panorama_cache)))
         return array
 
     def panorama_image(self, k: int) -> np.ndarray:
@@ -581,30 +608,30 @@ class MapDatabase:
         if not 0 <= int(face) < N_FACES:
             raise MapDatabaseError(f"face {face} outside 0..{N_FACES - 1}", source=str(self.root))
         slot = self._check_panorama(k) * N_FACES + int(face)
-        offsets = self._features["offsets"]
-        span = slice(int(offsets[slot]), int(offsets[slot + 1]))
+        return self._feature_rows(int(self._offsets[slot]), int(self._offsets[slot + 1]))
+
+    def _feature_rows(self, start: int, stop: int) -> tuple[Features, np.ndarray]:
         f = self._features
-        features = Features(
-            np.asarray(f["keypoints"][span]),
-            np.asarray(f["scores"][span]),
-            np.asarray(f["descriptors"][span]),
-        )
-        return features, np.asarray(f["point_ids"][span])
+        try:
+            features = Features(
+                f["keypoints"].rows(start, stop),
+                f["scores"].rows(start, stop),
+                f["descriptors"].rows(start, stop),
+            )
+            return features, f["point_ids"].rows(start, stop)
+        except OSError as error:
+            raise MapDatabaseError(
+                f"feature arrays are unreadable: {error}", source=str(self.root)
+            ) from error
 
     def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:
         """All four faces' features of panorama k in panorama pixel coordinates, with point ids."""
-        offsets = self._features["offsets"]
         k = self._check_panorama(k)
-        span = slice(int(offsets[k * N_FACES]), int(offsets[(k + 1) * N_FACES]))
-        counts = np.diff(offsets[k * N_FACES : (k + 1) * N_FACES + 1])
-        keypoints = np.array(self._features["keypoints"][span], np.float32)
-        keypoints[:, 0] += np.repeat(np.arange(N_FACES), counts) * self.face_px
-        features = Features(
-            keypoints,
-            np.asarray(self._features["scores"][span]),
-            np.asarray(self._features["descriptors"][span]),
-        )
-        return features, np.asarray(self._features["point_ids"][span])
+        offsets = self._offsets[k * N_FACES : (k + 1) * N_FACES + 1]
+        features, point_ids = self._feature_rows(int(offsets[0]), int(offsets[-1]))
+        keypoints = features.keypoints.astype(np.float32)
+        keypoints[:, 0] += np.repeat(np.arange(N_FACES), np.diff(offsets)) * self.face_px
+        return Features(keypoints, features.scores, features.descriptors), point_ids
 
     def projector(self):
         """MapProjector over the stored cloud (built once, for render-to-query)."""
@@ -617,17 +644,10 @@ class MapDatabase:
             return self._projector
 
     # ---- what app.retrieval reads --------------------------------------------------------------------------
-    def map_keypoints(self) -> MapKeypoints:
+    def map_keypoints(self) -> StoredMapKeypoints:
         with self._lock:
             if self._map_keypoints is None:
-                f = self._features
-                self._map_keypoints = map_keypoints_from_arrays(
-                    np.asarray(f["keypoints"]),
-                    np.asarray(f["descriptors"]),
-                    np.asarray(f["offsets"]),
-                    self.face_px,
-                    self.hec,
-                )
+                self._map_keypoints = StoredMapKeypoints(self)
             return self._map_keypoints
 
     def stored_window_index(self) -> WindowIndex:
@@ -640,3 +660,39 @@ class MapDatabase:
     def retrieval_index(self) -> WindowIndex:
         """The stored window index (nominal camera); Retriever derives others from the features."""
         return self.stored_window_index()
+
+
+class StoredMapKeypoints:
+    """Retrieval's per-panorama keypoints (app.retrieval.index.PanoramaKeypoints) read from the feature
+    arrays on demand, the most recent KEYPOINT_CACHE_PANORAMAS kept (a query asks for <= top_k of them)."""
+
+    def __init__(self, db: MapDatabase) -> None:
+        self._db = db
+        self._cache = _RecentCache(KEYPOINT_CACHE_PANORAMAS)
+
+    @property
+    def n_panoramas(self) -> int:
+        return self._db.n_panoramas
+
+    @property
+    def descriptor_dim(self) -> int:
+        stored = self._db._features["descriptors"]
+        return int(stored.shape[1]) * (8 if stored.dtype == np.uint8 else 1)  # packed binary: one bit each
+
+    def of_panorama(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self._cache.get(self._db._check_panorama(k), lambda: self._read(int(k)))
+
+    def _read(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        offsets = self._db._offsets[k * N_FACES : (k + 1) * N_FACES + 1]
+        features, _ = self._db._feature_rows(int(offsets[0]), int(offsets[-1]))
+        one = map_keypoints_from_arrays(
+            features.keypoints, features.descriptors, offsets - offsets[0], self._db.face_px, self._db.hec
+        )
+        entry = (one.columns, one.elevations_deg, one.descriptors)
+        for array in entry:
+            array.setflags(write=False)  # shared between callers
+        return entry
+
+    def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
+        stored = self._db._features["descriptors"]
+        return normalize_local_descriptors(stored.take(sample_rows(len(stored), max_count, seed)))

@@ -15,7 +15,7 @@ from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features.classical import OpenCVBackend
 from app.io.types import PinholeCamera, PointCloud, Trajectory
-from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database
+from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, map_keypoints_from_arrays
 from app.projection import MapProjector
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
@@ -119,7 +119,7 @@ def test_covisibility_counts_the_panoramas_that_see_each_point(built):
         seen[index[index >= 0]] = True
         expected += seen
     np.testing.assert_array_equal(db.covisibility, expected)
-    assert db.covisibility.max() == 3
+    assert np.asarray(db.covisibility).max() == 3
 
 
 def test_progress_reports_every_stage_and_ends_done(built):
@@ -261,3 +261,25 @@ def test_a_failed_refeature_leaves_nothing(built, tmp_path):
     with pytest.raises(RuntimeError, match="simulated crash"):
         refeature_map_database(db, tmp_path / "db", OpenCVBackend("orb"), progress=fail)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them(built):
+    db, root, _ = built
+    loaded = MapDatabase.load(root)
+    whole = map_keypoints_from_arrays(
+        np.load(root / "features" / "keypoints.npy"),
+        np.load(root / "features" / "descriptors.npy"),
+        np.load(root / "features" / "offsets.npy"),
+        loaded.face_px,
+        loaded.hec,
+    )
+    stored = loaded.map_keypoints()
+    assert stored.n_panoramas == whole.n_panoramas == 3
+    assert stored.descriptor_dim == whole.descriptor_dim
+    for k in (2, 0, 1, 2):
+        for got, expected in zip(stored.of_panorama(k), whole.of_panorama(k), strict=True):
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        stored.descriptor_sample(50, seed=4), whole.descriptor_sample(50, seed=4), atol=1e-6
+    )
+    assert len(stored.descriptor_sample(10**9, seed=0)) == len(whole.descriptors)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Protocol
 
 import faiss
 import numpy as np
@@ -16,9 +17,34 @@ from app.retrieval.descriptors import GlobalEncoder, l2_normalize_rows, train_pc
 from app.retrieval.windows import WindowGeometry, window_membership
 
 
+class PanoramaKeypoints(Protocol):
+    """Per-panorama keypoints as retrieval reads them: one panorama at a time (a map need not hold all)."""
+
+    @property
+    def n_panoramas(self) -> int: ...
+
+    @property
+    def descriptor_dim(self) -> int: ...
+
+    def of_panorama(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(panorama columns, viewing elevations deg, unit descriptors) of panorama k."""
+        ...
+
+    def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
+        """Unit descriptors of at most max_count keypoints drawn without replacement (all when fewer)."""
+        ...
+
+
+def sample_rows(n_rows: int, max_count: int, seed: int) -> np.ndarray:
+    """Row indices of a descriptor sample: all rows, or max_count drawn by default_rng(seed)."""
+    if n_rows <= max_count:
+        return np.arange(n_rows)
+    return np.random.default_rng(seed).choice(n_rows, max_count, replace=False)
+
+
 @dataclass(frozen=True)
 class MapKeypoints:
-    """Every panorama's keypoints, concatenated: panorama k owns offsets[k]:offsets[k+1]."""
+    """Every panorama's keypoints in memory, concatenated: panorama k owns offsets[k]:offsets[k+1]."""
 
     columns: np.ndarray  # (N,) float panorama x
     elevations_deg: np.ndarray  # (N,) viewing elevation
@@ -33,23 +59,74 @@ class MapKeypoints:
         span = slice(int(self.offsets[k]), int(self.offsets[k + 1]))
         return self.columns[span], self.elevations_deg[span], self.descriptors[span]
 
+    @property
+    def descriptor_dim(self) -> int:
+        return int(self.descriptors.shape[1])
 
-@dataclass
+    def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
+        return self.descriptors[sample_rows(len(self.descriptors), max_count, seed)]
+
+
+INDEX_PRECISIONS = ("float32", "float16")
+
+
 class WindowIndex:
-    """Global descriptors of all sliding windows of all panoramas, searchable by inner product."""
+    """Global descriptors of all sliding windows of all panoramas, searchable by inner product; the FAISS
+    index is their only copy (a float32 flat index, or a float16 scalar quantizer at half the memory)."""
 
-    geometry: WindowGeometry
-    encoder: GlobalEncoder
-    descriptors: np.ndarray  # (M * n_windows, dim) float32
-    n_panoramas: int
+    def __init__(
+        self, geometry: WindowGeometry, encoder: GlobalEncoder, faiss_index: faiss.Index, n_panoramas: int
+    ) -> None:
+        self.geometry = geometry
+        self.encoder = encoder
+        self.faiss_index = faiss_index
+        self.n_panoramas = n_panoramas
 
-    def __post_init__(self) -> None:
-        self.faiss_index = faiss.IndexFlatIP(self.descriptors.shape[1])
-        self.faiss_index.add(np.ascontiguousarray(self.descriptors, np.float32))
+    @classmethod
+    def from_descriptors(
+        cls,
+        geometry: WindowGeometry,
+        encoder: GlobalEncoder,
+        descriptors: np.ndarray,
+        n_panoramas: int,
+        precision: str = "float32",
+    ) -> WindowIndex:
+        if precision not in INDEX_PRECISIONS:
+            raise MapDatabaseError(
+                f"unknown index precision {precision!r}; expected one of {INDEX_PRECISIONS}"
+            )
+        dim = descriptors.shape[1]
+        if precision == "float16":
+            index: faiss.Index = faiss.IndexScalarQuantizer(
+                dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT
+            )
+        else:
+            index = faiss.IndexFlatIP(dim)
+        index.add(np.ascontiguousarray(descriptors, np.float32))
+        return cls(geometry, encoder, index, n_panoramas)
 
     @property
     def n_windows(self) -> int:
         return self.geometry.n_windows
+
+    @property
+    def precision(self) -> str:
+        return "float32" if isinstance(self.faiss_index, faiss.IndexFlat) else "float16"
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """(M * n_windows, dim) float32: a view of a flat index's storage, else decoded (a copy)."""
+        index = self.faiss_index
+        if isinstance(index, faiss.IndexFlat):
+            view = faiss.rev_swig_ptr(index.get_xb(), index.ntotal * index.d)
+            return np.asarray(view).reshape(index.ntotal, index.d)
+        return index.reconstruct_n(0, index.ntotal)
+
+    def window_descriptors(self, ids: np.ndarray) -> np.ndarray:
+        """(len(ids), dim) float32 descriptors of the given windows."""
+        if isinstance(self.faiss_index, faiss.IndexFlat):
+            return self.descriptors[ids]
+        return self.faiss_index.reconstruct_batch(np.ascontiguousarray(ids, np.int64))
 
     def search(
         self, query_descriptor: np.ndarray, allowed: np.ndarray, n_panoramas: int
@@ -60,13 +137,16 @@ class WindowIndex:
             return []
         # Each panorama has at most n_windows entries, so this many hits hold >= n_panoramas panoramas.
         k = int(min(len(allowed_ids), n_panoramas * self.n_windows))
-        query = np.ascontiguousarray(query_descriptor.reshape(1, -1), np.float32)
-        # faiss's wrapper takes fields as keywords (and keeps the selector alive); its stub lacks them.
-        params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(allowed_ids))  # type: ignore[call-arg]
-        scores, ids = self.faiss_index.search(query, k, params=params)
-        scores, ids = scores[0], ids[0]
-        keep = ids >= 0
-        scores, ids = scores[keep], ids[keep]
+        query = np.ascontiguousarray(query_descriptor.reshape(-1), np.float32)
+        if len(allowed_ids) == self.faiss_index.ntotal:
+            found_scores, found_ids = self.faiss_index.search(query[None], k)
+            keep = found_ids[0] >= 0
+            scores, ids = found_scores[0][keep], found_ids[0][keep]
+        else:
+            # A prior's windows only (the spatial filter): the cost follows the prior's area, not the map's.
+            all_scores = self.window_descriptors(allowed_ids) @ query
+            order = np.argsort(-all_scores, kind="stable")[:k]
+            scores, ids = all_scores[order], allowed_ids[order]
         panoramas = ids // self.n_windows
         # Hits are sorted by score, so the first hit of each panorama is its best window.
         _, first = np.unique(panoramas, return_index=True)
@@ -74,13 +154,17 @@ class WindowIndex:
         return [(int(panoramas[i]), int(ids[i] % self.n_windows), float(scores[i])) for i in first]
 
 
-def panorama_memberships(keypoints: MapKeypoints, geometry: WindowGeometry, k: int) -> sparse.csr_matrix:
+def panorama_memberships(keypoints: PanoramaKeypoints, geometry: WindowGeometry, k: int) -> sparse.csr_matrix:
     columns, elevations, _ = keypoints.of_panorama(k)
     return window_membership(columns, elevations, geometry)
 
 
 def build_window_index(
-    keypoints: MapKeypoints, geometry: WindowGeometry, encoder: GlobalEncoder, pca_dim: int = 0
+    keypoints: PanoramaKeypoints,
+    geometry: WindowGeometry,
+    encoder: GlobalEncoder,
+    pca_dim: int = 0,
+    precision: str = "float32",
 ) -> WindowIndex:
     """Encode every window of every panorama; with pca_dim > 0, train PCA-whitening on them first."""
     blocks = []
@@ -96,7 +180,7 @@ def build_window_index(
         projected = l2_normalize_rows(encoder.pca.apply(np.ascontiguousarray(encoded)))
         projected[~non_empty] = 0.0
         encoded = projected
-    return WindowIndex(geometry, encoder, encoded, keypoints.n_panoramas)
+    return WindowIndex.from_descriptors(geometry, encoder, encoded, keypoints.n_panoramas, precision)
 
 
 def save_window_index(index: WindowIndex, directory: Path) -> list[Path]:
@@ -131,16 +215,15 @@ def load_window_index(directory: Path) -> WindowIndex:
         vocabulary = np.load(directory / "vocabulary.npy") if meta["descriptor"] == "vlad" else None
         pca = faiss.read_VectorTransform(str(directory / "pca.faiss")) if meta["pca"] else None
         faiss_index = faiss.read_index(str(directory / "windows.faiss"))
-        descriptors = faiss_index.reconstruct_n(0, faiss_index.ntotal)
         encoder = GlobalEncoder(
             meta["descriptor"], int(meta["local_dim"]), vocabulary, meta["power_norm_alpha"], pca
         )
     except (OSError, KeyError, ValueError, TypeError, RuntimeError, json.JSONDecodeError) as error:
         raise MapDatabaseError(f"retrieval index is unreadable: {error}", source=str(directory)) from error
     expected = int(meta["n_panoramas"]) * geometry.n_windows
-    if descriptors.shape[0] != expected:
+    if faiss_index.ntotal != expected:
         raise MapDatabaseError(
-            f"retrieval index holds {descriptors.shape[0]} windows, expected {expected}",
+            f"retrieval index holds {faiss_index.ntotal} windows, expected {expected}",
             source=str(directory),
         )
-    return WindowIndex(geometry, encoder, descriptors, int(meta["n_panoramas"]))
+    return WindowIndex(geometry, encoder, faiss_index, int(meta["n_panoramas"]))

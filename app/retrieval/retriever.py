@@ -16,7 +16,7 @@ from app.io.types import PinholeCamera
 from app.projection.hec import panorama_pixels_to_directions
 from app.retrieval.descriptors import GlobalEncoder, build_encoder, normalize_local_descriptors
 from app.retrieval.heading import column_azimuths_deg, nearest_window, query_azimuth_offsets_deg, vote_heading
-from app.retrieval.index import MapKeypoints, WindowIndex, build_window_index, panorama_memberships
+from app.retrieval.index import PanoramaKeypoints, WindowIndex, build_window_index, panorama_memberships
 from app.retrieval.query import QueryImage
 from app.retrieval.selection import (
     panoramas_in_prior,
@@ -41,7 +41,7 @@ class RetrievalSource(Protocol):
     retrieval_config: RetrievalConfig
     elevation_coverage: tuple[np.ndarray, np.ndarray]  # (bin edges deg (B+1,), valid fraction (B,))
 
-    def map_keypoints(self) -> MapKeypoints: ...
+    def map_keypoints(self) -> PanoramaKeypoints: ...
 
     def stored_window_index(self) -> WindowIndex | None: ...
 
@@ -121,7 +121,12 @@ class Retriever:
                 index = stored
             else:
                 index = build_window_index(
-                    self.db.map_keypoints(), geometry, self._encoder(stored), self.config.pca_dim
+                    self.db.map_keypoints(),
+                    geometry,
+                    self._encoder(stored),
+                    self.config.pca_dim,
+                    # The map's storage choice holds for the indices derived from it too.
+                    stored.precision if stored is not None else self.config.index_precision,
                 )
             self._indices[key] = index
             return index
@@ -140,9 +145,11 @@ class Retriever:
             )
         key = (self.config.descriptor, *(getattr(self.config, f) for f in _VOCABULARY_FIELDS))
         if key not in self._encoders:
-            if len(keypoints.descriptors) == 0:
+            # The vocabulary's training sample, drawn as train_vocabulary would: the map is read per panorama.
+            sample = keypoints.descriptor_sample(self.config.kmeans_max_training_points, self.config.seed)
+            if len(sample) == 0:
                 raise MapDatabaseError("the map database holds no local features to retrieve with")
-            self._encoders[key] = build_encoder(self.config.descriptor, self.config, keypoints.descriptors)
+            self._encoders[key] = build_encoder(self.config.descriptor, self.config, sample)
         base = self._encoders[key]
         return GlobalEncoder(base.kind, base.local_dim, base.vocabulary, base.power_norm_alpha)
 
@@ -170,7 +177,7 @@ class Retriever:
         elevations = query_elevations_deg(features.keypoints, query.camera_scaled)
         keep = (elevations >= low) & (elevations <= high)
         descriptors = normalize_local_descriptors(features.descriptors[keep])
-        map_dim = self.db.map_keypoints().descriptors.shape[1]
+        map_dim = self.db.map_keypoints().descriptor_dim
         if descriptors.shape[1] != map_dim:
             raise MapDatabaseError(
                 f"query descriptors have {descriptors.shape[1]} dimensions, the map's {map_dim}: "

@@ -394,7 +394,7 @@ class IngestWorker:
         summary = IngestSummary(
             n_points=int(database.points_xyz.shape[0]),
             n_panoramas=int(database.n_panoramas),
-            extent=_extent(database.points_xyz),
+            extent=_extent(np.asarray(database.points_xyz)),
         )
         if self._stop.is_set():
             raise IngestStopped("the service stopped during the ingest")
