@@ -1,14 +1,15 @@
-"""How ingest, storage, memory, retrieval and latency grow with the map: synthetic towns of 0.25 .. 2 km.
+"""How ingest, storage, memory, retrieval and latency grow with the map: synthetic towns of 0.25 .. 10 km.
 
 python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [--backend xfeat]
-       [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR]
+       [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR [--reuse]] [--index-precision P]
 
-Per map length (each in a fresh process, so that peak memory is that size's own): generation time, ingest
-time (read PCD + TUM as the service does, build_map_database), database size on disk, peak RSS of the
-ingest, RSS of a loaded database + Relocalizer, Recall@1/5/10 of the retrieval (no prior: the whole map is
-searched, which is what grows), and relocalization latency p50/p95 (full pipeline, with a pose prior of
---prior-radius m when given). The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a
-side: about as much street as the drive is long), so longer drives see new streets as well as revisits.
+Per map length, two fresh processes: one generates and ingests (generation time, ingest time as the service
+reads PCD + TUM, database size on disk, peak RSS of the ingest), the other opens the database as a serving
+process does and queries it with a pose prior of --prior-radius m and without one (Recall@1/5/10,
+RR at 1 m / 3 deg, latency p50/p95 of the full pipeline), then reports its RSS after those queries and
+the median time to read one candidate's map data cold. --reuse serves databases already under --out.
+The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a side: about as much street as
+the drive is long), so longer drives see new streets as well as revisits.
 The last line is one JSON object with the rows, a power-law fit (exponent of value ~ length^b) per
 quantity, and its extrapolation to 10 km. Times depend on the machine's load: run it on a quiet machine.
 """
@@ -27,7 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-QUANTITIES = ("generate_s", "ingest_s", "db_mb", "ingest_peak_rss_mb", "serve_rss_mb", "latency_p50_ms")
+QUANTITIES = (
+    "generate_s",
+    "ingest_s",
+    "db_mb",
+    "ingest_peak_rss_mb",
+    "serve_rss_mb",
+    "latency_p50_ms",
+    "latency_no_prior_p50_ms",
+    "candidate_read_ms",
+)
 
 
 def _rss_mb() -> float:
@@ -43,23 +53,12 @@ def _dir_mb(path: Path) -> float:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) / 2**20
 
 
-def measure_size(length_m: float, args: dict, out: Path) -> dict:
-    """Everything for one map length; runs inside its own process."""
-    from app.config import SyntheticTownConfig, resolve_config
-    from app.evaluation import (
-        first_correct_rank,
-        perturbed_prior,
-        retrieval_config,
-        up_direction,
-    )
-    from app.geometry import pose_error
-    from app.retrieval.query import preprocess_query
-    from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
-    from app.synthetic.demo import ingest_dataset
+def _town_config(length_m: float, args: dict):
+    from app.config import SyntheticTownConfig
 
     # Enough street for the drive: an n x n grid has 2 n (n + 1) segments of ~72 m.
     blocks = int(np.clip(math.ceil(math.sqrt(length_m / 144.0)), 2, 10))
-    config = SyntheticTownConfig(
+    return SyntheticTownConfig(
         seed=args["seed"],
         blocks_x=blocks,
         blocks_y=blocks,
@@ -69,71 +68,129 @@ def measure_size(length_m: float, args: dict, out: Path) -> dict:
         map_voxel_m=args["voxel"],
         appearance_change=args["appearance"],
     )
+
+
+def build_size(length_m: float, args: dict, out: Path) -> dict:
+    """Generate the town and ingest it (its own process: the ingest's peak memory is its own)."""
+    from app.config import resolve_config
+    from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
+    from app.synthetic.demo import ingest_dataset
+
+    config = _town_config(length_m, args)
+    if args["reuse"] and (out / "db" / "manifest.json").is_file() and (out / "build.json").is_file():
+        return json.loads((out / "build.json").read_text())
     tic = time.perf_counter()
     paths = write_synthetic_dataset(out / "dataset", config, workers=args["workers"])
     generate_s = time.perf_counter() - tic
     queries = read_synthetic_queries(paths.queries_json)
-    method = resolve_config(sections={"map": {"backend": args["backend"]}})
+    sections: dict = {"map": {"backend": args["backend"]}}
+    if args["index_precision"]:
+        sections["retrieval"] = {"index_precision": args["index_precision"]}
+    method = resolve_config(sections=sections)
     tic = time.perf_counter()
-    db, db_config, n_points = ingest_dataset(
+    _db, _db_config, n_points = ingest_dataset(
         paths.map_pcd,
         paths.trajectory_tum,
         out / "db",
         method,
         queries[0].camera,
         args["interval"],
-        lambda _line: None,
+        lambda _l: None,
     )
-    ingest_s = time.perf_counter() - tic
-    ingest_peak = _rss_mb()
-    from app.localization.pipeline import Relocalizer
-    from app.mapdb import MapDatabase
-
-    del db
-    db = MapDatabase.load(out / "db", verify=False)
-    relocalizer = Relocalizer(db, db_config.backend, method.localization, retrieval_config(method, db_config))
-    up = up_direction(np.asarray(db.panorama_poses))
-    rng = np.random.default_rng(args["seed"])
-    ranks, latencies, errors = [], [], []
-    for query in queries:
-        truth = query.T_world_camera
-        processed = preprocess_query(query.image_bgr, query.camera, face_px=db.face_px, hec=db.hec)
-        ranked = relocalizer.retriever.retrieve(processed, None, top_k=10).ranked
-        ranks.append(first_correct_rank(ranked, truth[:3, 3]))
-        prior = None
-        if args["prior_radius"]:
-            prior = perturbed_prior(truth[:3, 3], args["prior_radius"], up, rng)
-        tic = time.perf_counter()
-        result = relocalizer.relocalize(query.image_bgr, query.camera, prior)
-        latencies.append((time.perf_counter() - tic) * 1e3)
-        errors.append(pose_error(result.T_map_camera, truth) if result.localized else (np.inf, np.inf))
-    serve_rss = _current_rss_mb()
-    t_err, r_err = np.array(errors).T
-    recall = {str(k): float(np.mean([r is not None and r <= k for r in ranks])) for k in (1, 5, 10)}
-    return {
+    row = {
         "length_km": length_m / 1000.0,
-        "blocks": blocks,
+        "blocks": config.blocks_x,
         "n_points": int(n_points),
-        "n_panoramas": int(db.n_panoramas),
-        "n_queries": len(queries),
         "generate_s": round(generate_s, 1),
-        "ingest_s": round(ingest_s, 1),
+        "ingest_s": round(time.perf_counter() - tic, 1),
+        "ingest_peak_rss_mb": round(_rss_mb(), 0),
         "db_mb": round(_dir_mb(out / "db"), 1),
         "map_pcd_mb": round(paths.map_pcd.stat().st_size / 2**20, 1),
-        "ingest_peak_rss_mb": round(ingest_peak, 0),
-        "serve_rss_mb": round(serve_rss, 0),
-        "recall_at_k": recall,
-        "rr_1m_3deg": float(np.mean((t_err < 1.0) & (r_err < 3.0))),
-        "latency_p50_ms": round(float(np.percentile(latencies, 50)), 0),
-        "latency_p95_ms": round(float(np.percentile(latencies, 95)), 0),
     }
+    (out / "build.json").write_text(json.dumps(row))
+    return row
 
 
-def _child(length_m: float, args: dict, out: str, queue) -> None:
+def serve_size(args: dict, out: Path) -> dict:
+    """Open the database as the service does (a fresh process) and query it: recall, latency, memory."""
+    from app.config import resolve_config
+    from app.evaluation import first_correct_rank, perturbed_prior, retrieval_config, up_direction
+    from app.geometry import pose_error
+    from app.localization.pipeline import Relocalizer
+    from app.mapdb import MapDatabase
+    from app.retrieval.query import preprocess_query
+    from app.synthetic.dataset import read_synthetic_queries
+
+    queries = read_synthetic_queries(out / "dataset" / "queries.json")
+    open_rss = _current_rss_mb()
+    db = MapDatabase.load(out / "db", verify=False)
+    method = resolve_config(sections={"map": {"backend": db.backend_name}})
+    relocalizer = Relocalizer(db, db.backend_name, method.localization, retrieval_config(method, db.config))
+    up = up_direction(np.asarray(db.panorama_poses))
+    rng = np.random.default_rng(args["seed"])
+    row: dict = {"n_panoramas": int(db.n_panoramas), "n_queries": len(queries)}
+    for mode, radius in (("prior", args["prior_radius"]), ("no_prior", 0.0)):
+        ranks, latencies, errors = [], [], []
+        for query in queries:
+            truth = query.T_world_camera
+            prior = perturbed_prior(truth[:3, 3], radius, up, rng) if radius else None
+            processed = preprocess_query(query.image_bgr, query.camera, face_px=db.face_px, hec=db.hec)
+            ranked = relocalizer.retriever.retrieve(processed, prior, top_k=10).ranked
+            ranks.append(first_correct_rank(ranked, truth[:3, 3]))
+            tic = time.perf_counter()
+            result = relocalizer.relocalize(query.image_bgr, query.camera, prior)
+            latencies.append((time.perf_counter() - tic) * 1e3)
+            errors.append(pose_error(result.T_map_camera, truth) if result.localized else (np.inf, np.inf))
+        t_err, r_err = np.array(errors).T
+        row[mode] = {
+            "recall_at_k": {
+                str(k): float(np.mean([r is not None and r <= k for r in ranks])) for k in (1, 5, 10)
+            },
+            "rr_1m_3deg": float(np.mean((t_err < 1.0) & (r_err < 3.0))),
+            "latency_p50_ms": round(float(np.percentile(latencies, 50)), 0),
+            "latency_p95_ms": round(float(np.percentile(latencies, 95)), 0),
+        }
+    row["serve_rss_mb"] = round(_current_rss_mb(), 0)
+    row["serve_peak_rss_mb"] = round(_rss_mb(), 0)
+    row["serve_rss_over_start_mb"] = round(row["serve_rss_mb"] - open_rss, 0)
+    # One candidate's map data read cold (the caches hold recent ones): its features and retrieval keypoints.
+    reads = []
+    for k in rng.choice(db.n_panoramas, min(20, db.n_panoramas), replace=False):
+        fresh = MapDatabase.load(out / "db", verify=False)
+        tic = time.perf_counter()
+        fresh.panorama_features(int(k))
+        fresh.map_keypoints().of_panorama(int(k))
+        reads.append((time.perf_counter() - tic) * 1e3)
+    row["candidate_read_ms"] = round(float(np.median(reads)), 2)
+    return row
+
+
+def measure_size(length_m: float, args: dict, out: Path, context) -> dict:
+    """One map length: build in one process, serve in another."""
+    row = _in_process(context, build_size, length_m, args, out)
+    if "error" not in row:
+        served = _in_process(context, serve_size, args, out)
+        row = {**row, **served}
+        if "error" not in served:
+            row["latency_p50_ms"] = row["prior"]["latency_p50_ms"]
+            row["latency_no_prior_p50_ms"] = row["no_prior"]["latency_p50_ms"]
+    return row
+
+
+def _run_child(function, queue, *args) -> None:
     try:
-        queue.put(measure_size(length_m, args, Path(out)))
+        queue.put(function(*args))
     except Exception as exc:  # noqa: BLE001  (report any failure, do not hang the parent)
-        queue.put({"length_km": length_m / 1000.0, "error": f"{type(exc).__name__}: {exc}"})
+        queue.put({"error": f"{type(exc).__name__}: {exc}"})
+
+
+def _in_process(context, function, *args) -> dict:
+    queue = context.Queue()
+    process = context.Process(target=_run_child, args=(function, queue, *args))
+    process.start()
+    row = queue.get()
+    process.join()
+    return row
 
 
 def power_law(rows: list[dict], key: str) -> dict | None:
@@ -160,6 +217,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="keep the datasets and databases here (default: temp)")
+    parser.add_argument("--reuse", action="store_true", help="serve databases already built under --out")
+    parser.add_argument("--index-precision", default="", help="float32 / float16 (default: the config's)")
     a = parser.parse_args()
     args = {
         "queries": a.queries,
@@ -170,19 +229,17 @@ def main() -> None:
         "appearance": a.appearance,
         "workers": a.workers,
         "seed": a.seed,
+        "reuse": a.reuse,
+        "index_precision": a.index_precision,
     }
     rows = []
     context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as scratch:
         root = Path(a.out) if a.out else Path(scratch)
         for km in (float(s) for s in a.sizes.split(",")):
-            queue = context.Queue()
-            process = context.Process(target=_child, args=(km * 1000.0, args, str(root / f"{km:g}km"), queue))
-            process.start()
-            row = queue.get()
-            process.join()
-            rows.append(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
+            row = measure_size(km * 1000.0, args, root / f"{km:g}km", context)
+            rows.append({"length_km": km, **row})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     fits = {key: power_law(rows, key) for key in QUANTITIES}
     print(json.dumps({"settings": args, "rows": rows, "growth": fits}))
 
