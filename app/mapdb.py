@@ -176,38 +176,95 @@ def _face_features(
     return out
 
 
-class _FeatureArrays:
-    def __init__(self) -> None:
-        self.parts: dict[str, list[np.ndarray]] = {name: [] for name in _FEATURE_ARRAYS}
+@dataclasses.dataclass(frozen=True)
+class FeatureSummary:
+    n_keypoints: int
+    descriptor_dim: int  # stored columns (bytes for packed binary descriptors)
+    descriptor_dtype: str
+
+
+class _FeatureWriter:
+    """Per-face features appended to raw files as they are extracted (ingest memory stays at one panorama),
+    turned into ``features/*.npy`` and ``offsets.npy`` by finish()."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        directory.mkdir(parents=True, exist_ok=True)
+        self._files = {name: open(directory / f"{name}.raw", "wb") for name in _FEATURE_ARRAYS}  # noqa: SIM115
+        self._row_shapes: dict[str, tuple[int, ...]] = {}
+        self._dtypes: dict[str, np.dtype] = {}
         self.counts: list[int] = []
+
+    def _append(self, name: str, array: np.ndarray) -> None:
+        array = np.ascontiguousarray(array)
+        if len(array) == 0:  # an empty face's arrays may come without their row shape
+            return
+        if name not in self._dtypes:
+            self._dtypes[name], self._row_shapes[name] = array.dtype, array.shape[1:]
+        elif array.dtype != self._dtypes[name] or array.shape[1:] != self._row_shapes[name]:
+            raise MapDatabaseError(f"feature {name} changed from {self._dtypes[name]} to {array.dtype}")
+        self._files[name].write(array.tobytes())
 
     def add(self, faces: list[tuple[Features, np.ndarray]]) -> None:
         for features, ids in faces:
-            self.parts["keypoints"].append(features.keypoints.astype(np.float32))
-            self.parts["scores"].append(features.scores.astype(np.float32))
-            self.parts["descriptors"].append(features.descriptors)
-            self.parts["point_ids"].append(ids.astype(np.int64))
+            self._append("keypoints", features.keypoints.astype(np.float32).reshape(-1, 2))
+            self._append("scores", features.scores.astype(np.float32).reshape(-1))
+            self._append("descriptors", features.descriptors)
+            self._append("point_ids", ids.astype(np.int64).reshape(-1))
             self.counts.append(len(features))
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        arrays = {name: np.concatenate(parts) for name, parts in self.parts.items()}
-        arrays["offsets"] = np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
-        return arrays
+    def finish(self) -> FeatureSummary:
+        n = int(sum(self.counts))
+        for name, handle in self._files.items():
+            handle.close()
+            raw = self.directory / f"{name}.raw"
+            if n == 0:
+                raw.unlink()
+                continue
+            header = {
+                "descr": np.lib.format.dtype_to_descr(self._dtypes[name]),
+                "fortran_order": False,
+                "shape": (n, *self._row_shapes[name]),
+            }
+            with open(self.directory / f"{name}.npy", "wb") as out, open(raw, "rb") as source:
+                np.lib.format.write_array_header_1_0(out, header)
+                shutil.copyfileobj(source, out, 16 * 2**20)
+            raw.unlink()
+        np.save(
+            self.directory / "offsets.npy", np.concatenate([[0], np.cumsum(self.counts)]).astype(np.int64)
+        )
+        if n == 0:
+            return FeatureSummary(0, 0, "none")
+        return FeatureSummary(n, int(self._row_shapes["descriptors"][0]), str(self._dtypes["descriptors"]))
 
 
-def _build_retrieval_index(arrays: dict[str, np.ndarray], config: MapDatabaseConfig) -> WindowIndex:
-    keypoints = map_keypoints_from_arrays(
-        arrays["keypoints"],
-        arrays["descriptors"],
-        arrays["offsets"],
-        config.projection.face_px,
-        config.projection.hec,
-    )
-    encoder = build_encoder(config.retrieval.descriptor, config.retrieval, arrays["descriptors"])
-    geometry = nominal_geometry(config.projection.face_px, config.projection.hec, config.retrieval)
-    return build_window_index(
-        keypoints, geometry, encoder, config.retrieval.pca_dim, config.retrieval.index_precision
-    )
+def _feature_readers(directory: Path) -> dict[str, NpyRows]:
+    return {name: NpyRows(directory / f"{name}.npy") for name in _FEATURE_ARRAYS}
+
+
+def _build_retrieval_index(features_dir: Path, n_panoramas: int, config: MapDatabaseConfig) -> WindowIndex:
+    """The stored window index, encoded panorama by panorama from the written feature files."""
+    readers = _feature_readers(features_dir)
+    try:
+        keypoints = StoredMapKeypoints(
+            readers,
+            np.load(features_dir / "offsets.npy"),
+            n_panoramas,
+            config.projection.face_px,
+            config.projection.hec,
+        )
+        descriptors = readers["descriptors"]
+        retrieval = config.retrieval
+        # The vocabulary's sample as train_vocabulary draws it (raw rows: build_encoder normalizes them once).
+        sample = descriptors.take(
+            sample_rows(len(descriptors), retrieval.kmeans_max_training_points, retrieval.seed)
+        )
+        encoder = build_encoder(retrieval.descriptor, retrieval, sample)
+        geometry = nominal_geometry(config.projection.face_px, config.projection.hec, retrieval)
+        return build_window_index(keypoints, geometry, encoder, retrieval.pca_dim, retrieval.index_precision)
+    finally:
+        for reader in readers.values():
+            reader.close()
 
 
 class _Staging:
@@ -218,8 +275,8 @@ class _Staging:
         self.bins = np.arange(-90.0, 90.0 + ELEVATION_BIN_DEG, ELEVATION_BIN_DEG)
         self.pixels_per_bin = np.histogram(self.elevation, self.bins)[0].astype(np.float64)
         self.valid_per_bin = np.zeros(len(self.bins) - 1, np.float64)
-        self.features = _FeatureArrays()
         (root / "panoramas").mkdir(parents=True)
+        self.features = _FeatureWriter(root / "features")
 
     def add(
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
@@ -229,9 +286,6 @@ class _Staging:
         self.covisibility[visible] += 1
         self.valid_per_bin += np.histogram(self.elevation[point_index >= 0], self.bins)[0]
         self.features.add(faces)
-
-    def feature_arrays(self) -> dict[str, np.ndarray]:
-        return self.features.arrays()
 
     def coverage(self) -> tuple[np.ndarray, np.ndarray]:
         n_panoramas = max(1, len(self.features.counts) // N_FACES)
@@ -289,16 +343,17 @@ def build_map_database(
             faces = _face_features(backend, panorama.image, panorama.point_index, config)
             staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
             report("panoramas", (k + 1) / len(poses))
-        arrays = staging.feature_arrays()
-        if len(arrays["keypoints"]) == 0:
+        summary = staging.features.finish()
+        if summary.n_keypoints == 0:
             raise MapDatabaseError("no feature of any panorama lifts to a map point", source=cloud.source)
         report("retrieval_index", 0.0)
-        index = _build_retrieval_index(arrays, config)
+        index = _build_retrieval_index(staging_dir / "features", len(poses), config)
         report("retrieval_index", 1.0)
         report("writing", 0.0)
-        _write_arrays(staging_dir, cloud, staging, arrays, poses, index)
+        _write_arrays(staging_dir, cloud, staging, poses, index)
         feature_model = carry_model_folder(staging_dir, getattr(backend, "model_dir", None))
-        manifest = _manifest(staging_dir, config, backend, cloud, poses, arrays, feature_model)
+        points = _PointsSummary.of_cloud(cloud)
+        manifest = _manifest(staging_dir, config, backend, points, poses, summary, feature_model)
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
         publish_directory(staging_dir, out_dir, overwrite)
     except BaseException:
@@ -308,9 +363,8 @@ def build_map_database(
     return MapDatabase.load(out_dir, verify=False)
 
 
-def _write_arrays(
-    root: Path, cloud: PointCloud, staging: _Staging, arrays: dict, poses: np.ndarray, index
-) -> None:
+def _write_arrays(root: Path, cloud: PointCloud, staging: _Staging, poses: np.ndarray, index) -> None:
+    """Everything but the features (written as they were extracted) and the manifest."""
     (root / "points").mkdir()
     np.save(root / "points" / "xyz.npy", np.asarray(cloud.xyz, np.float64))
     np.save(root / "points" / "intensity.npy", np.asarray(cloud.intensity, np.float32))
@@ -318,37 +372,45 @@ def _write_arrays(
     np.save(root / "panoramas" / "poses.npy", poses)
     edges, coverage = staging.coverage()
     np.savez(root / "panoramas" / "coverage.npz", edges=edges, coverage=coverage)
-    (root / "features").mkdir()
-    for name, array in arrays.items():
-        np.save(root / "features" / f"{name}.npy", array)
     save_window_index(index, root / "retrieval")
+
+
+@dataclasses.dataclass(frozen=True)
+class _PointsSummary:
+    n_points: int
+    extent: dict
+    source: str
+
+    @classmethod
+    def of_cloud(cls, cloud: PointCloud) -> _PointsSummary:
+        xyz = np.asarray(cloud.xyz)
+        return cls(len(xyz), {"min": xyz.min(axis=0).tolist(), "max": xyz.max(axis=0).tolist()}, cloud.source)
 
 
 def _manifest(
     root: Path,
     config: MapDatabaseConfig,
     backend: FeatureBackend,
-    cloud: PointCloud,
+    points: _PointsSummary,
     poses,
-    arrays,
+    features: FeatureSummary,
     feature_model: dict | None = None,
 ) -> dict:
     files = {}
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
         files[path.relative_to(root).as_posix()] = {"bytes": path.stat().st_size, "sha256": file_sha256(path)}
-    xyz = np.asarray(cloud.xyz)
     return {
         "format_version": FORMAT_VERSION,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "configs": {"map_database": config_to_dict(config)},
         "backend": backend.name,
-        "descriptor_dim": int(arrays["descriptors"].shape[1]),
-        "descriptor_dtype": str(arrays["descriptors"].dtype),
-        "n_points": len(xyz),
+        "descriptor_dim": features.descriptor_dim,
+        "descriptor_dtype": features.descriptor_dtype,
+        "n_points": points.n_points,
         "n_panoramas": len(poses),
-        "n_keypoints": len(arrays["keypoints"]),
-        "extent": {"min": xyz.min(axis=0).tolist(), "max": xyz.max(axis=0).tolist()},
-        "source": cloud.source,
+        "n_keypoints": features.n_keypoints,
+        "extent": points.extent,
+        "source": points.source,
         "files": files,
         **({"feature_model": feature_model} if feature_model else {}),
     }
@@ -405,35 +467,32 @@ def refeature_map_database(
             "panoramas/coverage.npz",
         ):
             _link_or_copy(database.root / name, staging_dir / name)
-        features = _FeatureArrays()
+        writer = _FeatureWriter(staging_dir / "features")
         for k in range(database.n_panoramas):
             name = f"panoramas/{k:06d}.npz"
             _link_or_copy(database.root / name, staging_dir / name)
-            features.add(
+            writer.add(
                 _face_features(backend, database.panorama_image(k), database.panorama_point_index(k), config)
             )
             report("panoramas", (k + 1) / database.n_panoramas)
-        arrays = features.arrays()
-        if len(arrays["keypoints"]) == 0:
+        summary = writer.finish()
+        if summary.n_keypoints == 0:
             raise MapDatabaseError(
                 "no feature of any panorama lifts to a map point", source=str(database.root)
             )
         report("retrieval_index", 0.0)
-        index = _build_retrieval_index(arrays, config)
+        index = _build_retrieval_index(staging_dir / "features", database.n_panoramas, config)
         report("retrieval_index", 1.0)
         report("writing", 0.0)
-        (staging_dir / "features").mkdir()
-        for name, array in arrays.items():
-            np.save(staging_dir / "features" / f"{name}.npy", array)
         save_window_index(index, staging_dir / "retrieval")
         feature_model = carry_model_folder(staging_dir, model_dir)
-        cloud = PointCloud(
-            np.asarray(database.points_xyz),
-            np.asarray(database.points_intensity),
-            source=str(database.manifest.get("source", database.root)),
+        points = _PointsSummary(
+            database.manifest["n_points"],
+            database.manifest["extent"],
+            str(database.manifest.get("source", database.root)),
         )
         manifest = _manifest(
-            staging_dir, config, backend, cloud, database.panorama_poses, arrays, feature_model
+            staging_dir, config, backend, points, database.panorama_poses, summary, feature_model
         )
         (staging_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
         publish_directory(staging_dir, out_dir, overwrite=False)
@@ -490,9 +549,7 @@ class MapDatabase:
             self.panorama_poses = np.load(self.root / "panoramas" / "poses.npy")
             with np.load(self.root / "panoramas" / "coverage.npz") as coverage:
                 self.elevation_coverage = (coverage["edges"], coverage["coverage"])
-            self._features = {
-                name: NpyRows(self.root / "features" / f"{name}.npy") for name in _FEATURE_ARRAYS
-            }
+            self._features = _feature_readers(self.root / "features")
             self._offsets = np.load(self.root / "features" / "offsets.npy")
         except (OSError, ValueError, KeyError) as error:
             raise MapDatabaseError(f"corrupt map database: {error}", source=str(root)) from error
@@ -647,7 +704,9 @@ class MapDatabase:
     def map_keypoints(self) -> StoredMapKeypoints:
         with self._lock:
             if self._map_keypoints is None:
-                self._map_keypoints = StoredMapKeypoints(self)
+                self._map_keypoints = StoredMapKeypoints(
+                    self._features, self._offsets, self.n_panoramas, self.face_px, self.hec
+                )
             return self._map_keypoints
 
     def stored_window_index(self) -> WindowIndex:
@@ -664,29 +723,40 @@ class MapDatabase:
 
 class StoredMapKeypoints:
     """Retrieval's per-panorama keypoints (app.retrieval.index.PanoramaKeypoints) read from the feature
-    arrays on demand, the most recent KEYPOINT_CACHE_PANORAMAS kept (a query asks for <= top_k of them)."""
+    files on demand, the most recent KEYPOINT_CACHE_PANORAMAS kept (a query asks for <= top_k of them)."""
 
-    def __init__(self, db: MapDatabase) -> None:
-        self._db = db
+    def __init__(
+        self, rows: dict[str, NpyRows], offsets: np.ndarray, n_panoramas: int, face_px: int, hec: bool
+    ) -> None:
+        self._rows = rows
+        self._offsets = offsets
+        self._n_panoramas = int(n_panoramas)
+        self._face_px, self._hec = int(face_px), bool(hec)
         self._cache = _RecentCache(KEYPOINT_CACHE_PANORAMAS)
 
     @property
     def n_panoramas(self) -> int:
-        return self._db.n_panoramas
+        return self._n_panoramas
 
     @property
     def descriptor_dim(self) -> int:
-        stored = self._db._features["descriptors"]
+        stored = self._rows["descriptors"]
         return int(stored.shape[1]) * (8 if stored.dtype == np.uint8 else 1)  # packed binary: one bit each
 
     def of_panorama(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self._cache.get(self._db._check_panorama(k), lambda: self._read(int(k)))
+        if not 0 <= int(k) < self._n_panoramas:
+            raise MapDatabaseError(f"panorama {k} outside 0..{self._n_panoramas - 1}")
+        return self._cache.get(int(k), lambda: self._read(int(k)))
 
     def _read(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        offsets = self._db._offsets[k * N_FACES : (k + 1) * N_FACES + 1]
-        features, _ = self._db._feature_rows(int(offsets[0]), int(offsets[-1]))
+        offsets = self._offsets[k * N_FACES : (k + 1) * N_FACES + 1]
+        start, stop = int(offsets[0]), int(offsets[-1])
         one = map_keypoints_from_arrays(
-            features.keypoints, features.descriptors, offsets - offsets[0], self._db.face_px, self._db.hec
+            self._rows["keypoints"].rows(start, stop),
+            self._rows["descriptors"].rows(start, stop),
+            offsets - offsets[0],
+            self._face_px,
+            self._hec,
         )
         entry = (one.columns, one.elevations_deg, one.descriptors)
         for array in entry:
@@ -694,5 +764,5 @@ class StoredMapKeypoints:
         return entry
 
     def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
-        stored = self._db._features["descriptors"]
+        stored = self._rows["descriptors"]
         return normalize_local_descriptors(stored.take(sample_rows(len(stored), max_count, seed)))

@@ -17,9 +17,11 @@ from app.features.classical import OpenCVBackend
 from app.io.types import PinholeCamera, PointCloud, Trajectory
 from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, map_keypoints_from_arrays
 from app.projection import MapProjector
+from app.retrieval.descriptors import build_encoder
+from app.retrieval.index import build_window_index
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
-from app.retrieval.windows import crop_window
+from app.retrieval.windows import crop_window, nominal_geometry
 
 FACE = 96
 CONFIG = MapDatabaseConfig(
@@ -283,3 +285,27 @@ def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them
         stored.descriptor_sample(50, seed=4), whole.descriptor_sample(50, seed=4), atol=1e-6
     )
     assert len(stored.descriptor_sample(10**9, seed=0)) == len(whole.descriptors)
+
+
+def test_the_stored_index_is_what_the_whole_feature_arrays_encode(built):
+    """Features are streamed to disk at ingest and the index is encoded panorama by panorama from the files;
+    encoding the whole arrays in memory at once gives the same window descriptors."""
+    db, root, _ = built
+    config = db.config
+    descriptors = np.load(root / "features" / "descriptors.npy")
+    whole = map_keypoints_from_arrays(
+        np.load(root / "features" / "keypoints.npy"),
+        descriptors,
+        np.load(root / "features" / "offsets.npy"),
+        db.face_px,
+        db.hec,
+    )
+    encoder = build_encoder(config.retrieval.descriptor, config.retrieval, descriptors)
+    geometry = nominal_geometry(db.face_px, db.hec, config.retrieval)
+    expected = build_window_index(whole, geometry, encoder, config.retrieval.pca_dim)
+    stored = MapDatabase.load(root).stored_window_index()
+    np.testing.assert_array_equal(stored.encoder.vocabulary, expected.encoder.vocabulary)
+    np.testing.assert_allclose(stored.descriptors, expected.descriptors, atol=1e-6)
+    manifest = json.loads((root / "manifest.json").read_text())
+    assert manifest["n_keypoints"] == len(descriptors) and manifest["descriptor_dim"] == descriptors.shape[1]
+    assert not list((root / "features").glob("*.raw"))
