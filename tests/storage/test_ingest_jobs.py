@@ -24,8 +24,8 @@ from app.storage.repository import Repository
 
 
 @pytest.fixture()
-def worker(tmp_path):
-    engine = make_engine(f"sqlite:///{tmp_path / 'service.sqlite3'}")
+def worker(tmp_path, database_url):
+    engine = make_engine(database_url)
     upgrade_database(engine)
     worker = IngestWorker(Repository(engine), tmp_path / "data")
     yield worker

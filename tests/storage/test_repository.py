@@ -20,8 +20,8 @@ from app.storage.repository import (
 
 
 @pytest.fixture()
-def repository(tmp_path):
-    engine = make_engine(f"sqlite:///{tmp_path / 'service.sqlite3'}")
+def repository(database_url):
+    engine = make_engine(database_url)
     upgrade_database(engine)
     yield Repository(engine)
     engine.dispose()
@@ -31,8 +31,8 @@ def _panorama(k: int) -> PanoramaRecord:
     return PanoramaRecord(k, (float(k), 0.0, 1.5), (0.0, 0.0, 0.0, 1.0), f"panoramas/{k:05d}.png")
 
 
-def test_alembic_head_matches_the_models(tmp_path):
-    engine = make_engine(f"sqlite:///{tmp_path / 'a.sqlite3'}")
+def test_alembic_head_matches_the_models(database_url):
+    engine = make_engine(database_url)
     assert not schema_is_current(engine)
     upgrade_database(engine)
     assert schema_is_current(engine)
@@ -44,11 +44,13 @@ def test_alembic_head_matches_the_models(tmp_path):
     engine.dispose()
 
 
-def test_sqlite_runs_in_wal_mode_with_busy_timeout_and_foreign_keys(repository):
-    with repository.engine.connect() as connection:
+def test_sqlite_runs_in_wal_mode_with_busy_timeout_and_foreign_keys(tmp_path):
+    engine = make_engine(f"sqlite:///{tmp_path / 'pragmas.sqlite3'}")
+    with engine.connect() as connection:
         assert connection.execute(sa.text("PRAGMA journal_mode")).scalar() == "wal"
         assert connection.execute(sa.text("PRAGMA busy_timeout")).scalar() >= 1000
         assert connection.execute(sa.text("PRAGMA foreign_keys")).scalar() == 1
+    engine.dispose()
 
 
 def test_job_state_machine_and_ready_map(repository):
