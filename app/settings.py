@@ -48,6 +48,15 @@ class Settings(BaseSettings):
     queue_timeout_s: float = Field(30.0, gt=0, description="Longest wait for a slot before answering 503.")
     retry_after_s: int = Field(2, ge=1, description="Retry-After header value of 503 answers (seconds).")
     ingest_workers: int = Field(1, ge=1, description="Map ingest jobs running at once (background threads).")
+    no_worker: bool = Field(
+        False,
+        description="API only (serve --no-worker): map jobs go to the PostgreSQL job queue that "
+        "`lidar-reloc worker` processes run; no data-directory lock, so replicas share the map store.",
+    )
+    worker_heartbeat_s: float = Field(2.0, gt=0, description="How often a queue worker says it is alive.")
+    worker_stalled_after_s: float = Field(
+        30.0, gt=0, description="A queue worker silent this long is dead: its job goes to another worker."
+    )
     max_loaded_maps: int = Field(4, ge=1, description="Maps kept in memory (least recently used evicted).")
     verify_map_checksums: bool = Field(
         True, description="Check every map file's SHA-256 when a map is loaded into memory."

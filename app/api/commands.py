@@ -63,6 +63,15 @@ def serve(
         bool, typer.Option(help="Load the ready maps into memory at start-up.", metavar=FLAG)
     ] = False,
     log_level: Annotated[str, typer.Option(help="uvicorn log level.")] = "info",
+    no_worker: Annotated[
+        bool,
+        typer.Option(
+            "--no-worker",
+            help="API only: map jobs go to the PostgreSQL job queue run by `lidar-reloc worker`; many such "
+            "replicas may share one database and map store.",
+            metavar=FLAG,
+        ),
+    ] = False,
 ) -> None:
     """Run the REST service (one process; N relocalizations in threads, ingest jobs in the background)."""
     import uvicorn
@@ -70,9 +79,13 @@ def serve(
     from app.api.app import create_app
     from app.api.auth import KeyConfigError, KeyStore
     from app.settings import load_settings
+    from app.storage.queue import is_postgresql
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = load_settings(data_dir=data_dir)
+    settings = load_settings(data_dir=data_dir, **({"no_worker": True} if no_worker else {}))
+    if settings.no_worker and not is_postgresql(settings.resolved_database_url):
+        typer.echo(_NEEDS_POSTGRESQL.format(what="--no-worker"), err=True)
+        raise typer.Exit(2)
     try:
         keys = KeyStore.from_config(settings.api_keys, settings.api_keys_file)
     except KeyConfigError as exc:
@@ -105,6 +118,48 @@ def serve(
         workers=1,
         http=protocol,
     )
+
+
+_NEEDS_POSTGRESQL = (
+    "error: {what} needs LIDAR_RELOC_DATABASE_URL on PostgreSQL (postgresql+psycopg://...): "
+    "the job queue lives in that database"
+)
+
+
+def worker(
+    data_dir: DataDirOption = None,
+    log_level: Annotated[str, typer.Option(help="Log level.")] = "info",
+) -> None:
+    """Run map jobs (ingest, adaptation) from the PostgreSQL job queue until SIGTERM; no HTTP."""
+    from app.features import get_backend
+    from app.settings import load_settings
+    from app.storage.db import make_engine, upgrade_database
+    from app.storage.jobs import IngestWorker
+    from app.storage.queue import WorkerTiming, ensure_queue_schema, is_postgresql, make_queue_app, run_worker
+    from app.storage.repository import Repository
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = load_settings(data_dir=data_dir, no_worker=True)
+    if not is_postgresql(settings.resolved_database_url):
+        typer.echo(_NEEDS_POSTGRESQL.format(what="lidar-reloc worker"), err=True)
+        raise typer.Exit(2)
+    settings.maps_dir.mkdir(parents=True, exist_ok=True)
+    engine = make_engine(settings.resolved_database_url)
+    upgrade_database(engine)
+    ensure_queue_schema(engine, make_queue_app(settings.resolved_database_url))
+    jobs = IngestWorker(
+        Repository(engine),
+        settings.data_dir,
+        backend_for=lambda name: get_backend(
+            name, threads=settings.threads, model_dir=settings.new_map_model_dir(name)
+        ),
+    )
+    timing = WorkerTiming(settings.worker_heartbeat_s, settings.worker_stalled_after_s)
+    logging.getLogger("lidar_reloc").info("worker on %s", settings.data_dir)
+    try:
+        run_worker(settings.resolved_database_url, jobs.run_now, timing)
+    finally:
+        engine.dispose()
 
 
 @db_app.command("upgrade")
@@ -205,6 +260,7 @@ def openapi(
 
 def register(app: typer.Typer) -> None:
     app.command("serve")(serve)
+    app.command("worker")(worker)
     app.command("ingest-kitti")(ingest_kitti)
     app.command("openapi")(openapi)
     app.add_typer(db_app, name="db")

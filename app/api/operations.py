@@ -114,9 +114,7 @@ async def create_map(
     except BaseException:
         remove_tree(upload_dir.parent)
         raise
-    service.worker.submit(
-        IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend)
-    )
+    service.submit_job(IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend))
     return map_id, job.id
 
 
@@ -231,7 +229,7 @@ async def adapt_map(
         remove_tree(staging)
         raise
     image_names = tuple(work_dir / "images" / p.name for p in image_paths)
-    service.worker.submit(
+    service.submit_job(
         AdaptationRequest(job.id, map_id, work_dir, image_names, pose_array, camera.to_camera(), config)
     )
     return job.id
@@ -363,7 +361,9 @@ def check_query(service: Service, row: MapRow, query: Query) -> None:
     check_working_size(camera, projection.face_px, projection.hec, settings.max_image_pixels)
 
 
-async def relocalize(service: Service, map_id: str, query: Query, received: float) -> Relocalization:
+async def relocalize(
+    service: Service, map_id: str, query: Query, received: float, model_sha256: str | None = None
+) -> Relocalization:
     """One relocalization through the gate (503 overloaded) on the relocalization threads.
 
     ``received``: the request's perf_counter, for the validation, queue and request_total timings."""
@@ -372,7 +372,7 @@ async def relocalize(service: Service, map_id: str, query: Query, received: floa
         async with service.gate.slot():
             started = time.perf_counter()
             answer = await asyncio.get_running_loop().run_in_executor(
-                service.executor, _relocalize_blocking, service, map_id, query
+                service.executor, _relocalize_blocking, service, map_id, query, model_sha256
             )
     except ApiError as exc:
         if exc.code == "overloaded":
@@ -384,7 +384,9 @@ async def relocalize(service: Service, map_id: str, query: Query, received: floa
     return answer
 
 
-def _relocalize_blocking(service: Service, map_id: str, query: Query) -> Relocalization:
+def _relocalize_blocking(
+    service: Service, map_id: str, query: Query, model_sha256: str | None
+) -> Relocalization:
     prior, options = query.prior, query.options
     timings: dict[str, float] = {}
     started = time.perf_counter()
@@ -392,7 +394,7 @@ def _relocalize_blocking(service: Service, map_id: str, query: Query) -> Relocal
     timings["decode"] = (time.perf_counter() - started) * 1000.0
     started = time.perf_counter()
     try:
-        loaded = service.registry.get(map_id)
+        loaded = service.registry.get(map_id, model_sha256)
     except MapDatabaseError as exc:  # its message names the map and its files relative to the map's directory
         if service.repository.get_map(map_id) is None:
             raise _map_not_found(map_id) from None

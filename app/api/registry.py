@@ -34,6 +34,12 @@ class LoadedMap:
     disk_bytes: int
     file_stats: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # path: (size, mtime_ns, inode)
 
+    @property
+    def model_sha256(self) -> str | None:
+        """The manifest SHA-256 of the feature model the loaded database was built with (None: bundled)."""
+        entry = self.database.manifest.get("feature_model")
+        return None if not entry else str(entry["manifest_sha256"])
+
 
 class MapRegistry:
     def __init__(
@@ -59,10 +65,17 @@ class MapRegistry:
         with self._lock:
             return list(self._entries)
 
-    def get(self, map_id: str) -> LoadedMap:
-        """The loaded map, loading it if needed (from a worker thread, never the event loop)."""
+    def get(self, map_id: str, model_sha256: str | None | object = ...) -> LoadedMap:
+        """The loaded map, loading it if needed (from a worker thread, never the event loop).
+
+        ``model_sha256``: the feature model the map's row names now (None: bundled); a loaded map built
+        with another one is reloaded, so a replica notices an adaptation run elsewhere."""
         with self._lock:
             entry = self._entries.get(map_id)
+            if entry is not None and model_sha256 is not ... and entry.model_sha256 != model_sha256:
+                log.info("map %s: its feature model changed; reloading", map_id)
+                self._entries.pop(map_id)
+                entry = None
             if entry is not None:
                 self._entries.move_to_end(map_id)
                 return entry

@@ -218,7 +218,8 @@ async def relocalize(
         data=await image.read(service.settings.max_image_bytes + 1),
     )
     operations.check_query(service, row, query)
-    answer = await operations.relocalize(service, map_id, query, received)
+    model = (row.feature_model or {}).get("manifest_sha256")  # a replica reloads a map adapted elsewhere
+    answer = await operations.relocalize(service, map_id, query, received, model)
     response = RelocalizeResponse.from_result(map_id, answer.result, answer.timings, answer.thresholds)
     response.matches = answer.matches
     service.metrics.observe_relocalization(

@@ -21,7 +21,8 @@ from app.errors import MapDatabaseError
 from app.features import FeatureBackend, get_backend
 from app.settings import Settings
 from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database, utcnow
-from app.storage.jobs import AdaptFeatures, IngestWorker
+from app.storage.jobs import AdaptationRequest, AdaptFeatures, IngestRequest, IngestWorker
+from app.storage.queue import QueuedJobs, ensure_queue_schema, is_postgresql
 from app.storage.repository import NotFound, Repository
 
 log = logging.getLogger(__name__)
@@ -41,6 +42,7 @@ class Service:
         self.backend_error: str | None = "not started"
         self.started = False
         self._lock_file: IO[str] | None = None
+        self.queue: QueuedJobs | None = None  # --no-worker: map jobs go to the PostgreSQL job queue
         self.engine = make_engine(settings.resolved_database_url)  # connects on first use (start)
         self.repository = Repository(self.engine)
         self.registry = MapRegistry(
@@ -89,17 +91,34 @@ class Service:
         settings = self.settings
         settings.data_dir.mkdir(parents=True, exist_ok=True)
         settings.maps_dir.mkdir(parents=True, exist_ok=True)
-        self._lock_data_dir(settings.data_dir)
+        if settings.no_worker:  # one of many replicas: the map store is shared, the workers own the jobs
+            if not is_postgresql(settings.resolved_database_url):
+                raise DataDirLocked(
+                    "--no-worker needs LIDAR_RELOC_DATABASE_URL on PostgreSQL (the job queue)"
+                )
+        else:
+            self._lock_data_dir(settings.data_dir)
         _set_threads(settings.threads)
         upgrade_database(self.engine)
-        failed = self.worker.recover()
-        if failed:
-            log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))
+        if settings.no_worker:
+            self.queue = QueuedJobs(settings.resolved_database_url)
+            ensure_queue_schema(self.engine, self.queue.app)
+        else:
+            failed = self.worker.recover()
+            if failed:
+                log.warning("%d interrupted ingest job(s) marked failed at start-up", len(failed))
         self._load_default_backend()
         self._maintenance_thread.start()
         self.started = True
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
+
+    def submit_job(self, request: IngestRequest | AdaptationRequest) -> None:
+        """Run a queued job: in this process's worker threads, or through the job queue (--no-worker)."""
+        if self.queue is not None:
+            self.queue.submit(request)
+        else:
+            self.worker.submit(request)
 
     def new_map_backend(self, name: str) -> FeatureBackend:
         """The backend new maps of ``name`` are built with (xfeat: the configured feature model)."""
@@ -221,6 +240,9 @@ class Service:
         self._maintenance_stop.set()
         self._maintenance_thread.join(timeout=10)
         self.worker.shutdown()
+        if self.queue is not None:
+            self.queue.close()
+            self.queue = None
         self.executor.shutdown(wait=True, cancel_futures=True)
         self.engine.dispose()
         self.started = False

@@ -36,7 +36,7 @@ from app.geometry import quaternion_xyzw
 from app.io.pointcloud import read_point_cloud
 from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
 from app.mapdb import MapDatabase, build_map_database, publish_directory, refeature_map_database
-from app.storage.db import MapStatus
+from app.storage.db import JobState, MapStatus
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
 
 log = logging.getLogger(__name__)
@@ -324,6 +324,32 @@ class IngestWorker:
             future = self._pool.submit(self._run, request)
             self._pending[request.job_id] = future
         future.add_done_callback(lambda _f: self._forget(request.job_id))
+
+    def run_now(self, request: IngestRequest | AdaptationRequest) -> None:
+        """Run a job handed over by the job queue, in this thread. A job found running was its previous
+        worker's when that worker died: its partial files are removed and it starts over; a finished job
+        or a deleted map's job (a repeated delivery) is skipped."""
+        job = self.repository.get_job(request.job_id)
+        if job is None or job.state in (JobState.succeeded.value, JobState.failed.value):
+            log.info("job %s: already %s; not run again", request.job_id, job.state if job else "deleted")
+            return
+        if job.state == JobState.running.value:
+            log.warning("job %s: its previous worker stopped mid-job; running it again", job.id)
+            if isinstance(request, AdaptationRequest):
+                self._recover_adaptation(request.map_id)
+            else:
+                self._remove_partial_map(request.map_id)
+            self.repository.requeue_job(job.id, "its worker stopped; running again")
+        self._run(request)
+
+    def _remove_partial_map(self, map_id: str) -> None:
+        """A dead worker's staging directory, unpublished database and previews; the upload stays."""
+        map_dir = self.map_dir(map_id)
+        if not map_dir.is_dir():
+            return
+        for entry in map_dir.iterdir():
+            if entry.name != UPLOAD_DIR:
+                shutil.rmtree(entry, ignore_errors=True) if entry.is_dir() else entry.unlink()
 
     def active_jobs(self) -> int:
         with self._lock:

@@ -17,7 +17,8 @@ from app.storage.db import JobRow, JobState, MapFileRow, MapRow, MapStatus, Pano
 
 JOB_TRANSITIONS: dict[JobState, frozenset[JobState]] = {
     JobState.queued: frozenset({JobState.running, JobState.failed}),
-    JobState.running: frozenset({JobState.succeeded, JobState.failed}),
+    # running -> queued: its worker died and the job queue hands it to another (app.storage.queue)
+    JobState.running: frozenset({JobState.succeeded, JobState.failed, JobState.queued}),
     JobState.succeeded: frozenset(),
     JobState.failed: frozenset(),
 }
@@ -186,6 +187,14 @@ class Repository:
             _transition(job, JobState.running)
             job.started_at = utcnow()
             job.stage = "starting"
+        return job
+
+    def requeue_job(self, job_id: str, reason: str) -> JobRow:
+        """running -> queued, progress reset: the job runs again from the start on another worker."""
+        with self._sessions.begin() as session:
+            job = self._job(session, job_id)
+            _transition(job, JobState.queued)
+            job.stage, job.progress, job.started_at, job.message = "requeued", 0.0, None, reason
         return job
 
     def update_progress(self, job_id: str, stage: str, progress: float) -> None:

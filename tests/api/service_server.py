@@ -41,10 +41,17 @@ def service_env(**overrides: object) -> dict[str, str]:
 
 
 class ServerProcess:
-    def __init__(self, data_dir: Path, env: dict[str, str] | None = None, script: Path | None = None) -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        env: dict[str, str] | None = None,
+        script: Path | None = None,
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
         """script: a server script taking --port and --data-dir (default: ``python -m app.cli serve``)."""
         self.data_dir = Path(data_dir)
         self.script = script
+        self.extra_args = extra_args
         self.env = env or service_env()
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
@@ -66,6 +73,7 @@ class ServerProcess:
             str(self.data_dir),
             "--log-level",
             "warning",
+            *self.extra_args,
         ]
         self.process = subprocess.Popen(
             command, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT
@@ -103,3 +111,37 @@ class ServerProcess:
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait(10)
+
+
+class WorkerProcess:
+    """``python -m app.cli worker``: map jobs from the PostgreSQL job queue, no HTTP."""
+
+    def __init__(self, data_dir: Path, env: dict[str, str], name: str) -> None:
+        self.data_dir, self.env, self.name = Path(data_dir), env, name
+        self.log_path = self.data_dir.parent / f"worker-{name}.log"
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> WorkerProcess:
+        log = self.log_path.open("ab")
+        command = [sys.executable, "-m", "app.cli", "worker", "--data-dir", str(self.data_dir)]
+        self.process = subprocess.Popen(
+            command, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT
+        )
+        log.close()
+        return self
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:] if self.log_path.exists() else ""
+
+    def kill(self) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGKILL)
+            self.process.wait(10)
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill()

@@ -121,3 +121,15 @@ def test_recover_fails_interrupted_jobs_and_removes_their_files(repository, tmp_
     assert repository.get_map(ready.id).status == "ready"
     assert worker.recover() == []  # nothing left to recover
     worker.shutdown()
+
+
+def test_a_running_job_can_be_requeued_once_its_worker_died(repository):
+    _map_row, job = repository.create_map_with_job("street", "sift", {})
+    repository.start_job(job.id)
+    repository.update_progress(job.id, "panoramas", 0.4)
+    requeued = repository.requeue_job(job.id, "its worker stopped; running again")
+    assert (requeued.state, requeued.stage, requeued.progress) == (JobState.queued.value, "requeued", 0.0)
+    assert repository.start_job(job.id).state == JobState.running.value  # and runs again from the start
+    repository.fail_job(job.id, "x")
+    with pytest.raises(InvalidTransition):
+        repository.requeue_job(job.id, "a finished job is never run again")
