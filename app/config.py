@@ -222,8 +222,9 @@ class RetrievalConfig:
     kmeans_max_training_points: int = 100_000
     power_norm_alpha: float = 0.5  # signed power normalization after intra-normalization; 1.0 = off
     pca_dim: int = 0  # 0 = no PCA; otherwise PCA-whitening (faiss.PCAMatrix) to this many dimensions
-    # Storage of the window descriptors: "float32" (flat index) or "float16" (half the memory and disk).
-    index_precision: str = "float32"
+    # Storage of the window descriptors: "float16" (scalar quantizer; same per-query results as float32 on
+    # both KITTI streets, half the memory and disk) or "float32" (flat index; maps built before it).
+    index_precision: str = "float16"
     # Re-rank the top-K by mutual-NN local matches (cosine >= rerank_min_similarity) with the best window.
     rerank: bool = False
     rerank_min_similarity: float = 0.5

@@ -302,7 +302,9 @@ def test_the_stored_index_is_what_the_whole_feature_arrays_encode(built):
     )
     encoder = build_encoder(config.retrieval.descriptor, config.retrieval, descriptors)
     geometry = nominal_geometry(db.face_px, db.hec, config.retrieval)
-    expected = build_window_index(whole, geometry, encoder, config.retrieval.pca_dim)
+    expected = build_window_index(
+        whole, geometry, encoder, config.retrieval.pca_dim, config.retrieval.index_precision
+    )
     stored = MapDatabase.load(root).stored_window_index()
     np.testing.assert_array_equal(stored.encoder.vocabulary, expected.encoder.vocabulary)
     np.testing.assert_allclose(stored.descriptors, expected.descriptors, atol=1e-6)
