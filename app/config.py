@@ -259,6 +259,8 @@ class MapDatabaseConfig:
     max_keypoints_per_face: int = 1024
     # A keypoint on an empty pixel takes the nearest valid pixel within this radius, else it is dropped.
     lift_radius_px: float = 3.0
+    # Stored float descriptors: "float32", or "float16" (half the feature bytes; read back as float32).
+    descriptor_precision: str = "float32"
 
 
 @dataclass(frozen=True)
@@ -380,7 +382,7 @@ CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
         "solver": ("poselib", "opencv_magsac", "opencv_accurate"),
         "gate": ("auto", "thresholds"),
     },
-    "map": {"backend": BACKENDS},
+    "map": {"backend": BACKENDS, "descriptor_precision": ("float32", "float16")},
     "adaptation": {"branch": ("block3", "fusion")},
     "retrieval": {"descriptor": ("vlad", "mean"), "index_precision": ("float32", "float16")},
 }

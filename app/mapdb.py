@@ -187,8 +187,9 @@ class _FeatureWriter:
     """Per-face features appended to raw files as they are extracted (ingest memory stays at one panorama),
     turned into ``features/*.npy`` and ``offsets.npy`` by finish()."""
 
-    def __init__(self, directory: Path) -> None:
+    def __init__(self, directory: Path, descriptor_precision: str = "float32") -> None:
         self.directory = directory
+        self._float_descriptors = np.dtype(descriptor_precision)
         directory.mkdir(parents=True, exist_ok=True)
         self._files = {name: open(directory / f"{name}.raw", "wb") for name in _FEATURE_ARRAYS}  # noqa: SIM115
         self._row_shapes: dict[str, tuple[int, ...]] = {}
@@ -209,7 +210,10 @@ class _FeatureWriter:
         for features, ids in faces:
             self._append("keypoints", features.keypoints.astype(np.float32).reshape(-1, 2))
             self._append("scores", features.scores.astype(np.float32).reshape(-1))
-            self._append("descriptors", features.descriptors)
+            descriptors = features.descriptors
+            if descriptors.dtype.kind == "f":  # packed binary (uint8) descriptors stay as they are
+                descriptors = descriptors.astype(self._float_descriptors)
+            self._append("descriptors", descriptors)
             self._append("point_ids", ids.astype(np.int64).reshape(-1))
             self.counts.append(len(features))
 
@@ -268,7 +272,9 @@ def _build_retrieval_index(features_dir: Path, n_panoramas: int, config: MapData
 
 
 class _Staging:
-    def __init__(self, root: Path, n_points: int, face_px: int, hec: bool) -> None:
+    def __init__(
+        self, root: Path, n_points: int, face_px: int, hec: bool, descriptor_precision: str = "float32"
+    ) -> None:
         self.root = root
         self.covisibility = np.zeros(n_points, np.int64)
         self.elevation = _elevation_grid(face_px, hec)
@@ -276,7 +282,7 @@ class _Staging:
         self.pixels_per_bin = np.histogram(self.elevation, self.bins)[0].astype(np.float64)
         self.valid_per_bin = np.zeros(len(self.bins) - 1, np.float64)
         (root / "panoramas").mkdir(parents=True)
-        self.features = _FeatureWriter(root / "features")
+        self.features = _FeatureWriter(root / "features", descriptor_precision)
 
     def add(
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
@@ -337,7 +343,13 @@ def build_map_database(
         report("sampling", 0.0)
         poses = projection_poses(trajectory, config.projection.interval_m)
         projector = MapProjector(cloud, config.projection)
-        staging = _Staging(staging_dir, len(cloud), config.projection.face_px, config.projection.hec)
+        staging = _Staging(
+            staging_dir,
+            len(cloud),
+            config.projection.face_px,
+            config.projection.hec,
+            config.descriptor_precision,
+        )
         for k, pose in enumerate(poses):  # one panorama at a time: memory stays at one panorama
             panorama = projector.project_panorama(pose)
             faces = _face_features(backend, panorama.image, panorama.point_index, config)
@@ -467,7 +479,7 @@ def refeature_map_database(
             "panoramas/coverage.npz",
         ):
             _link_or_copy(database.root / name, staging_dir / name)
-        writer = _FeatureWriter(staging_dir / "features")
+        writer = _FeatureWriter(staging_dir / "features", config.descriptor_precision)
         for k in range(database.n_panoramas):
             name = f"panoramas/{k:06d}.npz"
             _link_or_copy(database.root / name, staging_dir / name)
@@ -670,11 +682,10 @@ class MapDatabase:
     def _feature_rows(self, start: int, stop: int) -> tuple[Features, np.ndarray]:
         f = self._features
         try:
-            features = Features(
-                f["keypoints"].rows(start, stop),
-                f["scores"].rows(start, stop),
-                f["descriptors"].rows(start, stop),
-            )
+            descriptors = f["descriptors"].rows(start, stop)
+            if descriptors.dtype == np.float16:  # stored at half precision; backends take float32
+                descriptors = descriptors.astype(np.float32)
+            features = Features(f["keypoints"].rows(start, stop), f["scores"].rows(start, stop), descriptors)
             return features, f["point_ids"].rows(start, stop)
         except OSError as error:
             raise MapDatabaseError(

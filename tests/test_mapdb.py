@@ -4,6 +4,7 @@ The map is a constructed street (two textured walls and a textured ground) proje
 small faces, so a build takes a few seconds with OpenCV SIFT.
 """
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -311,3 +312,25 @@ def test_the_stored_index_is_what_the_whole_feature_arrays_encode(built):
     manifest = json.loads((root / "manifest.json").read_text())
     assert manifest["n_keypoints"] == len(descriptors) and manifest["descriptor_dim"] == descriptors.shape[1]
     assert not list((root / "features").glob("*.raw"))
+
+
+def test_float16_descriptors_halve_the_feature_file_and_read_back_as_float32(built, cloud, tmp_path):
+    db, root, _ = built
+    config = dataclasses.replace(CONFIG, descriptor_precision="float16")
+    half = build_map_database(
+        cloud, straight_trajectory(), tmp_path / "half", config, backend=OpenCVBackend("sift")
+    )
+    full_bytes = (root / "features" / "descriptors.npy").stat().st_size
+    half_bytes = (half.root / "features" / "descriptors.npy").stat().st_size
+    assert half_bytes < 0.55 * full_bytes and half.manifest["descriptor_dtype"] == "float16"
+    for k, face in ((0, 0), (2, 3)):
+        (full, full_ids), (read, read_ids) = db.face_features(k, face), half.face_features(k, face)
+        assert read.descriptors.dtype == np.float32
+        np.testing.assert_array_equal(read_ids, full_ids)
+        np.testing.assert_allclose(read.descriptors, full.descriptors, rtol=1e-3, atol=1e-2)  # SIFT: 0..255
+    # The half-precision map still retrieves panorama 2 for its own front window (as the float32 one does).
+    focal = 2 * FACE / np.pi
+    camera = PinholeCamera(FACE, FACE, focal, focal, FACE / 2 - 0.5, FACE / 2 - 0.5)
+    image = crop_window(half.panorama_image(2), -FACE // 2, FACE)
+    query = preprocess_query(image, camera, face_px=FACE, clahe=False)
+    assert Retriever(half, OpenCVBackend("sift")).retrieve(query).ranked[0].panorama_id == 2
