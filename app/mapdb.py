@@ -23,6 +23,7 @@ import shutil
 import threading
 import time
 import uuid
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -271,6 +272,15 @@ def _build_retrieval_index(features_dir: Path, n_panoramas: int, config: MapData
             reader.close()
 
 
+def save_npz_fast(path: Path, **arrays: np.ndarray) -> None:
+    """An .npz as np.savez_compressed writes it, at zlib level 1: a third of the time for 5 % more bytes
+    (a 480 px panorama: 47 vs 147 ms, 1.05 vs 1.00 MB); np.load reads it the same way."""
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+
+
 class _Staging:
     def __init__(
         self, root: Path, n_points: int, face_px: int, hec: bool, descriptor_precision: str = "float32"
@@ -287,7 +297,7 @@ class _Staging:
     def add(
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
     ):
-        np.savez_compressed(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
+        save_npz_fast(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
         visible = np.unique(point_index[point_index >= 0])
         self.covisibility[visible] += 1
         self.valid_per_bin += np.histogram(self.elevation[point_index >= 0], self.bins)[0]
