@@ -100,3 +100,21 @@ def test_compose_mounts_the_kit():
     assert {"./prometheus/alerts.yml", "./grafana/lidar-reloc.json"} <= set(mounted)
     scrape = yaml.safe_load((DOCKER / "prometheus" / "prometheus.yml").read_text())
     assert scrape["scrape_configs"][0]["static_configs"][0]["targets"] == ["lidar-reloc:8000"]
+
+
+def test_the_scaled_profile_runs_replicas_and_workers_on_postgresql_behind_the_balancer():
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    services = compose["services"]
+    scaled = {name for name, service in services.items() if "scaled" in service.get("profiles", [])}
+    assert scaled == {"postgres", "api", "worker", "balancer"}
+    assert services["api"]["command"][:3] == ["lidar-reloc", "serve", "--no-worker"]
+    assert services["worker"]["command"] == ["lidar-reloc", "worker"]
+    for name in ("api", "worker"):
+        url = services[name]["environment"]["LIDAR_RELOC_DATABASE_URL"]
+        assert url.startswith("postgresql+psycopg://") and "@postgres:" in url
+        assert services[name]["depends_on"]["postgres"]["condition"] == "service_healthy"
+        assert services[name]["volumes"] == ["lidar-reloc-maps:/data"]  # one shared map store
+    mounts = [volume.split(":")[0] for volume in services["balancer"]["volumes"]]
+    assert all((DOCKER / path).resolve().is_file() for path in mounts), mounts
+    config = (DOCKER / "nginx" / "scaled.conf").read_text()
+    assert "server api:8000" in config and "proxy_pass http://lidar_reloc_api" in config
