@@ -2,7 +2,8 @@
 and queue workers (``lidar-reloc worker``), each a real process, killed with SIGKILL where a machine would
 die: a worker mid-ingest (the job completes on another worker, no half map is ever served), a replica (the
 other keeps answering; restarted, it serves the same maps), a deletion through one replica (404 on the other
-at once), and 16 concurrent clients over both replicas (only 200 and 503 with Retry-After)."""
+at once), two maps ingested at once by two workers, and 16 concurrent clients over both replicas (only 200
+and 503 with Retry-After)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,7 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
     replicas = [ServerProcess(data_dir, env, extra_args=("--no-worker",)) for _ in range(2)]
     first_worker = WorkerProcess(data_dir, env, "a")
     second_worker = WorkerProcess(data_dir, env, "b")
+    third_worker = WorkerProcess(data_dir, env, "c")  # replaces the killed one
     try:
         for replica in replicas:
             replica.start()
@@ -70,6 +72,23 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
         assert job.state == "succeeded", f"{job.message}\n{second_worker.log()}"
         assert ("queued", "requeued") in states or any(s == "running" for s, _ in states)
         assert "running it again" in second_worker.log()
+
+        # 1b. Two workers again: two maps ingest at once, one on each.
+        third_worker.start()
+        pair = [
+            a.create_map(
+                seed_map.cloud_path, seed_map.trajectory_path, name=f"pair-{i}", params=STREET_PARAMS
+            )
+            for i in range(2)
+        ]
+        _wait(
+            lambda: all(b.get_job(m.job_id).state == "running" for m in pair),
+            120,
+            "both ingests to run at the same time",
+            poll_s=0.05,
+        )
+        for m in pair:
+            assert b.wait_for_job(m.job_id, timeout_s=300).state == "succeeded"
 
         # 2. Both replicas answer the same, from the same database and map store.
         answers = _answers(a, created.map_id, queries[:2])
@@ -113,7 +132,7 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
             b.relocalize(created.map_id, queries[0][0], seed_map_camera())
         assert gone.value.status == 404
     finally:
-        for process in (*replicas, first_worker, second_worker):
+        for process in (*replicas, first_worker, second_worker, third_worker):
             process.kill()
 
 
