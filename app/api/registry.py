@@ -41,6 +41,9 @@ class LoadedMap:
         return None if not entry else str(entry["manifest_sha256"])
 
 
+ANY_MODEL = object()  # MapRegistry.get: serve the loaded map whatever model it was built with
+
+
 class MapRegistry:
     def __init__(
         self,
@@ -65,14 +68,14 @@ class MapRegistry:
         with self._lock:
             return list(self._entries)
 
-    def get(self, map_id: str, model_sha256: str | None | object = ...) -> LoadedMap:
+    def get(self, map_id: str, model_sha256: str | None | object = ANY_MODEL) -> LoadedMap:
         """The loaded map, loading it if needed (from a worker thread, never the event loop).
 
         ``model_sha256``: the feature model the map's row names now (None: bundled); a loaded map built
         with another one is reloaded, so a replica notices an adaptation run elsewhere."""
         with self._lock:
             entry = self._entries.get(map_id)
-            if entry is not None and model_sha256 is not ... and entry.model_sha256 != model_sha256:
+            if entry is not None and model_sha256 is not ANY_MODEL and entry.model_sha256 != model_sha256:
                 log.info("map %s: its feature model changed; reloading", map_id)
                 self._entries.pop(map_id)
                 entry = None

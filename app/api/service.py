@@ -32,6 +32,10 @@ class DataDirLocked(RuntimeError):
     """Another service process uses this data directory."""
 
 
+class NeedsPostgreSQL(RuntimeError):
+    """--no-worker on a database that cannot hold the job queue."""
+
+
 class Service:
     """Everything a request handler needs; started and stopped by the app's lifespan."""
 
@@ -93,7 +97,7 @@ class Service:
         settings.maps_dir.mkdir(parents=True, exist_ok=True)
         if settings.no_worker:  # one of many replicas: the map store is shared, the workers own the jobs
             if not is_postgresql(settings.resolved_database_url):
-                raise DataDirLocked(
+                raise NeedsPostgreSQL(
                     "--no-worker needs LIDAR_RELOC_DATABASE_URL on PostgreSQL (the job queue)"
                 )
         else:
