@@ -70,6 +70,15 @@ class MapKeypoints:
 INDEX_PRECISIONS = ("float32", "float16")
 
 
+def empty_faiss_index(dim: int, precision: str) -> faiss.Index:
+    """An inner-product index storing float32 (flat) or float16 (scalar quantizer) descriptors."""
+    if precision not in INDEX_PRECISIONS:
+        raise MapDatabaseError(f"unknown index precision {precision!r}; expected one of {INDEX_PRECISIONS}")
+    if precision == "float16":
+        return faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT)
+    return faiss.IndexFlatIP(dim)
+
+
 class WindowIndex:
     """Global descriptors of all sliding windows of all panoramas, searchable by inner product; the FAISS
     index is their only copy (a float32 flat index, or a float16 scalar quantizer at half the memory)."""
@@ -91,17 +100,7 @@ class WindowIndex:
         n_panoramas: int,
         precision: str = "float32",
     ) -> WindowIndex:
-        if precision not in INDEX_PRECISIONS:
-            raise MapDatabaseError(
-                f"unknown index precision {precision!r}; expected one of {INDEX_PRECISIONS}"
-            )
-        dim = descriptors.shape[1]
-        if precision == "float16":
-            index: faiss.Index = faiss.IndexScalarQuantizer(
-                dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT
-            )
-        else:
-            index = faiss.IndexFlatIP(dim)
+        index = empty_faiss_index(descriptors.shape[1], precision)
         index.add(np.ascontiguousarray(descriptors, np.float32))
         return cls(geometry, encoder, index, n_panoramas)
 
@@ -167,19 +166,24 @@ def build_window_index(
     precision: str = "float32",
 ) -> WindowIndex:
     """Encode every window of every panorama; with pca_dim > 0, train PCA-whitening on them first."""
+    if pca_dim <= 0 or encoder.pca is not None:  # nothing to train: each panorama's block goes straight in
+        index = empty_faiss_index(encoder.dim, precision)  # (a map's windows are never all in memory)
+        for k in range(keypoints.n_panoramas):
+            _, _, descriptors = keypoints.of_panorama(k)
+            block = encoder.encode(descriptors, panorama_memberships(keypoints, geometry, k))
+            index.add(np.ascontiguousarray(block, np.float32))
+        return WindowIndex(geometry, encoder, index, keypoints.n_panoramas)
     blocks = []
     for k in range(keypoints.n_panoramas):  # one sparse product per panorama, not per keypoint
         _, _, descriptors = keypoints.of_panorama(k)
         blocks.append(encoder.encode(descriptors, panorama_memberships(keypoints, geometry, k)))
     encoded = np.concatenate(blocks) if blocks else np.zeros((0, encoder.raw_dim), np.float32)
-    if pca_dim > 0 and encoder.pca is None:
-        non_empty = np.linalg.norm(encoded, axis=1) > 0
-        if non_empty.sum() < 2:
-            raise MapDatabaseError("too few non-empty windows to train PCA on")
-        encoder.pca = train_pca(encoded[non_empty], pca_dim)
-        projected = l2_normalize_rows(encoder.pca.apply(np.ascontiguousarray(encoded)))
-        projected[~non_empty] = 0.0
-        encoded = projected
+    non_empty = np.linalg.norm(encoded, axis=1) > 0
+    if non_empty.sum() < 2:
+        raise MapDatabaseError("too few non-empty windows to train PCA on")
+    encoder.pca = train_pca(encoded[non_empty], pca_dim)
+    encoded = l2_normalize_rows(encoder.pca.apply(np.ascontiguousarray(encoded)))
+    encoded[~non_empty] = 0.0
     return WindowIndex.from_descriptors(geometry, encoder, encoded, keypoints.n_panoramas, precision)
 
 
