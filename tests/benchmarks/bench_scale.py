@@ -3,9 +3,9 @@
 python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [--backend xfeat]
        [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR [--reuse]] [--index-precision P]
 
-Per map length, two fresh processes: one generates and ingests (generation time, ingest time as the service
-reads PCD + TUM, database size on disk, peak RSS of the ingest), the other opens the database as a serving
-process does and queries it with a pose prior of --prior-radius m and without one (Recall@1/5/10,
+Per map length, three fresh processes: one generates the town, one ingests it (ingest time as the
+service reads PCD + TUM, database size on disk, peak RSS of the ingest alone), the third opens the database
+as a serving process does and queries it with a pose prior of --prior-radius m and without one (Recall@1/5/10,
 RR at 1 m / 3 deg, latency p50/p95 of the full pipeline), then reports its RSS after those queries and
 the median time to read one candidate's map data cold. --reuse serves databases already under --out.
 The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a side: about as much street as
@@ -70,45 +70,47 @@ def _town_config(length_m: float, args: dict):
     )
 
 
-def build_size(length_m: float, args: dict, out: Path) -> dict:
-    """Generate the town and ingest it (its own process: the ingest's peak memory is its own)."""
-    from app.config import resolve_config
-    from app.synthetic.dataset import read_synthetic_queries, write_synthetic_dataset
-    from app.synthetic.demo import ingest_dataset
+def generate_size(length_m: float, args: dict, out: Path) -> dict:
+    """Write the town's map cloud, trajectory and queries (its own process)."""
+    from app.synthetic.dataset import write_synthetic_dataset
 
     config = _town_config(length_m, args)
-    if args["reuse"] and (out / "db" / "manifest.json").is_file() and (out / "build.json").is_file():
-        return json.loads((out / "build.json").read_text())
     tic = time.perf_counter()
     paths = write_synthetic_dataset(out / "dataset", config, workers=args["workers"])
-    generate_s = time.perf_counter() - tic
-    queries = read_synthetic_queries(paths.queries_json)
+    return {
+        "blocks": config.blocks_x,
+        "generate_s": round(time.perf_counter() - tic, 1),
+        "map_pcd_mb": round(paths.map_pcd.stat().st_size / 2**20, 1),
+    }
+
+
+def ingest_size(args: dict, out: Path) -> dict:
+    """Ingest the written town as the service does (its own process: the peak RSS is the ingest's alone)."""
+    from app.config import resolve_config
+    from app.synthetic.dataset import read_synthetic_queries
+    from app.synthetic.demo import ingest_dataset
+
+    dataset = out / "dataset"
+    queries = read_synthetic_queries(dataset / "queries.json")
     sections: dict = {"map": {"backend": args["backend"]}}
     if args["index_precision"]:
         sections["retrieval"] = {"index_precision": args["index_precision"]}
-    method = resolve_config(sections=sections)
     tic = time.perf_counter()
     _db, _db_config, n_points = ingest_dataset(
-        paths.map_pcd,
-        paths.trajectory_tum,
+        dataset / "map.pcd",
+        dataset / "trajectory.tum",
         out / "db",
-        method,
+        resolve_config(sections=sections),
         queries[0].camera,
         args["interval"],
         lambda _l: None,
     )
-    row = {
-        "length_km": length_m / 1000.0,
-        "blocks": config.blocks_x,
+    return {
         "n_points": int(n_points),
-        "generate_s": round(generate_s, 1),
         "ingest_s": round(time.perf_counter() - tic, 1),
         "ingest_peak_rss_mb": round(_rss_mb(), 0),
         "db_mb": round(_dir_mb(out / "db"), 1),
-        "map_pcd_mb": round(paths.map_pcd.stat().st_size / 2**20, 1),
     }
-    (out / "build.json").write_text(json.dumps(row))
-    return row
 
 
 def serve_size(args: dict, out: Path) -> dict:
@@ -166,8 +168,14 @@ def serve_size(args: dict, out: Path) -> dict:
 
 
 def measure_size(length_m: float, args: dict, out: Path, context) -> dict:
-    """One map length: build in one process, serve in another."""
-    row = _in_process(context, build_size, length_m, args, out)
+    """One map length: generate, ingest and serve, each in a process of its own."""
+    if args["reuse"] and (out / "db" / "manifest.json").is_file() and (out / "build.json").is_file():
+        row = json.loads((out / "build.json").read_text())
+    else:
+        row = _in_process(context, generate_size, length_m, args, out)
+        if "error" not in row:
+            row = {**row, **_in_process(context, ingest_size, args, out)}
+            (out / "build.json").write_text(json.dumps(row))
     if "error" not in row:
         served = _in_process(context, serve_size, args, out)
         row = {**row, **served}
