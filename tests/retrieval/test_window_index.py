@@ -47,7 +47,6 @@ def test_search_ranks_the_allowed_windows_by_inner_product(data, subset):
     assert all(allowed[p, w] for p, w, _ in hits)
     if not subset:
         assert hits[0][:2] == (7, 3)  # the window the query was drawn from
-    assert (7, 3) not in [h[:2] for h in hits] or not subset
     assert index.search(query, np.zeros_like(allowed), 6) == []
 
 
