@@ -278,6 +278,9 @@ class AdaptationConfig:
 
     # "block3" (block3-5 and fusion: the 1/8-resolution part) or "fusion" (cheaper, less capacity).
     branch: str = "block3"
+    # A second branch copy for map images (xfeat_map.onnx): camera and LiDAR renders each get their own path.
+    # None: as the start model (asymmetric when it has a map branch), else one branch for both.
+    asymmetric: bool | None = None
     iterations: int = 5000
     learning_rate: float = 1e-4
     # Pairs at these fractions of the camera resolution (the matcher meets several); one pair per step.

@@ -168,7 +168,7 @@ def _face_features(
     out = []
     for face in range(N_FACES):  # four extractions per panorama
         crop = np.ascontiguousarray(image[:, face * face_px : (face + 1) * face_px])
-        features = backend.extract(crop, config.max_keypoints_per_face)
+        features = backend.extract_map(crop, config.max_keypoints_per_face)
         panorama_xy = features.keypoints.astype(np.float64) + np.array([face * face_px, 0.0])
         # Lift in panorama coordinates with wrap-around: the nearest valid pixel may be on the next face.
         ids = lift_to_3d(panorama_xy, point_index, config.lift_radius_px, wrap_x=True)

@@ -334,3 +334,24 @@ def test_float16_descriptors_halve_the_feature_file_and_read_back_as_float32(bui
     image = crop_window(half.panorama_image(2), -FACE // 2, FACE)
     query = preprocess_query(image, camera, face_px=FACE, clahe=False)
     assert Retriever(half, OpenCVBackend("sift")).retrieve(query).ranked[0].panorama_id == 2
+
+
+class _MapSideSift(OpenCVBackend):
+    """SIFT whose map-side descriptors are the camera side's negated: which side described a feature shows."""
+
+    def extract_map(self, image_gray_u8, max_keypoints=2048):
+        features = self.extract(image_gray_u8, max_keypoints)
+        return dataclasses.replace(features, descriptors=-features.descriptors)
+
+
+def test_map_images_are_described_by_the_map_side_extractor(built, cloud, tmp_path):
+    """An asymmetric model describes map panoramas with its map extractor (the query side stays for camera
+    images): the stored face features are the map side's."""
+    db, _, _ = built
+    two_sided = build_map_database(
+        cloud, straight_trajectory(), tmp_path / "two_sided", CONFIG, backend=_MapSideSift("sift")
+    )
+    for k, face in ((0, 1), (2, 2)):
+        (camera_side, ids), (map_side, map_ids) = db.face_features(k, face), two_sided.face_features(k, face)
+        np.testing.assert_array_equal(map_ids, ids)
+        np.testing.assert_array_equal(map_side.descriptors, -camera_side.descriptors)

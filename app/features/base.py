@@ -34,13 +34,16 @@ ImageSize = tuple[int, int]  # (width, height)
 
 
 class FeatureBackend(Protocol):
-    """extract: 8-bit grayscale image (H, W) -> Features.
+    """extract: 8-bit grayscale image (H, W) -> Features; extract_map: the same for a map image (a model
+    with a map-side extractor describes LiDAR renders with it; otherwise extract).
     match: -> (pairs (M, 2) int64 indices into a and b, scores (M,) float32, higher is better)."""
 
     name: str
     descriptor_dim: int
 
     def extract(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features: ...
+
+    def extract_map(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features: ...
 
     def match(
         self, features_a: Features, size_a: ImageSize, features_b: Features, size_b: ImageSize

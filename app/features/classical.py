@@ -37,6 +37,9 @@ class OpenCVBackend:
         order = np.argsort(-response, kind="stable")[:max_keypoints]
         return Features(xy[order], response[order], descriptors[order].astype(dtype))
 
+    def extract_map(self, image_gray_u8: np.ndarray, max_keypoints: int = 2048) -> Features:
+        return self.extract(image_gray_u8, max_keypoints)  # one detector for both modalities
+
     def match(
         self, features_a: Features, size_a: ImageSize, features_b: Features, size_b: ImageSize
     ) -> tuple[np.ndarray, np.ndarray]:

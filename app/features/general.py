@@ -11,6 +11,7 @@ from app.errors import ModelError
 from app.features.runtime import MANIFEST_NAME, read_manifest
 
 EXTRACTOR, WEIGHTS = "xfeat.onnx", "adapted_branch.pt"
+MAP_EXTRACTOR, MAP_WEIGHTS = "xfeat_map.onnx", "adapted_map_branch.pt"  # an asymmetric model's map side
 
 
 def package_general_model(source: Path, target: Path) -> dict:
@@ -28,21 +29,34 @@ def package_general_model(source: Path, target: Path) -> dict:
             "its training data may not ship (only generated towns may: KITTI is CC BY-NC-SA)",
             source=str(source),
         )
-    if file_sha256(source / EXTRACTOR) != entry.get("sha256"):
-        raise ModelError(f"{EXTRACTOR} does not match its manifest", source=str(source))
+    extractors = [EXTRACTOR]
+    if (source / MAP_EXTRACTOR).is_file():
+        extractors.append(MAP_EXTRACTOR)
+    for name in extractors:
+        recorded = manifest.get("files", {}).get(name) or {}
+        if file_sha256(source / name) != recorded.get("sha256"):
+            raise ModelError(f"{name} does not match its manifest", source=str(source))
     xfeat = manifest["backends"]["xfeat"]
     if not (xfeat.get("parity") or {}).get("passed"):
         raise ModelError("the export's parity check did not pass", source=str(source))
     target.mkdir(parents=True, exist_ok=True)
-    for name in (EXTRACTOR, WEIGHTS):
+    weights = [WEIGHTS] + ([MAP_WEIGHTS] if MAP_EXTRACTOR in extractors else [])
+    for name in [*extractors, *weights]:
         shutil.copyfile(source / name, target / name)
+    for stale in {MAP_EXTRACTOR, MAP_WEIGHTS} - set(extractors) - set(weights):
+        (target / stale).unlink(missing_ok=True)
+    sides = {
+        EXTRACTOR: "camera images" if len(extractors) > 1 else "camera and map images",
+        MAP_EXTRACTOR: "map images",
+    }
     files = {
-        EXTRACTOR: {
-            **entry,
-            "model": "XFeat, descriptors trained on generated towns (the general model)",
+        name: {
+            **manifest["files"][name],
+            "model": f"XFeat, descriptors trained on generated towns (the general model; {sides[name]})",
             "shipped": True,
-            "bytes": (target / EXTRACTOR).stat().st_size,
+            "bytes": (target / name).stat().st_size,
         }
+        for name in extractors
     }
     packaged = {
         "format": 1,
@@ -51,8 +65,8 @@ def package_general_model(source: Path, target: Path) -> dict:
         "backends": {
             "xfeat": {
                 **{k: v for k, v in xfeat.items() if k not in ("files", "bytes")},
-                "files": [EXTRACTOR],
-                "bytes": files[EXTRACTOR]["bytes"],
+                "files": extractors,
+                "bytes": sum(files[name]["bytes"] for name in extractors),
                 "matcher_files": "the bundled LighterGlue (app/features/models/lighterglue_xfeat)",
             }
         },

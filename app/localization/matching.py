@@ -193,7 +193,7 @@ def two_stage_match(
         query_features = backend.extract(query.working, config.max_keypoints)
     view_features = view.features
     if view_features is None:
-        view_features = backend.extract(view.working, config.max_keypoints)
+        view_features = backend.extract_map(view.working, config.max_keypoints)
     q_work, m_work, scores = match_features(
         backend, query_features, query.working, view_features, view.working, config.min_match_score
     )
@@ -240,7 +240,7 @@ def two_stage_match(
         backend,
         backend.extract(query_crop.image, config.crop_max_keypoints),
         query_crop.image,
-        backend.extract(view_crop.image, config.crop_max_keypoints),
+        backend.extract_map(view_crop.image, config.crop_max_keypoints),
         view_crop.image,
         config.min_match_score,
     )

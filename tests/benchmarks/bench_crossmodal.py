@@ -137,7 +137,7 @@ def main() -> None:
         per_query, totals, all_scores, all_correct = [], np.zeros(3, int), [], []
         for i, pose, query, render in views:
             fq = backend.extract(query, args.max_keypoints)
-            fr = backend.extract(render.image, args.max_keypoints)
+            fr = backend.extract_map(render.image, args.max_keypoints)
             pairs, scores = backend.match(fq, size, fr, size)
             scores = np.asarray(scores, np.float64)
             if args.min_match_score is not None:

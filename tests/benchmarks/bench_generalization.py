@@ -72,7 +72,7 @@ def precision_at_true_pose(
         pose = sequence.T_world_camera(i, 2)
         query = camera_to_gray(cv2.imread(str(sequence.image_path(i, 2)), cv2.IMREAD_COLOR))
         render = projector.render_perspective(pose, camera)
-        fq, fr = backend.extract(query, MAX_KEYPOINTS), backend.extract(render.image, MAX_KEYPOINTS)
+        fq, fr = backend.extract(query, MAX_KEYPOINTS), backend.extract_map(render.image, MAX_KEYPOINTS)
         pairs, scores = backend.match(fq, size, fr, size)
         if min_match_score is not None:
             pairs = pairs[np.asarray(scores) >= min_match_score]

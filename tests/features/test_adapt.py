@@ -346,3 +346,29 @@ def test_training_starts_from_an_earlier_model_folder(adapted_dir, tmp_path):
         load_start_model(model, tmp_path)
     with pytest.raises(ModelError, match="does not fit"):
         load_start_model(AdaptedXFeat(bundled_xfeat_net(), "fusion"), adapted_dir)
+
+
+def test_an_asymmetric_model_describes_camera_rows_and_map_rows_with_their_own_branch(adapted_dir):
+    """maps(): the first n_query rows through the camera branch, the rest through the map branch; a start
+    model with one branch seeds both copies."""
+    torch = pytest.importorskip("torch")
+    from app.features.adapt.export import BRANCH_WEIGHTS
+    from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net
+    from app.features.adapt.train import load_start_model
+
+    model = AdaptedXFeat(bundled_xfeat_net(), "block3", asymmetric=True)
+    load_start_model(model, adapted_dir)
+    saved = torch.load(adapted_dir / BRANCH_WEIGHTS, weights_only=True)
+    for branch in (model.branch, model.map_branch):
+        assert all(torch.equal(branch.state_dict()[k], v) for k, v in saved.items())
+    image = torch.from_numpy(textured_image(128, 96, seed=2).astype(np.float32) / 255)[None, None]
+    batch = torch.cat([image, image])
+    with torch.no_grad():
+        same, *_ = model.maps(batch, n_query=1)
+        assert torch.allclose(same[0], same[1])  # equal copies: equal descriptors
+        for p in model.map_branch.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        moved, *_ = model.maps(batch, n_query=1)
+    assert torch.equal(moved[0], same[0])  # the camera row did not see the map branch
+    assert not torch.allclose(moved[1], same[1], atol=1e-3)
+    assert len(model.trainable_parameters()) == 2 * len(list(model.branch.parameters()))

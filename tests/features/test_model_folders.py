@@ -82,3 +82,66 @@ def test_packaging_refuses_models_that_may_not_ship(tmp_path):
     with pytest.raises(ModelError, match="not a train-features model folder"):
         package_general_model(source, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def _two_sided_folder(folder: Path) -> Path:
+    """A model folder whose camera side is the bundled extractor and whose map side is the general one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(MODELS_DIR / "xfeat.onnx", folder / "xfeat.onnx")
+    shutil.copyfile(GENERAL_MODEL_DIR / "xfeat.onnx", folder / "xfeat_map.onnx")
+    files = {
+        name: {"backend": "xfeat", "sha256": file_sha256(folder / name)}
+        for name in ("xfeat.onnx", "xfeat_map.onnx")
+    }
+    (folder / "manifest.json").write_text(json.dumps({"format": 1, "files": files}))
+    return folder
+
+
+def test_a_map_side_extractor_describes_map_images_and_only_them(tmp_path):
+    """An asymmetric folder: extract() runs its camera extractor, extract_map() its map extractor; the
+    keypoints stay the bundled detector's on both sides; folders without one use one extractor for both."""
+    folder = get_backend("xfeat", model_dir=_two_sided_folder(tmp_path / "two"))
+    bundled, general = get_backend("xfeat"), get_backend("xfeat", model_dir=GENERAL_MODEL_DIR)
+    assert folder.has_map_extractor and not bundled.has_map_extractor and not general.has_map_extractor
+    image = textured_image(320, 240, seed=4)
+    query_side, map_side = folder.extract(image, 512), folder.extract_map(image, 512)
+    np.testing.assert_array_equal(query_side.descriptors, bundled.extract(image, 512).descriptors)
+    np.testing.assert_array_equal(map_side.descriptors, general.extract(image, 512).descriptors)
+    np.testing.assert_array_equal(query_side.keypoints, map_side.keypoints)
+    assert np.mean(np.sum(query_side.descriptors * map_side.descriptors, axis=1)) < 0.99
+    np.testing.assert_array_equal(
+        bundled.extract_map(image, 512).descriptors, bundled.extract(image, 512).descriptors
+    )
+
+
+def test_an_altered_map_side_extractor_is_refused(tmp_path):
+    import pytest
+
+    from app.errors import ModelError
+    from app.features.learned import XFeatBackend
+
+    folder = _two_sided_folder(tmp_path / "two")
+    with open(folder / "xfeat_map.onnx", "ab") as handle:
+        handle.write(b"\0")
+    with pytest.raises(ModelError, match="sha256"):
+        XFeatBackend(model_dir=folder)
+
+
+def test_packaging_keeps_the_map_side_of_an_asymmetric_model(tmp_path):
+    from app.features.general import package_general_model
+    from app.features.runtime import read_manifest
+
+    source = _two_sided_folder(tmp_path / "source")
+    for name in ("adapted_branch.pt", "adapted_map_branch.pt"):
+        shutil.copyfile(GENERAL_MODEL_DIR / "adapted_branch.pt", source / name)
+    general = read_manifest(GENERAL_MODEL_DIR)
+    manifest = read_manifest(source)
+    for name in ("xfeat.onnx", "xfeat_map.onnx"):
+        manifest["files"][name].update(training_data=general["files"]["xfeat.onnx"]["training_data"])
+    manifest["backends"] = general["backends"]
+    (source / "manifest.json").write_text(json.dumps(manifest))
+    packaged = package_general_model(source, tmp_path / "out")
+    assert sorted(packaged["files"]) == ["xfeat.onnx", "xfeat_map.onnx"]
+    assert (tmp_path / "out" / "adapted_map_branch.pt").is_file()
+    backend = get_backend("xfeat", model_dir=tmp_path / "out")
+    assert backend.has_map_extractor

@@ -142,3 +142,30 @@ def test_min_match_score_drops_the_low_scored_matches_of_both_stages(pair):
             query_to_map(kept.query_xy[kept.stage == stage]) - kept.map_xy[kept.stage == stage], axis=1
         )
         assert np.median(errors) < 0.5
+
+
+class _SideRecordingSift(OpenCVBackend):
+    """SIFT that records the shape of every image each side describes."""
+
+    def __init__(self) -> None:
+        super().__init__("sift")
+        self.sides: dict[str, list[tuple[int, int]]] = {"query": [], "map": []}
+
+    def extract(self, image_gray_u8, max_keypoints=2048):
+        self.sides["query"].append(image_gray_u8.shape)
+        return super().extract(image_gray_u8, max_keypoints)
+
+    def extract_map(self, image_gray_u8, max_keypoints=2048):
+        self.sides["map"].append(image_gray_u8.shape)
+        return super().extract(image_gray_u8, max_keypoints)
+
+
+def test_map_images_and_their_crops_are_described_by_the_map_side(pair):
+    """Both stages describe the map image (and its crop) with extract_map, the query with extract: an
+    asymmetric model's map extractor never sees a camera image."""
+    query, view = pair
+    backend = _SideRecordingSift()
+    matches = two_stage_match(backend, query, view, LocalizationConfig(max_keypoints=300))
+    assert (matches.stage == 2).any()
+    assert backend.sides["map"][0] == view.working.shape and len(backend.sides["map"]) == 2
+    assert backend.sides["query"][0] == query.working.shape and len(backend.sides["query"]) == 2

@@ -210,6 +210,10 @@ class _CountingBackend:
         self.extracted += 1
         return self.backend.extract(*args, **kwargs)
 
+    def extract_map(self, *args, **kwargs):
+        self.extracted += 1
+        return self.backend.extract_map(*args, **kwargs)
+
     def __getattr__(self, name):
         return getattr(self.backend, name)
 

@@ -151,6 +151,8 @@ def test_retriever_faces_the_window_the_query_sees():
         def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
             return features
 
+        extract_map = extract
+
     query = QueryImage(np.zeros((48, 64), np.uint8), camera, 1.0, camera, np.zeros((48, 64), np.uint8))
     config = Source.retrieval_config
     voted = Retriever(Source(), Fixed(), config).retrieve(query)

@@ -61,6 +61,8 @@ class FixedFeatures:
     def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
         return self.features
 
+    extract_map = extract
+
 
 @pytest.fixture(scope="module")
 def scene():

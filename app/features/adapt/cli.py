@@ -56,6 +56,13 @@ def train_features_command(
     ] = None,
     iterations: Annotated[int | None, typer.Option(help="Training iterations (one crop pair each).")] = None,
     branch: Annotated[str | None, typer.Option(help="Trainable descriptor path: block3 or fusion.")] = None,
+    asymmetric: Annotated[
+        bool | None,
+        typer.Option(
+            "--asymmetric/--symmetric",
+            help="Train a second branch copy for map images (exported as xfeat_map.onnx) or one for both.",
+        ),
+    ] = None,
     learning_rate: Annotated[float | None, typer.Option(help="Adam learning rate.")] = None,
     keep_weight: Annotated[
         float | None, typer.Option(help="Weight of the stay-near-the-bundled-descriptors term.")
@@ -80,6 +87,7 @@ def train_features_command(
     overrides: dict[str, Any] = {
         "iterations": iterations,
         "branch": branch,
+        "asymmetric": asymmetric,
         "learning_rate": learning_rate,
         "keep_weight": keep_weight,
         "threads": threads,

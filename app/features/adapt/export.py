@@ -24,16 +24,17 @@ from app.features.testimage import textured_image
 
 Log = Callable[[str], None]
 BRANCH_WEIGHTS = "adapted_branch.pt"
+MAP_BRANCH_WEIGHTS = "adapted_map_branch.pt"  # an asymmetric model's map-side branch
 
 
-def _export_extractor(model: AdaptedXFeat, path: Path) -> None:
+def _export_extractor(model: AdaptedXFeat, path: Path, side: str = "query") -> None:
     image = torch.from_numpy(textured_image(*tool.CHECK_SIZE).astype(np.float32) / np.float32(255.0))[
         None, None
     ]
     height, width = 32 * torch.export.Dim("h32", min=1), 32 * torch.export.Dim("w32", min=1)
     with torch.no_grad():
         tool._export_one(
-            AdaptedXFeatGraph(model).eval(),
+            AdaptedXFeatGraph(model, side).eval(),
             (image, torch.tensor(tool.CHECK_MAX_KEYPOINTS)),
             ({2: height, 3: width}, None),
             tool.EXTRACTOR_IO,
@@ -41,21 +42,35 @@ def _export_extractor(model: AdaptedXFeat, path: Path) -> None:
         )
 
 
-def _torch_features(model: AdaptedXFeat, image: np.ndarray, max_keypoints: int) -> Features:
+def _torch_features(model: AdaptedXFeat, image: np.ndarray, max_keypoints: int, side: str) -> Features:
     x = torch.from_numpy(image.astype(np.float32) / np.float32(255.0))[None, None]
     with torch.no_grad():
-        keypoints, scores, descriptors = AdaptedXFeatGraph(model).eval()(x, torch.tensor(max_keypoints))
+        graph = AdaptedXFeatGraph(model, side).eval()
+        keypoints, scores, descriptors = graph(x, torch.tensor(max_keypoints))
     keep = scores.numpy() > 0
     return Features(keypoints.numpy()[keep], scores.numpy()[keep], descriptors.numpy()[keep])
 
 
 def check_adapted(model: AdaptedXFeat, out_dir: Path) -> dict:
+    """Parity of the exported extractor (and an asymmetric model's map extractor) with PyTorch and with the
+    bundled keypoints."""
     create_session.cache_clear()  # a re-export in this process must not reuse old sessions
+    report = _check_side(model, out_dir, "query")
+    if model.asymmetric:
+        report["map_side"] = _check_side(model, out_dir, "map")
+        report["passed"] = bool(report["passed"] and report["map_side"]["passed"])
+    return report
+
+
+def _check_side(model: AdaptedXFeat, out_dir: Path, side: str) -> dict:
     image = textured_image(*tool.CHECK_SIZE)
-    adapted = learned.XFeatBackend(model_dir=out_dir).extract(image, tool.CHECK_MAX_KEYPOINTS)
+    backend = learned.XFeatBackend(model_dir=out_dir)
+    extract = backend.extract_map if side == "map" else backend.extract
+    adapted = extract(image, tool.CHECK_MAX_KEYPOINTS)
     bundled = learned.XFeatBackend().extract(image, tool.CHECK_MAX_KEYPOINTS)
     same = compare_features(bundled, adapted, 0.0)
-    vs_torch = compare_features(_torch_features(model, image, tool.CHECK_MAX_KEYPOINTS), adapted, 1e-3)
+    torch_features = _torch_features(model, image, tool.CHECK_MAX_KEYPOINTS, side)
+    vs_torch = compare_features(torch_features, adapted, 1e-3)
     index = pair_keypoints(bundled.keypoints, adapted.keypoints, 0.0)
     changed = (
         1.0 - np.sum(bundled.descriptors[index] * adapted.descriptors, axis=1)
@@ -87,22 +102,29 @@ def _manifest(out_dir: Path, config: AdaptationConfig, training: dict, check: di
         path = out_dir / name
         entry.update(bytes=path.stat().st_size, sha256=file_sha256(path))
         files[name] = entry
-    path = out_dir / learned.XFEAT_FILE
     data = training.get("training_data") or {}
-    files[learned.XFEAT_FILE] = {
-        "backend": "xfeat",
-        "model": "XFeat, descriptors adapted by lidar-reloc train-features",
-        "training_data": data,
-        "licence": data.get("licence", "trained on the operator's map"),
-        "bytes": path.stat().st_size,
-        "sha256": file_sha256(path),
-        "shipped": False,
-        "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE),
-        "inputs": tool.EXTRACTOR_IO[0],
-        "outputs": tool.EXTRACTOR_IO[1],
-        "weights": BRANCH_WEIGHTS,
-        "weights_sha256": file_sha256(out_dir / BRANCH_WEIGHTS),
-    }
+    sides = [(learned.XFEAT_FILE, BRANCH_WEIGHTS, "camera and map images")]
+    if (out_dir / learned.XFEAT_MAP_FILE).is_file():
+        sides = [
+            (learned.XFEAT_FILE, BRANCH_WEIGHTS, "camera images"),
+            (learned.XFEAT_MAP_FILE, MAP_BRANCH_WEIGHTS, "map images"),
+        ]
+    for name, weights, describes in sides:
+        path = out_dir / name
+        files[name] = {
+            "backend": "xfeat",
+            "model": f"XFeat, descriptors adapted by lidar-reloc train-features ({describes})",
+            "training_data": data,
+            "licence": data.get("licence", "trained on the operator's map"),
+            "bytes": path.stat().st_size,
+            "sha256": file_sha256(path),
+            "shipped": False,
+            "base_sha256": file_sha256(MODELS_DIR / learned.XFEAT_FILE),
+            "inputs": tool.EXTRACTOR_IO[0],
+            "outputs": tool.EXTRACTOR_IO[1],
+            "weights": weights,
+            "weights_sha256": file_sha256(out_dir / weights),
+        }
     xfeat = dict(bundled.get("backends", {}).get("xfeat", {}))
     xfeat.update(
         files=sorted(files),
@@ -123,6 +145,11 @@ def export_adapted(
         raise ModelError("refusing to overwrite the bundled model folder", source=str(out_dir))
     torch.save(model.branch.state_dict(), out_dir / BRANCH_WEIGHTS)
     _export_extractor(model, out_dir / learned.XFEAT_FILE)
+    for stale in (MAP_BRANCH_WEIGHTS, learned.XFEAT_MAP_FILE):
+        (out_dir / stale).unlink(missing_ok=True)
+    if model.map_branch is not None:
+        torch.save(model.map_branch.state_dict(), out_dir / MAP_BRANCH_WEIGHTS)
+        _export_extractor(model, out_dir / learned.XFEAT_MAP_FILE, side="map")
     for name in learned.matcher_files(learned.LIGHTERGLUE_DIR, learned.XFeatBackend.matcher_layers):
         (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(MODELS_DIR / name, out_dir / name)

@@ -32,9 +32,10 @@ def bundled_xfeat_net() -> PackageModel:
 
 
 class AdaptedXFeat(nn.Module):
-    """Frozen bundled XFeatModel ``net`` + trainable copies of the modules named by ``branch``."""
+    """Frozen bundled XFeatModel ``net`` + trainable copies of the modules named by ``branch``; with
+    ``asymmetric`` a second copy (``map_branch``) describes map images, so each modality has its own path."""
 
-    def __init__(self, net: PackageModel, branch: str = "block3") -> None:
+    def __init__(self, net: PackageModel, branch: str = "block3", asymmetric: bool = False) -> None:
         super().__init__()
         if branch not in BRANCHES:
             raise ModelError(
@@ -46,14 +47,24 @@ class AdaptedXFeat(nn.Module):
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.branch = nn.ModuleDict({name: copy.deepcopy(getattr(net, name)) for name in BRANCHES[branch]})
-        for p in self.branch.parameters():
+        self.map_branch = copy.deepcopy(self.branch) if asymmetric else None
+        for p in self.trainable_parameters():
             p.requires_grad_(True)
+
+    @property
+    def asymmetric(self) -> bool:
+        return self.map_branch is not None
 
     def train(self, mode: bool = True):  # noqa: ARG002  nn.Module's signature; BatchNorm stays in eval
         return super().train(False)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
-        return list(self.branch.parameters())
+        extra = [] if self.map_branch is None else list(self.map_branch.parameters())
+        return list(self.branch.parameters()) + extra
+
+    def side_branch(self, side: str) -> nn.ModuleDict:
+        """The branch that describes ``side`` ("query": camera images, "map": map images)."""
+        return self.map_branch if side == "map" and self.map_branch is not None else self.branch
 
     def _fuse(self, fusion: nn.Module, x3, x4, x5) -> torch.Tensor:
         size = (x3.shape[-2], x3.shape[-1])
@@ -61,9 +72,12 @@ class AdaptedXFeat(nn.Module):
             x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear")
         )
 
-    def maps(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def maps(
+        self, image: torch.Tensor, n_query: int | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """image (B, 1, H, W) in [0, 1] -> (adapted, bundled descriptor maps, keypoint logits, reliability)
-        at 1/8 resolution, unnormalised; gradients only into the adapted map."""
+        at 1/8 resolution, unnormalised; gradients only into the adapted map. The first ``n_query`` rows are
+        camera images, the rest map images (None: all camera; only an asymmetric model tells them apart)."""
         net = self.net
         with torch.no_grad():
             x = net.norm(image)
@@ -74,22 +88,39 @@ class AdaptedXFeat(nn.Module):
             original = self._fuse(net.block_fusion, x3, x4, x5)
             logits = net.keypoint_head(F.pixel_unshuffle(x, 8))
             reliability = net.heatmap_head(original)
-        b = self.branch
-        if self.branch_name == "fusion":
-            adapted = self._fuse(b["block_fusion"], x3, x4, x5)
-        else:
-            y3 = b["block3"](x2)
-            y4 = b["block4"](y3)
-            adapted = self._fuse(b["block_fusion"], y3, y4, b["block5"](y4))
+        n_query = len(image) if n_query is None or self.map_branch is None else n_query
+        rows = [(self.branch, slice(0, n_query)), (self.side_branch("map"), slice(n_query, len(image)))]
+        adapted = torch.cat(
+            [
+                branch_descriptors(b, self.branch_name, x2[r], x3[r], x4[r], x5[r])
+                for b, r in rows
+                if r.stop > r.start
+            ]
+        )
         return adapted, original, logits, reliability
 
 
-class AdaptedXFeatGraph(XFeatGraph):
-    """The exported extractor with the adapted branch's descriptors; keypoints and scores as bundled."""
+def branch_descriptors(branch: nn.ModuleDict, branch_name: str, x2, x3, x4, x5) -> torch.Tensor:
+    """The adapted 1/8 descriptor map of ``branch`` from the frozen trunk's outputs."""
+    size = (x3.shape[-2], x3.shape[-1])
 
-    def __init__(self, model: AdaptedXFeat) -> None:
+    def fuse(fusion, a, b, c):
+        return fusion(a + F.interpolate(b, size, mode="bilinear") + F.interpolate(c, size, mode="bilinear"))
+
+    if branch_name == "fusion":
+        return fuse(branch["block_fusion"], x3, x4, x5)
+    y3 = branch["block3"](x2)
+    y4 = branch["block4"](y3)
+    return fuse(branch["block_fusion"], y3, y4, branch["block5"](y4))
+
+
+class AdaptedXFeatGraph(XFeatGraph):
+    """The exported extractor of one side ("query" or "map") with the adapted branch's descriptors;
+    keypoints and scores as bundled."""
+
+    def __init__(self, model: AdaptedXFeat, side: str = "query") -> None:
         super().__init__(model.net)
-        self.branch = model.branch
+        self.branch = model.side_branch(side)
         self.branch_name = model.branch_name
 
     def _backbone(self, x: torch.Tensor):
@@ -107,12 +138,7 @@ class AdaptedXFeatGraph(XFeatGraph):
             )
 
         original = fuse(net.block_fusion, x3, x4, x5)
-        if self.branch_name == "fusion":
-            adapted = fuse(self.branch["block_fusion"], x3, x4, x5)
-        else:
-            y3 = self.branch["block3"](x2)
-            y4 = self.branch["block4"](y3)
-            adapted = fuse(self.branch["block_fusion"], y3, y4, self.branch["block5"](y4))
+        adapted = branch_descriptors(self.branch, self.branch_name, x2, x3, x4, x5)
         return adapted, net.keypoint_head(F.pixel_unshuffle(x, 8)), net.heatmap_head(original)
 
 
@@ -182,6 +208,6 @@ def adaptation_loss(
     keep_weight: float,
 ) -> dict[str, torch.Tensor]:
     """losses_from_maps for one crop pair, each image (1, 1, H, W) in [0, 1]."""
-    adapted, original, _, _ = model.maps(torch.cat([camera, render]))
+    adapted, original, _, _ = model.maps(torch.cat([camera, render]), n_query=1)
     size = (camera.shape[-2], camera.shape[-1])
     return losses_from_maps(adapted, original, xy, size, temperature, negative_radius_px, keep_weight)

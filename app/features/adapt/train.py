@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +13,7 @@ import torch
 
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.errors import ModelError
-from app.features.adapt.export import BRANCH_WEIGHTS, export_adapted
+from app.features.adapt.export import BRANCH_WEIGHTS, MAP_BRANCH_WEIGHTS, export_adapted
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net, detection_map, losses_from_maps
 from app.features.adapt.pairs import (
     CameraView,
@@ -84,7 +84,7 @@ def train_step(
     if int(shared.sum()) < 16:
         return None
     batch = torch.from_numpy(np.stack([camera, render])[:, None].astype(np.float32) / np.float32(255.0))
-    adapted, original, logits, reliability = model.maps(batch)
+    adapted, original, logits, reliability = model.maps(batch, n_query=1)
     with torch.no_grad():
         scores = detection_map(logits, reliability)[:, 0].numpy()
     scores = np.stack([shifted_into(scores[0], offset), scores[1]])  # both on the render crop's pixels
@@ -165,15 +165,23 @@ def training_pairs(
 
 
 def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
+    """The start model's branch weights; an asymmetric model's map branch from the start model's map branch,
+    or from its one branch when it has none."""
     path = Path(model_dir) / BRANCH_WEIGHTS
     if not path.is_file():
         raise ModelError(f"no {BRANCH_WEIGHTS} in the start model folder", source=str(model_dir))
-    try:
-        model.branch.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
-    except (RuntimeError, KeyError) as exc:
-        raise ModelError(
-            f"the start model's branch does not fit the {model.branch_name!r} branch: {exc}", source=str(path)
-        ) from exc
+    map_path = Path(model_dir) / MAP_BRANCH_WEIGHTS
+    targets = [(model.branch, path)]
+    if model.map_branch is not None:
+        targets.append((model.map_branch, map_path if map_path.is_file() else path))
+    for branch, weights in targets:
+        try:
+            branch.load_state_dict(torch.load(weights, map_location="cpu", weights_only=True))
+        except (RuntimeError, KeyError) as exc:
+            raise ModelError(
+                f"the start model's branch does not fit the {model.branch_name!r} branch: {exc}",
+                source=str(weights),
+            ) from exc
 
 
 def adapt_to_maps(
@@ -192,11 +200,17 @@ def adapt_to_maps(
     t0 = time.perf_counter()
     pairs, n_views = training_pairs(sets, config.scales, log)
     pairs_s = time.perf_counter() - t0
-    model = AdaptedXFeat(bundled_xfeat_net(), config.branch)
+    asymmetric = config.asymmetric
+    if asymmetric is None:
+        asymmetric = start_model is not None and (Path(start_model) / MAP_BRANCH_WEIGHTS).is_file()
+    config = replace(config, asymmetric=asymmetric)
+    model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=asymmetric)
     if start_model is not None:
         load_start_model(model, start_model)
+    copies = " (query and map copies)" if config.asymmetric else ""
+    n_parameters = sum(p.numel() for p in model.trainable_parameters())
     log(
-        f"training the {config.branch!r} branch ({sum(p.numel() for p in model.trainable_parameters())} "
+        f"training the {config.branch!r} branch{copies} ({n_parameters} "
         f"parameters) for {config.iterations} iterations on {len(pairs)} pairs"
         + (f", starting from {start_model}" if start_model is not None else "")
     )
