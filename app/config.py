@@ -72,6 +72,8 @@ class ProjectionConfig:
     face_px: int = 480
     hec: bool = True  # False: plain perspective cube faces (ablation)
     equalization: bool = True  # histogram equalization over the whole map's intensities
+    # Mean intensity per cube of this size after equalization (0: off): a surface's returns agree.
+    intensity_voxel_m: float = 0.0
     clahe: bool = True
     clahe_clip: float = 2.5
     clahe_tiles: int = 8
@@ -378,6 +380,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "interval_m": (0, None, False, True),
         "radius_m": (0, None, False, True),
         "face_px": (32, 4096, True, True),
+        "intensity_voxel_m": (0, 5, True, True),
     },
 }
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {

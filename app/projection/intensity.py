@@ -27,6 +27,18 @@ def rescale_map_intensity(intensity: np.ndarray, *, source: str = "") -> np.ndar
     return ((values - low) / (high - low)).astype(np.float32)
 
 
+def smooth_intensity_in_voxels(xyz: np.ndarray, intensity: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Each point's intensity replaced by the mean of the points in its ``voxel_m`` cube (0: unchanged).
+    Why: HDL-64E returns of one surface scatter from scan to scan; their render is speckle, not texture."""
+    if voxel_m <= 0:
+        return intensity
+    keys = np.floor(np.asarray(xyz, np.float64) / voxel_m).astype(np.int64)
+    _, cell, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    cell = cell.ravel()
+    sums = np.bincount(cell, weights=np.asarray(intensity, np.float64), minlength=len(counts))
+    return (sums / counts)[cell].astype(np.float32)
+
+
 def apply_clahe(image_u8: np.ndarray, clip: float, tiles: int) -> np.ndarray:
     """OpenCV CLAHE on an 8-bit gray image, ``tiles`` tile rows of about square tiles."""
     if image_u8.dtype != np.uint8 or image_u8.ndim != 2:

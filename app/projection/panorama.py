@@ -14,7 +14,11 @@ from app.config import ProjectionConfig
 from app.errors import PointCloudError, TrajectoryError
 from app.io.types import PinholeCamera, PointCloud
 from app.projection.hec import N_FACES, face_focal_px, side_face_pixels
-from app.projection.intensity import equalize_map_intensity, rescale_map_intensity
+from app.projection.intensity import (
+    equalize_map_intensity,
+    rescale_map_intensity,
+    smooth_intensity_in_voxels,
+)
 from app.projection.memory import keep_large_allocations
 from app.projection.render import (
     Canvas,
@@ -95,6 +99,7 @@ class MapProjector:
             self.intensity = equalize_map_intensity(cloud.intensity, source=cloud.source)
         else:
             self.intensity = rescale_map_intensity(cloud.intensity, source=cloud.source)
+        self.intensity = smooth_intensity_in_voxels(cloud.xyz, self.intensity, self.config.intensity_voxel_m)
         self.origin = cloud.xyz.mean(axis=0)  # float32 points relative to it: < 1 mm within km
         self._cells = CellIndex(cloud.xyz, CELL_M)
         order = self._cells.order
@@ -109,7 +114,10 @@ class MapProjector:
 
     def with_config(self, config: ProjectionConfig) -> MapProjector:
         """The same map under another config, reusing the prepared arrays unless equalization changes."""
-        if config.equalization != self.config.equalization:
+        if (config.equalization, config.intensity_voxel_m) != (
+            self.config.equalization,
+            self.config.intensity_voxel_m,
+        ):
             return MapProjector(self.cloud, config)
         other = copy.copy(self)
         other.config = config

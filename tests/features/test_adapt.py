@@ -372,3 +372,22 @@ def test_an_asymmetric_model_describes_camera_rows_and_map_rows_with_their_own_b
     assert torch.equal(moved[0], same[0])  # the camera row did not see the map branch
     assert not torch.allclose(moved[1], same[1], atol=1e-3)
     assert len(model.trainable_parameters()) == 2 * len(list(model.branch.parameters()))
+
+
+def test_adaptation_keeps_the_sides_of_its_start_model(tmp_path):
+    pytest.importorskip("torch")
+    from app.config import AdaptationConfig
+    from app.features.adapt.export import BRANCH_WEIGHTS, MAP_BRANCH_WEIGHTS
+    from app.features.adapt.train import model_is_asymmetric
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    for folder, names in ((one, [BRANCH_WEIGHTS]), (two, [BRANCH_WEIGHTS, MAP_BRANCH_WEIGHTS])):
+        folder.mkdir()
+        for name in names:
+            (folder / name).write_bytes(b"")
+    follow = AdaptationConfig()
+    assert follow.asymmetric is None
+    assert not model_is_asymmetric(follow, None) and not model_is_asymmetric(follow, one)
+    assert model_is_asymmetric(follow, two)
+    assert not model_is_asymmetric(AdaptationConfig(asymmetric=False), two)
+    assert model_is_asymmetric(AdaptationConfig(asymmetric=True), one)

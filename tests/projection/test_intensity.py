@@ -44,3 +44,19 @@ def test_clahe_stretches_low_local_contrast():
     assert out.std() > 2 * image.std()
     with pytest.raises(ValueError):
         apply_clahe(image.astype(np.float32), 2.5, 4)
+
+
+def test_voxel_smoothing_averages_a_surface_and_keeps_separate_surfaces_apart():
+    from app.projection.intensity import smooth_intensity_in_voxels
+
+    rng = np.random.default_rng(0)
+    # Two patches 1 m apart, one dark and one bright, each with speckle on every return.
+    dark = np.column_stack([rng.uniform(0.0, 0.1, 500), rng.uniform(0.0, 0.1, 500), np.zeros(500)])
+    bright = dark + np.array([1.0, 0.0, 0.0])
+    xyz = np.vstack([dark, bright])
+    intensity = np.concatenate([0.2 + rng.normal(0, 0.1, 500), 0.8 + rng.normal(0, 0.1, 500)])
+    smoothed = smooth_intensity_in_voxels(xyz, intensity, 0.5)
+    np.testing.assert_allclose(smoothed[:500], intensity[:500].mean(), rtol=1e-5)
+    np.testing.assert_allclose(smoothed[500:], intensity[500:].mean(), rtol=1e-5)
+    assert np.std(smoothed[:500]) < 1e-6 < np.std(intensity[:500])
+    assert smooth_intensity_in_voxels(xyz, intensity, 0.0) is intensity

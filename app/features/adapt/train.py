@@ -184,6 +184,14 @@ def load_start_model(model: AdaptedXFeat, model_dir: str | Path) -> None:
             ) from exc
 
 
+def model_is_asymmetric(config: AdaptationConfig, start_model: str | Path | None) -> bool:
+    """config.asymmetric, or (None) whether the start model has a map branch: adapting an asymmetric general
+    model keeps its two sides."""
+    if config.asymmetric is not None:
+        return config.asymmetric
+    return start_model is not None and (Path(start_model) / MAP_BRANCH_WEIGHTS).is_file()
+
+
 def adapt_to_maps(
     sets: Iterable[tuple[object, Sequence[CameraView]]],
     out_dir: str | Path,
@@ -200,11 +208,8 @@ def adapt_to_maps(
     t0 = time.perf_counter()
     pairs, n_views = training_pairs(sets, config.scales, log)
     pairs_s = time.perf_counter() - t0
-    asymmetric = config.asymmetric
-    if asymmetric is None:
-        asymmetric = start_model is not None and (Path(start_model) / MAP_BRANCH_WEIGHTS).is_file()
-    config = replace(config, asymmetric=asymmetric)
-    model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=asymmetric)
+    config = replace(config, asymmetric=model_is_asymmetric(config, start_model))
+    model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=config.asymmetric)
     if start_model is not None:
         load_start_model(model, start_model)
     copies = " (query and map copies)" if config.asymmetric else ""
