@@ -131,18 +131,25 @@ def worker(
     log_level: Annotated[str, typer.Option(help="Log level.")] = "info",
 ) -> None:
     """Run map jobs (ingest, adaptation) from the PostgreSQL job queue until SIGTERM; no HTTP."""
-    from app.features import get_backend
     from app.settings import load_settings
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not run_queue_worker(load_settings(data_dir=data_dir, no_worker=True)):
+        typer.echo(_NEEDS_POSTGRESQL.format(what="lidar-reloc worker"), err=True)
+        raise typer.Exit(2)
+
+
+def run_queue_worker(settings, adapt_features=None) -> bool:
+    """Claim and run map jobs from the settings' PostgreSQL queue until SIGTERM (False: not PostgreSQL).
+    ``adapt_features``: the adaptation trainer (None: the real one; tests pass a stand-in)."""
+    from app.features import get_backend
     from app.storage.db import make_engine, upgrade_database
     from app.storage.jobs import IngestWorker
     from app.storage.queue import WorkerTiming, ensure_queue_schema, is_postgresql, make_queue_app, run_worker
     from app.storage.repository import Repository
 
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = load_settings(data_dir=data_dir, no_worker=True)
     if not is_postgresql(settings.resolved_database_url):
-        typer.echo(_NEEDS_POSTGRESQL.format(what="lidar-reloc worker"), err=True)
-        raise typer.Exit(2)
+        return False
     settings.maps_dir.mkdir(parents=True, exist_ok=True)
     engine = make_engine(settings.resolved_database_url)
     upgrade_database(engine)
@@ -154,12 +161,15 @@ def worker(
             name, threads=settings.threads, model_dir=settings.new_map_model_dir(name)
         ),
     )
+    if adapt_features is not None:
+        jobs.adapt_features = adapt_features
     timing = WorkerTiming(settings.worker_heartbeat_s, settings.worker_stalled_after_s)
     logging.getLogger("lidar_reloc").info("worker on %s", settings.data_dir)
     try:
         run_worker(settings.resolved_database_url, jobs.run_now, timing)
     finally:
         engine.dispose()
+    return True
 
 
 @db_app.command("upgrade")

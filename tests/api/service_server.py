@@ -116,14 +116,16 @@ class ServerProcess:
 class WorkerProcess:
     """``python -m app.cli worker``: map jobs from the PostgreSQL job queue, no HTTP."""
 
-    def __init__(self, data_dir: Path, env: dict[str, str], name: str) -> None:
-        self.data_dir, self.env, self.name = Path(data_dir), env, name
+    def __init__(self, data_dir: Path, env: dict[str, str], name: str, script: Path | None = None) -> None:
+        """script: a worker script taking --data-dir (default: ``python -m app.cli worker``)."""
+        self.data_dir, self.env, self.name, self.script = Path(data_dir), env, name, script
         self.log_path = self.data_dir.parent / f"worker-{name}.log"
         self.process: subprocess.Popen | None = None
 
     def start(self) -> WorkerProcess:
         log = self.log_path.open("ab")
-        command = [sys.executable, "-m", "app.cli", "worker", "--data-dir", str(self.data_dir)]
+        entry = ["-m", "app.cli", "worker"] if self.script is None else [str(self.script)]
+        command = [sys.executable, *entry, "--data-dir", str(self.data_dir)]
         self.process = subprocess.Popen(
             command, cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT
         )

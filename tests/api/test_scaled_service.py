@@ -3,18 +3,22 @@ and queue workers (``lidar-reloc worker``), each a real process, killed with SIG
 die: a worker mid-ingest (the job completes on another worker, no half map is ever served), a replica (the
 other keeps answering; restarted, it serves the same maps), a deletion through one replica (404 on the other
 at once), two maps ingested at once by two workers, and 16 concurrent clients over both replicas (only 200
-and 503 with Retry-After)."""
+and 503 with Retry-After); and a map adapted through one replica is served with its new model by the
+other, which had it loaded with the old one."""
 
 from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from conftest import STREET_PARAMS
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, WorkerProcess, service_env
-from service_street import QUERY_CAMERA
+from service_street import QUERY_CAMERA, write_street
+from test_adaptation import MAPPING_XS, QUERY_X, XFEAT_PARAMS, _renders
 from test_restart import _answers, _assert_same_answers
 
 from app.api.models import CameraIn
@@ -133,6 +137,44 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
         assert gone.value.status == 404
     finally:
         for process in (*replicas, first_worker, second_worker, third_worker):
+            process.kill()
+
+
+def test_a_map_adapted_through_one_replica_is_served_with_its_new_model_by_the_other(postgres_url, tmp_path):
+    """Replica b has the map loaded with the general model; an adaptation posted to replica a and run by a
+    worker (stand-in trainer: the bundled weights) changes the map's model; b's next answer is the new
+    model's, exactly what a replica started afterwards answers."""
+    worker_script = Path(__file__).with_name("adaptation_worker.py")
+    data_dir = tmp_path / "data"
+    data_dir.mkdir()
+    cloud, trajectory = write_street(tmp_path / "street")
+    env = service_env(database_url=postgres_url, backend="xfeat", feature_model="general", **QUEUE_TIMING)
+    replicas = [ServerProcess(data_dir, env, extra_args=("--no-worker",)) for _ in range(3)]
+    worker = WorkerProcess(data_dir, env, "adapt", script=worker_script)
+    try:
+        for replica in replicas[:2]:
+            replica.start()
+        worker.start()
+        a, b = (LidarRelocClient(r.url, OPERATOR_KEY) for r in replicas[:2])
+        created = a.create_map(cloud, trajectory, name="street-xfeat", params=XFEAT_PARAMS)
+        assert b.wait_for_job(created.job_id, timeout_s=300).state == "succeeded", worker.log()
+        general = b.get_map(created.map_id).feature_model
+        ((query, _truth),) = _renders(data_dir, created.map_id, [QUERY_X])
+        before = b.relocalize(created.map_id, query, QUERY_CAMERA)  # b loads the map: general model
+
+        views = _renders(data_dir, created.map_id, MAPPING_XS)
+        images, poses = [v[0] for v in views], np.stack([v[1] for v in views])
+        job = a.adapt_map(created.map_id, images, poses, QUERY_CAMERA, params={"iterations": 3})
+        assert b.wait_for_job(job.job_id, timeout_s=300).state == "succeeded", worker.log()
+        adapted = b.get_map(created.map_id).feature_model
+        assert adapted["manifest_sha256"] != (general or {}).get("manifest_sha256")
+
+        after = b.relocalize(created.map_id, query, QUERY_CAMERA)
+        fresh = LidarRelocClient(replicas[2].start().url, OPERATOR_KEY)
+        _assert_same_answers([after], [fresh.relocalize(created.map_id, query, QUERY_CAMERA)])
+        assert (after.inliers, after.n_correspondences) != (before.inliers, before.n_correspondences)
+    finally:
+        for process in (*replicas, worker):
             process.kill()
 
 
