@@ -57,12 +57,14 @@ def train_features_command(
     iterations: Annotated[int | None, typer.Option(help="Training iterations (one crop pair each).")] = None,
     branch: Annotated[str | None, typer.Option(help="Trainable descriptor path: block3 or fusion.")] = None,
     asymmetric: Annotated[
-        bool | None,
+        bool,
         typer.Option(
-            "--asymmetric/--symmetric",
-            help="Train a second branch copy for map images (exported as xfeat_map.onnx) or one for both.",
+            "--asymmetric",
+            metavar="",  # a flag: no "<bool>" in the help
+            help="Train a second branch copy for map images (exported as xfeat_map.onnx); without it the "
+            "model has the start model's sides (one branch for both without a start model).",
         ),
-    ] = None,
+    ] = False,
     learning_rate: Annotated[float | None, typer.Option(help="Adam learning rate.")] = None,
     keep_weight: Annotated[
         float | None, typer.Option(help="Weight of the stay-near-the-bundled-descriptors term.")
@@ -87,7 +89,7 @@ def train_features_command(
     overrides: dict[str, Any] = {
         "iterations": iterations,
         "branch": branch,
-        "asymmetric": asymmetric,
+        "asymmetric": True if asymmetric else None,
         "learning_rate": learning_rate,
         "keep_weight": keep_weight,
         "threads": threads,

@@ -208,8 +208,9 @@ def adapt_to_maps(
     t0 = time.perf_counter()
     pairs, n_views = training_pairs(sets, config.scales, log)
     pairs_s = time.perf_counter() - t0
-    config = replace(config, asymmetric=model_is_asymmetric(config, start_model))
-    model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=config.asymmetric)
+    asymmetric = model_is_asymmetric(config, start_model)
+    config = replace(config, asymmetric=asymmetric)  # the manifest records what was trained
+    model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=asymmetric)
     if start_model is not None:
         load_start_model(model, start_model)
     copies = " (query and map copies)" if config.asymmetric else ""
