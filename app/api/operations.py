@@ -174,9 +174,10 @@ def _map_not_found(map_id: str) -> ApiError:
 
 # --- adaptation --------------------------------------------------------------------------------------------
 def adaptable_map(service: Service, map_id: str) -> MapRow:
-    """The map, if it can be adapted now (501 not installed, 422 not xfeat, 409 busy)."""
+    """The map, if it can be adapted now (501 not installed, 422 not xfeat, 409 busy). An API-only replica
+    cannot see the workers' installation: a worker without torch fails the job with the reason."""
     row = ready_map(service, map_id)
-    unavailable = service.worker.adaptation_unavailable()
+    unavailable = None if service.settings.no_worker else service.worker.adaptation_unavailable()
     if unavailable is not None:
         raise ApiError(501, "adaptation_unavailable", unavailable)
     if row.backend != "xfeat":

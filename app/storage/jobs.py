@@ -28,7 +28,7 @@ from app.config import (
     MapParamsError,
     config_from_params,
 )
-from app.errors import ImageError, LidarRelocError
+from app.errors import ImageError, LidarRelocError, ModelError
 from app.features.adapt.pairs import CameraView
 from app.features.camera_input import camera_to_gray
 from app.features.learned import XFeatBackend
@@ -248,14 +248,14 @@ class IngestWorker:
     def adaptation_dir(self, map_id: str, job_id: str) -> Path:
         return self.map_dir(map_id) / ADAPTATION_DIR / job_id
 
-    def adaptation_unavailable(self) -> str | None:
-        """Why this service cannot adapt maps (None: it can)."""
+    def adaptation_unavailable(self, where: str = "service") -> str | None:
+        """Why this process (``where``: service or worker) cannot adapt maps (None: it can)."""
         if self.adapt_features is not None:
             return None
         missing = missing_adaptation_modules()
         if missing:
             return (
-                f"adaptation needs {', '.join(missing)}, not installed on this service "
+                f"adaptation needs {', '.join(missing)}, not installed on this {where} "
                 "(install torch and the export extra as pyproject.toml describes)"
             )
         return None
@@ -433,6 +433,10 @@ class IngestWorker:
             self._on_ready(map_id)
 
     def _adapt(self, request: AdaptationRequest) -> None:
+        # A queued job may reach a worker without torch (replicas accept jobs for the workers): say so.
+        unavailable = self.adaptation_unavailable("worker")
+        if unavailable is not None:
+            raise ModelError(unavailable, source="worker")
         import cv2
 
         job_id, map_id = request.job_id, request.map_id

@@ -276,6 +276,24 @@ def test_adaptation_is_refused_where_the_trainer_is_missing(tmp_path, monkeypatc
     worker.shutdown()
 
 
+def test_a_worker_without_the_trainer_fails_a_queued_adaptation_with_the_reason(tmp_path, monkeypatch):
+    """API-only replicas queue adaptations they cannot check (the workers train): a worker without torch
+    refuses the job before touching the map, naming what it lacks."""
+    from app.config import AdaptationConfig
+    from app.errors import ModelError
+    from app.storage import jobs
+
+    worker = jobs.IngestWorker(repository=None, data_dir=tmp_path)
+    monkeypatch.setattr(jobs, "ADAPTATION_MODULES", ("no_such_module_for_tests",))
+    request = jobs.AdaptationRequest(
+        "job", "map", tmp_path / "work", (), np.zeros((0, 4, 4)), QUERY_CAMERA, AdaptationConfig()
+    )
+    with pytest.raises(ModelError, match="no_such_module_for_tests, not installed on this worker"):
+        worker._adapt(request)
+    assert not (tmp_path / "maps").exists()  # nothing of the map was read or written
+    worker.shutdown()
+
+
 @contextlib.contextmanager
 def _served_xfeat_map(tmp_path: Path):
     """(server, operator client, map id) of the street ingested as an XFeat map by a default service."""
