@@ -66,12 +66,6 @@ class AdaptedXFeat(nn.Module):
         """The branch that describes ``side`` ("query": camera images, "map": map images)."""
         return self.map_branch if side == "map" and self.map_branch is not None else self.branch
 
-    def _fuse(self, fusion: nn.Module, x3, x4, x5) -> torch.Tensor:
-        size = (x3.shape[-2], x3.shape[-1])
-        return fusion(
-            x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear")
-        )
-
     def maps(
         self, image: torch.Tensor, n_query: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -85,7 +79,7 @@ class AdaptedXFeat(nn.Module):
             x3 = net.block3(x2)
             x4 = net.block4(x3)
             x5 = net.block5(x4)
-            original = self._fuse(net.block_fusion, x3, x4, x5)
+            original = fuse_levels(net.block_fusion, x3, x4, x5)
             logits = net.keypoint_head(F.pixel_unshuffle(x, 8))
             reliability = net.heatmap_head(original)
         n_query = len(image) if n_query is None or self.map_branch is None else n_query
@@ -100,18 +94,19 @@ class AdaptedXFeat(nn.Module):
         return adapted, original, logits, reliability
 
 
+def fuse_levels(fusion: nn.Module, x3, x4, x5) -> torch.Tensor:
+    """XFeat's fusion of its three 1/8, 1/16, 1/32 feature levels (upsampled to the first)."""
+    size = (x3.shape[-2], x3.shape[-1])
+    return fusion(x3 + F.interpolate(x4, size, mode="bilinear") + F.interpolate(x5, size, mode="bilinear"))
+
+
 def branch_descriptors(branch: nn.ModuleDict, branch_name: str, x2, x3, x4, x5) -> torch.Tensor:
     """The adapted 1/8 descriptor map of ``branch`` from the frozen trunk's outputs."""
-    size = (x3.shape[-2], x3.shape[-1])
-
-    def fuse(fusion, a, b, c):
-        return fusion(a + F.interpolate(b, size, mode="bilinear") + F.interpolate(c, size, mode="bilinear"))
-
     if branch_name == "fusion":
-        return fuse(branch["block_fusion"], x3, x4, x5)
+        return fuse_levels(branch["block_fusion"], x3, x4, x5)
     y3 = branch["block3"](x2)
     y4 = branch["block4"](y3)
-    return fuse(branch["block_fusion"], y3, y4, branch["block5"](y4))
+    return fuse_levels(branch["block_fusion"], y3, y4, branch["block5"](y4))
 
 
 class AdaptedXFeatGraph(XFeatGraph):
@@ -130,14 +125,7 @@ class AdaptedXFeatGraph(XFeatGraph):
         x3 = net.block3(x2)
         x4 = net.block4(x3)
         x5 = net.block5(x4)
-        size = (x3.shape[-2], x3.shape[-1])
-
-        def fuse(fusion, a, b, c):
-            return fusion(
-                a + F.interpolate(b, size, mode="bilinear") + F.interpolate(c, size, mode="bilinear")
-            )
-
-        original = fuse(net.block_fusion, x3, x4, x5)
+        original = fuse_levels(net.block_fusion, x3, x4, x5)
         adapted = branch_descriptors(self.branch, self.branch_name, x2, x3, x4, x5)
         return adapted, net.keypoint_head(F.pixel_unshuffle(x, 8)), net.heatmap_head(original)
 
