@@ -8,10 +8,14 @@ from pathlib import Path
 
 from app.checksums import file_sha256
 from app.errors import ModelError
+from app.features import learned
 from app.features.runtime import MANIFEST_NAME, read_manifest
 
-EXTRACTOR, WEIGHTS = "xfeat.onnx", "adapted_branch.pt"
-MAP_EXTRACTOR, MAP_WEIGHTS = "xfeat_map.onnx", "adapted_map_branch.pt"  # an asymmetric model's map side
+EXTRACTOR, WEIGHTS = learned.XFEAT_FILE, learned.BRANCH_WEIGHTS
+MAP_EXTRACTOR, MAP_WEIGHTS = (
+    learned.XFEAT_MAP_FILE,
+    learned.MAP_BRANCH_WEIGHTS,
+)  # an asymmetric model's map side
 
 
 def package_general_model(source: Path, target: Path) -> dict:

@@ -25,6 +25,8 @@ MATCH_THRESHOLD = 0.1
 
 XFEAT_FILE = "xfeat.onnx"
 XFEAT_MAP_FILE = "xfeat_map.onnx"  # an asymmetric model's extractor for map images (train-features)
+# The trained descriptor branches of a train-features folder (torch state dicts; the map one if asymmetric).
+BRANCH_WEIGHTS, MAP_BRANCH_WEIGHTS = "adapted_branch.pt", "adapted_map_branch.pt"
 LIGHTERGLUE_DIR = "lighterglue_xfeat"  # encoder.onnx, layer_<i>.onnx, assign_<i>.onnx
 ALIKED_FILE = "aliked_n16.onnx"
 LIGHTGLUE_ALIKED_DIR = "lightglue_aliked"

@@ -31,7 +31,7 @@ from app.config import (
 from app.errors import ImageError, LidarRelocError, ModelError
 from app.features.adapt.pairs import CameraView
 from app.features.camera_input import camera_to_gray
-from app.features.learned import XFeatBackend
+from app.features.learned import BRANCH_WEIGHTS, XFeatBackend
 from app.geometry import quaternion_xyzw
 from app.io.pointcloud import read_point_cloud
 from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
@@ -461,7 +461,7 @@ class IngestWorker:
         # Start from the map's own model where it has trainable weights (the general model of a new map).
         start = database.feature_model_dir
         start_model = (
-            {"start_model": start} if start is not None and (start / "adapted_branch.pt").is_file() else {}
+            {"start_model": start} if start is not None and (start / BRANCH_WEIGHTS).is_file() else {}
         )
         report = trainer(
             database.projector(),

@@ -23,8 +23,7 @@ from app.features.runtime import MANIFEST_NAME, MODELS_DIR, create_session, read
 from app.features.testimage import textured_image
 
 Log = Callable[[str], None]
-BRANCH_WEIGHTS = "adapted_branch.pt"
-MAP_BRANCH_WEIGHTS = "adapted_map_branch.pt"  # an asymmetric model's map-side branch
+BRANCH_WEIGHTS, MAP_BRANCH_WEIGHTS = learned.BRANCH_WEIGHTS, learned.MAP_BRANCH_WEIGHTS
 
 
 def _export_extractor(model: AdaptedXFeat, path: Path, side: str = "query") -> None:
