@@ -13,6 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+# Rows this close (bytes of file between two wanted rows) are read together with what lies between them.
+MAX_GAP_BYTES = 64 * 1024
+MAX_SPAN_BYTES = 8 * 1024 * 1024  # the largest single read
+
 
 class NpyRows:
     """Read-only row access to a C-ordered ``.npy`` array; thread-safe (pread has no shared file offset)."""
@@ -76,7 +80,11 @@ class NpyRows:
         return np.frombuffer(data, self.dtype).reshape((count, *self.shape[1:])).copy()
 
     def take(self, indices: np.ndarray) -> np.ndarray:
-        """Rows at the given indices, in their order (read as the runs of consecutive indices they form)."""
+        """Rows at the given indices, in their order.
+
+        Sorted indices whose gaps are under ``MAX_GAP_BYTES`` are read as one span (at most
+        ``MAX_SPAN_BYTES`` each): a view's few thousand scattered map points cost a few reads, not one
+        system call per run of consecutive rows (that was ~120 ms per view on kitti-odom04)."""
         indices = np.asarray(indices, np.int64).ravel()
         if len(indices) == 0:
             return np.zeros((0, *self.shape[1:]), self.dtype)
@@ -84,13 +92,16 @@ class NpyRows:
             raise IndexError(f"{self.path.name}: row index outside 0..{self.shape[0] - 1}")
         order = np.argsort(indices, kind="stable")
         ordered = indices[order]
-        breaks = np.flatnonzero(np.diff(ordered) > 1) + 1
-        starts = np.concatenate([[0], breaks])
-        stops = np.concatenate([breaks, [len(ordered)]])
+        max_gap = max(1, MAX_GAP_BYTES // max(self._row_bytes, 1))
+        max_span = max(1, MAX_SPAN_BYTES // max(self._row_bytes, 1))
         out = np.empty((len(indices), *self.shape[1:]), self.dtype)
-        for a, b in zip(starts, stops, strict=True):  # one read per run of consecutive rows
-            block = self.rows(ordered[a], ordered[b - 1] + 1)
-            out[order[a:b]] = block[ordered[a:b] - ordered[a]]
+        breaks = np.flatnonzero(np.diff(ordered) > max_gap) + 1
+        for a, b in zip(np.concatenate([[0], breaks]), np.concatenate([breaks, [len(ordered)]]), strict=True):
+            while a < b:  # split a long span so that no read holds more than max_span rows
+                end = a + int(np.searchsorted(ordered[a:b], ordered[a] + max_span, side="left"))
+                block = self.rows(ordered[a], ordered[end - 1] + 1)
+                out[order[a:end]] = block[ordered[a:end] - ordered[a]]
+                a = end
         return out
 
     def close(self) -> None:

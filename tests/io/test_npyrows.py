@@ -52,3 +52,39 @@ def test_reads_after_close_fail_clearly(stored):
     rows.close()
     with pytest.raises(ValueError, match="closed"):
         rows[0:2]
+
+
+class _CountingRows(NpyRows):
+    """NpyRows that records the row span of every read it makes."""
+
+    def __init__(self, path):
+        super().__init__(path)
+        self.reads: list[tuple[int, int]] = []
+
+    def rows(self, start, stop):
+        self.reads.append((int(start), int(stop)))
+        return super().rows(start, stop)
+
+
+def test_scattered_rows_are_read_in_few_bounded_spans(tmp_path, monkeypatch):
+    import app.io.npyrows as npyrows
+
+    array = np.random.default_rng(5).normal(size=(5000, 3)).astype(np.float64)  # 24-byte rows
+    path = tmp_path / "c.npy"
+    np.save(path, array)
+    monkeypatch.setattr(npyrows, "MAX_GAP_BYTES", 24 * 10)  # rows up to 10 apart share a read
+    monkeypatch.setattr(npyrows, "MAX_SPAN_BYTES", 24 * 100)  # no read longer than 100 rows
+    rows = _CountingRows(path)
+    index = np.random.default_rng(6).permutation(np.arange(0, 5000, 3))  # every third row, shuffled
+    index = np.concatenate([index, index[:50], [4999]])  # duplicates and the last row
+    np.testing.assert_array_equal(rows[index], array[index])
+    assert all(stop - start <= 100 for start, stop in rows.reads)
+    covered = sum(stop - start for start, stop in rows.reads)
+    spans = sorted(rows.reads)
+    assert all(a[1] <= b[0] for a, b in zip(spans, spans[1:], strict=False))  # no row read twice
+    assert covered <= 5000
+    assert len(rows.reads) <= 5000 // 100 + 1  # against 1668 reads, one per wanted row, before
+    # Rows further apart than the gap are separate reads: nothing between them is read.
+    far = _CountingRows(path)
+    np.testing.assert_array_equal(far[np.array([4000, 10, 2000])], array[[4000, 10, 2000]])
+    assert sorted(far.reads) == [(10, 11), (2000, 2001), (4000, 4001)]
