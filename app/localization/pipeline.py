@@ -218,7 +218,13 @@ def view_rivalry(
         correspondences = gather([trace])
         if len(correspondences) < max(MIN_CORRESPONDENCES, config.rival_min_inliers):
             continue
-        pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+        pnp = estimate_pose(
+            correspondences.query_xy,
+            correspondences.positions,
+            camera,
+            config,
+            seek_inliers=config.rival_min_inliers,
+        )
         if not pnp.success or pnp.T_map_camera is None:
             continue
         distance = float(np.linalg.norm(pnp.T_map_camera[:3, 3] - T_map_camera[:3, 3]))
@@ -296,7 +302,13 @@ def enough_to_stop(
     if len(correspondences) < max(MIN_CORRESPONDENCES, config.early_exit_inliers):
         return False
     tic = time.perf_counter()
-    pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+    pnp = estimate_pose(
+        correspondences.query_xy,
+        correspondences.positions,
+        camera,
+        config,
+        seek_inliers=config.early_exit_inliers,
+    )
     timings["early_exit"] = timings.get("early_exit", 0.0) + _elapsed_ms(tic)
     return (
         pnp.success

@@ -6,7 +6,7 @@ work on undistorted pixels with an angular inlier threshold (docs/decisions.md).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -20,6 +20,7 @@ from app.io.types import PinholeCamera
 SOLVERS = CHOICES["localization"]["solver"]
 _OPENCV_FLAGS = {"opencv_magsac": cv2.USAC_MAGSAC, "opencv_accurate": cv2.USAC_ACCURATE}
 MIN_CORRESPONDENCES = 4  # P3P needs 3, plus one to disambiguate
+MINIMAL_SAMPLE = 3  # P3P's, the minimal sample of both solvers' RANSAC
 
 
 @dataclass(frozen=True)
@@ -149,6 +150,18 @@ def pose_covariance(
     return 0.5 * (covariance + covariance.T)
 
 
+def iterations_to_find(inliers: int, n_correspondences: int, confidence: float) -> int:
+    """RANSAC iterations that draw one all-inlier minimal sample from a consensus of ``inliers`` out of
+    ``n_correspondences`` with probability ``confidence``: enough to answer "is there such a pose?"."""
+    fraction = min(max(inliers, 0) / max(n_correspondences, 1), 1.0)
+    p_good_sample = fraction**MINIMAL_SAMPLE
+    if p_good_sample >= 1.0:
+        return 1
+    if p_good_sample <= 0.0 or confidence <= 0.0:
+        return np.iinfo(np.int32).max
+    return int(np.ceil(np.log1p(-min(confidence, 1.0 - 1e-12)) / np.log1p(-p_good_sample)))
+
+
 def threshold_px(camera: PinholeCamera, config: LocalizationConfig) -> float:
     return float(np.sqrt(camera.fx * camera.fy) * np.tan(np.radians(config.ransac_threshold_deg)))
 
@@ -227,8 +240,12 @@ def estimate_pose(
     points_3d: np.ndarray,
     camera: PinholeCamera,
     config: LocalizationConfig | None = None,
+    seek_inliers: int | None = None,
 ) -> PnPResult:
-    """T_map_camera from (N, 2) pixels and (N, 3) map points; success=False when there is no pose."""
+    """T_map_camera from (N, 2) pixels and (N, 3) map points; success=False when there is no pose.
+
+    ``seek_inliers``: RANSAC stops (before ``ransac_max_iterations``) once a pose with that many inliers
+    would have been found with ``ransac_confidence``; for yes/no questions (early exit, rival views)."""
     config = config or LocalizationConfig()
     if config.solver not in SOLVERS:
         raise LidarRelocError(
@@ -254,6 +271,9 @@ def estimate_pose(
     n = len(points_2d)
     if n < MIN_CORRESPONDENCES:
         return _failed(n, config.solver)
+    if seek_inliers is not None:
+        needed = iterations_to_find(seek_inliers, n, config.ransac_confidence)
+        config = replace(config, ransac_max_iterations=max(1, min(config.ransac_max_iterations, needed)))
     ideal = undistort_points(points_2d, camera)
     threshold = threshold_px(camera, config)
     solve = _solve_poselib if config.solver == "poselib" else _solve_opencv

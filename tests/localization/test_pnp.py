@@ -16,6 +16,7 @@ from app.io.types import PinholeCamera
 from app.localization.pnp import (
     SOLVERS,
     estimate_pose,
+    iterations_to_find,
     pose_covariance,
     project_points,
     reprojection_jacobian,
@@ -48,6 +49,33 @@ def test_noisy_correspondences_with_40_percent_outliers(solver, seed):
     assert result.inlier_mask[~scene.is_outlier].mean() > 0.95
     assert result.inlier_mask[scene.is_outlier].mean() < 0.05
     assert 0.5 < result.inlier_ratio < 0.7
+
+
+def test_iterations_to_find_a_consensus_follow_the_ransac_formula():
+    # 150 of 700: P(3 inliers) = (3/14)^3; log(1e-4) / log(1 - (3/14)^3) = 931.6
+    assert iterations_to_find(150, 700, 0.9999) == 932
+    assert iterations_to_find(700, 700, 0.9999) == 1
+    assert iterations_to_find(0, 700, 0.9999) > 10**9
+    counts = [iterations_to_find(k, 1000, 0.9999) for k in (50, 100, 200, 400)]
+    assert counts == sorted(counts, reverse=True) and counts[0] > 10000 > counts[-1]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_seeking_a_consensus_bounds_ransac_to_what_finding_it_needs(solver):
+    # 15 % inliers: P(an all-inlier sample) ~ 0.0034 per iteration.
+    scene = make_scene(n=1000, noise_px=0.5, outlier_frac=0.85, seed=5)
+    config = LocalizationConfig(solver=solver)
+    true_inliers = int((~scene.is_outlier).sum())
+    sought = estimate_pose(
+        scene.points_2d, scene.points_3d, scene.camera, config, seek_inliers=int(0.8 * true_inliers)
+    )
+    dt, dr = pose_error(sought.T_map_camera, scene.T_map_camera)
+    assert sought.success and dt < 0.1 and dr < 0.2, (dt, dr)
+    assert sought.inlier_mask[~scene.is_outlier].mean() > 0.95
+    if solver == "poselib":  # seeded; OpenCV's USAC draws from a global RNG and may run past one iteration
+        # Seeking a consensus of every correspondence allows one iteration: the bound is applied.
+        hopeless = estimate_pose(scene.points_2d, scene.points_3d, scene.camera, config, seek_inliers=1000)
+        assert hopeless.n_inliers < 0.5 * true_inliers
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
