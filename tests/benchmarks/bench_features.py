@@ -1,10 +1,14 @@
 """Speed of the feature backends: extraction and matching, medians after warm-up, peak RSS.
 
     python3 tests/benchmarks/bench_features.py [--threads N] [--backends xfeat,aliked,sift,orb] [--runs R]
+        [--concurrency]
 
 Extraction is timed at 480x480, 640x480 and 1920x480 with 1024 and 2048 keypoints asked for; matching at
 1024 x 1024 and 2048 x 2048 keypoints (real features of two images of the same scene), with the adaptive
-matcher (default: LightGlue's early stopping / pruning) and at full depth. Images: KITTI
+matcher (default: LightGlue's early stopping / pruning) and at full depth. ``--concurrency``: one fine-stage
+view's work (extract 1920x480 @ 1024 + match 1024 x 1024) one job at a time at 1 and N threads, and two jobs
+at once on two threads of the process, each at 1 and N threads (can two views of one query use the cores
+better than onnxruntime's own intra-op threads?). Images: KITTI
 odometry 04 camera 2 frames (../shared/data/kitti-odom04) resized to each size, or the synthetic test image
 when the data is absent. ALIKED runs only when its ONNX files were built (`lidar-reloc models export aliked`).
 Wall-clock medians (``*_ms``) and process-CPU medians (``*_cpu_ms``, all threads: about twice the wall time at
@@ -20,6 +24,7 @@ import resource
 import statistics
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -107,14 +112,46 @@ def bench_backend(name: str, images: list[np.ndarray], threads: int, runs: int) 
     return result
 
 
+def bench_concurrency(name: str, images: list[np.ndarray], threads: int, runs: int) -> dict:
+    """ms per view job (extract + match), one at a time and two at once, at 1 and ``threads`` threads."""
+    wide = [cv2.resize(im, (1920, 480), interpolation=cv2.INTER_AREA) for im in images]
+    result: dict = {}
+    for n_threads in sorted({1, threads}):
+        backend = get_backend(name, threads=n_threads)
+        fixed = backend.extract(wide[1], 1024)
+
+        def job(_: int = 0, backend=backend, fixed=fixed) -> None:
+            backend.match(backend.extract(wide[0], 1024), (1920, 480), fixed, (1920, 480))
+
+        one_at_a_time = median_ms(job, runs, key="job")
+        with ThreadPoolExecutor(2) as pool:
+            list(pool.map(job, range(4)))  # warm-up
+            per_job = []
+            for _ in range(max(3, runs // 2)):
+                t0 = time.perf_counter()
+                list(pool.map(job, range(8)))
+                per_job.append((time.perf_counter() - t0) * 1000 / 8)
+        result[f"{n_threads}_threads"] = {
+            "one_at_a_time_ms_per_job": one_at_a_time,
+            "two_at_once_ms_per_job": round(statistics.median(per_job), 1),
+        }
+    return result
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=default_threads())
     parser.add_argument("--backends", default="xfeat,aliked,sift,orb")
     parser.add_argument("--runs", type=int, default=7)
+    parser.add_argument("--concurrency", action="store_true", help="only the one-vs-two-jobs comparison")
     args = parser.parse_args()
     images, source = source_images()
     out: dict = {"benchmark": "features", "threads": args.threads, "images": source, "runs": args.runs}
+    if args.concurrency:
+        for name in args.backends.split(","):
+            out[name] = bench_concurrency(name, images, args.threads, args.runs)
+        print(json.dumps(out))
+        return
     for name in args.backends.split(","):
         try:
             out[name] = bench_backend(name, images, args.threads, args.runs)
