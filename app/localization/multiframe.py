@@ -12,6 +12,7 @@ from app.config import LocalizationConfig
 from app.errors import LidarRelocError
 from app.geometry import invert_pose, make_pose, rotation_angle_deg
 from app.io.types import PinholeCamera
+from app.localization.gate import GateModel
 from app.localization.pipeline import Correspondences, consistent_with_views, gate_decision, gather
 from app.localization.pnp import (
     MIN_CORRESPONDENCES,
@@ -121,6 +122,23 @@ def estimate_rig_pose(
     return RigPnPResult(sum(int(m.sum()) for m in masks) >= MIN_CORRESPONDENCES, T_map_ref, masks, errors)
 
 
+def supporting_ratio(rig: RigPnPResult, min_inliers: int) -> float:
+    """The best inlier ratio of one frame at the rig pose, among frames that hold an equal share of
+    ``min_inliers``: a frame that matched nothing adds only outliers whatever the pose, so the joint ratio of
+    a right answer falls with every such frame (docs/results.md, multi-frame queries)."""
+    share = min_inliers / max(len(rig.inlier_masks), 1)
+    ratios = [float(mask.mean()) for mask in rig.inlier_masks if len(mask) and mask.sum() >= max(share, 1)]
+    return max(ratios, default=0.0)
+
+
+def rig_gate_decision(
+    rig: RigPnPResult, config: LocalizationConfig, gate: GateModel | None
+) -> tuple[Reason | None, float | None]:
+    """The single-frame gate on the joint inliers and the supporting frame's ratio."""
+    ratio = supporting_ratio(rig, config.min_inliers)
+    return gate_decision(rig.n_inliers, ratio, rig.n_correspondences, config, gate)
+
+
 def relocalize_frames(
     relocalizer,
     frames: list[QueryFrame],
@@ -173,7 +191,7 @@ def relocalize_frames(
         inlier_ratio=rig.n_inliers / max(n, 1),
         reprojection_error_px=rig.median_inlier_error_px,
     )
-    refused, confidence = gate_decision(rig.n_inliers, scored.inlier_ratio, n, config, gate)
+    refused, confidence = rig_gate_decision(rig, config, gate)
     scored = replace(scored, confidence=confidence)
     if refused is not None:
         return _finish(replace(scored, reason=refused), timings, start)

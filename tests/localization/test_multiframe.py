@@ -14,8 +14,14 @@ from app.errors import LidarRelocError
 from app.features.classical import OpenCVBackend
 from app.geometry import invert_pose, make_pose, pose_error, transform_points
 from app.io.types import PinholeCamera
-from app.localization.multiframe import QueryFrame, estimate_rig_pose, frame_prior, relocalize_frames
-from app.localization.pipeline import Correspondences, Relocalizer
+from app.localization.multiframe import (
+    QueryFrame,
+    estimate_rig_pose,
+    frame_prior,
+    relocalize_frames,
+    rig_gate_decision,
+)
+from app.localization.pipeline import Correspondences, Relocalizer, gate_decision
 from app.localization.views import level_camera_pose
 from app.types import PosePrior, Reason
 
@@ -56,6 +62,45 @@ def test_rig_pose_from_three_frames_with_outliers():
     ]
     misled = estimate_rig_pose(frames, [KITTI_LIKE] * 3, wrong, LocalizationConfig())
     assert misled.n_inliers < 0.5 * rig.n_inliers
+
+
+def _three_frames() -> tuple[np.ndarray, list[np.ndarray]]:
+    T_map_ref = make_pose(Rotation.from_rotvec([0.05, -0.3, 0.02]).as_matrix(), [4.0, 7.0, 1.2])
+    T_ref = [np.eye(4)] + [make_pose(np.eye(3), [0.0, 0.0, -2.0 * k]) for k in (1, 2)]
+    return T_map_ref, T_ref
+
+
+def test_frames_that_matched_nothing_do_not_dilute_the_gate():
+    """One frame matched well (40 % of 300), two matched nothing (800 random pixels each): the joint ratio
+    falls under min_inlier_ratio, the supporting frame's does not, and the pose is the true one."""
+    rng = np.random.default_rng(7)
+    T_map_ref, T_ref = _three_frames()
+    config = LocalizationConfig()
+    frames = [_frame_correspondences(T_map_ref, 300, 0.6, rng)] + [
+        _frame_correspondences(T_map_ref @ T, 800, 1.0, rng) for T in T_ref[1:]
+    ]
+    rig = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, config)
+    dt, dr = pose_error(rig.T_map_ref, T_map_ref)
+    assert rig.success and dt < 0.05 and dr < 0.1, (dt, dr)
+    joint_ratio = rig.n_inliers / rig.n_correspondences
+    assert joint_ratio < config.min_inlier_ratio
+    assert gate_decision(rig.n_inliers, joint_ratio, rig.n_correspondences, config, None)[0] is not None
+    assert rig_gate_decision(rig, config, None)[0] is None
+
+
+def test_a_pose_weakly_explained_in_every_frame_is_refused():
+    """8 % inliers in each of three frames: more than min_inliers together, but no frame shows the
+    single-frame ratio, so the right pose is still not enough evidence."""
+    rng = np.random.default_rng(8)
+    T_map_ref, T_ref = _three_frames()
+    config = LocalizationConfig()
+    frames = [_frame_correspondences(T_map_ref @ T, 500, 0.92, rng) for T in T_ref]
+    rig = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, config)
+    dt, dr = pose_error(rig.T_map_ref, T_map_ref)
+    assert rig.success and dt < 0.1 and dr < 0.2, (dt, dr)
+    assert rig.n_inliers >= config.min_inliers
+    assert all(mask.mean() < config.min_inlier_ratio for mask in rig.inlier_masks)
+    assert rig_gate_decision(rig, config, None)[0] is Reason.too_few_inliers
 
 
 def test_frame_prior_grows_with_the_motion():
