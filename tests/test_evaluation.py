@@ -258,6 +258,24 @@ def test_kitti_retrieval_only_smoke(kitti_cache):
 
 
 @pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")
+def test_streamed_frames_join_each_query_with_the_earlier_queries_matches(kitti_cache):
+    """--frames-per-query 2 --stream-frames: the first query is a single frame (the same answer as
+    without frames); each later one is solved with the query before it, from that query's own matches."""
+    base = {"map_frames": "0:7:2", "query_frames": "1:6:2", "cache_dir": kitti_cache, "prior_radius_m": 10.0}
+    single = evaluate_kitti(KITTI, EvaluationOptions(**base), log=lambda _line: None)
+    streamed = evaluate_kitti(
+        KITTI, EvaluationOptions(**base, frames_per_query=2, stream_frames=True), log=lambda _line: None
+    )
+    first, *later = streamed["queries"]
+    keys = ("status", "reason", "inliers", "n_correspondences")
+    assert [first[k] for k in keys] == [single["queries"][0][k] for k in keys]
+    assert [q["frames"] for q in later] == [[3, 1], [5, 3]]
+    for joint, alone in zip(later, single["queries"][1:], strict=True):
+        # The joint solve holds this frame's own correspondences and the earlier frame's.
+        assert joint["n_correspondences"] > alone["n_correspondences"] > 0
+
+
+@pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")
 def test_a_runs_preset_and_overrides_reach_the_fine_stage_and_the_report(kitti_cache):
     """--preset full-matching --set ...: the relocalizer is made with the resolved configs, and the report
     records the preset, the overrides and those configs."""

@@ -77,6 +77,14 @@ def evaluate_command(
             "from the ground truth with wheel-odometry noise (1 %, 0.5 deg per 10 m)."
         ),
     ] = 1,
+    stream_frames: Annotated[
+        bool,
+        _flag(
+            "--stream-frames",
+            "With --frames-per-query: earlier frames keep the matches of their own query (a streaming "
+            "client's cache, one frame's latency) instead of being matched again.",
+        ),
+    ] = False,
     track: Annotated[
         bool,
         _flag(
@@ -111,6 +119,7 @@ def evaluate_command(
         retrieval_only=retrieval_only,
         model_dir=model_dir,
         frames_per_query=frames_per_query,
+        stream_frames=stream_frames,
         track=track or track_without_odometry or track_from_truth,
         track_odometry=not track_without_odometry,
         track_from_truth=track_from_truth,

@@ -75,6 +75,9 @@ class EvaluationOptions:
     # query frames before it, with relative poses from the ground truth plus wheel-odometry noise
     # (ODOMETRY_NOISE: 1 % of the distance, 0.5 deg per 10 m).
     frames_per_query: int = 1
+    # Earlier frames keep the view traces of their own query (a streaming client's cache: its latency is
+    # one frame's) instead of being retrieved and matched again under this query's prior.
+    stream_frames: bool = False
     # Tracking: queries in order; after a localized answer the next query's prior is a pose guess
     # (PosePrior.pose, TRACK_RADIUS_M / TRACK_HEADING_TOLERANCE_DEG): that answer's pose, moved by the
     # wheel odometry since its frame (ODOMETRY_NOISE) when track_odometry; else the usual prior.
@@ -382,6 +385,7 @@ def _run_queries(
     odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
     up = up_direction(np.asarray(db.panorama_poses))
     records = []
+    matched: dict[int, list] = {}  # --stream-frames: each frame's view traces from its own query
     last_answer = initial_track(sequence, frames, options)  # (T_map_camera, its frame's truth), for --track
     for number, frame in enumerate(frames, start=1):
         truth = sequence.T_world_camera(frame, options.camera)
@@ -394,7 +398,25 @@ def _run_queries(
         prior = tracking_guess(last_answer, truth, options, odometry_rng) or search_prior
         answer = latency_ms = used_frames = ranked = None
         earlier = frames[max(0, number - options.frames_per_query) : number - 1][::-1]
-        if relocalizer is not None and earlier:
+        if relocalizer is not None and options.stream_frames and options.frames_per_query > 1:
+            odometry = [
+                odometry_with_noise(truth, sequence.T_world_camera(f, options.camera), odometry_rng)
+                for f in earlier
+            ]
+            tic = time.perf_counter()
+            result, _, trace = relocalizer.relocalize_detailed(image, camera, prior)
+            matched[frame] = trace.rounds[0] if trace.rounds else []
+            if earlier:
+                query_frames = [QueryFrame(image, camera, np.eye(4), matched[frame])] + [
+                    QueryFrame(image, camera, T, matched[f]) for f, T in zip(earlier, odometry, strict=True)
+                ]
+                result = relocalize_frames(relocalizer, query_frames, prior)
+            latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
+            if number >= options.frames_per_query:  # the next query no longer needs the oldest
+                matched.pop(frames[number - options.frames_per_query], None)
+            used_frames = [frame, *earlier]
+            answer = score_result(result, truth)
+        elif relocalizer is not None and earlier:
             query_frames = [QueryFrame(image, camera, np.eye(4))] + [
                 QueryFrame(
                     read_query_image(sequence.image_path(f, options.camera)),

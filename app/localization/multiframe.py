@@ -13,7 +13,13 @@ from app.errors import LidarRelocError
 from app.geometry import invert_pose, make_pose, rotation_angle_deg
 from app.io.types import PinholeCamera
 from app.localization.gate import GateModel
-from app.localization.pipeline import Correspondences, consistent_with_views, gate_decision, gather
+from app.localization.pipeline import (
+    Correspondences,
+    ViewTrace,
+    consistent_with_views,
+    gate_decision,
+    gather,
+)
 from app.localization.pnp import (
     MIN_CORRESPONDENCES,
     poselib_options,
@@ -29,11 +35,15 @@ from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 @dataclass(frozen=True)
 class QueryFrame:
-    """One frame: T_ref_camera is its camera's pose in the first frame's camera frame (odometry)."""
+    """One frame: T_ref_camera is its camera's pose in the first frame's camera frame (odometry).
+
+    ``matched``: the frame's view traces from its own earlier relocalization (what a streaming client's
+    cache holds, ``Relocalizer.relocalize_detailed``'s first round); None: retrieved and matched now."""
 
     image: np.ndarray
     camera: PinholeCamera
     T_ref_camera: np.ndarray
+    matched: list[ViewTrace] | None = None
 
 
 @dataclass(frozen=True)
@@ -159,17 +169,22 @@ def relocalize_frames(
             raise LidarRelocError("every frame's relative pose must be a finite 4x4 matrix", source="frames")
     start = time.perf_counter()
     config: LocalizationConfig = relocalizer.config
-    singles, traces, candidates = [], [], []
+    if len(frames) == 1 and frames[0].matched is None:
+        only = frames[0]
+        return relocalizer.relocalize_detailed(only.image, only.camera, prior, top_k, top_k_prime)[0]
+    traces: list[list[ViewTrace]] = []
+    candidates: list[Candidate] = []
     for frame in frames:
+        if frame.matched is not None:
+            traces.append(frame.matched)
+            candidates.extend(t.candidate for t in frame.matched if t.candidate is not None)
+            continue
         result, _, trace = relocalizer.relocalize_detailed(
             frame.image, frame.camera, frame_prior(prior, frame.T_ref_camera), top_k, top_k_prime
         )
-        singles.append(result)
         traces.append(trace.rounds[0] if trace.rounds else [])
         candidates.extend(result.candidates)
     candidates = unique_candidates(candidates)
-    if len(frames) == 1:
-        return singles[0]
     timings = {"frames": round((time.perf_counter() - start) * 1e3, 2)}
     correspondences = [gather(t) for t in traces]
     n = sum(len(c) for c in correspondences)

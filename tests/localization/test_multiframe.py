@@ -151,6 +151,28 @@ def test_frames_too_weak_alone_pass_the_gate_together(street_db):
     assert relocalize_frames(plain, frames[:1]).inliers == singles[0].inliers
 
 
+def test_frames_matched_earlier_are_solved_from_their_cached_traces(street_db):
+    """A streaming client's cache: each frame's traces from its own relocalization. The joint answer is the
+    one that matching every frame again gives, and a cached frame's image is not looked at (blank here)."""
+    frames, truths = _drive(street_db, [[1.5, 0.3, 1.6], [0.5, 0.3, 1.6], [-0.5, 0.3, 1.6]])
+    relocalizer = Relocalizer(street_db, OpenCVBackend("sift"))
+    again = relocalize_frames(relocalizer, frames)
+    cached = []
+    for k, frame in enumerate(frames):
+        _, _, trace = relocalizer.relocalize_detailed(frame.image, CAMERA, None)
+        image = frame.image if k == 0 else np.zeros_like(frame.image)
+        cached.append(replace(frame, image=image, matched=trace.rounds[0]))
+    streamed = relocalize_frames(relocalizer, cached)
+    assert again.localized and streamed.localized
+    assert (streamed.inliers, streamed.n_correspondences) == (again.inliers, again.n_correspondences)
+    assert np.allclose(streamed.T_map_camera, again.T_map_camera)
+    dt, dr = pose_error(streamed.T_map_camera, truths[0])
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    # Without the cache the blank frames match nothing: the answer changes.
+    blank = [cached[0]] + [replace(f, matched=None) for f in cached[1:]]
+    assert relocalize_frames(relocalizer, blank).n_correspondences < streamed.n_correspondences
+
+
 def test_multiframe_query_input_is_checked(street_db):
     frames, _ = _drive(street_db, [[1.5, 0.3, 1.6], [0.5, 0.3, 1.6]])
     relocalizer = Relocalizer(street_db, OpenCVBackend("sift"))
