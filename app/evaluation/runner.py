@@ -385,7 +385,7 @@ def _run_queries(
     odometry_rng = np.random.default_rng(options.seed + 1)  # its own stream: priors stay as without frames
     up = up_direction(np.asarray(db.panorama_poses))
     records = []
-    matched: dict[int, list] = {}  # --stream-frames: each frame's view traces from its own query
+    streamed: dict[int, QueryFrame] = {}  # --stream-frames: each frame's image and traces from its own query
     last_answer = initial_track(sequence, frames, options)  # (T_map_camera, its frame's truth), for --track
     for number, frame in enumerate(frames, start=1):
         truth = sequence.T_world_camera(frame, options.camera)
@@ -405,15 +405,15 @@ def _run_queries(
             ]
             tic = time.perf_counter()
             result, _, trace = relocalizer.relocalize_detailed(image, camera, prior)
-            matched[frame] = trace.rounds[0] if trace.rounds else []
+            streamed[frame] = QueryFrame(image, camera, np.eye(4), trace.rounds[0] if trace.rounds else [])
             if earlier:
-                query_frames = [QueryFrame(image, camera, np.eye(4), matched[frame])] + [
-                    QueryFrame(image, camera, T, matched[f]) for f, T in zip(earlier, odometry, strict=True)
+                query_frames = [streamed[frame]] + [
+                    replace(streamed[f], T_ref_camera=T) for f, T in zip(earlier, odometry, strict=True)
                 ]
                 result = relocalize_frames(relocalizer, query_frames, prior)
             latency_ms = round((time.perf_counter() - tic) * 1e3, 1)
             if number >= options.frames_per_query:  # the next query no longer needs the oldest
-                matched.pop(frames[number - options.frames_per_query], None)
+                streamed.pop(frames[number - options.frames_per_query], None)
             used_frames = [frame, *earlier]
             answer = score_result(result, truth)
         elif relocalizer is not None and earlier:
