@@ -12,10 +12,8 @@ from app.features import learned
 from app.features.runtime import MANIFEST_NAME, read_manifest
 
 EXTRACTOR, WEIGHTS = learned.XFEAT_FILE, learned.BRANCH_WEIGHTS
-MAP_EXTRACTOR, MAP_WEIGHTS = (
-    learned.XFEAT_MAP_FILE,
-    learned.MAP_BRANCH_WEIGHTS,
-)  # an asymmetric model's map side
+# An asymmetric model's map side.
+MAP_EXTRACTOR, MAP_WEIGHTS = learned.XFEAT_MAP_FILE, learned.MAP_BRANCH_WEIGHTS
 
 
 def package_general_model(source: Path, target: Path) -> dict:
