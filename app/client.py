@@ -22,7 +22,9 @@ from app.api.models import (
     Readiness,
     RelocalizeOptions,
     RelocalizeResponse,
+    StreamIn,
 )
+from app.geometry import invert_pose
 from app.io.types import PinholeCamera
 from app.types import PosePrior
 
@@ -191,8 +193,11 @@ class LidarRelocClient:
         top_k: int | None = None,
         top_k_prime: int | None = None,
         return_matches: bool = False,
+        stream: StreamIn | dict | None = None,
     ) -> RelocalizeResponse:
-        """Pose of one query image (robot key): a file path, PNG/JPEG bytes or an 8-bit gray or BGR array."""
+        """Pose of one query image (robot key): a file path, PNG/JPEG bytes or an 8-bit gray or BGR array.
+
+        ``stream``: name this frame in a robot's stream and join earlier ones (``FrameStream`` does)."""
         if isinstance(image, np.ndarray):
             part = ("query.png", encode_png(image))
         else:
@@ -204,6 +209,8 @@ class LidarRelocClient:
             data["options"] = RelocalizeOptions(
                 top_k=top_k, top_k_prime=top_k_prime, return_matches=return_matches
             ).model_dump_json(exclude_none=True)
+        if stream is not None:
+            data["stream"] = stream.model_dump_json() if isinstance(stream, StreamIn) else json.dumps(stream)
         response = self._request("POST", f"/v1/maps/{map_id}/relocalize", files={"image": part}, data=data)
         return RelocalizeResponse.model_validate(response.json())
 
@@ -273,4 +280,51 @@ class Tracker:
         answer = self.client.relocalize(self.map_id, image, self.camera, self.fallback_prior)
         self.n_global += 1
         self.pose = answer.T_map_camera() if answer.status == "localized" else None
+        return answer
+
+
+class FrameStream:
+    """Multi-frame queries for a robot that streams: each image names its frame and joins the last
+    ``n_frames - 1`` frames, with their relative poses from the robot's odometry; the service solves them
+    as one generalized camera from the matches it kept of each (so an image is matched once)."""
+
+    def __init__(
+        self,
+        client: LidarRelocClient,
+        map_id: str,
+        camera: PinholeCamera | CameraIn | dict,
+        stream_id: str,
+        n_frames: int = 5,
+    ) -> None:
+        if n_frames < 1:
+            raise ValueError(f"n_frames must be at least 1, got {n_frames}")
+        self.client, self.map_id, self.camera, self.stream_id = client, map_id, camera, stream_id
+        self.n_frames = n_frames
+        self.history: list[tuple[str, np.ndarray]] = []  # (frame name, T_odom_camera), oldest first
+        self._count = 0
+
+    def localize(
+        self,
+        image: str | Path | bytes | np.ndarray,
+        T_odom_camera: np.ndarray,
+        prior: PosePrior | PriorIn | dict | None = None,
+    ) -> RelocalizeResponse:
+        """The answer for one image; ``T_odom_camera``: the camera's pose in the robot's odometry frame."""
+        T_odom_camera = np.asarray(T_odom_camera, np.float64)
+        frame = f"{self._count:08d}"
+        self._count += 1
+        T_camera_odom = invert_pose(T_odom_camera)
+        earlier = [
+            {"frame": name, "T_ref_camera": (T_camera_odom @ T).tolist()}
+            for name, T in reversed(self.history)
+        ]
+        answer = self.client.relocalize(
+            self.map_id,
+            image,
+            self.camera,
+            prior,
+            stream={"id": self.stream_id, "frame": frame, "earlier": earlier},
+        )
+        keep = self.n_frames - 1  # the frames the next image joins
+        self.history = (self.history + [(frame, T_odom_camera)])[-keep:] if keep else []
         return answer

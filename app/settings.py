@@ -61,6 +61,15 @@ class Settings(BaseSettings):
     verify_map_checksums: bool = Field(
         True, description="Check every map file's SHA-256 when a map is loaded into memory."
     )
+    max_streams: int = Field(
+        256, ge=1, description="Robot streams whose recent frames are kept for multi-frame queries (LRU)."
+    )
+    max_stream_frames: int = Field(
+        8, ge=2, le=32, description="Frames one multi-frame query may join (this one and earlier ones)."
+    )
+    stream_ttl_s: float = Field(
+        120.0, gt=0, description="How long a streamed frame's matches stay usable by later queries."
+    )
     max_image_bytes: int = Field(20_000_000, gt=0, description="Largest query image upload (bytes).")
     max_image_pixels: int = Field(40_000_000, gt=0, description="Largest query image (pixels, from header).")
     max_cloud_bytes: int = Field(2_000_000_000, gt=0, description="Largest point cloud upload (bytes).")

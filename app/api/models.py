@@ -14,6 +14,7 @@ from pydantic import (
     FiniteFloat,
     Strict,
     StrictInt,
+    StringConstraints,
     field_validator,
     model_validator,
 )
@@ -155,6 +156,58 @@ def json_part_description(model: type[BaseModel], example: str) -> str:
         if field.description
     )
     return f"JSON: {example}. {fields}" if fields else f"JSON: {example}"
+
+
+FrameName = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:-]+$")]
+
+
+class EarlierFrameIn(_Strict):
+    frame: FrameName = Field(description="The name an earlier request of this stream gave its frame.")
+    T_ref_camera: list[list[FiniteFloat]] = Field(
+        description="That frame's camera pose in this request's camera frame (4x4, row-major): the robot's "
+        "odometry between the two images, inv(T_odom_this) @ T_odom_earlier."
+    )
+
+    @model_validator(mode="after")
+    def _rigid(self) -> EarlierFrameIn:
+        problem = rigid_pose_problem(self.T_ref_camera if _rectangular(self.T_ref_camera) else [[0.0]])
+        if problem is not None:
+            raise ValueError(f"T_ref_camera of frame {self.frame!r} {problem}")
+        return self
+
+
+class StreamIn(_Strict):
+    """Multi-frame queries for robots that stream: name this frame, and the earlier frames to solve with."""
+
+    id: FrameName = Field(
+        description="The robot's stream, e.g. its name (frames are kept per map and stream)."
+    )
+    frame: FrameName = Field(description="This image's name in the stream (later requests refer to it).")
+    earlier: list[EarlierFrameIn] = Field(
+        default_factory=list,
+        max_length=31,
+        description="Earlier frames of the stream, with their odometry relative to this one: their matches "
+        "(kept by the service from their own requests) and this image's solve one generalized-camera pose "
+        "(this camera's). Frames the service no longer holds are listed in the answer's "
+        "stream.missing_frames and left out.",
+    )
+
+    @model_validator(mode="after")
+    def _distinct(self) -> StreamIn:
+        names = [self.frame] + [e.frame for e in self.earlier]
+        if len(set(names)) != len(names):
+            raise ValueError("stream frames must be distinct, and earlier frames must not name this frame")
+        return self
+
+
+class StreamOut(BaseModel):
+    id: str
+    frame: str
+    used_frames: list[str] = Field(description="Frames whose matches solved the pose, this one first.")
+    missing_frames: list[str] = Field(
+        description="Earlier frames the service did not hold (expired, evicted, or matched by another "
+        "replica): left out of the solve."
+    )
 
 
 class RelocalizeOptions(_Strict):
@@ -443,6 +496,9 @@ class RelocalizeResponse(BaseModel):
     timings_ms: dict[str, float]
     matches: list[ViewMatchesOut] | None = Field(
         None, description="With options.return_matches: the lifted matches per matched window (else null)."
+    )
+    stream: StreamOut | None = Field(
+        None, description="With a stream part: the frames the answer used (multi-frame queries)."
     )
 
     @classmethod

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
@@ -15,7 +15,15 @@ from scipy.spatial.transform import Rotation
 from starlette.concurrency import run_in_threadpool
 
 from app.api.errors import ApiError
-from app.api.models import CameraIn, PriorIn, RelocalizeOptions, Thresholds, ViewMatchesOut
+from app.api.models import (
+    CameraIn,
+    PriorIn,
+    RelocalizeOptions,
+    StreamIn,
+    StreamOut,
+    Thresholds,
+    ViewMatchesOut,
+)
 from app.api.service import Service
 from app.api.uploads import (
     CLOUD_SUFFIXES,
@@ -32,6 +40,7 @@ from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.geometry import horizontal_basis, map_up_direction
 from app.io.pointcloud import point_cloud_extent
 from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
+from app.localization.multiframe import QueryFrame, compact_traces, relocalize_frames
 from app.localization.pipeline import view_inliers
 from app.projection.hec import N_FACES
 from app.storage.db import JobRow, MapRow, MapStatus
@@ -46,7 +55,9 @@ from app.storage.jobs import (
 from app.storage.repository import MapBusy, NotFound, new_id
 
 if TYPE_CHECKING:
+    from app.api.streams import StreamCache, StreamKey
     from app.config import AdaptationConfig, MapDatabaseConfig
+    from app.localization.pipeline import FineTrace, Relocalizer
     from app.types import RelocalizationResult
 
 
@@ -153,6 +164,7 @@ def delete_map(service: Service, map_id: str) -> None:
         )
     _refuse_if_busy(service, map_id)
     service.registry.evict(map_id)
+    service.streams.drop_map(map_id)
     try:
         service.repository.delete_map(map_id)
     except NotFound:
@@ -340,6 +352,7 @@ class Query:
     prior: PriorIn | None
     options: RelocalizeOptions
     data: bytes  # the image file as uploaded (PNG or JPEG)
+    stream: StreamIn | None = None
 
 
 @dataclass
@@ -348,6 +361,7 @@ class Relocalization:
     timings: dict[str, float]  # ms per stage
     thresholds: Thresholds  # the gate of the relocalizer that answered
     matches: list[ViewMatchesOut] | None  # with options.return_matches
+    stream: StreamOut | None = None  # with a stream part
 
 
 def check_query(service: Service, row: MapRow, query: Query) -> None:
@@ -360,6 +374,13 @@ def check_query(service: Service, row: MapRow, query: Query) -> None:
     except MapParamsError as exc:
         raise _invalid_stored_settings(row.id, exc) from None
     check_working_size(camera, projection.face_px, projection.hec, settings.max_image_pixels)
+    if query.stream is not None and len(query.stream.earlier) + 1 > settings.max_stream_frames:
+        raise ApiError(
+            422,
+            "invalid_request",
+            f"stream.earlier names {len(query.stream.earlier)} frames; a query joins at most "
+            f"{settings.max_stream_frames} frames (max_stream_frames), this one included",
+        )
 
 
 async def relocalize(
@@ -413,13 +434,60 @@ def _relocalize_blocking(
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
     )
+    stream = None
+    if query.stream is not None:
+        key = (map_id, model_sha256, query.stream.id)
+        result, stream = _join_stream(service.streams, key, relocalizer, query, image, result, trace)
     matches = None
     if options.return_matches and trace.rounds:
         views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None
         width = N_FACES * loaded.database.face_px
         matches = [ViewMatchesOut.from_trace(view, view_inliers(views, view, pnp), width) for view in views]
     # The gate of the relocalizer that answered: the map's settings as loaded (a PATCH reloads the map).
-    return Relocalization(result, timings, Thresholds.of(relocalizer.config, relocalizer.gate), matches)
+    thresholds = Thresholds.of(relocalizer.config, relocalizer.gate)
+    return Relocalization(result, timings, thresholds, matches, stream)
+
+
+def _join_stream(
+    streams: StreamCache,
+    key: StreamKey,
+    relocalizer: Relocalizer,
+    query: Query,
+    image: np.ndarray,
+    result: RelocalizationResult,
+    trace: FineTrace,
+) -> tuple[RelocalizationResult, StreamOut]:
+    """Keep this frame's matches for the stream's later queries; with earlier frames the service still
+    holds, the pose of all of them solved as one generalized camera (this frame's camera)."""
+    stream = query.stream
+    assert stream is not None  # the caller checks
+    camera = query.camera.to_camera()
+    traces = compact_traces(trace.rounds[0]) if trace.rounds else []
+    held = streams.get(key, [e.frame for e in stream.earlier])
+    streams.put(key, stream.frame, camera, traces)
+    used = [e for e in stream.earlier if e.frame in held]
+    out = StreamOut(
+        id=stream.id,
+        frame=stream.frame,
+        used_frames=[stream.frame] + [e.frame for e in used],
+        missing_frames=[e.frame for e in stream.earlier if e.frame not in held],
+    )
+    if not used:
+        return result, out
+    frames = [QueryFrame(image, camera, np.eye(4), traces)] + [
+        QueryFrame(
+            _NO_IMAGE, held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces
+        )
+        for e in used
+    ]
+    prior = None if query.prior is None else query.prior.to_prior()
+    joint = relocalize_frames(relocalizer, frames, prior)
+    timings = {**result.timings_ms, **{f"frames_{k}": v for k, v in joint.timings_ms.items()}}
+    timings["total"] = result.timings_ms.get("total", 0.0) + joint.timings_ms.get("total", 0.0)
+    return replace(joint, mode=result.mode, timings_ms=timings), out
+
+
+_NO_IMAGE = np.zeros((0, 0), np.uint8)  # a cached frame's image: its matches are reused, it is not read
 
 
 def _invalid_stored_settings(map_id: str, exc: MapParamsError) -> ApiError:

@@ -28,6 +28,7 @@ from app.api.models import (
     Readiness,
     RelocalizeOptions,
     RelocalizeResponse,
+    StreamIn,
     json_part_description,
 )
 from app.api.uploads import parse_camera, parse_json_part, parse_params
@@ -206,6 +207,16 @@ async def relocalize(
         ),
     ] = None,
     options: Annotated[str | None, Form(description='JSON: {"top_k", "top_k_prime"}')] = None,
+    stream: Annotated[
+        str | None,
+        Form(
+            description=json_part_description(
+                StreamIn,
+                '{"id": "robot-7", "frame": "000124", "earlier": [{"frame": "000123", "T_ref_camera": '
+                "[[...4x4...]]}]}",
+            )
+        ),
+    ] = None,
 ) -> RelocalizeResponse:
     received = time.perf_counter()
     row = await run_in_threadpool(
@@ -215,6 +226,7 @@ async def relocalize(
         camera=parse_camera(camera),
         prior=parse_json_part("prior", prior, PriorIn),
         options=parse_json_part("options", options, RelocalizeOptions) or RelocalizeOptions(),
+        stream=parse_json_part("stream", stream, StreamIn),
         data=await image.read(service.settings.max_image_bytes + 1),
     )
     operations.check_query(service, row, query)
@@ -222,6 +234,7 @@ async def relocalize(
     answer = await operations.relocalize(service, map_id, query, received, model)
     response = RelocalizeResponse.from_result(map_id, answer.result, answer.timings, answer.thresholds)
     response.matches = answer.matches
+    response.stream = answer.stream
     service.metrics.observe_relocalization(
         response.status, response.reason, response.timings_ms, response.mode
     )

@@ -16,6 +16,7 @@ from app.api.auth import KeyStore
 from app.api.limits import RelocalizationGate
 from app.api.metrics import ServiceMetrics
 from app.api.registry import MapRegistry
+from app.api.streams import StreamCache
 from app.api.uploads import remove_tree
 from app.errors import MapDatabaseError
 from app.features import FeatureBackend, get_backend
@@ -70,6 +71,7 @@ class Service:
             settings.queue_timeout_s,
             settings.retry_after_s,
         )
+        self.streams = StreamCache(settings.max_streams, settings.max_stream_frames, settings.stream_ttl_s)
         self.executor = ThreadPoolExecutor(  # its threads start with the first relocalization
             settings.max_concurrent_relocalizations, thread_name_prefix="reloc"
         )

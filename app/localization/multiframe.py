@@ -13,6 +13,7 @@ from app.errors import LidarRelocError
 from app.geometry import invert_pose, make_pose, rotation_angle_deg
 from app.io.types import PinholeCamera
 from app.localization.gate import GateModel
+from app.localization.matching import Matches
 from app.localization.pipeline import (
     Correspondences,
     ViewTrace,
@@ -30,6 +31,7 @@ from app.localization.pnp import (
     undistort_points,
     validate_camera,
 )
+from app.localization.views import ViewImage
 from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
 
@@ -44,6 +46,35 @@ class QueryFrame:
     camera: PinholeCamera
     T_ref_camera: np.ndarray
     matched: list[ViewTrace] | None = None
+
+
+def compact_traces(traces: list[ViewTrace]) -> list[ViewTrace]:
+    """What a later joint solve reads of each trace: kept matches, their map points, candidate, viewpoint.
+
+    Why: a cache of streamed frames holds these instead of the window images (~1 MB each)."""
+    compact = []
+    for trace in traces:
+        kept = np.flatnonzero(trace.kept)
+        view = ViewImage(
+            np.zeros((0, 0), np.uint8),
+            np.zeros((0, 0), np.int32),
+            trace.view.working_scale,
+            label=trace.view.label,
+            viewpoint=trace.view.viewpoint,
+            window=trace.view.window,
+        )
+        matches: Matches = trace.matches.subset(kept)
+        compact.append(
+            ViewTrace(
+                view,
+                trace.candidate,
+                matches,
+                trace.point_ids[kept].copy(),
+                np.ones(len(kept), bool),
+                trace.positions[kept].copy(),
+            )
+        )
+    return compact
 
 
 @dataclass(frozen=True)

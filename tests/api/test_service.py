@@ -140,6 +140,62 @@ def test_a_pose_guess_tracks_and_the_tracker_falls_back_to_global(served, robot,
     assert (tracker.n_global, tracker.n_lost) == (2, 1)
 
 
+def test_streamed_frames_join_the_matches_kept_from_earlier_requests(served, robot, queries):
+    """stream: each request names its frame; a later one joins the earlier frames' kept matches with their
+    odometry and solves one generalized camera (its own camera's pose); frames the service does not hold
+    are reported missing; streams do not mix; too many frames or a non-rigid odometry: 422."""
+    from app.client import FrameStream
+    from app.geometry import invert_pose
+
+    _server, seed = served
+    singles = [robot.relocalize(seed.map_id, png, QUERY_CAMERA) for png, _ in queries]
+    stream = FrameStream(robot, seed.map_id, QUERY_CAMERA, "robot-a", n_frames=3)
+    answers = [stream.localize(png, truth) for png, truth in queries]  # odometry: the true poses
+    names = [h[0] for h in stream.history]  # the last two frames' names
+    assert [a.stream.used_frames for a in answers] == [
+        ["00000000"],
+        ["00000001", "00000000"],
+        ["00000002", "00000001", "00000000"],
+    ]
+    assert all(a.stream.missing_frames == [] for a in answers)
+    for answer, (_, truth) in zip(answers, queries, strict=True):
+        assert answer.status == "localized", answer.reason
+        dt, dr = pose_error(answer.T_map_camera(), truth)
+        assert dt < MAX_TRANSLATION_ERROR_M and dr < MAX_ROTATION_ERROR_DEG, (dt, dr)
+    # The joint solve holds every frame's correspondences, not only this image's.
+    assert answers[0].n_correspondences == singles[0].n_correspondences
+    assert answers[2].n_correspondences == sum(s.n_correspondences for s in singles)
+    assert "frames_pnp" in answers[2].timings_ms
+
+    png, truth = queries[2]
+    earlier = [
+        {"frame": name, "T_ref_camera": (invert_pose(truth) @ queries[i][1]).tolist()}
+        for name, i in zip(names + ["never-sent"], (1, 2, 0), strict=True)
+    ]
+    other = robot.relocalize(
+        seed.map_id, png, QUERY_CAMERA, stream={"id": "robot-b", "frame": "x", "earlier": earlier}
+    )
+    assert other.stream.used_frames == ["x"]  # robot-a's frames are not robot-b's
+    assert other.stream.missing_frames == [*names, "never-sent"]
+    assert other.n_correspondences == singles[2].n_correspondences
+
+    too_many = [{"frame": f"f{i}", "T_ref_camera": np.eye(4).tolist()} for i in range(8)]
+    with pytest.raises(ServiceError) as error:
+        robot.relocalize(
+            seed.map_id, png, QUERY_CAMERA, stream={"id": "r", "frame": "y", "earlier": too_many}
+        )
+    assert error.value.status == 422 and "max_stream_frames" in str(error.value)
+    scaled = (2.0 * np.eye(4)).tolist()
+    with pytest.raises(ServiceError) as error:
+        robot.relocalize(
+            seed.map_id,
+            png,
+            QUERY_CAMERA,
+            stream={"id": "r", "frame": "y", "earlier": [{"frame": "z", "T_ref_camera": scaled}]},
+        )
+    assert error.value.status == 422 and "T_ref_camera" in str(error.value)
+
+
 def test_sixteen_concurrent_requests_answer_correctly_or_503(served, queries):
     server, seed = served
     answers: list[tuple[int, dict, dict]] = []

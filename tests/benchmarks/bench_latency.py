@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
 sys.path.insert(0, str(REPO_ROOT))
 sys.path.insert(0, str(REPO_ROOT / "tests" / "benchmarks"))
 
-from bench_service import run_in_threads
+from bench_service import kitti_queries, publish_map, run_in_threads
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 
 from app.client import LidarRelocClient, ServiceError, Tracker
@@ -142,10 +142,7 @@ def main() -> None:
     )
     sequence = KittiSequence(args.data)
     camera = sequence.camera_intrinsics(2)
-    queries = [
-        (sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
-        for i in parse_frames(args.query_frames)
-    ]
+    queries = kitti_queries(sequence, args.query_frames)
     cores = os.cpu_count() or 1
     env = service_env(
         backend="xfeat", threads=cores, max_concurrent_relocalizations=cores, max_queued_relocalizations=8
@@ -154,20 +151,17 @@ def main() -> None:
     rows = []
     try:
         with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=3600) as operator:
-            created = operator.create_map(
-                work / "map" / "cloud.pcd", work / "map" / "trajectory.tum", "odom04"
-            )
-            operator.wait_for_job(created.job_id, timeout_s=3600)
+            map_id = publish_map(operator, work / "map", "odom04")
             poses = np.stack([sequence.T_world_lidar(i) for i in parse_frames("0:51:2")])
             up = up_direction(poses)
             for path, settings in (("baseline", json.loads(args.baseline)), ("current", {})):
-                operator.update_map(created.map_id, settings)
-                operator.relocalize(created.map_id, queries[0][0], camera)  # warm-up: load the map
+                operator.update_map(map_id, settings)
+                operator.relocalize(map_id, queries[0][0], camera)  # warm-up: load the map
                 for n_clients in (int(c) for c in args.clients.split(",")):
                     for mode in MODES:
                         row = {
                             "path": path,
-                            **measure(server.url, created.map_id, camera, queries, mode, n_clients, up),
+                            **measure(server.url, map_id, camera, queries, mode, n_clients, up),
                         }
                         print(json.dumps(row), file=sys.stderr)
                         rows.append(row)

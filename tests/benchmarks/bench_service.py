@@ -45,6 +45,21 @@ def rss_mb(pid: int) -> tuple[float, float]:
     return int(fields["VmRSS"].split()[0]) / 1024, int(fields["VmHWM"].split()[0]) / 1024
 
 
+def kitti_queries(sequence: KittiSequence, frames: str, camera: int = 2) -> list[tuple[bytes, np.ndarray]]:
+    """(image file bytes, true T_world_camera) of one camera's images at ``frames`` ("start:stop:step")."""
+    return [
+        (sequence.image_path(i, camera).read_bytes(), sequence.T_world_camera(i, camera))
+        for i in parse_frames(frames)
+    ]
+
+
+def publish_map(operator: LidarRelocClient, map_dir: Path, name: str) -> str:
+    """Upload ``ingest-kitti``'s cloud.pcd + trajectory.tum through POST /v1/maps; the map id once ready."""
+    created = operator.create_map(map_dir / "cloud.pcd", map_dir / "trajectory.tum", name)
+    operator.wait_for_job(created.job_id, timeout_s=3600)
+    return created.map_id
+
+
 def run_in_threads(target, arguments: list) -> float:
     """Run target(argument) for every argument in its own thread at once; the wall seconds until all end."""
     threads = [threading.Thread(target=target, args=(argument,)) for argument in arguments]
@@ -143,10 +158,7 @@ def main() -> None:
     sequence = KittiSequence(args.data)
     camera_model = sequence.camera_intrinsics(2)
     camera = json.loads((work / "map" / "camera.json").read_text())
-    queries = [
-        (sequence.image_path(i, 2).read_bytes(), sequence.T_world_camera(i, 2))
-        for i in parse_frames(args.query_frames)
-    ]
+    queries = kitti_queries(sequence, args.query_frames)
     env = service_env(
         backend=args.backend,
         threads=cores,
