@@ -248,6 +248,9 @@ class RetrievalConfig:
     clustering: bool = True
     cluster_eps_m: float = 3.0
     cluster_min_weight: float = 1.0  # DBSCAN min_samples, in units of the normalized similarity
+    # Streamed queries: an earlier frame supports a candidate with its own best candidate within this many
+    # metres of where the odometry puts it (app/retrieval/sequence.py); None: each frame retrieves alone.
+    sequence_support_m: float | None = 4.0
     seed: int = 0
 
 
@@ -382,6 +385,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "face_px": (32, 4096, True, True),
         "intensity_voxel_m": (0, 5, True, True),
     },
+    "retrieval": {"sequence_support_m": (0, None, False, True)},
 }
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
     "localization": {

@@ -273,6 +273,19 @@ def test_streamed_frames_join_each_query_with_the_earlier_queries_matches(kitti_
     for joint, alone in zip(later, single["queries"][1:], strict=True):
         # The joint solve holds this frame's own correspondences and the earlier frame's.
         assert joint["n_correspondences"] > alone["n_correspondences"] > 0
+    # Later queries' retrieval was fused with the earlier frame's ranking, and scored on its own.
+    assert "sequence_rank" not in first and all("sequence_rank" in q for q in later)
+    fused = streamed["sequence_recall_at_k"]
+    assert fused["n_queries"] == 2
+    assert fused["1"] == sum(q["sequence_rank"] == 1 for q in later) / 2
+    unfused = evaluate_kitti(
+        KITTI,
+        EvaluationOptions(
+            **base, frames_per_query=2, stream_frames=True, overrides=("retrieval.sequence_support_m=null",)
+        ),
+        log=lambda _line: None,
+    )
+    assert "sequence_recall_at_k" not in unfused
 
 
 @pytest.mark.skipif(not KITTI.is_dir(), reason="../shared/data/kitti-odom04 is not available")

@@ -25,6 +25,7 @@ from app.api.models import (
     ViewMatchesOut,
 )
 from app.api.service import Service
+from app.api.streams import StreamedFrame
 from app.api.uploads import (
     CLOUD_SUFFIXES,
     TRAJECTORY_SUFFIXES,
@@ -43,6 +44,7 @@ from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
 from app.localization.multiframe import QueryFrame, compact_traces, relocalize_frames
 from app.localization.pipeline import view_inliers
 from app.projection.hec import N_FACES
+from app.retrieval.sequence import EarlierRanking
 from app.storage.db import JobRow, MapRow, MapStatus
 from app.storage.jobs import (
     ADAPTATION_DIR,
@@ -55,7 +57,6 @@ from app.storage.jobs import (
 from app.storage.repository import MapBusy, NotFound, new_id
 
 if TYPE_CHECKING:
-    from app.api.streams import StreamCache, StreamKey
     from app.config import AdaptationConfig, MapDatabaseConfig
     from app.localization.pipeline import FineTrace, Relocalizer
     from app.types import RelocalizationResult
@@ -427,17 +428,28 @@ def _relocalize_blocking(
     if load_ms > 1.0:
         timings["map_load"] = load_ms
     relocalizer = loaded.relocalizer
-    result, _retrieval, trace = relocalizer.relocalize_detailed(
+    held: dict[str, StreamedFrame] = {}
+    if query.stream is not None:  # the earlier frames this replica still holds, before this one is matched
+        key = (map_id, model_sha256, query.stream.id)
+        held = service.streams.get(key, [e.frame for e in query.stream.earlier])
+    rankings = [
+        EarlierRanking(held[e.frame].ranked, np.asarray(e.T_ref_camera, np.float64))
+        for e in (query.stream.earlier if query.stream is not None else [])
+        if e.frame in held and held[e.frame].ranked
+    ]
+    result, retrieval, trace = relocalizer.relocalize_detailed(
         image,
         query.camera.to_camera(),
         None if prior is None else prior.to_prior(),
         top_k=options.top_k,
         top_k_prime=options.top_k_prime,
+        earlier=rankings,
     )
     stream = None
     if query.stream is not None:
-        key = (map_id, model_sha256, query.stream.id)
-        result, stream = _join_stream(service.streams, key, relocalizer, query, image, result, trace)
+        own = retrieval.own_ranking if result.mode != "tracking" else []
+        service.streams.put(key, query.stream.frame, query.camera.to_camera(), _compact(trace), own)
+        result, stream = _join_stream(held, relocalizer, query, image, result, trace)
     matches = None
     if options.return_matches and trace.rounds:
         views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None
@@ -448,23 +460,23 @@ def _relocalize_blocking(
     return Relocalization(result, timings, thresholds, matches, stream)
 
 
+def _compact(trace: FineTrace) -> list:
+    return compact_traces(trace.rounds[0]) if trace.rounds else []
+
+
 def _join_stream(
-    streams: StreamCache,
-    key: StreamKey,
+    held: dict[str, StreamedFrame],
     relocalizer: Relocalizer,
     query: Query,
     image: np.ndarray,
     result: RelocalizationResult,
     trace: FineTrace,
 ) -> tuple[RelocalizationResult, StreamOut]:
-    """Keep this frame's matches for the stream's later queries; with earlier frames the service still
-    holds, the pose of all of them solved as one generalized camera (this frame's camera)."""
+    """With the earlier frames the service held (``held``), the pose of all of them solved as one
+    generalized camera (this frame's camera); else this frame's own answer."""
     stream = query.stream
     assert stream is not None  # the caller checks
     camera = query.camera.to_camera()
-    traces = compact_traces(trace.rounds[0]) if trace.rounds else []
-    held = streams.get(key, [e.frame for e in stream.earlier])
-    streams.put(key, stream.frame, camera, traces)
     used = [e for e in stream.earlier if e.frame in held]
     out = StreamOut(
         id=stream.id,
@@ -474,7 +486,7 @@ def _join_stream(
     )
     if not used:
         return result, out
-    frames = [QueryFrame(image, camera, np.eye(4), traces)] + [
+    frames = [QueryFrame(image, camera, np.eye(4), _compact(trace))] + [
         QueryFrame(
             _NO_IMAGE, held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces
         )

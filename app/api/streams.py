@@ -1,7 +1,8 @@
 """Streamed multi-frame queries: each robot stream's recent frames, matched once, for later joint solves.
 
-A frame's compact view traces (app.localization.multiframe.compact_traces) are kept per (map, model,
-stream) so that a later request naming the frame adds its correspondences without matching it again. The
+A frame's compact view traces (app.localization.multiframe.compact_traces) and its own retrieval ranking
+are kept per (map, model, stream), so that a later request naming the frame adds its correspondences
+without matching it again, and its ranking supports that request's retrieval (app/retrieval/sequence.py). The
 cache is per process and bounded (streams, frames per stream, age); a frame it no longer holds, or one that
 went to another replica, is reported missing and the answer uses the frames that remain."""
 
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 
 from app.io.types import PinholeCamera
 from app.localization.pipeline import ViewTrace
+from app.types import Candidate
 
 StreamKey = tuple[str, str | None, str]  # (map id, model sha256 or None, stream id)
 
@@ -23,6 +25,7 @@ StreamKey = tuple[str, str | None, str]  # (map id, model sha256 or None, stream
 class StreamedFrame:
     camera: PinholeCamera
     traces: list[ViewTrace]
+    ranked: list[Candidate]  # the frame's own retrieval ranking (later frames fuse with it; [] tracking)
     stored_at: float  # the cache clock's time of put
 
 
@@ -41,11 +44,18 @@ class StreamCache:
         self._streams: OrderedDict[StreamKey, OrderedDict[str, StreamedFrame]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def put(self, key: StreamKey, frame: str, camera: PinholeCamera, traces: list[ViewTrace]) -> None:
+    def put(
+        self,
+        key: StreamKey,
+        frame: str,
+        camera: PinholeCamera,
+        traces: list[ViewTrace],
+        ranked: list[Candidate] | None = None,
+    ) -> None:
         with self._lock:
             frames = self._streams.pop(key, None) or OrderedDict()
             frames.pop(frame, None)
-            frames[frame] = StreamedFrame(camera, traces, self._clock())
+            frames[frame] = StreamedFrame(camera, traces, list(ranked or []), self._clock())
             while len(frames) > self.max_frames:
                 frames.popitem(last=False)
             self._streams[key] = frames  # the most recently used stream last

@@ -34,6 +34,16 @@ def summarize(records: Sequence[QueryRecord], retrieval_only: bool) -> dict:
             str(k): (sum(1 for x in ranks if x is not None and x <= k) / n if n else 0.0) for k in RECALL_KS
         },
     }
+    fused = [r for r in records if r.sequence_fused]
+    if fused:  # streamed queries: Recall@K of the rankings fused with earlier frames, over those queries
+        metrics["sequence_recall_at_k"] = {
+            "n_queries": len(fused),
+            **{
+                str(k): sum(1 for r in fused if r.sequence_rank is not None and r.sequence_rank <= k)
+                / len(fused)
+                for k in RECALL_KS
+            },
+        }
     if retrieval_only:
         return metrics
     answers = [r.answer for r in records if r.answer is not None]

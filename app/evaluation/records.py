@@ -93,6 +93,9 @@ class QueryRecord:
     frames: list[int] | None = None  # multi-frame queries: this frame and the earlier ones used
     top1: TopCandidate | None = None  # None: not recorded (the synthetic demo)
     prior_draws: int | None = None  # the synthetic demo: draws until the prior held a panorama
+    # Streamed queries whose ranking was fused with earlier frames' (sequence_fused): its first correct rank
+    sequence_fused: bool = False
+    sequence_rank: int | None = None
 
     @property
     def status(self) -> str | None:
@@ -122,6 +125,8 @@ class QueryRecord:
         if self.answer is not None:
             record.update(asdict(self.answer))
         record["first_correct_rank"] = self.first_correct_rank
+        if self.sequence_fused:
+            record["sequence_rank"] = self.sequence_rank
         if self.top1 is not None:
             record.update(
                 top1_panorama=self.top1.panorama,

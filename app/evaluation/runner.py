@@ -42,6 +42,7 @@ from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to
 from app.projection.hec import face_focal_px
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import Retriever
+from app.retrieval.sequence import EarlierRanking
 from app.retrieval.windows import camera_elevation_band_deg
 from app.types import PosePrior
 
@@ -396,16 +397,34 @@ def _run_queries(
                 truth[:3, 3], options.prior_radius_m, up, rng, options.prior_offset_m
             )
         prior = tracking_guess(last_answer, truth, options, odometry_rng) or search_prior
-        answer = latency_ms = used_frames = ranked = None
+        answer = latency_ms = used_frames = ranked = sequence_rank = None
+        sequence_fused = False
         earlier = frames[max(0, number - options.frames_per_query) : number - 1][::-1]
         if relocalizer is not None and options.stream_frames and options.frames_per_query > 1:
             odometry = [
                 odometry_with_noise(truth, sequence.T_world_camera(f, options.camera), odometry_rng)
                 for f in earlier
             ]
+            rankings = [
+                EarlierRanking(own, T)
+                for own, T in zip((streamed[f].ranked for f in earlier), odometry, strict=True)
+                if own
+            ]
             tic = time.perf_counter()
-            result, _, trace = relocalizer.relocalize_detailed(image, camera, prior)
-            streamed[frame] = QueryFrame(image, camera, np.eye(4), trace.rounds[0] if trace.rounds else [])
+            if rankings:
+                result, found, trace = relocalizer.relocalize_detailed(image, camera, prior, earlier=rankings)
+            else:  # (research relocalizers need not take ``earlier``)
+                result, found, trace = relocalizer.relocalize_detailed(image, camera, prior)
+            streamed[frame] = QueryFrame(
+                image,
+                camera,
+                np.eye(4),
+                trace.rounds[0] if trace.rounds else [],
+                ranked=found.own_ranking if result.mode != "tracking" else None,
+            )
+            if result.mode != "tracking" and found.frame_ranked is not None:  # retrieval fused rankings
+                sequence_fused = True
+                sequence_rank = first_correct_rank(found.ranked, truth[:3, 3])
             if earlier:
                 query_frames = [streamed[frame]] + [
                     replace(streamed[f], T_ref_camera=T) for f, T in zip(earlier, odometry, strict=True)
@@ -456,6 +475,8 @@ def _run_queries(
             latency_ms=latency_ms,
             frames=used_frames,
             top1=TopCandidate.of(ranked, truth[:3, 3]),
+            sequence_fused=sequence_fused,
+            sequence_rank=sequence_rank,
         )
         records.append(record)
         log(_progress_line(number, len(frames), record))

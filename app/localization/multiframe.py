@@ -40,12 +40,14 @@ class QueryFrame:
     """One frame: T_ref_camera is its camera's pose in the first frame's camera frame (odometry).
 
     ``matched``: the frame's view traces from its own earlier relocalization (what a streaming client's
-    cache holds, ``Relocalizer.relocalize_detailed``'s first round); None: retrieved and matched now."""
+    cache holds, ``Relocalizer.relocalize_detailed``'s first round); None: retrieved and matched now.
+    ``ranked``: that relocalization's own retrieval ranking (later frames fuse with it), if kept."""
 
     image: np.ndarray
     camera: PinholeCamera
     T_ref_camera: np.ndarray
     matched: list[ViewTrace] | None = None
+    ranked: list[Candidate] | None = None
 
 
 def compact_traces(traces: list[ViewTrace]) -> list[ViewTrace]:

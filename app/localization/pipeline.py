@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Protocol
 
@@ -28,6 +29,7 @@ from app.localization.views import (
 from app.retrieval.query import preprocess_query
 from app.retrieval.retriever import RetrievalResult, Retriever, covered_elevation_band, query_elevations_deg
 from app.retrieval.selection import tracking_candidates, windows_in_prior
+from app.retrieval.sequence import EarlierRanking
 from app.retrieval.windows import camera_elevation_band_deg, geometry_for_camera
 from app.types import Candidate, PosePrior, Reason, RelocalizationResult, Status
 
@@ -470,8 +472,10 @@ class Relocalizer:
         prior: PosePrior | None = None,
         top_k: int | None = None,
         top_k_prime: int | None = None,
+        earlier: Sequence[EarlierRanking] = (),
     ):
-        """relocalize() plus retrieval and trace; a prior with a pose guess tracks (no retrieval)."""
+        """relocalize() plus retrieval and trace; a prior with a pose guess tracks (no retrieval);
+        ``earlier``: a stream's earlier frames, whose rankings retrieval fuses (app/retrieval/sequence.py)."""
         start = time.perf_counter()
         timings: dict[str, float] = {}
         prior = self.tracking_prior(prior)
@@ -492,7 +496,7 @@ class Relocalizer:
             timings["tracking_views"] = _elapsed_ms(tic)
             features = retrieval.query_features
         else:
-            retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime)
+            retrieval = self.retriever.retrieve(query, prior, top_k, top_k_prime, earlier=earlier)
             timings["retrieval"] = _elapsed_ms(tic)
             timings.update(retrieval.timings_ms)
             features = retrieval.query_features if self.matcher is self.backend and upsample == 1.0 else None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -12,6 +13,7 @@ import numpy as np
 from app.config import RetrievalConfig
 from app.errors import MapDatabaseError
 from app.features.base import FeatureBackend, Features
+from app.geometry import map_up_direction
 from app.io.types import PinholeCamera
 from app.projection.hec import panorama_pixels_to_directions
 from app.retrieval.descriptors import GlobalEncoder, build_encoder, normalize_local_descriptors
@@ -24,6 +26,7 @@ from app.retrieval.selection import (
     window_headings_deg,
     windows_in_prior,
 )
+from app.retrieval.sequence import EarlierRanking, fuse_with_earlier_frames
 from app.retrieval.windows import WindowGeometry, geometry_for_camera
 from app.types import Candidate, PosePrior
 
@@ -53,6 +56,12 @@ class RetrievalResult:
     geometry: WindowGeometry
     query_features: Features
     timings_ms: dict[str, float] = field(default_factory=dict)
+    # This frame's own ranking (what later frames of a stream fuse with); None: ``ranked`` is it.
+    frame_ranked: list[Candidate] | None = None
+
+    @property
+    def own_ranking(self) -> list[Candidate]:
+        return self.ranked if self.frame_ranked is None else self.frame_ranked
 
     def window_columns(self, window: int) -> tuple[int, int]:
         return self.geometry.columns(window)
@@ -192,9 +201,11 @@ class Retriever:
         top_k: int | None = None,
         top_k_prime: int | None = None,
         features: Features | None = None,
+        earlier: Sequence[EarlierRanking] = (),
     ) -> RetrievalResult:
-        """Encode the query, search the windows the prior allows, vote headings, select by covisibility;
-        ``features``: the query's on ``query.gray`` when the caller has them."""
+        """Encode the query, search the windows the prior allows, vote headings, fuse with ``earlier``
+        frames of a stream (their rankings and odometry), select by covisibility; ``features``: the
+        query's on ``query.gray`` when the caller has them."""
         timings: dict[str, float] = {}
         start = time.perf_counter()
         top_k = self.config.top_k if top_k is None else int(top_k)
@@ -226,9 +237,35 @@ class Retriever:
             )
             for p, w, s in hits
         ]
+        frame_ranked = None
+        if earlier and ranked and self.config.sequence_support_m is not None:
+            frame_ranked = ranked
+            ranked = fuse_with_earlier_frames(
+                ranked,
+                self.candidate_directions(ranked, geometry),
+                earlier,
+                map_up_direction(self.db.panorama_poses),
+                self.config.sequence_support_m,
+            )
         selected = self._select(ranked, top_k_prime)
         timings["retrieval_search"] = (time.perf_counter() - tic) * 1e3
-        return RetrievalResult(ranked, selected, geometry, features, timings)
+        return RetrievalResult(ranked, selected, geometry, features, timings, frame_ranked)
+
+    def candidate_directions(self, ranked: Sequence[Candidate], geometry: WindowGeometry) -> np.ndarray:
+        """(len(ranked), 3) map-frame viewing direction of each candidate: its voted heading, else its
+        window's centre (at the horizon row)."""
+        centres = geometry.centre_columns()
+        rows = np.full(len(centres), 0.5 * geometry.face_px - 0.5)
+        window_local = panorama_pixels_to_directions(centres, rows, geometry.face_px, self.db.hec)
+        directions = []
+        for candidate in ranked:
+            if candidate.heading_deg is not None:
+                heading = np.radians(candidate.heading_deg)
+                local = np.array([np.cos(heading), np.sin(heading), 0.0])
+            else:
+                local = window_local[candidate.window]
+            directions.append(self.db.panorama_poses[candidate.panorama_id][:3, :3] @ local)
+        return np.array(directions)
 
     def _search(
         self,
