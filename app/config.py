@@ -135,6 +135,10 @@ class LocalizationConfig:
     ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
+    # Multi-frame queries: started from this frame's own PnP pose, the joint RANSAC stops after this many
+    # iterations (None: ransac_max_iterations): frames that matched nothing keep the joint inlier ratio near
+    # 0.1, where the adaptive stop needs ~10000 (docs/results.md).
+    rig_seeded_iterations: int | None = 1000
     refine_iterations: int = 100
     # Above the most inliers a wrong KITTI pose had (docs/results.md).
     min_inliers: int = 50
@@ -364,6 +368,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "ransac_threshold_deg": (0, 90, False, False),
         "ransac_confidence": (0, 1, True, True),
         "ransac_max_iterations": (1, None, True, True),
+        "rig_seeded_iterations": (1, None, True, True),
         "refine_iterations": (0, None, True, True),
         "min_inliers": (0, None, True, True),
         "min_inlier_ratio": (0, 1, True, True),

@@ -41,7 +41,7 @@ from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.geometry import horizontal_basis, map_up_direction
 from app.io.pointcloud import point_cloud_extent
 from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
-from app.localization.multiframe import QueryFrame, compact_traces, relocalize_frames
+from app.localization.multiframe import QueryFrame, compact_traces, own_pose, relocalize_frames
 from app.localization.pipeline import view_inliers
 from app.projection.hec import N_FACES
 from app.retrieval.sequence import EarlierRanking
@@ -486,7 +486,7 @@ def _join_stream(
     )
     if not used:
         return result, out
-    frames = [QueryFrame(image, camera, np.eye(4), _compact(trace))] + [
+    frames = [QueryFrame(image, camera, np.eye(4), _compact(trace), own_pose=own_pose(trace))] + [
         QueryFrame(
             _NO_IMAGE, held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces
         )

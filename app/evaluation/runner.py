@@ -36,7 +36,7 @@ from app.geometry import invert_pose
 from app.geometry import map_up_direction as up_direction
 from app.io.kitti import KittiSequence, parse_frames
 from app.io.types import PinholeCamera, PointCloud, scale_camera
-from app.localization.multiframe import QueryFrame, relocalize_frames
+from app.localization.multiframe import QueryFrame, own_pose, relocalize_frames
 from app.localization.pipeline import Relocalizer
 from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, config_to_dict, resolve_backend
 from app.projection.hec import face_focal_px
@@ -421,6 +421,7 @@ def _run_queries(
                 np.eye(4),
                 trace.rounds[0] if trace.rounds else [],
                 ranked=found.own_ranking if result.mode != "tracking" else None,
+                own_pose=own_pose(trace),
             )
             if result.mode != "tracking" and found.frame_ranked is not None:  # retrieval fused rankings
                 sequence_fused = True

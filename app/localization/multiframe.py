@@ -41,13 +41,22 @@ class QueryFrame:
 
     ``matched``: the frame's view traces from its own earlier relocalization (what a streaming client's
     cache holds, ``Relocalizer.relocalize_detailed``'s first round); None: retrieved and matched now.
-    ``ranked``: that relocalization's own retrieval ranking (later frames fuse with it), if kept."""
+    ``ranked``: that relocalization's own retrieval ranking (later frames fuse with it), if kept.
+    ``own_pose``: that relocalization's PnP pose (T_map_camera, past the gate or not), if any: as the first
+    frame, where the joint RANSAC starts."""
 
     image: np.ndarray
     camera: PinholeCamera
     T_ref_camera: np.ndarray
     matched: list[ViewTrace] | None = None
     ranked: list[Candidate] | None = None
+    own_pose: np.ndarray | None = None
+
+
+def own_pose(trace) -> np.ndarray | None:
+    """The PnP pose of a relocalization's trace (pipeline.FineTrace), or None."""
+    pnp = trace.pnp[-1] if trace.pnp else None
+    return None if pnp is None or not pnp.success else pnp.T_map_camera
 
 
 def compact_traces(traces: list[ViewTrace]) -> list[ViewTrace]:
@@ -124,8 +133,10 @@ def estimate_rig_pose(
     cameras: list[PinholeCamera],
     T_ref_cameras: list[np.ndarray],
     config: LocalizationConfig,
+    initial_T_map_ref: np.ndarray | None = None,
 ) -> RigPnPResult:
-    """The rig's (first frame's camera) pose from all frames' correspondences: generalized LO-RANSAC + LM."""
+    """The rig's (first frame's camera) pose from all frames' correspondences: generalized LO-RANSAC + LM;
+    from ``initial_T_map_ref`` (scored first) within ``config.rig_seeded_iterations``."""
     ideal = [undistort_points(c.query_xy, cam) for c, cam in zip(correspondences, cameras, strict=True)]
     points = [np.asarray(c.positions, np.float64) for c in correspondences]
     # One angular threshold for the rig, in the pixels of the first camera (all frames share the threshold).
@@ -146,13 +157,21 @@ def estimate_rig_pose(
         for c in cameras
     ]
     ransac, bundle = poselib_options(config, threshold)
+    start = None
+    if initial_T_map_ref is not None and np.all(np.isfinite(initial_T_map_ref)):
+        T_ref_map = invert_pose(np.asarray(initial_T_map_ref, np.float64))
+        start = poselib.CameraPose()
+        start.R, start.t = T_ref_map[:3, :3], T_ref_map[:3, 3]
+        if config.rig_seeded_iterations is not None:
+            ransac["max_iterations"] = min(ransac["max_iterations"], config.rig_seeded_iterations)
+            ransac["min_iterations"] = min(ransac["min_iterations"], ransac["max_iterations"])
     failed = RigPnPResult(
         False, None, [np.zeros(len(p), bool) for p in points], [np.full(len(p), np.inf) for p in points]
     )
     if sum(len(p) for p in points) < MIN_CORRESPONDENCES:
         return failed
     pose, info = poselib.estimate_generalized_absolute_pose(
-        ideal, points, extrinsics, camera_dicts, ransac, bundle
+        ideal, points, extrinsics, camera_dicts, ransac, bundle, initial_pose=start
     )
     T_map_ref = invert_pose(make_pose(pose.R, pose.t))
     if info["num_inliers"] < MIN_CORRESPONDENCES or not np.all(np.isfinite(T_map_ref)):
@@ -207,7 +226,8 @@ def relocalize_frames(
         return relocalizer.relocalize_detailed(only.image, only.camera, prior, top_k, top_k_prime)[0]
     traces: list[list[ViewTrace]] = []
     candidates: list[Candidate] = []
-    for frame in frames:
+    seed = frames[0].own_pose
+    for k, frame in enumerate(frames):
         if frame.matched is not None:
             traces.append(frame.matched)
             candidates.extend(t.candidate for t in frame.matched if t.candidate is not None)
@@ -217,6 +237,8 @@ def relocalize_frames(
         )
         traces.append(trace.rounds[0] if trace.rounds else [])
         candidates.extend(result.candidates)
+        if k == 0:
+            seed = own_pose(trace)
     candidates = unique_candidates(candidates)
     timings = {"frames": round((time.perf_counter() - start) * 1e3, 2)}
     correspondences = [gather(t) for t in traces]
@@ -228,7 +250,7 @@ def relocalize_frames(
         return _finish(replace(base, reason=Reason.too_few_matches), timings, start)
     tic = time.perf_counter()
     rig = estimate_rig_pose(
-        correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config
+        correspondences, [f.camera for f in frames], [f.T_ref_camera for f in frames], config, seed
     )
     timings["pnp"] = round((time.perf_counter() - tic) * 1e3, 2)
     if not rig.success or rig.T_map_ref is None:

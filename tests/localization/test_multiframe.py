@@ -64,6 +64,24 @@ def test_rig_pose_from_three_frames_with_outliers():
     assert misled.n_inliers < 0.5 * rig.n_inliers
 
 
+def test_a_start_pose_bounds_the_joint_ransac_and_it_still_finds_the_true_pose():
+    """Three frames at 5 % inliers each: unseeded, one RANSAC iteration finds nothing; started from this
+    frame's own pose (0.1 m, 0.3 deg off), one iteration is enough and LM brings it to the truth."""
+    rng = np.random.default_rng(11)
+    T_map_ref = make_pose(Rotation.from_rotvec([0.1, -0.4, 0.05]).as_matrix(), [12.0, -3.0, 1.5])
+    T_ref = [np.eye(4)] + [make_pose(np.eye(3), [0.0, 0.0, -2.0 * k]) for k in (1, 2)]
+    frames = [_frame_correspondences(T_map_ref @ T, 600, 0.95, rng) for T in T_ref]
+    one = replace(LocalizationConfig(), ransac_max_iterations=1, rig_seeded_iterations=1)
+    unseeded = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, one)
+    assert not unseeded.success or pose_error(unseeded.T_map_ref, T_map_ref)[0] > 1.0
+    start = T_map_ref @ make_pose(Rotation.from_rotvec([0, np.radians(0.3), 0]).as_matrix(), [0.1, 0, 0])
+    seeded = estimate_rig_pose(frames, [KITTI_LIKE] * 3, T_ref, one, initial_T_map_ref=start)
+    assert seeded.success
+    dt, dr = pose_error(seeded.T_map_ref, T_map_ref)
+    assert dt < 0.05 and dr < 0.1, (dt, dr)
+    assert all(mask.sum() >= 15 for mask in seeded.inlier_masks)  # ~30 true inliers per frame
+
+
 def _three_frames() -> tuple[np.ndarray, list[np.ndarray]]:
     T_map_ref = make_pose(Rotation.from_rotvec([0.05, -0.3, 0.02]).as_matrix(), [4.0, 7.0, 1.2])
     T_ref = [np.eye(4)] + [make_pose(np.eye(3), [0.0, 0.0, -2.0 * k]) for k in (1, 2)]
