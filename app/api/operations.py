@@ -58,7 +58,7 @@ from app.storage.repository import MapBusy, NotFound, new_id
 
 if TYPE_CHECKING:
     from app.config import AdaptationConfig, MapDatabaseConfig
-    from app.localization.pipeline import FineTrace, Relocalizer
+    from app.localization.pipeline import Relocalizer, ViewTrace
     from app.types import RelocalizationResult
 
 
@@ -448,8 +448,9 @@ def _relocalize_blocking(
     stream = None
     if query.stream is not None:
         own = retrieval.own_ranking if result.mode != "tracking" else []
-        service.streams.put(key, query.stream.frame, query.camera.to_camera(), _compact(trace), own)
-        result, stream = _join_stream(held, relocalizer, query, image, result, trace)
+        traces = compact_traces(trace.rounds[0]) if trace.rounds else []
+        service.streams.put(key, query.stream.frame, query.camera.to_camera(), traces, own)
+        result, stream = _join_stream(held, relocalizer, query, image, result, traces, own_pose(trace))
     matches = None
     if options.return_matches and trace.rounds:
         views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None
@@ -460,20 +461,17 @@ def _relocalize_blocking(
     return Relocalization(result, timings, thresholds, matches, stream)
 
 
-def _compact(trace: FineTrace) -> list:
-    return compact_traces(trace.rounds[0]) if trace.rounds else []
-
-
 def _join_stream(
     held: dict[str, StreamedFrame],
     relocalizer: Relocalizer,
     query: Query,
     image: np.ndarray,
     result: RelocalizationResult,
-    trace: FineTrace,
+    traces: list[ViewTrace],
+    pose: np.ndarray | None,
 ) -> tuple[RelocalizationResult, StreamOut]:
     """With the earlier frames the service held (``held``), the pose of all of them solved as one
-    generalized camera (this frame's camera); else this frame's own answer."""
+    generalized camera (this frame's camera: its ``traces``, its own PnP ``pose``); else ``result``."""
     stream = query.stream
     assert stream is not None  # the caller checks
     camera = query.camera.to_camera()
@@ -486,7 +484,7 @@ def _join_stream(
     )
     if not used:
         return result, out
-    frames = [QueryFrame(image, camera, np.eye(4), _compact(trace), own_pose=own_pose(trace))] + [
+    frames = [QueryFrame(image, camera, np.eye(4), traces, own_pose=pose)] + [
         QueryFrame(
             _NO_IMAGE, held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces
         )
