@@ -135,10 +135,11 @@ class LocalizationConfig:
     ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
-    # Multi-frame queries: started from this frame's own PnP pose, the joint RANSAC stops after this many
-    # iterations (None: ransac_max_iterations): frames that matched nothing keep the joint inlier ratio near
-    # 0.1, where the adaptive stop needs ~10000 (docs/results.md).
-    rig_seeded_iterations: int | None = 1000
+    # Multi-frame queries: started from this frame's own answer (where it passed alone), the joint RANSAC
+    # stops after this many iterations. None (default): no start pose, ransac_max_iterations. 1000 cut the
+    # joint PnP from ~0.6 s to ~0.07 s but let a look-alike answer through twice without a prior
+    # (docs/results.md, stop 25).
+    rig_seeded_iterations: int | None = None
     refine_iterations: int = 100
     # Above the most inliers a wrong KITTI pose had (docs/results.md).
     min_inliers: int = 50

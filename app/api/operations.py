@@ -450,7 +450,7 @@ def _relocalize_blocking(
         own = retrieval.own_ranking if result.mode != "tracking" else []
         traces = compact_traces(trace.rounds[0]) if trace.rounds else []
         service.streams.put(key, query.stream.frame, query.camera.to_camera(), traces, own)
-        result, stream = _join_stream(held, relocalizer, query, image, result, traces, own_pose(trace))
+        result, stream = _join_stream(held, relocalizer, query, image, result, traces, own_pose(result))
     matches = None
     if options.return_matches and trace.rounds:
         views, pnp = trace.rounds[-1], trace.pnp[-1] if trace.pnp else None

@@ -421,7 +421,7 @@ def _run_queries(
                 np.eye(4),
                 trace.rounds[0] if trace.rounds else [],
                 ranked=found.own_ranking if result.mode != "tracking" else None,
-                own_pose=own_pose(trace),
+                own_pose=own_pose(result),
             )
             if result.mode != "tracking" and found.frame_ranked is not None:  # retrieval fused rankings
                 sequence_fused = True

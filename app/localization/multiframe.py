@@ -42,8 +42,8 @@ class QueryFrame:
     ``matched``: the frame's view traces from its own earlier relocalization (what a streaming client's
     cache holds, ``Relocalizer.relocalize_detailed``'s first round); None: retrieved and matched now.
     ``ranked``: that relocalization's own retrieval ranking (later frames fuse with it), if kept.
-    ``own_pose``: that relocalization's PnP pose (T_map_camera, past the gate or not), if any: as the first
-    frame, where the joint RANSAC starts."""
+    ``own_pose``: that relocalization's answer (T_map_camera) when it was localized on its own: as the
+    first frame, where the joint RANSAC starts."""
 
     image: np.ndarray
     camera: PinholeCamera
@@ -53,10 +53,10 @@ class QueryFrame:
     own_pose: np.ndarray | None = None
 
 
-def own_pose(trace) -> np.ndarray | None:
-    """The PnP pose of a relocalization's trace (pipeline.FineTrace), or None."""
-    pnp = trace.pnp[-1] if trace.pnp else None
-    return None if pnp is None or not pnp.success else pnp.T_map_camera
+def own_pose(result: RelocalizationResult) -> np.ndarray | None:
+    """A single-frame answer's pose when it passed the gate, else None (why: a look-alike pose that did
+    not pass would steer the bounded joint RANSAC to itself; docs/results.md)."""
+    return result.T_map_camera if result.localized else None
 
 
 def compact_traces(traces: list[ViewTrace]) -> list[ViewTrace]:
@@ -136,7 +136,7 @@ def estimate_rig_pose(
     initial_T_map_ref: np.ndarray | None = None,
 ) -> RigPnPResult:
     """The rig's (first frame's camera) pose from all frames' correspondences: generalized LO-RANSAC + LM;
-    from ``initial_T_map_ref`` (scored first) within ``config.rig_seeded_iterations``."""
+    with ``config.rig_seeded_iterations`` set, from ``initial_T_map_ref`` (scored first) within that many."""
     ideal = [undistort_points(c.query_xy, cam) for c, cam in zip(correspondences, cameras, strict=True)]
     points = [np.asarray(c.positions, np.float64) for c in correspondences]
     # One angular threshold for the rig, in the pixels of the first camera (all frames share the threshold).
@@ -158,13 +158,13 @@ def estimate_rig_pose(
     ]
     ransac, bundle = poselib_options(config, threshold)
     start = None
-    if initial_T_map_ref is not None and np.all(np.isfinite(initial_T_map_ref)):
+    cap = config.rig_seeded_iterations
+    if cap is not None and initial_T_map_ref is not None and np.all(np.isfinite(initial_T_map_ref)):
         T_ref_map = invert_pose(np.asarray(initial_T_map_ref, np.float64))
         start = poselib.CameraPose()
         start.R, start.t = T_ref_map[:3, :3], T_ref_map[:3, 3]
-        if config.rig_seeded_iterations is not None:
-            ransac["max_iterations"] = min(ransac["max_iterations"], config.rig_seeded_iterations)
-            ransac["min_iterations"] = min(ransac["min_iterations"], ransac["max_iterations"])
+        ransac["max_iterations"] = min(ransac["max_iterations"], cap)
+        ransac["min_iterations"] = min(ransac["min_iterations"], ransac["max_iterations"])
     failed = RigPnPResult(
         False, None, [np.zeros(len(p), bool) for p in points], [np.full(len(p), np.inf) for p in points]
     )
@@ -238,7 +238,7 @@ def relocalize_frames(
         traces.append(trace.rounds[0] if trace.rounds else [])
         candidates.extend(result.candidates)
         if k == 0:
-            seed = own_pose(trace)
+            seed = own_pose(result)
     candidates = unique_candidates(candidates)
     timings = {"frames": round((time.perf_counter() - start) * 1e3, 2)}
     correspondences = [gather(t) for t in traces]
