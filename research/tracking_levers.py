@@ -29,7 +29,7 @@ import app.localization.pipeline as pipeline
 from app.evaluation import EvaluationOptions, default_cache_dir, evaluate_kitti
 from app.features.base import Features
 from app.io.types import scale_camera
-from app.localization.matching import Box, Matches, MatchImage, bounding_box, make_crop, match_features
+from app.localization.matching import Box, Matches, MatchImage, bounding_box, make_crop, match_crops
 from app.localization.pipeline import FineTrace, Relocalizer, fine_localize, gate_decision, gather
 from app.localization.pnp import estimate_pose
 from app.retrieval.query import preprocess_query
@@ -219,16 +219,9 @@ def _crop_match(backend, query: MatchImage, view: MatchImage, config, box: Box, 
         min(view.full.shape[0], int(np.ceil(box.y1 * scale))),
     )
     zoom = min(1.0, config.crop_max_side_px / max(box.width, box.height))
-    query_crop, view_crop = make_crop(query.full, box, zoom), make_crop(view.full, view_box, zoom / scale)
-    q, m, scores = match_features(
-        backend,
-        backend.extract(query_crop.image, config.crop_max_keypoints),
-        query_crop.image,
-        backend.extract_map(view_crop.image, config.crop_max_keypoints),
-        view_crop.image,
-        config.min_match_score,
+    return match_crops(
+        backend, make_crop(query.full, box, zoom), make_crop(view.full, view_box, zoom / scale), config
     )
-    return Matches(query_crop.to_full(q), view_crop.to_full(m), scores, np.full(len(scores), 2, np.int8))
 
 
 def main(

@@ -184,6 +184,23 @@ def deduplicate(
     return ordered.subset(~drop)
 
 
+def match_crops(
+    backend: FeatureBackend, query_crop: Crop, view_crop: Crop, config: LocalizationConfig
+) -> Matches:
+    """Stage-2 matches of a query crop and a map crop (features extracted on each), in full pixels."""
+    q_crop, m_crop, scores = match_features(
+        backend,
+        backend.extract(query_crop.image, config.crop_max_keypoints),
+        query_crop.image,
+        backend.extract_map(view_crop.image, config.crop_max_keypoints),
+        view_crop.image,
+        config.min_match_score,
+    )
+    return Matches(
+        query_crop.to_full(q_crop), view_crop.to_full(m_crop), scores, np.full(len(scores), 2, np.int8)
+    )
+
+
 def two_stage_match(
     backend: FeatureBackend, query: MatchImage, view: MatchImage, config: LocalizationConfig
 ) -> Matches:
@@ -236,18 +253,5 @@ def two_stage_match(
     zoom = min(1.0 / q_scale.mean(), config.crop_max_side_px / max(largest_side_working, 1.0))
     query_crop = make_crop(query.full, query_box, zoom * q_scale.mean())
     view_crop = make_crop(view.full, view_box, zoom * m_scale.mean())
-    q_crop, m_crop, crop_scores = match_features(
-        backend,
-        backend.extract(query_crop.image, config.crop_max_keypoints),
-        query_crop.image,
-        backend.extract_map(view_crop.image, config.crop_max_keypoints),
-        view_crop.image,
-        config.min_match_score,
-    )
-    stage2 = Matches(
-        query_crop.to_full(q_crop),
-        view_crop.to_full(m_crop),
-        crop_scores,
-        np.full(len(crop_scores), 2, np.int8),
-    )
+    stage2 = match_crops(backend, query_crop, view_crop, config)
     return deduplicate(Matches.concatenate([stage1, stage2]), q_scale, m_scale, config.dedup_px * upsample)
