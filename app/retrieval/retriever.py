@@ -117,6 +117,7 @@ class Retriever:
         self._encoders: dict[tuple, GlobalEncoder] = {}
         self._headings: dict[tuple, np.ndarray] = {}
         self.positions = np.asarray(db.panorama_poses[:, :3, 3], np.float64)
+        self.up = map_up_direction(np.asarray(db.panorama_poses))
 
     # ---- indices -------------------------------------------------------------------------------------
     def window_index(self, geometry: WindowGeometry) -> WindowIndex:
@@ -166,11 +167,15 @@ class Retriever:
         """Map-frame heading (deg) of every window centre of every panorama, (N, n_windows) (cached)."""
         with self._lock:
             if geometry.key not in self._headings:
-                centres = geometry.centre_columns()
-                rows = np.full(len(centres), 0.5 * geometry.face_px - 0.5)  # horizon row
-                directions = panorama_pixels_to_directions(centres, rows, geometry.face_px, self.db.hec)
+                directions = self.window_directions(geometry)
                 self._headings[geometry.key] = window_headings_deg(self.db.panorama_poses, directions)
             return self._headings[geometry.key]
+
+    def window_directions(self, geometry: WindowGeometry) -> np.ndarray:
+        """(n_windows, 3) panorama-frame direction of every window's centre at the horizon row."""
+        centres = geometry.centre_columns()
+        rows = np.full(len(centres), 0.5 * geometry.face_px - 0.5)
+        return panorama_pixels_to_directions(centres, rows, geometry.face_px, self.db.hec)
 
     # ---- query ---------------------------------------------------------------------------------------
     def extract(self, query: QueryImage) -> Features:
@@ -244,7 +249,7 @@ class Retriever:
                 ranked,
                 self.candidate_directions(ranked, geometry),
                 earlier,
-                map_up_direction(self.db.panorama_poses),
+                self.up,
                 self.config.sequence_support_m,
             )
         selected = self._select(ranked, top_k_prime)
@@ -254,9 +259,7 @@ class Retriever:
     def candidate_directions(self, ranked: Sequence[Candidate], geometry: WindowGeometry) -> np.ndarray:
         """(len(ranked), 3) map-frame viewing direction of each candidate: its voted heading, else its
         window's centre (at the horizon row)."""
-        centres = geometry.centre_columns()
-        rows = np.full(len(centres), 0.5 * geometry.face_px - 0.5)
-        window_local = panorama_pixels_to_directions(centres, rows, geometry.face_px, self.db.hec)
+        window_local = self.window_directions(geometry)
         directions = []
         for candidate in ranked:
             if candidate.heading_deg is not None:
