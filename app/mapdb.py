@@ -24,7 +24,9 @@ import threading
 import time
 import uuid
 import zipfile
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -35,13 +37,14 @@ from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features import get_backend
 from app.features.base import FeatureBackend, Features
-from app.features.runtime import MANIFEST_NAME
+from app.features.runtime import MANIFEST_NAME, default_threads
 from app.features.runtime import MODELS_DIR as BUNDLED_DIR
 from app.io.npyrows import NpyRows
 from app.io.types import PointCloud, Trajectory
 from app.localization.lifting import lift_to_3d
 from app.projection import MapProjector, sample_poses_by_distance
 from app.projection.hec import N_FACES
+from app.projection.panorama import Panorama
 from app.retrieval.descriptors import build_encoder, normalize_local_descriptors
 from app.retrieval.index import (
     MapKeypoints,
@@ -281,15 +284,37 @@ def save_npz_fast(path: Path, **arrays: np.ndarray) -> None:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
 
 
+def histogram_bins(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """The bin np.histogram(values, edges) counts each value in (last edge inclusive), -1 outside: counting
+    a fixed grid's values per frame is then one bincount instead of a search per value."""
+    values = np.asarray(values)
+    out = np.searchsorted(edges, values, side="right") - 1
+    out[values == edges[-1]] = len(edges) - 2
+    out[(values < edges[0]) | (values > edges[-1]) | np.isnan(values)] = -1
+    return out
+
+
+def distinct_ids(ids: np.ndarray, slot: np.ndarray) -> np.ndarray:
+    """The distinct values of ``ids`` (non-negative, < len(slot)), in no particular order, without a sort.
+
+    ``slot`` is scratch space reused across calls: each id's entry ends up holding one position it occurs
+    at (whichever write lands last), and exactly that position keeps the id."""
+    positions = np.arange(len(ids), dtype=slot.dtype)
+    slot[ids] = positions
+    return ids[slot[ids] == positions]
+
+
 class _Staging:
     def __init__(
         self, root: Path, n_points: int, face_px: int, hec: bool, descriptor_precision: str = "float32"
     ) -> None:
         self.root = root
         self.covisibility = np.zeros(n_points, np.int64)
-        self.elevation = _elevation_grid(face_px, hec)
+        # The last pixel slot that wrote each point: a panorama's distinct points without sorting its ids.
+        self._slot = np.zeros(n_points, np.int32)
         self.bins = np.arange(-90.0, 90.0 + ELEVATION_BIN_DEG, ELEVATION_BIN_DEG)
-        self.pixels_per_bin = np.histogram(self.elevation, self.bins)[0].astype(np.float64)
+        self._pixel_bin = histogram_bins(_elevation_grid(face_px, hec), self.bins)
+        self.pixels_per_bin = self._bin_counts(np.ones(self._pixel_bin.shape, bool))
         self.valid_per_bin = np.zeros(len(self.bins) - 1, np.float64)
         (root / "panoramas").mkdir(parents=True)
         self.features = _FeatureWriter(root / "features", descriptor_precision)
@@ -298,10 +323,14 @@ class _Staging:
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
     ):
         save_npz_fast(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
-        visible = np.unique(point_index[point_index >= 0])
-        self.covisibility[visible] += 1
-        self.valid_per_bin += np.histogram(self.elevation[point_index >= 0], self.bins)[0]
+        valid = point_index >= 0
+        self.covisibility[distinct_ids(point_index[valid], self._slot)] += 1
+        self.valid_per_bin += self._bin_counts(valid)
         self.features.add(faces)
+
+    def _bin_counts(self, mask: np.ndarray) -> np.ndarray:
+        bins = self._pixel_bin[mask]
+        return np.bincount(bins[bins >= 0], minlength=len(self.bins) - 1).astype(np.float64)
 
     def coverage(self) -> tuple[np.ndarray, np.ndarray]:
         n_panoramas = max(1, len(self.features.counts) // N_FACES)
@@ -326,6 +355,33 @@ def map_keypoints_from_arrays(
     )
 
 
+def _panoramas_with_features(
+    projector: MapProjector,
+    backend: FeatureBackend,
+    poses: np.ndarray,
+    config: MapDatabaseConfig,
+    threads: int,
+) -> Iterator[tuple[Panorama, list[tuple[Features, np.ndarray]]]]:
+    """Each pose's panorama and its face features, in pose order; ``threads`` panoramas in flight at once
+    (threads: the extractor, zlib, OpenCV and the large NumPy operations release the GIL)."""
+
+    def one(pose: np.ndarray) -> tuple[Panorama, list[tuple[Features, np.ndarray]]]:
+        panorama = projector.project_panorama(pose)
+        return panorama, _face_features(backend, panorama.image, panorama.point_index, config)
+
+    if threads <= 1:
+        yield from map(one, poses)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="ingest") as pool:
+        pending: deque[Future] = deque()
+        for pose in poses:  # at most `threads` panoramas computed ahead of the one being written
+            pending.append(pool.submit(one, pose))
+            if len(pending) > threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
 def build_map_database(
     cloud: PointCloud,
     trajectory: Trajectory,
@@ -335,9 +391,11 @@ def build_map_database(
     *,
     backend: FeatureBackend | None = None,
     overwrite: bool = False,
+    panorama_threads: int | None = None,
 ) -> MapDatabase:
     """Project the map into panoramas along the trajectory, extract and lift features, index them, and
-    write it all atomically to out_dir, calling progress(stage, fraction) as it goes."""
+    write it all atomically to out_dir, calling progress(stage, fraction) as it goes. ``panorama_threads``
+    panoramas are projected and extracted at once (None: the cores, at most 4); the files are the same."""
     config = config or MapDatabaseConfig()
     out_dir = Path(out_dir)
     report = progress or _no_progress
@@ -360,9 +418,9 @@ def build_map_database(
             config.projection.hec,
             config.descriptor_precision,
         )
-        for k, pose in enumerate(poses):  # one panorama at a time: memory stays at one panorama
-            panorama = projector.project_panorama(pose)
-            faces = _face_features(backend, panorama.image, panorama.point_index, config)
+        threads = panorama_threads or min(default_threads(), 4)
+        computed = _panoramas_with_features(projector, backend, poses, config, threads)
+        for k, (panorama, faces) in enumerate(computed):
             staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
             report("panoramas", (k + 1) / len(poses))
         summary = staging.features.finish()

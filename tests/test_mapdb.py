@@ -16,7 +16,14 @@ from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features.classical import OpenCVBackend
 from app.io.types import PinholeCamera, PointCloud, Trajectory
-from app.mapdb import FORMAT_VERSION, MapDatabase, build_map_database, map_keypoints_from_arrays
+from app.mapdb import (
+    FORMAT_VERSION,
+    MapDatabase,
+    build_map_database,
+    distinct_ids,
+    histogram_bins,
+    map_keypoints_from_arrays,
+)
 from app.projection import MapProjector
 from app.retrieval.descriptors import build_encoder
 from app.retrieval.index import build_window_index
@@ -355,3 +362,45 @@ def test_map_images_are_described_by_the_map_side_extractor(built, cloud, tmp_pa
         (camera_side, ids), (map_side, map_ids) = db.face_features(k, face), two_sided.face_features(k, face)
         np.testing.assert_array_equal(map_ids, ids)
         np.testing.assert_array_equal(map_side.descriptors, -camera_side.descriptors)
+
+
+def test_panoramas_computed_in_parallel_give_the_same_files(built, cloud, tmp_path):
+    _, root, _ = built
+    one = build_map_database(
+        cloud,
+        straight_trajectory(),
+        tmp_path / "one",
+        CONFIG,
+        backend=OpenCVBackend("sift"),
+        panorama_threads=1,
+    )
+    three = build_map_database(
+        cloud,
+        straight_trajectory(),
+        tmp_path / "three",
+        CONFIG,
+        backend=OpenCVBackend("sift"),
+        panorama_threads=3,
+    )
+    reference = json.loads((root / "manifest.json").read_text())["files"]
+    assert one.manifest["files"] == reference and three.manifest["files"] == reference
+    assert len(reference) > 5
+
+
+def test_histogram_bins_are_the_bins_numpy_counts_in():
+    rng = np.random.default_rng(3)
+    edges = np.arange(-90.0, 91.0, 1.0)
+    values = np.concatenate([rng.uniform(-95, 95, 5000), edges, [np.nan, -90.0, 90.0, 90.5, -90.5]])
+    bins = histogram_bins(values, edges)
+    counted = np.bincount(bins[bins >= 0], minlength=len(edges) - 1)
+    np.testing.assert_array_equal(counted, np.histogram(values[np.isfinite(values)], edges)[0])
+    assert bins[-1] == -1 and bins[-2] == -1 and bins[np.flatnonzero(values == 90.0)[0]] == len(edges) - 2
+
+
+def test_distinct_ids_are_the_unique_ids_whatever_the_scratch_holds():
+    rng = np.random.default_rng(4)
+    slot = rng.integers(0, 10**6, 1000).astype(np.int32)  # stale values of earlier calls
+    for _ in range(3):
+        ids = rng.integers(0, 1000, 5000)
+        np.testing.assert_array_equal(np.sort(distinct_ids(ids, slot)), np.unique(ids))
+    assert distinct_ids(np.zeros(0, np.int64), slot).size == 0
