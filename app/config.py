@@ -271,6 +271,9 @@ class MapDatabaseConfig:
     lift_radius_px: float = 3.0
     # Stored float descriptors: "float32", or "float16" (half the feature bytes; read back as float32).
     descriptor_precision: str = "float32"
+    # False: panorama images and point indices are not stored; a request renders them from the stored points
+    # (the same bytes) into a small cache. ~0.9 MB less per panorama on disk, a render per uncached candidate.
+    store_panoramas: bool = True
 
 
 @dataclass(frozen=True)

@@ -306,9 +306,16 @@ def distinct_ids(ids: np.ndarray, slot: np.ndarray) -> np.ndarray:
 
 class _Staging:
     def __init__(
-        self, root: Path, n_points: int, face_px: int, hec: bool, descriptor_precision: str = "float32"
+        self,
+        root: Path,
+        n_points: int,
+        face_px: int,
+        hec: bool,
+        descriptor_precision: str = "float32",
+        store_panoramas: bool = True,
     ) -> None:
         self.root = root
+        self.store_panoramas = store_panoramas
         self.covisibility = np.zeros(n_points, np.int64)
         # The last pixel slot that wrote each point: a panorama's distinct points without sorting its ids.
         self._slot = np.zeros(n_points, np.int32)
@@ -322,7 +329,8 @@ class _Staging:
     def add(
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
     ):
-        save_npz_fast(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
+        if self.store_panoramas:
+            save_npz_fast(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
         valid = point_index >= 0
         self.covisibility[distinct_ids(point_index[valid], self._slot)] += 1
         self.valid_per_bin += self._bin_counts(valid)
@@ -417,6 +425,7 @@ def build_map_database(
             config.projection.face_px,
             config.projection.hec,
             config.descriptor_precision,
+            config.store_panoramas,
         )
         threads = panorama_threads or min(default_threads(), 4)
         computed = _panoramas_with_features(projector, backend, poses, config, threads)
@@ -550,7 +559,8 @@ def refeature_map_database(
         writer = _FeatureWriter(staging_dir / "features", config.descriptor_precision)
         for k in range(database.n_panoramas):
             name = f"panoramas/{k:06d}.npz"
-            _link_or_copy(database.root / name, staging_dir / name)
+            if config.store_panoramas:
+                _link_or_copy(database.root / name, staging_dir / name)
             writer.add(
                 _face_features(backend, database.panorama_image(k), database.panorama_point_index(k), config)
             )
@@ -620,7 +630,8 @@ class MapDatabase:
         self._map_keypoints: StoredMapKeypoints | None = None
         self._stored_index: WindowIndex | None = None
         self._projector = None
-        self._panorama_cache = _RecentCache(PANORAMA_CACHE_ARRAYS)
+        rendered = not self.config.store_panoramas  # a rendered entry holds both arrays of a panorama
+        self._panorama_cache = _RecentCache(PANORAMA_CACHE_ARRAYS // (2 if rendered else 1))
         try:
             # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
             self.points_xyz = NpyRows(self.root / "points" / "xyz.npy")
@@ -719,8 +730,18 @@ class MapDatabase:
 
     def _panorama_file(self, k: int, name: str) -> np.ndarray:
         """One array of panorama k, from a small LRU cache (queries keep coming back to the same few)."""
-        key = (self._check_panorama(k), name)
-        return self._panorama_cache.get(key, lambda: self._read_panorama_array(*key))
+        k = self._check_panorama(k)
+        if not self.config.store_panoramas:
+            return self._panorama_cache.get((k, "rendered"), lambda: self._render_panorama(k))[name]
+        return self._panorama_cache.get((k, name), lambda: self._read_panorama_array(k, name))
+
+    def _render_panorama(self, k: int) -> dict[str, np.ndarray]:
+        """Panorama k of a map without stored panoramas: rendered as at ingest, from the stored points."""
+        panorama = self.projector().project_panorama(self.panorama_poses[k])
+        arrays = {"image": panorama.image, "point_index": panorama.point_index.astype(np.int32)}
+        for array in arrays.values():
+            array.setflags(write=False)  # shared between callers
+        return arrays
 
     def _read_panorama_array(self, k: int, name: str) -> np.ndarray:
         path = self.root / "panoramas" / f"{k:06d}.npz"

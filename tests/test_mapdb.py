@@ -404,3 +404,26 @@ def test_distinct_ids_are_the_unique_ids_whatever_the_scratch_holds():
         ids = rng.integers(0, 1000, 5000)
         np.testing.assert_array_equal(np.sort(distinct_ids(ids, slot)), np.unique(ids))
     assert distinct_ids(np.zeros(0, np.int64), slot).size == 0
+
+
+def test_a_map_without_stored_panoramas_renders_the_same_panoramas_and_features(built, cloud, tmp_path):
+    from app.mapdb import refeature_map_database
+
+    db, root, _ = built
+    config = dataclasses.replace(CONFIG, store_panoramas=False)
+    lean = build_map_database(
+        cloud, straight_trajectory(), tmp_path / "lean", config, backend=OpenCVBackend("sift")
+    )
+    assert not list((tmp_path / "lean" / "panoramas").glob("0*.npz"))
+    stored = json.loads((root / "manifest.json").read_text())["files"]
+    # Everything but the panorama files is the same bytes: features and index came from the same renders.
+    assert lean.manifest["files"] == {n: e for n, e in stored.items() if not n.startswith("panoramas/0")}
+    reopened = MapDatabase.load(tmp_path / "lean", verify=True)
+    for k in range(db.n_panoramas):
+        np.testing.assert_array_equal(reopened.panorama_image(k), db.panorama_image(k))
+        np.testing.assert_array_equal(reopened.panorama_point_index(k), db.panorama_point_index(k))
+    assert reopened.panorama_image(1) is reopened.panorama_image(1)  # cached, not rendered per call
+    assert not reopened.panorama_point_index(0).flags.writeable
+    again = refeature_map_database(reopened, tmp_path / "lean-orb", OpenCVBackend("orb"))
+    assert not list((tmp_path / "lean-orb" / "panoramas").glob("0*.npz"))
+    np.testing.assert_array_equal(again.panorama_image(2), db.panorama_image(2))
