@@ -493,6 +493,8 @@ PARAMS_SHORTCUTS = {
     "face_px": ("projection", "face_px"),
     "backend": ("map", "backend"),
     "max_keypoints_per_face": ("map", "max_keypoints_per_face"),
+    "descriptor_precision": ("map", "descriptor_precision"),
+    "store_panoramas": ("map", "store_panoramas"),
 }
 PARAMS_SECTIONS = ("projection", "retrieval", "localization")
 

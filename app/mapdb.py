@@ -400,10 +400,12 @@ def build_map_database(
     backend: FeatureBackend | None = None,
     overwrite: bool = False,
     panorama_threads: int | None = None,
+    on_panorama: Callable[[int, np.ndarray], None] | None = None,
 ) -> MapDatabase:
     """Project the map into panoramas along the trajectory, extract and lift features, index them, and
     write it all atomically to out_dir, calling progress(stage, fraction) as it goes. ``panorama_threads``
-    panoramas are projected and extracted at once (None: the cores, at most 4); the files are the same."""
+    panoramas are projected and extracted at once (None: the cores, at most 4); the files are the same.
+    ``on_panorama(k, image)`` sees each panorama image as it is made (previews without reading it back)."""
     config = config or MapDatabaseConfig()
     out_dir = Path(out_dir)
     report = progress or _no_progress
@@ -431,6 +433,8 @@ def build_map_database(
         computed = _panoramas_with_features(projector, backend, poses, config, threads)
         for k, (panorama, faces) in enumerate(computed):
             staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
+            if on_panorama is not None:
+                on_panorama(k, panorama.image)
             report("panoramas", (k + 1) / len(poses))
         summary = staging.features.finish()
         if summary.n_keypoints == 0:

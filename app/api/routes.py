@@ -45,8 +45,9 @@ probes = APIRouter()
 # --- maps ------------------------------------------------------------------------------------------------
 MAP_PARAMS_DESCRIPTION = (
     f'JSON: {{"preset" (one of {", ".join(PRESETS)}), "interval_m", "radius_m", "face_px", "backend", '
-    '"max_keypoints_per_face", "projection": {...}, "retrieval": {...}, "localization": {...}}; '
-    "stored with the map"
+    '"max_keypoints_per_face", "descriptor_precision" (float32, float16), "store_panoramas" (false: '
+    'panoramas rendered from the points on request, ~0.9 MB less per panorama on disk), "projection": {...}, '
+    '"retrieval": {...}, "localization": {...}}; stored with the map'
 )
 
 

@@ -186,6 +186,10 @@ STAGE_SPANS: dict[str, tuple[float, float]] = {
 }
 
 
+def _preview_path(k: int) -> str:
+    return f"{PREVIEW_DIR}/{k:05d}.png"
+
+
 class _Progress:
     """build_map_database's progress callback: monotonic job progress, throttled writes, the stop check."""
 
@@ -398,17 +402,24 @@ class IngestWorker:
 
         map_dir = self.map_dir(map_id)
         backend = None if self._backend_for is None else self._backend_for(config.backend)
+        (map_dir / PREVIEW_DIR).mkdir(parents=True, exist_ok=True)
+
+        def write_preview(k: int, image: np.ndarray) -> None:  # as built: a map may not store its images
+            write_png_atomic(map_dir / _preview_path(k), image)
+
         database = build_map_database(
-            cloud, trajectory, map_dir / DATABASE_DIR, config, progress=progress, backend=backend
+            cloud,
+            trajectory,
+            map_dir / DATABASE_DIR,
+            config,
+            progress=progress,
+            backend=backend,
+            on_panorama=write_preview,
         )
         del cloud
-        preview_dir = map_dir / PREVIEW_DIR
-        preview_dir.mkdir(parents=True, exist_ok=True)
         panoramas = []
         for k in range(database.n_panoramas):
-            progress("previews", k / max(database.n_panoramas, 1))
-            relative = f"{PREVIEW_DIR}/{k:05d}.png"
-            write_png_atomic(map_dir / relative, database.panorama_image(k))
+            relative = _preview_path(k)
             pose = database.panorama_poses[k]
             panoramas.append(
                 PanoramaRecord(

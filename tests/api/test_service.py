@@ -10,7 +10,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from conftest import MAX_ROTATION_ERROR_DEG, MAX_TRANSLATION_ERROR_M
+from conftest import MAX_ROTATION_ERROR_DEG, MAX_TRANSLATION_ERROR_M, STREET_PARAMS
 from prometheus_client.parser import text_string_to_metric_families
 from service_server import ROBOT_KEY
 from service_street import QUERY_CAMERA
@@ -37,6 +37,31 @@ def test_ingest_job_reported_progress_and_the_map_holds_what_was_built(seed_map,
     assert [m.id for m in operator.list_maps()] == [seed_map.map_id]
     # The ingest loaded the map: its first relocalization paid no loading.
     assert "map_load" not in seed_map.first_answer_timings_ms and "total" in seed_map.first_answer_timings_ms
+
+
+def test_a_map_that_renders_its_panoramas_answers_as_the_one_that_stores_them(
+    served, operator, robot, queries, street_files
+):
+    server, seed = served
+    params = {**STREET_PARAMS, "store_panoramas": False}
+    created = operator.create_map(*street_files, name="street-rendered", params=params)
+    job = operator.wait_for_job(created.job_id, timeout_s=300)
+    assert job.state == "succeeded", job.message
+    try:
+        rendered = operator.get_map(created.map_id)
+        assert rendered.params["store_panoramas"] is False and rendered.n_panoramas == seed.info.n_panoramas
+        maps = server.data_dir / "maps"
+        assert not list((maps / created.map_id / "db" / "panoramas").glob("0*.npz"))
+        assert len(list((maps / seed.map_id / "db" / "panoramas").glob("0*.npz"))) == seed.info.n_panoramas
+        assert operator.panorama_png(created.map_id, 3) == operator.panorama_png(seed.map_id, 3)
+        for png, _truth in queries:
+            stored = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
+            answer = robot.relocalize(created.map_id, png, QUERY_CAMERA)
+            assert answer.status == stored.status == "localized"
+            assert answer.inliers == stored.inliers
+            np.testing.assert_allclose(answer.T_map_camera(), stored.T_map_camera(), atol=1e-9)
+    finally:
+        operator.delete_map(created.map_id)
 
 
 def test_relocalize_matches_ground_truth(served, robot, queries):
