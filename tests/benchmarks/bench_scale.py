@@ -2,6 +2,7 @@
 
 python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [--backend xfeat]
        [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR [--reuse]] [--index-precision P]
+       [--set map.store_panoramas=false] [--set map.descriptor_precision=float16]
 
 Per map length, three fresh processes: one generates the town, one ingests it (ingest time as the
 service reads PCD + TUM, database size on disk, peak RSS of the ingest alone), the third opens the database
@@ -92,9 +93,12 @@ def ingest_size(args: dict, out: Path) -> dict:
 
     dataset = out / "dataset"
     queries = read_synthetic_queries(dataset / "queries.json")
-    sections: dict = {"map": {"backend": args["backend"]}}
+    from app.config import parse_assignments
+
+    sections: dict = parse_assignments(args["set"])
+    sections.setdefault("map", {})["backend"] = args["backend"]
     if args["index_precision"]:
-        sections["retrieval"] = {"index_precision": args["index_precision"]}
+        sections.setdefault("retrieval", {})["index_precision"] = args["index_precision"]
     tic = time.perf_counter()
     _db, _db_config, n_points = ingest_dataset(
         dataset / "map.pcd",
@@ -164,6 +168,19 @@ def serve_size(args: dict, out: Path) -> dict:
         fresh.map_keypoints().of_panorama(int(k))
         reads.append((time.perf_counter() - tic) * 1e3)
     row["candidate_read_ms"] = round(float(np.median(reads)), 2)
+    # One candidate's panorama image and point index, cold: read from its file, or rendered from the points
+    # (map.store_panoramas=false; the renderer is set up once per opened map, timed apart).
+    fresh = MapDatabase.load(out / "db", verify=False)
+    tic = time.perf_counter()
+    if not fresh.config.store_panoramas:
+        fresh.projector()
+    row["panorama_setup_s"] = round(time.perf_counter() - tic, 2)
+    reads = []
+    for k in rng.choice(db.n_panoramas, min(20, db.n_panoramas), replace=False):
+        tic = time.perf_counter()
+        fresh.panorama_image(int(k)), fresh.panorama_point_index(int(k))
+        reads.append((time.perf_counter() - tic) * 1e3)
+    row["panorama_read_ms"] = round(float(np.median(reads)), 1)
     return row
 
 
@@ -227,6 +244,12 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="keep the datasets and databases here (default: temp)")
     parser.add_argument("--reuse", action="store_true", help="serve databases already built under --out")
     parser.add_argument("--index-precision", default="", help="float32 / float16 (default: the config's)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="map build setting, e.g. map.store_panoramas=false or map.descriptor_precision=float16",
+    )
     a = parser.parse_args()
     args = {
         "queries": a.queries,
@@ -239,6 +262,7 @@ def main() -> None:
         "seed": a.seed,
         "reuse": a.reuse,
         "index_precision": a.index_precision,
+        "set": a.set,
     }
     rows = []
     context = multiprocessing.get_context("spawn")
