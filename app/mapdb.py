@@ -1,13 +1,14 @@
 """The map database on disk: one versioned directory per map, staged in a hidden sibling, renamed into place.
 
-Layout (format_version 1)::
+Layout (format_version 2; version 1 maps, whose panoramas are zlib .npz files, are still read)::
 
     manifest.json            format_version, configs, backend, counts, extent, created, files (bytes, sha256)
     points/xyz.npy           (N, 3) float64 map points
     points/intensity.npy     (N,) float32 raw intensity (the projector equalizes it again)
     points/covisibility.npy  (N,) int32 number of panoramas each point is visible in
     panoramas/poses.npy      (M, 4, 4) T_map_pano
-    panoramas/NNNNNN.npz     image u8 (H, 4H), point_index int32 (H, 4H) (compressed)
+    panoramas/NNNNNN.npz.zst image u8 (H, 4H), point_index int32 (H, 4H): an uncompressed .npz in one
+                             zstd frame (absent with map.store_panoramas = false)
     panoramas/coverage.npz   valid-pixel fraction per 1-degree elevation bin
     features/*.npy           per (panorama, face): keypoints (face px), scores, descriptors, point_ids;
                              offsets (M * 4 + 1,) into them
@@ -17,6 +18,7 @@ Layout (format_version 1)::
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import shutil
@@ -31,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zstandard
 
 from app.checksums import file_sha256
 from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
@@ -56,7 +59,11 @@ from app.retrieval.index import (
 )
 from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
+# Panorama files by format version: zstd reads and writes them ~2.5x faster than zlib at the same size.
+PANORAMA_SUFFIX = {1: ".npz", 2: ".npz.zst"}
+PANORAMA_ZSTD_LEVEL = 3
 Progress = Callable[[str, float], None]
 
 
@@ -65,7 +72,7 @@ def _no_progress(_stage: str, _fraction: float) -> None:
 
 
 ELEVATION_BIN_DEG = 1.0
-PANORAMA_CACHE_ARRAYS = 32  # images and point indices of the 16 most recent panoramas (~150 MB at 480 px)
+PANORAMA_CACHE = 16  # image and point index of the 16 most recent panoramas (~75 MB at 480 px)
 KEYPOINT_CACHE_PANORAMAS = 64  # retrieval keypoints of the 64 most recent candidates (~1 MB each at 4x1024)
 
 _FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")
@@ -275,13 +282,29 @@ def _build_retrieval_index(features_dir: Path, n_panoramas: int, config: MapData
             reader.close()
 
 
-def save_npz_fast(path: Path, **arrays: np.ndarray) -> None:
-    """An .npz as np.savez_compressed writes it, at zlib level 1: a third of the time for 5 % more bytes
-    (a 480 px panorama: 47 vs 147 ms, 1.05 vs 1.00 MB); np.load reads it the same way."""
-    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
+def save_panorama_arrays(path: Path, **arrays: np.ndarray) -> None:
+    """Arrays as an uncompressed .npz compressed whole by zstd (``NNNNNN.npz.zst``, format 2)."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
         for name, array in arrays.items():
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+    compressed = zstandard.ZstdCompressor(level=PANORAMA_ZSTD_LEVEL).compress(buffer.getbuffer())
+    Path(path).write_bytes(compressed)
+
+
+def load_panorama_arrays(path: Path) -> dict[str, np.ndarray]:
+    """Every array of a panorama file (format 2 ``.npz.zst`` or format 1 ``.npz``), read-only."""
+    path = Path(path)
+    if path.name.endswith(".zst"):
+        source: Any = io.BytesIO(zstandard.ZstdDecompressor().decompress(path.read_bytes()))
+    else:
+        source = path
+    with np.load(source) as data:
+        arrays = {name: data[name] for name in data.files}
+    for array in arrays.values():
+        array.setflags(write=False)  # shared between callers
+    return arrays
 
 
 def histogram_bins(values: np.ndarray, edges: np.ndarray) -> np.ndarray:
@@ -330,7 +353,8 @@ class _Staging:
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
     ):
         if self.store_panoramas:
-            save_npz_fast(self.root / "panoramas" / f"{k:06d}.npz", image=image, point_index=point_index)
+            path = self.root / "panoramas" / f"{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+            save_panorama_arrays(path, image=image, point_index=point_index)
         valid = point_index >= 0
         self.covisibility[distinct_ids(point_index[valid], self._slot)] += 1
         self.valid_per_bin += self._bin_counts(valid)
@@ -534,6 +558,16 @@ def carry_model_folder(staging_dir: Path, model_dir: Path | None) -> dict | None
     return {"path": relative, "manifest_sha256": model_sha}
 
 
+def _carry_panorama(database: MapDatabase, k: int, staging_dir: Path) -> None:
+    """Panorama k's file into the staged database: linked, or rewritten when it is an older format's."""
+    source = database.panorama_path(k)
+    target = staging_dir / "panoramas" / f"{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+    if database.format_version == FORMAT_VERSION:
+        _link_or_copy(source, target)
+    else:
+        save_panorama_arrays(target, **load_panorama_arrays(source))
+
+
 def refeature_map_database(
     database: MapDatabase,
     out_dir: Path,
@@ -562,9 +596,8 @@ def refeature_map_database(
             _link_or_copy(database.root / name, staging_dir / name)
         writer = _FeatureWriter(staging_dir / "features", config.descriptor_precision)
         for k in range(database.n_panoramas):
-            name = f"panoramas/{k:06d}.npz"
             if config.store_panoramas:
-                _link_or_copy(database.root / name, staging_dir / name)
+                _carry_panorama(database, k, staging_dir)
             writer.add(
                 _face_features(backend, database.panorama_image(k), database.panorama_point_index(k), config)
             )
@@ -634,8 +667,7 @@ class MapDatabase:
         self._map_keypoints: StoredMapKeypoints | None = None
         self._stored_index: WindowIndex | None = None
         self._projector = None
-        rendered = not self.config.store_panoramas  # a rendered entry holds both arrays of a panorama
-        self._panorama_cache = _RecentCache(PANORAMA_CACHE_ARRAYS // (2 if rendered else 1))
+        self._panorama_cache = _RecentCache(PANORAMA_CACHE)
         try:
             # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
             self.points_xyz = NpyRows(self.root / "points" / "xyz.npy")
@@ -662,10 +694,10 @@ class MapDatabase:
         except (OSError, json.JSONDecodeError) as error:
             raise MapDatabaseError(f"manifest.json is unreadable: {error}", source=str(root)) from error
         version = manifest.get("format_version") if isinstance(manifest, dict) else None
-        if version != FORMAT_VERSION:
+        if version not in READABLE_FORMAT_VERSIONS:
+            readable = ", ".join(map(str, READABLE_FORMAT_VERSIONS))
             raise MapDatabaseError(
-                f"unsupported format_version {version!r} (this build reads {FORMAT_VERSION})",
-                source=str(root),
+                f"unsupported format_version {version!r} (this build reads {readable})", source=str(root)
             )
         for name, entry in manifest.get("files", {}).items():
             path = root / name  # each file's error names the file itself (the service shows it relative)
@@ -732,12 +764,21 @@ class MapDatabase:
             raise MapDatabaseError(f"panorama {k} outside 0..{self.n_panoramas - 1}", source=str(self.root))
         return int(k)
 
+    @property
+    def format_version(self) -> int:
+        return int(self.manifest["format_version"])
+
+    def panorama_path(self, k: int) -> Path:
+        """Panorama k's file (maps with map.store_panoramas = false have none)."""
+        return (
+            self.root / "panoramas" / f"{self._check_panorama(k):06d}{PANORAMA_SUFFIX[self.format_version]}"
+        )
+
     def _panorama_file(self, k: int, name: str) -> np.ndarray:
         """One array of panorama k, from a small LRU cache (queries keep coming back to the same few)."""
         k = self._check_panorama(k)
-        if not self.config.store_panoramas:
-            return self._panorama_cache.get((k, "rendered"), lambda: self._render_panorama(k))[name]
-        return self._panorama_cache.get((k, name), lambda: self._read_panorama_array(k, name))
+        read = self._read_panorama if self.config.store_panoramas else self._render_panorama
+        return self._panorama_cache.get(k, lambda: read(k))[name]
 
     def _render_panorama(self, k: int) -> dict[str, np.ndarray]:
         """Panorama k of a map without stored panoramas: rendered as at ingest, from the stored points."""
@@ -747,15 +788,13 @@ class MapDatabase:
             array.setflags(write=False)  # shared between callers
         return arrays
 
-    def _read_panorama_array(self, k: int, name: str) -> np.ndarray:
-        path = self.root / "panoramas" / f"{k:06d}.npz"
+    def _read_panorama(self, k: int) -> dict[str, np.ndarray]:
+        path = self.panorama_path(k)
         try:
-            with np.load(path) as data:
-                array = data[name]
-        except (OSError, ValueError, KeyError, EOFError) as error:
+            arrays = load_panorama_arrays(path)
+            return {name: arrays[name] for name in ("image", "point_index")}
+        except (OSError, ValueError, KeyError, EOFError, zstandard.ZstdError) as error:
             raise MapDatabaseError(f"panorama {k} is unreadable: {error}", source=str(path)) from error
-        array.setflags(write=False)  # shared between callers
-        return array
 
     def panorama_image(self, k: int) -> np.ndarray:
         """uint8 (H, 4H) panorama k."""

@@ -427,3 +427,45 @@ def test_a_map_without_stored_panoramas_renders_the_same_panoramas_and_features(
     again = refeature_map_database(reopened, tmp_path / "lean-orb", OpenCVBackend("orb"))
     assert not list((tmp_path / "lean-orb" / "panoramas").glob("0*.npz"))
     np.testing.assert_array_equal(again.panorama_image(2), db.panorama_image(2))
+
+
+def test_a_format_1_map_with_zlib_panoramas_is_read_and_refeatured_into_the_current_format(built, tmp_path):
+    from app.checksums import file_sha256
+    from app.mapdb import PANORAMA_SUFFIX, refeature_map_database
+
+    db, root, _ = built
+    old = _copy(root, tmp_path)  # rewritten as format 1 wrote it: np.savez_compressed .npz panoramas
+    manifest = json.loads((old / "manifest.json").read_text())
+    for k in range(db.n_panoramas):
+        name = f"panoramas/{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+        (old / name).unlink()
+        del manifest["files"][name]
+        v1 = f"panoramas/{k:06d}.npz"
+        np.savez_compressed(old / v1, image=db.panorama_image(k), point_index=db.panorama_point_index(k))
+        manifest["files"][v1] = {"bytes": (old / v1).stat().st_size, "sha256": file_sha256(old / v1)}
+    (old / "manifest.json").write_text(json.dumps({**manifest, "format_version": 1}))
+    loaded = MapDatabase.load(old, verify=True)
+    for k in range(db.n_panoramas):
+        np.testing.assert_array_equal(loaded.panorama_image(k), db.panorama_image(k))
+        np.testing.assert_array_equal(loaded.panorama_point_index(k), db.panorama_point_index(k))
+    again = refeature_map_database(loaded, tmp_path / "again", OpenCVBackend("sift"))
+    assert again.format_version == FORMAT_VERSION == 2
+    assert sorted(p.name for p in (tmp_path / "again" / "panoramas").glob("0*")) == [
+        f"{k:06d}.npz.zst" for k in range(db.n_panoramas)
+    ]
+    MapDatabase.load(tmp_path / "again", verify=True)
+    np.testing.assert_array_equal(again.panorama_point_index(1), db.panorama_point_index(1))
+
+
+def test_an_unreadable_panorama_file_is_a_map_error_naming_it(built, tmp_path):
+    from app.mapdb import PANORAMA_SUFFIX
+
+    _, root, _ = built
+    copy = _copy(root, tmp_path)
+    path = copy / "panoramas" / f"000001{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+    path.write_bytes(b"\x00" * path.stat().st_size)  # same size: only a checksum or a read can tell
+    damaged = MapDatabase.load(copy, verify=False)
+    with pytest.raises(MapDatabaseError, match="panorama 1 is unreadable") as error:
+        damaged.panorama_point_index(1)
+    assert str(path) in str(error.value)
+    assert damaged.panorama_image(0).shape == (FACE, 4 * FACE)
