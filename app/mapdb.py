@@ -27,7 +27,7 @@ import time
 import uuid
 import zipfile
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -387,31 +387,24 @@ def map_keypoints_from_arrays(
     )
 
 
-def _panoramas_with_features(
-    projector: MapProjector,
-    backend: FeatureBackend,
-    poses: np.ndarray,
-    config: MapDatabaseConfig,
-    threads: int,
-) -> Iterator[tuple[Panorama, list[tuple[Features, np.ndarray]]]]:
-    """Each pose's panorama and its face features, in pose order; ``threads`` panoramas in flight at once
-    (threads: the extractor, zlib, OpenCV and the large NumPy operations release the GIL)."""
-
-    def one(pose: np.ndarray) -> tuple[Panorama, list[tuple[Features, np.ndarray]]]:
-        panorama = projector.project_panorama(pose)
-        return panorama, _face_features(backend, panorama.image, panorama.point_index, config)
-
+def ordered_map(function: Callable[[Any], Any], items: Iterable[Any], threads: int) -> Iterator[Any]:
+    """function(item) for each item, in order, with up to ``threads`` computed ahead of the one consumed
+    (threads: the extractor, zlib, zstd, OpenCV and the large NumPy operations release the GIL)."""
     if threads <= 1:
-        yield from map(one, poses)
+        yield from map(function, items)
         return
     with ThreadPoolExecutor(threads, thread_name_prefix="ingest") as pool:
         pending: deque[Future] = deque()
-        for pose in poses:  # at most `threads` panoramas computed ahead of the one being written
-            pending.append(pool.submit(one, pose))
+        for item in items:
+            pending.append(pool.submit(function, item))
             if len(pending) > threads:
                 yield pending.popleft().result()
         while pending:
             yield pending.popleft().result()
+
+
+def default_panorama_threads() -> int:
+    return min(default_threads(), 4)
 
 
 def build_map_database(
@@ -453,8 +446,12 @@ def build_map_database(
             config.descriptor_precision,
             config.store_panoramas,
         )
-        threads = panorama_threads or min(default_threads(), 4)
-        computed = _panoramas_with_features(projector, backend, poses, config, threads)
+
+        def describe(pose: np.ndarray) -> tuple[Panorama, list[tuple[Features, np.ndarray]]]:
+            panorama = projector.project_panorama(pose)
+            return panorama, _face_features(backend, panorama.image, panorama.point_index, config)
+
+        computed = ordered_map(describe, poses, panorama_threads or default_panorama_threads())
         for k, (panorama, faces) in enumerate(computed):
             staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
             if on_panorama is not None:
@@ -595,12 +592,16 @@ def refeature_map_database(
         ):
             _link_or_copy(database.root / name, staging_dir / name)
         writer = _FeatureWriter(staging_dir / "features", config.descriptor_precision)
-        for k in range(database.n_panoramas):
+
+        def describe(k: int) -> list[tuple[Features, np.ndarray]]:
+            image, point_index = database.panorama_image(k), database.panorama_point_index(k)
+            return _face_features(backend, image, point_index, config)
+
+        described = ordered_map(describe, range(database.n_panoramas), default_panorama_threads())
+        for k, faces in enumerate(described):
             if config.store_panoramas:
                 _carry_panorama(database, k, staging_dir)
-            writer.add(
-                _face_features(backend, database.panorama_image(k), database.panorama_point_index(k), config)
-            )
+            writer.add(faces)
             report("panoramas", (k + 1) / database.n_panoramas)
         summary = writer.finish()
         if summary.n_keypoints == 0:
