@@ -6,6 +6,8 @@ Layout (format_version 2; version 1 maps, whose panoramas are zlib .npz files, a
     points/xyz.npy           (N, 3) float64 map points
     points/intensity.npy     (N,) float32 raw intensity (the projector equalizes it again)
     points/covisibility.npy  (N,) int32 number of panoramas each point is visible in
+    points/cells.npz,        maps with map.store_panoramas = false: points stored in cell order, their cell
+      render_intensity.npy   index and equalized intensities (StoredMapProjector reads each render's rows)
     panoramas/poses.npy      (M, 4, 4) T_map_pano
     panoramas/NNNNNN.npz.zst image u8 (H, 4H), point_index int32 (H, 4H): an uncompressed .npz in one
                              zstd frame (absent with map.store_panoramas = false)
@@ -47,7 +49,13 @@ from app.io.types import PointCloud, Trajectory
 from app.localization.lifting import lift_to_3d
 from app.projection import MapProjector, sample_poses_by_distance
 from app.projection.hec import N_FACES
-from app.projection.panorama import Panorama
+from app.projection.panorama import (
+    PREPARED_CELLS,
+    PREPARED_INTENSITY,
+    Panorama,
+    StoredMapProjector,
+    cell_ordered,
+)
 from app.retrieval.descriptors import build_encoder, normalize_local_descriptors
 from app.retrieval.index import (
     MapKeypoints,
@@ -437,6 +445,9 @@ def build_map_database(
     try:
         report("sampling", 0.0)
         poses = projection_poses(trajectory, config.projection.interval_m)
+        # A map that renders its panoramas keeps its points in cell order: a render reads a few runs of rows.
+        renders = not config.store_panoramas and config.projection.intensity_voxel_m <= 0
+        cloud = cell_ordered(cloud) if renders else cloud
         projector = MapProjector(cloud, config.projection)
         staging = _Staging(
             staging_dir,
@@ -465,6 +476,8 @@ def build_map_database(
         report("retrieval_index", 1.0)
         report("writing", 0.0)
         _write_arrays(staging_dir, cloud, staging, poses, index)
+        if renders:
+            projector.save_prepared(staging_dir / "points")
         feature_model = carry_model_folder(staging_dir, getattr(backend, "model_dir", None))
         points = _PointsSummary.of_cloud(cloud)
         manifest = _manifest(staging_dir, config, backend, points, poses, summary, feature_model)
@@ -589,8 +602,11 @@ def refeature_map_database(
             "points/covisibility.npy",
             "panoramas/poses.npy",
             "panoramas/coverage.npz",
+            f"points/{PREPARED_CELLS}",
+            f"points/{PREPARED_INTENSITY}",
         ):
-            _link_or_copy(database.root / name, staging_dir / name)
+            if (database.root / name).is_file():  # the prepared-render files: maps that render only
+                _link_or_copy(database.root / name, staging_dir / name)
         writer = _FeatureWriter(staging_dir / "features", config.descriptor_precision)
 
         def describe(k: int) -> list[tuple[Features, np.ndarray]]:
@@ -835,8 +851,13 @@ class MapDatabase:
         return Features(keypoints, features.scores, features.descriptors), point_ids
 
     def projector(self):
-        """MapProjector over the stored cloud (built once, for render-to-query)."""
+        """MapProjector over the stored cloud (built once): reading each render's points from the files
+        where the map was stored for it (StoredMapProjector), else holding the whole cloud."""
         with self._lock:
+            if self._projector is None and (self.root / "points" / PREPARED_CELLS).is_file():
+                self._projector = StoredMapProjector(
+                    self.points_xyz, self.root / "points", self.config.projection
+                )
             if self._projector is None:
                 cloud = PointCloud(
                     np.asarray(self.points_xyz), np.asarray(self.points_intensity), source=str(self.root)

@@ -406,26 +406,47 @@ def test_distinct_ids_are_the_unique_ids_whatever_the_scratch_holds():
     assert distinct_ids(np.zeros(0, np.int64), slot).size == 0
 
 
-def test_a_map_without_stored_panoramas_renders_the_same_panoramas_and_features(built, cloud, tmp_path):
+def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_order(built, cloud, tmp_path):
+    from app.io.types import PinholeCamera
     from app.mapdb import refeature_map_database
+    from app.projection.panorama import CELL_M, StoredMapProjector, cell_ordered
+    from app.projection.spatial import CellIndex
 
-    db, root, _ = built
+    db, _root, _ = built
     config = dataclasses.replace(CONFIG, store_panoramas=False)
     lean = build_map_database(
         cloud, straight_trajectory(), tmp_path / "lean", config, backend=OpenCVBackend("sift")
     )
-    assert not list((tmp_path / "lean" / "panoramas").glob("0*.npz"))
-    stored = json.loads((root / "manifest.json").read_text())["files"]
-    # Everything but the panorama files is the same bytes: features and index came from the same renders.
-    assert lean.manifest["files"] == {n: e for n, e in stored.items() if not n.startswith("panoramas/0")}
+    assert not list((tmp_path / "lean" / "panoramas").glob("0*.npz*"))
+    assert {"points/cells.npz", "points/render_intensity.npy"} <= set(lean.manifest["files"])
+    # The same points, stored in the renderer's cell order (ids follow it: covisibility is per stored point).
+    order = CellIndex(cloud.xyz, CELL_M).order
+    np.testing.assert_array_equal(np.asarray(lean.points_xyz), cloud.xyz[order])
+    np.testing.assert_array_equal(np.asarray(lean.covisibility), np.asarray(db.covisibility)[order])
     reopened = MapDatabase.load(tmp_path / "lean", verify=True)
+    projector = reopened.projector()
+    assert isinstance(projector, StoredMapProjector) and not hasattr(projector, "cloud")
+    in_memory = MapProjector(cell_ordered(cloud), config.projection)
     for k in range(db.n_panoramas):
+        expected = in_memory.project_panorama(db.panorama_poses[k])
+        np.testing.assert_array_equal(reopened.panorama_image(k), expected.image)
+        np.testing.assert_array_equal(reopened.panorama_point_index(k), expected.point_index)
+        # ... and what the map that stores its panoramas shows, point for point.
         np.testing.assert_array_equal(reopened.panorama_image(k), db.panorama_image(k))
-        np.testing.assert_array_equal(reopened.panorama_point_index(k), db.panorama_point_index(k))
+        index = reopened.panorama_point_index(k)
+        np.testing.assert_array_equal(np.where(index >= 0, order[index], -1), db.panorama_point_index(k))
     assert reopened.panorama_image(1) is reopened.panorama_image(1)  # cached, not rendered per call
     assert not reopened.panorama_point_index(0).flags.writeable
+    camera = PinholeCamera(width=320, height=120, fx=200.0, fy=200.0, cx=160.0, cy=60.0)
+    T = db.panorama_poses[1] @ np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])
+    render, expected = projector.render_perspective(T, camera), in_memory.render_perspective(T, camera)
+    assert (render.point_index >= 0).mean() > 0.05  # the camera sees the street
+    np.testing.assert_array_equal(render.image, expected.image)
+    np.testing.assert_array_equal(render.point_index, expected.point_index)
+    np.testing.assert_array_equal(projector.points_xyz(np.array([3, -1]))[0], cloud.xyz[order][3])
     again = refeature_map_database(reopened, tmp_path / "lean-orb", OpenCVBackend("orb"))
-    assert not list((tmp_path / "lean-orb" / "panoramas").glob("0*.npz"))
+    assert not list((tmp_path / "lean-orb" / "panoramas").glob("0*.npz*"))
+    assert isinstance(again.projector(), StoredMapProjector)
     np.testing.assert_array_equal(again.panorama_image(2), db.panorama_image(2))
 
 

@@ -6,12 +6,15 @@ import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from app.config import ProjectionConfig
 from app.errors import PointCloudError, TrajectoryError
+from app.io.npyrows import NpyRows
 from app.io.types import PinholeCamera, PointCloud
 from app.projection.hec import N_FACES, face_focal_px, side_face_pixels
 from app.projection.intensity import (
@@ -103,6 +106,7 @@ class MapProjector:
         self.origin = cloud.xyz.mean(axis=0)  # float32 points relative to it: < 1 mm within km
         self._cells = CellIndex(cloud.xyz, CELL_M)
         order = self._cells.order
+        assert order is not None  # built from points, not loaded from a stored index
         # Stored in cell order so that a crop gathers a few contiguous runs.
         # (3, N): one matrix product moves a crop into a pose's frame, and each axis is a contiguous row.
         self._xyz = np.ascontiguousarray((cloud.xyz[order] - self.origin).T, dtype=np.float32)
@@ -142,7 +146,7 @@ class MapProjector:
         pose = _checked_pose(T_map_pano)
         crop = self.crop(pose[:3, 3], self.config.radius_m)
         raster = project_hec_blocks(
-            crop.size, self._local_blocks(crop, pose), crop.gather(self._intensity), self.config
+            crop.size, self._local_blocks(crop, pose), self._crop_intensity(crop), self.config
         )
         return Panorama(
             image=to_uint8(raster.intensity, self.config),
@@ -158,7 +162,7 @@ class MapProjector:
         planes = None if any(camera.distortion) else _frustum_planes(pose, camera, self.config.near_m)
         crop = self.crop(pose[:3, 3], self.config.radius_m, planes)
         raster = render_perspective_blocks(
-            crop.size, self._local_blocks(crop, pose), crop.gather(self._intensity), camera, self.config
+            crop.size, self._local_blocks(crop, pose), self._crop_intensity(crop), camera, self.config
         )
         return Render(
             image=to_uint8(raster.intensity, self.config),
@@ -169,7 +173,7 @@ class MapProjector:
 
     def _local_blocks(self, crop: Crop, pose: np.ndarray) -> Callable[[int, int], np.ndarray]:
         """Block a..b of the crop's points in the frame of ``pose`` (T_map_frame), (3, b - a) float32."""
-        points = crop.gather(self._xyz)
+        points = self._crop_xyz(crop)
         rotation_t = pose[:3, :3].T.astype(np.float32)
         shift = (pose[:3, :3].T @ (pose[:3, 3] - self.origin)).astype(np.float32)[:, None]
 
@@ -183,8 +187,92 @@ class MapProjector:
     def _map_index(self, raster_index: np.ndarray, crop: Crop) -> np.ndarray:
         out = np.full(raster_index.shape, -1, dtype=np.int32)
         hit = raster_index >= 0
-        out[hit] = crop.gather(self._ids)[raster_index[hit]]
+        out[hit] = self._crop_ids(crop)[raster_index[hit]]
         return out
+
+    # The crop's prepared points: (3, n) float32 relative to origin, equalized intensity, map-point ids.
+    def _crop_xyz(self, crop: Crop) -> np.ndarray:
+        return crop.gather(self._xyz)
+
+    def _crop_intensity(self, crop: Crop) -> np.ndarray:
+        return crop.gather(self._intensity)
+
+    def _crop_ids(self, crop: Crop) -> np.ndarray:
+        return crop.gather(self._ids)
+
+    def save_prepared(self, directory: Path) -> None:
+        """What StoredMapProjector needs beside the map's ``xyz.npy``, for a cloud stored in cell order
+        (cell_ordered): the cell index and origin, and the equalized intensities."""
+        if not np.array_equal(self._ids, np.arange(len(self._ids))):
+            raise ValueError("save_prepared needs a cloud in cell order (cell_ordered)")
+        arrays: dict[str, Any] = {"origin": self.origin, **self._cells.arrays()}
+        np.savez(directory / PREPARED_CELLS, **arrays)
+        np.save(directory / PREPARED_INTENSITY, self.intensity.astype(np.float32))
+
+
+def cell_ordered(cloud: PointCloud) -> PointCloud:
+    """The cloud's points in MapProjector's cell order: a stored map's crop is then a few runs of its rows."""
+    order = CellIndex(cloud.xyz, CELL_M).order
+    assert order is not None
+    return cloud.subset(order)
+
+
+PREPARED_CELLS, PREPARED_INTENSITY = "cells.npz", "render_intensity.npy"
+
+
+class StoredMapProjector(MapProjector):
+    """MapProjector over a stored map in cell order (MapProjector.save_prepared): each crop's points are
+    read from the files when a render asks, so memory follows the renders, not the map."""
+
+    def __init__(self, xyz: NpyRows, directory: Path, config: ProjectionConfig) -> None:  # noqa: PLW0231
+        self.config = config
+        self._points = xyz
+        self._intensity_rows = NpyRows(Path(directory) / PREPARED_INTENSITY)
+        with np.load(Path(directory) / PREPARED_CELLS) as cells:
+            self.origin = cells["origin"]
+            self._cells = CellIndex.from_arrays(
+                float(cells["cell_m"]), cells["starts"], cells["stops"], cells["centres"]
+            )
+        if len(self._intensity_rows) != len(xyz):
+            raise ValueError(f"{PREPARED_INTENSITY} has {len(self._intensity_rows)} rows, xyz {len(xyz)}")
+
+    def __len__(self) -> int:
+        return len(self._points)
+
+    def with_config(self, config: ProjectionConfig) -> MapProjector:
+        if (config.equalization, config.intensity_voxel_m) != (
+            self.config.equalization,
+            self.config.intensity_voxel_m,
+        ):
+            raise ValueError("a stored projector keeps the intensity normalization it was prepared with")
+        other = copy.copy(self)
+        other.config = config
+        return other
+
+    @cached_property
+    def point_tree(self) -> cKDTree:
+        return cKDTree(np.asarray(self._points), balanced_tree=False)
+
+    def points_xyz(self, index: np.ndarray) -> np.ndarray:
+        index = np.asarray(index)
+        out = self._points.take(np.maximum(index, 0).ravel()).reshape((*index.shape, 3))
+        out[index < 0] = np.nan
+        return out
+
+    def _runs(self, rows: NpyRows, crop: Crop) -> np.ndarray:
+        parts = [rows.rows(a, b) for a, b in zip(crop.starts.tolist(), crop.stops.tolist(), strict=True)]
+        return np.concatenate(parts) if parts else rows.rows(0, 0)
+
+    def _crop_xyz(self, crop: Crop) -> np.ndarray:
+        return np.ascontiguousarray((self._runs(self._points, crop) - self.origin).T, dtype=np.float32)
+
+    def _crop_intensity(self, crop: Crop) -> np.ndarray:
+        return self._runs(self._intensity_rows, crop)
+
+    def _crop_ids(self, crop: Crop) -> np.ndarray:
+        runs = zip(crop.starts.tolist(), crop.stops.tolist(), strict=True)
+        parts = [np.arange(a, b, dtype=np.int32) for a, b in runs]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int32)
 
 
 def render_perspective(

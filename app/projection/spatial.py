@@ -43,7 +43,7 @@ class CellIndex:
         keys -= keys.min(axis=0)
         span = keys.max(axis=0) + 1
         flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-        self.order = np.argsort(flat, kind="stable").astype(np.int64)
+        self.order: np.ndarray | None = np.argsort(flat, kind="stable").astype(np.int64)
         _, starts, counts = np.unique(flat[self.order], return_index=True, return_counts=True)
         self.starts = starts.astype(np.int64)
         self.stops = self.starts + counts
@@ -53,6 +53,29 @@ class CellIndex:
         self.centres = origin + (first + 0.5) * self.cell_m
         self.half_diagonal = 0.5 * np.sqrt(3.0) * self.cell_m
         self.tree = cKDTree(self.centres, balanced_tree=False)  # see app/geometry.py KD-TREE NOTE
+
+    @classmethod
+    def from_arrays(
+        cls, cell_m: float, starts: np.ndarray, stops: np.ndarray, centres: np.ndarray
+    ) -> CellIndex:
+        """A cell index saved with save(), over points already stored in cell order (``order`` is None)."""
+        index = cls.__new__(cls)
+        index.cell_m = float(cell_m)
+        index.order = None
+        index.starts, index.stops = np.asarray(starts, np.int64), np.asarray(stops, np.int64)
+        index.centres = np.asarray(centres, np.float64)
+        index.half_diagonal = 0.5 * np.sqrt(3.0) * index.cell_m
+        index.tree = cKDTree(index.centres, balanced_tree=False)  # see app/geometry.py KD-TREE NOTE
+        return index
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """What from_arrays needs (the point order is the caller's to keep)."""
+        return {
+            "cell_m": np.float64(self.cell_m),
+            "starts": self.starts,
+            "stops": self.stops,
+            "centres": self.centres,
+        }
 
     def __len__(self) -> int:
         return int(self.starts.size)
