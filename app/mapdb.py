@@ -446,7 +446,7 @@ def build_map_database(
         report("sampling", 0.0)
         poses = projection_poses(trajectory, config.projection.interval_m)
         # A map that renders its panoramas keeps its points in cell order: a render reads a few runs of rows.
-        renders = not config.store_panoramas and config.projection.intensity_voxel_m <= 0
+        renders = not config.store_panoramas
         cloud = cell_ordered(cloud) if renders else cloud
         projector = MapProjector(cloud, config.projection)
         staging = _Staging(
