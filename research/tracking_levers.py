@@ -9,7 +9,12 @@
   the guess (both images cut at the same box; two stages when fewer than 20 project);
 - ``carry``: the previous answer's inliers carried to this image by camera-to-camera matching (mutual
   nearest XFeat descriptors at half resolution; an inlier takes the descriptor of a keypoint within 3 px),
-  PnP on them alone; the usual tracking path when that gives fewer than 60 inliers.
+  PnP on them alone; the usual tracking path when that gives fewer than 60 inliers;
+- ``relay``: the map rendered at the previous answer's pose (half the query's resolution) lifts every
+  XFeat keypoint of the previous camera image to a map point, not only its inliers; this image is matched
+  to that one camera to camera (mutual nearest descriptors) and PnP solves on the lifted points; the usual
+  tracking path when that gives fewer than 60 inliers. The render for the next frame is part of each
+  answer's time. Errors of one answer carry into the next (no cross-modal match re-anchors a relayed one).
 Prints each query's line, then one JSON object (RR, track summary) on the last line.
 """
 
@@ -29,6 +34,7 @@ import app.localization.pipeline as pipeline
 from app.evaluation import EvaluationOptions, default_cache_dir, evaluate_kitti
 from app.features.base import Features
 from app.io.types import scale_camera
+from app.localization.lifting import lift_to_3d
 from app.localization.matching import Box, Matches, MatchImage, bounding_box, make_crop, match_crops
 from app.localization.pipeline import FineTrace, Relocalizer, fine_localize, gate_decision, gather
 from app.localization.pnp import estimate_pose
@@ -36,7 +42,8 @@ from app.retrieval.query import preprocess_query
 from app.types import Candidate, RelocalizationResult, Status
 from research.render_view import PerspectiveRenderView
 
-STRATEGIES = ("render", "render-crop", "carry")
+STRATEGIES = ("render", "render-crop", "carry", "relay")
+RELAY_SCALE, RELAY_LIFT_PX = 0.5, 1.5
 CARRY_SCALE, CARRY_SNAP_PX, CARRY_MIN_SIMILARITY, CARRY_MIN_INLIERS = 0.5, 3.0, 0.8, 60
 CROP_MIN_POINTS = 20
 
@@ -66,7 +73,8 @@ def _project(T_map_camera: np.ndarray, points: np.ndarray, camera) -> np.ndarray
 class LeverRelocalizer(Relocalizer):
     strategy = "render"
     render_scale = 0.5
-    carried_inliers: list[int] = []  # carry: inliers of each carried solve, kept or not
+    carried_inliers: list[int] = []  # carry, relay: inliers of each carried solve, kept or not
+    relayed_points: list[int] = []  # relay: keypoints the render lifted, per relayed frame
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -76,7 +84,7 @@ class LeverRelocalizer(Relocalizer):
     def relocalize_detailed(self, image, camera, prior=None, top_k=None, top_k_prime=None):
         prior = self.tracking_prior(prior)
         tracking = prior is not None and prior.tracking
-        if tracking and self.strategy == "carry" and self.carried is not None:
+        if tracking and self.strategy in ("carry", "relay") and self.carried is not None:
             answer = self._carry(image, camera, prior)
             if answer is not None:
                 return answer, None, FineTrace()
@@ -89,6 +97,8 @@ class LeverRelocalizer(Relocalizer):
         self.carried = None
         if self.strategy == "carry" and self.previous is not None:
             self.carried = self._carry_state(image, camera, *self.previous)
+        if self.strategy == "relay" and result.localized:
+            self.carried = self._relay_state(self._carry_features(image, camera), camera, result.T_map_camera)
         return result, retrieval, trace
 
     # ---- render strategies ----------------------------------------------------------------------------
@@ -173,6 +183,18 @@ class LeverRelocalizer(Relocalizer):
         keep = close[first]
         return features.descriptors[nearest[keep]], positions[keep]
 
+    def _relay_state(self, features: Features, camera, T_map_camera: np.ndarray):
+        """(descriptors, map positions) of the keypoints the map rendered at T_map_camera lifts."""
+        width, height = round(camera.width * RELAY_SCALE), round(camera.height * RELAY_SCALE)
+        render = self.db.projector().render_perspective(
+            T_map_camera, scale_camera(camera, RELAY_SCALE, width, height)
+        )
+        small = (features.keypoints.astype(np.float64) + 0.5) * RELAY_SCALE - 0.5
+        ids = lift_to_3d(small, render.point_index, RELAY_LIFT_PX)
+        keep = np.flatnonzero(ids >= 0)
+        LeverRelocalizer.relayed_points.append(len(keep))
+        return features.descriptors[keep], np.asarray(self.db.points_xyz.take(ids[keep]), np.float64)
+
     def _carry(self, image, camera, prior) -> RelocalizationResult | None:
         start = time.perf_counter()
         features = self._carry_features(image, camera)
@@ -204,7 +226,10 @@ class LeverRelocalizer(Relocalizer):
         if not result.localized:
             return None
         mask = pnp.inlier_mask
-        self.carried = (features.descriptors[best[matched][mask]], points[mask])
+        if self.strategy == "relay":
+            self.carried = self._relay_state(features, camera, pnp.T_map_camera)
+        else:
+            self.carried = (features.descriptors[best[matched][mask]], points[mask])
         result.mode = "tracking"
         result.timings_ms = {"total": round((time.perf_counter() - start) * 1e3, 1)}
         return result
@@ -256,8 +281,10 @@ def main(
             q["latency_ms"],
         )
     summary = {"rr": report["rr"], "track": report["track"], "n_localized": report["n_localized"]}
-    if strategy == "carry":
+    if strategy in ("carry", "relay"):
         summary["carried_inliers"] = LeverRelocalizer.carried_inliers
+    if strategy == "relay":
+        summary["relayed_points"] = LeverRelocalizer.relayed_points
     print(json.dumps({"strategy": strategy, "render_scale": render_scale, **summary}))
 
 

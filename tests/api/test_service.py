@@ -52,7 +52,8 @@ def test_a_map_that_renders_its_panoramas_answers_as_the_one_that_stores_them(
         assert rendered.params["store_panoramas"] is False and rendered.n_panoramas == seed.info.n_panoramas
         maps = server.data_dir / "maps"
         assert not list((maps / created.map_id / "db" / "panoramas").glob("0*.npz.zst"))
-        assert len(list((maps / seed.map_id / "db" / "panoramas").glob("0*.npz.zst"))) == seed.info.n_panoramas
+        stored = list((maps / seed.map_id / "db" / "panoramas").glob("0*.npz.zst"))
+        assert len(stored) == seed.info.n_panoramas
         assert operator.panorama_png(created.map_id, 3) == operator.panorama_png(seed.map_id, 3)
         for png, _truth in queries:
             stored = robot.relocalize(seed.map_id, png, QUERY_CAMERA)
