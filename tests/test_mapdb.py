@@ -444,6 +444,10 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
     np.testing.assert_array_equal(render.image, expected.image)
     np.testing.assert_array_equal(render.point_index, expected.point_index)
     np.testing.assert_array_equal(projector.points_xyz(np.array([3, -1]))[0], cloud.xyz[order][3])
+    sharper = projector.with_config(dataclasses.replace(config.projection, clahe_clip=4.0))
+    assert isinstance(sharper, StoredMapProjector) and sharper.config.clahe_clip == 4.0
+    with pytest.raises(ValueError, match="intensity normalization"):
+        projector.with_config(dataclasses.replace(config.projection, equalization=False))
     again = refeature_map_database(reopened, tmp_path / "lean-orb", OpenCVBackend("orb"))
     assert not list((tmp_path / "lean-orb" / "panoramas").glob("0*.npz*"))
     assert isinstance(again.projector(), StoredMapProjector)

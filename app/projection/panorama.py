@@ -116,12 +116,16 @@ class MapProjector:
     def __len__(self) -> int:
         return len(self.cloud)
 
-    def with_config(self, config: ProjectionConfig) -> MapProjector:
-        """The same map under another config, reusing the prepared arrays unless equalization changes."""
-        if (config.equalization, config.intensity_voxel_m) != (
+    def _keeps_intensity(self, config: ProjectionConfig) -> bool:
+        """Whether ``config`` normalizes intensities as this projector's prepared ones are."""
+        return (config.equalization, config.intensity_voxel_m) == (
             self.config.equalization,
             self.config.intensity_voxel_m,
-        ):
+        )
+
+    def with_config(self, config: ProjectionConfig) -> MapProjector:
+        """The same map under another config, reusing the prepared arrays unless equalization changes."""
+        if not self._keeps_intensity(config):
             return MapProjector(self.cloud, config)
         other = copy.copy(self)
         other.config = config
@@ -240,14 +244,9 @@ class StoredMapProjector(MapProjector):
         return len(self._points)
 
     def with_config(self, config: ProjectionConfig) -> MapProjector:
-        if (config.equalization, config.intensity_voxel_m) != (
-            self.config.equalization,
-            self.config.intensity_voxel_m,
-        ):
+        if not self._keeps_intensity(config):
             raise ValueError("a stored projector keeps the intensity normalization it was prepared with")
-        other = copy.copy(self)
-        other.config = config
-        return other
+        return super().with_config(config)
 
     @cached_property
     def point_tree(self) -> cKDTree:
