@@ -79,6 +79,8 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
 
         # 1b. Two workers again: two maps ingest at once, one on each.
         third_worker.start()
+        # Both workers listening first: one street ingest takes a few seconds, as long as a worker's start.
+        _wait(lambda: "Starting worker on queues" in third_worker.log(), 120, "the third worker to listen")
         pair = [
             a.create_map(
                 seed_map.cloud_path, seed_map.trajectory_path, name=f"pair-{i}", params=STREET_PARAMS
