@@ -72,6 +72,13 @@ READABLE_FORMAT_VERSIONS = (1, 2)
 # Panorama files by format version: zstd reads and writes them ~2.5x faster than zlib at the same size.
 PANORAMA_SUFFIX = {1: ".npz", 2: ".npz.zst"}
 PANORAMA_ZSTD_LEVEL = 3
+
+
+def panorama_file(k: int, format_version: int = FORMAT_VERSION) -> str:
+    """Panorama k's file, relative to the database root, in a format version's naming."""
+    return f"panoramas/{k:06d}{PANORAMA_SUFFIX[format_version]}"
+
+
 Progress = Callable[[str, float], None]
 
 
@@ -361,8 +368,7 @@ class _Staging:
         self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
     ):
         if self.store_panoramas:
-            path = self.root / "panoramas" / f"{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
-            save_panorama_arrays(path, image=image, point_index=point_index)
+            save_panorama_arrays(self.root / panorama_file(k), image=image, point_index=point_index)
         valid = point_index >= 0
         self.covisibility[distinct_ids(point_index[valid], self._slot)] += 1
         self.valid_per_bin += self._bin_counts(valid)
@@ -571,7 +577,7 @@ def carry_model_folder(staging_dir: Path, model_dir: Path | None) -> dict | None
 def _carry_panorama(database: MapDatabase, k: int, staging_dir: Path) -> None:
     """Panorama k's file into the staged database: linked, or rewritten when it is an older format's."""
     source = database.panorama_path(k)
-    target = staging_dir / "panoramas" / f"{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+    target = staging_dir / panorama_file(k)
     if database.format_version == FORMAT_VERSION:
         _link_or_copy(source, target)
     else:
@@ -787,9 +793,7 @@ class MapDatabase:
 
     def panorama_path(self, k: int) -> Path:
         """Panorama k's file (maps with map.store_panoramas = false have none)."""
-        return (
-            self.root / "panoramas" / f"{self._check_panorama(k):06d}{PANORAMA_SUFFIX[self.format_version]}"
-        )
+        return self.root / panorama_file(self._check_panorama(k), self.format_version)
 
     def _panorama_file(self, k: int, name: str) -> np.ndarray:
         """One array of panorama k, from a small LRU cache (queries keep coming back to the same few)."""

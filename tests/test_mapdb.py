@@ -456,13 +456,13 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
 
 def test_a_format_1_map_with_zlib_panoramas_is_read_and_refeatured_into_the_current_format(built, tmp_path):
     from app.checksums import file_sha256
-    from app.mapdb import PANORAMA_SUFFIX, refeature_map_database
+    from app.mapdb import panorama_file, refeature_map_database
 
     db, root, _ = built
     old = _copy(root, tmp_path)  # rewritten as format 1 wrote it: np.savez_compressed .npz panoramas
     manifest = json.loads((old / "manifest.json").read_text())
     for k in range(db.n_panoramas):
-        name = f"panoramas/{k:06d}{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+        name = panorama_file(k)
         (old / name).unlink()
         del manifest["files"][name]
         v1 = f"panoramas/{k:06d}.npz"
@@ -483,11 +483,11 @@ def test_a_format_1_map_with_zlib_panoramas_is_read_and_refeatured_into_the_curr
 
 
 def test_an_unreadable_panorama_file_is_a_map_error_naming_it(built, tmp_path):
-    from app.mapdb import PANORAMA_SUFFIX
+    from app.mapdb import panorama_file
 
     _, root, _ = built
     copy = _copy(root, tmp_path)
-    path = copy / "panoramas" / f"000001{PANORAMA_SUFFIX[FORMAT_VERSION]}"
+    path = copy / panorama_file(1)
     path.write_bytes(b"\x00" * path.stat().st_size)  # same size: only a checksum or a read can tell
     damaged = MapDatabase.load(copy, verify=False)
     with pytest.raises(MapDatabaseError, match="panorama 1 is unreadable") as error:

@@ -268,10 +268,8 @@ class StoredMapProjector(MapProjector):
     def _crop_intensity(self, crop: Crop) -> np.ndarray:
         return self._runs(self._intensity_rows, crop)
 
-    def _crop_ids(self, crop: Crop) -> np.ndarray:
-        runs = zip(crop.starts.tolist(), crop.stops.tolist(), strict=True)
-        parts = [np.arange(a, b, dtype=np.int32) for a, b in runs]
-        return np.concatenate(parts) if parts else np.zeros(0, np.int32)
+    def _crop_ids(self, crop: Crop) -> np.ndarray:  # in cell order, a point's id is its slot
+        return crop.slots(np.arange(crop.size, dtype=np.int64)).astype(np.int32)
 
 
 def render_perspective(

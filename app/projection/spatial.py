@@ -58,7 +58,7 @@ class CellIndex:
     def from_arrays(
         cls, cell_m: float, starts: np.ndarray, stops: np.ndarray, centres: np.ndarray
     ) -> CellIndex:
-        """A cell index saved with save(), over points already stored in cell order (``order`` is None)."""
+        """A cell index from its arrays(), over points already stored in cell order (``order`` is None)."""
         index = cls.__new__(cls)
         index.cell_m = float(cell_m)
         index.order = None
