@@ -7,7 +7,9 @@ same pairs without regenerating towns (~1.5 min per town on this machine).
 Writes one ``town_<seed>.pkl`` per town: the list of TrainingPair at the scales (default
 AdaptationConfig().scales), plus, per ``R:S`` of --upsampled-renders, pairs whose camera image is at scale S
 and whose render is made at scale R and resized to S: what the fine stage's second stage meets (a camera crop
-at full resolution against a map crop zoomed up from the panorama's resolution).
+at full resolution against a map crop zoomed up from the panorama's resolution), and, with --view-offset
+M:DEG, one more pair per view and scale whose render is made up to M m and DEG deg from the camera (a
+panorama is never at the camera), its correspondences through the map points (TrainingPair.camera_xy).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import numpy as np
 from app.config import AdaptationConfig
 from app.features.adapt.pairs import TrainingPair, render_pair, view_pairs
 from app.features.adapt.synthetic import synthetic_views, town_config
+from research.offset_pairs import camera_perturbation, offset_render_pair
 
 
 def upsampled_render_pair(view, projector, render_scale: float, scale: float) -> TrainingPair:
@@ -44,6 +47,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--scales", default=None)
     parser.add_argument("--upsampled-renders", default="")
+    parser.add_argument(
+        "--view-offset",
+        default="",
+        help="M:DEG: also one pair per view and scale rendered up to M m / DEG deg away from the camera",
+    )
     args = parser.parse_args()
     start, stop = (int(s) for s in args.seeds.split(":"))
     args.out.mkdir(parents=True, exist_ok=True)
@@ -62,6 +70,22 @@ def main() -> None:
         for spec in filter(None, args.upsampled_renders.split(",")):
             render_scale, scale = (float(x) for x in spec.split(":"))
             pairs += [upsampled_render_pair(v, projector, render_scale, scale) for v in views]
+        if args.view_offset:
+            offset_m, offset_deg = (float(x) for x in args.view_offset.split(":"))
+            rng = np.random.default_rng(seed)
+            pairs += [
+                offset_render_pair(
+                    v.gray,
+                    projector,
+                    v.T_map_camera,
+                    v.camera,
+                    camera_perturbation(offset_m, offset_deg, rng),
+                    v.frame,
+                    scale,
+                )
+                for v in views
+                for scale in scales
+            ]
         with open(path.with_suffix(".tmp"), "wb") as f:
             pickle.dump(pairs, f, protocol=pickle.HIGHEST_PROTOCOL)
         path.with_suffix(".tmp").rename(path)

@@ -1,10 +1,11 @@
 """Cross-modal matching quality: KITTI camera images against LiDAR intensity renders at the true pose.
 
     python3 tests/benchmarks/bench_crossmodal.py [--backends xfeat,aliked,sift,orb] [--max-keypoints 2048]
-        [--model-dir DIR] [--queries 1,11,21,31,41] [--min-match-score S]
+        [--model-dir DIR] [--queries 1,11,21,31,41 | odd] [--min-match-score S] [--data DIR]
 
-Map: the even scans 0..50 of ../shared/data/kitti-odom04 (MapBuildConfig defaults). Queries: camera 2 of odd
-frames 1, 11, 21, 31, 41 (camera_to_gray: grayscale + CLAHE). Each query is matched against the perspective
+Map: the even scans of ../shared/data/kitti-odom04 (``--data``: another street; MapBuildConfig defaults).
+Queries: camera 2 of odd frames 1, 11, 21, 31, 41 (``odd``: every odd frame; camera_to_gray: grayscale +
+CLAHE). Each query is matched against the perspective
 intensity render of the map (MapProjector, ProjectionConfig defaults) made at its ground-truth pose with the
 true intrinsics. A match is correct when the render keypoint's 3D map point, projected with the true pose,
 lands within 4 px of the camera keypoint; render keypoints on empty pixels count as wrong. ``chance`` is the
@@ -86,7 +87,10 @@ def main() -> None:
     parser.add_argument("--backends", default="xfeat,aliked,sift,orb")
     parser.add_argument("--max-keypoints", type=int, default=2048)
     parser.add_argument("--model-dir", type=Path, default=None, help="also run XFeat from this model folder")
-    parser.add_argument("--queries", default=",".join(map(str, QUERIES)), help="comma-separated query frames")
+    parser.add_argument(
+        "--queries", default=",".join(map(str, QUERIES)), help="comma-separated query frames, or odd"
+    )
+    parser.add_argument("--data", type=Path, default=DATA, help="KITTI-layout street (default kitti-odom04)")
     parser.add_argument(
         "--min-match-score",
         type=float,
@@ -94,13 +98,14 @@ def main() -> None:
         help="drop matches scored below this (default: all the matcher returns)",
     )
     args = parser.parse_args()
-    queries = [int(q) for q in args.queries.split(",")]
-    if not DATA.is_dir():
-        print(json.dumps({"benchmark": "crossmodal", "skipped": f"{DATA} not found"}))
+    if not args.data.is_dir():
+        print(json.dumps({"benchmark": "crossmodal", "skipped": f"{args.data} not found"}))
         return
     t0 = time.perf_counter()
-    sequence = KittiSequence(DATA)
-    cloud, _ = sequence.build_map(range(0, 51, 2), MapBuildConfig())
+    sequence = KittiSequence(args.data)
+    frames = list(sequence.frames)
+    queries = frames[1::2] if args.queries == "odd" else [int(q) for q in args.queries.split(",")]
+    cloud, _ = sequence.build_map(frames[::2], MapBuildConfig())
     projector = MapProjector(cloud, ProjectionConfig())
     camera = sequence.camera_intrinsics(2)
     t_map = time.perf_counter() - t0
@@ -112,6 +117,7 @@ def main() -> None:
         views.append((i, pose, query, projector.render_perspective(pose, camera)))
     out: dict = {
         "benchmark": "crossmodal",
+        "street": args.data.name,
         "queries": queries,
         "max_keypoints": args.max_keypoints,
         "min_match_score": args.min_match_score,

@@ -18,13 +18,16 @@ Log = Callable[[str], None]
 
 @dataclass(frozen=True)
 class TrainingPair:
-    """camera_gray and render_gray (H, W) uint8 of one view; valid (H, W) bool: render pixels on the map."""
+    """camera_gray and render_gray (H, W) uint8 of one view; valid (H, W) bool: render pixels on the map.
+    ``camera_xy`` (H, W, 2) float32: the camera pixel that sees each render pixel's map point (NaN: none),
+    for renders made away from the camera; None: the render is at the camera's pose (the same pixel)."""
 
     camera_gray: np.ndarray
     render_gray: np.ndarray
     valid: np.ndarray
     frame: int
     scale: float
+    camera_xy: np.ndarray | None = None
 
     @property
     def valid_fraction(self) -> float:
@@ -141,7 +144,8 @@ def random_crop(
     max_shift_frac: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(camera, render, valid, offset) crops: the best-covered of ``tries`` render crops, the camera crop
-    shifted by up to max_shift_frac (why: docs/decisions.md); camera px = render px + offset (x, y)."""
+    shifted by up to max_shift_frac (why: docs/decisions.md); camera px = render px + offset (x, y), or,
+    for a pair with camera_xy, offset is (h, w, 2): each render-crop pixel's camera-crop px."""
     height, width = pair.valid.shape
     ch = min(crop_px[0], (height // 32) * 32)
     cw = min(crop_px[1], (width // 32) * 32)
@@ -158,12 +162,22 @@ def random_crop(
         if fraction >= min_valid:
             break
     top, left = best
+    window = (slice(top, top + ch), slice(left, left + cw))
+    # Where the render crop's pixels lie in the camera image (the same place, or camera_xy's median shift).
+    ox, oy = 0, 0
+    if pair.camera_xy is not None and pair.valid[window].any():
+        mapped = pair.camera_xy[window][pair.valid[window]]
+        grid = np.stack(np.nonzero(pair.valid[window])[::-1], axis=1) + [left, top]
+        ox, oy = (int(round(float(v))) for v in np.median(mapped - grid, axis=0))
     dy = int(rng.integers(-int(max_shift_frac * ch), int(max_shift_frac * ch) + 1))
     dx = int(rng.integers(-int(max_shift_frac * cw), int(max_shift_frac * cw) + 1))
-    camera_top, camera_left = int(np.clip(top + dy, 0, height - ch)), int(np.clip(left + dx, 0, width - cw))
-    window = (slice(top, top + ch), slice(left, left + cw))
+    camera_top = int(np.clip(top + oy + dy, 0, height - ch))
+    camera_left = int(np.clip(left + ox + dx, 0, width - cw))
     camera_window = (slice(camera_top, camera_top + ch), slice(camera_left, camera_left + cw))
-    offset = np.array([left - camera_left, top - camera_top])
+    if pair.camera_xy is not None:  # camera-crop px of each render-crop px
+        offset = pair.camera_xy[window] - np.array([camera_left, camera_top], np.float32)
+    else:
+        offset = np.array([left - camera_left, top - camera_top])
     return pair.camera_gray[camera_window], pair.render_gray[window], pair.valid[window], offset
 
 

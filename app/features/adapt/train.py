@@ -77,19 +77,40 @@ def train_step(
     config: AdaptationConfig,
     rng: np.random.Generator,
 ) -> dict[str, torch.Tensor] | None:
-    """One crop pair's loss (None: too few shared map pixels); camera px = render px + offset."""
-    offset = np.zeros(2, int) if offset is None else np.asarray(offset, int)
-    # Render pixels on the map whose camera counterpart lies inside the camera crop.
-    shared = valid & shifted_into(np.ones(valid.shape, bool), offset, fill=False)
+    """One crop pair's loss (None: too few shared map pixels); camera px = render px + offset, or offset
+    (H, W, 2) the camera-crop px of each render-crop px (a render made away from the camera)."""
+    offset = np.zeros(2, int) if offset is None else np.asarray(offset)
+    mapped = offset.ndim == 3
+    if mapped:
+        height, width = camera.shape
+        x, y = offset[..., 0], offset[..., 1]
+        with np.errstate(invalid="ignore"):
+            shared = valid & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+    else:
+        offset = offset.astype(int)
+        # Render pixels on the map whose camera counterpart lies inside the camera crop.
+        shared = valid & shifted_into(np.ones(valid.shape, bool), offset, fill=False)
     if int(shared.sum()) < 16:
         return None
     batch = torch.from_numpy(np.stack([camera, render])[:, None].astype(np.float32) / np.float32(255.0))
     adapted, original, logits, reliability = model.maps(batch, n_query=1)
     with torch.no_grad():
         scores = detection_map(logits, reliability)[:, 0].numpy()
-    scores = np.stack([shifted_into(scores[0], offset), scores[1]])  # both on the render crop's pixels
+    if mapped:  # the camera's detection score at each shared render pixel's camera pixel
+        on_render = np.zeros(valid.shape, np.float32)
+        rows, cols = np.nonzero(shared)
+        on_render[rows, cols] = scores[0][
+            np.rint(y[rows, cols]).astype(int), np.rint(x[rows, cols]).astype(int)
+        ]
+        scores = np.stack([on_render, scores[1]])
+    else:
+        scores = np.stack([shifted_into(scores[0], offset), scores[1]])  # both on the render crop's pixels
     xy_render = sample_correspondences(scores, shared, config.points_per_crop, rng)
-    xy_camera = xy_render + offset.astype(np.float32)
+    if mapped:
+        rows, cols = xy_render[:, 1].astype(int), xy_render[:, 0].astype(int)
+        xy_camera = offset[rows, cols].astype(np.float32)
+    else:
+        xy_camera = xy_render + offset.astype(np.float32)
     return losses_from_maps(
         adapted,
         original,
