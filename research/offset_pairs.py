@@ -11,6 +11,7 @@ import numpy as np
 
 from app.features.adapt.pairs import TrainingPair, render_pair, scaled_camera
 from app.io.types import PinholeCamera
+from app.localization.views import project_to_camera
 
 
 def camera_perturbation(offset_m: float, offset_deg: float, rng: np.random.Generator) -> np.ndarray:
@@ -35,13 +36,10 @@ def camera_pixels_of_render(
     rows, cols = np.nonzero(render.point_index >= 0)
     if rows.size == 0:
         return out
-    points = projector.points_xyz(render.point_index[rows, cols])
-    local = (points - T_map_camera[:3, 3]) @ T_map_camera[:3, :3]  # R^T (p - t), row-wise
-    z = local[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = camera.fx * local[:, 0] / z + camera.cx
-        v = camera.fy * local[:, 1] / z + camera.cy
-    inside = (z > 0.1) & (u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)
+    xy, z = project_to_camera(T_map_camera, camera, projector.points_xyz(render.point_index[rows, cols]))
+    u, v = xy[:, 0], xy[:, 1]
+    with np.errstate(invalid="ignore"):
+        inside = (z > 0.1) & (u >= 0) & (u <= camera.width - 1) & (v >= 0) & (v <= camera.height - 1)
     ui, vi = np.rint(u[inside]).astype(int), np.rint(v[inside]).astype(int)
     nearest = true_render.depth[vi, ui]
     seen = (nearest <= 0) | (z[inside] <= nearest * 1.05 + depth_band_m)  # not behind another surface

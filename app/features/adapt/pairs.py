@@ -168,7 +168,7 @@ def random_crop(
     if pair.camera_xy is not None and pair.valid[window].any():
         mapped = pair.camera_xy[window][pair.valid[window]]
         grid = np.stack(np.nonzero(pair.valid[window])[::-1], axis=1) + [left, top]
-        ox, oy = (int(round(float(v))) for v in np.median(mapped - grid, axis=0))
+        ox, oy = (int(round(float(v))) for v in np.nanmedian(mapped - grid, axis=0))
     dy = int(rng.integers(-int(max_shift_frac * ch), int(max_shift_frac * ch) + 1))
     dx = int(rng.integers(-int(max_shift_frac * cw), int(max_shift_frac * cw) + 1))
     camera_top = int(np.clip(top + oy + dy, 0, height - ch))
