@@ -76,6 +76,8 @@ class RelocalizationResult:
     candidates: list[Candidate] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
     mode: str = "global"  # "tracking" when the prior carried a pose guess (no global retrieval)
+    # Multi-frame answers: the joint inliers of each frame (the first is this image's); None for one frame.
+    frame_inliers: tuple[int, ...] | None = None
 
     @property
     def localized(self) -> bool:

@@ -173,6 +173,10 @@ def test_records_keep_the_reports_keys_and_order():
         "first_correct_rank",
     ]
     assert full.localized and not demo.localized and not retrieval_only.localized
+    joint = QueryRecord(3, [1.0, 2.0, 3.5], None, 1, ScoredAnswer("localized", frame_inliers=[90, 0, 40]))
+    keys = list(joint.to_dict())
+    assert keys[keys.index("est_position") + 1] == "frame_inliers"
+    assert joint.to_dict()["frame_inliers"] == [90, 0, 40]
 
 
 def test_a_preset_is_resolved_with_the_overrides_on_top():

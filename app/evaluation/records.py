@@ -35,6 +35,7 @@ class ScoredAnswer:
     t_err_m: float | None = None  # None where not localized
     r_err_deg: float | None = None
     est_position: list[float] | None = None
+    frame_inliers: list[int] | None = None  # multi-frame answers: joint inliers per frame
 
 
 def score_result(result, truth: np.ndarray) -> ScoredAnswer:
@@ -58,6 +59,7 @@ def score_result(result, truth: np.ndarray) -> ScoredAnswer:
         reprojection_error_px=rounded(result.reprojection_error_px),
         candidates=[int(c.panorama_id) for c in result.candidates],
         timings_ms={k: round(float(v), 1) for k, v in result.timings_ms.items()},
+        frame_inliers=None if result.frame_inliers is None else [int(n) for n in result.frame_inliers],
         **errors,
     )
 
@@ -123,7 +125,10 @@ class QueryRecord:
         if self.frames is not None:
             record["frames"] = self.frames
         if self.answer is not None:
-            record.update(asdict(self.answer))
+            answer = asdict(self.answer)
+            if answer["frame_inliers"] is None:  # a multi-frame answer's key only
+                del answer["frame_inliers"]
+            record.update(answer)
         record["first_correct_rank"] = self.first_correct_rank
         if self.sequence_fused:
             record["sequence_rank"] = self.sequence_rank

@@ -260,6 +260,7 @@ def relocalize_frames(
         inliers=rig.n_inliers,
         inlier_ratio=rig.n_inliers / max(n, 1),
         reprojection_error_px=rig.median_inlier_error_px,
+        frame_inliers=tuple(int(mask.sum()) for mask in rig.inlier_masks),
     )
     refused, confidence = rig_gate_decision(rig, config, gate)
     scored = replace(scored, confidence=confidence)

@@ -159,6 +159,9 @@ def test_frames_too_weak_alone_pass_the_gate_together(street_db):
     joint = relocalize_frames(strict, frames)
     assert joint.localized, joint.reason
     assert joint.inliers >= gate
+    # Each frame's share of the joint inliers: all three carry some, none alone reaches the gate.
+    assert joint.frame_inliers is not None and len(joint.frame_inliers) == 3
+    assert sum(joint.frame_inliers) == joint.inliers and all(0 < n < gate for n in joint.frame_inliers)
     dt, dr = pose_error(joint.T_map_camera, truths[0])
     assert dt < 0.1 and dr < 0.5, (dt, dr)
     assert joint.covariance is not None and np.all(np.linalg.eigvalsh(joint.covariance) > 0)
@@ -166,7 +169,8 @@ def test_frames_too_weak_alone_pass_the_gate_together(street_db):
         joint.candidates
     )
     # One frame is the single-image answer.
-    assert relocalize_frames(plain, frames[:1]).inliers == singles[0].inliers
+    one = relocalize_frames(plain, frames[:1])
+    assert one.inliers == singles[0].inliers and one.frame_inliers is None
 
 
 def test_frames_matched_earlier_are_solved_from_their_cached_traces(street_db):
