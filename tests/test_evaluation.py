@@ -148,6 +148,7 @@ def test_records_keep_the_reports_keys_and_order():
         "t_err_m",
         "r_err_deg",
         "est_position",
+        "est_orientation_xyzw",
     ]
     full = QueryRecord(3, [1.0, 2.0, 3.5], [0.0, 0.0, 0.0], 1, ScoredAnswer("localized"), 120.0, [3, 1], top1)
     assert list(full.to_dict()) == [
@@ -175,7 +176,7 @@ def test_records_keep_the_reports_keys_and_order():
     assert full.localized and not demo.localized and not retrieval_only.localized
     joint = QueryRecord(3, [1.0, 2.0, 3.5], None, 1, ScoredAnswer("localized", frame_inliers=[90, 0, 40]))
     keys = list(joint.to_dict())
-    assert keys[keys.index("est_position") + 1] == "frame_inliers"
+    assert keys[keys.index("est_position") + 2] == "frame_inliers"
     assert joint.to_dict()["frame_inliers"] == [90, 0, 40]
 
 
@@ -433,3 +434,21 @@ def test_a_track_from_truth_starts_at_the_first_querys_true_pose():
     # The first query's guess is then its true pose exactly (no motion between a frame and itself).
     guess = tracking_guess(start, poses[5], EvaluationOptions(track=True), np.random.default_rng(0))
     assert np.allclose(guess.pose, poses[5])
+
+
+def test_a_scored_answer_carries_the_estimated_pose_in_full():
+    """est_position + est_orientation_xyzw give back the answer's T_map_camera (what a re-use of the
+    answers, such as self-training on them, needs); the errors are against the truth."""
+    from app.evaluation.records import score_result
+    from app.geometry import make_pose, pose_from_quaternion
+    from app.types import RelocalizationResult, Status
+
+    rotation = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 deg about z
+    estimate = make_pose(rotation, np.array([4.0, -2.0, 1.5]))
+    truth = make_pose(np.eye(3), np.array([4.0, -2.0, 2.5]))
+    scored = score_result(RelocalizationResult(Status.localized, T_map_camera=estimate), truth)
+    back = pose_from_quaternion(np.array(scored.est_position), np.array(scored.est_orientation_xyzw))
+    np.testing.assert_allclose(back, estimate, atol=1e-5)
+    assert scored.t_err_m == pytest.approx(1.0) and scored.r_err_deg == pytest.approx(90.0)
+    missed = score_result(RelocalizationResult(Status.not_localized), truth)
+    assert missed.est_position is None and missed.est_orientation_xyzw is None

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from app.geometry import pose_error
+from app.geometry import pose_error, quaternion_xyzw
 
 
 def rounded(value, digits: int = 4):
@@ -35,6 +35,7 @@ class ScoredAnswer:
     t_err_m: float | None = None  # None where not localized
     r_err_deg: float | None = None
     est_position: list[float] | None = None
+    est_orientation_xyzw: list[float] | None = None  # camera -> map, as the service answers it
     frame_inliers: list[int] | None = None  # multi-frame answers: joint inliers per frame
 
 
@@ -47,6 +48,7 @@ def score_result(result, truth: np.ndarray) -> ScoredAnswer:
             "t_err_m": rounded(t_err),
             "r_err_deg": rounded(r_err),
             "est_position": rounded(result.T_map_camera[:3, 3]),
+            "est_orientation_xyzw": rounded(quaternion_xyzw(result.T_map_camera), 6),
         }
     return ScoredAnswer(
         status=result.status.value,
