@@ -328,12 +328,19 @@ def test_synthetic_town_views_are_pixel_aligned_with_their_map_renders():
 
     from app.features.adapt.pairs import view_pairs
     from app.features.adapt.synthetic import synthetic_views, town_config
+    from app.synthetic.town import validate_config
 
     config = replace(town_config(7, 2), map_length_m=40.0, lidar_azimuth_steps=512)
     assert config.lidar_beams == 64 and town_config(8, 2).appearance_change != config.appearance_change
     noisy = town_config(7, 2, version=2)
     assert noisy.lidar_intensity_noise >= 0.15 > town_config(7, 2).lidar_intensity_noise
     assert noisy.map_length_m == town_config(7, 2).map_length_m  # the same town, a noisier LiDAR
+    layouts = [town_config(seed, 2, version=3) for seed in range(7, 12)]
+    assert len({c.street_width_m for c in layouts}) == 5 and len({c.sidewalk_width_m for c in layouts}) == 5
+    assert all(c.lidar_intensity_noise == town_config(7, 2).lidar_intensity_noise for c in layouts)
+    assert layouts[0].map_length_m == town_config(7, 2).map_length_m  # version 1's draws, then the layout's
+    for c in layouts:  # every drawn layout is one the town generator accepts
+        validate_config(c)
     with pytest.raises(ValueError, match="generator version"):
         town_config(7, 2, version=9)
     projector, views = synthetic_views(config)

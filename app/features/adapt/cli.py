@@ -45,7 +45,11 @@ def train_features_command(
     synthetic_seed: Annotated[int, typer.Option(help="First synthetic town seed.")] = 1000,
     views_per_town: Annotated[int, typer.Option(help="Camera views per synthetic town.")] = 24,
     synthetic_generator: Annotated[
-        int, typer.Option(help="Town generator version: 1 (the general model's) or 2 (HDL-64E-like speckle).")
+        int,
+        typer.Option(
+            help="Town generator version: 1 (the general model's), 2 (HDL-64E-like speckle) or "
+            "3 (varied street layouts)."
+        ),
     ] = 1,
     start_model: Annotated[
         Path | None,

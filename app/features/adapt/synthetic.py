@@ -18,8 +18,9 @@ from app.synthetic import generate_town, simulate_mapping_drive, simulate_querie
 Log = Callable[[str], None]
 
 
-# Generator versions (in a model's training data): 1, the general model's; 2 adds HDL-64E-like noise.
-GENERATOR_VERSIONS = (1, 2)
+# Generator versions (in a model's training data): 1, the general model's; 2 adds HDL-64E-like noise;
+# 3 varies each town's street cross-section, trees and buildings.
+GENERATOR_VERSIONS = (1, 2, 3)
 GENERATOR_VERSION = 1
 
 
@@ -58,6 +59,16 @@ def town_config(
             lidar_intensity_noise=float(rng.uniform(0.15, 0.4)),
             lidar_range_noise_m=float(rng.uniform(0.02, 0.05)),
             lidar_angle_noise_deg=float(rng.uniform(0.02, 0.06)),
+        )
+    if version == 3:  # real streets differ in width, sidewalks, trees and heights; version 1 has one layout
+        lowest = float(rng.uniform(4.0, 9.0))
+        config = replace(
+            config,
+            street_width_m=float(rng.uniform(8.5, 15.0)),
+            sidewalk_width_m=float(rng.uniform(2.0, 5.0)),
+            tree_spacing_m=float(rng.uniform(6.0, 18.0)),
+            building_height_m=(lowest, lowest + float(rng.uniform(8.0, 20.0))),
+            block_size_m=float(rng.uniform(45.0, 75.0)),
         )
     return config
 
