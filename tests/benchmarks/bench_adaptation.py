@@ -3,6 +3,7 @@ POST /v1/maps/{id}/adaptation with the mapping run's own camera images.
 
     python3 tests/benchmarks/bench_adaptation.py [--map-frames 0:51:2] [--query-frames 1:51:2]
         [--prior-radius 10] [--params '{"iterations": 2500}'] [--min-match-score S]
+        [--poses answers [--stream-frames 5] [--min-inliers 150]]
 
 Builds the map files with `lidar-reloc ingest-kitti` (the even frames' scans), uploads them (xfeat), then
 relocalizes camera 2 of the odd frames over HTTP with a pose prior drawn like `evaluate`'s (uniform in a
@@ -10,6 +11,11 @@ disc of --prior-radius around the truth, seeded). Then it uploads camera 2 of th
 ground-truth poses as the adaptation, waits for the job, and relocalizes the same queries again. The query
 images are never uploaded for adaptation. Prints both runs (RR at 0.5 m/1 deg, 1 m/3 deg, 3 m/5 deg, wrong
 poses, p50 latency) and the job's timings; one JSON object on the last line.
+
+``--poses answers`` adapts without ground truth, as an operator of a LiDAR-only map can: the mapping frames'
+images are streamed through the service first (FrameStream, ``--stream-frames`` per query, odometry the true
+motion with wheel-odometry noise, the same prior), and the answers localized with ``--min-inliers`` or more
+are uploaded with the poses the service answered; the truth only scores those labels.
 """
 
 from __future__ import annotations
@@ -31,8 +37,8 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 
-from app.client import LidarRelocClient
-from app.evaluation import perturbed_prior, up_direction
+from app.client import FrameStream, LidarRelocClient
+from app.evaluation import odometry_with_noise, perturbed_prior, up_direction
 from app.geometry import pose_error
 from app.io.kitti import KittiSequence, parse_frames
 from app.io.trajectory import read_trajectory
@@ -78,6 +84,30 @@ def relocalize_all(url: str, map_id: str, queries: list, camera) -> dict:
     }
 
 
+def answered_labels(url: str, map_id: str, sequence, frames: list, args, camera, up) -> tuple:
+    """(images, answered T_map_camera, their true errors) of the streamed mapping frames whose answer was
+    localized with at least ``args.min_inliers`` inliers."""
+    prior_rng, odometry_rng = np.random.default_rng(args.seed + 1), np.random.default_rng(args.seed + 2)
+    images, poses, errors = [], [], []
+    with LidarRelocClient(url, ROBOT_KEY, timeout_s=600) as client:
+        stream = FrameStream(client, map_id, camera, "self-training", n_frames=args.stream_frames)
+        T_odom, previous = np.eye(4), None
+        for frame in frames:
+            truth = sequence.T_world_camera(frame, args.camera)
+            if previous is not None:
+                T_odom = T_odom @ odometry_with_noise(previous, truth, odometry_rng)
+            previous = truth
+            radius = args.prior_radius
+            prior = perturbed_prior(truth[:3, 3], radius, up, prior_rng) if radius else None
+            data = sequence.image_path(frame, args.camera).read_bytes()
+            answer = stream.localize(data, T_odom, prior)
+            if answer.status == "localized" and answer.inliers >= args.min_inliers:
+                images.append(data)
+                poses.append(answer.T_map_camera())
+                errors.append([round(float(e), 3) for e in pose_error(answer.T_map_camera(), truth)])
+    return images, np.stack(poses) if poses else np.zeros((0, 4, 4)), errors
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -87,6 +117,9 @@ def main() -> None:
     parser.add_argument("--prior-radius", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", default="{}", help='adaptation params JSON, e.g. {"iterations": 300}')
+    parser.add_argument("--poses", choices=("truth", "answers"), default="truth")
+    parser.add_argument("--stream-frames", type=int, default=5, help="frames per query (--poses answers)")
+    parser.add_argument("--min-inliers", type=int, default=150, help="labels' inlier floor (--poses answers)")
     args = parser.parse_args()
     if not (args.data / "poses.txt").is_file():
         print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
@@ -141,8 +174,24 @@ def main() -> None:
             f"p50 {before['p50_ms']:.0f} ms",
             file=sys.stderr,
         )
-        images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
-        poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
+        labels = None
+        if args.poses == "answers":
+            images, poses, errors = answered_labels(
+                server.url, created.map_id, sequence, map_frames, args, camera, up
+            )
+            if not images:
+                raise SystemExit("no mapping frame was localized: nothing to adapt on")
+            labels = {
+                "n": len(images),
+                "of": len(map_frames),
+                "median_t_err_m": float(np.median([e[0] for e in errors])),
+                "max_t_err_m": max(e[0] for e in errors),
+                "beyond_3m_5deg": sum(not (e[0] < 3 and e[1] < 5) for e in errors),
+            }
+            print(f"labels from the service's answers: {labels}", file=sys.stderr)
+        else:
+            images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
+            poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
         with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
             started = time.perf_counter()
             job = client.adapt_map(created.map_id, images, poses, camera, params=json.loads(args.params))
@@ -177,6 +226,8 @@ def main() -> None:
                 "map_frames": args.map_frames,
                 "query_frames": args.query_frames,
                 "prior_radius_m": args.prior_radius,
+                "poses": args.poses,
+                "labels": labels,
                 "ingest_s": round(ingest_s, 1),
                 "adaptation_s": round(adaptation_s, 1),
                 "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()},
