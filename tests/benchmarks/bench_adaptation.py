@@ -3,7 +3,7 @@ POST /v1/maps/{id}/adaptation with the mapping run's own camera images.
 
     python3 tests/benchmarks/bench_adaptation.py [--map-frames 0:51:2] [--query-frames 1:51:2]
         [--prior-radius 10] [--params '{"iterations": 2500}'] [--min-match-score S]
-        [--poses answers [--stream-frames 5] [--min-inliers 150]]
+        [--poses answers [--stream-frames 5] [--min-inliers 150] [--rounds 1]]
 
 Builds the map files with `lidar-reloc ingest-kitti` (the even frames' scans), uploads them (xfeat), then
 relocalizes camera 2 of the odd frames over HTTP with a pose prior drawn like `evaluate`'s (uniform in a
@@ -15,7 +15,8 @@ poses, p50 latency) and the job's timings; one JSON object on the last line.
 ``--poses answers`` adapts without ground truth, as an operator of a LiDAR-only map can: the mapping frames'
 images are streamed through the service first (FrameStream, ``--stream-frames`` per query, odometry the true
 motion with wheel-odometry noise, the same prior), and the answers localized with ``--min-inliers`` or more
-are uploaded with the poses the service answered; the truth only scores those labels.
+are uploaded with the poses the service answered; the truth only scores those labels. With ``--rounds N``
+the adapted map answers the drive again and is adapted again (a re-adaptation starts from the map's model).
 """
 
 from __future__ import annotations
@@ -108,6 +109,27 @@ def answered_labels(url: str, map_id: str, sequence, frames: list, args, camera,
     return images, np.stack(poses) if poses else np.zeros((0, 4, 4)), errors
 
 
+def adapt_and_wait(server, map_id: str, images: list, poses: np.ndarray, camera, args) -> tuple:
+    """(seconds, seconds per job stage, the map's new feature model) of one adaptation job."""
+    with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
+        started = time.perf_counter()
+        job = client.adapt_map(map_id, images, poses, camera, params=json.loads(args.params))
+        stages: dict[str, float] = {}
+        last, last_t = None, time.perf_counter()
+        while True:
+            info = client.get_job(job.job_id)
+            now = time.perf_counter()
+            if last is not None:
+                stages[last] = stages.get(last, 0.0) + now - last_t
+            last, last_t = info.stage, now
+            if info.state in ("succeeded", "failed"):
+                break
+            time.sleep(1.0)
+        if info.state == "failed":
+            raise SystemExit(f"adaptation failed: {info.message}\n{server.log()}")
+        return time.perf_counter() - started, stages, client.get_map(map_id).feature_model
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -120,6 +142,9 @@ def main() -> None:
     parser.add_argument("--poses", choices=("truth", "answers"), default="truth")
     parser.add_argument("--stream-frames", type=int, default=5, help="frames per query (--poses answers)")
     parser.add_argument("--min-inliers", type=int, default=150, help="labels' inlier floor (--poses answers)")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="--poses answers: answer the drive and adapt this many times"
+    )
     args = parser.parse_args()
     if not (args.data / "poses.txt").is_file():
         print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
@@ -174,48 +199,42 @@ def main() -> None:
             f"p50 {before['p50_ms']:.0f} ms",
             file=sys.stderr,
         )
-        labels = None
-        if args.poses == "answers":
-            images, poses, errors = answered_labels(
-                server.url, created.map_id, sequence, map_frames, args, camera, up
+        rounds = []
+        for round_number in range(1, (args.rounds if args.poses == "answers" else 1) + 1):
+            labels = None
+            if args.poses == "answers":  # this round's labels: the map's current model answers the drive
+                images, poses, errors = answered_labels(
+                    server.url, created.map_id, sequence, map_frames, args, camera, up
+                )
+                if not images:
+                    raise SystemExit("no mapping frame was localized: nothing to adapt on")
+                labels = {
+                    "n": len(images),
+                    "of": len(map_frames),
+                    "median_t_err_m": float(np.median([e[0] for e in errors])),
+                    "max_t_err_m": max(e[0] for e in errors),
+                    "beyond_3m_5deg": sum(not (e[0] < 3 and e[1] < 5) for e in errors),
+                }
+                print(f"round {round_number} labels from the service's answers: {labels}", file=sys.stderr)
+            else:
+                images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
+                poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
+            adaptation_s, stages, model = adapt_and_wait(server, created.map_id, images, poses, camera, args)
+            after = relocalize_all(server.url, created.map_id, queries, camera)
+            print(
+                f"after round {round_number}: RR {after['rr']}, localized {after['localized']}, "
+                f"wrong {after['wrong']}, p50 {after['p50_ms']:.0f} ms",
+                file=sys.stderr,
             )
-            if not images:
-                raise SystemExit("no mapping frame was localized: nothing to adapt on")
-            labels = {
-                "n": len(images),
-                "of": len(map_frames),
-                "median_t_err_m": float(np.median([e[0] for e in errors])),
-                "max_t_err_m": max(e[0] for e in errors),
-                "beyond_3m_5deg": sum(not (e[0] < 3 and e[1] < 5) for e in errors),
-            }
-            print(f"labels from the service's answers: {labels}", file=sys.stderr)
-        else:
-            images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
-            poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
-        with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
-            started = time.perf_counter()
-            job = client.adapt_map(created.map_id, images, poses, camera, params=json.loads(args.params))
-            stages: dict[str, float] = {}
-            last, last_t = None, time.perf_counter()
-            while True:
-                info = client.get_job(job.job_id)
-                now = time.perf_counter()
-                if last is not None:
-                    stages[last] = stages.get(last, 0.0) + now - last_t
-                last, last_t = info.stage, now
-                if info.state in ("succeeded", "failed"):
-                    break
-                time.sleep(1.0)
-            adaptation_s = time.perf_counter() - started
-            if info.state == "failed":
-                raise SystemExit(f"adaptation failed: {info.message}\n{server.log()}")
-            model = client.get_map(created.map_id).feature_model
-        after = relocalize_all(server.url, created.map_id, queries, camera)
-        print(
-            f"after: RR {after['rr']}, localized {after['localized']}, wrong {after['wrong']}, "
-            f"p50 {after['p50_ms']:.0f} ms",
-            file=sys.stderr,
-        )
+            rounds.append(
+                {
+                    "labels": labels,
+                    "adaptation_s": round(adaptation_s, 1),
+                    "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()},
+                    "feature_model": model,
+                    "after": after,
+                }
+            )
     finally:
         server.stop()
     print(
@@ -227,13 +246,10 @@ def main() -> None:
                 "query_frames": args.query_frames,
                 "prior_radius_m": args.prior_radius,
                 "poses": args.poses,
-                "labels": labels,
                 "ingest_s": round(ingest_s, 1),
-                "adaptation_s": round(adaptation_s, 1),
-                "adaptation_stage_s": {k: round(v, 1) for k, v in stages.items()},
-                "feature_model": model,
                 "before": before,
-                "after": after,
+                **rounds[-1],  # the last round's labels, adaptation and after
+                "rounds": rounds if len(rounds) > 1 else None,
             }
         )
     )
