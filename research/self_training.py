@@ -29,7 +29,6 @@ import numpy as np
 
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.features.adapt.pairs import CameraView
-from app.features.adapt.train import adapt_to_maps
 from app.features.camera_input import camera_to_gray
 from app.geometry import pose_from_quaternion
 from app.io.kitti import KittiSequence, parse_frames
@@ -81,6 +80,8 @@ def main() -> None:
     parser.add_argument("--true-poses", action="store_true", help="control: the accepted frames' true poses")
     parser.add_argument("--set", action="append", default=[], help="AdaptationConfig field=value")
     args = parser.parse_args()
+    from app.features.adapt.train import adapt_to_maps  # torch: the training set-up only, not the labels
+
     sequence = KittiSequence(args.street)
     frames = list(parse_frames(args.map_frames)) if args.map_frames else list(sequence.frames)[::2]
     answers = json.loads(args.answers.read_text())
