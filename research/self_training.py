@@ -88,6 +88,8 @@ def main() -> None:
     views, errors = accepted_views(
         answers, sequence, args.camera, args.max_error, args.true_poses, args.min_inliers
     )
+    if not views:
+        raise SystemExit(f"no localized answer in {args.answers} passes the filters: nothing to train on")
     print(
         f"{len(views)} accepted answers of {len(answers['queries'])}; ground-truth error median "
         f"{np.median(errors):.2f} m, max {np.max(errors):.2f} m, {sum(e > 3 for e in errors)} beyond 3 m",
