@@ -20,6 +20,7 @@ The model is trained on KITTI images: never commit or ship it (its manifest says
 from __future__ import annotations
 
 import argparse
+import ast
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -97,12 +98,8 @@ def main() -> None:
     )
     cloud, _ = sequence.build_map(list(frames), MapBuildConfig())
     projector = MapProjector(cloud, ProjectionConfig())
-    overrides = dict(item.split("=", 1) for item in args.set)
-    config = replace(
-        AdaptationConfig(),
-        iterations=args.iterations,
-        **{key: type(getattr(AdaptationConfig(), key))(value) for key, value in overrides.items()},
-    )
+    overrides = {key: ast.literal_eval(value) for key, value in (item.split("=", 1) for item in args.set)}
+    config = replace(AdaptationConfig(), iterations=args.iterations, **overrides)  # as train_from_pairs
     training_data = {
         "kind": "self-training on accepted answers",
         "kitti": [{"sequence": str(args.street), "answers": str(args.answers), "camera": args.camera}],

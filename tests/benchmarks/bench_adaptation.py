@@ -35,11 +35,13 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
 sys.path.insert(0, str(REPO_ROOT))
+sys.path.insert(0, str(REPO_ROOT / "tests" / "benchmarks"))
 
+from bench_stream import streamed_answers
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 
-from app.client import FrameStream, LidarRelocClient
-from app.evaluation import odometry_with_noise, perturbed_prior, up_direction
+from app.client import LidarRelocClient
+from app.evaluation import perturbed_prior, up_direction
 from app.geometry import pose_error
 from app.io.kitti import KittiSequence, parse_frames
 from app.io.trajectory import read_trajectory
@@ -88,20 +90,24 @@ def relocalize_all(url: str, map_id: str, queries: list, camera) -> dict:
 def answered_labels(url: str, map_id: str, sequence, frames: list, args, camera, up) -> tuple:
     """(images, answered T_map_camera, their true errors) of the streamed mapping frames whose answer was
     localized with at least ``args.min_inliers`` inliers."""
-    prior_rng, odometry_rng = np.random.default_rng(args.seed + 1), np.random.default_rng(args.seed + 2)
+    drive = [
+        (sequence.image_path(f, args.camera).read_bytes(), sequence.T_world_camera(f, args.camera))
+        for f in frames
+    ]
     images, poses, errors = [], [], []
     with LidarRelocClient(url, ROBOT_KEY, timeout_s=600) as client:
-        stream = FrameStream(client, map_id, camera, "self-training", n_frames=args.stream_frames)
-        T_odom, previous = np.eye(4), None
-        for frame in frames:
-            truth = sequence.T_world_camera(frame, args.camera)
-            if previous is not None:
-                T_odom = T_odom @ odometry_with_noise(previous, truth, odometry_rng)
-            previous = truth
-            radius = args.prior_radius
-            prior = perturbed_prior(truth[:3, 3], radius, up, prior_rng) if radius else None
-            data = sequence.image_path(frame, args.camera).read_bytes()
-            answer = stream.localize(data, T_odom, prior)
+        answers = streamed_answers(
+            client,
+            map_id,
+            camera,
+            drive,
+            args.stream_frames,
+            args.prior_radius,
+            up,
+            seeds=(args.seed + 1, args.seed + 2),
+            stream_id="self-training",
+        )
+        for (data, _), (answer, truth, _) in zip(drive, answers, strict=True):
             if answer.status == "localized" and answer.inliers >= args.min_inliers:
                 images.append(data)
                 poses.append(answer.T_map_camera())

@@ -41,22 +41,41 @@ DEFAULT_DATA = REPO_ROOT.parent / "shared" / "data" / "kitti-odom04"
 THRESHOLDS = ((0.5, 1.0), (1.0, 3.0), (3.0, 5.0))
 
 
-def stream_street(
-    client: LidarRelocClient, map_id: str, camera, queries: list, n_frames: int, radius_m: float, up
-) -> dict:
-    """One stream over the queries: RR, localized, wrong, latency."""
-    prior_rng, odometry_rng = np.random.default_rng(0), np.random.default_rng(1)
-    stream = FrameStream(client, map_id, camera, f"bench-{n_frames}", n_frames=n_frames)
-    T_odom, previous, errors, ms = np.eye(4), None, [], []
-    for png, truth in queries:
+def streamed_answers(
+    client: LidarRelocClient,
+    map_id: str,
+    camera,
+    queries: list,
+    n_frames: int,
+    radius_m: float,
+    up,
+    seeds: tuple[int, int] = (0, 1),
+    stream_id: str | None = None,
+):
+    """(answer, truth, latency ms) per query of one FrameStream over ``queries`` ((image, truth), in drive
+    order): odometry the true motion with wheel-odometry noise, chained; a prior of radius_m around the
+    truth (0: none). ``seeds``: the priors' and the odometry noise's."""
+    prior_rng, odometry_rng = (np.random.default_rng(seed) for seed in seeds)
+    stream = FrameStream(client, map_id, camera, stream_id or f"bench-{n_frames}", n_frames=n_frames)
+    T_odom, previous = np.eye(4), None
+    for image, truth in queries:
         if previous is not None:
             T_odom = T_odom @ odometry_with_noise(previous, truth, odometry_rng)
         prior = perturbed_prior(truth[:3, 3], radius_m, up, prior_rng) if radius_m > 0 else None
         started = time.perf_counter()
-        answer = stream.localize(png, T_odom, prior)
-        ms.append((time.perf_counter() - started) * 1e3)
-        errors.append(pose_error(answer.T_map_camera(), truth) if answer.status == "localized" else None)
+        answer = stream.localize(image, T_odom, prior)
+        yield answer, truth, (time.perf_counter() - started) * 1e3
         previous = truth
+
+
+def stream_street(
+    client: LidarRelocClient, map_id: str, camera, queries: list, n_frames: int, radius_m: float, up
+) -> dict:
+    """One stream over the queries: RR, localized, wrong, latency."""
+    errors, ms = [], []
+    for answer, truth, latency in streamed_answers(client, map_id, camera, queries, n_frames, radius_m, up):
+        ms.append(latency)
+        errors.append(pose_error(answer.T_map_camera(), truth) if answer.status == "localized" else None)
     n = len(queries)
     within = [sum(e is not None and e[0] <= t and e[1] <= r for e in errors) / n for t, r in THRESHOLDS]
     localized = sum(e is not None for e in errors)
