@@ -128,9 +128,13 @@ class LidarRelocClient:
         poses: str | Path | bytes | np.ndarray,
         camera: PinholeCamera | CameraIn | dict,
         params: AdaptationParamsIn | dict | None = None,
+        priors: str | Path | bytes | np.ndarray | None = None,
     ) -> AdaptationCreated:
         """Start adapting a ready map to camera images (paths, PNG/JPEG bytes or 8-bit arrays) with their
-        poses: a TUM/KITTI file (path or bytes) or (N, 4, 4) T_map_camera, one per image (operator key)."""
+        poses: a TUM/KITTI file (path or bytes) or (N, 4, 4) T_map_camera, one per image (operator key).
+
+        With params ``{"poses": "odometry"}`` the poses are a drive's odometry and the service labels the
+        images itself; ``priors``: then (N, 3) prior positions in the map frame, or a file of "x y z" rows."""
         parts = []
         for k, image in enumerate(images):
             if isinstance(image, np.ndarray):
@@ -141,6 +145,11 @@ class LidarRelocClient:
             rows = np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12)
             poses = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
         parts.append(("poses", _file_part(poses, "poses.txt")))
+        if isinstance(priors, np.ndarray):
+            rows = np.asarray(priors, np.float64).reshape(-1, 3)
+            priors = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
+        if priors is not None:
+            parts.append(("priors", _file_part(priors, "priors.txt")))
         data = {"camera": _camera_json(camera)}
         if isinstance(params, AdaptationParamsIn):
             data["params"] = params.model_dump_json(exclude_none=True)

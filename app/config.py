@@ -311,6 +311,18 @@ class AdaptationConfig:
     threads: int = 1
     seed: int = 0
     camera_input: CameraInputConfig = CameraInputConfig()
+    # "map": the uploaded poses are the cameras' T_map_camera, the training labels. "odometry": only their
+    # relative motion is trusted (a drive over a LiDAR-only map): the job localizes the images on the map's
+    # current model first, as streamed multi-frame queries, and trains on its own confident answers.
+    poses: str = "map"
+    label_frames: int = 5  # each image's joint query takes it and the label_frames - 1 images before it
+    # An answer becomes a label with at least this many joint inliers: label accuracy decides what training
+    # gains (docs/results.md, stop 28).
+    label_min_inliers: int = 150
+    label_prior_radius_m: float = 10.0  # the prior around each uploaded prior position, where given
+    min_labels: int = 3  # fewer confident answers fail the job: nothing to adapt on
+    # Images within this much odometry path of a label get its pose moved by the odometry (0: off).
+    label_odometry_reach_m: float = 0.0
 
 
 BACKENDS = ("xfeat", "aliked", "sift", "orb")  # every feature backend (app.features builds them)
@@ -387,7 +399,14 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "early_exit_inliers": (1, None, True, True),
     },
     "map": {"max_keypoints_per_face": (1, None, True, True)},
-    "adaptation": {"augment": (0, 1, True, True)},
+    "adaptation": {
+        "augment": (0, 1, True, True),
+        "label_frames": (1, 10, True, True),
+        "label_min_inliers": (0, None, True, True),
+        "label_prior_radius_m": (0, None, False, True),
+        "min_labels": (1, None, True, True),
+        "label_odometry_reach_m": (0, None, True, True),
+    },
     "projection": {
         "interval_m": (0, None, False, True),
         "radius_m": (0, None, False, True),
@@ -402,7 +421,7 @@ CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
         "gate": ("auto", "thresholds"),
     },
     "map": {"backend": BACKENDS, "descriptor_precision": ("float32", "float16")},
-    "adaptation": {"branch": ("block3", "fusion")},
+    "adaptation": {"branch": ("block3", "fusion"), "poses": ("map", "odometry")},
     "retrieval": {"descriptor": ("vlad", "mean"), "index_precision": ("float32", "float16")},
 }
 

@@ -270,6 +270,28 @@ class AdaptationParamsIn(_Strict):
     max_shift: FiniteFloat | None = Field(None, ge=0, le=0.5, description="Camera-crop shift, crop fraction.")
     scales: list[FiniteFloat] | None = Field(None, min_length=1, max_length=6)
     seed: int | None = Field(None, ge=0)
+    poses: Literal["map", "odometry"] | None = Field(
+        None,
+        description='"map" (default): the poses are the cameras\' T_map_camera, the training labels. '
+        '"odometry": the poses are a drive\'s odometry (only their relative motion is used), for a map with '
+        "no camera poses: the job localizes the images on the map's current model first, each with the "
+        "label_frames - 1 images before it, and trains on the answers with label_min_inliers joint inliers "
+        "or more (docs/results.md: labels ~0.1 m off gained as much as true poses).",
+    )
+    label_frames: int | None = Field(None, ge=1, le=10, description="Frames per joint query (default 5).")
+    label_min_inliers: int | None = Field(
+        None, ge=0, description="Joint inliers an answer needs to become a label (default 150)."
+    )
+    label_prior_radius_m: FiniteFloat | None = Field(
+        None, gt=0, description="Radius of each image's prior around its row of the priors file (default 10)."
+    )
+    min_labels: int | None = Field(None, ge=1, description="Fewer labels fail the job (default 3).")
+    label_odometry_reach_m: FiniteFloat | None = Field(
+        None,
+        ge=0,
+        description="Images within this much odometry path of a label are labelled too, with its pose moved "
+        "by the odometry (default 0: off).",
+    )
 
     @field_validator("scales")
     @classmethod
@@ -286,6 +308,12 @@ class AdaptationParamsIn(_Strict):
             "max_shift_frac": self.max_shift,
             "scales": None if self.scales is None else tuple(self.scales),
             "seed": self.seed,
+            "poses": self.poses,
+            "label_frames": self.label_frames,
+            "label_min_inliers": self.label_min_inliers,
+            "label_prior_radius_m": self.label_prior_radius_m,
+            "min_labels": self.min_labels,
+            "label_odometry_reach_m": self.label_odometry_reach_m,
         }
         chosen = {k: v for k, v in overrides.items() if v is not None}
         return resolve_config(sections={"adaptation": chosen}).adaptation

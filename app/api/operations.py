@@ -211,8 +211,9 @@ async def adapt_map(
     poses: BinaryIO,
     camera: CameraIn,
     config: AdaptationConfig,
+    priors: BinaryIO | None = None,
 ) -> str:
-    """Stage the checked images and poses, record the adaptation job and queue it: its id.
+    """Stage the checked images and poses (and priors), record the adaptation job and queue it: its id.
 
     A failed step leaves nothing on disk."""
     settings, map_id = service.settings, row.id
@@ -230,7 +231,25 @@ async def adapt_map(
         ]
         poses_path = staging / "poses.txt"
         await run_in_threadpool(copy_limited, poses, poses_path, settings.max_trajectory_bytes, "poses")
-        pose_array = await run_in_threadpool(_read_camera_poses, service, row, poses_path, len(image_paths))
+        odometry = config.poses == "odometry"
+        pose_array = await run_in_threadpool(
+            _read_camera_poses, service, row, poses_path, len(image_paths), not odometry
+        )
+        prior_array = None
+        if priors is not None:
+            if not odometry:
+                raise ApiError(
+                    422,
+                    "invalid_request",
+                    'priors: only a self-labelled adaptation (params poses "odometry") takes priors',
+                )
+            priors_path = staging / "priors.txt"
+            await run_in_threadpool(
+                copy_limited, priors, priors_path, settings.max_trajectory_bytes, "priors"
+            )
+            prior_array = await run_in_threadpool(
+                _read_prior_positions, service, row, priors_path, len(image_paths)
+            )
         try:
             job = await run_in_threadpool(service.repository.create_adaptation_job, map_id)
         except MapBusy as exc:
@@ -244,7 +263,9 @@ async def adapt_map(
         raise
     image_names = tuple(work_dir / "images" / p.name for p in image_paths)
     service.submit_job(
-        AdaptationRequest(job.id, map_id, work_dir, image_names, pose_array, camera.to_camera(), config)
+        AdaptationRequest(
+            job.id, map_id, work_dir, image_names, pose_array, camera.to_camera(), config, prior_array
+        )
     )
     return job.id
 
@@ -268,8 +289,11 @@ async def _save_adaptation_image(
     return path
 
 
-def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int) -> np.ndarray:
-    """(N, 4, 4) T_map_camera, one per image, each within the map's reach of a panorama (422 otherwise)."""
+def _read_camera_poses(
+    service: Service, row: MapRow, path: Path, n_images: int, in_map_frame: bool = True
+) -> np.ndarray:
+    """(N, 4, 4) poses, one per image; T_map_camera ones each within the map's reach of a panorama (422
+    otherwise). Odometry (``in_map_frame`` False) may lie in any frame."""
     try:
         poses = np.asarray(read_trajectory(path).poses, np.float64)
     except TrajectoryError as exc:
@@ -280,21 +304,56 @@ def _read_camera_poses(service: Service, row: MapRow, path: Path, n_images: int)
             "invalid_trajectory",
             f"poses: {len(poses)} poses for {n_images} images (one per image, in order)",
         )
+    if in_map_frame:
+        _check_within_reach(service, row, poses[:, :3, 3], "poses", "pose", "T_map_camera")
+    return poses
+
+
+def _read_prior_positions(service: Service, row: MapRow, path: Path, n_images: int) -> np.ndarray:
+    """(N, 3) prior positions in the map frame, one "x y z" row per image ('#' comments), 422 otherwise."""
+    rows = []
+    for number, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            values = [float(v) for v in text.replace(",", " ").split()]
+        except ValueError:
+            values = []
+        if len(values) != 3 or not np.all(np.isfinite(values)):
+            raise ApiError(
+                422, "invalid_trajectory", f"priors: line {number} is not three finite numbers x y z"
+            )
+        rows.append(values)
+    if len(rows) != n_images:
+        raise ApiError(
+            422,
+            "invalid_trajectory",
+            f"priors: {len(rows)} positions for {n_images} images (one per image, in order)",
+        )
+    positions = np.asarray(rows, np.float64)
+    _check_within_reach(service, row, positions, "priors", "position", "positions")
+    return positions
+
+
+def _check_within_reach(
+    service: Service, row: MapRow, positions: np.ndarray, part: str, item: str, what: str
+) -> None:
+    """422 naming the first of ``positions`` (N, 3) beyond the map's reach of every panorama."""
     panoramas = service.repository.panoramas(row.id)
     centres = np.array([[p.x, p.y, p.z] for p in panoramas], np.float64)
     reach = map_config_from_params(row.params, row.backend).projection.radius_m
-    distance = np.linalg.norm(poses[:, None, :3, 3] - centres[None], axis=2).min(axis=1)
+    distance = np.linalg.norm(positions[:, None, :] - centres[None], axis=2).min(axis=1)
     far = np.flatnonzero(distance > reach)
     if len(far):
         k = int(far[0])
         raise ApiError(
             422,
             "invalid_trajectory",
-            f"poses: pose {k} lies {distance[k]:.1f} m from the nearest panorama, "
+            f"{part}: {item} {k} lies {distance[k]:.1f} m from the nearest panorama, "
             f"beyond the map's {reach:g} m "
-            f"reach ({len(far)} of {len(poses)} poses are): poses must be T_map_camera in this map's frame",
+            f"reach ({len(far)} of {len(positions)} {part} are): {part} must be {what} in this map's frame",
         )
-    return poses
 
 
 # --- panoramas and jobs ------------------------------------------------------------------------------------

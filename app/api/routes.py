@@ -123,7 +123,10 @@ def delete_map(service: ServiceDep, map_id: str) -> Response:
     "their poses, then re-extracts the map's features with the new model, in a background job (kind adapt). "
     "The map keeps answering relocalizations on its current model until the job succeeds. Poses are the "
     "cameras' T_map_camera (camera x right, y down, z forward) in this map's frame, one per image in upload "
-    "order, as TUM (8 columns) or KITTI (12). Never upload the images you will evaluate on.",
+    "order, as TUM (8 columns) or KITTI (12). A map without camera poses (LiDAR only): upload a drive's "
+    'images in order with its odometry as the poses and params {"poses": "odometry"}, and optionally '
+    "priors (e.g. GNSS): the job localizes the drive first and trains on its own confident answers. "
+    "Never upload the images you will evaluate on.",
 )
 async def adapt_map(
     service: ServiceDep,
@@ -139,14 +142,26 @@ async def adapt_map(
     params: Annotated[
         str | None,
         Form(
-            description='JSON: {"iterations", "learning_rate", "keep_weight", "max_shift", "scales", "seed"}'
+            description='JSON: {"iterations", "learning_rate", "keep_weight", "max_shift", "scales", "seed", '
+            '"poses", "label_frames", "label_min_inliers", "label_prior_radius_m", "min_labels", '
+            '"label_odometry_reach_m"}'
+        ),
+    ] = None,
+    priors: Annotated[
+        UploadFile | None,
+        File(
+            description='With poses "odometry": one "x y z" row per image, in upload order, each the '
+            "centre of that image's prior in the map frame (radius label_prior_radius_m); without: global "
+            "queries."
         ),
     ] = None,
 ) -> AdaptationCreated:
     row = await run_in_threadpool(operations.adaptable_map, service, map_id)
     camera_in = parse_camera(camera)
     config = (parse_json_part("params", params, AdaptationParamsIn) or AdaptationParamsIn()).to_config()
-    job_id = await operations.adapt_map(service, row, images, poses.file, camera_in, config)
+    job_id = await operations.adapt_map(
+        service, row, images, poses.file, camera_in, config, None if priors is None else priors.file
+    )
     response.headers["Location"] = f"/v1/jobs/{job_id}"
     return AdaptationCreated(map_id=map_id, job_id=job_id)
 

@@ -11,7 +11,7 @@ import os
 import shutil
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import CancelledError, Future, ThreadPoolExecutor
 from concurrent.futures import TimeoutError as FutureTimeout
 from contextlib import contextmanager
@@ -35,9 +35,11 @@ from app.features.learned import BRANCH_WEIGHTS, XFeatBackend
 from app.geometry import quaternion_xyzw
 from app.io.pointcloud import read_point_cloud
 from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
+from app.localization.drive import DriveLabels, carry_by_odometry, confident_answers, localize_drive
 from app.mapdb import MapDatabase, build_map_database, publish_directory, refeature_map_database
 from app.storage.db import JobState, MapStatus
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
+from app.types import PosePrior
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +66,10 @@ class IngestRequest:
 
 @dataclasses.dataclass(frozen=True)
 class AdaptationRequest:
-    """One queued adaptation: images, their T_map_camera (N, 4, 4), shared intrinsics, training settings."""
+    """One queued adaptation: images, their poses (N, 4, 4), shared intrinsics, training settings.
+
+    The poses are T_map_camera, or with ``config.poses == "odometry"`` T_odom_camera of a drive, whose
+    images the job localizes first; ``priors`` (N, 3) then centre each image's prior (map frame)."""
 
     job_id: str
     map_id: str
@@ -73,6 +78,7 @@ class AdaptationRequest:
     poses: np.ndarray
     camera: Any  # app.io.types.PinholeCamera
     config: AdaptationConfig
+    priors: np.ndarray | None = None
 
 
 # (projector, views, out_dir, config, log, progress) -> training report; app.features.adapt.train.adapt_to_map
@@ -174,6 +180,8 @@ ADAPTATION_SPANS: dict[str, tuple[float, float]] = {
     "done": (0.99, 0.99),
     "checksums": (0.99, 1.0),
 }
+# A self-labelled adaptation (poses "odometry") localizes its drive before it trains (~1.5 s an image).
+SELF_LABELLED_SPANS = {**ADAPTATION_SPANS, "labelling": (0.02, 0.3), "training": (0.3, 0.8)}
 STAGE_SPANS: dict[str, tuple[float, float]] = {
     "reading upload": (0.0, 0.02),
     "sampling": (0.02, 0.03),
@@ -451,18 +459,30 @@ class IngestWorker:
         import cv2
 
         job_id, map_id = request.job_id, request.map_id
-        progress = _Progress(self.repository, job_id, self._stop, ADAPTATION_SPANS)
+        self_labelled = request.config.poses == "odometry"
+        spans = SELF_LABELLED_SPANS if self_labelled else ADAPTATION_SPANS
+        progress = _Progress(self.repository, job_id, self._stop, spans)
         map_dir, work = self.map_dir(map_id), request.work_dir
         progress("reading upload", 0.0)
         database = MapDatabase.load(map_dir / DATABASE_DIR, verify=False)
-        views = []
-        for k, (path, pose) in enumerate(zip(request.image_paths, request.poses, strict=True)):
+        images = []
+        for k, path in enumerate(request.image_paths):
             image = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if image is None:
                 raise ImageError(f"images[{k}] ({path.name}): the file is corrupt (decoding failed)")
-            gray = camera_to_gray(image, request.config.camera_input, source=f"images[{k}]")
-            views.append(CameraView(gray, np.asarray(pose, np.float64), request.camera, k))
+            images.append(image)
             progress("reading upload", (k + 1) / len(request.image_paths))
+        labels = None
+        indices: Sequence[int] = range(len(images))
+        poses = np.asarray(request.poses, np.float64)
+        if self_labelled:
+            labels = self._label_drive(request, database, images, lambda f: progress("labelling", f))
+            indices, poses = labels.indices, labels.poses
+        views = []
+        for k, pose in zip(indices, poses, strict=True):
+            gray = camera_to_gray(images[k], request.config.camera_input, source=f"images[{k}]")
+            views.append(CameraView(gray, pose, request.camera, k))
+        del images
         trainer = self.adapt_features
         if trainer is None:
             from app.features.adapt.train import adapt_to_map
@@ -493,6 +513,7 @@ class IngestWorker:
             "views": len(views),
             "pairs": report.get("pairs"),
             "train_s": report.get("train_s"),
+            **({} if labels is None else {"labels": labels.summary()}),
         }
         del database, backend, new
         progress("checksums", 0.0)
@@ -504,6 +525,43 @@ class IngestWorker:
             self.repository.complete_adaptation(job_id, list_map_files(map_dir), feature_model)
         shutil.rmtree(work, ignore_errors=True)
         log.info("map %s adapted: %d views, model %s", map_id, len(views), feature_model["path"])
+
+    def _label_drive(
+        self, request: AdaptationRequest, database: MapDatabase, images: list, progress: Callable
+    ) -> DriveLabels:
+        """The drive's confident answers on the map's current model (its own settings), as labels."""
+        from app.features import get_backend
+        from app.localization.pipeline import Relocalizer
+
+        config = request.config
+        row = self.repository.get_map(request.map_id)
+        backend = get_backend(
+            str(database.manifest.get("backend", "xfeat")),
+            threads=max(1, min(os.cpu_count() or 1, 4)),
+            model_dir=database.feature_model_dir,
+        )
+        relocalizer = Relocalizer(
+            database, backend=backend, config=localization_config_from_params(row.params if row else {})
+        )
+        priors: list[PosePrior | None] = [None] * len(images)
+        if request.priors is not None:
+            priors = [
+                PosePrior(np.asarray(p, np.float64), config.label_prior_radius_m) for p in request.priors
+            ]
+        results = localize_drive(
+            relocalizer, images, request.camera, request.poses, priors, config.label_frames, progress
+        )
+        labels = confident_answers(results, config.label_min_inliers)
+        log.info("adaptation %s: %s", request.job_id, labels.summary())
+        if len(labels.indices) < config.min_labels:
+            localized = sum(r.localized for r in results)
+            raise LidarRelocError(
+                f"self-labelling: {len(labels.indices)} of {len(images)} images localized with at least "
+                f"{config.label_min_inliers} joint inliers ({localized} localized at all); adaptation needs "
+                f"{config.min_labels} (params label_min_inliers, min_labels): drive closer to the map, give "
+                "priors, or upload more images"
+            )
+        return carry_by_odometry(labels, request.poses, config.label_odometry_reach_m)
 
     def _fail_adaptation(self, job_id: str, map_id: str, message: str) -> None:
         """Fail the job and remove its files; the map keeps its database and stays ready."""

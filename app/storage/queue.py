@@ -85,6 +85,7 @@ def request_to_payload(request: IngestRequest | AdaptationRequest) -> dict:
         "poses": np.asarray(request.poses, np.float64).tolist(),
         "camera": dataclasses.asdict(request.camera),
         "config": dataclasses.asdict(request.config),
+        "priors": None if request.priors is None else np.asarray(request.priors, np.float64).tolist(),
     }
 
 
@@ -108,6 +109,7 @@ def request_from_payload(payload: dict) -> IngestRequest | AdaptationRequest:
         np.asarray(payload["poses"], np.float64),
         _camera_from_dict(payload["camera"]),
         config_from_dict(AdaptationConfig, payload["config"]),
+        None if payload.get("priors") is None else np.asarray(payload["priors"], np.float64),
     )
 
 

@@ -54,7 +54,12 @@ def standin_trainer(projector, views, out_dir, config, log, progress, start_mode
     manifest = read_manifest(MODELS_DIR)
     manifest["backends"]["xfeat"]["adaptation"] = {
         "config": dataclasses.asdict(config),
-        "training": {"stand_in": True, "history": [{"iteration": config.iterations, "loss": 0.0}]},
+        "training": {
+            "stand_in": True,
+            "history": [{"iteration": config.iterations, "loss": 0.0}],
+            # what it trained on: a self-labelled job's poses are the service's answers
+            "views": [{"frame": v.frame, "T_map_camera": v.T_map_camera.tolist()} for v in views],
+        },
     }
     (out_dir / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2, default=str))
     log(f"stand-in model written to {out_dir}")

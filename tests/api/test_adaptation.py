@@ -228,6 +228,94 @@ def test_a_failed_adaptation_leaves_the_map_as_it_was(server, operator, views):
     assert _leftovers(process.data_dir, map_id) == []
 
 
+def _odometry_of(poses: np.ndarray) -> np.ndarray:
+    """The poses in a drive's own odometry frame: rotated 40 deg about up and moved 300 m, as a robot that
+    started its odometry elsewhere reports them. Only relative motion survives."""
+    T_odom_map = np.eye(4)
+    angle = np.radians(40.0)
+    T_odom_map[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    T_odom_map[:3, 3] = [300.0, -120.0, 4.0]
+    return T_odom_map @ poses
+
+
+def test_a_self_labelled_adaptation_trains_on_the_services_own_answers(server, operator, views):
+    """A drive's odometry instead of T_map_camera: the job localizes the images (priors 2 m off the truth)
+    and trains on its answers; the poses it trained on are the truth's to a few cm, not the odometry."""
+    process, map_id = server
+    images, truth = [v[0] for v in views], np.stack([v[1] for v in views])
+    priors = truth[:, :3, 3] + np.array([1.2, -1.6, 0.0])
+    params = {
+        "poses": "odometry",
+        "iterations": 3,
+        "label_frames": 3,
+        "label_min_inliers": 40,
+        "label_prior_radius_m": 5.0,
+    }
+    created = operator.adapt_map(
+        map_id, images, _odometry_of(truth), QUERY_CAMERA, params=params, priors=priors
+    )
+    job, seen = _wait(operator, created.job_id)
+    assert job.state == "succeeded", job.message
+    stages = [stage for _, stage, _ in seen]
+    assert "labelling" in stages and stages.index("labelling") < stages.index("training"), stages
+    progress = [p for _, _, p in seen]
+    assert progress == sorted(progress)
+
+    model = operator.get_map(map_id).feature_model
+    labels = model["labels"]
+    assert labels["images"] == 5 and labels["labelled"] == len(labels["indices"]) >= 3, labels
+    assert min(labels["inliers"]) >= 40 and model["views"] == labels["labelled"]
+    db_dir = process.data_dir / "maps" / map_id / "db"
+    manifest = json.loads((db_dir / model["path"] / "manifest.json").read_text())
+    adaptation = manifest["backends"]["xfeat"]["adaptation"]
+    assert adaptation["config"]["poses"] == "odometry"
+    trained = adaptation["training"]["views"]
+    assert [v["frame"] for v in trained] == labels["indices"]
+    for view in trained:
+        pose, true_pose = np.asarray(view["T_map_camera"]), truth[view["frame"]]
+        assert np.linalg.norm(pose[:3, 3] - true_pose[:3, 3]) < 0.15, view["frame"]
+        turn = invert_pose(pose)[:3, :3] @ true_pose[:3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))) < 1.0, view["frame"]
+    assert _leftovers(process.data_dir, map_id) == []
+
+
+def test_a_self_labelled_adaptation_refuses_bad_priors_and_fails_without_confident_answers(
+    server, operator, views
+):
+    process, map_id = server
+    images, truth = [v[0] for v in views], np.stack([v[1] for v in views])
+    odometry, priors = _odometry_of(truth), truth[:, :3, 3]
+    before = _snapshot(operator, map_id)
+    self_labelled = {"poses": "odometry", "iterations": 3}
+    cases = [
+        ("priors with map poses", {"params": {"iterations": 3}, "priors": priors}, ["only a self-labelled"]),
+        ("one prior short", {"params": self_labelled, "priors": priors[:-1]}, ["4 positions for 5 images"]),
+        (
+            "a prior far away",
+            {"params": self_labelled, "priors": priors + [0.0, 900.0, 0.0]},
+            ["position 0", "beyond the map"],
+        ),
+        ("a malformed prior", {"params": self_labelled, "priors": b"1 2 3\n1 2\n"}, ["line 2"]),
+        ("a bad label setting", {"params": {**self_labelled, "label_frames": 40}}, ["label_frames"]),
+    ]
+    for what, kwargs, words in cases:
+        poses = truth if "map poses" in what else odometry
+        with pytest.raises(ServiceError) as caught:
+            operator.adapt_map(map_id, images, poses, QUERY_CAMERA, **kwargs)
+        assert caught.value.status == 422, what
+        assert all(w in caught.value.message for w in words), (what, caught.value.message)
+    # Odometry far from the map is fine (any frame); but no answer has 10^6 inliers: the job fails, and
+    # says why, and the map is as it was.
+    created = operator.adapt_map(
+        map_id, images, odometry, QUERY_CAMERA, params={**self_labelled, "label_min_inliers": 1_000_000}
+    )
+    with pytest.raises(JobFailed) as caught:
+        operator.wait_for_job(created.job_id, timeout_s=120)
+    assert "self-labelling: 0 of 5 images" in caught.value.message, caught.value.message
+    assert _snapshot(operator, map_id) == before
+    assert _leftovers(process.data_dir, map_id) == []
+
+
 def test_a_crash_during_adaptation_keeps_the_map(server, views, tmp_path):
     process, map_id = server
     data_dir = tmp_path / "data"

@@ -26,7 +26,17 @@ def test_requests_round_trip_through_json():
         PinholeCamera(640, 480, 500.0, 501.0, 320.0, 240.0),
         AdaptationConfig(iterations=7, augment=0.25),
     )
-    for request in (ingest, adapt):
+    self_labelled = AdaptationRequest(
+        "j3",
+        "m3",
+        Path("/d/work3"),
+        (Path("/d/a.png"),),
+        np.eye(4)[None],
+        PinholeCamera(640, 480, 500.0, 501.0, 320.0, 240.0),
+        AdaptationConfig(poses="odometry", label_min_inliers=90, label_prior_radius_m=7.5),
+        np.array([[1.0, 2.0, 3.5]]),
+    )
+    for request in (ingest, adapt, self_labelled):
         back = request_from_payload(json.loads(json.dumps(request_to_payload(request))))
         assert type(back) is type(request)
         for name in request.__dataclass_fields__:
