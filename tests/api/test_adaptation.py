@@ -279,6 +279,31 @@ def test_a_self_labelled_adaptation_trains_on_the_services_own_answers(server, o
     assert _leftovers(process.data_dir, map_id) == []
 
 
+def test_a_self_labelled_adaptation_carries_labels_along_the_odometry(server, operator, views):
+    """With a high inlier floor the first image (alone, fewest inliers) is no label of its own; within
+    label_odometry_reach_m of the next one it gets that answer moved by the (exact) odometry."""
+    process, map_id = server
+    images, truth = [v[0] for v in views], np.stack([v[1] for v in views])
+    params = {
+        "poses": "odometry",
+        "iterations": 3,
+        "label_frames": 3,
+        "label_min_inliers": 450,
+        "label_odometry_reach_m": 6.0,  # the images are 5 m apart
+    }
+    created = operator.adapt_map(map_id, images, _odometry_of(truth), QUERY_CAMERA, params=params)
+    job, _ = _wait(operator, created.job_id)
+    assert job.state == "succeeded", job.message
+    labels = operator.get_map(map_id).feature_model["labels"]
+    own = [k for k, c in zip(labels["indices"], labels["carried_from"], strict=True) if c is None]
+    carried = {k: c for k, c in zip(labels["indices"], labels["carried_from"], strict=True) if c is not None}
+    assert 0 in carried and carried[0] == min(own), labels
+    assert all(abs(k - c) == 1 for k, c in carried.items()), labels  # one 5 m step, never two
+    assert labels["indices"] == list(range(5)), labels  # every image has a labelled neighbour here
+    for k, position in zip(labels["indices"], labels["positions"], strict=True):
+        assert np.linalg.norm(np.asarray(position) - truth[k][:3, 3]) < 0.15, (k, labels)
+
+
 def test_a_self_labelled_adaptation_refuses_bad_priors_and_fails_without_confident_answers(
     server, operator, views
 ):
