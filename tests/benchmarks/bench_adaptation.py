@@ -3,7 +3,7 @@ POST /v1/maps/{id}/adaptation with the mapping run's own camera images.
 
     python3 tests/benchmarks/bench_adaptation.py [--map-frames 0:51:2] [--query-frames 1:51:2]
         [--prior-radius 10] [--params '{"iterations": 2500}'] [--min-match-score S]
-        [--poses answers [--stream-frames 5] [--min-inliers 150] [--rounds 1]]
+        [--poses answers|drive [--stream-frames 5] [--min-inliers 150] [--rounds 1]]
 
 Builds the map files with `lidar-reloc ingest-kitti` (the even frames' scans), uploads them (xfeat), then
 relocalizes camera 2 of the odd frames over HTTP with a pose prior drawn like `evaluate`'s (uniform in a
@@ -17,6 +17,11 @@ images are streamed through the service first (FrameStream, ``--stream-frames`` 
 motion with wheel-odometry noise, the same prior), and the answers localized with ``--min-inliers`` or more
 are uploaded with the poses the service answered; the truth only scores those labels. With ``--rounds N``
 the adapted map answers the drive again and is adapted again (a re-adaptation starts from the map's model).
+
+``--poses drive`` is the same through the service's own self-labelled adaptation: the mapping frames'
+images are uploaded once with the same odometry as their poses and the same priors' centres, params
+``{"poses": "odometry", "label_frames": --stream-frames, "label_min_inliers": --min-inliers}``; the job
+localizes them and trains on its answers (the labels are scored from the job's label positions).
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
 sys.path.insert(0, str(REPO_ROOT))
 sys.path.insert(0, str(REPO_ROOT / "tests" / "benchmarks"))
 
-from bench_stream import streamed_answers
+from bench_stream import drive_inputs, streamed_answers
 from service_server import OPERATOR_KEY, ROBOT_KEY, ServerProcess, service_env
 
 from app.client import LidarRelocClient
@@ -115,11 +120,50 @@ def answered_labels(url: str, map_id: str, sequence, frames: list, args, camera,
     return images, np.stack(poses) if poses else np.zeros((0, 4, 4)), errors
 
 
-def adapt_and_wait(server, map_id: str, images: list, poses: np.ndarray, camera, args) -> tuple:
+def drive_upload(sequence, frames: list, args, up) -> tuple:
+    """(images, odometry poses, prior centres or None, params, true poses) of ``--poses drive``: the inputs
+    that answered_labels streams, drawn with the same seeds, for the service to label itself. With
+    ``--drive-cameras 2,3`` each position gives an image of each camera (a stereo rig's drive)."""
+    shots = [(f, c) for f in frames for c in args.drive_cameras]
+    truths = [sequence.T_world_camera(f, c) for f, c in shots]
+    inputs = list(drive_inputs(truths, args.prior_radius, up, seeds=(args.seed + 1, args.seed + 2)))
+    images = [sequence.image_path(f, c).read_bytes() for f, c in shots]
+    odometry = np.stack([T for T, _ in inputs])
+    priors = np.stack([p.position for _, p in inputs]) if args.prior_radius > 0 else None
+    params = {
+        **json.loads(args.params),
+        "poses": "odometry",
+        "label_frames": args.stream_frames,
+        "label_min_inliers": args.min_inliers,
+        **({"label_prior_radius_m": args.prior_radius} if args.prior_radius > 0 else {}),
+    }
+    return images, odometry, priors, params, truths
+
+
+def self_label_scores(model: dict, truths: list) -> dict:
+    """The job's labels scored against the truth (position error; the summary carries no rotations)."""
+    labels = model["labels"]
+    errors = [
+        float(np.linalg.norm(np.asarray(p) - truths[k][:3, 3]))
+        for k, p in zip(labels["indices"], labels["positions"], strict=True)
+    ]
+    return {
+        "n": labels["labelled"],
+        "of": labels["images"],
+        "median_t_err_m": float(np.median(errors)) if errors else None,
+        "max_t_err_m": round(max(errors), 3) if errors else None,
+        "beyond_3m": sum(e >= 3 for e in errors),
+    }
+
+
+def adapt_and_wait(
+    server, map_id: str, images: list, poses: np.ndarray, camera, args, params=None, priors=None
+) -> tuple:
     """(seconds, seconds per job stage, the map's new feature model) of one adaptation job."""
     with LidarRelocClient(server.url, OPERATOR_KEY, timeout_s=600) as client:
         started = time.perf_counter()
-        job = client.adapt_map(map_id, images, poses, camera, params=json.loads(args.params))
+        params = json.loads(args.params) if params is None else params
+        job = client.adapt_map(map_id, images, poses, camera, params=params, priors=priors)
         stages: dict[str, float] = {}
         last, last_t = None, time.perf_counter()
         while True:
@@ -145,13 +189,20 @@ def main() -> None:
     parser.add_argument("--prior-radius", type=float, default=10.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--params", default="{}", help='adaptation params JSON, e.g. {"iterations": 300}')
-    parser.add_argument("--poses", choices=("truth", "answers"), default="truth")
-    parser.add_argument("--stream-frames", type=int, default=5, help="frames per query (--poses answers)")
-    parser.add_argument("--min-inliers", type=int, default=150, help="labels' inlier floor (--poses answers)")
+    parser.add_argument("--poses", choices=("truth", "answers", "drive"), default="truth")
+    parser.add_argument("--stream-frames", type=int, default=5, help="frames per query (answers, drive)")
     parser.add_argument(
-        "--rounds", type=int, default=1, help="--poses answers: answer the drive and adapt this many times"
+        "--drive-cameras",
+        type=lambda text: [int(c) for c in text.split(",")],
+        default=None,
+        help="--poses drive: the cameras of each position, in order (default: --camera); one intrinsics",
+    )
+    parser.add_argument("--min-inliers", type=int, default=150, help="labels' inlier floor (answers, drive)")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="answers, drive: answer the drive and adapt this many times"
     )
     args = parser.parse_args()
+    args.drive_cameras = args.drive_cameras or [args.camera]
     if not (args.data / "poses.txt").is_file():
         print(json.dumps({"skipped": f"{args.data} not found (see ../shared/data/README.md)"}))
         return
@@ -206,9 +257,11 @@ def main() -> None:
             file=sys.stderr,
         )
         rounds = []
-        for round_number in range(1, (args.rounds if args.poses == "answers" else 1) + 1):
-            labels = None
-            if args.poses == "answers":  # this round's labels: the map's current model answers the drive
+        for round_number in range(1, (args.rounds if args.poses != "truth" else 1) + 1):
+            labels, params, priors = None, None, None
+            if args.poses == "drive":
+                images, poses, priors, params, truths = drive_upload(sequence, map_frames, args, up)
+            elif args.poses == "answers":  # this round's labels: the map's current model answers the drive
                 images, poses, errors = answered_labels(
                     server.url, created.map_id, sequence, map_frames, args, camera, up
                 )
@@ -225,7 +278,12 @@ def main() -> None:
             else:
                 images = [sequence.image_path(f, args.camera).read_bytes() for f in map_frames]
                 poses = np.stack([sequence.T_world_camera(f, args.camera) for f in map_frames])
-            adaptation_s, stages, model = adapt_and_wait(server, created.map_id, images, poses, camera, args)
+            adaptation_s, stages, model = adapt_and_wait(
+                server, created.map_id, images, poses, camera, args, params, priors
+            )
+            if args.poses == "drive":
+                labels = self_label_scores(model, truths)
+                print(f"round {round_number} labels from the job's own answers: {labels}", file=sys.stderr)
             after = relocalize_all(server.url, created.map_id, queries, camera)
             print(
                 f"after round {round_number}: RR {after['rr']}, localized {after['localized']}, "

@@ -55,16 +55,26 @@ def streamed_answers(
     """(answer, truth, latency ms) per query of one FrameStream over ``queries`` ((image, truth), in drive
     order): odometry the true motion with wheel-odometry noise, chained; a prior of radius_m around the
     truth (0: none). ``seeds``: the priors' and the odometry noise's."""
-    prior_rng, odometry_rng = (np.random.default_rng(seed) for seed in seeds)
     stream = FrameStream(client, map_id, camera, stream_id or f"bench-{n_frames}", n_frames=n_frames)
-    T_odom, previous = np.eye(4), None
-    for image, truth in queries:
-        if previous is not None:
-            T_odom = T_odom @ odometry_with_noise(previous, truth, odometry_rng)
-        prior = perturbed_prior(truth[:3, 3], radius_m, up, prior_rng) if radius_m > 0 else None
+    truths = [truth for _, truth in queries]
+    for (image, truth), (T_odom, prior) in zip(
+        queries, drive_inputs(truths, radius_m, up, seeds), strict=True
+    ):
         started = time.perf_counter()
         answer = stream.localize(image, T_odom, prior)
         yield answer, truth, (time.perf_counter() - started) * 1e3
+
+
+def drive_inputs(truths: list, radius_m: float, up, seeds: tuple[int, int] = (0, 1)):
+    """(T_odom_camera, prior or None) per true camera pose of a drive, in order: the odometry the true motion
+    with wheel-odometry noise, chained from the identity; a prior of radius_m around the truth (0: none)."""
+    prior_rng, odometry_rng = (np.random.default_rng(seed) for seed in seeds)
+    T_odom, previous = np.eye(4), None
+    for truth in truths:
+        if previous is not None:
+            T_odom = T_odom @ odometry_with_noise(previous, truth, odometry_rng)
+        prior = perturbed_prior(truth[:3, 3], radius_m, up, prior_rng) if radius_m > 0 else None
+        yield T_odom, prior
         previous = truth
 
 
