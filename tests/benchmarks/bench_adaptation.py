@@ -123,7 +123,8 @@ def answered_labels(url: str, map_id: str, sequence, frames: list, args, camera,
 def drive_upload(sequence, frames: list, args, up) -> tuple:
     """(images, odometry poses, prior centres or None, params, true poses) of ``--poses drive``: the inputs
     that answered_labels streams, drawn with the same seeds, for the service to label itself. With
-    ``--drive-cameras 2,3`` each position gives an image of each camera (a stereo rig's drive)."""
+    ``--drive-cameras 2,0`` each position gives an image of each camera (the samples here carry cameras 0,
+    gray, and 2, colour, with one intrinsics)."""
     shots = [(f, c) for f in frames for c in args.drive_cameras]
     truths = [sequence.T_world_camera(f, c) for f, c in shots]
     inputs = list(drive_inputs(truths, args.prior_radius, up, seeds=(args.seed + 1, args.seed + 2)))
