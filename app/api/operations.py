@@ -41,7 +41,7 @@ from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.geometry import horizontal_basis, map_up_direction
 from app.io.pointcloud import point_cloud_extent
 from app.io.trajectory import check_trajectory_fits_extent, read_trajectory
-from app.localization.multiframe import QueryFrame, compact_traces, own_pose, relocalize_frames
+from app.localization.multiframe import QueryFrame, compact_traces, join_kept_frames, own_pose
 from app.localization.pipeline import view_inliers
 from app.projection.hec import N_FACES
 from app.retrieval.sequence import EarlierRanking
@@ -543,20 +543,15 @@ def _join_stream(
     )
     if not used:
         return result, out
-    frames = [QueryFrame(image, camera, np.eye(4), traces, own_pose=pose)] + [
-        QueryFrame(
-            _NO_IMAGE, held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces
-        )
-        for e in used
+    this = QueryFrame(image, camera, np.eye(4), traces, own_pose=pose)
+    kept = [
+        (held[e.frame].camera, np.asarray(e.T_ref_camera, np.float64), held[e.frame].traces) for e in used
     ]
     prior = None if query.prior is None else query.prior.to_prior()
-    joint = relocalize_frames(relocalizer, frames, prior)
+    joint = join_kept_frames(relocalizer, this, kept, prior, result.mode)
     timings = {**result.timings_ms, **{f"frames_{k}": v for k, v in joint.timings_ms.items()}}
     timings["total"] = result.timings_ms.get("total", 0.0) + joint.timings_ms.get("total", 0.0)
-    return replace(joint, mode=result.mode, timings_ms=timings), out
-
-
-_NO_IMAGE = np.zeros((0, 0), np.uint8)  # a cached frame's image: its matches are reused, it is not read
+    return replace(joint, timings_ms=timings), out
 
 
 def _invalid_stored_settings(map_id: str, exc: MapParamsError) -> ApiError:

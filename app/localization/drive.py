@@ -14,11 +14,9 @@ import numpy as np
 
 from app.geometry import invert_pose
 from app.io.types import PinholeCamera
-from app.localization.multiframe import QueryFrame, compact_traces, own_pose, relocalize_frames
+from app.localization.multiframe import QueryFrame, compact_traces, join_kept_frames, own_pose
 from app.retrieval.sequence import EarlierRanking
 from app.types import PosePrior, RelocalizationResult
-
-_NO_IMAGE = np.zeros((0, 0), np.uint8)  # an earlier frame's image: its kept matches are reused, not read
 
 
 @dataclass(frozen=True)
@@ -53,10 +51,9 @@ def localize_drive(
         traces = compact_traces(trace.rounds[0]) if trace.rounds else []
         ranked = found.own_ranking if result.mode != "tracking" else []
         if earlier:
-            frames = [QueryFrame(image, camera, np.eye(4), traces, own_pose=own_pose(result))] + [
-                QueryFrame(_NO_IMAGE, camera, T, e.traces) for e, T in earlier
-            ]
-            result = replace(relocalize_frames(relocalizer, frames, priors[k]), mode=result.mode)
+            this = QueryFrame(image, camera, np.eye(4), traces, own_pose=own_pose(result))
+            kept = [(camera, T, e.traces) for e, T in earlier]
+            result = join_kept_frames(relocalizer, this, kept, priors[k], result.mode)
         results.append(result)
         if n_frames > 1:
             history = (history + [_Earlier(traces, ranked, np.asarray(T_odom_camera[k], np.float64))])[

@@ -53,6 +53,22 @@ class QueryFrame:
     own_pose: np.ndarray | None = None
 
 
+KEPT_FRAME_IMAGE = np.zeros((0, 0), np.uint8)  # a kept frame's image: its matches are reused, it is not read
+
+
+def join_kept_frames(
+    relocalizer,
+    this: QueryFrame,
+    kept: list[tuple[PinholeCamera, np.ndarray, list[ViewTrace]]],
+    prior: PosePrior | None,
+    mode: str,
+) -> RelocalizationResult:
+    """``this`` frame (its own traces and pose) solved with earlier frames' kept matches, each given as
+    (camera, T_ref_camera relative to this one, traces): what a streamed query joins (service, drives)."""
+    frames = [this] + [QueryFrame(KEPT_FRAME_IMAGE, camera, T, traces) for camera, T, traces in kept]
+    return replace(relocalize_frames(relocalizer, frames, prior), mode=mode)
+
+
 def own_pose(result: RelocalizationResult) -> np.ndarray | None:
     """A single-frame answer's pose when it passed the gate, else None (why: a look-alike pose that did
     not pass would steer the bounded joint RANSAC to itself; docs/results.md)."""
