@@ -180,7 +180,7 @@ ADAPTATION_SPANS: dict[str, tuple[float, float]] = {
     "done": (0.99, 0.99),
     "checksums": (0.99, 1.0),
 }
-# A self-labelled adaptation (poses "odometry") localizes its drive before it trains (~1.5 s an image).
+# A self-labelled adaptation (poses "odometry") localizes its drive before it trains (1.5-3 s an image here).
 SELF_LABELLED_SPANS = {**ADAPTATION_SPANS, "labelling": (0.02, 0.3), "training": (0.3, 0.8)}
 STAGE_SPANS: dict[str, tuple[float, float]] = {
     "reading upload": (0.0, 0.02),
