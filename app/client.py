@@ -62,6 +62,11 @@ def _file_part(source: str | Path | bytes, default_name: str) -> tuple[str, byte
     return path.name, path.read_bytes()
 
 
+def _rows_text(rows: np.ndarray) -> bytes:
+    """A (N, M) array as N whitespace-separated text lines (9 significant digits), as files upload it."""
+    return "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
+
+
 def encode_png(image: np.ndarray) -> bytes:
     import cv2
 
@@ -142,12 +147,10 @@ class LidarRelocClient:
             else:
                 parts.append(("images", _file_part(image, f"{k:05d}.png")))
         if isinstance(poses, np.ndarray):
-            rows = np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12)
-            poses = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
+            poses = _rows_text(np.asarray(poses, np.float64).reshape(-1, 4, 4)[:, :3, :].reshape(-1, 12))
         parts.append(("poses", _file_part(poses, "poses.txt")))
         if isinstance(priors, np.ndarray):
-            rows = np.asarray(priors, np.float64).reshape(-1, 3)
-            priors = "".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows).encode()
+            priors = _rows_text(np.asarray(priors, np.float64).reshape(-1, 3))
         if priors is not None:
             parts.append(("priors", _file_part(priors, "priors.txt")))
         data = {"camera": _camera_json(camera)}

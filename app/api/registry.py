@@ -16,10 +16,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from app.errors import MapDatabaseError
-from app.features import get_backend
 from app.localization.pipeline import Relocalizer
 from app.mapdb import MapDatabase
-from app.storage.jobs import DATABASE_DIR, localization_config_from_params
+from app.storage.jobs import DATABASE_DIR, map_relocalizer
 from app.storage.repository import Repository
 
 log = logging.getLogger(__name__)
@@ -115,16 +114,8 @@ class MapRegistry:
         map_dir = self._data_dir / "maps" / map_id
         database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
         try:
-            # One backend per (name, model folder), shared with the other maps and the ingest worker; a map
-            # adapted to its own model (its database's feature_model) gets one of its own.
-            backend = get_backend(
-                str(database.manifest.get("backend", "xfeat")),
-                threads=self._threads,
-                model_dir=database.feature_model_dir,
-            )
             row = self._repository.get_map(map_id)
-            config = localization_config_from_params(row.params if row is not None else {})
-            relocalizer = Relocalizer(database, backend=backend, config=config)
+            relocalizer = map_relocalizer(database, row.params if row is not None else {}, self._threads)
         except MapDatabaseError as exc:
             raise self._relative_error(map_id, map_dir, exc) from exc
         seconds = time.perf_counter() - started

@@ -29,6 +29,7 @@ from app.config import (
     config_from_params,
 )
 from app.errors import ImageError, LidarRelocError, ModelError
+from app.features import get_backend
 from app.features.adapt.pairs import CameraView
 from app.features.camera_input import camera_to_gray
 from app.features.learned import BRANCH_WEIGHTS, XFeatBackend
@@ -36,6 +37,7 @@ from app.geometry import quaternion_xyzw
 from app.io.pointcloud import read_point_cloud
 from app.io.trajectory import check_trajectory_fits_cloud, read_trajectory
 from app.localization.drive import DriveLabels, carry_by_odometry, confident_answers, localize_drive
+from app.localization.pipeline import Relocalizer
 from app.mapdb import MapDatabase, build_map_database, publish_directory, refeature_map_database
 from app.storage.db import JobState, MapStatus
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
@@ -102,6 +104,17 @@ def map_config_from_params(params: dict, default_backend: str) -> MapDatabaseCon
 def localization_config_from_params(params: dict) -> LocalizationConfig:
     """The map's fine-stage settings: its preset's, with ``params["localization"]`` on top."""
     return config_from_params(params).localization
+
+
+def map_relocalizer(database: MapDatabase, params: dict, threads: int | None) -> Relocalizer:
+    """A pipeline.Relocalizer of the map on its own model and settings (``params``: the map's row).
+
+    One backend per (name, model folder, threads), shared with the other maps and the ingest worker; a
+    map adapted to its own model (its database's feature_model) gets one of its own."""
+    backend = get_backend(
+        str(database.manifest.get("backend", "xfeat")), threads=threads, model_dir=database.feature_model_dir
+    )
+    return Relocalizer(database, backend=backend, config=localization_config_from_params(params))
 
 
 def list_map_files(map_dir: Path) -> list[FileRecord]:
@@ -530,19 +543,10 @@ class IngestWorker:
         self, request: AdaptationRequest, database: MapDatabase, images: list, progress: Callable
     ) -> DriveLabels:
         """The drive's confident answers on the map's current model (its own settings), as labels."""
-        from app.features import get_backend
-        from app.localization.pipeline import Relocalizer
-
         config = request.config
         row = self.repository.get_map(request.map_id)
-        backend = get_backend(
-            str(database.manifest.get("backend", "xfeat")),
-            threads=max(1, min(os.cpu_count() or 1, 4)),
-            model_dir=database.feature_model_dir,
-        )
-        relocalizer = Relocalizer(
-            database, backend=backend, config=localization_config_from_params(row.params if row else {})
-        )
+        threads = max(1, min(os.cpu_count() or 1, 4))
+        relocalizer = map_relocalizer(database, row.params if row is not None else {}, threads)
         priors: list[PosePrior | None] = [None] * len(images)
         if request.priors is not None:
             priors = [
