@@ -88,6 +88,10 @@ class ProjectionConfig:
     depth_band_rel: float = 0.03
     # Hole filling: fill an empty pixel only when at least this many of its 8 neighbours are filled.
     fill_min_neighbours: int = 3
+    # Depth-edge channel (0: off): map pixels on a depth discontinuity are lifted towards white, at most
+    # this fraction of 255; the geometry (poles, kerbs, outlines) a camera sees where intensity is speckle.
+    depth_edge_weight: float = 0.0
+    depth_edge_log_step: float = 0.3  # log-depth step per pixel (normalized Sobel) drawn at full weight
 
 
 # Stage-1 upsampling per matcher: ALIKED finds too few keypoints on the working query at 1x (docs/results.md).
@@ -412,6 +416,8 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "radius_m": (0, None, False, True),
         "face_px": (32, 4096, True, True),
         "intensity_voxel_m": (0, 5, True, True),
+        "depth_edge_weight": (0, 1, True, True),
+        "depth_edge_log_step": (0, None, False, True),
     },
     "retrieval": {"sequence_support_m": (0, None, False, True)},
 }

@@ -2,7 +2,7 @@
 same pairs without regenerating towns (~1.5 min per town on this machine).
 
     python3 research/town_pairs.py --seeds 1000:1010 --out /tmp/pairs [--views 24] [--generator 1]
-        [--scales 0.35,0.5,0.7,1.0] [--upsampled-renders 0.35:1.0,0.35:0.7]
+        [--scales 0.35,0.5,0.7,1.0] [--upsampled-renders 0.35:1.0,0.35:0.7] [--set projection.FIELD=VALUE]
 
 Writes one ``town_<seed>.pkl`` per town: the list of TrainingPair at the scales (default
 AdaptationConfig().scales), plus, per ``R:S`` of --upsampled-renders, pairs whose camera image is at scale S
@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.config import AdaptationConfig
+from app.config import AdaptationConfig, ProjectionConfig, override_config, parse_assignments
 from app.features.adapt.pairs import TrainingPair, render_pair, view_pairs
 from app.features.adapt.synthetic import synthetic_views, town_config
 from research.offset_pairs import camera_perturbation, offset_render_pair
@@ -52,7 +52,11 @@ def main() -> None:
         default="",
         help="M:DEG: also one pair per view and scale rendered up to M m / DEG deg away from the camera",
     )
+    parser.add_argument(
+        "--set", action="append", default=[], help="projection.FIELD=VALUE: the renders' projection settings"
+    )
     args = parser.parse_args()
+    projection = override_config(ProjectionConfig(), parse_assignments(args.set).get("projection", {}))
     start, stop = (int(s) for s in args.seeds.split(":"))
     args.out.mkdir(parents=True, exist_ok=True)
     for seed in range(start, stop):
@@ -60,7 +64,7 @@ def main() -> None:
         if path.exists():
             continue
         t0 = time.perf_counter()
-        projector, views = synthetic_views(town_config(seed, args.views, version=args.generator))
+        projector, views = synthetic_views(town_config(seed, args.views, version=args.generator), projection)
         scales = (
             AdaptationConfig().scales
             if args.scales is None

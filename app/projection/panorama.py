@@ -28,11 +28,11 @@ from app.projection.render import (
     Raster,
     Render,
     check_camera,
+    map_image,
     prepare_splats,
     rasterize_splats,
     render_perspective_blocks,
     splat_radius_px,
-    to_uint8,
 )
 from app.projection.spatial import CellIndex, Crop
 
@@ -153,7 +153,7 @@ class MapProjector:
             crop.size, self._local_blocks(crop, pose), self._crop_intensity(crop), self.config
         )
         return Panorama(
-            image=to_uint8(raster.intensity, self.config),
+            image=map_image(raster, self.config),
             point_index=self._map_index(raster.index, crop),
             depth=raster.depth,
             pose=pose,
@@ -169,7 +169,7 @@ class MapProjector:
             crop.size, self._local_blocks(crop, pose), self._crop_intensity(crop), camera, self.config
         )
         return Render(
-            image=to_uint8(raster.intensity, self.config),
+            image=map_image(raster, self.config),
             depth=raster.depth,
             point_index=self._map_index(raster.index, crop),
             intensity=raster.intensity,

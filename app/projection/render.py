@@ -301,6 +301,35 @@ def to_uint8(intensity: np.ndarray, config: ProjectionConfig) -> np.ndarray:
     return image
 
 
+def depth_edges(depth: np.ndarray, log_step: float, sigma_px: float = 1.5) -> np.ndarray:
+    """Depth-discontinuity strength in [0, 1] per pixel: |Sobel| / 8 of the log depth smoothed over the
+    covered pixels (normalized Gaussian, so splat gaps and speckle do not draw edges) over ``log_step``;
+    zero where under half the smoothing window is covered (the scan's edge is not the scene's)."""
+    covered = (depth > 0).astype(np.float32)
+    log_depth = np.log(np.where(depth > 0, depth, 1.0)).astype(np.float32) * covered
+    support = cv2.GaussianBlur(covered, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
+    smooth = cv2.GaussianBlur(log_depth, (0, 0), sigma_px, borderType=cv2.BORDER_REPLICATE)
+    defined = support > 0.5
+    smooth = np.where(defined, smooth / np.maximum(support, 1e-6), 0.0).astype(np.float32)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    strength = np.clip(np.hypot(gx, gy) / np.float32(8.0 * log_step), 0.0, 1.0)
+    inner = cv2.erode(defined.astype(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    strength[inner == 0] = 0.0
+    return strength
+
+
+def map_image(raster: Raster, config: ProjectionConfig) -> np.ndarray:
+    """The 8-bit map image of a raster: :func:`to_uint8` of its intensity, with the depth-edge channel
+    drawn over it where ``config.depth_edge_weight`` > 0 (the brighter of the two per pixel)."""
+    image = to_uint8(raster.intensity, config)
+    if config.depth_edge_weight > 0:
+        edges = depth_edges(raster.depth, config.depth_edge_log_step)
+        lifted = np.rint(edges * np.float32(255.0 * config.depth_edge_weight)).astype(np.uint8)
+        image = np.maximum(image, lifted)
+    return image
+
+
 def render_points_perspective(
     points_camera: np.ndarray, intensity: np.ndarray, camera: PinholeCamera, config: ProjectionConfig
 ) -> Raster:

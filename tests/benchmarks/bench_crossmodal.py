@@ -2,6 +2,7 @@
 
     python3 tests/benchmarks/bench_crossmodal.py [--backends xfeat,aliked,sift,orb] [--max-keypoints 2048]
         [--model-dir DIR] [--queries 1,11,21,31,41 | odd] [--min-match-score S] [--data DIR]
+        [--set projection.FIELD=VALUE]
 
 Map: the even scans of ../shared/data/kitti-odom04 (``--data``: another street; MapBuildConfig defaults).
 Queries: camera 2 of odd frames 1, 11, 21, 31, 41 (``odd``: every odd frame; camera_to_gray: grayscale +
@@ -31,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.config import MapBuildConfig, ProjectionConfig
+from app.config import MapBuildConfig, ProjectionConfig, override_config, parse_assignments
 from app.errors import ModelError
 from app.features import get_backend
 from app.features.camera_input import camera_to_gray
@@ -97,7 +98,11 @@ def main() -> None:
         default=None,
         help="drop matches scored below this (default: all the matcher returns)",
     )
+    parser.add_argument(
+        "--set", action="append", default=[], help="projection.FIELD=VALUE: the renders' projection settings"
+    )
     args = parser.parse_args()
+    projection = override_config(ProjectionConfig(), parse_assignments(args.set).get("projection", {}))
     if not args.data.is_dir():
         print(json.dumps({"benchmark": "crossmodal", "skipped": f"{args.data} not found"}))
         return
@@ -106,7 +111,7 @@ def main() -> None:
     frames = list(sequence.frames)
     queries = frames[1::2] if args.queries == "odd" else [int(q) for q in args.queries.split(",")]
     cloud, _ = sequence.build_map(frames[::2], MapBuildConfig())
-    projector = MapProjector(cloud, ProjectionConfig())
+    projector = MapProjector(cloud, projection)
     camera = sequence.camera_intrinsics(2)
     t_map = time.perf_counter() - t0
     size = (camera.width, camera.height)
@@ -121,6 +126,7 @@ def main() -> None:
         "queries": queries,
         "max_keypoints": args.max_keypoints,
         "min_match_score": args.min_match_score,
+        "projection_overrides": args.set,
         "map_points": len(cloud),
         "map_and_render_s": round(t_map, 1),
     }

@@ -10,7 +10,10 @@ from app.errors import CameraError
 from app.io.types import PinholeCamera, PointCloud
 from app.projection.panorama import render_perspective
 from app.projection.render import (
+    Raster,
+    depth_edges,
     fill_holes,
+    map_image,
     rasterize,
     render_points_perspective,
     splat_radius_px,
@@ -101,6 +104,36 @@ def test_splats_wrap_around_the_panorama_seam():
 def test_to_uint8_keeps_empty_pixels_black():
     value = np.array([[np.nan, 0.0, 0.5, 1.0]], np.float32)
     np.testing.assert_array_equal(to_uint8(value, PLAIN), [[0, 0, 128, 255]])
+
+
+def test_depth_edges_mark_a_depth_step_and_not_a_slanted_plane_or_its_gaps():
+    # Left half a wall at 5 m, right half at 20 m (log step 1.39); a plane slanting in depth below;
+    # every 7th pixel empty (splat gaps), and an empty band on top (the scan's edge).
+    rows, cols = np.mgrid[0:60, 0:80]
+    depth = np.where(cols < 40, 5.0, 20.0).astype(np.float32)
+    depth[30:] = (4.0 + 0.05 * cols[30:]).astype(np.float32)  # log-depth slope <= 0.0125 per px
+    depth[(rows * 80 + cols) % 7 == 0] = 0.0
+    depth[:5] = 0.0
+    edges = depth_edges(depth, log_step=0.3)
+    assert edges.shape == depth.shape and edges.dtype == np.float32
+    assert edges.min() >= 0.0 and edges.max() <= 1.0
+    assert np.all(edges[8:25, 39:41] == 1.0)  # the step, saturated
+    assert edges[8:25, :34].max() < 0.05 and edges[8:25, 46:].max() < 0.05  # flat walls despite the gaps
+    assert edges[36:, 5:75].max() < 0.1  # the slanted plane: a slope, not an edge
+    assert np.all(edges[:5] == 0.0)  # nothing drawn where the scan has no points
+
+
+def test_map_image_draws_depth_edges_only_when_asked():
+    rng = np.random.default_rng(0)
+    intensity = rng.uniform(0.0, 0.4, (40, 60)).astype(np.float32)
+    depth = np.where(np.arange(60) < 30, 5.0, 20.0).astype(np.float32)[None].repeat(40, 0)
+    raster_ = Raster(intensity, depth, np.zeros((40, 60), np.int32))
+    np.testing.assert_array_equal(map_image(raster_, PLAIN), to_uint8(intensity, PLAIN))
+    drawn = map_image(raster_, dataclasses.replace(PLAIN, depth_edge_weight=0.6))
+    plain = to_uint8(intensity, PLAIN)
+    assert np.all(drawn >= plain)  # the brighter of intensity and edge per pixel
+    assert np.all(drawn[5:35, 29:31] == 153)  # 0.6 x 255 on the step (intensity below 0.4 x 255)
+    np.testing.assert_array_equal(drawn[:, :25], plain[:, :25])  # away from it, intensity unchanged
 
 
 def plane_cloud(normal_point, spacing=0.02, half=6.0):
