@@ -148,6 +148,9 @@ class LocalizationConfig:
     # Above the most inliers a wrong KITTI pose had (docs/results.md).
     min_inliers: int = 50
     min_inlier_ratio: float = 0.1
+    # Multi-frame answers (two or more frames joined) also need this many joint inliers (0: off). 150 took
+    # wrong joint answers from 8 to 1 but right ones from 168 to 153, most on kitti-raw0005 (docs/results.md).
+    min_joint_inliers: int = 0
     # "auto": the model folder's gate.json decides (threshold or min_confidence); "thresholds": the two above.
     gate: str = "auto"
     min_confidence: float | None = None
@@ -392,6 +395,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "refine_iterations": (0, None, True, True),
         "min_inliers": (0, None, True, True),
         "min_inlier_ratio": (0, 1, True, True),
+        "min_joint_inliers": (0, None, True, True),
         "max_view_distance_m": (0, None, False, True),
         "max_view_angle_deg": (0, 180, True, True),
         "max_tilt_deg": (0, 180, True, True),

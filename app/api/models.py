@@ -461,6 +461,11 @@ class Thresholds(BaseModel):
         description="With inlier_thresholds: the pose needs at least this share of its correspondences as "
         "inliers (too_few_inliers). Changed by " + _PATCH % "min_inlier_ratio" + "."
     )
+    min_joint_inliers: int = Field(
+        0,
+        description="A streamed answer that joins two or more frames also needs this many joint inliers "
+        "(too_few_inliers; 0: off, the default). Changed by " + _PATCH % "min_joint_inliers" + ".",
+    )
     min_confidence: float | None = Field(
         None,
         description="With calibrated_gate: the confidence the pose needs (low_confidence below it): the "
@@ -480,6 +485,7 @@ class Thresholds(BaseModel):
             gate=config.gate,
             min_inliers=int(config.min_inliers),
             min_inlier_ratio=float(config.min_inlier_ratio),
+            min_joint_inliers=int(config.min_joint_inliers),
             min_confidence=None if threshold is None else float(threshold),
         )
 

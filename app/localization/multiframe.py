@@ -212,9 +212,14 @@ def supporting_ratio(rig: RigPnPResult, min_inliers: int) -> float:
 def rig_gate_decision(
     rig: RigPnPResult, config: LocalizationConfig, gate: GateModel | None
 ) -> tuple[Reason | None, float | None]:
-    """The single-frame gate on the joint inliers and the supporting frame's ratio."""
+    """The single-frame gate on the joint inliers and the supporting frame's ratio; an answer joining two
+    or more frames also needs ``min_joint_inliers`` (look-alike joint answers gather 60-130 inliers)."""
     ratio = supporting_ratio(rig, config.min_inliers)
-    return gate_decision(rig.n_inliers, ratio, rig.n_correspondences, config, gate)
+    refused, confidence = gate_decision(rig.n_inliers, ratio, rig.n_correspondences, config, gate)
+    joined = sum(1 for mask in rig.inlier_masks if len(mask)) > 1
+    if refused is None and joined and rig.n_inliers < config.min_joint_inliers:
+        refused = Reason.too_few_inliers
+    return refused, confidence
 
 
 def relocalize_frames(

@@ -345,6 +345,28 @@ def test_fine_stage_settings_change_the_next_answers(served, operator, robot, qu
     assert pose_error(result.T_map_camera(), truth)[0] < MAX_TRANSLATION_ERROR_M
 
 
+def test_a_joint_inlier_floor_refuses_joined_answers_only(served, operator, robot, queries):
+    """min_joint_inliers above what three frames hold together: the stream's first answer (one frame) is
+    still localized, the joined ones are refused too_few_inliers and name the floor; 0 takes them back."""
+    from app.client import FrameStream
+
+    _server, seed = served
+    floor = 10**6
+    try:
+        operator.update_map(seed.map_id, {"min_joint_inliers": floor})
+        stream = FrameStream(robot, seed.map_id, QUERY_CAMERA, "robot-floor", n_frames=3)
+        answers = [stream.localize(png, truth) for png, truth in queries]
+        assert [len(a.stream.used_frames) for a in answers] == [1, 2, 3]
+        assert answers[0].status == "localized", answers[0].reason
+        for joined in answers[1:]:
+            assert (joined.status, joined.reason) == ("not_localized", "too_few_inliers")
+            assert joined.thresholds.min_joint_inliers == floor and 0 < joined.inliers < floor
+    finally:
+        operator.update_map(seed.map_id, {})
+    stream = FrameStream(robot, seed.map_id, QUERY_CAMERA, "robot-floor-off", n_frames=3)
+    assert all(stream.localize(png, truth).status == "localized" for png, truth in queries)
+
+
 def test_answers_carry_the_thresholds_that_applied_and_patch_changes_them(served, operator, robot, queries):
     from app.config import LocalizationConfig
 
@@ -358,6 +380,7 @@ def test_answers_carry_the_thresholds_that_applied_and_patch_changes_them(served
         "gate": "auto",
         "min_inliers": defaults.min_inliers,
         "min_inlier_ratio": defaults.min_inlier_ratio,
+        "min_joint_inliers": defaults.min_joint_inliers,
         "min_confidence": None,
     }
     assert localized.inliers >= defaults.min_inliers and localized.inlier_ratio >= defaults.min_inlier_ratio

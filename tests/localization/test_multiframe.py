@@ -16,6 +16,7 @@ from app.geometry import invert_pose, make_pose, pose_error, transform_points
 from app.io.types import PinholeCamera
 from app.localization.multiframe import (
     QueryFrame,
+    RigPnPResult,
     estimate_rig_pose,
     frame_prior,
     relocalize_frames,
@@ -119,6 +120,25 @@ def test_a_pose_weakly_explained_in_every_frame_is_refused():
     assert rig.n_inliers >= config.min_inliers
     assert all(mask.mean() < config.min_inlier_ratio for mask in rig.inlier_masks)
     assert rig_gate_decision(rig, config, None)[0] is Reason.too_few_inliers
+
+
+def _rig_with(inliers_of_total: list[tuple[int, int]]) -> RigPnPResult:
+    masks = [np.arange(total) < inliers for inliers, total in inliers_of_total]
+    return RigPnPResult(True, np.eye(4), masks, [np.zeros(len(m)) for m in masks])
+
+
+def test_joined_frames_need_the_joint_inlier_floor():
+    """140 joint inliers over two frames pass the single-frame gate (50 inliers, supporting ratio 0.33) but
+    not a multi-frame floor of 150; 160 pass both; one frame's 140 stay under the single-frame gate alone, and
+    the supporting ratio still refuses (off by default: LocalizationConfig.min_joint_inliers = 0)."""
+    config = replace(LocalizationConfig(), min_joint_inliers=150)
+    weak, strong = _rig_with([(100, 300), (40, 200)]), _rig_with([(120, 300), (40, 200)])
+    assert rig_gate_decision(weak, replace(config, min_joint_inliers=0), None)[0] is None
+    assert rig_gate_decision(weak, config, None)[0] is Reason.too_few_inliers
+    assert rig_gate_decision(strong, config, None)[0] is None
+    alone = _rig_with([(140, 300), (0, 0), (0, 0)])  # the earlier frames brought no correspondences
+    assert rig_gate_decision(alone, config, None)[0] is None
+    assert rig_gate_decision(_rig_with([(140, 2000), (10, 200)]), config, None)[0] is Reason.too_few_inliers
 
 
 def test_frame_prior_grows_with_the_motion():
