@@ -157,7 +157,9 @@ class LocalizationConfig:
     # The pose must lie near, face like and be as level as a matched view (None: no bound; docs/decisions.md).
     max_view_distance_m: float | None = 20.0
     max_view_angle_deg: float | None = 60.0
-    max_tilt_deg: float | None = 10.0
+    # 5: refused 7 of 11 wrong KITTI answers (6-7.7 deg off) and no right one (docs/results.md); raise it
+    # for cameras that tilt on their own (handheld, pan-tilt).
+    max_tilt_deg: float | None = 5.0
     covariance: bool = True
     # A pose beyond the prior's radius + this (or heading tolerance + prior_margin_deg) is outside_prior.
     prior_margin_m: float | None = 0.0

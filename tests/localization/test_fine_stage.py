@@ -223,6 +223,14 @@ def test_pose_consistency_with_the_matched_views():
     rolled = near @ make_pose(Rotation.from_euler("z", 45, degrees=True).as_matrix(), np.zeros(3))
     for pose in (far, backwards, rolled):
         assert not consistent_with_views(pose, [viewpoint], config)
+    # The tilt bound (5 deg): 4 deg of pitch or roll pass, 6 deg do not, whatever the axis.
+    for axis in ("x", "z"):
+        for degrees, consistent in ((4.0, True), (6.0, False)):
+            turned = near @ make_pose(
+                Rotation.from_euler(axis, degrees, degrees=True).as_matrix(), np.zeros(3)
+            )
+            assert view_consistency(turned, viewpoint)[2] == pytest.approx(degrees, abs=1e-6)
+            assert consistent_with_views(turned, [viewpoint], config) is consistent
     # Any one consistent view is enough; a bound of None is no bound; no viewpoints, no check.
     assert consistent_with_views(far, [viewpoint, far], config)
     assert consistent_with_views(far, [viewpoint], replace(config, max_view_distance_m=None))
