@@ -213,7 +213,8 @@ def rig_gate_decision(
     rig: RigPnPResult, config: LocalizationConfig, gate: GateModel | None
 ) -> tuple[Reason | None, float | None]:
     """The single-frame gate on the joint inliers and the supporting frame's ratio; an answer joining two
-    or more frames also needs ``min_joint_inliers`` (look-alike joint answers gather 60-130 inliers)."""
+    or more frames also needs ``min_joint_inliers`` (off by default: no such floor separated right from
+    wrong joint answers on both streets, docs/results.md)."""
     ratio = supporting_ratio(rig, config.min_inliers)
     refused, confidence = gate_decision(rig.n_inliers, ratio, rig.n_correspondences, config, gate)
     joined = sum(1 for mask in rig.inlier_masks if len(mask)) > 1
