@@ -468,6 +468,18 @@ def check_section(name: str, section: Any, prefix: str = "") -> None:
                 )
 
 
+def section_from_assignments(section: Section, name: str, assignments: list[str]) -> Section:
+    """``section`` (the section called ``name``) with ``--set name.field=value`` assignments applied and
+    checked; an assignment to another section is refused (a script that takes one section only)."""
+    sections = parse_assignments(assignments)
+    others = sorted(set(sections) - {name})
+    if others:
+        raise ConfigOverrideError(f"--set: only {name}.FIELD=VALUE applies here, got section(s) {others}")
+    updated = override_config(section, sections.get(name, {}), name)
+    check_section(name, updated)
+    return updated
+
+
 def section_of(config: MethodConfig, name: str) -> Any:
     return getattr(config.map, name) if name in ("projection", "retrieval") else getattr(config, name)
 

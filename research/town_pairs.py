@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from app.config import AdaptationConfig, ProjectionConfig, override_config, parse_assignments
+from app.config import AdaptationConfig, ProjectionConfig, section_from_assignments
 from app.features.adapt.pairs import TrainingPair, render_pair, view_pairs
 from app.features.adapt.synthetic import synthetic_views, town_config
 from research.offset_pairs import camera_perturbation, offset_render_pair
@@ -56,7 +56,7 @@ def main() -> None:
         "--set", action="append", default=[], help="projection.FIELD=VALUE: the renders' projection settings"
     )
     args = parser.parse_args()
-    projection = override_config(ProjectionConfig(), parse_assignments(args.set).get("projection", {}))
+    projection = section_from_assignments(ProjectionConfig(), "projection", args.set)
     start, stop = (int(s) for s in args.seeds.split(":"))
     args.out.mkdir(parents=True, exist_ok=True)
     for seed in range(start, stop):

@@ -7,9 +7,11 @@ import pytest
 from app.config import (
     ConfigOverrideError,
     LocalizationConfig,
+    ProjectionConfig,
     RetrievalConfig,
     override_config,
     parse_assignments,
+    section_from_assignments,
 )
 from app.evaluation import EvaluationOptions, evaluate_kitti
 
@@ -48,6 +50,16 @@ def test_assignments_parse_json_values_per_section():
     for bad in ("min_inliers=3", "localization.min_inliers", ".x=1", "localization.=1"):
         with pytest.raises(ConfigOverrideError, match="section.field=value"):
             parse_assignments([bad])
+
+
+def test_one_section_scripts_take_its_assignments_and_refuse_the_rest():
+    config = section_from_assignments(ProjectionConfig(), "projection", ["projection.depth_edge_weight=0.6"])
+    assert config.depth_edge_weight == 0.6 and config.radius_m == ProjectionConfig().radius_m
+    assert section_from_assignments(ProjectionConfig(), "projection", []) == ProjectionConfig()
+    with pytest.raises(ConfigOverrideError, match=r"only projection.FIELD=VALUE .* \['localization'\]"):
+        section_from_assignments(ProjectionConfig(), "projection", ["localization.min_inliers=3"])
+    with pytest.raises(ConfigOverrideError, match=r"projection.depth_edge_weight: .*got 2"):
+        section_from_assignments(ProjectionConfig(), "projection", ["projection.depth_edge_weight=2"])
 
 
 def test_evaluate_refuses_a_bad_override_before_any_work(tmp_path):

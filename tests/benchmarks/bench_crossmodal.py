@@ -32,7 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.config import MapBuildConfig, ProjectionConfig, override_config, parse_assignments
+from app.config import MapBuildConfig, ProjectionConfig, section_from_assignments
 from app.errors import ModelError
 from app.features import get_backend
 from app.features.camera_input import camera_to_gray
@@ -102,7 +102,7 @@ def main() -> None:
         "--set", action="append", default=[], help="projection.FIELD=VALUE: the renders' projection settings"
     )
     args = parser.parse_args()
-    projection = override_config(ProjectionConfig(), parse_assignments(args.set).get("projection", {}))
+    projection = section_from_assignments(ProjectionConfig(), "projection", args.set)
     if not args.data.is_dir():
         print(json.dumps({"benchmark": "crossmodal", "skipped": f"{args.data} not found"}))
         return
