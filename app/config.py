@@ -258,6 +258,13 @@ class RetrievalConfig:
     heading_vote_candidates: int = 30
     heading_vote_bin_deg: float = 4.0
     heading_vote_elevation_tol_deg: float = 6.0  # camera and LiDAR see a nearby point at similar elevations
+    # Geometric verification (app/retrieval/verification.py): the first verify_candidates hits after heading
+    # voting re-ranked by the PnP inliers of their mutual-NN matches near the voted heading; 0: off.
+    verify_candidates: int = 0
+    verify_ransac_iterations: int = 1000
+    verify_threshold_deg: float = 0.5  # inlier threshold as an angle, as localization.ransac_threshold_deg
+    verify_azimuth_margin_deg: float = 20.0  # map keypoints within hfov / 2 + this of the voted heading
+    verify_noise_sigmas: float = 2.0  # promoted: inliers >= m + this x sqrt(m), m: their median
     # Covisibility clustering: DBSCAN over the top-K projection positions, sample_weight = similarity / max.
     clustering: bool = True
     cluster_eps_m: float = 3.0
@@ -425,7 +432,14 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "depth_edge_weight": (0, 1, True, True),
         "depth_edge_log_step": (0, None, False, True),
     },
-    "retrieval": {"sequence_support_m": (0, None, False, True)},
+    "retrieval": {
+        "sequence_support_m": (0, None, False, True),
+        "verify_candidates": (0, None, True, True),
+        "verify_ransac_iterations": (1, None, True, True),
+        "verify_threshold_deg": (0, 90, False, False),
+        "verify_azimuth_margin_deg": (0, 180, True, True),
+        "verify_noise_sigmas": (0, None, True, True),
+    },
 }
 CHOICES: dict[str, dict[str, tuple[str, ...]]] = {
     "localization": {

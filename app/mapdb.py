@@ -691,6 +691,7 @@ class MapDatabase:
         self._stored_index: WindowIndex | None = None
         self._projector = None
         self._panorama_cache = _RecentCache(PANORAMA_CACHE)
+        self._keypoint_points_cache = _RecentCache(KEYPOINT_CACHE_PANORAMAS)
         try:
             # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
             self.points_xyz = NpyRows(self.root / "points" / "xyz.npy")
@@ -853,6 +854,29 @@ class MapDatabase:
         keypoints = features.keypoints.astype(np.float32)
         keypoints[:, 0] += np.repeat(np.arange(N_FACES), np.diff(offsets)) * self.face_px
         return Features(keypoints, features.scores, features.descriptors), point_ids
+
+    def panorama_keypoint_points(self, k: int, rows: np.ndarray | None = None) -> np.ndarray:
+        """(n, 3) float64 map point of each stored keypoint of panorama k, in the row order of
+        ``map_keypoints().of_panorama(k)``, or of those ``rows`` of it (NaN where a keypoint has no point);
+        the most recent KEYPOINT_CACHE_PANORAMAS panoramas' kept (their point rows are scattered reads)."""
+        k = self._check_panorama(k)
+        points = self._keypoint_points_cache.get(k, lambda: self._read_keypoint_points(k))
+        return points if rows is None else points[np.asarray(rows, np.int64)]
+
+    def _read_keypoint_points(self, k: int) -> np.ndarray:
+        start, stop = int(self._offsets[k * N_FACES]), int(self._offsets[(k + 1) * N_FACES])
+        try:
+            point_ids = np.asarray(self._features["point_ids"].rows(start, stop), np.int64)
+            points = np.full((len(point_ids), 3), np.nan)
+            valid = point_ids >= 0
+            if np.any(valid):
+                points[valid] = self.points_xyz.take(point_ids[valid])
+        except OSError as error:
+            raise MapDatabaseError(
+                f"feature arrays are unreadable: {error}", source=str(self.root)
+            ) from error
+        points.setflags(write=False)  # shared between callers
+        return points
 
     def projector(self):
         """MapProjector over the stored cloud (built once): reading each render's points from the files

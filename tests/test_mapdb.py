@@ -295,6 +295,21 @@ def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them
     assert len(stored.descriptor_sample(10**9, seed=0)) == len(whole.descriptors)
 
 
+def test_keypoint_points_are_the_map_points_of_the_stored_keypoints_in_their_order(built):
+    db, root, _ = built
+    loaded = MapDatabase.load(root)
+    for k in range(loaded.n_panoramas):
+        _, point_ids = loaded.panorama_features(k)
+        columns, _, _ = loaded.map_keypoints().of_panorama(k)
+        points = loaded.panorama_keypoint_points(k)
+        assert points.shape == (len(columns), 3) == (len(point_ids), 3)
+        np.testing.assert_array_equal(points, np.asarray(loaded.points_xyz)[point_ids])
+        rows = np.array([len(point_ids) - 1, 0, 3])
+        np.testing.assert_array_equal(loaded.panorama_keypoint_points(k, rows), points[rows])
+    with pytest.raises(MapDatabaseError):
+        loaded.panorama_keypoint_points(loaded.n_panoramas)
+
+
 def test_the_stored_index_is_what_the_whole_feature_arrays_encode(built):
     """Features are streamed to disk at ingest and the index is encoded panorama by panorama from the files;
     encoding the whole arrays in memory at once gives the same window descriptors."""

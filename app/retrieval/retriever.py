@@ -27,6 +27,7 @@ from app.retrieval.selection import (
     windows_in_prior,
 )
 from app.retrieval.sequence import EarlierRanking, fuse_with_earlier_frames
+from app.retrieval.verification import promote_verified, verify_candidate
 from app.retrieval.windows import WindowGeometry, geometry_for_camera
 from app.types import Candidate, PosePrior
 
@@ -45,6 +46,8 @@ class RetrievalSource(Protocol):
     elevation_coverage: tuple[np.ndarray, np.ndarray]  # (bin edges deg (B+1,), valid fraction (B,))
 
     def map_keypoints(self) -> PanoramaKeypoints: ...
+
+    def panorama_keypoint_points(self, k: int, rows: np.ndarray | None = None) -> np.ndarray: ...
 
     def stored_window_index(self) -> WindowIndex | None: ...
 
@@ -232,6 +235,10 @@ class Retriever:
         headings: dict[int, float] = {}
         if self.config.heading_vote and hits:
             hits, headings = self._vote_headings(hits, encoded, query.camera_scaled, geometry, allowed)
+        if self.config.verify_candidates > 0 and hits:
+            tic_verify = time.perf_counter()
+            hits = self._verify(hits, encoded, query.camera_scaled, geometry, headings)
+            timings["retrieval_verify"] = (time.perf_counter() - tic_verify) * 1e3
         ranked = [
             Candidate(
                 panorama_id=p,
@@ -333,6 +340,45 @@ class Retriever:
             top = max(max(t[2] for t in tail), 1e-9)
             tail = [(p, w, float(s) * lowest / top * 0.999) for p, w, s in tail]
         return [(p, w, float(s)) for s, _, p, w in voted] + tail, headings
+
+    def _verify(
+        self,
+        hits: list[tuple[int, int, float]],
+        encoded: _QueryKeypoints,
+        camera: PinholeCamera,
+        geometry: WindowGeometry,
+        headings: dict[int, float],
+    ) -> list[tuple[int, int, float]]:
+        """``hits`` with the first ``verify_candidates`` verified: PnP inliers of their mutual-NN matches
+        with the panorama's keypoints near the query's heading (promote_verified orders them)."""
+        keypoints = self.db.map_keypoints()
+        window_azimuths = column_azimuths_deg(geometry.centre_columns(), geometry.face_px, self.db.hec)
+        half_width = np.degrees(np.arctan(0.5 * camera.width / camera.fx))  # half the camera's HFOV
+        reach = half_width + self.config.verify_azimuth_margin_deg
+        elevations = encoded.elevations
+        tolerance = self.config.heading_vote_elevation_tol_deg
+        band = (elevations.min() - tolerance, elevations.max() + tolerance)
+        head = hits[: self.config.verify_candidates]
+        scored: list[int] = []
+        for panorama, window, _ in head:  # loop over <= verify_candidates panoramas
+            columns, map_elevations, map_descriptors = keypoints.of_panorama(panorama)
+            heading = headings.get(panorama, float(window_azimuths[window]))
+            azimuths = column_azimuths_deg(columns, geometry.face_px, self.db.hec)
+            off = np.abs(np.mod(azimuths - heading + 180.0, 360.0) - 180.0)
+            near = (off <= reach) & (map_elevations >= band[0]) & (map_elevations <= band[1])
+            rows = np.flatnonzero(near)
+            points = self.db.panorama_keypoint_points(panorama, rows)
+            found = verify_candidate(
+                encoded.keypoints,
+                encoded.descriptors,
+                map_descriptors[rows],
+                points,
+                camera,
+                self.config.verify_threshold_deg,
+                self.config.verify_ransac_iterations,
+            )
+            scored.append(found.inliers)
+        return promote_verified(hits, scored, self.config.verify_noise_sigmas)
 
     def _rerank(
         self, hits: list[tuple[int, int, float]], descriptors: np.ndarray, geometry: WindowGeometry

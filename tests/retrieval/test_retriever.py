@@ -4,6 +4,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from conftest import FixedFeatures
 
 from app.config import RetrievalConfig
 from app.errors import MapDatabaseError
@@ -47,21 +48,6 @@ class ConstructedMap:
 
     def stored_window_index(self):
         return self.stored
-
-
-class FixedFeatures:
-    """Feature extractor double: returns the query's known features for any image."""
-
-    name = "fixed"
-    descriptor_dim = 32
-
-    def __init__(self, features):
-        self.features = features
-
-    def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
-        return self.features
-
-    extract_map = extract
 
 
 @pytest.fixture(scope="module")
