@@ -128,3 +128,13 @@ def test_a_map_params_preset_decides_its_settings_and_keys_name_what_the_caller_
         config_from_params({"preset": 3})
     with pytest.raises(MapParamsError, match=r"params.face_px: must lie in \[32, 4096\]"):
         config_from_params({"face_px": 8})
+
+
+def test_a_maps_params_switch_on_retrieval_verification_and_refuse_a_negative_count():
+    from app.config import config_from_params
+
+    map_config = config_from_params({"retrieval": {"verify_candidates": 50}}).map
+    assert map_config.retrieval.verify_candidates == 50
+    assert config_from_params({}).map.retrieval.verify_candidates == 0  # off by default
+    with pytest.raises(ConfigOverrideError, match="verify_candidates"):
+        config_from_params({"retrieval": {"verify_candidates": -1}})
