@@ -41,18 +41,3 @@ def database_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'service.sqlite3'}"
     return request.getfixturevalue("postgres_url")
-
-
-class FixedFeatures:
-    """Feature extractor double for retrieval tests: returns the query's known features for any image."""
-
-    name = "fixed"
-    descriptor_dim = 32
-
-    def __init__(self, features):
-        self.features = features
-
-    def extract(self, image, max_keypoints=2048):  # noqa: ARG002 (FeatureBackend protocol)
-        return self.features
-
-    extract_map = extract

@@ -4,7 +4,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from conftest import FixedFeatures
+from retrieval_doubles import FixedFeatures
 
 from app.config import RetrievalConfig
 from app.errors import MapDatabaseError
