@@ -7,8 +7,9 @@ python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [-
 Per map length, three fresh processes: one generates the town, one ingests it (ingest time as the
 service reads PCD + TUM, database size on disk, peak RSS of the ingest alone), the third opens the database
 as a serving process does and queries it with a pose prior of --prior-radius m and without one (Recall@1/5/10,
-RR at 1 m / 3 deg, latency p50/p95 of the full pipeline), then reports its RSS after those queries and
-the median time to read one candidate's map data cold. --reuse serves databases already under --out.
+RR at 1 m / 3 deg, latency p50/p95 of the full pipeline, the median of each stage's timings_ms), then
+reports its RSS after those queries and the median time to read one candidate's map data cold. --reuse
+serves databases already under --out.
 The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a side: about as much street as
 the drive is long), so longer drives see new streets as well as revisits.
 The last line is one JSON object with the rows, a power-law fit (exponent of value ~ length^b) per
@@ -136,7 +137,7 @@ def serve_size(args: dict, out: Path) -> dict:
     rng = np.random.default_rng(args["seed"])
     row: dict = {"n_panoramas": int(db.n_panoramas), "n_queries": len(queries)}
     for mode, radius in (("prior", args["prior_radius"]), ("no_prior", 0.0)):
-        ranks, latencies, errors = [], [], []
+        ranks, latencies, errors, stages = [], [], [], {}
         for query in queries:
             truth = query.T_world_camera
             prior = perturbed_prior(truth[:3, 3], radius, up, rng) if radius else None
@@ -146,6 +147,8 @@ def serve_size(args: dict, out: Path) -> dict:
             tic = time.perf_counter()
             result = relocalizer.relocalize(query.image_bgr, query.camera, prior)
             latencies.append((time.perf_counter() - tic) * 1e3)
+            for stage, ms in (result.timings_ms or {}).items():
+                stages.setdefault(stage, []).append(ms)
             errors.append(pose_error(result.T_map_camera, truth) if result.localized else (np.inf, np.inf))
         t_err, r_err = np.array(errors).T
         row[mode] = {
@@ -155,6 +158,8 @@ def serve_size(args: dict, out: Path) -> dict:
             "rr_1m_3deg": float(np.mean((t_err < 1.0) & (r_err < 3.0))),
             "latency_p50_ms": round(float(np.percentile(latencies, 50)), 0),
             "latency_p95_ms": round(float(np.percentile(latencies, 95)), 0),
+            # Per stage: what grows with the map (retrieval) apart from what the queries met (matching).
+            "stage_p50_ms": {k: round(float(np.median(v)), 1) for k, v in sorted(stages.items())},
         }
     row["serve_rss_mb"] = round(_current_rss_mb(), 0)
     row["serve_peak_rss_mb"] = round(_rss_mb(), 0)
