@@ -53,6 +53,15 @@ class Settings(BaseSettings):
         description="API only (serve --no-worker): map jobs go to the PostgreSQL job queue that "
         "`lidar-reloc worker` processes run; no data-directory lock, so replicas share the map store.",
     )
+    map_store: str = Field(
+        "",
+        description="Where map files live between processes: empty (the data directory, shared by "
+        "every process) or s3://bucket[/prefix] (an S3-compatible store; each process's data directory "
+        "is then its own cache). Credentials: the AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY variables.",
+    )
+    map_store_endpoint_url: str | None = Field(
+        None, description="The S3 endpoint of map_store (e.g. http://swift:8080); default AWS's."
+    )
     worker_heartbeat_s: float = Field(2.0, gt=0, description="How often a queue worker says it is alive.")
     worker_stalled_after_s: float = Field(
         30.0, gt=0, description="A queue worker silent this long is dead: its job goes to another worker."
@@ -114,6 +123,15 @@ class Settings(BaseSettings):
     def _known_backend(cls, value: str) -> str:
         if value not in ("xfeat", "aliked", "sift", "orb"):
             raise ValueError(f"unknown feature backend {value!r} (xfeat, aliked, sift, orb)")
+        return value
+
+    @field_validator("map_store")
+    @classmethod
+    def _known_store(cls, value: str) -> str:
+        if value:
+            from app.storage.mapstore import S3Location
+
+            S3Location.parse(value)
         return value
 
     @field_validator("feature_model")
