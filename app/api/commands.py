@@ -145,6 +145,7 @@ def run_queue_worker(settings, adapt_features=None) -> bool:
     from app.features import get_backend
     from app.storage.db import make_engine, upgrade_database
     from app.storage.jobs import IngestWorker
+    from app.storage.mapstore import open_map_store
     from app.storage.queue import WorkerTiming, ensure_queue_schema, is_postgresql, make_queue_app, run_worker
     from app.storage.repository import Repository
 
@@ -154,19 +155,21 @@ def run_queue_worker(settings, adapt_features=None) -> bool:
     engine = make_engine(settings.resolved_database_url)
     upgrade_database(engine)
     ensure_queue_schema(engine, make_queue_app(settings.resolved_database_url))
+    store = open_map_store(settings.map_store, settings.map_store_endpoint_url)
     jobs = IngestWorker(
         Repository(engine),
         settings.data_dir,
         backend_for=lambda name: get_backend(
             name, threads=settings.threads, model_dir=settings.new_map_model_dir(name)
         ),
+        store=store,
     )
     if adapt_features is not None:
         jobs.adapt_features = adapt_features
     timing = WorkerTiming(settings.worker_heartbeat_s, settings.worker_stalled_after_s)
     logging.getLogger("lidar_reloc").info("worker on %s", settings.data_dir)
     try:
-        run_worker(settings.resolved_database_url, jobs.run_now, timing)
+        run_worker(settings.resolved_database_url, jobs.run_now, timing, settings.data_dir)
     finally:
         engine.dispose()
     return True

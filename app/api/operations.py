@@ -48,12 +48,14 @@ from app.retrieval.sequence import EarlierRanking
 from app.storage.db import JobRow, MapRow, MapStatus
 from app.storage.jobs import (
     ADAPTATION_DIR,
+    UPLOAD_DIR,
     AdaptationRequest,
     IngestRequest,
     MapParamsError,
     localization_config_from_params,
     map_config_from_params,
 )
+from app.storage.mapstore import put_files
 from app.storage.repository import MapBusy, NotFound, new_id
 
 if TYPE_CHECKING:
@@ -120,13 +122,24 @@ async def create_map(
             copy_limited, trajectory.file, trajectory_path, settings.max_trajectory_bytes, "trajectory"
         )
         await run_in_threadpool(check_trajectory, trajectory_path, cloud_path)
+        # In the store before the job exists: a worker on another host reads the upload from there.
+        await run_in_threadpool(
+            put_files,
+            service.map_store,
+            map_id,
+            upload_dir.parent,
+            [f"{UPLOAD_DIR}/{cloud_path.name}", f"{UPLOAD_DIR}/{trajectory_path.name}"],
+        )
         _, job = await run_in_threadpool(
             service.repository.create_map_with_job, name, config.backend, params, map_id
         )
     except BaseException:
         remove_tree(upload_dir.parent)
+        service.worker.delete_stored(map_id)
         raise
     service.submit_job(IngestRequest(job.id, map_id, cloud_path, trajectory_path, params, settings.backend))
+    if service.jobs_elsewhere:  # a worker on another host reads the stored copy, not this one
+        remove_tree(upload_dir)
     return map_id, job.id
 
 
@@ -171,6 +184,7 @@ def delete_map(service: Service, map_id: str) -> None:
     except NotFound:
         raise _map_not_found(map_id) from None
     remove_tree(service.worker.map_dir(map_id))
+    service.worker.delete_stored(map_id)
 
 
 def _refuse_if_busy(service: Service, map_id: str) -> None:
@@ -262,11 +276,26 @@ async def adapt_map(
         remove_tree(staging)
         raise
     image_names = tuple(work_dir / "images" / p.name for p in image_paths)
+    try:  # in the store before the job is queued: a worker on another host reads the images from there
+        await run_in_threadpool(
+            put_files,
+            service.map_store,
+            map_id,
+            service.worker.map_dir(map_id),
+            [p.relative_to(service.worker.map_dir(map_id)).as_posix() for p in image_names],
+        )
+    except BaseException as exc:
+        remove_tree(work_dir)
+        service.worker.delete_stored(map_id, f"files/{ADAPTATION_DIR}/{job.id}/")
+        await run_in_threadpool(service.repository.fail_job, job.id, f"the upload could not be stored: {exc}")
+        raise
     service.submit_job(
         AdaptationRequest(
             job.id, map_id, work_dir, image_names, pose_array, camera.to_camera(), config, prior_array
         )
     )
+    if service.jobs_elsewhere:  # a worker on another host reads the stored copy, not this one
+        remove_tree(work_dir)
     return job.id
 
 
@@ -393,6 +422,11 @@ def panorama_file(service: Service, map_id: str, index: int) -> Path:
             404, "panorama_not_found", f"map {map_id}: no panorama {index} (it has 0..{n_panoramas - 1})"
         )
     path = service.worker.map_dir(map_id) / row.image_path
+    if not path.is_file() and not service.map_store.shared:  # another host ingested it: in the store
+        try:
+            service.map_store.get_file(map_id, row.image_path, path)
+        except MapDatabaseError as exc:
+            raise ApiError(503, "map_unavailable", str(exc)) from None
     if not path.is_file():
         raise ApiError(503, "map_unavailable", f"map {map_id}: file missing: {row.image_path}")
     return path

@@ -19,6 +19,7 @@ from app.errors import MapDatabaseError
 from app.localization.pipeline import Relocalizer
 from app.mapdb import MapDatabase
 from app.storage.jobs import DATABASE_DIR, map_relocalizer
+from app.storage.mapstore import MapStore, SharedDirectoryStore, fetch_database
 from app.storage.repository import Repository
 
 log = logging.getLogger(__name__)
@@ -51,9 +52,11 @@ class MapRegistry:
         capacity: int,
         threads: int | None = None,
         verify: bool = True,
+        store: MapStore | None = None,
     ) -> None:
         self._repository, self._data_dir, self._capacity = repository, Path(data_dir), capacity
         self._verify = verify
+        self._store: MapStore = store or SharedDirectoryStore()  # S3: this data directory is a cache
         self._threads = threads  # of the feature backends (app.features.get_backend's cache shares them)
         self._entries: OrderedDict[str, LoadedMap] = OrderedDict()
         self._lock = threading.Lock()
@@ -112,6 +115,8 @@ class MapRegistry:
     def _load(self, map_id: str) -> LoadedMap:
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
+        # Another host built or adapted it: fetch the files its rows list (checked) before opening them.
+        fetch_database(self._store, map_id, map_dir, self._repository.map_files(map_id))
         database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
         try:
             row = self._repository.get_map(map_id)

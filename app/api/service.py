@@ -23,6 +23,7 @@ from app.features import FeatureBackend, get_backend
 from app.settings import Settings
 from app.storage.db import MapStatus, make_engine, schema_is_current, upgrade_database, utcnow
 from app.storage.jobs import AdaptationRequest, AdaptFeatures, IngestRequest, IngestWorker
+from app.storage.mapstore import open_map_store
 from app.storage.queue import QueuedJobs, ensure_queue_schema, is_postgresql
 from app.storage.repository import NotFound, Repository
 
@@ -50,12 +51,15 @@ class Service:
         self.queue: QueuedJobs | None = None  # --no-worker: map jobs go to the PostgreSQL job queue
         self.engine = make_engine(settings.resolved_database_url)  # connects on first use (start)
         self.repository = Repository(self.engine)
+        # The shared data directory, or an S3 bucket (connects on first use: start)
+        self.map_store = open_map_store(settings.map_store, settings.map_store_endpoint_url, ensure=False)
         self.registry = MapRegistry(
             self.repository,
             settings.data_dir,
             settings.max_loaded_maps,
             settings.threads,
             verify=settings.verify_map_checksums,
+            store=self.map_store,
         )
         self.worker = IngestWorker(
             self.repository,
@@ -64,6 +68,7 @@ class Service:
             on_ready=self._load_new_map,
             backend_for=self.new_map_backend,
             exclusive=self.registry.exclusive,
+            store=self.map_store,
         )
         self.gate = RelocalizationGate(
             settings.max_concurrent_relocalizations,
@@ -106,8 +111,10 @@ class Service:
             self._lock_data_dir(settings.data_dir)
         _set_threads(settings.threads)
         upgrade_database(self.engine)
+        if not self.map_store.shared:
+            self.map_store.ensure_bucket()
         if settings.no_worker:
-            self.queue = QueuedJobs(settings.resolved_database_url)
+            self.queue = QueuedJobs(settings.resolved_database_url, settings.data_dir)
             ensure_queue_schema(self.engine, self.queue.app)
         else:
             failed = self.worker.recover()
@@ -118,6 +125,11 @@ class Service:
         self.started = True
         if not self.keys.enabled:
             log.warning("no API keys configured: authentication is off (serve on 127.0.0.1 only)")
+
+    @property
+    def jobs_elsewhere(self) -> bool:
+        """Jobs run by queue workers with data directories of their own (an S3 store, --no-worker)."""
+        return self.queue is not None and not self.map_store.shared
 
     def submit_job(self, request: IngestRequest | AdaptationRequest) -> None:
         """Run a queued job: in this process's worker threads, or through the job queue (--no-worker)."""
@@ -167,6 +179,7 @@ class Service:
             except NotFound:  # deleted by an operator meanwhile
                 continue
             remove_tree(self.worker.map_dir(map_id))
+            self.worker.delete_stored(map_id)
             purged.append(map_id)
         if purged:
             log.info(
@@ -176,6 +189,28 @@ class Service:
                 ", ".join(purged),
             )
         return purged
+
+    def remove_deleted_copies(self, min_age_s: float = 600.0) -> list[str]:
+        """With an S3 store: remove this data directory's copies of maps deleted elsewhere; their ids.
+
+        A directory without a map row is kept while anything in it changed within ``min_age_s`` (an
+        upload in progress writes its files before the row exists)."""
+        maps_dir = self.settings.maps_dir
+        if self.map_store.shared or not maps_dir.is_dir():
+            return []
+        known = {row.id for row in self.repository.list_maps()}
+        now, removed = time.time(), []
+        for entry in maps_dir.iterdir():
+            if entry.name in known or not entry.is_dir():
+                continue
+            newest = max((p.stat().st_mtime for p in entry.rglob("*")), default=entry.stat().st_mtime)
+            if now - max(newest, entry.stat().st_mtime) >= min_age_s:
+                self.registry.evict(entry.name)
+                remove_tree(entry)
+                removed.append(entry.name)
+        if removed:
+            log.info("removed the local copies of %d map(s) deleted elsewhere: %s", len(removed), removed)
+        return removed
 
     def recheck_maps(self) -> dict[str, str]:
         """Verify changed loaded maps and damaged ones in full: mark them damaged or ready again.
@@ -208,6 +243,8 @@ class Service:
             (self.purge_failed_maps, min(600.0, max(1.0, self.settings.failed_map_retention_s / 4))),
             (self.recheck_maps, self.settings.map_recheck_interval_s),
         ]
+        if not self.map_store.shared:
+            tasks.append((self.remove_deleted_copies, self.settings.map_recheck_interval_s))
         due = [0.0] * len(tasks)
         while True:
             now = time.monotonic()

@@ -40,6 +40,14 @@ from app.localization.drive import DriveLabels, carry_by_odometry, confident_ans
 from app.localization.pipeline import Relocalizer
 from app.mapdb import MapDatabase, build_map_database, publish_directory, refeature_map_database
 from app.storage.db import JobState, MapStatus
+from app.storage.mapstore import (
+    MapStore,
+    SharedDirectoryStore,
+    fetch_database,
+    get_missing_files,
+    publish_database,
+    put_files,
+)
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
 from app.types import PosePrior
 
@@ -250,9 +258,11 @@ class IngestWorker:
         backend_for: Callable[[str], Any] | None = None,
         adapt_features: AdaptFeatures | None = None,
         exclusive: Callable[[str], Any] | None = None,
+        store: MapStore | None = None,
     ) -> None:
         self.repository = repository
         self.data_dir = Path(data_dir)
+        self.store: MapStore = store or SharedDirectoryStore()  # where other processes find the files
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ingest")
         self._stop = threading.Event()
         self._pending: dict[str, Future] = {}
@@ -415,13 +425,18 @@ class IngestWorker:
         progress = _Progress(self.repository, job_id, self._stop)
         config = map_config_from_params(request.params, request.default_backend)
         progress("reading upload", 0.0)
+        map_dir = self.map_dir(map_id)
+        if not self.store.shared:  # uploaded through a replica on another host
+            inputs = [
+                p.relative_to(map_dir).as_posix() for p in (request.cloud_path, request.trajectory_path)
+            ]
+            get_missing_files(self.store, map_id, map_dir, inputs)
         cloud = read_point_cloud(request.cloud_path)
         trajectory = read_trajectory(request.trajectory_path)
         check_trajectory_fits_cloud(
             trajectory, cloud
         )  # another frame or unit: fail now, not with empty panoramas
 
-        map_dir = self.map_dir(map_id)
         backend = None if self._backend_for is None else self._backend_for(config.backend)
         (map_dir / PREVIEW_DIR).mkdir(parents=True, exist_ok=True)
 
@@ -458,8 +473,12 @@ class IngestWorker:
             raise IngestStopped("the service stopped during the ingest")
         model = database.manifest.get("feature_model")
         model = {**model, **_model_summary(database)} if model else None
+        # In the store before the rows say ready: no replica is sent to files it cannot fetch.
+        publish_database(self.store, map_id, map_dir, files)
+        put_files(self.store, map_id, map_dir, [p.image_path for p in panoramas])
         self.repository.complete_ingest(job_id, summary, panoramas, files, model)
         shutil.rmtree(self.upload_dir(map_id), ignore_errors=True)
+        self.delete_stored(map_id, f"files/{UPLOAD_DIR}/")
         log.info("map %s ready: %d points, %d panoramas", map_id, summary.n_points, summary.n_panoramas)
         if self._on_ready is not None:
             self._on_ready(map_id)
@@ -477,6 +496,10 @@ class IngestWorker:
         progress = _Progress(self.repository, job_id, self._stop, spans)
         map_dir, work = self.map_dir(map_id), request.work_dir
         progress("reading upload", 0.0)
+        if not self.store.shared:  # this worker may never have held the map, nor seen the upload
+            fetch_database(self.store, map_id, map_dir, self.repository.map_files(map_id))
+            inputs = [p.relative_to(map_dir).as_posix() for p in request.image_paths]
+            get_missing_files(self.store, map_id, map_dir, inputs)
         database = MapDatabase.load(map_dir / DATABASE_DIR, verify=False)
         images = []
         for k, path in enumerate(request.image_paths):
@@ -535,8 +558,11 @@ class IngestWorker:
         with self._exclusive(map_id):
             # refeature_map_database fsynced the new tree when it wrote it
             publish_directory(new_db, map_dir / DATABASE_DIR, overwrite=True, fsync_staged=False)
-            self.repository.complete_adaptation(job_id, list_map_files(map_dir), feature_model)
+            files = list_map_files(map_dir)
+            publish_database(self.store, map_id, map_dir, files)  # new blobs; the old ones stay readable
+            self.repository.complete_adaptation(job_id, files, feature_model)
         shutil.rmtree(work, ignore_errors=True)
+        self.delete_stored(map_id, f"files/{ADAPTATION_DIR}/{job_id}/")
         log.info("map %s adapted: %d views, model %s", map_id, len(views), feature_model["path"])
 
     def _label_drive(
@@ -571,6 +597,7 @@ class IngestWorker:
         """Fail the job and remove its files; the map keeps its database and stays ready."""
         log.warning("adaptation job %s (map %s) failed: %s", job_id, map_id, message)
         shutil.rmtree(self.adaptation_dir(map_id, job_id), ignore_errors=True)
+        self.delete_stored(map_id, f"files/{ADAPTATION_DIR}/{job_id}/")
         self.repository.fail_job(job_id, message)
 
     def _fail(self, job_id: str, map_id: str, message: str) -> None:
@@ -578,10 +605,18 @@ class IngestWorker:
         # Files first: once a client sees "failed" nothing of the map is left on disk. A crash in between
         # leaves the job running in the database, which the next start-up recovers.
         self._remove_map_dir(map_id)
+        self.delete_stored(map_id)
         self.repository.fail_job(job_id, message)
 
     def _remove_map_dir(self, map_id: str) -> None:
         shutil.rmtree(self.map_dir(map_id), ignore_errors=True)
+
+    def delete_stored(self, map_id: str, under: str = "") -> None:
+        """Remove the map's objects from the store (all, or under a sub-prefix); a failure only logs."""
+        try:
+            self.store.delete(map_id, under)
+        except LidarRelocError as exc:
+            log.warning("map %s: leftover objects in the map store (%s): %s", map_id, under or "all", exc)
 
     def shutdown(self, timeout_s: float = 30.0) -> None:
         """Stop: the running job fails at its next progress call, queued ones without starting."""

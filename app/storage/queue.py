@@ -29,6 +29,7 @@ log = logging.getLogger("lidar_reloc.queue")
 QUEUE = "maps"
 TASK = "lidar_reloc.map_job"
 SCHEMA_LOCK_KEY = 0x4C52_0001  # pg_advisory_lock key: one process at a time applies the queue's schema
+DATA_DIR_MARK = "data-dir:"  # a payload path relative to the running process's data directory
 
 
 def is_postgresql(database_url: str) -> bool:
@@ -64,15 +65,34 @@ def ensure_queue_schema(engine: Engine, queue_app: Any) -> None:
 
 
 # ---- requests as JSON -------------------------------------------------------------------------------------
-def request_to_payload(request: IngestRequest | AdaptationRequest) -> dict:
-    """A JSON-able form of a job request (procrastinate stores task arguments as JSON)."""
+def _portable(path: Path, data_dir: Path | None) -> str:
+    """A path relative to the data directory where it lies inside it: workers have data dirs of their own."""
+    if data_dir is not None:
+        try:
+            return f"{DATA_DIR_MARK}{Path(path).relative_to(data_dir).as_posix()}"
+        except ValueError:
+            pass
+    return str(path)
+
+
+def _local(path: str, data_dir: Path | None) -> Path:
+    if path.startswith(DATA_DIR_MARK):
+        if data_dir is None:
+            raise ValueError(f"{path}: a data-directory path, and no data directory given")
+        return Path(data_dir) / path[len(DATA_DIR_MARK) :]
+    return Path(path)
+
+
+def request_to_payload(request: IngestRequest | AdaptationRequest, data_dir: Path | None = None) -> dict:
+    """A JSON-able form of a job request (procrastinate stores task arguments as JSON); paths inside
+    ``data_dir`` are written relative to it, so a worker reads them from its own data directory."""
     if isinstance(request, IngestRequest):
         return {
             "kind": "ingest",
             "job_id": request.job_id,
             "map_id": request.map_id,
-            "cloud_path": str(request.cloud_path),
-            "trajectory_path": str(request.trajectory_path),
+            "cloud_path": _portable(request.cloud_path, data_dir),
+            "trajectory_path": _portable(request.trajectory_path, data_dir),
             "params": request.params,
             "default_backend": request.default_backend,
         }
@@ -80,8 +100,8 @@ def request_to_payload(request: IngestRequest | AdaptationRequest) -> dict:
         "kind": "adapt",
         "job_id": request.job_id,
         "map_id": request.map_id,
-        "work_dir": str(request.work_dir),
-        "image_paths": [str(p) for p in request.image_paths],
+        "work_dir": _portable(request.work_dir, data_dir),
+        "image_paths": [_portable(p, data_dir) for p in request.image_paths],
         "poses": np.asarray(request.poses, np.float64).tolist(),
         "camera": dataclasses.asdict(request.camera),
         "config": dataclasses.asdict(request.config),
@@ -89,23 +109,23 @@ def request_to_payload(request: IngestRequest | AdaptationRequest) -> dict:
     }
 
 
-def request_from_payload(payload: dict) -> IngestRequest | AdaptationRequest:
+def request_from_payload(payload: dict, data_dir: Path | None = None) -> IngestRequest | AdaptationRequest:
     from app.mapdb import config_from_dict
 
     if payload["kind"] == "ingest":
         return IngestRequest(
             payload["job_id"],
             payload["map_id"],
-            Path(payload["cloud_path"]),
-            Path(payload["trajectory_path"]),
+            _local(payload["cloud_path"], data_dir),
+            _local(payload["trajectory_path"], data_dir),
             payload["params"],
             payload["default_backend"],
         )
     return AdaptationRequest(
         payload["job_id"],
         payload["map_id"],
-        Path(payload["work_dir"]),
-        tuple(Path(p) for p in payload["image_paths"]),
+        _local(payload["work_dir"], data_dir),
+        tuple(_local(p, data_dir) for p in payload["image_paths"]),
         np.asarray(payload["poses"], np.float64),
         _camera_from_dict(payload["camera"]),
         config_from_dict(AdaptationConfig, payload["config"]),
@@ -122,12 +142,14 @@ def _camera_from_dict(values: dict[str, Any]) -> PinholeCamera:
 class QueuedJobs:
     """The API side: defer a job whose row exists in state queued (IngestWorker.submit's counterpart)."""
 
-    def __init__(self, database_url: str) -> None:
+    def __init__(self, database_url: str, data_dir: Path | None = None) -> None:
         self.app = make_queue_app(database_url)
         self.app.open()
+        self.data_dir = data_dir
 
     def submit(self, request: IngestRequest | AdaptationRequest) -> None:
-        self.app.configure_task(name=TASK, queue=QUEUE).defer(payload=request_to_payload(request))
+        payload = request_to_payload(request, self.data_dir)
+        self.app.configure_task(name=TASK, queue=QUEUE).defer(payload=payload)
 
     def close(self) -> None:
         self.app.close()
@@ -160,14 +182,17 @@ async def _sweep_forever(queue_app: Any, timing: WorkerTiming) -> None:
 
 
 def run_worker(
-    database_url: str, run_job: Callable[[IngestRequest | AdaptationRequest], None], timing: WorkerTiming
+    database_url: str,
+    run_job: Callable[[IngestRequest | AdaptationRequest], None],
+    timing: WorkerTiming,
+    data_dir: Path | None = None,
 ) -> None:
     """Claim and run map jobs until SIGINT / SIGTERM (one at a time: a job uses the process's cores)."""
     queue_app = make_queue_app(database_url)
 
     @queue_app.task(name=TASK, queue=QUEUE)
     def map_job(payload: dict) -> None:  # runs in a thread: the heartbeat goes on meanwhile
-        run_job(request_from_payload(payload))
+        run_job(request_from_payload(payload, data_dir))
 
     async def main() -> None:
         async with queue_app.open_async():

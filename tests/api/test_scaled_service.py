@@ -38,6 +38,58 @@ def _wait(predicate, timeout_s: float, what: str, poll_s: float = 0.1):
     raise AssertionError(f"timed out waiting for {what}")
 
 
+def ingest_with_its_worker_killed(a, b, seed_map, query_png, first_worker, second_worker):
+    """Ingest through replica a; first_worker (running) is killed mid-build and second_worker (started
+    then) finishes the job. Meanwhile requests for the map through replica b are refused as not ready, or,
+    where the job finished between two requests, answered from the whole map: never a half map."""
+    created = a.create_map(
+        seed_map.cloud_path,
+        seed_map.trajectory_path,
+        name="street",
+        params={**STREET_PARAMS, "interval_m": 0.5},
+    )
+    _wait(
+        lambda: (j := b.get_job(created.job_id)).state == "running" and j.stage == "panoramas",
+        120,
+        "the first worker to build panoramas",
+    )
+    second_worker.start()
+    first_worker.kill()
+    states = set()
+    while (job := b.get_job(created.job_id)).state not in ("succeeded", "failed"):
+        states.add((job.state, job.stage))
+        try:
+            answer = b.relocalize(created.map_id, query_png, QUERY_CAMERA)
+        except ServiceError as exc:
+            assert (exc.status, exc.code) == (409, "map_not_ready")
+        else:
+            assert b.get_job(created.job_id).state == "succeeded" and answer.status == "localized"
+        time.sleep(0.2)
+    assert job.state == "succeeded", f"{job.message}\n{second_worker.log()}"
+    assert ("queued", "requeued") in states or any(s == "running" for s, _ in states)
+    assert "running it again" in second_worker.log()
+    return created
+
+
+def adapt_through_one_replica(a, b, fresh_replica, map_id: str, map_data_dir: Path, worker) -> None:
+    """Replica b has the map loaded with its current model; an adaptation posted to replica a (stand-in
+    trainer: the bundled weights) changes the model; b's next answer is the new model's, exactly what
+    ``fresh_replica``, started afterwards, answers. ``map_data_dir``: a data directory holding the map."""
+    current = b.get_map(map_id).feature_model
+    ((query, _truth),) = _renders(map_data_dir, map_id, [QUERY_X])
+    before = b.relocalize(map_id, query, QUERY_CAMERA)  # b loads the map
+    views = _renders(map_data_dir, map_id, MAPPING_XS)
+    images, poses = [v[0] for v in views], np.stack([v[1] for v in views])
+    job = a.adapt_map(map_id, images, poses, QUERY_CAMERA, params={"iterations": 3})
+    assert b.wait_for_job(job.job_id, timeout_s=300).state == "succeeded", worker.log()
+    adapted = b.get_map(map_id).feature_model
+    assert adapted["manifest_sha256"] != (current or {}).get("manifest_sha256")
+    after = b.relocalize(map_id, query, QUERY_CAMERA)
+    fresh = LidarRelocClient(fresh_replica.start().url, OPERATOR_KEY)
+    _assert_same_answers([after], [fresh.relocalize(map_id, query, QUERY_CAMERA)])
+    assert (after.inliers, after.n_correspondences) != (before.inliers, before.n_correspondences)
+
+
 def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, queries, postgres_url, tmp_path):
     data_dir = tmp_path / "data"
     data_dir.mkdir()
@@ -53,29 +105,7 @@ def test_replicas_and_workers_survive_kills_and_share_one_database(seed_map, que
         a, b = (LidarRelocClient(r.url, OPERATOR_KEY) for r in replicas)
 
         # 1. An ingest claimed by the only worker, which is killed mid-build; a second worker finishes it.
-        created = a.create_map(
-            seed_map.cloud_path,
-            seed_map.trajectory_path,
-            name="street",
-            params={**STREET_PARAMS, "interval_m": 0.5},
-        )
-        _wait(
-            lambda: (j := b.get_job(created.job_id)).state == "running" and j.stage == "panoramas",
-            120,
-            "the first worker to build panoramas",
-        )
-        second_worker.start()
-        first_worker.kill()
-        states = set()
-        while (job := b.get_job(created.job_id)).state not in ("succeeded", "failed"):
-            states.add((job.state, job.stage))
-            with pytest.raises(ServiceError) as not_ready:  # never a half map
-                a.relocalize(created.map_id, queries[0][0], seed_map_camera())
-            assert (not_ready.value.status, not_ready.value.code) == (409, "map_not_ready")
-            time.sleep(0.2)
-        assert job.state == "succeeded", f"{job.message}\n{second_worker.log()}"
-        assert ("queued", "requeued") in states or any(s == "running" for s, _ in states)
-        assert "running it again" in second_worker.log()
+        created = ingest_with_its_worker_killed(a, b, seed_map, queries[0][0], first_worker, second_worker)
 
         # 1b. Two workers again: two maps ingest at once, one on each.
         third_worker.start()
@@ -160,21 +190,7 @@ def test_a_map_adapted_through_one_replica_is_served_with_its_new_model_by_the_o
         a, b = (LidarRelocClient(r.url, OPERATOR_KEY) for r in replicas[:2])
         created = a.create_map(cloud, trajectory, name="street-xfeat", params=XFEAT_PARAMS)
         assert b.wait_for_job(created.job_id, timeout_s=300).state == "succeeded", worker.log()
-        general = b.get_map(created.map_id).feature_model
-        ((query, _truth),) = _renders(data_dir, created.map_id, [QUERY_X])
-        before = b.relocalize(created.map_id, query, QUERY_CAMERA)  # b loads the map: general model
-
-        views = _renders(data_dir, created.map_id, MAPPING_XS)
-        images, poses = [v[0] for v in views], np.stack([v[1] for v in views])
-        job = a.adapt_map(created.map_id, images, poses, QUERY_CAMERA, params={"iterations": 3})
-        assert b.wait_for_job(job.job_id, timeout_s=300).state == "succeeded", worker.log()
-        adapted = b.get_map(created.map_id).feature_model
-        assert adapted["manifest_sha256"] != (general or {}).get("manifest_sha256")
-
-        after = b.relocalize(created.map_id, query, QUERY_CAMERA)
-        fresh = LidarRelocClient(replicas[2].start().url, OPERATOR_KEY)
-        _assert_same_answers([after], [fresh.relocalize(created.map_id, query, QUERY_CAMERA)])
-        assert (after.inliers, after.n_correspondences) != (before.inliers, before.n_correspondences)
+        adapt_through_one_replica(a, b, replicas[2], created.map_id, data_dir, worker)
     finally:
         for process in (*replicas, worker):
             process.kill()
