@@ -118,3 +118,18 @@ def test_the_scaled_profile_runs_replicas_and_workers_on_postgresql_behind_the_b
     assert all((DOCKER / path).resolve().is_file() for path in mounts), mounts
     config = (DOCKER / "nginx" / "scaled.conf").read_text()
     assert "server api:8000" in config and "proxy_pass http://lidar_reloc_api" in config
+
+
+def test_the_s3_override_gives_replicas_and_workers_a_bucket_instead_of_the_shared_volume():
+    base = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    override = yaml.safe_load((DOCKER / "compose.s3.yaml").read_text())["services"]
+    assert override["s3"]["profiles"] == ["scaled"]
+    for name in ("api", "worker"):
+        environment = override[name]["environment"]
+        assert environment["LIDAR_RELOC_MAP_STORE"].startswith("s3://")
+        assert environment["LIDAR_RELOC_MAP_STORE_ENDPOINT_URL"] == "http://s3:8080"
+        assert {"AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"} <= set(environment)
+        # compose merges volumes by target: /data becomes each container's own, not the shared one
+        assert [v.split(":")[-1] for v in base[name]["volumes"]] == ["/data"]
+        assert override[name]["volumes"] == ["/data"]
+        assert override[name]["depends_on"]["s3"]["condition"] == "service_healthy"
