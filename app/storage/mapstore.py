@@ -17,7 +17,8 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -30,6 +31,7 @@ log = logging.getLogger(__name__)
 
 FETCHED_MARKER = ".fetched.json"  # beside db/: {path: sha256} of the files fetched into it
 CHUNK_BYTES = 8 * 2**20
+TRANSFER_THREADS = 4  # files put or fetched at once
 
 
 class FileEntry(Protocol):
@@ -279,8 +281,7 @@ def publish_database(store: MapStore, map_id: str, map_dir: Path, records: Seque
     """Put a database this process built (its rows ``records``) and remember it as this copy's."""
     if store.shared:
         return
-    for record in records:
-        store.put_blob(map_id, record, map_dir / record.path)
+    _in_parallel(lambda record: store.put_blob(map_id, record, map_dir / record.path), records)
     _write_marker(map_dir, records)
 
 
@@ -297,6 +298,7 @@ def fetch_database(store: MapStore, map_id: str, map_dir: Path, records: Sequenc
         return False
     database = map_dir / records[0].path.split("/", 1)[0]
     staging = map_dir / f".{database.name}.fetch-{uuid.uuid4().hex[:8]}"
+    missing = []
     try:
         for record in records:
             inside = record.path.split("/", 1)[1]
@@ -305,14 +307,31 @@ def fetch_database(store: MapStore, map_id: str, map_dir: Path, records: Sequenc
             if have.get(record.path) == record.sha256 and _has_size(current, record.size_bytes):
                 _link_or_copy(current, target)
             else:
-                store.get_blob(map_id, record, target)
+                missing.append((record, target))
+        _in_parallel(lambda item: store.get_blob(map_id, *item), missing)
         publish_directory(staging, database, overwrite=True)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
     _write_marker(map_dir, records)
-    log.info("map %s: %d files fetched from the map store", map_id, len(records))
+    log.info(
+        "map %s: %d files fetched from the map store, %d kept",
+        map_id,
+        len(missing),
+        len(records) - len(missing),
+    )
     return True
+
+
+def _in_parallel(transfer: Callable[[Any], None], items: Sequence[Any]) -> None:
+    """Run the transfers TRANSFER_THREADS at a time (an object store's latency, not its bandwidth, is what
+    one stream waits on); the first failure is raised once all have ended."""
+    if len(items) <= 1:
+        for item in items:
+            transfer(item)
+        return
+    with ThreadPoolExecutor(min(TRANSFER_THREADS, len(items)), thread_name_prefix="map-store") as pool:
+        list(pool.map(transfer, items))
 
 
 def _has_size(path: Path, size: int) -> bool:
