@@ -19,7 +19,7 @@ from app.errors import MapDatabaseError
 from app.localization.pipeline import Relocalizer
 from app.mapdb import MapDatabase
 from app.storage.jobs import DATABASE_DIR, map_relocalizer
-from app.storage.mapstore import MapStore, SharedDirectoryStore, fetch_database
+from app.storage.mapstore import MapStore, MapStoreError, SharedDirectoryStore, fetch_database
 from app.storage.repository import Repository
 
 log = logging.getLogger(__name__)
@@ -116,7 +116,16 @@ class MapRegistry:
         started = time.perf_counter()
         map_dir = self._data_dir / "maps" / map_id
         # Another host built or adapted it: fetch the files its rows list (checked) before opening them.
-        fetch_database(self._store, map_id, map_dir, self._repository.map_files(map_id))
+        try:
+            fetch_database(self._store, map_id, map_dir, self._repository.map_files(map_id))
+        except MapStoreError as exc:
+            if exc.source is not None:  # names the map's file: the client may see it
+                raise
+            log.error("map %s: %s", map_id, exc)  # the store's address and error stay in the log
+            raise MapStoreError(
+                "its files could not be fetched from the map store (the service log has why)",
+                source=f"map {map_id}",
+            ) from None
         database, disk_bytes = self._open_database(map_id, map_dir, self._verify)
         try:
             row = self._repository.get_map(map_id)

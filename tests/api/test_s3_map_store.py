@@ -155,3 +155,38 @@ def test_a_replica_drops_its_copies_of_maps_deleted_elsewhere(s3_store_env, tmp_
         assert service.remove_deleted_copies(min_age_s=0) == ["uploading"]  # once it stopped changing
     finally:
         service.engine.dispose()
+
+
+def test_an_unreachable_store_is_named_to_the_client_without_its_address(tmp_path, caplog):
+    """The registry's answer when the bucket cannot be reached: the map and what failed, while the
+    endpoint and the client library's error go to the log only (clients see no server internals)."""
+    import boto3
+    from botocore.config import Config
+
+    from app.api.registry import MapRegistry
+    from app.storage.mapstore import MapStoreError
+    from app.storage.repository import FileRecord
+
+    class MapRows:  # the two repository reads a load makes before it opens the files
+        def map_files(self, _map_id):
+            return [FileRecord("db/manifest.json", 2, "0" * 64)]
+
+        def get_map(self, _map_id):
+            return None
+
+    client = boto3.client(
+        "s3",
+        endpoint_url="http://127.0.0.1:9",  # the discard port: nothing listens
+        aws_access_key_id="k",
+        aws_secret_access_key="s",
+        region_name="us-east-1",
+        config=Config(connect_timeout=1, retries={"max_attempts": 0}),
+    )
+    registry = MapRegistry(MapRows(), tmp_path, capacity=1, store=S3MapStore("s3://maps", client=client))
+    with pytest.raises(MapStoreError) as refused:
+        registry.get("m1")
+    assert str(refused.value) == (
+        "map m1: its files could not be fetched from the map store (the service log has why)"
+    )
+    assert "127.0.0.1:9" in caplog.text and "127.0.0.1" not in str(refused.value)
+    assert not (tmp_path / "maps" / "m1" / "db").exists()
