@@ -55,7 +55,8 @@ def covisibility_mask(point_ids: np.ndarray, covisibility: np.ndarray, min_covis
     ids = np.asarray(point_ids, np.int64)
     if np.any(ids < 0) or np.any(ids >= len(covisibility)):
         raise LidarRelocError(f"point ids outside 0..{len(covisibility) - 1}", source="covisibility_mask")
-    return np.asarray(covisibility)[ids] >= min_covisibility
+    # Index first: a map's stored array (NpyRows) reads these rows only, not all of it (159 MB at 10 km)
+    return np.asarray(covisibility[ids]) >= min_covisibility
 
 
 Projection = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]

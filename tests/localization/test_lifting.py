@@ -66,6 +66,23 @@ def test_covisibility_mask():
         covisibility_mask(np.array([6]), covisibility, 3)
 
 
+def test_covisibility_mask_reads_only_the_matched_rows_of_a_stored_array(tmp_path, monkeypatch):
+    """A map's covisibility counts are an NpyRows (one count per map point, 159 MB at 10 km): the mask
+    reads the rows of the matched points, never the whole file (it did, per view: 0.25 s at 10 km)."""
+    from app.io.npyrows import NpyRows
+
+    counts = np.random.default_rng(0).integers(0, 8, 100_000).astype(np.int32)
+    np.save(tmp_path / "covisibility.npy", counts)
+    stored = NpyRows(tmp_path / "covisibility.npy")
+    ids = np.array([99_999, 0, 51_234, 51_235, 7])
+
+    def whole_array(*_args, **_kwargs):
+        raise AssertionError("covisibility_mask read the whole array")
+
+    monkeypatch.setattr(NpyRows, "__array__", whole_array)
+    assert covisibility_mask(ids, stored, 3).tolist() == (counts[ids] >= 3).tolist()
+
+
 def test_subpixel_points_lie_on_the_keypoint_rays():
     """A tilted textured plane rendered with splats: the index's point can sit several pixels from a
     keypoint (its disc won the z-buffer); the interpolated position must lie close to where the keypoint's
