@@ -122,7 +122,8 @@ def test_an_adaptation_through_s3_reaches_a_replica_with_the_old_model_loaded(
         ingester.kill()  # the adaptation goes to a worker with an empty data directory
         adapter.start()
         adapt_through_one_replica(a, b, replicas[2], created.map_id, ingester.data_dir, adapter)
-        assert "files fetched from the map store" in adapter.log()  # the database it never held
+        # the database it never held (the whole log: log() is its tail, and procrastinate is verbose)
+        assert "files fetched from the map store" in adapter.log_path.read_text()
     finally:
         for process in (*replicas, ingester, adapter):
             process.kill()

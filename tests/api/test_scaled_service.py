@@ -67,7 +67,7 @@ def ingest_with_its_worker_killed(a, b, seed_map, query_png, first_worker, secon
         time.sleep(0.2)
     assert job.state == "succeeded", f"{job.message}\n{second_worker.log()}"
     assert ("queued", "requeued") in states or any(s == "running" for s, _ in states)
-    assert "running it again" in second_worker.log()
+    assert "running it again" in second_worker.log_path.read_text()  # the whole log, not its tail
     return created
 
 
