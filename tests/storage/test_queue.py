@@ -47,6 +47,19 @@ def test_requests_round_trip_through_json():
                 assert after == before, name
 
 
+def test_paths_inside_the_data_directory_resolve_in_the_workers_own():
+    """A replica's upload paths reach a worker on another host as paths in that worker's data directory;
+    a path outside the data directory travels as it is."""
+    replica, worker = Path("/hosts/replica/data"), Path("/hosts/worker/data")
+    upload = replica / "maps" / "m1" / "upload"
+    ingest = IngestRequest("j1", "m1", upload / "cloud.pcd", Path("/elsewhere/t.tum"), {}, "sift")
+    payload = json.loads(json.dumps(request_to_payload(ingest, replica)))
+    assert payload["cloud_path"] == "data-dir:maps/m1/upload/cloud.pcd"
+    back = request_from_payload(payload, worker)
+    assert back.cloud_path == worker / "maps" / "m1" / "upload" / "cloud.pcd"
+    assert back.trajectory_path == Path("/elsewhere/t.tum")
+
+
 def test_libpq_url_of_an_sqlalchemy_url():
     assert libpq_conninfo("postgresql+psycopg://u:p@h:5433/db") == "postgresql://u:p@h:5433/db"
 
