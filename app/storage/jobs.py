@@ -47,6 +47,7 @@ from app.storage.mapstore import (
     get_missing_files,
     publish_database,
     put_files,
+    remember_database,
 )
 from app.storage.repository import FileRecord, IngestSummary, PanoramaRecord, Repository
 from app.types import PosePrior
@@ -555,11 +556,13 @@ class IngestWorker:
         progress("checksums", 0.0)
         if self._stop.is_set():
             raise IngestStopped("the service stopped during the adaptation")
+        # New blobs in the store before the swap (the old ones stay readable): requests wait on the swap only
+        files = list_map_files(work)  # the same db/... paths the tree has once renamed into map_dir
+        publish_database(self.store, map_id, work, files, remember=False)
         with self._exclusive(map_id):
             # refeature_map_database fsynced the new tree when it wrote it
             publish_directory(new_db, map_dir / DATABASE_DIR, overwrite=True, fsync_staged=False)
-            files = list_map_files(map_dir)
-            publish_database(self.store, map_id, map_dir, files)  # new blobs; the old ones stay readable
+            remember_database(self.store, map_dir, files)
             self.repository.complete_adaptation(job_id, files, feature_model)
         shutil.rmtree(work, ignore_errors=True)
         self.delete_stored(map_id, f"files/{ADAPTATION_DIR}/{job_id}/")

@@ -277,12 +277,22 @@ def get_missing_files(store: MapStore, map_id: str, map_dir: Path, relpaths: Ite
             raise MapStoreError(f"{relpath} is neither here nor in the map store", source=f"map {map_id}")
 
 
-def publish_database(store: MapStore, map_id: str, map_dir: Path, records: Sequence[FileEntry]) -> None:
-    """Put a database this process built (its rows ``records``) and remember it as this copy's."""
+def publish_database(
+    store: MapStore, map_id: str, map_dir: Path, records: Sequence[FileEntry], remember: bool = True
+) -> None:
+    """Put a database this process built (its rows ``records``, under ``map_dir``) and, with ``remember``,
+    record it as this copy's (an adaptation puts its staged tree, and remembers it once swapped in)."""
     if store.shared:
         return
     _in_parallel(lambda record: store.put_blob(map_id, record, map_dir / record.path), records)
-    _write_marker(map_dir, records)
+    if remember:
+        remember_database(store, map_dir, records)
+
+
+def remember_database(store: MapStore, map_dir: Path, records: Sequence[FileEntry]) -> None:
+    """Record that ``map_dir/db`` holds exactly ``records`` (a later fetch of the same rows does nothing)."""
+    if not store.shared:
+        _write_marker(map_dir, records)
 
 
 def fetch_database(store: MapStore, map_id: str, map_dir: Path, records: Sequence[FileEntry]) -> bool:
