@@ -89,6 +89,9 @@ def _no_progress(_stage: str, _fraction: float) -> None:
 ELEVATION_BIN_DEG = 1.0
 PANORAMA_CACHE = 16  # image and point index of the 16 most recent panoramas (~75 MB at 480 px)
 KEYPOINT_CACHE_PANORAMAS = 64  # retrieval keypoints of the 64 most recent candidates (~1 MB each at 4x1024)
+# Candidates' retrieval keypoints not cached yet are read this many at a time: a cold read waits on the
+# disk (pread and NumPy release the GIL); 30 cold candidates 100 -> 63 ms on the 10 km map (docs/results.md).
+KEYPOINT_READ_THREADS = 4
 
 _FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")
 
@@ -669,11 +672,32 @@ class _RecentCache:
                 self._values[key] = self._values.pop(key)  # most recent last
                 return self._values[key]
         value = read()
+        self.put(key, value)
+        return value
+
+    def missing(self, keys: Iterable[Any]) -> list[Any]:
+        """The distinct keys not cached, in order."""
+        with self._lock:
+            return [key for key in dict.fromkeys(keys) if key not in self._values]
+
+    def put(self, key: Any, value: Any) -> None:
         with self._lock:
             self._values[key] = value
             while len(self._values) > self.capacity:
                 self._values.pop(next(iter(self._values)))
-        return value
+
+
+_read_pool: ThreadPoolExecutor | None = None
+_read_pool_lock = threading.Lock()
+
+
+def keypoint_read_pool() -> ThreadPoolExecutor:
+    """The process's pool for candidate reads (shared by every map and request: a bounded number of reads)."""
+    global _read_pool
+    with _read_pool_lock:
+        if _read_pool is None:
+            _read_pool = ThreadPoolExecutor(KEYPOINT_READ_THREADS, thread_name_prefix="keypoint-read")
+        return _read_pool
 
 
 class MapDatabase:
@@ -940,6 +964,18 @@ class StoredMapKeypoints:
         if not 0 <= int(k) < self._n_panoramas:
             raise MapDatabaseError(f"panorama {k} outside 0..{self._n_panoramas - 1}")
         return self._cache.get(int(k), lambda: self._read(int(k)))
+
+    def prefetch(self, ks: Iterable[int]) -> None:
+        """Read the panoramas of ks that are not cached, KEYPOINT_READ_THREADS at a time, into the cache."""
+        wanted = [int(k) for k in ks]
+        for k in wanted:
+            if not 0 <= k < self._n_panoramas:
+                raise MapDatabaseError(f"panorama {k} outside 0..{self._n_panoramas - 1}")
+        missing = self._cache.missing(wanted)[: self._cache.capacity]
+        if len(missing) < 2:
+            return  # nothing to overlap
+        for k, entry in zip(missing, keypoint_read_pool().map(self._read, missing), strict=True):
+            self._cache.put(k, entry)
 
     def _read(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         offsets = self._offsets[k * N_FACES : (k + 1) * N_FACES + 1]

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
 from app.features.classical import OpenCVBackend
+from app.io.npyrows import NpyRows
 from app.io.types import PinholeCamera, PointCloud, Trajectory
 from app.mapdb import (
     FORMAT_VERSION,
@@ -293,6 +294,33 @@ def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them
         stored.descriptor_sample(50, seed=4), whole.descriptor_sample(50, seed=4), atol=1e-6
     )
     assert len(stored.descriptor_sample(10**9, seed=0)) == len(whole.descriptors)
+
+
+def test_prefetched_retrieval_keypoints_are_the_whole_arrays_and_later_reads_touch_no_file(
+    built, monkeypatch
+):
+    _, root, _ = built
+    loaded = MapDatabase.load(root)
+    whole = map_keypoints_from_arrays(
+        np.load(root / "features" / "keypoints.npy"),
+        np.load(root / "features" / "descriptors.npy"),
+        np.load(root / "features" / "offsets.npy"),
+        loaded.face_px,
+        loaded.hec,
+    )
+    stored = loaded.map_keypoints()
+    stored.prefetch(iter([2, 0, 2, 1]))  # a generator, with a repeat, as the retriever passes them
+    with pytest.raises(MapDatabaseError, match="outside"):
+        stored.prefetch([0, loaded.n_panoramas])
+
+    def no_read(*_args):
+        raise AssertionError("a prefetched panorama was read again")
+
+    monkeypatch.setattr(NpyRows, "rows", no_read)
+    for k in (0, 1, 2):
+        for got, expected in zip(stored.of_panorama(k), whole.of_panorama(k), strict=True):
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
+            assert not got.flags.writeable
 
 
 def test_keypoint_points_are_the_map_points_of_the_stored_keypoints_in_their_order(built):

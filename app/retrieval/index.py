@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
@@ -28,6 +29,10 @@ class PanoramaKeypoints(Protocol):
 
     def of_panorama(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(panorama columns, viewing elevations deg, unit descriptors) of panorama k."""
+        ...
+
+    def prefetch(self, ks: Iterable[int]) -> None:
+        """Make of_panorama(k) cheap for each k of ks (read ahead, together); a no-op in memory."""
         ...
 
     def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
@@ -62,6 +67,9 @@ class MapKeypoints:
     @property
     def descriptor_dim(self) -> int:
         return int(self.descriptors.shape[1])
+
+    def prefetch(self, ks: Iterable[int]) -> None:
+        """Nothing to read: every panorama is in memory."""
 
     def descriptor_sample(self, max_count: int, seed: int) -> np.ndarray:
         return self.descriptors[sample_rows(len(self.descriptors), max_count, seed)]

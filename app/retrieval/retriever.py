@@ -317,6 +317,7 @@ class Retriever:
         keypoints = self.db.map_keypoints()
         voted, headings = [], {}
         head = hits[: self.config.heading_vote_candidates]
+        keypoints.prefetch(panorama for panorama, _, _ in head)
         for rank, (panorama, _, _) in enumerate(head):  # loop over <= heading_vote_candidates panoramas
             columns, map_elevations, map_descriptors = keypoints.of_panorama(panorama)
             inside = (map_elevations >= band[0]) & (map_elevations <= band[1])  # others cannot vote
