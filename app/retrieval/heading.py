@@ -36,9 +36,13 @@ def mutual_nearest_neighbours(query: np.ndarray, reference: np.ndarray) -> tuple
         return np.zeros((0,), np.int64), np.zeros((0,), np.int64)
     similarity = query @ reference.T
     forward = np.argmax(similarity, axis=1)
-    backward = np.argmax(similarity, axis=0)
-    rows = np.flatnonzero(backward[forward] == np.arange(len(query)))
-    return rows, forward[rows]
+    # A mutual pair holds its column's maximum; only those columns get the (slow, strided) column argmax.
+    column_best = similarity.max(axis=0)
+    rows = np.flatnonzero(similarity[np.arange(len(query)), forward] == column_best[forward])
+    cols = forward[rows]
+    backward = np.argmax(similarity[:, cols], axis=0)  # argmax's first-row rule, as over every column
+    mutual = backward == rows
+    return rows[mutual], cols[mutual]
 
 
 def vote_heading(

@@ -55,6 +55,21 @@ def test_mutual_nearest_neighbours_are_mutual():
     assert {1, 2} <= set(rows.tolist()) and len(rows) == 3
 
 
+def test_mutual_nearest_neighbours_follow_argmax_both_ways_ties_included():
+    rng = np.random.default_rng(1)
+    for n_query, n_reference, levels in ((300, 700, None), (200, 400, 3), (64, 64, 1)):
+        query, reference = unit_rows(rng, n_query), unit_rows(rng, n_reference)
+        if levels is not None:  # coarse descriptors: many equal similarities, in rows and in columns
+            query, reference = np.round(query * levels) / levels, np.round(reference * levels) / levels
+        similarity = query @ reference.T
+        forward, backward = np.argmax(similarity, axis=1), np.argmax(similarity, axis=0)
+        expected = np.flatnonzero(backward[forward] == np.arange(n_query))
+        rows, cols = mutual_nearest_neighbours(query, reference)
+        np.testing.assert_array_equal(rows, expected)
+        np.testing.assert_array_equal(cols, forward[expected])
+        assert len(rows) > 0
+
+
 def constructed_matches(rng, heading_deg, n_inliers, n_outliers, camera):
     """Map keypoints around the circle; the query sees the ones within its field of view from heading_deg
     (inliers, same descriptors plus noise), plus outliers: random descriptors at random positions."""
