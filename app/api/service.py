@@ -311,9 +311,7 @@ class Service:
 
 
 def _set_threads(threads: int) -> None:
-    """Size OpenCV's and FAISS's thread pools (FAISS's one per core oversubscribes concurrent requests)."""
+    """Size OpenCV's thread pool (FAISS runs on one thread wherever it is called: one_faiss_thread)."""
     import cv2
-    import faiss
 
     cv2.setNumThreads(threads)
-    faiss.omp_set_num_threads(threads)

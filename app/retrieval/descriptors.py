@@ -14,6 +14,13 @@ from app.errors import MapDatabaseError
 DESCRIPTORS = ("vlad", "mean")
 
 
+def one_faiss_thread() -> None:
+    """FAISS on one OpenMP thread in the calling thread (OpenMP's count is per calling thread, so each FAISS
+    entry point sets it): beside onnxruntime or other requests, OpenMP's spinning threads made k-means 8x and
+    a flat search 2x slower, and on a quiet machine one thread is as fast as two (docs/results.md)."""
+    faiss.omp_set_num_threads(1)
+
+
 def normalize_local_descriptors(descriptors: np.ndarray) -> np.ndarray:
     """(N, D) float32 unit vectors; uint8 (packed binary) descriptors become +-1 bit vectors first."""
     if descriptors.dtype == np.uint8:
@@ -31,6 +38,7 @@ def l2_normalize_rows(matrix: np.ndarray) -> np.ndarray:
 
 def train_vocabulary(descriptors: np.ndarray, config: RetrievalConfig) -> np.ndarray:
     """(K, D) float32 visual words: faiss k-means over a sample; K capped by the number of descriptors."""
+    one_faiss_thread()
     data = normalize_local_descriptors(descriptors)
     if len(data) == 0:
         raise MapDatabaseError("no local descriptors to train the VLAD vocabulary on")
@@ -84,6 +92,7 @@ class GlobalEncoder:
 
     def encode(self, normalized: np.ndarray, membership: sparse.spmatrix) -> np.ndarray:
         """(G, dim) float32 unit descriptors of (G, N) 0/1 ``membership``; an empty group gets zeros."""
+        one_faiss_thread()
         raw = self._vlad(normalized, membership) if self.kind == "vlad" else membership @ normalized
         raw = np.asarray(raw, np.float32)
         if self.kind == "vlad":
@@ -130,6 +139,7 @@ class GlobalEncoder:
 
 def train_pca(descriptors: np.ndarray, out_dim: int) -> faiss.PCAMatrix:
     """PCA-whitening (eigen_power -0.5) trained on (N, D) global descriptors; out_dim capped by N and D."""
+    one_faiss_thread()
     out_dim = int(min(out_dim, descriptors.shape[1], max(1, len(descriptors) - 1)))
     pca = faiss.PCAMatrix(descriptors.shape[1], out_dim, -0.5)
     pca.train(np.ascontiguousarray(descriptors, np.float32))

@@ -14,7 +14,7 @@ import numpy as np
 from scipy import sparse
 
 from app.errors import MapDatabaseError
-from app.retrieval.descriptors import GlobalEncoder, l2_normalize_rows, train_pca
+from app.retrieval.descriptors import GlobalEncoder, l2_normalize_rows, one_faiss_thread, train_pca
 from app.retrieval.windows import WindowGeometry, window_membership
 
 
@@ -131,6 +131,7 @@ class WindowIndex:
 
     def window_descriptors(self, ids: np.ndarray) -> np.ndarray:
         """(len(ids), dim) float32 descriptors of the given windows."""
+        one_faiss_thread()
         if isinstance(self.faiss_index, faiss.IndexFlat):
             return self.descriptors[ids]
         return self.faiss_index.reconstruct_batch(np.ascontiguousarray(ids, np.int64))
@@ -139,6 +140,7 @@ class WindowIndex:
         self, query_descriptor: np.ndarray, allowed: np.ndarray, n_panoramas: int
     ) -> list[tuple[int, int, float]]:
         """Best first (panorama_id, best window, similarity) over the (M, n_windows) ``allowed`` windows."""
+        one_faiss_thread()
         allowed_ids = np.flatnonzero(allowed.ravel()).astype(np.int64)
         if len(allowed_ids) == 0 or n_panoramas <= 0:
             return []
@@ -174,6 +176,7 @@ def build_window_index(
     precision: str = "float32",
 ) -> WindowIndex:
     """Encode every window of every panorama; with pca_dim > 0, train PCA-whitening on them first."""
+    one_faiss_thread()
     if pca_dim <= 0 or encoder.pca is not None:  # nothing to train: each panorama's block goes straight in
         index = empty_faiss_index(encoder.dim, precision)  # (a map's windows are never all in memory)
         for k in range(keypoints.n_panoramas):

@@ -185,3 +185,24 @@ def test_mutual_nearest_neighbours_count():
     assert mutual_nn_count(a, b, 0.5) == 2
     assert mutual_nn_count(a, b, 1.5) == 0
     assert mutual_nn_count(a, b[:0], 0.5) == 0
+
+
+def test_retrieval_runs_faiss_on_one_thread_in_whichever_thread_calls_it(scene):
+    import threading
+
+    import faiss
+
+    seen: dict = {}
+
+    def in_a_new_thread():  # OpenMP's thread count is per calling thread: a new one starts at the default
+        seen["before"] = faiss.omp_get_max_threads()
+        seen["ranked"] = [c.panorama_id for c in retrieve(scene).ranked]
+        seen["after"] = faiss.omp_get_max_threads()
+
+    worker = threading.Thread(target=in_a_new_thread)
+    worker.start()
+    worker.join()
+    assert seen["ranked"] == [c.panorama_id for c in retrieve(scene).ranked]
+    assert seen["after"] == 1
+    if seen["before"] == 1:
+        pytest.skip("OpenMP starts at one thread on this machine: nothing for one_faiss_thread to change")
