@@ -2,14 +2,15 @@
 
 python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [--backend xfeat]
        [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR [--reuse]] [--index-precision P]
-       [--set map.store_panoramas=false] [--set map.descriptor_precision=float16]
+       [--set map.store_panoramas=false] [--set map.descriptor_precision=float16] [--cold]
 
 Per map length, three fresh processes: one generates the town, one ingests it (ingest time as the
 service reads PCD + TUM, database size on disk, peak RSS of the ingest alone), the third opens the database
 as a serving process does and queries it with a pose prior of --prior-radius m and without one (Recall@1/5/10,
 RR at 1 m / 3 deg, latency p50/p95 of the full pipeline, the median of each stage's timings_ms), then
 reports its RSS after those queries and the median time to read one candidate's map data cold. --reuse
-serves databases already under --out.
+serves databases already under --out; --cold drops a database's files from the page cache before serving
+it (otherwise what an earlier run read stays cached and its candidates read faster).
 The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a side: about as much street as
 the drive is long), so longer drives see new streets as well as revisits.
 The last line is one JSON object with the rows, a power-law fit (exponent of value ~ length^b) per
@@ -22,6 +23,7 @@ import argparse
 import json
 import math
 import multiprocessing
+import os
 import resource
 import sys
 import tempfile
@@ -49,6 +51,21 @@ def _rss_mb() -> float:
 def _current_rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def evict_page_cache(directory: Path) -> int:
+    """Drop every file under directory from the page cache (posix_fadvise DONTNEED; no root needed): a
+    run then reads the map from disk whatever the runs before it left cached. Returns the files dropped."""
+    count = 0
+    for path in directory.rglob("*"):
+        if path.is_file():
+            fd = os.open(path, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+                count += 1
+            finally:
+                os.close(fd)
+    return count
 
 
 def _dir_mb(path: Path) -> float:
@@ -129,6 +146,8 @@ def serve_size(args: dict, out: Path) -> dict:
     from app.synthetic.dataset import read_synthetic_queries
 
     queries = read_synthetic_queries(out / "dataset" / "queries.json")
+    if args.get("cold"):
+        evicted = evict_page_cache(out / "db")
     open_rss = _current_rss_mb()
     db = MapDatabase.load(out / "db", verify=False)
     method = resolve_config(sections={"map": {"backend": db.backend_name}})
@@ -136,6 +155,8 @@ def serve_size(args: dict, out: Path) -> dict:
     up = up_direction(np.asarray(db.panorama_poses))
     rng = np.random.default_rng(args["seed"])
     row: dict = {"n_panoramas": int(db.n_panoramas), "n_queries": len(queries)}
+    if args.get("cold"):
+        row["evicted_files"] = evicted
     for mode, radius in (("prior", args["prior_radius"]), ("no_prior", 0.0)):
         ranks, latencies, errors, stages = [], [], [], {}
         for query in queries:
@@ -248,6 +269,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="keep the datasets and databases here (default: temp)")
     parser.add_argument("--reuse", action="store_true", help="serve databases already built under --out")
+    parser.add_argument(
+        "--cold",
+        action="store_true",
+        help="drop each database's files from the page cache before serving it (runs compare alike)",
+    )
     parser.add_argument("--index-precision", default="", help="float32 / float16 (default: the config's)")
     parser.add_argument(
         "--set",
@@ -266,6 +292,7 @@ def main() -> None:
         "workers": a.workers,
         "seed": a.seed,
         "reuse": a.reuse,
+        "cold": a.cold,
         "index_precision": a.index_precision,
         "set": a.set,
     }
