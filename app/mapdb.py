@@ -90,7 +90,7 @@ ELEVATION_BIN_DEG = 1.0
 PANORAMA_CACHE = 16  # image and point index of the 16 most recent panoramas (~75 MB at 480 px)
 KEYPOINT_CACHE_PANORAMAS = 64  # retrieval keypoints of the 64 most recent candidates (~1 MB each at 4x1024)
 # Candidates' retrieval keypoints not cached yet are read this many at a time: a cold read waits on the
-# disk (pread and NumPy release the GIL); 30 cold candidates 100 -> 63 ms on the 10 km map (docs/results.md).
+# disk (pread and NumPy release the GIL); 30 cold candidates 71 -> 42 ms on the 10 km map (docs/results.md).
 KEYPOINT_READ_THREADS = 4
 
 _FEATURE_ARRAYS = ("keypoints", "scores", "descriptors", "point_ids")

@@ -16,8 +16,8 @@ DESCRIPTORS = ("vlad", "mean")
 
 def one_faiss_thread() -> None:
     """FAISS on one OpenMP thread in the calling thread (OpenMP's count is per calling thread, so each FAISS
-    entry point sets it): beside onnxruntime or other requests, OpenMP's spinning threads made k-means 8x and
-    a flat search 2x slower, and on a quiet machine one thread is as fast as two (docs/results.md)."""
+    entry point sets it): beside other work, OpenMP's spinning threads made k-means 4-8x and a flat search ~2x
+    slower, and on a quiet machine one thread is as fast as two (docs/results.md)."""
     faiss.omp_set_num_threads(1)
 
 
