@@ -274,16 +274,21 @@ def test_a_failed_refeature_leaves_nothing(built, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them(built):
-    db, root, _ = built
-    loaded = MapDatabase.load(root)
-    whole = map_keypoints_from_arrays(
+def keypoints_of_whole_arrays(root: Path, loaded: MapDatabase):
+    """Retrieval keypoints built from the feature files loaded whole: what per-panorama reads must give."""
+    return map_keypoints_from_arrays(
         np.load(root / "features" / "keypoints.npy"),
         np.load(root / "features" / "descriptors.npy"),
         np.load(root / "features" / "offsets.npy"),
         loaded.face_px,
         loaded.hec,
     )
+
+
+def test_retrieval_keypoints_are_read_per_panorama_as_the_whole_arrays_give_them(built):
+    db, root, _ = built
+    loaded = MapDatabase.load(root)
+    whole = keypoints_of_whole_arrays(root, loaded)
     stored = loaded.map_keypoints()
     assert stored.n_panoramas == whole.n_panoramas == 3
     assert stored.descriptor_dim == whole.descriptor_dim
@@ -301,13 +306,7 @@ def test_prefetched_retrieval_keypoints_are_the_whole_arrays_and_later_reads_tou
 ):
     _, root, _ = built
     loaded = MapDatabase.load(root)
-    whole = map_keypoints_from_arrays(
-        np.load(root / "features" / "keypoints.npy"),
-        np.load(root / "features" / "descriptors.npy"),
-        np.load(root / "features" / "offsets.npy"),
-        loaded.face_px,
-        loaded.hec,
-    )
+    whole = keypoints_of_whole_arrays(root, loaded)
     stored = loaded.map_keypoints()
     stored.prefetch(iter([2, 0, 2, 1]))  # a generator, with a repeat, as the retriever passes them
     with pytest.raises(MapDatabaseError, match="outside"):
