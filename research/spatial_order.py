@@ -32,16 +32,10 @@ def ingest_cell_ordered(town: Path, out: Path, args: dict) -> dict:
         return build(cell_ordered(cloud), *rest, **kwargs)
 
     demo.build_map_database = build_cell_ordered
-    (out / "dataset").parent.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     if not (out / "dataset").exists():
         (out / "dataset").symlink_to((town / "dataset").resolve())
     return bench_scale.ingest_size(args, out)
-
-
-def serve(out: Path, args: dict) -> dict:
-    import bench_scale
-
-    return bench_scale.serve_size(args, out)
 
 
 def main() -> None:
@@ -60,12 +54,12 @@ def main() -> None:
         "set": [],
         "cold": True,
     }
+    import bench_scale
+
     context = multiprocessing.get_context("spawn")
-    row: dict = {}
-    for step in (ingest_cell_ordered, serve):
-        with context.Pool(1) as pool:  # each step in a fresh process, as bench_scale's
-            call = (a.town, a.out, args) if step is ingest_cell_ordered else (a.out, args)
-            row.update(pool.apply(step, call))
+    with context.Pool(1, maxtasksperchild=1) as pool:  # ingest and serve in fresh processes, as bench_scale
+        row = pool.apply(ingest_cell_ordered, (a.town, a.out, args))
+        row.update(pool.apply(bench_scale.serve_size, (args, a.out)))
     print(json.dumps(row))
 
 
