@@ -25,6 +25,7 @@ from service_street import QUERY_CAMERA, query_pose, write_street
 from app.api.models import CameraIn
 from app.client import JobFailed, LidarRelocClient, ServiceError
 from app.geometry import invert_pose
+from app.storage.jobs import ADAPTATION_SPANS
 
 HARNESS = Path(__file__).with_name("adaptation_server.py")
 STANDIN_TRAIN_S = 2.0
@@ -175,10 +176,15 @@ def test_adaptation_swaps_in_features_of_the_map_model_while_the_map_keeps_answe
     job, seen = _wait(operator, created.job_id)
     assert job.state == "succeeded", job.message
     assert job.kind == "adapt"
-    stages = [stage for _, stage, _ in seen]
-    assert "training" in stages and "panoramas" in stages, stages
+    # Polling sees the 2 s stand-in training; the later stages of a small map can pass between two polls
+    # (their reports are tested on refeature_map_database itself), but whatever is seen comes in order.
+    stages = [stage for _, stage, _ in seen if stage is not None]
+    assert "training" in stages, stages
+    order = list(ADAPTATION_SPANS)
+    ranks = [order.index(stage) for stage in stages]
+    assert ranks == sorted(ranks), stages
     progress = [p for _, _, p in seen]
-    assert progress == sorted(progress)
+    assert progress == sorted(progress) and job.progress == 1.0
 
     info = operator.get_map(map_id)
     assert info.status == "ready" and info.job_id == created.job_id
