@@ -3,11 +3,12 @@
 Layout (format_version 2; version 1 maps, whose panoramas are zlib .npz files, are still read)::
 
     manifest.json            format_version, configs, backend, counts, extent, created, files (bytes, sha256)
-    points/xyz.npy           (N, 3) float64 map points
+    points/xyz.npy           (N, 3) float64 map points, in the renderer's cell order (older maps keep
+                             their input order; nothing depends on it)
     points/intensity.npy     (N,) float32 raw intensity (the projector equalizes it again)
     points/covisibility.npy  (N,) int32 number of panoramas each point is visible in
-    points/cells.npz,        maps with map.store_panoramas = false: points stored in cell order, their cell
-      render_intensity.npy   index and equalized intensities (StoredMapProjector reads each render's rows)
+    points/cells.npz,        maps with map.store_panoramas = false: the points' cell index and equalized
+      render_intensity.npy   intensities (StoredMapProjector reads each render's rows)
     panoramas/poses.npy      (M, 4, 4) T_map_pano
     panoramas/NNNNNN.npz.zst image u8 (H, 4H), point_index int32 (H, 4H): an uncompressed .npz in one
                              zstd frame (absent with map.store_panoramas = false)
@@ -454,9 +455,10 @@ def build_map_database(
     try:
         report("sampling", 0.0)
         poses = projection_poses(trajectory, config.projection.interval_m)
-        # A map that renders its panoramas keeps its points in cell order: a render reads a few runs of rows.
+        # Points are stored in the renderer's cell order: a view's points then lie in a few runs of rows
+        # (cold lifting reads) and a map that renders its panoramas reads a few runs per render.
         renders = not config.store_panoramas
-        cloud = cell_ordered(cloud) if renders else cloud
+        cloud = cell_ordered(cloud)
         projector = MapProjector(cloud, config.projection)
         staging = _Staging(
             staging_dir,

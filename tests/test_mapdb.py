@@ -26,6 +26,7 @@ from app.mapdb import (
     map_keypoints_from_arrays,
 )
 from app.projection import MapProjector
+from app.projection.panorama import cell_ordered
 from app.retrieval.descriptors import build_encoder
 from app.retrieval.index import build_window_index
 from app.retrieval.query import preprocess_query
@@ -89,12 +90,22 @@ def test_round_trip_keeps_points_poses_panoramas_and_config(built, cloud):
     assert loaded.n_panoramas == 3 and loaded.manifest["n_points"] == len(cloud)
     assert loaded.config == CONFIG
     assert loaded.manifest["backend"] == "sift"
-    np.testing.assert_array_equal(loaded.points_xyz, cloud.xyz)
+    # The points are stored in the renderer's cell order: the same points, other ids.
+    ordered = cell_ordered(cloud)
+    np.testing.assert_array_equal(loaded.points_xyz, ordered.xyz)
     np.testing.assert_allclose(loaded.panorama_poses[:, 0, 3], [0.0, 1.0, 2.0])
-    # The stored panorama is what the projector renders at that pose.
-    panorama = MapProjector(cloud, CONFIG.projection).project_panorama(loaded.panorama_poses[1])
+    # The stored panorama is what the projector renders at that pose, and each pixel shows the same 3D
+    # point as a render of the cloud in its input order.
+    panorama = MapProjector(ordered, CONFIG.projection).project_panorama(loaded.panorama_poses[1])
     np.testing.assert_array_equal(loaded.panorama_image(1), panorama.image)
     np.testing.assert_array_equal(loaded.panorama_point_index(1), panorama.point_index)
+    in_input_order = MapProjector(cloud, CONFIG.projection).project_panorama(loaded.panorama_poses[1])
+    np.testing.assert_array_equal(in_input_order.image, panorama.image)
+    shown = panorama.point_index >= 0
+    np.testing.assert_array_equal(shown, in_input_order.point_index >= 0)
+    np.testing.assert_array_equal(
+        loaded.points_xyz[panorama.point_index[shown]], cloud.xyz[in_input_order.point_index[shown]]
+    )
     assert loaded.panorama_image(0).shape == (FACE, 4 * FACE)
     assert loaded.panorama_image(1) is loaded.panorama_image(1)  # served from the cache, read-only
     assert not loaded.panorama_image(1).flags.writeable
@@ -451,7 +462,7 @@ def test_distinct_ids_are_the_unique_ids_whatever_the_scratch_holds():
 def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_order(built, cloud, tmp_path):
     from app.io.types import PinholeCamera
     from app.mapdb import refeature_map_database
-    from app.projection.panorama import CELL_M, StoredMapProjector, cell_ordered
+    from app.projection.panorama import CELL_M, StoredMapProjector
     from app.projection.spatial import CellIndex
 
     db, _root, _ = built
@@ -461,10 +472,11 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
     )
     assert not list((tmp_path / "lean" / "panoramas").glob("0*.npz*"))
     assert {"points/cells.npz", "points/render_intensity.npy"} <= set(lean.manifest["files"])
-    # The same points, stored in the renderer's cell order (ids follow it: covisibility is per stored point).
+    # The same points as the map that stores its panoramas, in the renderer's cell order (both maps).
     order = CellIndex(cloud.xyz, CELL_M).order
     np.testing.assert_array_equal(np.asarray(lean.points_xyz), cloud.xyz[order])
-    np.testing.assert_array_equal(np.asarray(lean.covisibility), np.asarray(db.covisibility)[order])
+    np.testing.assert_array_equal(np.asarray(lean.points_xyz), np.asarray(db.points_xyz))
+    np.testing.assert_array_equal(np.asarray(lean.covisibility), np.asarray(db.covisibility))
     reopened = MapDatabase.load(tmp_path / "lean", verify=True)
     projector = reopened.projector()
     assert isinstance(projector, StoredMapProjector) and not hasattr(projector, "cloud")
@@ -476,7 +488,7 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
         # ... and what the map that stores its panoramas shows, point for point.
         np.testing.assert_array_equal(reopened.panorama_image(k), db.panorama_image(k))
         index = reopened.panorama_point_index(k)
-        np.testing.assert_array_equal(np.where(index >= 0, order[index], -1), db.panorama_point_index(k))
+        np.testing.assert_array_equal(index, db.panorama_point_index(k))
     assert reopened.panorama_image(1) is reopened.panorama_image(1)  # cached, not rendered per call
     assert not reopened.panorama_point_index(0).flags.writeable
     camera = PinholeCamera(width=320, height=120, fx=200.0, fy=200.0, cx=160.0, cy=60.0)
