@@ -171,6 +171,9 @@ class LocalizationConfig:
     tracking_views: int = 2
     # Stop matching candidates once a consistent pose has this many inliers (None: all; docs/results.md).
     early_exit_inliers: int | None = 150
+    # Stage-1 features of this many map windows are kept per served map (0: extract every time): a robot's
+    # next frames match the same windows. ~0.27 MB each with XFeat (1024 x 64 float32).
+    map_feature_cache: int = 128
 
 
 @dataclass(frozen=True)
@@ -414,6 +417,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "rival_min_inliers": (0, None, True, True),
         "tracking_views": (1, 20, True, True),
         "early_exit_inliers": (1, None, True, True),
+        "map_feature_cache": (0, 4096, True, True),
     },
     "map": {"max_keypoints_per_face": (1, None, True, True)},
     "adaptation": {

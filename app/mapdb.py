@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import zstandard
 
+from app.caching import RecentCache
 from app.checksums import file_sha256
 from app.config import MapDatabaseConfig, ProjectionConfig, RetrievalConfig
 from app.errors import MapDatabaseError, PointCloudError, TrajectoryError
@@ -659,36 +660,6 @@ def refeature_map_database(
 
 
 # ---- load -------------------------------------------------------------------------------------------------
-class _RecentCache:
-    """A thread-safe LRU of read-only values: reads repeat for the few candidates queries keep asking for."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self._lock = threading.Lock()
-        self._values: dict[Any, Any] = {}
-
-    def get(self, key: Any, read: Callable[[], Any]) -> Any:
-        """The cached value of key, else read() (outside the lock: slow reads do not serialize callers)."""
-        with self._lock:
-            if key in self._values:
-                self._values[key] = self._values.pop(key)  # most recent last
-                return self._values[key]
-        value = read()
-        self.put(key, value)
-        return value
-
-    def missing(self, keys: Iterable[Any]) -> list[Any]:
-        """The distinct keys not cached, in order."""
-        with self._lock:
-            return [key for key in dict.fromkeys(keys) if key not in self._values]
-
-    def put(self, key: Any, value: Any) -> None:
-        with self._lock:
-            self._values[key] = value
-            while len(self._values) > self.capacity:
-                self._values.pop(next(iter(self._values)))
-
-
 _read_pool: ThreadPoolExecutor | None = None
 _read_pool_lock = threading.Lock()
 
@@ -716,8 +687,8 @@ class MapDatabase:
         self._map_keypoints: StoredMapKeypoints | None = None
         self._stored_index: WindowIndex | None = None
         self._projector = None
-        self._panorama_cache = _RecentCache(PANORAMA_CACHE)
-        self._keypoint_points_cache = _RecentCache(KEYPOINT_CACHE_PANORAMAS)
+        self._panorama_cache = RecentCache(PANORAMA_CACHE)
+        self._keypoint_points_cache = RecentCache(KEYPOINT_CACHE_PANORAMAS)
         try:
             # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
             self.points_xyz = NpyRows(self.root / "points" / "xyz.npy")
@@ -951,7 +922,7 @@ class StoredMapKeypoints:
         self._offsets = offsets
         self._n_panoramas = int(n_panoramas)
         self._face_px, self._hec = int(face_px), bool(hec)
-        self._cache = _RecentCache(KEYPOINT_CACHE_PANORAMAS)
+        self._cache = RecentCache(KEYPOINT_CACHE_PANORAMAS)
 
     @property
     def n_panoramas(self) -> int:

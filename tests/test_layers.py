@@ -19,6 +19,7 @@ LAYERS = {
     "app.config": 0,
     "app.geometry": 0,
     "app.checksums": 0,
+    "app.caching": 0,  # the LRU that map reads and map-side features share
     "app.types": 0,
     "app.io": 1,  # readers, point-cloud and trajectory types, map build
     "app.synthetic": 2,  # generated towns: LiDAR, camera and ground truth over app.io types (a data source)

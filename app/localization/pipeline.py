@@ -9,6 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
+from app.caching import RecentCache
 from app.config import STAGE1_UPSAMPLE_BY_BACKEND, LocalizationConfig, RetrievalConfig
 from app.errors import LidarRelocError, MapDatabaseError
 from app.features import get_backend
@@ -74,6 +75,13 @@ def _elapsed_ms(start: float) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
+def read_only(features: Features) -> Features:
+    """``features`` with its arrays made read-only: shared between queries once cached."""
+    for array in (features.keypoints, features.scores, features.descriptors):
+        array.flags.writeable = False
+    return features
+
+
 def correspondences_from_view(
     matcher: FeatureBackend,
     query: MatchImage,
@@ -81,11 +89,19 @@ def correspondences_from_view(
     points: MapPoints,
     config: LocalizationConfig,
     timings: dict[str, float],
+    map_features: RecentCache | None = None,
 ) -> ViewTrace:
+    """Two-stage matches of the query and one map view, lifted to 3D; ``map_features`` caches the view's
+    stage-1 features by its key (extraction is deterministic, so a cached view matches as a fresh one)."""
     tic = time.perf_counter()
-    matches = two_stage_match(
-        matcher, query, MatchImage.at_scale(view.image, view.working_scale, view.features), config
-    )
+    view_image = MatchImage.at_scale(view.image, view.working_scale, view.features)
+    if view_image.features is None and map_features is not None and view.key is not None:
+        key = (*view.key, view.working_scale, config.max_keypoints)
+        features = map_features.get(
+            key, lambda: read_only(matcher.extract_map(view_image.working, config.max_keypoints))
+        )
+        view_image = replace(view_image, features=features)
+    matches = two_stage_match(matcher, query, view_image, config)
     timings["matching"] = timings.get("matching", 0.0) + _elapsed_ms(tic)
     tic = time.perf_counter()
     point_ids = lift_to_3d(matches.map_xy, view.point_index, config.lift_radius_px)
@@ -332,8 +348,10 @@ def fine_localize(
     timings: dict[str, float] | None = None,
     trace: FineTrace | None = None,
     gate: GateModel | None = None,
+    map_features: RecentCache | None = None,
 ) -> RelocalizationResult:
-    """One PnP over all candidates' correspondences, then the refiner; ``query`` in ``camera``'s pixels."""
+    """One PnP over all candidates' correspondences, then the refiner; ``query`` in ``camera``'s pixels;
+    ``map_features``: the map views' stage-1 features kept from earlier queries."""
     config = config or LocalizationConfig()
     timings = {} if timings is None else timings
     trace = FineTrace() if trace is None else trace
@@ -347,7 +365,7 @@ def fine_localize(
         timings["views"] = timings.get("views", 0.0) + _elapsed_ms(tic)
         if image is None:
             continue
-        traces.append(correspondences_from_view(matcher, query, image, points, config, timings))
+        traces.append(correspondences_from_view(matcher, query, image, points, config, timings, map_features))
         traces[-1].candidate = candidate
         if len(traces) < len(candidates) and enough_to_stop(traces, camera, config, timings):
             break
@@ -409,6 +427,8 @@ class Relocalizer:
             getattr(self.matcher, "model_dir", None)
         )  # the matcher's calibrated gate, if any
         self.up = map_up_direction(db.panorama_poses)  # headings of poses against a prior's heading
+        capacity = self.config.map_feature_cache
+        self.map_features = RecentCache(capacity) if capacity > 0 else None
 
     def _view(self, query, window_columns) -> MapView:
         upsample = self.config.stage1_upsample
@@ -518,6 +538,7 @@ class Relocalizer:
             timings,
             trace,
             self.gate,
+            self.map_features,
         )
         result = self.check_prior(result, prior)
         timings["total"] = _elapsed_ms(start)

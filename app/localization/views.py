@@ -34,6 +34,7 @@ class ViewImage:
     label: str = ""
     viewpoint: np.ndarray | None = None
     window: tuple[int, int, int, int] | None = None  # (x0, y0, width, height) in its panorama (window views)
+    key: tuple | None = None  # what the image is within its map (equal keys: equal images); None: unique
 
 
 class MapView(Protocol):
@@ -147,6 +148,7 @@ class PanoramaWindowView:
             label=f"panorama {k} window {candidate.window} (columns {x0}+{width}, rows {y0}+{height})",
             viewpoint=window_viewpoint(self.db.panorama_poses[k], x0, width, self.db.face_px, self.db.hec),
             window=(int(x0), int(y0), int(width), int(height)),
+            key=("panorama window", int(k), int(x0), int(y0), int(width), int(height)),
         )
 
     def at_pose(self, T_map_camera: np.ndarray) -> ViewImage | None:  # noqa: ARG002  map views' common interface

@@ -81,6 +81,29 @@ def test_upsampled_stage_one_keeps_the_coordinates_right(street_db):
     assert trace_counts[1] != trace_counts[0]  # stage 1 did run on other (larger) images
 
 
+def test_cached_window_features_give_the_answers_of_a_fresh_extraction(street_db):
+    """A query that asks for windows an earlier query matched reuses their stage-1 features: the same
+    candidates, correspondences and pose as a relocalizer that extracts every window every time."""
+    fresh = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(map_feature_cache=0))
+    cached = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(map_feature_cache=4))
+    assert fresh.map_features is None and cached.map_features is not None
+    lookups = []
+    for position, heading in [QUERIES[0], QUERIES[0], QUERIES[1], QUERIES[2], QUERIES[0]]:
+        image, _ = render_query(street_db, position, heading)
+        hits, misses = cached.map_features.hits, cached.map_features.misses
+        expected = fresh.relocalize(image, CAMERA)
+        result, _, trace = cached.relocalize_detailed(image, CAMERA)
+        assert result.status is expected.status is Status.localized, result.reason
+        assert (result.inliers, result.n_correspondences) == (expected.inliers, expected.n_correspondences)
+        assert [c.panorama_id for c in result.candidates] == [c.panorama_id for c in expected.candidates]
+        np.testing.assert_array_equal(result.T_map_camera, expected.T_map_camera)
+        # every matched view asks the cache once
+        lookups.append((cached.map_features.hits - hits, cached.map_features.misses - misses))
+        assert sum(lookups[-1]) == len(trace.rounds[0]) > 0
+    assert lookups[0][0] == 0 and lookups[1] == (sum(lookups[0]), 0)  # the same query again: all cached
+    assert len(cached.map_features) <= 4
+
+
 def test_a_prior_that_excludes_the_map_gives_no_candidate(street_db, relocalizer):
     image, _ = render_query(street_db, *QUERIES[0])
     prior = PosePrior(position=np.array([500.0, 0.0, 0.0]), radius_m=10.0)
