@@ -271,6 +271,9 @@ def test_streamed_frames_join_each_query_with_the_earlier_queries_matches(kitti_
     streamed = evaluate_kitti(
         KITTI, EvaluationOptions(**base, frames_per_query=2, stream_frames=True), log=lambda _line: None
     )
+    # The report counts the map windows each query's matching found extracted by an earlier query.
+    cache = single["map_feature_cache"]
+    assert cache["capacity"] == 128 and cache["misses"] >= 1
     first, *later = streamed["queries"]
     keys = ("status", "reason", "inliers", "n_correspondences")
     assert [first[k] for k in keys] == [single["queries"][0][k] for k in keys]

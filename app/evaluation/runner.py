@@ -306,7 +306,7 @@ def evaluate_kitti(
         db, db_info = open_map_database(
             sequence, map_frames, db_config, backend, cache, log, model_key, config.mapbuild
         )
-        records = _run_queries(
+        records, relocalizer = _run_queries(
             queries,
             db,
             backend,
@@ -322,6 +322,10 @@ def evaluate_kitti(
         if scratch is not None:
             scratch.cleanup()
     report = summarize(records, options.retrieval_only)
+    cached = getattr(relocalizer, "map_features", None)
+    if cached is not None:  # how often a query matched a map window an earlier query had extracted
+        counts = {"capacity": cached.capacity, "hits": cached.hits, "misses": cached.misses}
+        report["map_feature_cache"] = counts
     if options.track:
         report["track"] = track_summary(records)
     report["settings"] = {
@@ -376,7 +380,7 @@ def _run_queries(
     retrieval: RetrievalConfig,
     log: Log,
     make_relocalizer: RelocalizerFactory,
-) -> list[QueryRecord]:
+) -> tuple[list[QueryRecord], Relocalizer | None]:
     retriever = Retriever(db, backend, retrieval)
     relocalizer = None
     if not options.retrieval_only:
@@ -481,7 +485,7 @@ def _run_queries(
         )
         records.append(record)
         log(_progress_line(number, len(frames), record))
-    return records
+    return records, relocalizer
 
 
 def odometry_with_noise(
