@@ -3,6 +3,7 @@
 python3 tests/benchmarks/bench_scale.py [--sizes 0.25,0.5,1,2] [--queries 20] [--backend xfeat]
        [--prior-radius 10] [--interval 1.0] [--voxel 0.1] [--out DIR [--reuse]] [--index-precision P]
        [--set map.store_panoramas=false] [--set map.descriptor_precision=float16] [--cold]
+       [--towns-from EARLIER_OUT]
 
 Per map length, three fresh processes: one generates the town, one ingests it (ingest time as the
 service reads PCD + TUM, database size on disk, peak RSS of the ingest alone), the third opens the database
@@ -10,7 +11,8 @@ as a serving process does and queries it with a pose prior of --prior-radius m a
 RR at 1 m / 3 deg, latency p50/p95 of the full pipeline, the median of each stage's timings_ms), then
 reports its RSS after those queries and the median time to read one candidate's map data cold. --reuse
 serves databases already under --out; --cold drops a database's files from the page cache before serving
-it (otherwise what an earlier run read stays cached and its candidates read faster).
+it (otherwise what an earlier run read stays cached and its candidates read faster). --towns-from ingests
+the towns an earlier --out generated, so that two codes' maps of the same towns can be served in turn.
 The town grid grows with the length (ceil(sqrt(length / 144 m)) blocks a side: about as much street as
 the drive is long), so longer drives see new streets as well as revisits.
 The last line is one JSON object with the rows, a power-law fit (exponent of value ~ length^b) per
@@ -101,6 +103,17 @@ def generate_size(length_m: float, args: dict, out: Path) -> dict:
         "generate_s": round(time.perf_counter() - tic, 1),
         "map_pcd_mb": round(paths.map_pcd.stat().st_size / 2**20, 1),
     }
+
+
+def linked_town(source: Path, out: Path) -> dict:
+    """--towns-from: ``source``'s generated town linked into ``out`` (ingested again, not generated)."""
+    if not (source / "dataset" / "map.pcd").is_file():
+        raise SystemExit(f"--towns-from: no generated town in {source / 'dataset'}")
+    out.mkdir(parents=True, exist_ok=True)
+    if not (out / "dataset").exists():
+        (out / "dataset").symlink_to((source / "dataset").resolve())
+    built = json.loads((source / "build.json").read_text()) if (source / "build.json").is_file() else {}
+    return {k: built[k] for k in ("blocks", "generate_s", "map_pcd_mb") if k in built}
 
 
 def ingest_size(args: dict, out: Path) -> dict:
@@ -215,7 +228,12 @@ def measure_size(length_m: float, args: dict, out: Path, context) -> dict:
     if args["reuse"] and (out / "db" / "manifest.json").is_file() and (out / "build.json").is_file():
         row = json.loads((out / "build.json").read_text())
     else:
-        row = _in_process(context, generate_size, length_m, args, out)
+        towns = args.get("towns_from")
+        row = (
+            linked_town(Path(towns) / out.name, out)
+            if towns
+            else _in_process(context, generate_size, length_m, args, out)
+        )
         if "error" not in row:
             row = {**row, **_in_process(context, ingest_size, args, out)}
             (out / "build.json").write_text(json.dumps(row))
@@ -270,6 +288,11 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="keep the datasets and databases here (default: temp)")
     parser.add_argument("--reuse", action="store_true", help="serve databases already built under --out")
     parser.add_argument(
+        "--towns-from",
+        default=None,
+        help="ingest the towns generated under this earlier --out (linked, not generated again)",
+    )
+    parser.add_argument(
         "--cold",
         action="store_true",
         help="drop each database's files from the page cache before serving it (runs compare alike)",
@@ -292,6 +315,7 @@ def main() -> None:
         "workers": a.workers,
         "seed": a.seed,
         "reuse": a.reuse,
+        "towns_from": a.towns_from,
         "cold": a.cold,
         "index_precision": a.index_precision,
         "set": a.set,
