@@ -20,6 +20,7 @@ Layout (format_version 2; version 1 maps, whose panoramas are zlib .npz files, a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import json
@@ -30,7 +31,7 @@ import time
 import uuid
 import zipfile
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Generator, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -54,7 +55,6 @@ from app.projection.hec import N_FACES
 from app.projection.panorama import (
     PREPARED_CELLS,
     PREPARED_INTENSITY,
-    Panorama,
     StoredMapProjector,
     cell_ordered,
 )
@@ -302,15 +302,19 @@ def _build_retrieval_index(features_dir: Path, n_panoramas: int, config: MapData
             reader.close()
 
 
-def save_panorama_arrays(path: Path, **arrays: np.ndarray) -> None:
-    """Arrays as an uncompressed .npz compressed whole by zstd (``NNNNNN.npz.zst``, format 2)."""
+def panorama_file_bytes(**arrays: np.ndarray) -> bytes:
+    """Arrays as an uncompressed .npz compressed whole by zstd: a panorama file's bytes (format 2)."""
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
         for name, array in arrays.items():
             with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
-    compressed = zstandard.ZstdCompressor(level=PANORAMA_ZSTD_LEVEL).compress(buffer.getbuffer())
-    Path(path).write_bytes(compressed)
+    return zstandard.ZstdCompressor(level=PANORAMA_ZSTD_LEVEL).compress(buffer.getbuffer())
+
+
+def save_panorama_arrays(path: Path, **arrays: np.ndarray) -> None:
+    """A panorama file (``NNNNNN.npz.zst``, format 2) of the arrays."""
+    Path(path).write_bytes(panorama_file_bytes(**arrays))
 
 
 def load_panorama_arrays(path: Path) -> dict[str, np.ndarray]:
@@ -369,15 +373,13 @@ class _Staging:
         (root / "panoramas").mkdir(parents=True)
         self.features = _FeatureWriter(root / "features", descriptor_precision)
 
-    def add(
-        self, k: int, image: np.ndarray, point_index: np.ndarray, faces: list[tuple[Features, np.ndarray]]
-    ):
-        if self.store_panoramas:
-            save_panorama_arrays(self.root / panorama_file(k), image=image, point_index=point_index)
-        valid = point_index >= 0
-        self.covisibility[distinct_ids(point_index[valid], self._slot)] += 1
+    def add(self, k: int, record: PanoramaRecord) -> None:
+        if record.file_bytes is not None:
+            (self.root / panorama_file(k)).write_bytes(record.file_bytes)
+        valid = record.point_index >= 0
+        self.covisibility[distinct_ids(record.point_index[valid], self._slot)] += 1
         self.valid_per_bin += self._bin_counts(valid)
-        self.features.add(faces)
+        self.features.add(record.faces)
 
     def _bin_counts(self, mask: np.ndarray) -> np.ndarray:
         bins = self._pixel_bin[mask]
@@ -406,7 +408,37 @@ def map_keypoints_from_arrays(
     )
 
 
-def ordered_map(function: Callable[[Any], Any], items: Iterable[Any], threads: int) -> Iterator[Any]:
+@dataclasses.dataclass(frozen=True)
+class PanoramaRecord:
+    """What ingest keeps of one panorama, made in the ingest thread that renders it."""
+
+    image: np.ndarray  # uint8 (H, 4H)
+    point_index: np.ndarray  # int32 (H, 4H), -1 empty
+    file_bytes: bytes | None  # the panorama's file; None where the map renders its panoramas
+    faces: list[tuple[Features, np.ndarray]]  # per face: features and their map-point ids
+
+
+@dataclasses.dataclass
+class PanoramaMaker:
+    """Renders, describes and encodes the panorama at a pose: ingest's work per panorama."""
+
+    projector: MapProjector
+    backend: FeatureBackend
+    config: MapDatabaseConfig
+
+    def __call__(self, pose: np.ndarray) -> PanoramaRecord:
+        panorama = self.projector.project_panorama(pose)
+        point_index = panorama.point_index.astype(np.int32)
+        faces = _face_features(self.backend, panorama.image, panorama.point_index, self.config)
+        file_bytes = None
+        if self.config.store_panoramas:
+            file_bytes = panorama_file_bytes(image=panorama.image, point_index=point_index)
+        return PanoramaRecord(panorama.image, point_index, file_bytes, faces)
+
+
+def ordered_map(
+    function: Callable[[Any], Any], items: Iterable[Any], threads: int
+) -> Generator[Any, None, None]:
     """function(item) for each item, in order, with up to ``threads`` computed ahead of the one consumed
     (threads: the extractor, zlib, zstd, OpenCV and the large NumPy operations release the GIL)."""
     if threads <= 1:
@@ -469,17 +501,14 @@ def build_map_database(
             config.descriptor_precision,
             config.store_panoramas,
         )
-
-        def describe(pose: np.ndarray) -> tuple[Panorama, list[tuple[Features, np.ndarray]]]:
-            panorama = projector.project_panorama(pose)
-            return panorama, _face_features(backend, panorama.image, panorama.point_index, config)
-
-        computed = ordered_map(describe, poses, panorama_threads or default_panorama_threads())
-        for k, (panorama, faces) in enumerate(computed):
-            staging.add(k, panorama.image, panorama.point_index.astype(np.int32), faces)
-            if on_panorama is not None:
-                on_panorama(k, panorama.image)
-            report("panoramas", (k + 1) / len(poses))
+        maker = PanoramaMaker(projector, backend, config)
+        records = ordered_map(maker, poses, panorama_threads or default_panorama_threads())
+        with contextlib.closing(records):  # a failure stops the workers before the staging is removed
+            for k, record in enumerate(records):
+                staging.add(k, record)
+                if on_panorama is not None:
+                    on_panorama(k, record.image)
+                report("panoramas", (k + 1) / len(poses))
         summary = staging.features.finish()
         if summary.n_keypoints == 0:
             raise MapDatabaseError("no feature of any panorama lifts to a map point", source=cloud.source)
