@@ -373,7 +373,7 @@ class _Staging:
         (root / "panoramas").mkdir(parents=True)
         self.features = _FeatureWriter(root / "features", descriptor_precision)
 
-    def add(self, k: int, record: PanoramaRecord) -> None:
+    def add(self, k: int, record: IngestedPanorama) -> None:
         if record.file_bytes is not None:
             (self.root / panorama_file(k)).write_bytes(record.file_bytes)
         valid = record.point_index >= 0
@@ -409,7 +409,7 @@ def map_keypoints_from_arrays(
 
 
 @dataclasses.dataclass(frozen=True)
-class PanoramaRecord:
+class IngestedPanorama:
     """What ingest keeps of one panorama, made in the ingest thread that renders it."""
 
     image: np.ndarray  # uint8 (H, 4H)
@@ -426,14 +426,14 @@ class PanoramaMaker:
     backend: FeatureBackend
     config: MapDatabaseConfig
 
-    def __call__(self, pose: np.ndarray) -> PanoramaRecord:
+    def __call__(self, pose: np.ndarray) -> IngestedPanorama:
         panorama = self.projector.project_panorama(pose)
         point_index = panorama.point_index.astype(np.int32)
         faces = _face_features(self.backend, panorama.image, panorama.point_index, self.config)
         file_bytes = None
         if self.config.store_panoramas:
             file_bytes = panorama_file_bytes(image=panorama.image, point_index=point_index)
-        return PanoramaRecord(panorama.image, point_index, file_bytes, faces)
+        return IngestedPanorama(panorama.image, point_index, file_bytes, faces)
 
 
 def ordered_map(
