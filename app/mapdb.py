@@ -359,10 +359,8 @@ class _Staging:
         face_px: int,
         hec: bool,
         descriptor_precision: str = "float32",
-        store_panoramas: bool = True,
     ) -> None:
         self.root = root
-        self.store_panoramas = store_panoramas
         self.covisibility = np.zeros(n_points, np.int64)
         # The last pixel slot that wrote each point: a panorama's distinct points without sorting its ids.
         self._slot = np.zeros(n_points, np.int32)
@@ -499,7 +497,6 @@ def build_map_database(
             config.projection.face_px,
             config.projection.hec,
             config.descriptor_precision,
-            config.store_panoramas,
         )
         maker = PanoramaMaker(projector, backend, config)
         records = ordered_map(maker, poses, panorama_threads or default_panorama_threads())
