@@ -177,12 +177,14 @@ def test_adaptation_swaps_in_features_of_the_map_model_while_the_map_keeps_answe
     assert job.state == "succeeded", job.message
     assert job.kind == "adapt"
     # Polling sees the 2 s stand-in training; the later stages of a small map can pass between two polls
-    # (their reports are tested on refeature_map_database itself), but whatever is seen comes in order.
-    stages = [stage for _, stage, _ in seen if stage is not None]
+    # (their reports are tested on refeature_map_database itself), but whatever is seen running comes in
+    # order; a finished job says "done" (after "checksums", the running job's last stage).
+    stages = [stage for state, stage, _ in seen if state == "running" and stage is not None]
     assert "training" in stages, stages
     order = list(ADAPTATION_SPANS)
     ranks = [order.index(stage) for stage in stages]
     assert ranks == sorted(ranks), stages
+    assert job.stage == "done"
     progress = [p for _, _, p in seen]
     assert progress == sorted(progress) and job.progress == 1.0
 
