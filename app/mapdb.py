@@ -67,7 +67,7 @@ from app.retrieval.index import (
     sample_rows,
     save_window_index,
 )
-from app.retrieval.windows import nominal_geometry, pixel_elevations_deg
+from app.retrieval.windows import crop_window, nominal_geometry, pixel_elevations_deg
 
 FORMAT_VERSION = 2
 READABLE_FORMAT_VERSIONS = (1, 2)
@@ -90,6 +90,7 @@ def _no_progress(_stage: str, _fraction: float) -> None:
 
 ELEVATION_BIN_DEG = 1.0
 PANORAMA_CACHE = 16  # image and point index of the 16 most recent panoramas (~75 MB at 480 px)
+WINDOW_CACHE = 48  # rendered windows of maps without stored panoramas (~1 MB each at 480 px)
 KEYPOINT_CACHE_PANORAMAS = 64  # retrieval keypoints of the 64 most recent candidates (~1 MB each at 4x1024)
 # Candidates' retrieval keypoints not cached yet are read this many at a time: a cold read waits on the
 # disk (pread and NumPy release the GIL); 30 cold candidates 71 -> 42 ms on the 10 km map (docs/results.md).
@@ -714,6 +715,7 @@ class MapDatabase:
         self._stored_index: WindowIndex | None = None
         self._projector = None
         self._panorama_cache = RecentCache(PANORAMA_CACHE)
+        self._window_cache = RecentCache(WINDOW_CACHE)
         self._keypoint_points_cache = RecentCache(KEYPOINT_CACHE_PANORAMAS)
         try:
             # Arrays that grow with the map are read per request (NpyRows): serving memory follows use.
@@ -840,6 +842,30 @@ class MapDatabase:
             return {name: arrays[name] for name in ("image", "point_index")}
         except (OSError, ValueError, KeyError, EOFError, zstandard.ZstdError) as error:
             raise MapDatabaseError(f"panorama {k} is unreadable: {error}", source=str(path)) from error
+
+    def panorama_window(self, k: int, x0: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+        """(image, point_index) of columns [x0, x0 + width) of panorama k (mod its width), all rows. A map
+        that renders its panoramas renders only the window (the full render's pixels, ~1/3 of the work)
+        unless the whole panorama is cached."""
+        k = self._check_panorama(k)
+        if self.config.store_panoramas or not self._panorama_cache.missing([k]):
+            return (
+                crop_window(self.panorama_image(k), x0, width),
+                crop_window(self.panorama_point_index(k), x0, width),
+            )
+        x0 = int(x0) % (N_FACES * self.face_px)
+        arrays = self._window_cache.get((k, x0, int(width)), lambda: self._render_window(k, x0, int(width)))
+        return arrays["image"], arrays["point_index"]
+
+    def _render_window(self, k: int, x0: int, width: int) -> dict[str, np.ndarray]:
+        panorama = self.projector().project_panorama(self.panorama_poses[k], (x0, width))
+        arrays = {
+            "image": crop_window(panorama.image, x0, width),
+            "point_index": crop_window(panorama.point_index, x0, width).astype(np.int32),
+        }
+        for array in arrays.values():
+            array.setflags(write=False)  # shared between callers
+        return arrays
 
     def panorama_image(self, k: int) -> np.ndarray:
         """uint8 (H, 4H) panorama k."""

@@ -490,6 +490,15 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
         index = reopened.panorama_point_index(k)
         np.testing.assert_array_equal(index, db.panorama_point_index(k))
     assert reopened.panorama_image(1) is reopened.panorama_image(1)  # cached, not rendered per call
+    # A window of a panorama not cached is rendered alone, with the stored map's pixels.
+    fresh = MapDatabase.load(tmp_path / "lean", verify=False)
+    for k, x0, n in [(0, 10, 100), (2, 4 * db.face_px - 30, 90), (2, 50, 100)]:
+        image, index = fresh.panorama_window(k, x0, n)
+        np.testing.assert_array_equal(image, crop_window(db.panorama_image(k), x0, n))
+        np.testing.assert_array_equal(index, crop_window(db.panorama_point_index(k), x0, n))
+        assert index.shape == (db.face_px, n) and not index.flags.writeable
+    assert len(fresh._panorama_cache) == 0 and len(fresh._window_cache) == 3  # no whole render
+    assert fresh.panorama_window(0, 10, 100)[0] is fresh.panorama_window(0, 10, 100)[0]
     assert not reopened.panorama_point_index(0).flags.writeable
     camera = PinholeCamera(width=320, height=120, fx=200.0, fy=200.0, cx=160.0, cy=60.0)
     T = db.panorama_poses[1] @ np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])

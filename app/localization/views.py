@@ -15,7 +15,7 @@ from app.geometry import invert_pose, make_pose, transform_points
 from app.io.types import PinholeCamera
 from app.localization.lifting import Projection
 from app.projection.hec import N_FACES, directions_to_panorama_pixels, panorama_pixels_to_directions
-from app.retrieval.windows import crop_window, pixel_elevations_deg
+from app.retrieval.windows import pixel_elevations_deg
 from app.types import Candidate
 
 
@@ -63,6 +63,8 @@ class PanoramaSource(Protocol):
     def panorama_image(self, k: int) -> np.ndarray: ...
 
     def panorama_point_index(self, k: int) -> np.ndarray: ...
+
+    def panorama_window(self, k: int, x0: int, width: int) -> tuple[np.ndarray, np.ndarray]: ...
 
     def panorama_features(self, k: int) -> tuple[Features, np.ndarray]: ...
 
@@ -137,9 +139,10 @@ class PanoramaWindowView:
             features = features_in_window(
                 self.db.panorama_features(k)[0], x0, y0, width, height, N_FACES * self.db.face_px
             )
+        image, point_index = self.db.panorama_window(k, x0, width)
         return ViewImage(
-            image=np.ascontiguousarray(crop_window(self.db.panorama_image(k), x0, width)[rows]),
-            point_index=np.ascontiguousarray(crop_window(self.db.panorama_point_index(k), x0, width)[rows]),
+            image=np.ascontiguousarray(image[rows]),
+            point_index=np.ascontiguousarray(point_index[rows]),
             working_scale=self.working_scale,
             features=features,
             project=partial(

@@ -16,7 +16,7 @@ from app.config import ProjectionConfig
 from app.errors import PointCloudError, TrajectoryError
 from app.io.npyrows import NpyRows
 from app.io.types import PinholeCamera, PointCloud
-from app.projection.hec import N_FACES, face_focal_px, side_face_pixels
+from app.projection.hec import N_FACES, face_focal_px, panorama_pixels_to_directions, side_face_pixels
 from app.projection.intensity import (
     equalize_map_intensity,
     rescale_map_intensity,
@@ -64,10 +64,20 @@ def project_hec(points_local: np.ndarray, intensity: np.ndarray, config: Project
 
 
 def project_hec_blocks(
-    n: int, points_block: Callable[[int, int], np.ndarray], intensity: np.ndarray, config: ProjectionConfig
+    n: int,
+    points_block: Callable[[int, int], np.ndarray],
+    intensity: np.ndarray,
+    config: ProjectionConfig,
+    columns: tuple[int, int] | None = None,
 ) -> Raster:
-    """:func:`project_hec` with the local points given block by block as (3, b - a)."""
+    """:func:`project_hec` with the local points given block by block as (3, b - a); ``columns`` (x0, n):
+    splat only points that can reach columns [x0, x0 + n) (mod the width): those pixels are exact."""
     face_px = config.face_px
+    width = N_FACES * face_px
+    if columns is not None:  # a point reaches the pixels within its splat radius, and their hole fill
+        reach = config.splat_max_px + 2
+        first = np.float32(columns[0] - reach - 0.5)
+        span = np.float32(columns[1] + 2 * reach)
     canvas = Canvas(N_FACES * face_px, face_px, config.splat_max_px)
     focal = face_focal_px(face_px, config.hec)
     near2, radius2 = np.float32(config.near_m**2), np.float32(config.radius_m**2)
@@ -84,6 +94,8 @@ def project_hec_blocks(
         valid &= range2 <= radius2
         with np.errstate(divide="ignore", invalid="ignore"):  # forward == 0 only for invalid points
             col, row = side_face_pixels(x, y, z, face_px, config.hec, np.sqrt(forward2))
+            if columns is not None:
+                valid &= np.mod(col - first, np.float32(width)) < span
         depth = np.sqrt(range2)
         return col, row, depth, intensity[a:b], splat_radius_px(depth, focal, config), valid
 
@@ -145,12 +157,21 @@ class MapProjector:
     def crop(self, centre_map: np.ndarray, radius_m: float, frustum_planes: np.ndarray | None = None) -> Crop:
         return self._cells.query(np.asarray(centre_map, np.float64), radius_m, frustum_planes)
 
-    def project_panorama(self, T_map_pano: np.ndarray) -> Panorama:
-        """The panorama at a LiDAR pose (x forward, y left, z up; tilt kept) of the points within radius_m."""
+    def project_panorama(self, T_map_pano: np.ndarray, window: tuple[int, int] | None = None) -> Panorama:
+        """The panorama at a LiDAR pose (x forward, y left, z up; tilt kept) of the points within radius_m.
+        ``window`` (x0, width): only columns [x0, x0 + width) (mod the width) are guaranteed, and they are
+        the full panorama's to the bit; the rest may be empty. A window's view reads and splats ~1/3 of the
+        points."""
         pose = _checked_pose(T_map_pano)
-        crop = self.crop(pose[:3, 3], self.config.radius_m)
+        span = None if window is None else exact_render_span(window, self.config)
+        planes = None if span is None else _span_planes(pose, span, self.config)
+        crop = self.crop(pose[:3, 3], self.config.radius_m, planes)
         raster = project_hec_blocks(
-            crop.size, self._local_blocks(crop, pose), self._crop_intensity(crop), self.config
+            crop.size,
+            self._local_blocks(crop, pose),
+            self._crop_intensity(crop),
+            self.config,
+            columns=span,
         )
         return Panorama(
             image=map_image(raster, self.config),
@@ -191,8 +212,12 @@ class MapProjector:
     def _map_index(self, raster_index: np.ndarray, crop: Crop) -> np.ndarray:
         out = np.full(raster_index.shape, -1, dtype=np.int32)
         hit = raster_index >= 0
-        out[hit] = self._crop_ids(crop)[raster_index[hit]]
+        out[hit] = self._ids_at(crop, raster_index[hit])
         return out
+
+    def _ids_at(self, crop: Crop, positions: np.ndarray) -> np.ndarray:
+        """Map-point ids of the crop's points at ``positions`` (indices into the gathered crop)."""
+        return self._crop_ids(crop)[positions]
 
     # The crop's prepared points: (3, n) float32 relative to origin, equalized intensity, map-point ids.
     def _crop_xyz(self, crop: Crop) -> np.ndarray:
@@ -263,13 +288,64 @@ class StoredMapProjector(MapProjector):
         return np.concatenate(parts) if parts else rows.rows(0, 0)
 
     def _crop_xyz(self, crop: Crop) -> np.ndarray:
-        return np.ascontiguousarray((self._runs(self._points, crop) - self.origin).T, dtype=np.float32)
+        rows = self._runs(self._points, crop)
+        out = np.empty((3, len(rows)), np.float32)  # (3, n) relative to the origin, in one pass
+        np.subtract(rows.T, self.origin[:, None], out=out, casting="same_kind")
+        return out
 
     def _crop_intensity(self, crop: Crop) -> np.ndarray:
         return self._runs(self._intensity_rows, crop)
 
     def _crop_ids(self, crop: Crop) -> np.ndarray:  # in cell order, a point's id is its slot
         return crop.slots(np.arange(crop.size, dtype=np.int64)).astype(np.int32)
+
+    def _ids_at(self, crop: Crop, positions: np.ndarray) -> np.ndarray:
+        # Only the shown points' slots: a render shows ~1 in 5 of a crop's points.
+        return crop.slots(positions.astype(np.int64)).astype(np.int32)
+
+
+def exact_render_span(window: tuple[int, int], config: ProjectionConfig) -> tuple[int, int] | None:
+    """The columns (x0, n) a render must get right so that a window's columns are the full panorama's:
+    the window plus the CLAHE tiles its pixels interpolate between. None: the whole panorama (a span over
+    half the width, or CLAHE tiles that do not divide the panorama)."""
+    width = N_FACES * config.face_px
+    x0, n = int(window[0]) % width, int(window[1])
+    first, stop = x0, x0 + n
+    if config.clahe:
+        rows = max(1, int(config.clahe_tiles))  # as app.projection.intensity.apply_clahe
+        tiles = max(1, round(rows * width / config.face_px))
+        if width % tiles or config.face_px % rows:
+            return None
+        tile = width // tiles
+        # A pixel x blends the tiles floor(x / tile - 1/2) and the next one (OpenCV's CLAHE).
+        first = tile * int(np.floor(x0 / tile - 0.5))
+        stop = tile * (int(np.floor((x0 + n - 1) / tile - 0.5)) + 2)
+    # The median filter and the depth-edge channel look a few pixels further.
+    margin = max(int(config.median_ksize), 0) + (12 if config.depth_edge_weight > 0 else 0)
+    first, stop = first - margin, stop + margin
+    if stop - first > width // 2 - 4 * (config.splat_max_px + 4):  # the wedge of _span_planes < 180 deg
+        return None
+    return first % width, stop - first
+
+
+def _span_planes(pose: np.ndarray, span: tuple[int, int], config: ProjectionConfig) -> np.ndarray:
+    """(2, 4) map-frame half-spaces n.p + d >= 0 through the pose's origin that hold every direction of
+    panorama columns ``span`` (a wedge about the pose's z; a margin covers the splats), for the cell crop."""
+    margin = config.splat_max_px + 4
+    edges = np.array([span[0] - 0.5 - margin, span[0] + span[1] - 0.5 + margin], np.float64)
+    directions = panorama_pixels_to_directions(
+        edges, np.full(2, 0.5 * config.face_px - 0.5), config.face_px, config.hec
+    )
+    azimuth = np.arctan2(-directions[:, 1], directions[:, 0])  # columns grow with atan2(-y, x)
+    normals_local = np.array(
+        [
+            [-np.sin(azimuth[0]), -np.cos(azimuth[0]), 0.0],  # clockwise of the first edge
+            [np.sin(azimuth[1]), np.cos(azimuth[1]), 0.0],  # anticlockwise of the last edge
+        ]
+    )
+    normals = normals_local @ pose[:3, :3].T
+    offsets = -normals @ pose[:3, 3]
+    return np.concatenate([normals, offsets[:, None]], axis=1)
 
 
 def render_perspective(

@@ -30,7 +30,7 @@ from app.localization.views import (
 from app.projection.hec import panorama_pixels_to_directions
 from app.projection.panorama import MapProjector
 from app.retrieval.query import preprocess_query
-from app.retrieval.windows import geometry_for_camera
+from app.retrieval.windows import crop_window, geometry_for_camera
 from app.types import Candidate, Reason
 
 CAMERA = PinholeCamera(800, 300, 450.0, 450.0, 399.5, 149.5)
@@ -61,6 +61,9 @@ class StreetMap:
 
     def panorama_point_index(self, k: int) -> np.ndarray:  # noqa: ARG002 (MapView protocol)
         return self.index
+
+    def panorama_window(self, k: int, x0: int, width: int) -> tuple[np.ndarray, np.ndarray]:  # noqa: ARG002
+        return crop_window(self.image, x0, width), crop_window(self.index, x0, width)
 
     def panorama_features(self, k: int) -> tuple[Features, np.ndarray]:  # noqa: ARG002 (MapView protocol)
         return self.stored, np.zeros(len(self.stored), np.int64)

@@ -188,3 +188,29 @@ def test_block_size_does_not_change_the_result(projector, monkeypatch):
     np.testing.assert_array_equal(blocked.point_index, whole.point_index)
     np.testing.assert_array_equal(blocked.image, whole.image)
     np.testing.assert_array_equal(blocked.depth, whole.depth)
+
+
+@pytest.mark.parametrize("hec", [True, False])
+def test_a_window_render_shows_the_full_panoramas_pixels_in_its_columns(street_cloud, hec):
+    from app.projection.panorama import exact_render_span
+    from app.retrieval.windows import crop_window
+
+    config = dataclasses.replace(CONFIG, hec=hec)
+    projector = MapProjector(street_cloud, config)
+    pose = pano_pose(yaw_deg=20, roll_deg=2)
+    full = projector.project_panorama(pose)
+    width = 4 * FACE
+    # Windows inside one face, across faces, across the panorama's seam, and wider than a face.
+    for x0, n in [(0, 60), (45, 108), (100, 108), (200, 30), (430, 108), (470, 40), (350, 150)]:
+        window = projector.project_panorama(pose, (x0, n))
+        assert exact_render_span((x0, n), config) is not None  # a real window render, not the fallback
+        np.testing.assert_array_equal(crop_window(window.image, x0, n), crop_window(full.image, x0, n))
+        np.testing.assert_array_equal(
+            crop_window(window.point_index, x0, n), crop_window(full.point_index, x0, n)
+        )
+        assert (crop_window(window.point_index, x0, n) >= 0).mean() > 0.2  # the street is in view
+        # ... and the render did skip the rest: columns far from the window are empty.
+        far = crop_window(window.point_index, x0 + n + width // 4, width // 8)
+        assert (far < 0).all()
+    assert exact_render_span((0, 3 * FACE), config) is None  # over half the panorama: rendered whole
+    np.testing.assert_array_equal(projector.project_panorama(pose, (0, 3 * FACE)).image, full.image)
