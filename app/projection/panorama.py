@@ -99,7 +99,8 @@ def project_hec_blocks(
         depth = np.sqrt(range2)
         return col, row, depth, intensity[a:b], splat_radius_px(depth, focal, config), valid
 
-    return rasterize_splats(prepare_splats(n, block, canvas), canvas, config, wrap_x=True)
+    splats = prepare_splats(n, block, canvas)
+    return rasterize_splats(splats, canvas, config, wrap_x=True, columns=columns)
 
 
 class MapProjector:
