@@ -71,14 +71,15 @@ def project_hec_blocks(
     columns: tuple[int, int] | None = None,
 ) -> Raster:
     """:func:`project_hec` with the local points given block by block as (3, b - a); ``columns`` (x0, n):
-    splat only points that can reach columns [x0, x0 + n) (mod the width): those pixels are exact."""
+    only the points that can reach columns [x0, x0 + n) (mod the width), rasterized on a canvas of those
+    columns and a margin: those pixels are exact, the rest of the raster empty."""
     face_px = config.face_px
     width = N_FACES * face_px
+    shift, canvas_width = 0, width
     if columns is not None:  # a point reaches the pixels within its splat radius, and their hole fill
         reach = config.splat_max_px + 2
-        first = np.float32(columns[0] - reach - 0.5)
-        span = np.float32(columns[1] + 2 * reach)
-    canvas = Canvas(N_FACES * face_px, face_px, config.splat_max_px)
+        shift, canvas_width = int(columns[0]) - reach, int(columns[1]) + 2 * reach
+    canvas = Canvas(canvas_width, face_px, config.splat_max_px)
     focal = face_focal_px(face_px, config.hec)
     near2, radius2 = np.float32(config.near_m**2), np.float32(config.radius_m**2)
 
@@ -95,12 +96,24 @@ def project_hec_blocks(
         with np.errstate(divide="ignore", invalid="ignore"):  # forward == 0 only for invalid points
             col, row = side_face_pixels(x, y, z, face_px, config.hec, np.sqrt(forward2))
             if columns is not None:
-                valid &= np.mod(col - first, np.float32(width)) < span
+                # The whole panorama's pixel column (rounded and clamped as a full render does), moved to the
+                # canvas: integers, so the canvas rounds them to the same pixels.
+                col = np.mod(np.clip(np.rint(col), 0, width - 1) - np.float32(shift), np.float32(width))
+                valid &= col < canvas_width
         depth = np.sqrt(range2)
         return col, row, depth, intensity[a:b], splat_radius_px(depth, focal, config), valid
 
     splats = prepare_splats(n, block, canvas)
-    return rasterize_splats(splats, canvas, config, wrap_x=True, columns=columns)
+    raster = rasterize_splats(splats, canvas, config, wrap_x=columns is None)
+    if columns is None:
+        return raster
+    # Back into a panorama-sized raster at the columns' own x, which CLAHE's tiles need.
+    at = np.mod(np.arange(shift, shift + canvas_width), width)
+    value = np.full((face_px, width), np.nan, np.float32)
+    depth = np.zeros((face_px, width), np.float32)
+    index = np.full((face_px, width), -1, np.int32)
+    value[:, at], depth[:, at], index[:, at] = raster.intensity, raster.depth, raster.index
+    return Raster(value, depth, index)
 
 
 class MapProjector:

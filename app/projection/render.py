@@ -215,15 +215,9 @@ def rasterize(
 
 
 def rasterize_splats(
-    splats: Splats,
-    canvas: Canvas,
-    config: ProjectionConfig,
-    *,
-    wrap_x: bool = False,
-    columns: tuple[int, int] | None = None,
+    splats: Splats, canvas: Canvas, config: ProjectionConfig, *, wrap_x: bool = False
 ) -> Raster:
-    """The z-buffer over prepared :class:`Splats`: nearest key per pixel, then the soft band's mean;
-    ``columns`` (x0, n): holes are filled only there (mod the width; the caller's exact span)."""
+    """The z-buffer over prepared :class:`Splats`: nearest key per pixel, then the soft band's mean."""
     width = canvas.width
     radius = splats.radius
     groups = _groups(splats.base, radius, splats.keys, splats.depth, splats.weighted, canvas)
@@ -268,12 +262,7 @@ def rasterize_splats(
     else:
         value = splats.weighted.real[index]  # index -1 where empty: reset just below
         value[~covered] = np.nan
-    if config.fill_min_neighbours > 0 and columns is not None:
-        # The span and one column either side (the 3 x 3 neighbourhoods), filled, written back.
-        inner = np.mod(np.arange(columns[0], columns[0] + columns[1]), width)
-        outer = np.mod(np.arange(columns[0] - 1, columns[0] + columns[1] + 1), width)
-        value[:, inner] = fill_holes(value[:, outer], config.fill_min_neighbours)[:, 1:-1]
-    elif config.fill_min_neighbours > 0:
+    if config.fill_min_neighbours > 0:
         value = fill_holes(value, config.fill_min_neighbours, wrap_x=wrap_x)
     out_depth = np.nan_to_num(nearest_depth, nan=0.0)
     return Raster(value.astype(np.float32, copy=False), out_depth, index)
