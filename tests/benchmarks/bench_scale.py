@@ -156,6 +156,7 @@ def serve_size(args: dict, out: Path) -> dict:
     from app.localization.pipeline import Relocalizer
     from app.mapdb import MapDatabase
     from app.retrieval.query import preprocess_query
+    from app.retrieval.windows import geometry_for_camera
     from app.synthetic.dataset import read_synthetic_queries
 
     queries = read_synthetic_queries(out / "dataset" / "queries.json")
@@ -220,6 +221,16 @@ def serve_size(args: dict, out: Path) -> dict:
         fresh.panorama_image(int(k)), fresh.panorama_point_index(int(k))
         reads.append((time.perf_counter() - tic) * 1e3)
     row["panorama_read_ms"] = round(float(np.median(reads)), 1)
+    # One candidate window of the queries' camera, cold: what the fine stage reads (a map that renders its
+    # panoramas renders only the window).
+    width = geometry_for_camera(queries[0].camera, db.face_px, db.hec, method.retrieval).width_px
+    fresh, reads = MapDatabase.load(out / "db", verify=False), []
+    fresh.projector()
+    for k in rng.choice(db.n_panoramas, min(20, db.n_panoramas), replace=False):
+        tic = time.perf_counter()
+        fresh.panorama_window(int(k), int(rng.integers(0, 4 * db.face_px)), width)
+        reads.append((time.perf_counter() - tic) * 1e3)
+    row["window_read_ms"] = round(float(np.median(reads)), 1)
     return row
 
 
