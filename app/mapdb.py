@@ -57,6 +57,7 @@ from app.projection.panorama import (
     PREPARED_INTENSITY,
     StoredMapProjector,
     cell_ordered,
+    exact_render_span,
 )
 from app.retrieval.descriptors import build_encoder, normalize_local_descriptors
 from app.retrieval.index import (
@@ -848,7 +849,8 @@ class MapDatabase:
         that renders its panoramas renders only the window (the full render's pixels, ~1/3 of the work)
         unless the whole panorama is cached."""
         k = self._check_panorama(k)
-        if self.config.store_panoramas or not self._panorama_cache.missing([k]):
+        whole = exact_render_span((x0, width), self.config.projection) is None  # costs a whole render
+        if self.config.store_panoramas or whole or not self._panorama_cache.missing([k]):
             return (
                 crop_window(self.panorama_image(k), x0, width),
                 crop_window(self.panorama_point_index(k), x0, width),

@@ -499,6 +499,9 @@ def test_a_map_without_stored_panoramas_renders_them_from_its_points_in_cell_ord
         assert index.shape == (db.face_px, n) and not index.flags.writeable
     assert len(fresh._panorama_cache) == 0 and len(fresh._window_cache) == 3  # no whole render
     assert fresh.panorama_window(0, 10, 100)[0] is fresh.panorama_window(0, 10, 100)[0]
+    wide = fresh.panorama_window(1, 5, 3 * db.face_px)  # over half the panorama: rendered and cached whole
+    np.testing.assert_array_equal(wide[1], crop_window(db.panorama_point_index(1), 5, 3 * db.face_px))
+    assert len(fresh._panorama_cache) == 1 and len(fresh._window_cache) == 3
     assert not reopened.panorama_point_index(0).flags.writeable
     camera = PinholeCamera(width=320, height=120, fx=200.0, fy=200.0, cx=160.0, cy=60.0)
     T = db.panorama_poses[1] @ np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1.0]])
