@@ -231,7 +231,7 @@ class MapProjector:
 
     def _ids_at(self, crop: Crop, positions: np.ndarray) -> np.ndarray:
         """Map-point ids of the crop's points at ``positions`` (indices into the gathered crop)."""
-        return self._crop_ids(crop)[positions]
+        return crop.gather(self._ids)[positions]
 
     # The crop's prepared points: (3, n) float32 relative to origin, equalized intensity, map-point ids.
     def _crop_xyz(self, crop: Crop) -> np.ndarray:
@@ -239,9 +239,6 @@ class MapProjector:
 
     def _crop_intensity(self, crop: Crop) -> np.ndarray:
         return crop.gather(self._intensity)
-
-    def _crop_ids(self, crop: Crop) -> np.ndarray:
-        return crop.gather(self._ids)
 
     def save_prepared(self, directory: Path) -> None:
         """What StoredMapProjector needs beside the map's ``xyz.npy``, for a cloud stored in cell order
@@ -310,11 +307,8 @@ class StoredMapProjector(MapProjector):
     def _crop_intensity(self, crop: Crop) -> np.ndarray:
         return self._runs(self._intensity_rows, crop)
 
-    def _crop_ids(self, crop: Crop) -> np.ndarray:  # in cell order, a point's id is its slot
-        return crop.slots(np.arange(crop.size, dtype=np.int64)).astype(np.int32)
-
     def _ids_at(self, crop: Crop, positions: np.ndarray) -> np.ndarray:
-        # Only the shown points' slots: a render shows ~1 in 5 of a crop's points.
+        # In cell order a point's id is its slot; only the shown points' (~1 in 5 of a crop's) are looked up.
         return crop.slots(positions.astype(np.int64)).astype(np.int32)
 
 
@@ -357,9 +351,13 @@ def _span_planes(pose: np.ndarray, span: tuple[int, int], config: ProjectionConf
             [np.sin(azimuth[1]), np.cos(azimuth[1]), 0.0],  # anticlockwise of the last edge
         ]
     )
+    return _planes_in_map(normals_local, pose)
+
+
+def _planes_in_map(normals_local: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(K, 4) map-frame planes n.p + d >= 0 of unit normals (K, 3) through the origin of ``pose``'s frame."""
     normals = normals_local @ pose[:3, :3].T
-    offsets = -normals @ pose[:3, 3]
-    return np.concatenate([normals, offsets[:, None]], axis=1)
+    return np.concatenate([normals, -(normals @ pose[:3, 3])[:, None]], axis=1)
 
 
 def render_perspective(
@@ -388,10 +386,9 @@ def _frustum_planes(pose: np.ndarray, camera: PinholeCamera, near_m: float) -> n
         [[1, 0, left], [-1, 0, right], [0, 1, top], [0, -1, bottom], [0, 0, 1]], dtype=np.float64
     )
     normals_cam /= np.linalg.norm(normals_cam, axis=1, keepdims=True)
-    normals = normals_cam @ pose[:3, :3].T
-    offsets = -normals @ pose[:3, 3]
-    offsets[4] -= near_m
-    return np.concatenate([normals, offsets[:, None]], axis=1)
+    planes = _planes_in_map(normals_cam, pose)
+    planes[4, 3] -= near_m
+    return planes
 
 
 def _checked_pose(pose: np.ndarray) -> np.ndarray:
