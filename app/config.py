@@ -206,6 +206,9 @@ class SyntheticTownConfig:
     lidar_ring_gain_spread: float = 0.08  # per-laser gain, 1 sigma: the banding per-ring normalization fixes
     lidar_intensity_levels: int = 256  # quantization of intensity in [0, 1]
     lidar_keep_fraction: float = 1.0  # random thinning of the returns (LiDAR density knob)
+    # Per-town log-normal spread (1 sigma) of each material's NIR gain and exponent: streets differ in paint,
+    # facades and vegetation at 905 nm, so no camera-to-LiDAR brightness order holds across towns. 0: off.
+    lidar_response_jitter: float = 0.0
     map_voxel_m: float = 0.05  # the written map is voxel-averaged at this size (0: every return)
     # Query camera (KITTI cam2-like by default), on a drive along the mapped streets.
     camera_width: int = 1226

@@ -13,6 +13,7 @@ from app.io.types import PointCloud, Trajectory
 from app.synthetic.raycast import Scene, cast_from_point
 from app.synthetic.textures import shade_surfaces
 from app.synthetic.town import Town
+from app.synthetic.world import Material
 
 MIN_RANGE_M = 2.0
 BEAM_DIVERGENCE_RAD = 0.002  # laser spot grows by 2 mm per metre; textures are averaged over it
@@ -43,6 +44,26 @@ def beam_elevations(config: SyntheticTownConfig) -> np.ndarray:
 def ring_gains(config: SyntheticTownConfig) -> np.ndarray:
     rng = np.random.default_rng([config.seed, 3])
     return np.clip(1.0 + config.lidar_ring_gain_spread * rng.standard_normal(config.lidar_beams), 0.3, 2.0)
+
+
+def material_response(config: SyntheticTownConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(gain, exponent) per Material of this town's NIR response (ones without lidar_response_jitter)."""
+    n = len(Material)
+    if config.lidar_response_jitter <= 0:
+        return np.ones(n), np.ones(n)
+    rng = np.random.default_rng([config.seed, 5])
+    spread = config.lidar_response_jitter
+    return np.exp(spread * rng.standard_normal(n)), np.exp(0.5 * spread * rng.standard_normal(n))
+
+
+def jitter_reflectivity(
+    reflectivity: np.ndarray, material: np.ndarray, response: tuple[np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """``reflectivity`` through its material's gain and exponent, clipped to [0, 1]; unknown material: 0."""
+    gain, exponent = response
+    index = np.clip(material, 0, len(gain) - 1)
+    jittered = gain[index] * np.power(np.clip(reflectivity, 0.0, 1.0), exponent[index])
+    return np.clip(jittered, 0.0, 1.0) * (material >= 0)
 
 
 def mapping_trajectory(town: Town, config: SyntheticTownConfig) -> Trajectory:
@@ -97,7 +118,10 @@ def scan_lidar(
     surface = shade_surfaces(town, sub, footprint)
     r = measured[idx]
     incidence = INCIDENCE_FLOOR + (1.0 - INCIDENCE_FLOOR) * cos_inc
-    intensity = surface.reflectivity * incidence / (1.0 + (r / RANGE_FALLOFF_M) ** 2) * gains[ring[idx]]
+    reflectivity = surface.reflectivity
+    if config.lidar_response_jitter > 0:
+        reflectivity = jitter_reflectivity(reflectivity, surface.material, material_response(config))
+    intensity = reflectivity * incidence / (1.0 + (r / RANGE_FALLOFF_M) ** 2) * gains[ring[idx]]
     sigma = config.lidar_intensity_noise
     intensity = intensity * (1 + sigma * rng.standard_normal(idx.size)) + sigma * 0.1 * rng.standard_normal(
         idx.size

@@ -92,6 +92,7 @@ def validate_config(config: SyntheticTownConfig) -> None:
         "lidar_azimuth_steps": config.lidar_azimuth_steps >= 8,
         "lidar_range_m": config.lidar_range_m > 0,
         "lidar_keep_fraction": 0 < config.lidar_keep_fraction <= 1,
+        "lidar_response_jitter": 0 <= config.lidar_response_jitter <= 2,
         "lidar_intensity_levels": config.lidar_intensity_levels >= 2,
         "appearance_change": 0 <= config.appearance_change <= 1,
         "camera_width": config.camera_width >= 8,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import tiny_config
@@ -14,7 +16,7 @@ from app.synthetic import (
     simulate_mapping_drive,
     surface_distance,
 )
-from app.synthetic.lidar import beam_elevations, lidar_frame_points
+from app.synthetic.lidar import beam_elevations, jitter_reflectivity, lidar_frame_points, material_response
 from app.synthetic.raycast import RayHits
 from app.synthetic.textures import shade_surfaces
 
@@ -74,6 +76,38 @@ def test_intensity_is_quantized_and_follows_reflectivity_not_albedo(noiseless):
     if leaves.sum() > 20 and road.sum() > 20:
         assert np.median(surface.albedo[leaves]) < np.median(surface.albedo[road]) + 0.05
         assert np.median(scan.intensity[leaves]) > 2 * np.median(scan.intensity[road])
+
+
+def test_a_towns_nir_response_per_material_scales_its_returns_and_is_fixed_per_town(noiseless):
+    config, town, pose, scan = noiseless
+    jittered_config = dataclasses.replace(config, lidar_response_jitter=0.5)
+    again = scan_lidar(town, pose, jittered_config, np.random.default_rng(0))
+    np.testing.assert_array_equal(again.prim, scan.prim)  # the same returns, other intensities
+    gain, exponent = material_response(jittered_config)
+    assert len(gain) == len(Material) and np.ptp(gain) > 0.1 and np.ptp(exponent) > 0.05
+    np.testing.assert_array_equal(material_response(jittered_config)[0], gain)  # one response per town
+    other = material_response(dataclasses.replace(jittered_config, seed=config.seed + 1))[0]
+    assert not np.allclose(other, gain)
+    assert np.all(material_response(config)[0] == 1.0)  # off by default
+    # Each material's returns follow its own gain and exponent: the intensity ratio over materials differs.
+    hits = RayHits(
+        np.linalg.norm(scan.points - pose[:3, 3], axis=1), scan.prim, scan.points, np.zeros_like(scan.points)
+    )
+    material = shade_surfaces(town, hits, np.full(len(scan.prim), 0.02)).material
+    reflectivity = np.array([0.0, 0.25, 0.5, 1.0])
+    moved = 0
+    for m in np.unique(material):
+        expected = np.clip(gain[m] * reflectivity ** exponent[m], 0, 1)
+        got = jitter_reflectivity(reflectivity, np.full(4, m), (gain, exponent))
+        np.testing.assert_allclose(got, expected)
+        mine = (material == m) & (scan.intensity > 0.05)
+        if mine.sum() > 50:  # the scan's returns of this material moved with its response
+            moved += abs(np.median(again.intensity[mine]) / np.median(scan.intensity[mine]) - 1) > 0.1
+    assert moved >= 2
+    np.testing.assert_array_equal(
+        scan_lidar(town, pose, config, np.random.default_rng(0)).intensity, scan.intensity
+    )
+    assert np.all(jitter_reflectivity(np.ones(2), np.array([-1, -1]), (gain, exponent)) == 0)
 
 
 @pytest.fixture(scope="module")

@@ -67,7 +67,13 @@ def test_some_parked_cars_change_between_the_days():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("blocks_x", 0), ("street_width_m", 5.0), ("appearance_change", 2.0), ("lidar_keep_fraction", 0.0)],
+    [
+        ("blocks_x", 0),
+        ("street_width_m", 5.0),
+        ("appearance_change", 2.0),
+        ("lidar_keep_fraction", 0.0),
+        ("lidar_response_jitter", -0.1),
+    ],
 )
 def test_bad_config_values_are_named(field, value):
     with pytest.raises(SyntheticConfigError, match=field):

@@ -47,8 +47,8 @@ def train_features_command(
     synthetic_generator: Annotated[
         int,
         typer.Option(
-            help="Town generator version: 1 (the general model's), 2 (HDL-64E-like speckle) or "
-            "3 (varied street layouts)."
+            help="Town generator version: 1 (the general model's), 2 (HDL-64E-like speckle), "
+            "3 (varied street layouts) or 4 (each town's own NIR response per material)."
         ),
     ] = 1,
     start_model: Annotated[

@@ -19,8 +19,9 @@ Log = Callable[[str], None]
 
 
 # Generator versions (in a model's training data): 1, the general model's; 2 adds HDL-64E-like noise;
-# 3 varies each town's street cross-section, trees and buildings.
-GENERATOR_VERSIONS = (1, 2, 3)
+# 3 varies each town's street cross-section, trees and buildings; 4 is 1 with each town's own NIR response
+# per material (lidar_response_jitter).
+GENERATOR_VERSIONS = (1, 2, 3, 4)
 GENERATOR_VERSION = 1
 
 
@@ -70,6 +71,8 @@ def town_config(
             building_height_m=(lowest, lowest + float(rng.uniform(8.0, 20.0))),
             block_size_m=float(rng.uniform(45.0, 75.0)),
         )
+    if version == 4:
+        config = replace(config, lidar_response_jitter=float(rng.uniform(0.3, 0.7)))
     return config
 
 
