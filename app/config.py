@@ -189,6 +189,9 @@ class SyntheticTownConfig:
     sidewalk_width_m: float = 3.5
     building_height_m: tuple[float, float] = (6.0, 24.0)
     parked_car_density: float = 0.5  # probability that a parking slot (6 m) holds a car
+    # Probability per sidewalk of each kind of junction clutter: bollard rows, bicycle stands, cabinets,
+    # traffic-light poles (0: none, the general model's towns).
+    street_clutter: float = 0.0
     tree_spacing_m: float = 14.0  # along the streets that have trees (about half of them)
     map_length_m: float = 400.0
     drive_speed_mps: float = 8.0

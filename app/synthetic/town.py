@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from functools import cached_property
@@ -93,6 +94,7 @@ def validate_config(config: SyntheticTownConfig) -> None:
         "lidar_range_m": config.lidar_range_m > 0,
         "lidar_keep_fraction": 0 < config.lidar_keep_fraction <= 1,
         "lidar_response_jitter": 0 <= config.lidar_response_jitter <= 2,
+        "street_clutter": 0 <= config.street_clutter <= 1,
         "lidar_intensity_levels": config.lidar_intensity_levels >= 2,
         "appearance_change": 0 <= config.appearance_change <= 1,
         "camera_width": config.camera_width >= 8,
@@ -215,6 +217,58 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
                 (p[0] + size / 2, p[1] + size / 2, rng.uniform(0.8, 1.3)),
                 Material.POLE,
                 _seed_of(rng),
+            )
+
+
+def _sidewalk_point(along: int, kerb: float, inward: float, a: float, depth: float) -> np.ndarray:
+    """(x, y) at ``a`` along the side's axis, ``depth`` metres in from its kerb."""
+    p = np.zeros(2)
+    p[along], p[1 - along] = a, kerb + inward * depth
+    return p
+
+
+def _add_street_clutter(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
+    """Bollard rows, bicycle stands, cabinets and traffic-light poles on a block's sidewalks, each with
+    probability ``street_clutter``: what a real junction shows 15-25 m away (docs/results.md, stop 37)."""
+    share = cfg.street_clutter
+    for side in ("south", "north", "west", "east"):
+        along = 0 if side in ("south", "north") else 1
+        other = 1 - along
+        kerb = lo[other] if side in ("south", "west") else hi[other]
+        inward = 1.0 if side in ("south", "west") else -1.0
+        a0, a1 = lo[along] + 1.0, hi[along] - 1.0
+        at = functools.partial(_sidewalk_point, along, kerb, inward)
+        if rng.random() < share:  # a row of bollards along the kerb
+            start = rng.uniform(a0, max(a0, a1 - 6.0))
+            stop = min(a1, start + rng.uniform(5.0, 20.0))
+            radius, height = rng.uniform(0.05, 0.1), rng.uniform(0.7, 1.1)
+            for a in np.arange(start, stop, rng.uniform(1.2, 3.0)):
+                p = at(a, 0.3)
+                b.cylinder(p[0], p[1], radius, 0.0, height, Material.POLE, _seed_of(rng))
+        if rng.random() < share:  # bicycle stands: thin hoops across the sidewalk
+            start = rng.uniform(a0, max(a0, a1 - 5.0))
+            for k in range(int(rng.integers(3, 8))):
+                a = start + 0.8 * k
+                centre = at(a, 1.2)
+                lo_box, hi_box = np.zeros(3), np.zeros(3)
+                lo_box[along], hi_box[along] = a - 0.03, a + 0.03
+                lo_box[other], hi_box[other] = centre[other] - 0.4, centre[other] + 0.4
+                hi_box[2] = 0.8
+                b.box(lo_box, hi_box, Material.POLE, _seed_of(rng))
+        if rng.random() < 0.5 * share:  # a cabinet or kiosk against the facade side of the sidewalk
+            a = rng.uniform(a0 + 1.0, max(a0 + 1.0, a1 - 1.0))
+            length, depth, height = rng.uniform(0.8, 2.5), rng.uniform(0.5, 1.8), rng.uniform(1.2, 2.6)
+            centre = at(a, cfg.sidewalk_width_m - depth / 2 - 0.2)
+            lo_box, hi_box = np.zeros(3), np.zeros(3)
+            lo_box[along], hi_box[along] = a - length / 2, a + length / 2
+            lo_box[other], hi_box[other] = centre[other] - depth / 2, centre[other] + depth / 2
+            hi_box[2] = height
+            b.box(lo_box, hi_box, Material.CAR if rng.random() < 0.5 else Material.POLE, _seed_of(rng))
+        if rng.random() < share:  # a traffic-light pole near the corner, its head facing the street
+            p = at(a0 + rng.uniform(0.5, 2.0), 0.5)
+            b.cylinder(p[0], p[1], 0.07, 0.0, 3.6, Material.POLE, _seed_of(rng))
+            b.box(
+                (p[0] - 0.15, p[1] - 0.15, 2.6), (p[0] + 0.15, p[1] + 0.15, 3.5), Material.SIGN, _seed_of(rng)
             )
 
 
@@ -374,6 +428,8 @@ def generate_town(config: SyntheticTownConfig) -> Town:
             else:
                 _add_buildings(b, rng, config, lo, hi)
             _add_sidewalk_furniture(b, rng, config, lo, hi)
+            if config.street_clutter > 0:  # its own draws: the rest of the town stays the same
+                _add_street_clutter(b, np.random.default_rng([config.seed, 7, i, j]), config, lo, hi)
     _add_parked_cars(b, rng, config, layout)
     route_xy, route_s = _route(rng, layout, config.map_length_m)
     return Town(config=config, layout=layout, prims=b.build(), route_xy=route_xy, route_s=route_s)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from conftest import tiny_config
@@ -56,6 +58,32 @@ def test_nothing_stands_in_the_driving_lane():
     assert d.min() > 0.5
 
 
+def test_street_clutter_adds_sidewalk_objects_out_of_the_lane_and_leaves_the_rest_of_the_town():
+    config = tiny_config(blocks_x=2, blocks_y=2, map_length_m=300.0)
+    plain, cluttered = generate_town(config), generate_town(dataclasses.replace(config, street_clutter=1.0))
+    a, b = plain.prims, cluttered.prims
+    assert b.n_boxes > a.n_boxes + 10 and b.n_cylinders > a.n_cylinders + 20
+    # The plain town's primitives are all still there, and the route is the same.
+    boxes = {tuple(lo) + tuple(hi) for lo, hi in zip(b.box_lo, b.box_hi, strict=True)}
+    assert all(tuple(lo) + tuple(hi) in boxes for lo, hi in zip(a.box_lo, a.box_hi, strict=True))
+    cylinders = {tuple(xy) for xy in b.cyl_xy}
+    assert all(tuple(xy) in cylinders for xy in a.cyl_xy)
+    np.testing.assert_array_equal(plain.route_xy, cluttered.route_xy)
+    # Nothing new stands in the driving lane, and it all stands on sidewalks (no taller than a kiosk).
+    pts = np.column_stack([cluttered.route_xy[::10], np.full(len(cluttered.route_xy[::10]), 1.0)])
+    inside = np.all((pts[:, None] >= b.box_lo[None] - 0.3) & (pts[:, None] <= b.box_hi[None] + 0.3), axis=2)
+    assert not inside.any()
+    d = np.linalg.norm(pts[:, None, :2] - b.cyl_xy[None], axis=2) - b.cyl_radius
+    assert d.min() > 0.5
+    new_cylinders = np.array([xy for xy in b.cyl_xy if tuple(xy) not in {tuple(c) for c in a.cyl_xy}])
+    to_axis = np.minimum(
+        np.abs(new_cylinders[:, 0:1] - plain.layout.street_x).min(axis=1),
+        np.abs(new_cylinders[:, 1:2] - plain.layout.street_y).min(axis=1),
+    )
+    assert to_axis.min() >= config.street_width_m / 2  # beyond the kerb
+    assert generate_town(dataclasses.replace(config, street_clutter=1.0)).prims.n_boxes == b.n_boxes
+
+
 def test_some_parked_cars_change_between_the_days():
     town = generate_town(tiny_config(blocks_x=2, blocks_y=2, appearance_change=1.0))
     cars = town.prims.material == int(Material.CAR)
@@ -73,6 +101,7 @@ def test_some_parked_cars_change_between_the_days():
         ("appearance_change", 2.0),
         ("lidar_keep_fraction", 0.0),
         ("lidar_response_jitter", -0.1),
+        ("street_clutter", 1.5),
     ],
 )
 def test_bad_config_values_are_named(field, value):

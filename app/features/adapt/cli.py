@@ -48,7 +48,8 @@ def train_features_command(
         int,
         typer.Option(
             help="Town generator version: 1 (the general model's), 2 (HDL-64E-like speckle), "
-            "3 (varied street layouts) or 4 (each town's own NIR response per material)."
+            "3 (varied street layouts), 4 (each town's own NIR response per material) or 5 (junction "
+            "clutter: bollards, bicycle stands, cabinets, traffic lights)."
         ),
     ] = 1,
     start_model: Annotated[

@@ -20,8 +20,9 @@ Log = Callable[[str], None]
 
 # Generator versions (in a model's training data): 1, the general model's; 2 adds HDL-64E-like noise;
 # 3 varies each town's street cross-section, trees and buildings; 4 is 1 with each town's own NIR response
-# per material (lidar_response_jitter).
-GENERATOR_VERSIONS = (1, 2, 3, 4)
+# per material (lidar_response_jitter); 5 is 1 with bollards, bicycle stands, cabinets and traffic lights
+# on the sidewalks (street_clutter).
+GENERATOR_VERSIONS = (1, 2, 3, 4, 5)
 GENERATOR_VERSION = 1
 
 
@@ -73,6 +74,8 @@ def town_config(
         )
     if version == 4:
         config = replace(config, lidar_response_jitter=float(rng.uniform(0.3, 0.7)))
+    if version == 5:
+        config = replace(config, street_clutter=float(rng.uniform(0.5, 1.0)))
     return config
 
 
