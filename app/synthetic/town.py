@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -172,18 +173,31 @@ def _add_tree(b: PrimitiveBuilder, rng, x: float, y: float, scale: float = 1.0) 
     )
 
 
-def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
+def _sidewalk_point(along: int, kerb: float, inward: float, a: float, depth: float) -> np.ndarray:
+    """(x, y) at ``a`` along the side's axis, ``depth`` metres in from its kerb."""
+    p = np.zeros(2)
+    p[along], p[1 - along] = a, kerb + inward * depth
+    return p
+
+
+def _block_sides(lo: np.ndarray, hi: np.ndarray) -> Iterator[tuple[int, int, float, float]]:
+    """(along, other, kerb, inward) of a block's south, north, west and east sidewalks: the axis the
+    sidewalk runs along, the other axis, the kerb's coordinate on it and the sign that points inwards."""
     for side in ("south", "north", "west", "east"):
         along = 0 if side in ("south", "north") else 1
         other = 1 - along
-        kerb = lo[other] if side in ("south", "west") else hi[other]
-        inward = 1.0 if side in ("south", "west") else -1.0
+        low_side = side in ("south", "west")
+        yield along, other, float(lo[other] if low_side else hi[other]), 1.0 if low_side else -1.0
+
+
+def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
+    for along, other, kerb, inward in _block_sides(lo, hi):
         a0, a1 = lo[along], hi[along]
+        at = functools.partial(_sidewalk_point, along, kerb, inward)
         # Street lamps every ~25 m, 0.5 m from the kerb, heads reaching over the road.
         phase = rng.uniform(4.0, 14.0)
         for a in np.arange(a0 + phase, a1 - 3.0, rng.uniform(22.0, 28.0)):
-            p = np.zeros(2)
-            p[along], p[other] = a, kerb + inward * 0.5
+            p = at(a, 0.5)
             b.cylinder(p[0], p[1], 0.08, 0.0, 6.5, Material.POLE, _seed_of(rng))
             head_lo, head_hi = np.array([0.0, 0.0, 6.3]), np.array([0.0, 0.0, 6.55])
             head_lo[along], head_hi[along] = a - 0.2, a + 0.2
@@ -193,14 +207,12 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
         if rng.random() < 0.5:
             spacing = cfg.tree_spacing_m * rng.uniform(0.85, 1.15)
             for a in np.arange(a0 + spacing / 2 + 1.0, a1 - 2.0, spacing):
-                p = np.zeros(2)
-                p[along], p[other] = a + rng.uniform(-1, 1), kerb + inward * 1.7
+                p = at(a + rng.uniform(-1, 1), 1.7)
                 _add_tree(b, rng, p[0], p[1])
         # A street sign near each end, plate facing the traffic along the street.
         for a in (a0 + 2.5, a1 - 2.5):
             if rng.random() < 0.6:
-                p = np.zeros(2)
-                p[along], p[other] = a, kerb + inward * 0.4
+                p = at(a, 0.4)
                 b.cylinder(p[0], p[1], 0.04, 0.0, 2.9, Material.POLE, _seed_of(rng))
                 w, hgt = rng.uniform(0.5, 0.9), rng.uniform(0.4, 0.8)
                 plate_lo, plate_hi = np.array([0.0, 0.0, 2.9 - hgt]), np.array([0.0, 0.0, 2.9])
@@ -208,9 +220,7 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
                 plate_lo[other], plate_hi[other] = p[other] - w / 2, p[other] + w / 2
                 b.box(plate_lo, plate_hi, Material.SIGN, _seed_of(rng))
         for _ in range(int(rng.integers(0, 3))):
-            p = np.zeros(2)
-            p[along] = rng.uniform(a0 + 5, a1 - 5)
-            p[other] = kerb + inward * (cfg.sidewalk_width_m - 0.6)
+            p = at(rng.uniform(a0 + 5, a1 - 5), cfg.sidewalk_width_m - 0.6)
             size = rng.uniform(0.5, 1.0)
             b.box(
                 (p[0] - size / 2, p[1] - size / 2, 0.0),
@@ -220,22 +230,11 @@ def _add_sidewalk_furniture(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, 
             )
 
 
-def _sidewalk_point(along: int, kerb: float, inward: float, a: float, depth: float) -> np.ndarray:
-    """(x, y) at ``a`` along the side's axis, ``depth`` metres in from its kerb."""
-    p = np.zeros(2)
-    p[along], p[1 - along] = a, kerb + inward * depth
-    return p
-
-
 def _add_street_clutter(b: PrimitiveBuilder, rng, cfg: SyntheticTownConfig, lo, hi) -> None:
     """Bollard rows, bicycle stands, cabinets and traffic-light poles on a block's sidewalks, each with
     probability ``street_clutter``: what a real junction shows 15-25 m away (docs/results.md, stop 37)."""
     share = cfg.street_clutter
-    for side in ("south", "north", "west", "east"):
-        along = 0 if side in ("south", "north") else 1
-        other = 1 - along
-        kerb = lo[other] if side in ("south", "west") else hi[other]
-        inward = 1.0 if side in ("south", "west") else -1.0
+    for along, other, kerb, inward in _block_sides(lo, hi):
         a0, a1 = lo[along] + 1.0, hi[along] - 1.0
         at = functools.partial(_sidewalk_point, along, kerb, inward)
         if rng.random() < share:  # a row of bollards along the kerb
