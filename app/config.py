@@ -162,7 +162,10 @@ class LocalizationConfig:
     max_tilt_deg: float | None = 5.0
     covariance: bool = True
     # A pose beyond the prior's radius + this (or heading tolerance + prior_margin_deg) is outside_prior.
-    prior_margin_m: float | None = 0.0
+    # 1 m: a right answer (within 1 m) for a camera at the prior's edge may lie that far beyond it; with 0,
+    # a query 9.99 m from its 10 m prior's centre was refused in 7 runs with 51-178 inliers, and 1 m let
+    # no wrong pose through on either KITTI street (docs/results.md, stop 38). None: no check.
+    prior_margin_m: float | None = 1.0
     prior_margin_deg: float = 0.0
     # A view > rival_distance_m off with more inliers than every agreeing view: ambiguous (docs/decisions.md).
     rival_distance_m: float | None = 3.0

@@ -130,16 +130,22 @@ def test_pose_within_prior_bounds_position_and_heading():
 
 def test_a_pose_outside_the_prior_is_withdrawn(street_db, relocalizer):
     """The prior's region holds the panoramas at x = -3 and 0 (so retrieval has candidates) but not the
-    camera at x = 1: the fine stage finds the true pose, which contradicts the prior, so it is not returned;
-    a region 1 m wider holds the camera too and the same pose is returned."""
+    camera at x = 1, 7 m from its centre: without a margin the fine stage's true pose contradicts the prior
+    and is not returned; a region 1 m wider holds the camera and the same pose is returned. The default
+    margin (1 m beyond the radius) keeps it too: a right pose may lie that far beyond a region's edge."""
     image, T_true = render_query(street_db, *QUERIES[0])
     narrow = PosePrior(position=np.array([-6.0, 0.5, 1.6]), radius_m=6.5)
-    assert np.linalg.norm(T_true[:3, 3] - narrow.position) > narrow.radius_m
-    result = relocalizer.relocalize(image, CAMERA, prior=narrow)
+    distance = np.linalg.norm(T_true[:3, 3] - narrow.position)
+    assert narrow.radius_m < distance < narrow.radius_m + LocalizationConfig().prior_margin_m
+    strict = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(prior_margin_m=0.0))
+    result = strict.relocalize(image, CAMERA, prior=narrow)
     assert result.status is Status.not_localized and result.reason is Reason.outside_prior
     assert result.T_map_camera is None and result.candidates and result.inliers >= 50
     wide = replace(narrow, radius_m=7.5)
-    result = relocalizer.relocalize(image, CAMERA, prior=wide)
+    result = strict.relocalize(image, CAMERA, prior=wide)
+    assert result.localized, result.reason
+    assert pose_error(result.T_map_camera, T_true)[0] < 0.1
+    result = relocalizer.relocalize(image, CAMERA, prior=narrow)
     assert result.localized, result.reason
     assert pose_error(result.T_map_camera, T_true)[0] < 0.1
     unchecked = Relocalizer(street_db, OpenCVBackend("sift"), LocalizationConfig(prior_margin_m=None))
