@@ -26,7 +26,7 @@ import torch
 from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
 from app.features.adapt.export import export_adapted
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net
-from app.features.adapt.pairs import kitti_views, view_pairs
+from app.features.adapt.pairs import kitti_pairs
 from app.features.adapt.train import load_start_model, train
 from app.io.kitti import KittiSequence
 from app.projection import MapProjector
@@ -37,8 +37,8 @@ def kitti_street_pairs(directory: Path, config: AdaptationConfig) -> list:
     sequence = KittiSequence(directory)
     frames = sequence.frames[::2]
     cloud, _ = sequence.build_map(frames, MapBuildConfig())
-    views = kitti_views(sequence, frames, 2, config.camera_input)
-    return view_pairs(views, MapProjector(cloud, ProjectionConfig()), config.scales)
+    projector = MapProjector(cloud, ProjectionConfig())
+    return kitti_pairs(sequence, frames, 2, projector, config.scales, config.camera_input)
 
 
 def main() -> None:
