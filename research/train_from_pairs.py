@@ -23,22 +23,23 @@ from pathlib import Path
 
 import torch
 
-from app.config import AdaptationConfig, MapBuildConfig, ProjectionConfig
+from app.config import AdaptationConfig
 from app.features.adapt.export import export_adapted
 from app.features.adapt.model import AdaptedXFeat, bundled_xfeat_net
-from app.features.adapt.pairs import kitti_pairs
-from app.features.adapt.train import load_start_model, train
-from app.io.kitti import KittiSequence
-from app.projection import MapProjector
+from app.features.adapt.train import KittiSource, _kitti_sets, load_start_model, train, training_pairs
+
+KITTI_CAMERA = 2  # camera 2 (colour, left), as train-features' default
+
+
+def log(line: str) -> None:
+    print(line, flush=True)
 
 
 def kitti_street_pairs(directory: Path, config: AdaptationConfig) -> list:
-    """The pairs ``train-features DIR`` trains on: camera 2 of the even frames against their scans' map."""
-    sequence = KittiSequence(directory)
-    frames = sequence.frames[::2]
-    cloud, _ = sequence.build_map(frames, MapBuildConfig())
-    projector = MapProjector(cloud, ProjectionConfig())
-    return kitti_pairs(sequence, frames, 2, projector, config.scales, config.camera_input)
+    """The pairs ``train-features DIR`` trains on (its own code path): camera 2 of the even frames against
+    their scans' map."""
+    sets = _kitti_sets([KittiSource(directory)], KITTI_CAMERA, config, log)
+    return training_pairs(sets, config.scales, log)[0]
 
 
 def main() -> None:
@@ -69,20 +70,28 @@ def main() -> None:
     seeds = [int(p.stem.split("_")[1]) for p in files]
     print(f"{len(pairs)} pairs from {len(files)} towns", flush=True)
     kitti = [
-        {"sequence": str(d), "frames": None, "deskew": False, "camera": 2, "repeat": args.kitti_repeat}
+        {
+            "sequence": str(d),
+            "frames": None,
+            "deskew": False,
+            "camera": KITTI_CAMERA,
+            "repeat": args.kitti_repeat,
+        }
         for d in args.kitti
     ]
+    distinct = len(pairs)
     for directory in args.kitti:
         street_pairs = kitti_street_pairs(directory, config)
         print(f"{len(street_pairs)} pairs from {directory} (x{args.kitti_repeat})", flush=True)
         pairs.extend(street_pairs * args.kitti_repeat)
+        distinct += len(street_pairs)
     model = AdaptedXFeat(bundled_xfeat_net(), config.branch, asymmetric=config.asymmetric)
     if args.start_model is not None:
         load_start_model(model, args.start_model)
     t0 = time.perf_counter()
-    result = train(model, pairs, config, log=lambda line: print(line, flush=True))
+    result = train(model, pairs, config, log=log)
     report = {
-        "views": len(pairs) // len(config.scales),
+        "views": distinct // len(config.scales),  # copies of a street's pairs are not more views
         "pairs": len(pairs),
         **result,
         "start_model": None if args.start_model is None else str(args.start_model),
