@@ -139,6 +139,12 @@ class LocalizationConfig:
     ransac_threshold_deg: float = 0.5  # inlier threshold as an angle: fx * tan(threshold) pixels
     ransac_confidence: float = 0.9999
     ransac_max_iterations: int = 10000
+    # Set (e.g. 1.5): a level camera (PoseLib's 2-point up2p RANSAC about the matched views' up) must
+    # explain the matches within this angle, and PnP runs on those only; wider than the inlier threshold,
+    # since KITTI's camera sits 0.6-1.5 deg off its panorama's level. Chance inliers of wrong poses fell
+    # (kitti-raw0005: <= 23 against <= 40), but RR moved by one query either way and one look-alike got
+    # through without a prior (docs/results.md, stop 39). None (default): P3P on every match.
+    upright_threshold_deg: float | None = None
     # Multi-frame queries: started from this frame's own answer (where it passed alone), the joint RANSAC
     # stops after this many iterations. None (default): no start pose, ransac_max_iterations. 1000 cut the
     # joint PnP from ~0.6 s to ~0.07 s but let a look-alike answer through twice without a prior
@@ -410,6 +416,7 @@ RANGES: dict[str, dict[str, tuple[float | None, float | None, bool, bool]]] = {
         "min_covisibility": (0, None, True, True),
         "min_confidence": (0, 1, True, True),
         "ransac_threshold_deg": (0, 90, False, False),
+        "upright_threshold_deg": (0, 90, False, False),
         "ransac_confidence": (0, 1, True, True),
         "ransac_max_iterations": (1, None, True, True),
         "rig_seeded_iterations": (1, None, True, True),

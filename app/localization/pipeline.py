@@ -170,6 +170,15 @@ def _viewpoints(traces: list[ViewTrace]) -> list[np.ndarray]:
     return [t.view.viewpoint for t in traces if t.kept.any() and t.view.viewpoint is not None]
 
 
+def views_up(viewpoints: list[np.ndarray]) -> np.ndarray | None:
+    """The map's up where the views were taken (their mean -y: a viewpoint is a level camera); None: none."""
+    if not viewpoints:
+        return None
+    up = np.mean([-np.asarray(v, np.float64)[:3, 1] for v in viewpoints], axis=0)
+    norm = float(np.linalg.norm(up))
+    return up / norm if norm > 1e-9 else None
+
+
 def _not_localized(
     reason: Reason, candidates: list[Candidate], n_correspondences: int = 0, pnp: PnPResult | None = None
 ) -> RelocalizationResult:
@@ -242,6 +251,7 @@ def view_rivalry(
             camera,
             config,
             seek_inliers=config.rival_min_inliers,
+            up=views_up([v] if (v := getattr(trace.view, "viewpoint", None)) is not None else []),
         )
         if not pnp.success or pnp.T_map_camera is None:
             continue
@@ -285,7 +295,9 @@ def _solve(
     if n < MIN_CORRESPONDENCES:
         return _not_localized(Reason.too_few_matches, candidates, n), None
     tic = time.perf_counter()
-    pnp = estimate_pose(correspondences.query_xy, correspondences.positions, camera, config)
+    pnp = estimate_pose(
+        correspondences.query_xy, correspondences.positions, camera, config, up=views_up(viewpoints)
+    )
     timings["pnp"] = timings.get("pnp", 0.0) + _elapsed_ms(tic)
     trace.pnp.append(pnp)
     if n < config.min_inliers and (gate is None or config.gate != "auto"):
@@ -320,19 +332,21 @@ def enough_to_stop(
     if len(correspondences) < max(MIN_CORRESPONDENCES, config.early_exit_inliers):
         return False
     tic = time.perf_counter()
+    viewpoints = _viewpoints(traces)
     pnp = estimate_pose(
         correspondences.query_xy,
         correspondences.positions,
         camera,
         config,
         seek_inliers=config.early_exit_inliers,
+        up=views_up(viewpoints),
     )
     timings["early_exit"] = timings.get("early_exit", 0.0) + _elapsed_ms(tic)
     return (
         pnp.success
         and pnp.T_map_camera is not None
         and pnp.n_inliers >= config.early_exit_inliers
-        and consistent_with_views(pnp.T_map_camera, _viewpoints(traces), config)
+        and consistent_with_views(pnp.T_map_camera, viewpoints, config)
     )
 
 

@@ -1,7 +1,9 @@
 """Absolute camera pose from 2D-3D correspondences: RANSAC, then refinement on the inliers.
 
 Solvers (``LocalizationConfig.solver``): PoseLib LO-RANSAC + LM, or OpenCV USAC + solvePnPRefineLM; both
-work on undistorted pixels with an angular inlier threshold (docs/decisions.md).
+work on undistorted pixels with an angular inlier threshold (docs/decisions.md). An option
+(``upright_threshold_deg``, off) first keeps only what a level camera about the views' up explains
+(``level_consensus``): fewer chance inliers for a wrong pose at cross-modal inlier ratios.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ SOLVERS = CHOICES["localization"]["solver"]
 _OPENCV_FLAGS = {"opencv_magsac": cv2.USAC_MAGSAC, "opencv_accurate": cv2.USAC_ACCURATE}
 MIN_CORRESPONDENCES = 4  # P3P needs 3, plus one to disambiguate
 MINIMAL_SAMPLE = 3  # P3P's, the minimal sample of both solvers' RANSAC
+UPRIGHT_SAMPLE = 2  # PoseLib's up2p: a level camera (heading and position) from two correspondences
+UPRIGHT_BATCH = 128  # level hypotheses scored at once
 
 
 @dataclass(frozen=True)
@@ -150,11 +154,14 @@ def pose_covariance(
     return 0.5 * (covariance + covariance.T)
 
 
-def iterations_to_find(inliers: int, n_correspondences: int, confidence: float) -> int:
-    """RANSAC iterations that draw one all-inlier minimal sample from a consensus of ``inliers`` out of
-    ``n_correspondences`` with probability ``confidence``: enough to answer "is there such a pose?"."""
+def iterations_to_find(
+    inliers: int, n_correspondences: int, confidence: float, sample: int = MINIMAL_SAMPLE
+) -> int:
+    """RANSAC iterations that draw one all-inlier minimal sample (of ``sample`` correspondences) from a
+    consensus of ``inliers`` out of ``n_correspondences`` with probability ``confidence``: enough to answer
+    "is there such a pose?"."""
     fraction = min(max(inliers, 0) / max(n_correspondences, 1), 1.0)
-    p_good_sample = fraction**MINIMAL_SAMPLE
+    p_good_sample = fraction**sample
     if p_good_sample >= 1.0:
         return 1
     if p_good_sample <= 0.0 or confidence <= 0.0:
@@ -231,6 +238,73 @@ def _solve_opencv(
     return invert_pose(make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel()))
 
 
+def upright_world(up: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose rows are a frame with y = -up: up2p's world (a level camera turns about y)."""
+    y = -np.asarray(up, np.float64) / max(float(np.linalg.norm(up)), 1e-12)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(y[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    x = np.cross(y, helper)
+    x /= np.linalg.norm(x)
+    return np.stack([x, y, np.cross(x, y)])
+
+
+def _count_within(
+    rotations: np.ndarray,
+    translations: np.ndarray,
+    bearings: np.ndarray,
+    points: np.ndarray,
+    cos_limit: float,
+) -> np.ndarray:
+    """(H,) correspondences whose bearing is within the angle of cosine ``cos_limit``, per hypothesis."""
+    in_camera = rotations.astype(np.float32) @ points.T + translations.astype(np.float32)[:, :, None]
+    dots = np.einsum("hin,in->hn", in_camera, bearings.T)
+    squares = np.einsum("hin,hin->hn", in_camera, in_camera)
+    return np.count_nonzero((dots > 0) & (dots * dots > np.float32(cos_limit**2) * squares), axis=1)
+
+
+def level_consensus(
+    ideal_px: np.ndarray,
+    points_3d: np.ndarray,
+    camera: PinholeCamera,
+    up: np.ndarray,
+    config: LocalizationConfig,
+) -> np.ndarray:
+    """Indices of the correspondences that the best level camera (RANSAC over PoseLib's up2p) explains
+    within ``config.upright_threshold_deg``; its stopping rule is the solvers' own, for 2-point samples.
+
+    The threshold is wider than the inlier threshold because a real camera is only nearly level (KITTI's:
+    0.6-1.5 deg against its panorama's up); the 6-DoF pose is then solved on these correspondences only."""
+    n = len(points_3d)
+    bearings = np.c_[ideal_px, np.ones(n)] @ np.linalg.inv(camera.K).T
+    bearings /= np.linalg.norm(bearings, axis=1, keepdims=True)
+    centre = points_3d.mean(axis=0)
+    world = (points_3d - centre) @ upright_world(up).T  # centred: up2p's coordinates stay well scaled
+    world32, bearings32 = world.astype(np.float32), bearings.astype(np.float32)
+    cos_limit = float(np.cos(np.radians(config.upright_threshold_deg or 0.0)))
+    rng = np.random.default_rng(0)
+    best_count, best = 0, None
+    needed, done = config.ransac_max_iterations, 0
+    while done < min(needed, config.ransac_max_iterations):
+        first = rng.integers(n, size=UPRIGHT_BATCH)
+        second = (first + rng.integers(1, n, size=UPRIGHT_BATCH)) % n  # never the same correspondence
+        done += UPRIGHT_BATCH
+        pairs = zip(first, second, strict=True)
+        poses = [p for i, j in pairs for p in poselib.up2p(bearings[[i, j]], world[[i, j]])]
+        if not poses:
+            continue
+        rotations, translations = np.array([p.R for p in poses]), np.array([p.t for p in poses])
+        counts = _count_within(rotations, translations, bearings32, world32, cos_limit)
+        k = int(np.argmax(counts))
+        if counts[k] > best_count:
+            best_count, best = int(counts[k]), (rotations[k], translations[k])
+            needed = iterations_to_find(best_count, n, config.ransac_confidence, UPRIGHT_SAMPLE)
+    if best is None:
+        return np.zeros(0, np.intp)
+    in_camera = world @ best[0].T + best[1]
+    norms = np.maximum(np.linalg.norm(in_camera, axis=1), 1e-12)
+    cosines = np.einsum("ni,ni->n", in_camera, bearings) / norms
+    return np.flatnonzero(cosines > cos_limit)
+
+
 def _failed(n: int, solver: str) -> PnPResult:
     return PnPResult(False, None, np.zeros(n, bool), np.full(n, np.inf), None, solver)
 
@@ -241,11 +315,14 @@ def estimate_pose(
     camera: PinholeCamera,
     config: LocalizationConfig | None = None,
     seek_inliers: int | None = None,
+    up: np.ndarray | None = None,
 ) -> PnPResult:
     """T_map_camera from (N, 2) pixels and (N, 3) map points; success=False when there is no pose.
 
     ``seek_inliers``: RANSAC stops (before ``ransac_max_iterations``) once a pose with that many inliers
-    would have been found with ``ransac_confidence``; for yes/no questions (early exit, rival views)."""
+    would have been found with ``ransac_confidence``; for yes/no questions (early exit, rival views).
+    ``up``: the map frame's up where the camera is (the matched views'); with ``upright_threshold_deg``
+    set, the pose is solved on ``level_consensus``'s correspondences, and its inliers counted over all."""
     config = config or LocalizationConfig()
     if config.solver not in SOLVERS:
         raise LidarRelocError(
@@ -271,13 +348,21 @@ def estimate_pose(
     n = len(points_2d)
     if n < MIN_CORRESPONDENCES:
         return _failed(n, config.solver)
+    upright = up is not None and config.upright_threshold_deg is not None
     if seek_inliers is not None:
-        needed = iterations_to_find(seek_inliers, n, config.ransac_confidence)
+        sample = UPRIGHT_SAMPLE if upright else MINIMAL_SAMPLE
+        needed = iterations_to_find(seek_inliers, n, config.ransac_confidence, sample)
         config = replace(config, ransac_max_iterations=max(1, min(config.ransac_max_iterations, needed)))
     ideal = undistort_points(points_2d, camera)
     threshold = threshold_px(camera, config)
     solve = _solve_poselib if config.solver == "poselib" else _solve_opencv
-    T_map_camera = solve(ideal, points_3d, camera, config, threshold)
+    subset = np.arange(n)
+    if upright:
+        assert up is not None  # upright implies it
+        subset = level_consensus(ideal, points_3d, camera, up, config)
+        if len(subset) < MIN_CORRESPONDENCES:
+            return _failed(n, config.solver)
+    T_map_camera = solve(ideal[subset], points_3d[subset], camera, config, threshold)
     if T_map_camera is None or not np.all(np.isfinite(T_map_camera)):
         return _failed(n, config.solver)
     errors = reprojection_errors(T_map_camera, ideal, points_3d, camera.K)

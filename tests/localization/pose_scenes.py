@@ -29,11 +29,13 @@ def make_scene(
     outlier_frac: float = 0.0,
     seed: int = 0,
     camera: PinholeCamera = KITTI_LIKE,
+    T_map_camera: np.ndarray | None = None,
 ) -> Scene:
-    """Map points 4-40 m in front of a camera at a random pose; pixels projected with cv2 (distortion
-    included), Gaussian noise, and a fraction replaced by uniformly random pixels (outliers)."""
+    """Map points 4-40 m in front of a camera at a random pose (or ``T_map_camera``); pixels projected
+    with cv2 (distortion included), Gaussian noise, and a fraction replaced by uniformly random pixels."""
     rng = np.random.default_rng(seed)
-    T_map_camera = make_pose(Rotation.from_rotvec(rng.normal(0, 0.6, 3)).as_matrix(), rng.uniform(-20, 20, 3))
+    random_pose = make_pose(Rotation.from_rotvec(rng.normal(0, 0.6, 3)).as_matrix(), rng.uniform(-20, 20, 3))
+    T_map_camera = random_pose if T_map_camera is None else np.asarray(T_map_camera, np.float64)
     depth = rng.uniform(4.0, 40.0, n)
     pixels = np.column_stack([rng.uniform(0, camera.width, n), rng.uniform(0, camera.height, n)])
     rays = np.column_stack(
@@ -56,6 +58,16 @@ def make_scene(
         [rng.uniform(0, camera.width, is_outlier.sum()), rng.uniform(0, camera.height, is_outlier.sum())]
     )
     return Scene(camera, T_map_camera, observed, points_3d, is_outlier)
+
+
+def level_camera(heading_deg: float, tilt_deg: float, position: np.ndarray) -> np.ndarray:
+    """T_map_camera of a camera facing ``heading_deg`` about the map's z (up), pitched by ``tilt_deg``."""
+    heading = np.radians(heading_deg)
+    forward = np.array([np.cos(heading), np.sin(heading), 0.0])
+    up = np.array([0.0, 0.0, 1.0])
+    R_level = np.column_stack([np.cross(forward, up), -up, forward])  # x right, y down, z forward
+    pitch = Rotation.from_euler("x", tilt_deg, degrees=True).as_matrix()
+    return make_pose(R_level @ pitch, np.asarray(position, np.float64))
 
 
 def blob_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarray:

@@ -20,7 +20,7 @@ from app.features.classical import OpenCVBackend
 from app.geometry import make_pose, pose_error
 from app.io.types import PinholeCamera
 from app.localization.matching import MatchImage
-from app.localization.pipeline import FineTrace, consistent_with_views, fine_localize
+from app.localization.pipeline import FineTrace, consistent_with_views, fine_localize, views_up
 from app.localization.views import (
     PanoramaWindowView,
     features_in_window,
@@ -129,6 +129,26 @@ def test_panorama_window_recovers_the_render_pose(street, heading):
     assert result.inliers >= 100 and result.inlier_ratio > 0.5
     assert result.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(result.covariance) > 0)
     assert {"views", "matching", "lifting", "pnp"} <= set(timings)
+
+
+def test_the_level_consensus_option_recovers_the_render_pose(street):
+    """With upright_threshold_deg set, PnP solves on what a level camera about the matched views' up
+    explains; the query (a level render) is found as without it."""
+    T_true, query, geometry, candidate = query_at(street, [1.0, 0.5, 1.6], (1.0, 0.2, 0.0))
+    view = PanoramaWindowView(street, geometry.columns)
+    trace = FineTrace()
+    result = run(street, query, view, [candidate], LocalizationConfig(upright_threshold_deg=1.5), trace)
+    assert result.localized, result.reason
+    dt, dr = pose_error(result.T_map_camera, T_true)
+    assert dt < 0.1 and dr < 0.5, (dt, dr)
+    assert result.inliers >= 100 and result.inlier_ratio > 0.5
+
+
+def test_the_views_up_is_their_panoramas_up():
+    T_pano = make_pose(Rotation.from_rotvec([0.03, -0.02, 1.2]).as_matrix(), [4.0, -2.0, 1.0])
+    viewpoints = [level_camera_pose(T_pano, np.array(d, np.float64)) for d in ([1, 0, 0], [0.3, 1, 0])]
+    np.testing.assert_allclose(views_up(viewpoints), T_pano[:3, 2], atol=1e-12)
+    assert views_up([]) is None
 
 
 def test_covisibility_filter_drops_points_seen_from_few_panoramas(street):

@@ -6,7 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from pose_scenes import KITTI_LIKE, make_scene
+from pose_scenes import KITTI_LIKE, level_camera, make_scene
 from scipy.spatial.transform import Rotation
 
 from app.config import LocalizationConfig
@@ -17,10 +17,12 @@ from app.localization.pnp import (
     SOLVERS,
     estimate_pose,
     iterations_to_find,
+    level_consensus,
     pose_covariance,
     project_points,
     reprojection_jacobian,
     undistort_points,
+    upright_world,
 )
 
 DISTORTED = replace(KITTI_LIKE, distortion=(-0.37, 0.20, 0.001, -0.002, -0.07))
@@ -164,3 +166,52 @@ def test_bad_inputs_raise_typed_errors():
         estimate_pose(np.full((10, 2), np.nan), scene.points_3d, KITTI_LIKE)
     with pytest.raises(LidarRelocError, match="solver"):
         estimate_pose(scene.points_2d, scene.points_3d, KITTI_LIKE, LocalizationConfig(solver="magic"))
+
+
+# ---- the level-camera consensus (upright_threshold_deg) ----------------------------------------------------
+UP = np.array([0.0, 0.0, 1.0])
+UPRIGHT = LocalizationConfig(upright_threshold_deg=1.5)
+
+
+def test_the_upright_world_has_minus_up_as_its_y_axis():
+    for up in (UP, np.array([0.1, -0.2, 0.97]), np.array([1.0, 0.0, 0.0])):
+        world = upright_world(up)
+        np.testing.assert_allclose(world @ world.T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(world[1], -up / np.linalg.norm(up), atol=1e-12)
+        assert np.linalg.det(world) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 1.0])
+def test_a_nearly_level_camera_is_found_among_95_percent_outliers(tilt_deg):
+    """At cross-modal inlier ratios (5 %), the 2-point level hypotheses find the camera; the final pose is
+    the 6-DoF one (its tilt included), not the level hypothesis."""
+    T = level_camera(30.0, tilt_deg, np.array([5.0, -3.0, 1.7]))
+    scene = make_scene(n=600, noise_px=0.5, outlier_frac=0.95, seed=4, T_map_camera=T)
+    result = estimate_pose(scene.points_2d, scene.points_3d, scene.camera, UPRIGHT, up=UP)
+    assert result.success
+    dt, dr = pose_error(result.T_map_camera, T)
+    assert dt < 0.15 and dr < 0.1, (dt, dr)
+    assert result.inlier_mask[~scene.is_outlier].mean() > 0.9
+    assert result.inlier_mask[scene.is_outlier].mean() < 0.02
+
+
+def test_the_level_consensus_holds_a_level_camera_s_matches_and_few_of_a_tilted_one_s():
+    """The consensus is what a level camera explains within upright_threshold_deg: nearly all true matches
+    of a camera 1 deg off level, under a third of one pitched 10 deg (for such cameras: None, P3P on all)."""
+    for tilt_deg, at_least, at_most in ((1.0, 0.9, 1.0), (10.0, 0.0, 0.33)):
+        T = level_camera(-60.0, tilt_deg, np.array([0.0, 2.0, 1.5]))
+        scene = make_scene(n=300, noise_px=0.5, outlier_frac=0.5, seed=8, T_map_camera=T)
+        ideal = undistort_points(scene.points_2d, scene.camera)
+        kept = np.zeros(len(ideal), bool)
+        kept[level_consensus(ideal, scene.points_3d, scene.camera, UP, UPRIGHT)] = True
+        assert at_least <= kept[~scene.is_outlier].mean() <= at_most, tilt_deg
+        assert kept[scene.is_outlier].mean() < 0.05
+    result = estimate_pose(scene.points_2d, scene.points_3d, scene.camera, LocalizationConfig(), up=UP)
+    dt, dr = pose_error(result.T_map_camera, T)
+    assert result.success and dt < 0.1 and dr < 0.2, (dt, dr)
+    assert result.inlier_mask[~scene.is_outlier].mean() > 0.95
+
+
+def test_iterations_to_find_a_level_consensus_use_two_point_samples():
+    # 150 of 700, 2-point samples: log(1e-4) / log(1 - (3/14)^2) = 195.9
+    assert iterations_to_find(150, 700, 0.9999, sample=2) == 196
