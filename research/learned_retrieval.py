@@ -78,28 +78,18 @@ def collect_town(seed: int, views: int, out: Path, generator: int) -> dict:
     from app.config import ProjectionConfig
     from app.evaluation.runner import EvaluationOptions, map_database_config, method_config, retrieval_config
     from app.features import GENERAL_MODEL_DIR, get_backend
-    from app.features.adapt.synthetic import town_config
-    from app.io.mapbuild import normalize_ring_intensity
-    from app.io.types import PointCloud
+    from app.features.adapt.synthetic import simulated_map, town_config
     from app.mapdb import build_map_database
     from app.retrieval.index import panorama_memberships
     from app.retrieval.query import preprocess_query
     from app.retrieval.retriever import Retriever
     from app.retrieval.windows import geometry_for_camera
-    from app.synthetic import generate_town, simulate_mapping_drive, simulate_queries
+    from app.synthetic import generate_town, simulate_queries
 
     tic = time.perf_counter()
     config = town_config(seed, views, version=generator)
     town = generate_town(config)
-    cloud, trajectory = simulate_mapping_drive(town, config, workers=2)
-    if cloud.ring is not None:
-        cloud = PointCloud(
-            cloud.xyz,
-            normalize_ring_intensity(cloud.intensity, cloud.ring),
-            cloud.ring,
-            cloud.scan_id,
-            cloud.source,
-        )
+    cloud, trajectory = simulated_map(town, config, workers=2)
     queries = simulate_queries(town, config)
     method = method_config(EvaluationOptions())
     assert isinstance(method.map.projection, ProjectionConfig)

@@ -11,9 +11,10 @@ from app.config import ProjectionConfig, SyntheticTownConfig
 from app.features.adapt.pairs import CameraView
 from app.features.camera_input import camera_to_gray
 from app.io.mapbuild import normalize_ring_intensity
-from app.io.types import PointCloud
+from app.io.types import PointCloud, Trajectory
 from app.projection.panorama import MapProjector
 from app.synthetic import generate_town, simulate_mapping_drive, simulate_queries
+from app.synthetic.town import Town
 
 Log = Callable[[str], None]
 
@@ -79,13 +80,11 @@ def town_config(
     return config
 
 
-def synthetic_views(
-    config: SyntheticTownConfig, projection: ProjectionConfig | None = None, workers: int = 1
-) -> tuple[object, list[CameraView]]:
-    """(MapProjector, camera views at true poses) of a town: what a real map gives adapt_to_map."""
-    town = generate_town(config)
-    cloud, _ = simulate_mapping_drive(town, config, workers=workers)
-    if cloud.ring is not None:  # the per-ring normalization a KITTI map build applies
+def simulated_map(town: Town, config: SyntheticTownConfig, workers: int = 1) -> tuple[PointCloud, Trajectory]:
+    """The town's mapping drive as a KITTI map build leaves it: the cloud, its intensities normalized per
+    ring as normalize_ring_intensity does for a real drive, and the trajectory."""
+    cloud, trajectory = simulate_mapping_drive(town, config, workers=workers)
+    if cloud.ring is not None:
         cloud = PointCloud(
             cloud.xyz,
             normalize_ring_intensity(cloud.intensity, cloud.ring),
@@ -93,6 +92,15 @@ def synthetic_views(
             cloud.scan_id,
             cloud.source,
         )
+    return cloud, trajectory
+
+
+def synthetic_views(
+    config: SyntheticTownConfig, projection: ProjectionConfig | None = None, workers: int = 1
+) -> tuple[object, list[CameraView]]:
+    """(MapProjector, camera views at true poses) of a town: what a real map gives adapt_to_map."""
+    town = generate_town(config)
+    cloud, _ = simulated_map(town, config, workers)
     projector = MapProjector(cloud, projection or ProjectionConfig())
     views = [
         CameraView(camera_to_gray(q.image_bgr), q.T_world_camera, q.camera, k)
