@@ -75,11 +75,11 @@ def camera_heading_deg(T_map_camera: np.ndarray, up: np.ndarray) -> float:
 def collect_town(seed: int, views: int, out: Path, generator: int) -> dict:
     from scipy import sparse
 
-    from app.config import ProjectionConfig
     from app.evaluation.runner import EvaluationOptions, map_database_config, method_config, retrieval_config
     from app.features import GENERAL_MODEL_DIR, get_backend
     from app.features.adapt.synthetic import simulated_map, town_config
     from app.mapdb import build_map_database
+    from app.retrieval.descriptors import normalize_local_descriptors
     from app.retrieval.index import panorama_memberships
     from app.retrieval.query import preprocess_query
     from app.retrieval.retriever import Retriever
@@ -92,7 +92,6 @@ def collect_town(seed: int, views: int, out: Path, generator: int) -> dict:
     cloud, trajectory = simulated_map(town, config, workers=2)
     queries = simulate_queries(town, config)
     method = method_config(EvaluationOptions())
-    assert isinstance(method.map.projection, ProjectionConfig)
     db_config = map_database_config(method, queries[0].camera)
     backend = get_backend("xfeat", model_dir=GENERAL_MODEL_DIR)
     with tempfile.TemporaryDirectory() as tmp:
@@ -105,8 +104,6 @@ def collect_town(seed: int, views: int, out: Path, generator: int) -> dict:
         n_windows = None
         for k in range(db.n_panoramas):
             _, _, local = keypoints.of_panorama(k)
-            from app.retrieval.descriptors import normalize_local_descriptors
-
             membership = sparse.csr_matrix(panorama_memberships(keypoints, geometry, k))
             n_windows = membership.shape[0]
             coo = membership.tocoo()
