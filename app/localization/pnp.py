@@ -356,13 +356,14 @@ def estimate_pose(
     ideal = undistort_points(points_2d, camera)
     threshold = threshold_px(camera, config)
     solve = _solve_poselib if config.solver == "poselib" else _solve_opencv
-    subset = np.arange(n)
+    solve_2d, solve_3d = ideal, points_3d
     if upright:
         assert up is not None  # upright implies it
         subset = level_consensus(ideal, points_3d, camera, up, config)
         if len(subset) < MIN_CORRESPONDENCES:
             return _failed(n, config.solver)
-    T_map_camera = solve(ideal[subset], points_3d[subset], camera, config, threshold)
+        solve_2d, solve_3d = ideal[subset], points_3d[subset]
+    T_map_camera = solve(solve_2d, solve_3d, camera, config, threshold)
     if T_map_camera is None or not np.all(np.isfinite(T_map_camera)):
         return _failed(n, config.solver)
     errors = reprojection_errors(T_map_camera, ideal, points_3d, camera.K)

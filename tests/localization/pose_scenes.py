@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from app.geometry import invert_pose, make_pose
 from app.io.types import PinholeCamera, PointCloud
+from app.localization.views import level_camera_pose
 
 KITTI_LIKE = PinholeCamera(width=1241, height=376, fx=718.856, fy=718.856, cx=607.19, cy=185.22)
 
@@ -63,11 +64,11 @@ def make_scene(
 def level_camera(heading_deg: float, tilt_deg: float, position: np.ndarray) -> np.ndarray:
     """T_map_camera of a camera facing ``heading_deg`` about the map's z (up), pitched by ``tilt_deg``."""
     heading = np.radians(heading_deg)
-    forward = np.array([np.cos(heading), np.sin(heading), 0.0])
-    up = np.array([0.0, 0.0, 1.0])
-    R_level = np.column_stack([np.cross(forward, up), -up, forward])  # x right, y down, z forward
+    level = level_camera_pose(
+        make_pose(np.eye(3), position), np.array([np.cos(heading), np.sin(heading), 0.0])
+    )
     pitch = Rotation.from_euler("x", tilt_deg, degrees=True).as_matrix()
-    return make_pose(R_level @ pitch, np.asarray(position, np.float64))
+    return level @ make_pose(pitch, np.zeros(3))
 
 
 def blob_texture(width: int, height: int, rng: np.random.Generator) -> np.ndarray:

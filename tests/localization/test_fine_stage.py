@@ -133,15 +133,17 @@ def test_panorama_window_recovers_the_render_pose(street, heading):
 
 def test_the_level_consensus_option_recovers_the_render_pose(street):
     """With upright_threshold_deg set, PnP solves on what a level camera about the matched views' up
-    explains; the query (a level render) is found as without it."""
+    explains; the query (a level render) is found as without it. A threshold that no real match meets
+    (0.001 deg) leaves nothing to solve: the option reaches PnP through the fine stage."""
     T_true, query, geometry, candidate = query_at(street, [1.0, 0.5, 1.6], (1.0, 0.2, 0.0))
     view = PanoramaWindowView(street, geometry.columns)
-    trace = FineTrace()
-    result = run(street, query, view, [candidate], LocalizationConfig(upright_threshold_deg=1.5), trace)
+    result = run(street, query, view, [candidate], LocalizationConfig(upright_threshold_deg=1.5))
     assert result.localized, result.reason
     dt, dr = pose_error(result.T_map_camera, T_true)
     assert dt < 0.1 and dr < 0.5, (dt, dr)
     assert result.inliers >= 100 and result.inlier_ratio > 0.5
+    strict = run(street, query, view, [candidate], LocalizationConfig(upright_threshold_deg=0.001))
+    assert not strict.localized
 
 
 def test_the_views_up_is_their_panoramas_up():
